@@ -1,0 +1,197 @@
+"""The dispatch front that the ``nn`` layers call: one function per PGA primitive, three backends.
+
+- ``reference``: the torch functions of ``hpga_fast.pga`` (the default on CPU).
+- ``compile``: ``torch.compile`` of those same functions.
+- ``triton``: the fused kernels of ``hpga_kernels`` (the default on CUDA). Asking for it where
+  Triton cannot run raises `BackendUnavailable`; there is no silent fallback.
+
+Select with ``with hpga_fast.backend("triton"): ...``, `set_backend`, or the ``HPGA_BACKEND``
+environment variable (``auto`` = pick per device).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import functools
+import importlib
+import os
+
+import torch
+
+from hpga_fast.pga import functional as _F
+from hpga_fast.pga import layers as _L
+
+BACKENDS = ("reference", "compile", "triton")
+_ENV = "HPGA_BACKEND"
+_active: contextvars.ContextVar[str | None] = contextvars.ContextVar("hpga_backend", default=None)
+
+
+class BackendUnavailable(RuntimeError):
+    """The requested backend cannot run here (e.g. ``triton`` without CUDA or Triton)."""
+
+
+def _validate(name: str | None) -> str | None:
+    if name is None or name == "auto":
+        return None
+    if name not in BACKENDS:
+        raise ValueError(f"unknown backend {name!r}; choose one of {BACKENDS} or 'auto'")
+    return name
+
+
+def set_backend(name: str | None) -> None:
+    """Set the backend for this context (``None``/``'auto'``: reference on CPU, triton on CUDA)."""
+    name = _validate(name)
+    if name == "triton":
+        triton_status(raise_error=True)
+    _active.set(name)
+
+
+@contextlib.contextmanager
+def backend(name: str | None):
+    """Context manager selecting the backend, e.g. ``with backend("reference"): ...``."""
+    name = _validate(name)
+    if name == "triton":
+        triton_status(raise_error=True)
+    token = _active.set(name)
+    try:
+        yield
+    finally:
+        _active.reset(token)
+
+
+def _interpret() -> bool:
+    return os.environ.get("TRITON_INTERPRET", "0") == "1"
+
+
+@functools.lru_cache(maxsize=1)
+def _triton_import_error() -> str | None:
+    try:
+        importlib.import_module("triton")
+    except Exception as exc:  # noqa: BLE001 - any import failure means "unavailable"
+        return f"triton is not importable ({exc})"
+    return None
+
+
+def triton_status(raise_error: bool = False) -> str | None:
+    """None when the triton backend can run here, else the reason."""
+    reason = _triton_import_error()
+    if reason is None and not (torch.cuda.is_available() or _interpret()):
+        reason = "no CUDA device (set TRITON_INTERPRET=1 to run the kernels in Triton's interpreter)"
+    if reason and raise_error:
+        raise BackendUnavailable(f"backend 'triton' cannot run here: {reason}")
+    return reason
+
+
+def get_backend(x: torch.Tensor | None = None) -> str:
+    """The backend that an op on tensor ``x`` would use now."""
+    name = _active.get()
+    if name is None:
+        name = _validate(os.environ.get(_ENV) or None)
+        if name == "triton":
+            triton_status(raise_error=True)
+    if name is not None:
+        return name
+    if x is not None and x.is_cuda and triton_status() is None:
+        return "triton"
+    return "reference"
+
+
+# name -> reference implementation
+_REFERENCE = {
+    "geometric_product": _F.geometric_product,
+    "outer_product": _F.outer_product,
+    "join": _F.join,
+    "inner_product": _F.inner_product,
+    "equi_linear": _F.equi_linear,
+    "equi_linear_mixed": _L.equi_linear_mixed,
+    "equi_layer_norm": _L.equi_layer_norm,
+    "gated_gelu": _L.gated_gelu,
+    "geometric_bilinear": _L.geometric_bilinear,
+    "geometric_attention": _L.geometric_attention,
+}
+
+
+@functools.cache
+def _compiled(name: str):
+    return torch.compile(_REFERENCE[name], dynamic=None)
+
+
+@functools.cache
+def _triton_impl(name: str):
+    mod = importlib.import_module("hpga_kernels")
+    fn = getattr(mod, name, None)
+    if fn is None:
+        raise BackendUnavailable(f"backend 'triton' has no kernel for {name!r} yet")
+    return fn
+
+
+def _dispatch(name: str, x: torch.Tensor, *args, **kwargs):
+    b = get_backend(x)
+    if b == "reference":
+        fn = _REFERENCE[name]
+    elif b == "compile":
+        fn = _compiled(name)
+    else:
+        if not (x.is_cuda or _interpret()):
+            raise BackendUnavailable(
+                f"backend 'triton' got a tensor on {x.device}; the kernels need CUDA tensors "
+                "(or TRITON_INTERPRET=1 for the interpreter)"
+            )
+        fn = _triton_impl(name)
+    return fn(x, *args, **kwargs)
+
+
+def _make(name: str):
+    ref = _REFERENCE[name]
+
+    def op(x, *args, **kwargs):
+        return _dispatch(name, x, *args, **kwargs)
+
+    op.__name__ = name
+    op.__qualname__ = name
+    op.__doc__ = f"Dispatching front of ``{ref.__module__}.{name}``.\n\n{ref.__doc__ or ''}"
+    return op
+
+
+geometric_product = _make("geometric_product")
+outer_product = _make("outer_product")
+join = _make("join")
+inner_product = _make("inner_product")
+equi_linear = _make("equi_linear")
+equi_linear_mixed = _make("equi_linear_mixed")
+equi_layer_norm = _make("equi_layer_norm")
+gated_gelu = _make("gated_gelu")
+geometric_bilinear = _make("geometric_bilinear")
+geometric_attention = _make("geometric_attention")
+
+# Elementwise sign flips and gathers are not kernels: every backend uses the torch versions.
+dual = _F.dual
+reverse = _F.reverse
+grade_involution = _F.grade_involution
+grade_project = _F.grade_project
+sandwich = _F.sandwich
+
+__all__ = [
+    "BACKENDS",
+    "BackendUnavailable",
+    "backend",
+    "dual",
+    "equi_layer_norm",
+    "equi_linear",
+    "equi_linear_mixed",
+    "gated_gelu",
+    "geometric_attention",
+    "geometric_bilinear",
+    "geometric_product",
+    "get_backend",
+    "grade_involution",
+    "grade_project",
+    "inner_product",
+    "join",
+    "outer_product",
+    "reverse",
+    "sandwich",
+    "set_backend",
+    "triton_status",
+]

@@ -1,0 +1,206 @@
+"""Reference (torch) functionals of the P-GATr layer primitives.
+
+These define the exact math of every fused kernel in ``hpga_kernels``; the equivalence suite
+compares each kernel against these functions evaluated in float64. The ``nn`` modules call them
+through ``hpga_fast.ops``, which picks the backend.
+
+Shapes: multivectors ``(..., channels, 16)``, scalars ``(..., s_channels)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from hpga_fast.pga import tables
+from hpga_fast.pga.functional import _check_mv, equi_linear, geometric_product, join
+
+# GATr's normalisation clamps the mean squared norm from below at this value.
+NORM_EPS = 0.01
+_GELU_C = 2.0 * math.sqrt(2.0 / math.pi)
+
+
+def equi_linear_mixed(
+    x: torch.Tensor,
+    s: torch.Tensor | None,
+    coeffs: torch.Tensor,
+    bias: torch.Tensor | None = None,
+    w_s2mv: torch.Tensor | None = None,
+    w_mv2s: torch.Tensor | None = None,
+    w_s2s: torch.Tensor | None = None,
+    b_s: torch.Tensor | None = None,
+):
+    """Equivariant linear map with scalar channels.
+
+    ``mv_out = equi_linear(x, coeffs, bias)``, plus ``s @ w_s2mv.T`` on component 0;
+    ``s_out = x[..., 0] @ w_mv2s.T + s @ w_s2s.T + b_s``.
+
+    Parameters
+    ----------
+    x : (..., in, 16)
+    s : (..., in_s) or None
+    coeffs : (out, in, 9); bias : (out,) or None
+    w_s2mv : (out, in_s) or None; w_mv2s : (out_s, in) or None; w_s2s : (out_s, in_s) or None;
+    b_s : (out_s,) or None
+
+    Returns
+    -------
+    mv : (..., out, 16); s_out : (..., out_s) or None (None when ``w_mv2s`` is None)
+    """
+    y = equi_linear(x, coeffs, bias)
+    if s is not None and w_s2mv is not None:
+        y = torch.cat([y[..., :1] + (s @ w_s2mv.T)[..., None], y[..., 1:]], dim=-1)
+    if w_mv2s is None:
+        return y, None
+    s_out = x[..., 0] @ w_mv2s.T
+    if s is not None and w_s2s is not None:
+        s_out = s_out + s @ w_s2s.T
+    if b_s is not None:
+        s_out = s_out + b_s
+    return y, s_out
+
+
+def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS):
+    """E(3)-equivariant layer norm: ``x / sqrt(clamp(mean_c <x_c, x_c>, eps))``.
+
+    Scalars get a plain layer norm without affine parameters.
+
+    Parameters
+    ----------
+    x : (..., C, 16); s : (..., S) or None
+
+    Returns
+    -------
+    (x_normed (..., C, 16), s_normed (..., S) or None)
+    """
+    _check_mv(x)
+    idx = list(tables.INNER_PRODUCT_INDICES)
+    sq = (x[..., idx] ** 2).sum(-1).mean(-1, keepdim=True)
+    y = x / torch.sqrt(torch.clamp(sq, min=eps))[..., None]
+    s_out = None if s is None else F.layer_norm(s, s.shape[-1:])
+    return y, s_out
+
+
+def gated_gelu(x: torch.Tensor, s: torch.Tensor | None = None):
+    """Scalar-gated GELU: ``x · σ(2√(2/π)(g + 0.044715 g³))`` with g = x[..., 0]; exact GELU on s.
+
+    Parameters
+    ----------
+    x : (..., C, 16); s : (..., S) or None
+    """
+    _check_mv(x)
+    g = x[..., 0:1]
+    y = x * torch.sigmoid(_GELU_C * (g + 0.044715 * g**3))
+    return y, None if s is None else F.gelu(s)
+
+
+def geometric_bilinear(
+    x: torch.Tensor,
+    s: torch.Tensor | None,
+    coeffs: torch.Tensor,
+    reference: torch.Tensor,
+    bias: torch.Tensor | None = None,
+    w_s2mv: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Four equivariant projections, then geometric product of the first two and join of the last two.
+
+    Parameters
+    ----------
+    x : (..., in, 16); s : (..., in_s) or None
+    coeffs : (4h, in, 9): channels [0:h] left and [h:2h] right factors of the geometric product,
+        [2h:3h] and [3h:4h] the join's.
+    reference : (..., 16) broadcastable to x[..., 0, :] (one reference multivector per item/batch)
+    bias : (4h,) or None; w_s2mv : (4h, in_s) or None
+
+    Returns
+    -------
+    (..., 2h, 16): ``cat(gp(l, r), join(jl, jr, reference))`` over channels.
+    """
+    if coeffs.shape[0] % 4:
+        raise ValueError(f"coeffs must have 4h output channels, got {tuple(coeffs.shape)}")
+    h = coeffs.shape[0] // 4
+    z, _ = equi_linear_mixed(x, s, coeffs, bias, w_s2mv)
+    gp = geometric_product(z[..., :h, :], z[..., h : 2 * h, :])
+    jn = join(z[..., 2 * h : 3 * h, :], z[..., 3 * h :, :], reference[..., None, :])
+    return torch.cat([gp, jn], dim=-2)
+
+
+def attention_features(
+    mv: torch.Tensor, s: torch.Tensor | None, distance_aware: bool, is_query: bool
+) -> torch.Tensor:
+    """Per-token attention features whose dot products give GATr's logits (unscaled).
+
+    ``mv (..., C, 16)`` contributes its 8 inner-product components per channel; ``s (..., S)`` is
+    appended. With ``distance_aware`` each channel adds 5 features with
+    ``φ(q)·ψ(k) = −‖q·k₀ − k·q₀‖²`` (q, k the e0-trivector parts [11, 12, 13], q₀, k₀ the e123
+    components).
+
+    Returns (..., 8C [+5C] [+S]).
+    """
+    idx = list(tables.INNER_PRODUCT_INDICES)
+    feats = [mv[..., idx].flatten(-2)]
+    if distance_aware:
+        t = mv[..., 11:14]
+        t0 = mv[..., 14:15]
+        tt = (t**2).sum(-1, keepdim=True)
+        if is_query:
+            d = torch.cat([t0**2, tt, 2.0 * t0 * t], dim=-1)
+        else:
+            d = torch.cat([-tt, -(t0**2), t0 * t], dim=-1)
+        feats.append(d.flatten(-2))
+    if s is not None:
+        feats.append(s)
+    return torch.cat(feats, dim=-1)
+
+
+def geometric_attention(
+    q_mv: torch.Tensor,
+    k_mv: torch.Tensor,
+    v_mv: torch.Tensor,
+    q_s: torch.Tensor | None = None,
+    k_s: torch.Tensor | None = None,
+    v_s: torch.Tensor | None = None,
+    distance_aware: bool = False,
+    causal: bool = False,
+):
+    """GATr multivector attention.
+
+    Parameters
+    ----------
+    q_mv : (B, H, N, C, 16); k_mv : (B, Hk, M, C, 16); v_mv : (B, Hk, M, Cv, 16), Hk in {1, H}
+        (Hk = 1 is multi-query attention).
+    q_s, k_s : (B, H|Hk, N|M, S) or None (both or neither); v_s : (B, Hk, M, Sv) or None
+    distance_aware : add the −‖q·k₀ − k·q₀‖² term per channel
+    causal : mask keys after the query position (N == M)
+
+    Returns
+    -------
+    out_mv : (B, H, N, Cv, 16); out_s : (B, H, N, Sv) or None
+
+    Logits are ``(Σ_c <q_c, k_c> [+ distance term] + q_s·k_s) / sqrt(F)`` with F the number of
+    features (8C [+ 5C] + S).
+    """
+    if (q_s is None) != (k_s is None):
+        raise ValueError("q_s and k_s must both be given or both be None")
+    for name, t in (("q_mv", q_mv), ("k_mv", k_mv), ("v_mv", v_mv)):
+        if t.ndim != 5 or t.shape[-1] != 16:
+            raise ValueError(f"{name} must have shape (B, H, N, C, 16), got {tuple(t.shape)}")
+    qf = attention_features(q_mv, q_s, distance_aware, is_query=True)
+    kf = attention_features(k_mv, k_s, distance_aware, is_query=False)
+    b, hk, m, cv, _ = v_mv.shape
+    v = v_mv.flatten(-2)
+    if v_s is not None:
+        v = torch.cat([v, v_s], dim=-1)
+    scale = 1.0 / math.sqrt(qf.shape[-1])
+    logits = torch.einsum("bhnf,bhmf->bhnm", qf, kf.expand(-1, q_mv.shape[1], -1, -1)) * scale
+    if causal:
+        n = logits.shape[-2]
+        mask = torch.ones(n, m, dtype=torch.bool, device=logits.device).tril()
+        logits = logits.masked_fill(~mask, float("-inf"))
+    attn = torch.softmax(logits, dim=-1)
+    out = torch.einsum("bhnm,bhmf->bhnf", attn, v.expand(-1, q_mv.shape[1], -1, -1))
+    out_mv = out[..., : cv * 16].unflatten(-1, (cv, 16))
+    out_s = None if v_s is None else out[..., cv * 16 :]
+    return out_mv, out_s

@@ -1,0 +1,9 @@
+"""hpga_kernels: fused Triton kernels for the PGA primitives (imported as ``hpga_kernels``).
+
+One file per fused op, each ordered: constants, ``@triton.jit`` helpers, forward kernel, backward
+kernel, launchers, ``torch.autograd.Function``, public function. Every public function has the
+signature of its reference in ``hpga_fast.pga`` (functional/layers) and is checked against it in
+``tests/kernels/``. Triton is imported only here, never by ``import hpga_fast``.
+"""
+
+__all__: list[str] = []
