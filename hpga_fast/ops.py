@@ -77,7 +77,7 @@ def triton_status(raise_error: bool = False) -> str | None:
     """None when the triton backend can run here, else the reason."""
     reason = _triton_import_error()
     if reason is None and not (torch.cuda.is_available() or _interpret()):
-        reason = "no CUDA device (set TRITON_INTERPRET=1 to run the kernels in Triton's interpreter)"
+        reason = "no CUDA device (TRITON_INTERPRET=1 runs the kernels in the interpreter)"
     if reason and raise_error:
         raise BackendUnavailable(f"backend 'triton' cannot run here: {reason}")
     return reason

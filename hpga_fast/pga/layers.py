@@ -104,7 +104,7 @@ def geometric_bilinear(
     bias: torch.Tensor | None = None,
     w_s2mv: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Four equivariant projections, then geometric product of the first two and join of the last two.
+    """Four equivariant projections; geometric product of the first two, join of the last two.
 
     Parameters
     ----------

@@ -56,7 +56,7 @@ def _blade_product(a: tuple[int, ...], b: tuple[int, ...], outer: bool = False):
 
 @functools.cache
 def product_terms(kind: str) -> tuple[tuple[int, int, int, int], ...]:
-    """Non-zero terms ``(out, left, right, sign)`` of the geometric ('gp') or outer ('outer') product.
+    """Non-zero terms ``(out, left, right, sign)`` of the geometric ('gp') or outer product.
 
     ``product(x, y)[out] = Σ sign · x[left] · y[right]`` over the returned terms.
     """
