@@ -1,0 +1,359 @@
+"""P-GATr layers as torch modules. The math lives in ``hpga_fast.pga``/``hpga_kernels``; every
+module calls it through ``hpga_fast.ops`` so the backend switch reaches all of them.
+
+Tensors: multivectors ``(..., items, channels, 16)``, scalars ``(..., items, s_channels)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from hpga_fast import ops
+from hpga_fast.pga import tables
+
+
+def _check_mv_channels(mv: torch.Tensor, channels: int, name: str) -> None:
+    if mv.ndim < 2 or mv.shape[-1] != 16 or mv.shape[-2] != channels:
+        raise ValueError(
+            f"{name} expects multivectors of shape (..., {channels}, 16), got {tuple(mv.shape)}"
+        )
+
+
+def _check_s_channels(s: torch.Tensor | None, channels: int | None, name: str) -> None:
+    if channels is None:
+        if s is not None:
+            raise ValueError(f"{name} has no scalar input channels but got scalars {tuple(s.shape)}")
+        return
+    if s is None:
+        raise ValueError(f"{name} expects scalars of shape (..., {channels}), got None")
+    if s.shape[-1] != channels:
+        raise ValueError(f"{name} expects scalars of shape (..., {channels}), got {tuple(s.shape)}")
+
+
+class EquiLinear(nn.Module):
+    """Pin(3,0,1)-equivariant linear layer with optional scalar channels.
+
+    ``mv_out[o] = Σ_{i,a} coeffs[o,i,a] W_a mv[i] (+ bias on component 0) (+ s @ s2mv on comp. 0)``,
+    ``s_out = mv[..., 0] @ mv2s + s @ s2s + b_s``.
+
+    Parameters
+    ----------
+    in_mv_channels, out_mv_channels : int
+    in_s_channels, out_s_channels : int or None
+    bias : bool
+        Bias on component 0 of each output multivector channel (and on the output scalars).
+    """
+
+    def __init__(
+        self,
+        in_mv_channels: int,
+        out_mv_channels: int,
+        in_s_channels: int | None = None,
+        out_s_channels: int | None = None,
+        bias: bool = True,
+    ) -> None:
+        super().__init__()
+        for name, v in (("in_mv_channels", in_mv_channels), ("out_mv_channels", out_mv_channels)):
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        for name, v in (("in_s_channels", in_s_channels), ("out_s_channels", out_s_channels)):
+            if v is not None and (not isinstance(v, int) or v < 1):
+                raise ValueError(f"{name} must be None or a positive int, got {v!r}")
+        self.in_mv_channels, self.out_mv_channels = in_mv_channels, out_mv_channels
+        self.in_s_channels, self.out_s_channels = in_s_channels, out_s_channels
+        self.coeffs = nn.Parameter(torch.empty(out_mv_channels, in_mv_channels, 9))
+        self.bias = nn.Parameter(torch.zeros(out_mv_channels)) if bias else None
+        self.w_s2mv = (
+            nn.Parameter(torch.empty(out_mv_channels, in_s_channels)) if in_s_channels else None
+        )
+        self.w_mv2s = (
+            nn.Parameter(torch.empty(out_s_channels, in_mv_channels)) if out_s_channels else None
+        )
+        self.w_s2s = (
+            nn.Parameter(torch.empty(out_s_channels, in_s_channels))
+            if (in_s_channels and out_s_channels)
+            else None
+        )
+        self.b_s = nn.Parameter(torch.zeros(out_s_channels)) if (out_s_channels and bias) else None
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        # Variance-preserving init: each basis map was divided by its Frobenius norm sqrt(n_a),
+        # so scale its coefficient by sqrt(n_a) to give every component unit gain per input; the
+        # e0 maps add to components that a grade projection also reaches, so they get half the
+        # variance.
+        basis = torch.as_tensor(tables.equi_linear_basis())
+        n_a = (basis != 0).sum(dim=(1, 2)).double()
+        fan_in = self.in_mv_channels + (self.in_s_channels or 0)
+        std = torch.sqrt(n_a / fan_in)
+        std[5:] *= math.sqrt(0.5)
+        self.coeffs.normal_()
+        self.coeffs.mul_(std.to(self.coeffs.dtype))
+        if self.w_s2mv is not None:
+            self.w_s2mv.normal_(0.0, 1.0 / math.sqrt(fan_in))
+        if self.w_mv2s is not None:
+            self.w_mv2s.normal_(0.0, 1.0 / math.sqrt(fan_in))
+        if self.w_s2s is not None:
+            self.w_s2s.normal_(0.0, 1.0 / math.sqrt(fan_in))
+
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
+        """mv (..., in_mv, 16), s (..., in_s) or None -> (mv (..., out_mv, 16), s or None)."""
+        _check_mv_channels(mv, self.in_mv_channels, "EquiLinear")
+        _check_s_channels(s, self.in_s_channels, "EquiLinear")
+        if self.in_s_channels is None and self.out_s_channels is None:
+            return ops.equi_linear(mv, self.coeffs, self.bias), None
+        return ops.equi_linear_mixed(
+            mv, s, self.coeffs, self.bias, self.w_s2mv, self.w_mv2s, self.w_s2s, self.b_s
+        )
+
+    def extra_repr(self) -> str:
+        return (
+            f"mv {self.in_mv_channels}->{self.out_mv_channels}, "
+            f"s {self.in_s_channels}->{self.out_s_channels}"
+        )
+
+
+class EquiLayerNorm(nn.Module):
+    """``x / sqrt(clamp(mean_c <x_c, x_c>, eps))``; plain layer norm (no affine) on scalars."""
+
+    def __init__(self, eps: float = 0.01) -> None:
+        super().__init__()
+        if not eps > 0:
+            raise ValueError(f"eps must be > 0, got {eps!r}")
+        self.eps = eps
+
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
+        return ops.equi_layer_norm(mv, s, self.eps)
+
+
+class GatedGELU(nn.Module):
+    """Scalar-gated GELU on multivectors (gate = tanh-approx GELU(x₀)/x₀); exact GELU on scalars."""
+
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
+        return ops.gated_gelu(mv, s)
+
+
+class GeometricBilinear(nn.Module):
+    """Geometric product and join of equivariant projections, concatenated and projected out.
+
+    Four projections of the input (two factors for ``gp``, two for ``join``, h channels each, one
+    fused op), then ``EquiLinear(2h -> out)`` which also mixes in the input scalars.
+
+    Parameters
+    ----------
+    in_mv_channels, out_mv_channels : int
+    in_s_channels, out_s_channels : int or None
+    hidden_mv_channels : int or None
+        h; default ``max(1, out_mv_channels // 2)``.
+    """
+
+    def __init__(
+        self,
+        in_mv_channels: int,
+        out_mv_channels: int,
+        in_s_channels: int | None = None,
+        out_s_channels: int | None = None,
+        hidden_mv_channels: int | None = None,
+    ) -> None:
+        super().__init__()
+        h = hidden_mv_channels or max(1, out_mv_channels // 2)
+        self.hidden = h
+        self.proj = EquiLinear(in_mv_channels, 4 * h, in_s_channels, None)
+        self.out = EquiLinear(2 * h, out_mv_channels, in_s_channels, out_s_channels)
+
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None, reference: torch.Tensor):
+        """mv (..., C, 16), s (..., S) or None, reference (..., 16) broadcastable to mv[..., 0, :]."""
+        _check_mv_channels(mv, self.proj.in_mv_channels, "GeometricBilinear")
+        _check_s_channels(s, self.proj.in_s_channels, "GeometricBilinear")
+        p = self.proj
+        z = ops.geometric_bilinear(mv, s, p.coeffs, reference, p.bias, p.w_s2mv)
+        return self.out(z, s)
+
+
+class GeometricAttention(nn.Module):
+    """Multi-head GATr attention over the ``items`` dimension.
+
+    Logits from per-channel inner products of multivector queries and keys (plus scalar channels and,
+    optionally, the distance-aware term); values carry all 16 components and the scalars.
+
+    Parameters
+    ----------
+    mv_channels, s_channels : input/output channels (s_channels may be None)
+    num_heads : int
+    hidden_mv_channels, hidden_s_channels : per-head channels
+    multi_query : one key/value head shared by all query heads
+    distance_aware : add −‖q·k₀ − k·q₀‖² per channel to the logits
+    causal : mask future items
+    """
+
+    def __init__(
+        self,
+        mv_channels: int,
+        s_channels: int | None = None,
+        num_heads: int = 4,
+        hidden_mv_channels: int | None = None,
+        hidden_s_channels: int | None = None,
+        multi_query: bool = False,
+        distance_aware: bool = False,
+        causal: bool = False,
+    ) -> None:
+        super().__init__()
+        if not isinstance(num_heads, int) or num_heads < 1:
+            raise ValueError(f"num_heads must be a positive int, got {num_heads!r}")
+        self.num_heads = num_heads
+        self.kv_heads = 1 if multi_query else num_heads
+        self.hmv = hidden_mv_channels or max(1, mv_channels // num_heads)
+        self.hs = (hidden_s_channels or max(1, s_channels // num_heads)) if s_channels else None
+        self.distance_aware, self.causal = distance_aware, causal
+        hs = self.hs
+        self.q = EquiLinear(
+            mv_channels, num_heads * self.hmv, s_channels, num_heads * hs if hs else None
+        )
+        self.kv = EquiLinear(
+            mv_channels, 2 * self.kv_heads * self.hmv, s_channels,
+            2 * self.kv_heads * hs if hs else None,
+        )  # fmt: skip
+        self.out = EquiLinear(
+            num_heads * self.hmv, mv_channels, num_heads * hs if hs else None, s_channels
+        )
+
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
+        """mv (..., N, C, 16), s (..., N, S) or None -> same shapes."""
+        if mv.ndim < 3:
+            raise ValueError(f"GeometricAttention expects (..., items, C, 16), got {tuple(mv.shape)}")
+        lead, n = mv.shape[:-3], mv.shape[-3]
+        mv = mv.reshape(-1, *mv.shape[-3:])
+        s = None if s is None else s.reshape(-1, *s.shape[-2:])
+        h, hk = self.num_heads, self.kv_heads
+        q_mv, q_s = self.q(mv, s)
+        kv_mv, kv_s = self.kv(mv, s)
+
+        def heads(t, nh, c):  # (B, N, nh*c, ...) -> (B, nh, N, c, ...)
+            return t.unflatten(2, (nh, c)).transpose(1, 2)
+
+        q_mv = heads(q_mv, h, self.hmv)
+        k_mv, v_mv = heads(kv_mv, 2 * hk, self.hmv).chunk(2, dim=1)
+        if self.hs:
+            q_s = heads(q_s, h, self.hs)
+            k_s, v_s = heads(kv_s, 2 * hk, self.hs).chunk(2, dim=1)
+        else:
+            q_s = k_s = v_s = None
+        o_mv, o_s = ops.geometric_attention(
+            q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware=self.distance_aware, causal=self.causal
+        )
+        o_mv = o_mv.transpose(1, 2).flatten(2, 3)
+        o_s = None if o_s is None else o_s.transpose(1, 2).flatten(2, 3)
+        out_mv, out_s = self.out(o_mv, o_s)
+        out_mv = out_mv.reshape(*lead, n, *out_mv.shape[-2:])
+        out_s = None if out_s is None else out_s.reshape(*lead, n, out_s.shape[-1])
+        return out_mv, out_s
+
+
+def reference_multivector(mv: torch.Tensor) -> torch.Tensor:
+    """The join's reference: mean over items and channels, (..., N, C, 16) -> (..., 1, 16)."""
+    return mv.mean(dim=(-3, -2))[..., None, :]
+
+
+class PGATrBlock(nn.Module):
+    """Pre-norm P-GATr block: ``x + Attn(Norm(x))``, then ``x + Lin(GELU(Bilinear(Norm(x))))``."""
+
+    def __init__(
+        self,
+        mv_channels: int,
+        s_channels: int | None = None,
+        num_heads: int = 4,
+        hidden_mv_channels: int | None = None,
+        hidden_s_channels: int | None = None,
+        multi_query: bool = False,
+        distance_aware: bool = False,
+        causal: bool = False,
+    ) -> None:
+        super().__init__()
+        self.norm1 = EquiLayerNorm()
+        self.attn = GeometricAttention(
+            mv_channels, s_channels, num_heads, hidden_mv_channels, hidden_s_channels,
+            multi_query, distance_aware, causal,
+        )  # fmt: skip
+        self.norm2 = EquiLayerNorm()
+        hid_mv = 2 * mv_channels
+        hid_s = 2 * s_channels if s_channels else None
+        self.bilinear = GeometricBilinear(mv_channels, hid_mv, s_channels, hid_s)
+        self.gelu = GatedGELU()
+        self.lin = EquiLinear(hid_mv, mv_channels, hid_s, s_channels)
+
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None, reference=None):
+        """mv (..., N, C, 16), s (..., N, S) or None; reference (..., 1, 16) or None (computed)."""
+        if reference is None:
+            reference = reference_multivector(mv)
+        h_mv, h_s = self.norm1(mv, s)
+        h_mv, h_s = self.attn(h_mv, h_s)
+        mv = mv + h_mv
+        s = None if s is None else s + h_s
+        h_mv, h_s = self.norm2(mv, s)
+        h_mv, h_s = self.bilinear(h_mv, h_s, reference)
+        h_mv, h_s = self.gelu(h_mv, h_s)
+        h_mv, h_s = self.lin(h_mv, h_s)
+        return mv + h_mv, (None if s is None else s + h_s)
+
+
+class PGATr(nn.Module):
+    """P-GATr: equi-linear in, N pre-norm blocks, equi-linear out, optional scalar stream.
+
+    Parameters
+    ----------
+    in_mv_channels, out_mv_channels, hidden_mv_channels : int
+    num_blocks : int
+    in_s_channels, out_s_channels, hidden_s_channels : int or None
+        The scalar stream exists when ``hidden_s_channels`` is given (default: 32 if in or out
+        scalars are given, else none).
+    num_heads, multi_query, distance_aware, causal : attention options
+
+    Shapes: ``forward(mv (..., N, in_mv, 16), s (..., N, in_s) or None)`` ->
+    ``(mv (..., N, out_mv, 16), s (..., N, out_s) or None)``.
+    """
+
+    def __init__(
+        self,
+        in_mv_channels: int,
+        out_mv_channels: int,
+        hidden_mv_channels: int,
+        num_blocks: int,
+        in_s_channels: int | None = None,
+        out_s_channels: int | None = None,
+        hidden_s_channels: int | None = None,
+        num_heads: int = 4,
+        multi_query: bool = False,
+        distance_aware: bool = False,
+        causal: bool = False,
+    ) -> None:
+        super().__init__()
+        if not isinstance(num_blocks, int) or num_blocks < 0:
+            raise ValueError(f"num_blocks must be a non-negative int, got {num_blocks!r}")
+        if hidden_s_channels is None and (in_s_channels or out_s_channels):
+            hidden_s_channels = 32
+        self.in_s_channels = in_s_channels
+        self.linear_in = EquiLinear(
+            in_mv_channels, hidden_mv_channels, in_s_channels, hidden_s_channels
+        )
+        self.blocks = nn.ModuleList(
+            PGATrBlock(
+                hidden_mv_channels, hidden_s_channels, num_heads,
+                multi_query=multi_query, distance_aware=distance_aware, causal=causal,
+            )  # fmt: skip
+            for _ in range(num_blocks)
+        )
+        self.linear_out = EquiLinear(
+            hidden_mv_channels, out_mv_channels, hidden_s_channels, out_s_channels
+        )
+
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
+        if mv.ndim < 3:
+            raise ValueError(f"PGATr expects (..., items, channels, 16), got {tuple(mv.shape)}")
+        h_mv, h_s = self.linear_in(mv, s)
+        for block in self.blocks:
+            h_mv, h_s = block(h_mv, h_s)
+        return self.linear_out(h_mv, h_s)
