@@ -1,4 +1,4 @@
-"""P-GATr modules (math in ``hpga_fast.pga`` / ``hpga_kernels``, dispatched by ``hpga_fast.ops``)."""
+"""P-GATr modules; the math is in ``hpga_fast.pga``/``hpga_kernels``, dispatched by ``ops``."""
 
 from hpga_fast.nn.layers import (
     EquiLayerNorm,

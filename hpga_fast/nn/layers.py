@@ -25,7 +25,7 @@ def _check_mv_channels(mv: torch.Tensor, channels: int, name: str) -> None:
 def _check_s_channels(s: torch.Tensor | None, channels: int | None, name: str) -> None:
     if channels is None:
         if s is not None:
-            raise ValueError(f"{name} has no scalar input channels but got scalars {tuple(s.shape)}")
+            raise ValueError(f"{name} takes no scalars, got scalars of shape {tuple(s.shape)}")
         return
     if s is None:
         raise ValueError(f"{name} expects scalars of shape (..., {channels}), got None")
@@ -166,7 +166,7 @@ class GeometricBilinear(nn.Module):
         self.out = EquiLinear(2 * h, out_mv_channels, in_s_channels, out_s_channels)
 
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None, reference: torch.Tensor):
-        """mv (..., C, 16), s (..., S) or None, reference (..., 16) broadcastable to mv[..., 0, :]."""
+        """mv (..., C, 16), s (..., S) or None, reference (..., 16) broadcast over channels."""
         _check_mv_channels(mv, self.proj.in_mv_channels, "GeometricBilinear")
         _check_s_channels(s, self.proj.in_s_channels, "GeometricBilinear")
         p = self.proj
@@ -177,8 +177,8 @@ class GeometricBilinear(nn.Module):
 class GeometricAttention(nn.Module):
     """Multi-head GATr attention over the ``items`` dimension.
 
-    Logits from per-channel inner products of multivector queries and keys (plus scalar channels and,
-    optionally, the distance-aware term); values carry all 16 components and the scalars.
+    Logits from per-channel inner products of multivector queries and keys (plus scalar channels
+    and, optionally, the distance-aware term); values carry all 16 components and the scalars.
 
     Parameters
     ----------
@@ -224,7 +224,7 @@ class GeometricAttention(nn.Module):
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
         """mv (..., N, C, 16), s (..., N, S) or None -> same shapes."""
         if mv.ndim < 3:
-            raise ValueError(f"GeometricAttention expects (..., items, C, 16), got {tuple(mv.shape)}")
+            raise ValueError(f"GeometricAttention expects (..., N, C, 16), got {tuple(mv.shape)}")
         lead, n = mv.shape[:-3], mv.shape[-3]
         mv = mv.reshape(-1, *mv.shape[-3:])
         s = None if s is None else s.reshape(-1, *s.shape[-2:])
