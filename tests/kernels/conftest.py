@@ -1,5 +1,8 @@
-"""Kernel-suite setup: run Triton in its interpreter when there is no GPU, and make the ``kernels``
-folder importable as ``hpga_kernels`` from a source checkout that was not pip-installed."""
+"""Kernel-suite setup: run Triton in its interpreter when there is no CUDA device.
+
+``TRITON_INTERPRET`` must be set before triton is first imported, hence here. When the repo is not
+installed, ``kernels/`` is registered as the ``hpga_kernels`` package (pyproject maps it so).
+"""
 
 import importlib.util
 import os
@@ -9,15 +12,14 @@ import sys
 import torch
 
 if not torch.cuda.is_available():
-    # Must be set before triton is first imported.
     os.environ.setdefault("TRITON_INTERPRET", "1")
 
-try:
-    import hpga_kernels  # noqa: F401
-except ImportError:
-    _root = pathlib.Path(__file__).resolve().parents[2] / "kernels"
+if importlib.util.find_spec("hpga_kernels") is None:
+    _root = pathlib.Path(__file__).resolve().parents[2]
     _spec = importlib.util.spec_from_file_location(
-        "hpga_kernels", _root / "__init__.py", submodule_search_locations=[str(_root)]
+        "hpga_kernels",
+        _root / "kernels" / "__init__.py",
+        submodule_search_locations=[str(_root / "kernels")],
     )
     _mod = importlib.util.module_from_spec(_spec)
     sys.modules["hpga_kernels"] = _mod
