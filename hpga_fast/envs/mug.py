@@ -277,6 +277,18 @@ class MugDrawer(ManipulationEnv):
             )
         return observables
 
+    def _get_observations(self, force_update=False):
+        """Observations, with ``drawer_qpos`` kept as a (1,) array.
+
+        robosuite unwraps every 1-element observable into a bare scalar; the project's
+        observation contract (and robomimic's low-dim layout, one column per scalar) wants
+        ``(1,)``.
+        """
+        obs = super()._get_observations(force_update=force_update)
+        if "drawer_qpos" in obs:
+            obs["drawer_qpos"] = np.atleast_1d(np.asarray(obs["drawer_qpos"], dtype=np.float64))
+        return obs
+
     # ------------------------------------------------------------------ reset
     def _reset_internal(self):
         """Sample the mug pose from ``self.rng`` and open the drawer.

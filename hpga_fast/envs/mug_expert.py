@@ -1,0 +1,422 @@
+"""Scripted expert for the Mug-in-drawer task, on privileged simulator state.
+
+The expert commands absolute grip-site targets (robosuite OSC_POSE with ``input_type="absolute"``:
+position, axis-angle orientation, gripper in [-1, 1] with 1 = close). Its motion is a chain of
+minimum-jerk segments between waypoints, so the commanded targets are smooth; waypoint offsets,
+heights, speeds and pauses are drawn per episode from the generator passed to :meth:`reset`, so
+two episodes never follow one identical path.
+
+Plan: approach above the mug with the fingers closing perpendicular to its handle, descend, grasp
+the body below the rim, lift, carry it over the exposed part of the open drawer while turning the
+fingers to close along the drawer's width (the hand then clears the drawer walls), lower it to
+the drawer bottom (closed loop on the observed mug-in-hand offset), release, rise, go in front of
+the drawer handle, and push the drawer closed. A failed grasp (mug not lifted) sends the expert
+back to the approach; an incomplete push is repeated.
+
+CLI::
+
+    python -m hpga_fast.envs.mug_expert --episodes=100 [--seed=0]
+
+logs the success rate and the environment steps per second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+logger = logging.getLogger(__name__)
+
+#: Gripper commands of robosuite's Panda gripper.
+OPEN, CLOSE = -1.0, 1.0
+
+#: Drawer-handle geometry from cabinet.xml (metres): handle bar x minus the drawer's inner
+#: front face x, the handle bar radius, and where the bar sits when the drawer is closed.
+HANDLE_TO_INNER_FRONT = 0.040
+HANDLE_BAR_RADIUS = 0.007
+#: Half of the closed fingers' extent along the push direction (Panda finger width ~2 cm).
+FINGER_HALF_DEPTH = 0.010
+#: Mug geometry (mug.xml) and the drawer's inner bottom height above its site.
+MUG_HALF_HEIGHT = 0.035
+
+
+def down_rotation(yaw: float) -> np.ndarray:
+    """Grip-site rotation pointing the fingers down, their closing axis at ``yaw`` in world xy.
+
+    Parameters
+    ----------
+    yaw : float
+        Angle of the site's x-axis (the Panda's finger-closing axis) about world z, radians.
+
+    Returns
+    -------
+    np.ndarray
+        (3, 3) rotation matrix with columns (x, y, z) of the site frame: z = -world z.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
+    x = np.array([c, s, 0.0])
+    z = np.array([0.0, 0.0, -1.0])
+    return np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def min_jerk(s: float) -> float:
+    """Minimum-jerk time scaling: 0 → 1 with zero velocity and acceleration at both ends."""
+    s = min(max(s, 0.0), 1.0)
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+@dataclass
+class Segment:
+    """A smooth move of the commanded pose, then a hold.
+
+    Attributes
+    ----------
+    p0, p1 : np.ndarray
+        Start and end positions (3,), world frame.
+    r0, r1 : Rotation
+        Start and end orientations of the grip site.
+    steps : int
+        Control steps of the move.
+    grip : float
+        Gripper command during the segment.
+    hold : int
+        Extra steps holding the end pose (lets the gripper close or the arm settle).
+    """
+
+    p0: np.ndarray
+    p1: np.ndarray
+    r0: Rotation
+    r1: Rotation
+    steps: int
+    grip: float
+    hold: int = 0
+
+    def __post_init__(self):
+        self._slerp = Slerp([0.0, 1.0], Rotation.concatenate([self.r0, self.r1]))
+
+    def pose(self, t: int) -> tuple[np.ndarray, Rotation]:
+        """Commanded pose ``t`` steps into the segment."""
+        s = min_jerk((t + 1) / max(self.steps, 1))
+        return self.p0 + s * (self.p1 - self.p0), self._slerp([s])[0]
+
+    @property
+    def length(self) -> int:
+        return self.steps + self.hold
+
+
+class MugExpert:
+    """Scripted expert for ``MugDrawer``.
+
+    Use: ``expert.reset(env, rng)`` right after ``env.reset()``, then
+    ``action = expert.act(obs, env)`` every step. Actions are 7-D absolute OSC_POSE targets in
+    the controller's input frame (world or robot base, read from the env's controller).
+
+    Parameters
+    ----------
+    speed : float
+        Nominal Cartesian speed of free moves, m/s (scaled per episode).
+    """
+
+    def __init__(self, speed: float = 0.35):
+        self.speed = speed
+        self.rng = np.random.default_rng()
+        self.phase = "idle"
+        self.retries = 0
+
+    # ----------------------------------------------------------------- helpers
+    def _sample_params(self) -> None:
+        """Per-episode randomisation of the plan."""
+        u = self.rng.uniform
+        self.p = {
+            "speed": self.speed * u(0.8, 1.2),
+            "hover": u(0.08, 0.12),  # approach height above the grasp point
+            "grasp_dz": u(-0.004, 0.004),  # grasp point below/above the mug centre
+            "grasp_hold": int(self.rng.integers(6, 10)),
+            "lift_z": u(0.99, 1.03),  # grip-site height while carrying
+            "place_dx": u(-0.008, 0.008),
+            "place_dy": u(-0.012, 0.012),
+            "place_drop": u(0.002, 0.005),  # release this far above the drawer bottom
+            "release_hold": int(self.rng.integers(5, 9)),
+            "rise_z": u(0.96, 1.0),
+            "push_dy": u(-0.03, 0.03),  # where along the handle bar the fingers push
+            "push_dz": u(-0.005, 0.005),
+            "push_speed": u(0.12, 0.18),
+            "retreat": u(0.05, 0.09),
+        }
+
+    def _duration(self, p0: np.ndarray, p1: np.ndarray, speed: float, r0=None, r1=None) -> int:
+        """Steps for a move at ``speed`` (m/s) and at most ~90°/s of rotation, at 20 Hz."""
+        dist = float(np.linalg.norm(p1 - p0))
+        steps = dist / speed * self.freq
+        if r0 is not None and r1 is not None:
+            ang = float((r1 * r0.inv()).magnitude())
+            steps = max(steps, ang / (np.pi / 2) * self.freq)
+        return max(int(np.ceil(steps)), 3)
+
+    def _move(self, p1, r1=None, speed=None, grip=None, hold=0) -> Segment:
+        """Segment from the current command to ``p1`` (and ``r1``)."""
+        r1 = self.cmd_rot if r1 is None else r1
+        speed = self.p["speed"] if speed is None else speed
+        grip = self.grip if grip is None else grip
+        p1 = np.asarray(p1, dtype=float)
+        steps = self._duration(self.cmd_pos, p1, speed, self.cmd_rot, r1)
+        return Segment(self.cmd_pos.copy(), p1, self.cmd_rot, r1, steps, grip, hold)
+
+    def _site_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+        ctrl = env.robots[0].part_controllers["right"]
+        return np.array(ctrl.ref_pos), np.array(ctrl.ref_ori_mat)
+
+    def _to_action(self, env, pos: np.ndarray, rot: Rotation, grip: float) -> np.ndarray:
+        """World-frame target to the controller's input frame, as a 7-D action."""
+        ctrl = env.robots[0].part_controllers["right"]
+        mat = rot.as_matrix()
+        if getattr(ctrl, "input_ref_frame", "world") == "base":
+            o_pos, o_rot = np.asarray(ctrl.origin_pos), np.asarray(ctrl.origin_ori)
+            pos = o_rot.T @ (pos - o_pos)
+            mat = o_rot.T @ mat
+        rotvec = Rotation.from_matrix(mat).as_rotvec()
+        return np.concatenate([pos, rotvec, [grip]]).astype(np.float64)
+
+    # ------------------------------------------------------------------- API
+    def reset(self, env, rng: np.random.Generator) -> None:
+        """Start a new episode (call after ``env.reset()``).
+
+        Parameters
+        ----------
+        env : MugDrawer
+            The environment (read for privileged state and the controller frame).
+        rng : np.random.Generator
+            Source of this episode's randomisation.
+        """
+        self.rng = rng
+        self.freq = float(env.control_freq)
+        self._sample_params()
+        pos, mat = self._site_pose(env)
+        self.cmd_pos, self.cmd_rot = pos, Rotation.from_matrix(mat)
+        self.grip = OPEN
+        self.retries = 0
+        self.push_tries = 0
+        self.mug_z0 = None
+        self.queue: list[tuple[str, Segment]] = []
+        self.seg: Segment | None = None
+        self.t = 0
+        self.phase = "start"
+
+    def act(self, obs_raw: dict, env) -> np.ndarray:
+        """Next action.
+
+        Parameters
+        ----------
+        obs_raw : dict
+            The env's observation dict (``mug_pos``, ``mug_quat``, ``drawer_pos``,
+            ``drawer_qpos``, ``robot0_eef_pos`` are read).
+        env : MugDrawer
+            The environment (privileged state: drawer inner-bottom site, controller).
+
+        Returns
+        -------
+        np.ndarray
+            (7,) absolute target: position, axis-angle, gripper.
+        """
+        while self.seg is None or self.t >= self.seg.length:
+            self._plan_next(obs_raw, env)
+        pos, rot = self.seg.pose(self.t)
+        self.t += 1
+        self.cmd_pos, self.cmd_rot, self.grip = pos, rot, self.seg.grip
+        return self._to_action(env, pos, rot, self.seg.grip)
+
+    # ------------------------------------------------------------------ plan
+    def _plan_next(self, obs: dict, env) -> None:
+        """Pop the next segment, planning the next stage from the current state if needed."""
+        if self.seg is not None:
+            # Finish a segment exactly on its end pose before the next one starts from there.
+            self.cmd_pos, self.cmd_rot, self.grip = self.seg.p1, self.seg.r1, self.seg.grip
+        if not self.queue:
+            self._plan_stage(obs, env)
+        self.phase, self.seg = self.queue.pop(0)
+        self.t = 0
+
+    def _plan_stage(self, obs: dict, env) -> None:
+        p = self.p
+        mug_pos = np.asarray(obs["mug_pos"], dtype=float)
+        handle = np.asarray(obs["drawer_pos"], dtype=float)
+        opening = float(np.asarray(obs["drawer_qpos"]).ravel()[0])
+        q = self.queue
+
+        if self.phase in ("start", "retry"):
+            self.mug_z0 = mug_pos[2]
+            handle_dir = Rotation.from_quat(obs["mug_quat"]).as_matrix()[:, 0]
+            phi = np.arctan2(handle_dir[1], handle_dir[0])
+            # Fingers close perpendicular to the handle; of the two equivalent yaws (the hand
+            # is symmetric) take the one in [0, pi), i.e. within 90° of the start yaw (pi/2).
+            yaw = float(np.mod(phi + np.pi / 2, np.pi))
+            self.grasp_rot = Rotation.from_matrix(down_rotation(yaw))
+            grasp = mug_pos + np.array([0.0, 0.0, p["grasp_dz"]])
+            above = grasp + np.array([0.0, 0.0, p["hover"]])
+            # Go up first when starting low (a retry), so that the hand never sweeps the mug.
+            if self.cmd_pos[2] < above[2] - 0.02:
+                q.append(("clear", self._move([*self.cmd_pos[:2], above[2]], grip=OPEN)))
+                self.cmd_pos = q[-1][1].p1
+            q.append(("approach", self._move(above, self.grasp_rot, grip=OPEN, hold=2)))
+            self.cmd_pos, self.cmd_rot = above, self.grasp_rot
+            q.append(("descend", self._move(grasp, speed=0.5 * p["speed"], grip=OPEN, hold=3)))
+            self.cmd_pos = grasp
+            q.append(("grasp", self._move(grasp, grip=CLOSE, hold=p["grasp_hold"])))
+            lift = np.array([*grasp[:2], grasp[2] + 0.06])
+            q.append(("lift", self._move(lift, speed=0.6 * p["speed"], grip=CLOSE)))
+            return
+
+        if self.phase == "lift":
+            # Held = the fingers stopped on the mug (a closed empty hand reads ~0.001 apart)
+            # and the mug came up with the hand.
+            fingers = np.asarray(obs["robot0_gripper_qpos"], dtype=float)
+            held = fingers[0] - fingers[1] > 0.02 and mug_pos[2] > self.mug_z0 + 0.015
+            if not held and self.retries < 2:
+                # The mug stayed on the table: open, back off upwards and try again.
+                self.retries += 1
+                logger.debug("grasp failed, retry %d", self.retries)
+                # Hold long enough for a dropped mug to settle before it is located again.
+                q.append(("retry", self._move(self.cmd_pos, grip=OPEN, hold=12)))
+                return
+            high = np.array([*self.cmd_pos[:2], p["lift_z"]])
+            q.append(("raise", self._move(high, speed=0.7 * p["speed"], grip=CLOSE)))
+            return
+
+        if self.phase == "raise":
+            # Where the mug must end: centred in the exposed part of the drawer, resting on the
+            # bottom. Command the grip site through the observed mug-in-hand offset.
+            site_id = env.inner_site_id
+            bottom_z = float(env.sim.data.site_xpos[site_id][2])
+            inner_front_x = handle[0] + HANDLE_TO_INNER_FRONT
+            goal_mug = np.array(
+                [
+                    inner_front_x + 0.5 * opening + p["place_dx"],
+                    handle[1] + p["place_dy"],
+                    bottom_z + MUG_HALF_HEIGHT + p["place_drop"],
+                ]
+            )
+            eef = np.asarray(obs["robot0_eef_pos"], dtype=float)
+            offset = eef - mug_pos
+            place = goal_mug + offset
+            self.place_rot = Rotation.from_matrix(down_rotation(np.pi / 2))
+            over = np.array([place[0], place[1], self.cmd_pos[2]])
+            q.append(("carry", self._move(over, self.place_rot, grip=CLOSE, hold=3)))
+            self.cmd_pos, self.cmd_rot = over, self.place_rot
+            near = place + np.array([0.0, 0.0, 0.04])
+            q.append(("lower", self._move(near, speed=0.6 * p["speed"], grip=CLOSE)))
+            self.cmd_pos = near
+            q.append(("place", self._move(place, speed=0.2 * p["speed"], grip=CLOSE, hold=4)))
+            return
+
+        if self.phase == "place":
+            q.append(("release", self._move(self.cmd_pos, grip=OPEN, hold=p["release_hold"])))
+            up = np.array([*self.cmd_pos[:2], p["rise_z"]])
+            q.append(("rise", Segment(self.cmd_pos.copy(), up, self.cmd_rot, self.cmd_rot,
+                                      self._duration(self.cmd_pos, up, 0.6 * p["speed"]), OPEN)))
+            return
+
+        if self.phase == "rise":
+            # In front of the handle, fingers closed, then push along +x (the drawer's closing
+            # direction, as the cabinet stands unrotated) until the drawer hits its stop.
+            contact_x = handle[0] - HANDLE_BAR_RADIUS - FINGER_HALF_DEPTH
+            y = handle[1] + p["push_dy"]
+            z = handle[2] + p["push_dz"]
+            front = np.array([contact_x - 0.05, y, self.cmd_pos[2]])
+            q.append(("to_handle", self._move(front, grip=CLOSE)))
+            self.cmd_pos = front
+            low = np.array([front[0], y, z])
+            q.append(("down_handle", self._move(low, speed=0.7 * p["speed"], grip=CLOSE, hold=2)))
+            self.cmd_pos = low
+            end = np.array([contact_x + opening + 0.01, y, z])
+            q.append(("push", self._move(end, speed=p["push_speed"], grip=CLOSE, hold=4)))
+            return
+
+        if self.phase == "push":
+            if opening > 0.004 and self.push_tries < 2:
+                self.push_tries += 1
+                end = self.cmd_pos + np.array([opening + 0.01, 0.0, 0.0])
+                q.append(("push", self._move(end, speed=p["push_speed"], grip=CLOSE, hold=4)))
+                return
+            back = self.cmd_pos + np.array([-p["retreat"], 0.0, 0.5 * p["retreat"]])
+            q.append(("retreat", self._move(back, speed=0.6 * p["speed"], grip=CLOSE)))
+            return
+
+        # done: hold still
+        q.append(("done", self._move(self.cmd_pos, grip=self.grip, hold=1000)))
+
+
+def run_episodes(n: int, seed: int = 0, max_steps: int = 500) -> dict[str, float]:
+    """Run the expert on ``n`` seeded episodes.
+
+    Parameters
+    ----------
+    n : int
+        Number of episodes; episode ``i`` uses env seed ``seed + i`` and expert generator
+        ``default_rng([seed, i])``.
+    seed : int
+        Base seed.
+    max_steps : int
+        Episode cap (the task's horizon).
+
+    Returns
+    -------
+    dict
+        ``success_rate``, ``steps_per_s`` (env steps per wall-clock second, expert included),
+        ``mean_steps`` (steps to first success, successful episodes), ``episodes``.
+    """
+    from hpga_fast.envs.mug import make_env
+
+    env = make_env(seed=seed)
+    expert = MugExpert()
+    successes, steps_total, t_total, succ_steps = 0, 0, 0.0, []
+    for i in range(n):
+        # Re-seed the env's generator per episode so that episode i is reproducible alone.
+        env.rng = np.random.default_rng(seed + i)
+        obs = env.reset()
+        expert.reset(env, np.random.default_rng([seed, i]))
+        t0 = time.perf_counter()
+        ok = False
+        for step in range(max_steps):
+            obs, _, _, _ = env.step(expert.act(obs, env))
+            if env._check_success():
+                ok = True
+                break
+        t_total += time.perf_counter() - t0
+        steps_total += step + 1
+        successes += ok
+        if ok:
+            succ_steps.append(step + 1)
+        else:
+            logger.info("episode %d failed in phase %s (drawer %.3f, mug %s)", i, expert.phase,
+                        env.drawer_qpos(), np.round(obs["mug_pos"], 3))
+    rate = successes / max(n, 1)
+    sps = steps_total / max(t_total, 1e-9)
+    return {
+        "success_rate": rate,
+        "steps_per_s": sps,
+        "mean_steps": float(np.mean(succ_steps)) if succ_steps else float("nan"),
+        "episodes": float(n),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI: run the expert and log its success rate and env steps/s."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    res = run_episodes(args.episodes, seed=args.seed)
+    logger.info(
+        "mug expert: success %.3f over %d episodes, %.1f env steps/s, %.0f steps per success",
+        res["success_rate"], args.episodes, res["steps_per_s"], res["mean_steps"],
+    )
+
+
+if __name__ == "__main__":
+    main()
