@@ -6,4 +6,9 @@ signature of its reference in ``hpga_fast.pga`` (functional/layers) and is check
 ``tests/kernels/``. Triton is imported only here, never by ``import hpga_fast``.
 """
 
-__all__: list[str] = []
+from .equi_linear import equi_linear, equi_linear_mixed
+
+__all__: list[str] = [
+    "equi_linear",
+    "equi_linear_mixed",
+]

@@ -1,0 +1,563 @@
+"""Equivariant linear map (with scalar channels) as ONE tensor-core GEMM on the folded weight.
+
+``[x_flat | s] @ W + b = [y_flat | s_out]`` with W the folded matrix of `kernels._fold` (see its
+docstring for the block layout): the multivector map, s→mv[0], mv[0]→s and s→s are rows/columns of
+the same matrix, the biases are added in the epilogue. The kernel reads x and s from their own
+buffers (two K segments, no concatenation copy) and writes y and s_out to their own buffers (two
+N segments, masked stores), so no cat/split copies are made around the GEMM.
+
+Backward: ``[gx | gs] = [gy | gso] @ Wᵀ`` (the same kernel, with W read transposed through its
+strides), ``dW = [x | s]ᵀ @ [gy | gso]`` split over row chunks into per-chunk partial (K, N) tiles
+that are then summed (no atomics; the bias gradients are the column sums of the same tiles, taken
+in the same pass), and finally the un-fold of dW back to coeffs / w_s2mv / w_mv2s / w_s2s (the
+fold's autograd backward).
+
+Bytes-moved floor (fp32, weights negligible): forward reads x, s and writes y, s_out:
+``4·M·(K + N)`` bytes; hPGA shape 4096 rows × (16·16+32 → 16·16+32) ≈ 9.4 MB; large shape
+65536 rows × (16·64 → 16·64) ≈ 537 MB. Backward reads x, s, gy, gso twice (grad-input and weight
+grad) and writes gx, gs: ``≈ 4·M·(2K + 2N + K)`` bytes.
+
+Two implementations, selectable per call (``impl=``) or by ``HPGA_EQUI_LINEAR_IMPL``:
+``"triton"`` (default; the kernels below) and ``"torch"`` (``torch.addmm`` on the same cached
+folded weight) so the GPU benchmark can pick the faster one per shape.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import triton
+import triton.language as tl
+
+from ._fold import FoldDims, cached_fold_equi_linear_weight, fold_dims
+
+# ---------------------------------------------------------------------------------------------
+# Constants
+# ---------------------------------------------------------------------------------------------
+
+_INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
+_IMPLS = ("triton", "torch")
+_PRECISIONS = ("ieee", "tf32", "tf32x3")
+
+
+def _cfg(bm, bn, bk, warps, stages, group=8):
+    return triton.Config(
+        {"BLOCK_M": bm, "BLOCK_N": bn, "BLOCK_K": bk, "GROUP_M": group},
+        num_warps=warps,
+        num_stages=stages,
+    )
+
+
+# A handful of standard Hopper/Ampere GEMM tiles; the autotuner picks per (M, N, K) key. The
+# interpreter gets one config so that CPU tests stay fast.
+_MM_CONFIGS = [
+    _cfg(128, 128, 32, 8, 3),
+    _cfg(128, 128, 64, 8, 3),
+    _cfg(128, 64, 32, 4, 4),
+    _cfg(64, 128, 32, 4, 4),
+    _cfg(128, 256, 32, 8, 3),
+    _cfg(64, 64, 32, 4, 4),
+    _cfg(64, 64, 64, 4, 3),
+    _cfg(32, 64, 32, 4, 4),
+]
+_MM_CONFIGS_INTERPRET = [_cfg(64, 64, 32, 4, 1)]
+
+# Weight-gradient tiles: (BLOCK_K, BLOCK_N) output tile, BLOCK_M rows per step of the reduction.
+# BLOCK_M must divide _WG_ROW_ALIGN so that the row chunks of the split are whole blocks.
+_WG_ROW_ALIGN = 128
+
+
+def _wcfg(bk, bn, bm, warps, stages):
+    return triton.Config({"BLOCK_K": bk, "BLOCK_N": bn, "BLOCK_M": bm}, num_warps=warps,
+                         num_stages=stages)
+
+
+_WG_CONFIGS = [
+    _wcfg(128, 128, 32, 8, 3),
+    _wcfg(128, 128, 64, 8, 3),
+    _wcfg(64, 128, 32, 4, 4),
+    _wcfg(128, 64, 32, 4, 4),
+    _wcfg(64, 64, 64, 4, 3),
+    _wcfg(64, 64, 32, 4, 4),
+]
+_WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward kernel (also the grad-input kernel of the backward)
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.autotune(
+    configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS,
+    key=["M", "N1", "N2", "K1", "K2"],
+)
+@triton.jit
+def _mm_kernel(
+    a1_ptr, a2_ptr, b_ptr, c1_ptr, c2_ptr, bias1_ptr, bias2_ptr,
+    M, N1, N2, K1, K2,
+    stride_a1m, stride_a1k, stride_a2m, stride_a2k,
+    stride_bk, stride_bn,
+    stride_c1m, stride_c1n, stride_c2m, stride_c2n,
+    HAS_A2: tl.constexpr, HAS_C2: tl.constexpr,
+    HAS_BIAS1: tl.constexpr, BIAS1_EVERY: tl.constexpr, HAS_BIAS2: tl.constexpr,
+    PRECISION: tl.constexpr, DOT_F32: tl.constexpr,
+    BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_K: tl.constexpr, GROUP_M: tl.constexpr,
+):
+    """C = [A1 | A2] @ B (+ bias), C split column-wise into C1 (N1 cols) and C2 (N2 cols).
+
+    B has K1 + K2 rows: rows [0, K1) multiply A1, rows [K1, K1 + K2) multiply A2. Bias1 (if any)
+    is added to columns ``j < N1`` with ``j % BIAS1_EVERY == 0`` from ``bias1[j // BIAS1_EVERY]``;
+    bias2 to the C2 columns.
+    """
+    N = N1 + N2
+    pid = tl.program_id(0)
+    num_pid_m = tl.cdiv(M, BLOCK_M)
+    num_pid_n = tl.cdiv(N, BLOCK_N)
+    # Grouped program order: GROUP_M row blocks share the same B column panels in L2.
+    num_pid_in_group = GROUP_M * num_pid_n
+    group_id = pid // num_pid_in_group
+    first_pid_m = group_id * GROUP_M
+    group_size_m = tl.minimum(num_pid_m - first_pid_m, GROUP_M)
+    pid_m = first_pid_m + ((pid % num_pid_in_group) % group_size_m)
+    pid_n = (pid % num_pid_in_group) // group_size_m
+
+    rm = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
+    rn = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
+    rk = tl.arange(0, BLOCK_K)
+    # Out-of-range rows/cols are clamped (wrapped) for the loads and masked at the store, which
+    # keeps the M/N loads unmasked and vectorisable.
+    rm_ld = (rm % M).to(tl.int64)
+    rn_ld = rn % N
+
+    acc = tl.zeros((BLOCK_M, BLOCK_N), dtype=tl.float32)
+    a_ptrs = a1_ptr + rm_ld[:, None] * stride_a1m + rk[None, :] * stride_a1k
+    b_ptrs = b_ptr + rk[:, None] * stride_bk + rn_ld[None, :] * stride_bn
+    for k in range(0, K1, BLOCK_K):
+        k_ok = (k + rk) < K1
+        a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
+        b = tl.load(b_ptrs, mask=k_ok[:, None], other=0.0)
+        if DOT_F32:
+            a = a.to(tl.float32)
+            b = b.to(tl.float32)
+        acc = tl.dot(a, b, acc, input_precision=PRECISION)
+        a_ptrs += BLOCK_K * stride_a1k
+        b_ptrs += BLOCK_K * stride_bk
+    if HAS_A2:
+        a_ptrs = a2_ptr + rm_ld[:, None] * stride_a2m + rk[None, :] * stride_a2k
+        b_ptrs = b_ptr + (K1 + rk)[:, None] * stride_bk + rn_ld[None, :] * stride_bn
+        for k in range(0, K2, BLOCK_K):
+            k_ok = (k + rk) < K2
+            a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
+            b = tl.load(b_ptrs, mask=k_ok[:, None], other=0.0)
+            if DOT_F32:
+                a = a.to(tl.float32)
+                b = b.to(tl.float32)
+            acc = tl.dot(a, b, acc, input_precision=PRECISION)
+            a_ptrs += BLOCK_K * stride_a2k
+            b_ptrs += BLOCK_K * stride_bk
+
+    # Epilogue: biases, then the two masked stores.
+    in1 = rn < N1
+    in2 = (rn >= N1) & (rn < N)
+    if HAS_BIAS1:
+        is_b = in1 & ((rn % BIAS1_EVERY) == 0)
+        bias1 = tl.load(bias1_ptr + rn // BIAS1_EVERY, mask=is_b, other=0.0)
+        acc += bias1.to(tl.float32)[None, :]
+    if HAS_BIAS2:
+        bias2 = tl.load(bias2_ptr + (rn - N1), mask=in2, other=0.0)
+        acc += bias2.to(tl.float32)[None, :]
+    rm64 = rm.to(tl.int64)
+    row_ok = rm < M
+    c1_ptrs = c1_ptr + rm64[:, None] * stride_c1m + rn[None, :] * stride_c1n
+    tl.store(c1_ptrs, acc.to(c1_ptr.dtype.element_ty), mask=row_ok[:, None] & in1[None, :])
+    if HAS_C2:
+        c2_ptrs = c2_ptr + rm64[:, None] * stride_c2m + (rn - N1)[None, :] * stride_c2n
+        tl.store(c2_ptrs, acc.to(c2_ptr.dtype.element_ty), mask=row_ok[:, None] & in2[None, :])
+
+
+# ---------------------------------------------------------------------------------------------
+# Backward kernel: weight gradient through per-chunk partials (plus bias column sums)
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.autotune(
+    configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS,
+    key=["K1", "K2", "N1", "N2", "CHUNK"],
+)
+@triton.jit
+def _wgrad_kernel(
+    a1_ptr, a2_ptr, g1_ptr, g2_ptr, part_ptr, colsum_ptr,
+    M, K1, K2, N1, N2, CHUNK,
+    stride_a1m, stride_a1k, stride_a2m, stride_a2k,
+    stride_g1m, stride_g1n, stride_g2m, stride_g2n,
+    HAS_A2: tl.constexpr, HAS_G2: tl.constexpr, HAS_COLSUM: tl.constexpr,
+    PRECISION: tl.constexpr, DOT_F32: tl.constexpr,
+    BLOCK_K: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr,
+):
+    """part[split] = [A1 | A2][rows of split]ᵀ @ [G1 | G2][rows of split]  (K, N) per split.
+
+    Program (tile, split): tile indexes a (BLOCK_K, BLOCK_N) block of the (K, N) result, split a
+    chunk of CHUNK rows. With HAS_COLSUM the programs of the first K tile also write the column
+    sums of G over their chunk (the bias gradients) to colsum[split].
+    """
+    K = K1 + K2
+    N = N1 + N2
+    pid = tl.program_id(0)
+    split = tl.program_id(1)
+    num_pid_n = tl.cdiv(N, BLOCK_N)
+    pid_k = pid // num_pid_n
+    pid_n = pid % num_pid_n
+
+    rk = pid_k * BLOCK_K + tl.arange(0, BLOCK_K)
+    rn = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
+    rr = tl.arange(0, BLOCK_M)
+    k1_ok = rk < K1
+    k2_ok = (rk >= K1) & (rk < K)
+    n1_ok = rn < N1
+    n2_ok = (rn >= N1) & (rn < N)
+
+    acc = tl.zeros((BLOCK_K, BLOCK_N), dtype=tl.float32)
+    csum = tl.zeros((BLOCK_N,), dtype=tl.float32)
+    row_start = split * CHUNK
+    row_end = tl.minimum(row_start + CHUNK, M)
+    for m in range(row_start, row_end, BLOCK_M):
+        rows = m + rr
+        r_ok = rows < row_end
+        rows64 = rows.to(tl.int64)
+        # Aᵀ tile (BLOCK_K, BLOCK_M); a tile straddling the x|s boundary reads both sources.
+        at = tl.load(
+            a1_ptr + rows64[None, :] * stride_a1m + rk[:, None] * stride_a1k,
+            mask=k1_ok[:, None] & r_ok[None, :], other=0.0,
+        )
+        if HAS_A2:
+            at += tl.load(
+                a2_ptr + rows64[None, :] * stride_a2m + (rk - K1)[:, None] * stride_a2k,
+                mask=k2_ok[:, None] & r_ok[None, :], other=0.0,
+            )
+        g = tl.load(
+            g1_ptr + rows64[:, None] * stride_g1m + rn[None, :] * stride_g1n,
+            mask=r_ok[:, None] & n1_ok[None, :], other=0.0,
+        )
+        if HAS_G2:
+            g += tl.load(
+                g2_ptr + rows64[:, None] * stride_g2m + (rn - N1)[None, :] * stride_g2n,
+                mask=r_ok[:, None] & n2_ok[None, :], other=0.0,
+            )
+        if DOT_F32:
+            at = at.to(tl.float32)
+            g = g.to(tl.float32)
+        acc = tl.dot(at, g, acc, input_precision=PRECISION)
+        if HAS_COLSUM:
+            csum += tl.sum(g.to(tl.float32), axis=0)
+
+    base = split.to(tl.int64) * K * N
+    p_ptrs = part_ptr + base + rk[:, None] * N + rn[None, :]
+    tl.store(p_ptrs, acc, mask=(rk < K)[:, None] & (rn < N)[None, :])
+    if HAS_COLSUM:
+        if pid_k == 0:
+            c_ptrs = colsum_ptr + split.to(tl.int64) * N + rn
+            tl.store(c_ptrs, csum, mask=rn < N)
+
+
+# ---------------------------------------------------------------------------------------------
+# Launchers
+# ---------------------------------------------------------------------------------------------
+
+
+def _dot_f32(dtype: torch.dtype) -> bool:
+    # Triton 3.9's interpreter computes tl.dot on bf16 operands wrongly (garbage magnitudes);
+    # under the interpreter the operands are upcast (bf16 products are exact in fp32, so the
+    # result equals a bf16 tensor-core dot with fp32 accumulation). Never on a GPU.
+    return _INTERPRET and dtype in (torch.bfloat16, torch.float16)
+
+
+def _num_sms(device: torch.device) -> int:
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).multi_processor_count
+    return 4
+
+
+def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=None,
+               bias1_every=16, precision="ieee", out1=None, out2=None):
+    """``[out1 | out2] = [a1 | a2] @ B (+ biases)`` with B given as (ptr tensor, strides)."""
+    m = a1.shape[0]
+    dtype = a1.dtype
+    if out1 is None:
+        out1 = torch.empty((m, n1), device=a1.device, dtype=dtype)
+    has_c2 = n2 > 0
+    if has_c2 and out2 is None:
+        out2 = torch.empty((m, n2), device=a1.device, dtype=dtype)
+    if m == 0 or n1 + n2 == 0:
+        return out1, (out2 if has_c2 else None)
+    if k1 + k2 == 0:
+        raise ValueError("empty reduction dimension")
+    has_a2 = a2 is not None and k2 > 0
+    a2_ = a2 if has_a2 else a1
+    c2_ = out2 if has_c2 else out1
+    s_bk, s_bn = b_row_col_strides
+
+    def grid(meta):
+        return (triton.cdiv(m, meta["BLOCK_M"]) * triton.cdiv(n1 + n2, meta["BLOCK_N"]),)
+
+    _mm_kernel[grid](
+        a1, a2_, b, out1, c2_,
+        bias1 if bias1 is not None else out1, bias2 if bias2 is not None else out1,
+        m, n1, n2, k1, k2,
+        a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
+        s_bk, s_bn,
+        out1.stride(0), out1.stride(1), c2_.stride(0), c2_.stride(1),
+        HAS_A2=has_a2, HAS_C2=has_c2,
+        HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
+        PRECISION=precision, DOT_F32=_dot_f32(dtype),
+    )
+    return out1, (out2 if has_c2 else None)
+
+
+def _split_rows(m: int, k: int, n: int, device: torch.device) -> tuple[int, int]:
+    """Row chunk and number of splits for the weight gradient: enough programs to fill the GPU
+    (≈ 4 waves of 64×64 tiles), chunks of whole 128-row blocks, partial buffer ≤ 256 MiB."""
+    tiles = triton.cdiv(k, 64) * triton.cdiv(n, 64)
+    target = max(1, triton.cdiv(4 * _num_sms(device), tiles))
+    max_split_mem = max(1, (256 << 20) // (4 * k * n))
+    split = max(1, min(target, triton.cdiv(m, _WG_ROW_ALIGN), max_split_mem))
+    chunk = triton.cdiv(triton.cdiv(m, split), _WG_ROW_ALIGN) * _WG_ROW_ALIGN
+    return chunk, triton.cdiv(m, chunk)
+
+
+def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, colsum: bool, precision="ieee"):
+    """dW (K, N) fp32 = [a1|a2]ᵀ [g1|g2], and the column sums of [g1|g2] (N,) fp32 or None."""
+    m = a1.shape[0]
+    k, n = k1 + k2, n1 + n2
+    dev = a1.device
+    if m == 0:
+        z = torch.zeros((k, n), device=dev, dtype=torch.float32)
+        return z, (torch.zeros(n, device=dev, dtype=torch.float32) if colsum else None)
+    chunk, split = _split_rows(m, k, n, dev)
+    part = torch.empty((split, k, n), device=dev, dtype=torch.float32)
+    csum = torch.empty((split, n), device=dev, dtype=torch.float32) if colsum else part
+    has_a2 = a2 is not None and k2 > 0
+    has_g2 = g2 is not None and n2 > 0
+    a2_ = a2 if has_a2 else a1
+    g2_ = g2 if has_g2 else g1
+
+    def grid(meta):
+        return (triton.cdiv(k, meta["BLOCK_K"]) * triton.cdiv(n, meta["BLOCK_N"]), split)
+
+    _wgrad_kernel[grid](
+        a1, a2_, g1, g2_, part, csum,
+        m, k1, k2, n1, n2, chunk,
+        a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
+        g1.stride(0), g1.stride(1), g2_.stride(0), g2_.stride(1),
+        HAS_A2=has_a2, HAS_G2=has_g2, HAS_COLSUM=colsum, PRECISION=precision,
+        DOT_F32=_dot_f32(a1.dtype),
+    )
+    dw = part[0] if split == 1 else part.sum(0)
+    cs = None
+    if colsum:
+        cs = csum[0] if split == 1 else csum.sum(0)
+    return dw, cs
+
+
+# ---------------------------------------------------------------------------------------------
+# autograd.Function
+# ---------------------------------------------------------------------------------------------
+
+
+class _FoldedGemm(torch.autograd.Function):
+    """(x2 (M, K1), s2 (M, K2)|None, W (K1+K2, N1+N2), bias (out,)|None, b_s (N2,)|None)
+    -> (y2 (M, N1), s_out (M, N2) | None)."""
+
+    @staticmethod
+    def forward(ctx, x2, s2, w, bias, b_s, dims: FoldDims, precision: str):
+        ctx.set_materialize_grads(False)
+        k1, k2 = 16 * dims.in_mv, dims.in_s
+        n1, n2 = 16 * dims.out_mv, dims.out_s
+        y2, so = _launch_mm(
+            x2, s2, w, n1, n2, k1, k2, (w.stride(0), w.stride(1)),
+            bias1=bias, bias2=b_s if n2 else None, precision=precision,
+        )
+        ctx.save_for_backward(x2, s2, w)
+        ctx.dims, ctx.precision = dims, precision
+        ctx.bias_dtypes = (None if bias is None else bias.dtype, None if b_s is None else b_s.dtype)
+        return y2, so
+
+    @staticmethod
+    def backward(ctx, gy, gso):
+        x2, s2, w = ctx.saved_tensors
+        dims, prec = ctx.dims, ctx.precision
+        k1, k2 = 16 * dims.in_mv, dims.in_s
+        n1, n2 = 16 * dims.out_mv, dims.out_s
+        need_x, need_s, need_w, need_b, need_bs = ctx.needs_input_grad[:5]
+        m = x2.shape[0]
+        if gy is None:
+            gy = x2.new_zeros(()).expand(m, n1)  # stride-0 view: no memory
+        if gso is not None and gso.dtype != gy.dtype:
+            gso = gso.to(gy.dtype)
+        if gy.dtype != x2.dtype:
+            gy = gy.to(x2.dtype)
+            gso = None if gso is None else gso.to(x2.dtype)
+        has_gs = gso is not None and n2 > 0
+        gx = gs = dw = db = dbs = None
+        if need_x or need_s:
+            # [gx | gs] = [gy | gso] @ Wᵀ: W read transposed through its strides.
+            gx, gs = _launch_mm(
+                gy, gso if has_gs else None, w, k1, k2, n1, n2 if has_gs else 0,
+                (w.stride(1), w.stride(0)), precision=prec,
+            )
+            if not need_s:
+                gs = None
+        if need_w or need_b or need_bs:
+            dw, cs = _launch_wgrad(
+                x2, s2, gy, gso if has_gs else None, k1, k2, n1, n2,
+                colsum=need_b or need_bs, precision=prec,
+            )
+            if need_b:
+                db = cs[0:n1:16].to(ctx.bias_dtypes[0])
+            if need_bs:
+                dbs = (cs[n1:] if has_gs else torch.zeros_like(cs[n1:])).to(ctx.bias_dtypes[1])
+            dw = dw.to(w.dtype) if need_w else None
+        return gx, gs, dw, db, dbs, None, None
+
+
+# ---------------------------------------------------------------------------------------------
+# Public functions
+# ---------------------------------------------------------------------------------------------
+
+
+def _pick_impl(impl: str | None) -> str:
+    impl = impl or os.environ.get("HPGA_EQUI_LINEAR_IMPL") or "triton"
+    if impl not in _IMPLS:
+        raise ValueError(f"impl must be one of {_IMPLS}, got {impl!r}")
+    return impl
+
+
+def default_precision(dtype: torch.dtype, device: torch.device) -> str:
+    """``tl.dot`` input precision for fp32 inputs: ``HPGA_FP32_PRECISION`` if set, else TF32 on a
+    CUDA device only when ``torch.backends.cuda.matmul.allow_tf32`` is on, else exact ``ieee``.
+    (bf16/fp16 inputs use tensor cores regardless; the interpreter always runs ``ieee``.)"""
+    env = os.environ.get("HPGA_FP32_PRECISION")
+    if env:
+        if env not in _PRECISIONS:
+            raise ValueError(f"HPGA_FP32_PRECISION must be one of {_PRECISIONS}, got {env!r}")
+        return env
+    if (
+        dtype == torch.float32
+        and device.type == "cuda"
+        and not _INTERPRET
+        and torch.backends.cuda.matmul.allow_tf32
+    ):
+        return "tf32"
+    return "ieee"
+
+
+def _check_inputs(x, s, coeffs):
+    if not isinstance(x, torch.Tensor) or x.ndim < 2 or x.shape[-1] != 16:
+        raise ValueError(f"x must have shape (..., in, 16), got {tuple(getattr(x, 'shape', ()))}")
+    if coeffs.ndim != 3 or coeffs.shape[-1] != 9:
+        raise ValueError(f"coeffs must have shape (out, in, 9), got {tuple(coeffs.shape)}")
+    if x.shape[-2] != coeffs.shape[1]:
+        raise ValueError(
+            f"x must have shape (..., {coeffs.shape[1]}, 16) to match coeffs "
+            f"{tuple(coeffs.shape)}, got {tuple(x.shape)}"
+        )
+    if x.dtype not in (torch.float32, torch.bfloat16, torch.float16):
+        raise TypeError(f"the triton equi_linear supports fp32/bf16/fp16 inputs, got {x.dtype}")
+
+
+def equi_linear_mixed(
+    x: torch.Tensor,
+    s: torch.Tensor | None,
+    coeffs: torch.Tensor,
+    bias: torch.Tensor | None = None,
+    w_s2mv: torch.Tensor | None = None,
+    w_mv2s: torch.Tensor | None = None,
+    w_s2s: torch.Tensor | None = None,
+    b_s: torch.Tensor | None = None,
+    *,
+    impl: str | None = None,
+    precision: str | None = None,
+):
+    """Equivariant linear map with scalar channels, as one GEMM on the cached folded weight.
+
+    Same semantics as ``hpga_fast.pga.layers.equi_linear_mixed``:
+    ``mv_out = equi_linear(x, coeffs, bias)`` plus ``s @ w_s2mv.T`` on component 0;
+    ``s_out = x[..., 0] @ w_mv2s.T + s @ w_s2s.T + b_s`` (None when ``w_mv2s`` is None).
+
+    Parameters
+    ----------
+    x : (..., in, 16), fp32 / bf16 / fp16
+    s : (..., in_s) or None (broadcast to x's leading dims; cast to x.dtype)
+    coeffs : (out, in, 9); bias : (out,) or None
+    w_s2mv : (out, in_s) or None; w_mv2s : (out_s, in) or None; w_s2s : (out_s, in_s) or None;
+    b_s : (out_s,) or None
+    impl : "triton" (default) or "torch" (``torch.addmm`` on the cached folded weight);
+        default from ``HPGA_EQUI_LINEAR_IMPL``
+    precision : fp32 ``tl.dot`` precision, "ieee" | "tf32" | "tf32x3"; default `default_precision`
+
+    Returns
+    -------
+    mv : (..., out, 16) in x.dtype; s_out : (..., out_s) or None
+    """
+    _check_inputs(x, s, coeffs)
+    impl = _pick_impl(impl)
+    if s is None:
+        w_s2mv = w_s2s = None
+    if w_mv2s is None:
+        w_s2s = b_s = None
+    lead = x.shape[:-2]
+    dims = fold_dims(coeffs, w_s2mv, w_mv2s, w_s2s)
+    m = 1
+    for d in lead:
+        m *= d
+    x2 = x.reshape(m, 16 * dims.in_mv)
+    s2 = None
+    if dims.in_s:
+        if s.shape[-1] != dims.in_s:
+            raise ValueError(f"s must have shape (..., {dims.in_s}), got {tuple(s.shape)}")
+        s2 = s.to(x.dtype).expand(*lead, dims.in_s).reshape(m, dims.in_s)
+    folded = cached_fold_equi_linear_weight(
+        coeffs, None, w_s2mv, w_mv2s, w_s2s, None, dtype=x.dtype
+    )
+    w = folded.weight
+    k1, n1 = 16 * dims.in_mv, 16 * dims.out_mv
+    if impl == "torch":
+        from ._fold import fold_equi_linear_bias
+
+        bvec = fold_equi_linear_bias(bias, b_s, dims.out_mv, dims.out_s, x.dtype)
+        y = x2 @ w[:k1] if bvec is None else torch.addmm(bvec, x2, w[:k1])
+        if s2 is not None:
+            y = torch.addmm(y, s2, w[k1:])
+        y2 = y[:, :n1]
+        so = y[:, n1:] if dims.out_s else None
+    else:
+        prec = precision or default_precision(x.dtype, x.device)
+        if prec not in _PRECISIONS:
+            raise ValueError(f"precision must be one of {_PRECISIONS}, got {prec!r}")
+        y2, so = _FoldedGemm.apply(x2, s2, w, bias, b_s, dims, prec)
+    mv = y2.reshape(*lead, dims.out_mv, 16)
+    s_out = None if so is None else so.reshape(*lead, dims.out_s)
+    return mv, s_out
+
+
+def equi_linear(
+    x: torch.Tensor,
+    coeffs: torch.Tensor,
+    bias: torch.Tensor | None = None,
+    *,
+    impl: str | None = None,
+    precision: str | None = None,
+) -> torch.Tensor:
+    """Equivariant linear map over channels (``hpga_fast.pga.functional.equi_linear``).
+
+    Parameters
+    ----------
+    x : (..., in, 16); coeffs : (out, in, 9); bias : (out,) or None (on component 0)
+    impl, precision : see `equi_linear_mixed`
+
+    Returns
+    -------
+    (..., out, 16) in x.dtype
+    """
+    return equi_linear_mixed(x, None, coeffs, bias, impl=impl, precision=precision)[0]
