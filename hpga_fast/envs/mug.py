@@ -399,7 +399,11 @@ def make_env(seed: int | None = None, **kwargs) -> MugDrawer:
 
 
 def register() -> None:
-    """Register the ``mug`` task with ``hpga_fast.envs.registry``."""
+    """Register the ``mug`` task and its scripted expert with ``hpga_fast.envs.registry``.
+
+    Called on import of this module (the registry imports it lazily on first use).
+    """
+    from hpga_fast.envs.mug_expert import MugDrawerExpert
     from hpga_fast.envs.registry import TaskSpec, register_task
 
     spec = TaskSpec(
@@ -410,7 +414,7 @@ def register() -> None:
         default_demos=300,
         extra_scalars=("drawer_qpos",),
     )
-    register_task(spec, make_env)
+    register_task(spec, make_env, expert=MugDrawerExpert)
 
 
 __all__ = [
@@ -422,3 +426,9 @@ __all__ = [
     "make_env",
     "register",
 ]
+
+
+try:
+    register()
+except ImportError:  # registry not importable: the env itself still works
+    logger.warning("hpga_fast.envs.registry unavailable; task 'mug' not registered", exc_info=True)

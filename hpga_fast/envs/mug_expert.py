@@ -41,8 +41,10 @@ HANDLE_TO_INNER_FRONT = 0.040
 HANDLE_BAR_RADIUS = 0.007
 #: Half of the closed fingers' extent along the push direction (Panda finger width ~2 cm).
 FINGER_HALF_DEPTH = 0.010
-#: Mug geometry (mug.xml) and the drawer's inner bottom height above its site.
+#: Mug half height (mug.xml).
 MUG_HALF_HEIGHT = 0.035
+#: Lower end of the grasp-yaw window (site x-axis heading, rad); see ``_plan_stage``.
+YAW_LO = -np.pi / 8
 
 
 def down_rotation(yaw: float) -> np.ndarray:
@@ -252,9 +254,12 @@ class MugExpert:
             self.mug_z0 = mug_pos[2]
             handle_dir = Rotation.from_quat(obs["mug_quat"]).as_matrix()[:, 0]
             phi = np.arctan2(handle_dir[1], handle_dir[0])
-            # Fingers close perpendicular to the handle; of the two equivalent yaws (the hand
-            # is symmetric) take the one in [0, pi), i.e. within 90° of the start yaw (pi/2).
-            yaw = float(np.mod(phi + np.pi / 2, np.pi))
+            # Fingers close perpendicular to the handle. The hand is symmetric, so yaw and
+            # yaw + pi are equivalent; take the one in [YAW_LO, YAW_LO + pi). That window holds
+            # the start and place yaw (pi/2) and stays clear of yaw = pi, where the action
+            # quaternion canonicalised against EEF_QUAT_REF (hpga_fast.envs.geometry) flips
+            # sign -- a flip would make the demonstrated actions discontinuous.
+            yaw = float(np.mod(phi + np.pi / 2 - YAW_LO, np.pi) + YAW_LO)
             self.grasp_rot = Rotation.from_matrix(down_rotation(yaw))
             grasp = mug_pos + np.array([0.0, 0.0, p["grasp_dz"]])
             above = grasp + np.array([0.0, 0.0, p["hover"]])
@@ -316,8 +321,8 @@ class MugExpert:
         if self.phase == "place":
             q.append(("release", self._move(self.cmd_pos, grip=OPEN, hold=p["release_hold"])))
             up = np.array([*self.cmd_pos[:2], p["rise_z"]])
-            q.append(("rise", Segment(self.cmd_pos.copy(), up, self.cmd_rot, self.cmd_rot,
-                                      self._duration(self.cmd_pos, up, 0.6 * p["speed"]), OPEN)))
+            self.grip = OPEN
+            q.append(("rise", self._move(up, speed=0.6 * p["speed"], grip=OPEN)))
             return
 
         if self.phase == "rise":
@@ -350,6 +355,39 @@ class MugExpert:
         q.append(("done", self._move(self.cmd_pos, grip=self.grip, hold=1000)))
 
 
+class MugDrawerExpert:
+    """Adapter to the interface of :mod:`hpga_fast.envs.experts`.
+
+    ``MugDrawerExpert(env, rng)``, then ``reset(raw_obs)`` and ``act(raw_obs) -> (7,)``;
+    registered with the task registry by :func:`hpga_fast.envs.mug.register`.
+
+    Parameters
+    ----------
+    env : MugDrawer
+        The environment.
+    rng : np.random.Generator
+        The episode's generator.
+    """
+
+    def __init__(self, env, rng: np.random.Generator):
+        self.env = env
+        self.rng = rng
+        self.expert = MugExpert()
+
+    @property
+    def phase(self) -> str:
+        """Current stage of the plan (for logging)."""
+        return self.expert.phase
+
+    def reset(self, raw: dict) -> None:
+        """Start an episode (``raw`` is unused: the plan starts from the simulator state)."""
+        self.expert.reset(self.env, self.rng)
+
+    def act(self, raw: dict) -> np.ndarray:
+        """Next 7-D absolute action."""
+        return self.expert.act(raw, self.env)
+
+
 def run_episodes(n: int, seed: int = 0, max_steps: int = 500) -> dict[str, float]:
     """Run the expert on ``n`` seeded episodes.
 
@@ -380,20 +418,24 @@ def run_episodes(n: int, seed: int = 0, max_steps: int = 500) -> dict[str, float
         obs = env.reset()
         expert.reset(env, np.random.default_rng([seed, i]))
         t0 = time.perf_counter()
-        ok = False
-        for step in range(max_steps):
+        ok, steps = False, 0
+        while steps < max_steps and not ok:
             obs, _, _, _ = env.step(expert.act(obs, env))
-            if env._check_success():
-                ok = True
-                break
+            steps += 1
+            ok = env._check_success()
         t_total += time.perf_counter() - t0
-        steps_total += step + 1
+        steps_total += steps
         successes += ok
         if ok:
-            succ_steps.append(step + 1)
+            succ_steps.append(steps)
         else:
-            logger.info("episode %d failed in phase %s (drawer %.3f, mug %s)", i, expert.phase,
-                        env.drawer_qpos(), np.round(obs["mug_pos"], 3))
+            logger.info(
+                "episode %d failed in phase %s (drawer %.3f, mug %s)",
+                i,
+                expert.phase,
+                env.drawer_qpos(),
+                np.round(obs["mug_pos"], 3),
+            )
     rate = successes / max(n, 1)
     sps = steps_total / max(t_total, 1e-9)
     return {
@@ -414,7 +456,10 @@ def main(argv: list[str] | None = None) -> None:
     res = run_episodes(args.episodes, seed=args.seed)
     logger.info(
         "mug expert: success %.3f over %d episodes, %.1f env steps/s, %.0f steps per success",
-        res["success_rate"], args.episodes, res["steps_per_s"], res["mean_steps"],
+        res["success_rate"],
+        args.episodes,
+        res["steps_per_s"],
+        res["mean_steps"],
     )
 
 
