@@ -1,0 +1,705 @@
+"""Validated configuration dataclasses for training and evaluation.
+
+A configuration is built in layers, later ones winning: the dataclass defaults (the no-argument
+CPU default: Lift, a small hPGA-U), a preset ``configs/NAME.yaml`` (``--preset=NAME``), a YAML file
+(``--config=PATH``), then dotted command-line flags (``--train.epochs=30``). Every layer goes
+through :func:`from_dict`, which rejects unknown keys (naming them) and bad values (quoting them)
+with ``ValueError``. Presets are plain data: no ``_target_``, no code, no ``eval``.
+
+Flag values are parsed with ``yaml.safe_load`` (``--unet.down_dims=[128,256,512]``,
+``--train.amp=bf16``, ``--data.path=null``).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+__all__ = [
+    "NETWORKS",
+    "TASKS",
+    "Config",
+    "DataConfig",
+    "DiffusionConfig",
+    "EvalConfig",
+    "ModelConfig",
+    "TrainConfig",
+    "from_dict",
+    "load_config",
+    "parse_cli",
+    "paper_preset",
+    "tiny_preset",
+    "PRESET_DIR",
+]
+
+NETWORKS = (
+    "unet",
+    "transformer",
+    "pgatr",
+    "hpga_u",
+    "hpga_t",
+    "mlp_u",
+    "mlp_t",
+    "trans_u",
+    "trans_t",
+)
+TASKS = ("lift", "can", "stack", "square", "mug")
+# Paper §V: epochs per task.
+PAPER_EPOCHS = {"lift": 80, "can": 90, "stack": 30, "square": 120, "mug": 100}
+PRESET_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def _check(cond: bool, key: str, value: Any, expect: str) -> None:
+    if not cond:
+        raise ValueError(f"invalid value {value!r} for '{key}': expected {expect}")
+
+
+# --------------------------------------------------------------------------- sections
+@dataclass
+class DataConfig:
+    """Dataset location and horizons (H_o / H_a / H_p = 2 / 8 / 16 after Chi et al.)."""
+
+    path: str | None = None  # None: data/{task}.hdf5
+    episodes: int | None = None  # demos to generate when missing; None: the task's default
+    generate_if_missing: bool = True
+    generate_workers: int = 2
+    obs_horizon: int = 2
+    pred_horizon: int = 16
+    action_horizon: int = 8
+    synthetic: bool = False  # random in-memory demos (smoke tests, profiling without robosuite)
+    synthetic_episodes: int = 8
+
+    def validate(self, p: str) -> None:
+        _check(self.obs_horizon >= 1, f"{p}.obs_horizon", self.obs_horizon, ">= 1")
+        _check(
+            self.pred_horizon >= self.obs_horizon - 1 + self.action_horizon,
+            f"{p}.pred_horizon",
+            self.pred_horizon,
+            ">= obs_horizon - 1 + action_horizon",
+        )
+        _check(self.action_horizon >= 1, f"{p}.action_horizon", self.action_horizon, ">= 1")
+        _check(self.episodes is None or self.episodes >= 1, f"{p}.episodes", self.episodes, ">= 1")
+        _check(self.generate_workers >= 1, f"{p}.generate_workers", self.generate_workers, ">= 1")
+        _check(
+            self.synthetic_episodes >= 1,
+            f"{p}.synthetic_episodes",
+            self.synthetic_episodes,
+            ">= 1",
+        )
+
+
+@dataclass
+class UnetConfig:
+    """ConditionalUnet1D (FiLM, kernel 5). Paper size: down_dims [128, 256, 512], 512 step emb."""
+
+    down_dims: list[int] = field(default_factory=lambda: [64, 128, 256])
+    kernel_size: int = 5
+    n_groups: int = 8
+    step_embed_dim: int = 128
+    cond_predict_scale: bool = True
+
+    def validate(self, p: str) -> None:
+        _check(
+            len(self.down_dims) >= 1 and all(d >= 1 for d in self.down_dims),
+            f"{p}.down_dims",
+            self.down_dims,
+            "a non-empty list of positive ints",
+        )
+        _check(
+            all(d % self.n_groups == 0 for d in self.down_dims),
+            f"{p}.down_dims",
+            self.down_dims,
+            f"multiples of n_groups={self.n_groups}",
+        )
+        _check(
+            self.kernel_size >= 1 and self.kernel_size % 2 == 1,
+            f"{p}.kernel_size",
+            self.kernel_size,
+            "an odd positive int",
+        )
+        _check(self.n_groups >= 1, f"{p}.n_groups", self.n_groups, ">= 1")
+        _check(
+            self.step_embed_dim >= 2 and self.step_embed_dim % 2 == 0,
+            f"{p}.step_embed_dim",
+            self.step_embed_dim,
+            "an even int >= 2",
+        )
+
+
+@dataclass
+class TransformerConfig:
+    """TransformerForDiffusion (causal; observations as condition tokens)."""
+
+    n_layer: int = 4
+    n_head: int = 4
+    n_emb: int = 128
+    p_drop_emb: float = 0.0
+    p_drop_attn: float = 0.3
+    causal_attn: bool = True
+    n_cond_layers: int = 0  # 0: an MLP embeds condition tokens; >0: a Transformer encoder
+
+    def validate(self, p: str) -> None:
+        _check(self.n_layer >= 1, f"{p}.n_layer", self.n_layer, ">= 1")
+        _check(self.n_head >= 1, f"{p}.n_head", self.n_head, ">= 1")
+        _check(
+            self.n_emb >= 1 and self.n_emb % self.n_head == 0,
+            f"{p}.n_emb",
+            self.n_emb,
+            f"a positive multiple of n_head={self.n_head}",
+        )
+        for k in ("p_drop_emb", "p_drop_attn"):
+            v = getattr(self, k)
+            _check(0.0 <= v < 1.0, f"{p}.{k}", v, "in [0, 1)")
+        _check(self.n_cond_layers >= 0, f"{p}.n_cond_layers", self.n_cond_layers, ">= 0")
+
+
+@dataclass
+class PGATrConfig:
+    """A P-GATr stack (state encoder, action decoder, or the P-GATr-only denoiser)."""
+
+    hidden_mv_channels: int = 8
+    hidden_s_channels: int = 16
+    num_blocks: int = 1
+    num_heads: int = 4
+    multi_query: bool = False
+    distance_aware: bool = False
+
+    def validate(self, p: str) -> None:
+        for k in ("hidden_mv_channels", "num_blocks", "num_heads"):
+            v = getattr(self, k)
+            _check(isinstance(v, int) and v >= 1, f"{p}.{k}", v, "an int >= 1")
+        _check(
+            self.hidden_s_channels >= 0, f"{p}.hidden_s_channels", self.hidden_s_channels, ">= 0"
+        )
+
+
+@dataclass
+class CodecConfig:
+    """MLP / Transformer encoder-decoder for the ablations (mlp_*, trans_*)."""
+
+    hidden_dim: int = 256  # MLP width, or Transformer embedding width
+    num_layers: int = 2
+    num_heads: int = 4  # Transformer codecs only
+
+    def validate(self, p: str) -> None:
+        _check(self.hidden_dim >= 1, f"{p}.hidden_dim", self.hidden_dim, ">= 1")
+        _check(self.num_layers >= 1, f"{p}.num_layers", self.num_layers, ">= 1")
+        _check(
+            self.num_heads >= 1 and self.hidden_dim % self.num_heads == 0,
+            f"{p}.num_heads",
+            self.num_heads,
+            f"a divisor of hidden_dim={self.hidden_dim}",
+        )
+
+
+@dataclass
+class ModelConfig:
+    """Network sizes; which parts are used depends on ``Config.network``."""
+
+    unet: UnetConfig = field(default_factory=UnetConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    encoder: PGATrConfig = field(default_factory=PGATrConfig)
+    decoder: PGATrConfig = field(default_factory=PGATrConfig)
+    pgatr_denoiser: PGATrConfig = field(
+        default_factory=lambda: PGATrConfig(
+            hidden_mv_channels=16, hidden_s_channels=64, num_blocks=4, num_heads=4
+        )
+    )
+    codec: CodecConfig = field(default_factory=CodecConfig)
+    # The decoder refines the denoised latent: x̂_a = ẑ_a,0 + D(ẑ_a,0). The latent is the
+    # embedded action, so identity is the right starting point.
+    decoder_residual: bool = True
+    # Flat baselines: per-dimension "minmax" (to [-1, 1], Chi et al.) or "gaussian".
+    flat_normalizer: str = "minmax"
+
+    def validate(self, p: str) -> None:
+        for k in ("unet", "transformer", "encoder", "decoder", "pgatr_denoiser", "codec"):
+            getattr(self, k).validate(f"{p}.{k}")
+        _check(
+            self.flat_normalizer in ("minmax", "gaussian"),
+            f"{p}.flat_normalizer",
+            self.flat_normalizer,
+            "'minmax' or 'gaussian'",
+        )
+
+
+@dataclass
+class DiffusionConfig:
+    """DDPM (K_max = 100, squaredcos_cap_v2, ε prediction, clip_sample) and the η decoder mask."""
+
+    num_train_steps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    sampler: str = "ddim"
+    num_inference_steps: int = 10
+    eta: float = 0.25  # η: decoder MSE only on the last η fraction of the denoising steps
+    # Which end of the chain "k ≥ K_thresh" refers to. "denoised" (default): k counts reverse
+    # (inference) steps, k = K_max − 1 − t, so the mask keeps the ⌊η·K_max⌋ least-noisy
+    # timesteps t ≤ ⌊η·K_max⌋ − 1 — the paper's stated intent ("well-denoised action latents").
+    # "timestep": k is the forward-noise index t itself (the formula read literally).
+    eta_mask: str = "denoised"
+    detach_decoder_input: bool = False
+    # Clamp ẑ_a,0 to the clip range before decoding in training, as the sampler's final x_0 is
+    # clamped at inference; without it the unmasked ablations see ẑ_a,0 blown up by 1/√ᾱ_k.
+    clip_decoder_input: bool = True
+
+    def validate(self, p: str) -> None:
+        _check(self.num_train_steps >= 2, f"{p}.num_train_steps", self.num_train_steps, ">= 2")
+        _check(
+            self.beta_schedule in ("squaredcos_cap_v2", "linear"),
+            f"{p}.beta_schedule",
+            self.beta_schedule,
+            "'squaredcos_cap_v2' or 'linear'",
+        )
+        _check(self.sampler in ("ddpm", "ddim"), f"{p}.sampler", self.sampler, "'ddpm' or 'ddim'")
+        _check(
+            1 <= self.num_inference_steps <= self.num_train_steps,
+            f"{p}.num_inference_steps",
+            self.num_inference_steps,
+            f"in [1, num_train_steps={self.num_train_steps}]",
+        )
+        _check(0.0 <= self.eta <= 1.0, f"{p}.eta", self.eta, "in [0, 1]")
+        _check(
+            self.eta_mask in ("denoised", "timestep"),
+            f"{p}.eta_mask",
+            self.eta_mask,
+            "'denoised' or 'timestep'",
+        )
+        _check(self.clip_sample_range > 0, f"{p}.clip_sample_range", self.clip_sample_range, "> 0")
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation (AdamW, cosine with warm-up, EMA), logging, checkpoints, in-training eval."""
+
+    epochs: int = 60
+    batch_size: int = 256
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
+    warmup_steps: int = 500
+    lr_schedule: str = "cosine"
+    grad_clip_norm: float = 0.0  # 0: off (the norm is still computed and logged)
+    ema: bool = True
+    ema_power: float = 0.75
+    ema_max: float = 0.9999
+    amp: str = "none"  # "bf16": autocast forward/backward in bfloat16 (CUDA)
+    compile: bool = False  # torch.compile the loss function
+    log_every: int = 50  # optimisation steps between log lines
+    checkpoint_every: int = 1  # epochs; the last epoch is always saved
+    eval_every: int = 0  # epochs; 0: evaluate only after training (see eval.after_training)
+    max_steps_per_epoch: int = 0  # 0: a full pass over the data
+    progress: bool = True  # tqdm bars
+    tensorboard: bool = True  # used when the package is importable
+    export_shard_mib: float = 16.0
+    export_dtype: str = "float32"
+
+    def validate(self, p: str) -> None:
+        _check(self.epochs >= 1, f"{p}.epochs", self.epochs, ">= 1")
+        _check(self.batch_size >= 1, f"{p}.batch_size", self.batch_size, ">= 1")
+        _check(self.lr > 0, f"{p}.lr", self.lr, "> 0")
+        _check(self.weight_decay >= 0, f"{p}.weight_decay", self.weight_decay, ">= 0")
+        _check(
+            len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas),
+            f"{p}.betas",
+            self.betas,
+            "two floats in [0, 1)",
+        )
+        _check(self.warmup_steps >= 0, f"{p}.warmup_steps", self.warmup_steps, ">= 0")
+        _check(
+            self.lr_schedule in ("cosine", "constant"),
+            f"{p}.lr_schedule",
+            self.lr_schedule,
+            "'cosine' or 'constant'",
+        )
+        _check(self.grad_clip_norm >= 0, f"{p}.grad_clip_norm", self.grad_clip_norm, ">= 0")
+        _check(0 < self.ema_power, f"{p}.ema_power", self.ema_power, "> 0")
+        _check(0 < self.ema_max < 1, f"{p}.ema_max", self.ema_max, "in (0, 1)")
+        _check(self.amp in ("none", "bf16"), f"{p}.amp", self.amp, "'none' or 'bf16'")
+        _check(self.log_every >= 1, f"{p}.log_every", self.log_every, ">= 1")
+        _check(self.checkpoint_every >= 1, f"{p}.checkpoint_every", self.checkpoint_every, ">= 1")
+        _check(self.eval_every >= 0, f"{p}.eval_every", self.eval_every, ">= 0")
+        _check(
+            self.max_steps_per_epoch >= 0,
+            f"{p}.max_steps_per_epoch",
+            self.max_steps_per_epoch,
+            ">= 0",
+        )
+        _check(self.export_shard_mib > 0, f"{p}.export_shard_mib", self.export_shard_mib, "> 0")
+        _check(
+            self.export_dtype in ("float32", "bfloat16"),
+            f"{p}.export_dtype",
+            self.export_dtype,
+            "'float32' or 'bfloat16'",
+        )
+
+
+@dataclass
+class EvalConfig:
+    """Rollout evaluation (during training and ``python -m hpga_fast.eval``)."""
+
+    rollouts: int = 20
+    workers: int = 2
+    seed0: int = 1_000_000  # rollout seeds seed0 .. seed0+n-1, disjoint from demo seeds
+    max_steps: int | None = None  # None: the task's max_steps
+    after_training: bool = True  # one evaluation when training ends (skipped without robosuite)
+
+    def validate(self, p: str) -> None:
+        _check(self.rollouts >= 1, f"{p}.rollouts", self.rollouts, ">= 1")
+        _check(self.workers >= 1, f"{p}.workers", self.workers, ">= 1")
+        _check(self.seed0 >= 0, f"{p}.seed0", self.seed0, ">= 0")
+        _check(
+            self.max_steps is None or self.max_steps >= 1, f"{p}.max_steps", self.max_steps, ">= 1"
+        )
+
+
+@dataclass
+class Config:
+    """Everything a training run needs. Defaults = the no-argument CPU run."""
+
+    task: str = "lift"
+    network: str = "hpga_u"
+    seed: int = 0
+    device: str = "auto"  # auto: cuda if available else cpu
+    backend: str = "auto"  # hpga_fast.backend name; auto: reference on CPU, triton on CUDA
+    out_dir: str | None = None  # None: runs/{task}_{network}_s{seed}
+    resume: bool = False
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        _check(self.task in TASKS, "task", self.task, f"one of {list(TASKS)}")
+        _check(self.network in NETWORKS, "network", self.network, f"one of {list(NETWORKS)}")
+        _check(
+            self.backend in ("auto", "reference", "compile", "triton"),
+            "backend",
+            self.backend,
+            "'auto', 'reference', 'compile' or 'triton'",
+        )
+        _check(
+            self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
+            "device",
+            self.device,
+            "'auto', 'cpu' or 'cuda[:N]'",
+        )
+        for k in ("data", "model", "diffusion", "train", "eval"):
+            getattr(self, k).validate(k)
+
+    # ----------------------------------------------------------------- helpers
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+    def resolved_out_dir(self) -> Path:
+        if self.out_dir:
+            return Path(self.out_dir)
+        return Path("runs") / f"{self.task}_{self.network}_s{self.seed}"
+
+    def resolved_data_path(self) -> Path:
+        return Path(self.data.path) if self.data.path else Path("data") / f"{self.task}.hdf5"
+
+
+# --------------------------------------------------------------------------- (de)serialisation
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Convert ``value`` to the annotated type ``tp`` or raise ValueError quoting it."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, key)
+            except ValueError as e:  # try the next alternative
+                errors.append(e)
+        raise ValueError(f"invalid value {value!r} for '{key}': expected {tp}")
+    if origin is list:
+        (inner,) = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"invalid value {value!r} for '{key}': expected a list")
+        return [_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ValueError(f"invalid value {value!r} for '{key}': expected true or false")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise ValueError(f"invalid value {value!r} for '{key}': expected an int")
+    if tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):  # YAML 1.1 reads "1e-4" as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        raise ValueError(f"invalid value {value!r} for '{key}': expected a float")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise ValueError(f"invalid value {value!r} for '{key}': expected a string")
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, key)
+    raise TypeError(f"unsupported config type {tp} for '{key}'")
+
+
+def _build(cls: type, data: Any, prefix: str = "", base: Any = None) -> Any:
+    """Overlay mapping ``data`` on a copy of ``base`` (default ``cls()``), a ``cls`` instance."""
+    if not isinstance(data, dict):
+        raise ValueError(
+            f"invalid value {data!r} for '{prefix or cls.__name__}': expected a mapping"
+        )
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    for k in data:
+        if k not in names:
+            full = f"{prefix}.{k}" if prefix else str(k)
+            raise ValueError(f"unknown config key '{full}' (valid keys here: {sorted(names)})")
+    obj = copy.deepcopy(base) if base is not None else cls()
+    for name, v in data.items():
+        full = f"{prefix}.{name}" if prefix else name
+        tp = hints[name]
+        if dataclasses.is_dataclass(tp):
+            setattr(obj, name, _build(tp, v, full, getattr(obj, name)))
+        else:
+            setattr(obj, name, _coerce(v, tp, full))
+    return obj
+
+
+def from_dict(data: dict, base: Config | None = None) -> Config:
+    """Overlay the nested mapping ``data`` on ``base`` (default: the defaults) and validate.
+
+    Raises
+    ------
+    ValueError
+        On an unknown key (named) or a bad value (quoted).
+    """
+    cfg = _build(Config, data, "", base if base is not None else Config())
+    cfg.validate()
+    return cfg
+
+
+def _set_dotted(tree: dict, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    node = tree
+    for p in parts[:-1]:
+        nxt = node.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ValueError(f"unknown config key '{dotted}'")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def _read_yaml(path: Path) -> dict:
+    with open(path) as f:
+        data = yaml.safe_load(f) or {}
+    if not isinstance(data, dict):
+        raise ValueError(
+            f"config file {str(path)!r} must hold a mapping, got {type(data).__name__}"
+        )
+    return data
+
+
+def preset_path(name: str) -> Path:
+    """``configs/NAME.yaml``; ``name`` may also be a path to a YAML file."""
+    p = Path(name)
+    if p.suffix in (".yaml", ".yml") and p.exists():
+        return p
+    q = PRESET_DIR / f"{name}.yaml"
+    if not q.exists():
+        avail = sorted(x.stem for x in PRESET_DIR.glob("*.yaml")) if PRESET_DIR.exists() else []
+        raise ValueError(f"unknown preset {name!r} (available: {avail})")
+    return q
+
+
+def parse_cli(argv: list[str]) -> tuple[dict, str | None, str | None]:
+    """Split ``--a.b=v`` flags into a nested dict plus the ``--preset`` and ``--config`` values.
+
+    ``--flag`` without ``=`` means ``true`` (``--resume``). Values are YAML-parsed.
+    """
+    tree: dict = {}
+    preset = config_file = None
+    for arg in argv:
+        if not arg.startswith("--"):
+            raise ValueError(f"unexpected argument {arg!r}: flags look like --key=value")
+        body = arg[2:]
+        key, sep, raw = body.partition("=")
+        key = key.replace("-", "_") if key in ("out-dir",) else key
+        value: Any = yaml.safe_load(raw) if sep else True
+        if key == "preset":
+            preset = str(raw)
+            continue
+        if key == "config":
+            config_file = str(raw)
+            continue
+        if not key:
+            raise ValueError(f"empty flag name in {arg!r}")
+        _set_dotted(tree, key, value)
+    return tree, preset, config_file
+
+
+def load_config(argv: list[str] | None = None, overrides: dict | None = None) -> Config:
+    """Build a :class:`Config` from CLI-style flags (defaults < preset < config file < flags)."""
+    tree, preset, config_file = parse_cli(list(argv or []))
+    cfg = Config()
+    if preset:
+        cfg = from_dict(_read_yaml(preset_path(preset)), cfg)
+    if config_file:
+        cfg = from_dict(_read_yaml(Path(config_file)), cfg)
+    if tree:
+        cfg = from_dict(tree, cfg)
+    if overrides:
+        cfg = from_dict(overrides, cfg)
+    return cfg
+
+
+# --------------------------------------------------------------------------- presets as data
+# Paper-size networks (DESIGN.md): U-Net down_dims [128, 256, 512] with a 512 step embedding;
+# Transformer 8 layers x 8 heads x 512. The hPGA/ablation variants shrink the denoiser a little
+# (step embedding / FFN-free width) so that their totals, encoder and decoder included, stay
+# within 5 % of the flat baselines (tests/test_policy.py checks this).
+_PAPER_UNET = {
+    "down_dims": [128, 256, 512],
+    "kernel_size": 5,
+    "n_groups": 8,
+    "step_embed_dim": 512,
+    "cond_predict_scale": True,
+}
+_PAPER_TRANS = {
+    "n_layer": 8,
+    "n_head": 8,
+    "n_emb": 512,
+    "p_drop_emb": 0.0,
+    "p_drop_attn": 0.3,
+    "causal_attn": True,
+    "n_cond_layers": 0,
+}
+_PAPER_PGATR = {
+    "hidden_mv_channels": 16,
+    "hidden_s_channels": 32,
+    "num_blocks": 2,
+    "num_heads": 4,
+    "multi_query": False,
+    "distance_aware": False,
+}
+_PAPER_PGATR_DENOISER = {
+    "hidden_mv_channels": 64,
+    "hidden_s_channels": 128,
+    "num_blocks": 8,
+    "num_heads": 8,
+    "multi_query": False,
+    "distance_aware": False,
+}
+_PAPER_CODEC = {
+    "mlp": {"hidden_dim": 256, "num_layers": 2, "num_heads": 4},
+    "trans": {"hidden_dim": 128, "num_layers": 2, "num_heads": 4},
+}
+# Per-network step-embedding / width tweaks for parameter matching (filled from measured counts).
+_MATCH_UNET_STEP = {"unet": 576, "hpga_u": 512, "mlp_u": 512, "trans_u": 512}
+
+
+def paper_preset(task: str, network: str) -> dict:
+    """The paper-setting preset for ``task`` × ``network`` as a plain mapping."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}")
+    if network not in NETWORKS:
+        raise ValueError(f"unknown network {network!r}")
+    model: dict[str, Any] = {}
+    if network in ("unet", "hpga_u", "mlp_u", "trans_u"):
+        model["unet"] = dict(_PAPER_UNET, step_embed_dim=_MATCH_UNET_STEP[network])
+    if network in ("transformer", "hpga_t", "mlp_t", "trans_t"):
+        model["transformer"] = dict(_PAPER_TRANS)
+    if network in ("hpga_u", "hpga_t"):
+        model["encoder"] = dict(_PAPER_PGATR)
+        model["decoder"] = dict(_PAPER_PGATR)
+    if network == "pgatr":
+        model["pgatr_denoiser"] = dict(_PAPER_PGATR_DENOISER)
+    if network in ("mlp_u", "mlp_t", "trans_u", "trans_t"):
+        model["codec"] = dict(_PAPER_CODEC[network.split("_")[0]])
+    return {
+        "task": task,
+        "network": network,
+        "data": {"obs_horizon": 2, "pred_horizon": 16, "action_horizon": 8},
+        "model": model,
+        "diffusion": {
+            "num_train_steps": 100,
+            "beta_schedule": "squaredcos_cap_v2",
+            "clip_sample": True,
+            "sampler": "ddpm",
+            "num_inference_steps": 100,
+            "eta": 0.25,
+        },
+        "train": {
+            "epochs": PAPER_EPOCHS[task],
+            "batch_size": 256,
+            "lr": 1e-4,
+            "weight_decay": 1e-3
+            if network in ("transformer", "hpga_t", "mlp_t", "trans_t")
+            else 1e-6,
+            "warmup_steps": 500,
+            "ema": True,
+            "eval_every": 0,
+        },
+        "eval": {"rollouts": 50},
+    }
+
+
+def tiny_preset() -> dict:
+    """Smallest sensible sizes: a smoke test that trains in well under a minute on a CPU."""
+    return {
+        "data": {"synthetic": False},
+        "model": {
+            "unet": {"down_dims": [16, 32], "kernel_size": 5, "n_groups": 8, "step_embed_dim": 16},
+            "transformer": {"n_layer": 1, "n_head": 2, "n_emb": 32, "p_drop_attn": 0.0},
+            "encoder": {
+                "hidden_mv_channels": 4,
+                "hidden_s_channels": 8,
+                "num_blocks": 1,
+                "num_heads": 2,
+            },
+            "decoder": {
+                "hidden_mv_channels": 4,
+                "hidden_s_channels": 8,
+                "num_blocks": 1,
+                "num_heads": 2,
+            },
+            "pgatr_denoiser": {
+                "hidden_mv_channels": 4,
+                "hidden_s_channels": 8,
+                "num_blocks": 1,
+                "num_heads": 2,
+            },
+            "codec": {"hidden_dim": 32, "num_layers": 1, "num_heads": 2},
+        },
+        "diffusion": {"num_inference_steps": 4, "sampler": "ddim"},
+        "train": {
+            "epochs": 2,
+            "batch_size": 32,
+            "warmup_steps": 5,
+            "log_every": 10,
+            "max_steps_per_epoch": 20,
+        },
+        "eval": {"rollouts": 2, "after_training": False},
+    }

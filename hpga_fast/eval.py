@@ -1,0 +1,230 @@
+"""Evaluate an exported policy in simulation.
+
+``python -m hpga_fast.eval --checkpoint=DIR --rollouts=50 --out=FILE.json``
+
+``DIR`` is an export folder (``config.yaml``, ``policy.json``, safetensors shards) or a run folder
+holding ``export/``. Other flags: ``--workers=N`` (rollout processes), ``--seed0=S`` (first
+rollout seed; the default 1_000_000 stays clear of demo seeds), ``--max_steps=T`` (default: the
+task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps), ``--task=NAME`` (override).
+
+The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
+returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = ["PolicyFactory", "RolloutPolicy", "run_rollouts", "resolve_export_dir", "main"]
+
+log = logging.getLogger("hpga_fast.eval")
+_OBS_KEYS = ("eef_pos", "eef_quat", "gripper", "obj_pos", "obj_quat", "scalars")
+
+
+def resolve_export_dir(path: str | Path) -> Path:
+    p = Path(path)
+    if (p / "policy.json").exists():
+        return p
+    if (p / "export" / "policy.json").exists():
+        return p / "export"
+    raise FileNotFoundError(f"no exported policy (policy.json) in {str(p)!r} or its export/")
+
+
+class RolloutPolicy:
+    """Receding-horizon controller around a :class:`DiffusionPolicy` (batch of one env).
+
+    ``act(obs_history)`` takes the per-step observation dicts of the episode so far (the
+    :func:`hpga_fast.envs.extract_obs` format), stacks the last H_o (repeating the first while
+    the episode is shorter), samples a chunk and returns its executable part — H_a absolute
+    OSC_POSE actions ``(H_a, 7)``.
+    """
+
+    def __init__(
+        self,
+        export_dir: str | Path,
+        device: str = "cpu",
+        sampler: str | None = None,
+        steps: int | None = None,
+        threads: int | None = 1,
+        seed: int = 0,
+    ) -> None:
+        from hpga_fast.policy.export import load_policy
+
+        if threads:
+            # rollout workers share the machine's cores: one thread each avoids oversubscription
+            torch.set_num_threads(threads)
+        self.policy = load_policy(export_dir, device)
+        self.device = torch.device(device)
+        self.sampler, self.steps = sampler, steps
+        self.h_o = self.policy.h_o
+        self.seed = seed
+        self.gen = torch.Generator(device=self.device).manual_seed(seed)
+
+    def reset(self) -> None:
+        pass
+
+    def _stack(self, obs_history: list[dict]) -> dict[str, torch.Tensor]:
+        hist = list(obs_history[-self.h_o :])
+        while len(hist) < self.h_o:
+            hist.insert(0, hist[0])
+        return {
+            k: torch.as_tensor(
+                np.stack([np.asarray(o[k], dtype=np.float32) for o in hist]), device=self.device
+            ).unsqueeze(0)
+            for k in _OBS_KEYS
+        }
+
+    @torch.no_grad()
+    def act(self, obs_history: list[dict]) -> np.ndarray:
+        from hpga_fast.envs.geometry import pose_to_action
+
+        out = self.policy.predict_action(
+            self._stack(obs_history),
+            generator=self.gen,
+            sampler=self.sampler,
+            num_inference_steps=self.steps,
+        )
+        s, e = out["start"], out["end"]
+        pos = out["action_pos"][0, s:e].double().cpu().numpy()
+        quat = out["action_quat"][0, s:e].double().cpu().numpy()
+        grip = out["action_grip"][0, s:e].double().cpu().numpy()
+        return pose_to_action(pos, quat, np.clip(grip, -1.0, 1.0))
+
+
+@dataclass(frozen=True)
+class PolicyFactory:
+    """Picklable zero-argument factory of :class:`RolloutPolicy` for rollout worker processes."""
+
+    export_dir: str
+    device: str = "cpu"
+    sampler: str | None = None
+    steps: int | None = None
+    threads: int | None = 1
+
+    def __call__(self) -> RolloutPolicy:
+        return RolloutPolicy(self.export_dir, self.device, self.sampler, self.steps, self.threads)
+
+
+def run_rollouts(
+    export_dir: str | Path,
+    cfg: Any = None,
+    rollouts: int | None = None,
+    workers: int | None = None,
+    seed0: int | None = None,
+    max_steps: int | None = None,
+    sampler: str | None = None,
+    steps: int | None = None,
+    task: str | None = None,
+) -> dict:
+    """Roll the exported policy out; returns the evaluate() result plus provenance and timing."""
+    import yaml
+
+    from hpga_fast.config import from_dict
+    from hpga_fast.envs.rollout import evaluate
+
+    export_dir = resolve_export_dir(export_dir)
+    if cfg is None:
+        cfg = from_dict(yaml.safe_load((export_dir / "config.yaml").read_text()))
+    ev = cfg.eval
+    n = rollouts or ev.rollouts
+    factory = PolicyFactory(str(export_dir), "cpu", sampler, steps)
+    t0 = time.perf_counter()
+    log.info("evaluating %s: %d rollouts on %s", export_dir, n, task or cfg.task)
+    res = evaluate(
+        task or cfg.task,
+        factory,
+        n_rollouts=n,
+        seed0=ev.seed0 if seed0 is None else seed0,
+        workers=workers or ev.workers,
+        max_steps=max_steps if max_steps is not None else ev.max_steps,
+    )
+    res = dict(res)
+    res.setdefault("wall_s", time.perf_counter() - t0)
+    meta = json.loads((export_dir / "policy.json").read_text())
+    res["policy"] = {
+        "export_dir": str(export_dir),
+        "network": cfg.network,
+        "task": task or cfg.task,
+        "epoch": meta.get("epoch"),
+        "sampler": sampler or cfg.diffusion.sampler,
+        "inference_steps": steps or cfg.diffusion.num_inference_steps,
+    }
+    log.info("success rate %.3f over %d rollouts (%.1f s)", res["success_rate"], n, res["wall_s"])
+    return _jsonable(res)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return x
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    import yaml
+
+    argv = sys.argv[1:] if argv is None else argv
+    known = {
+        "checkpoint",
+        "rollouts",
+        "out",
+        "workers",
+        "seed0",
+        "max_steps",
+        "sampler",
+        "steps",
+        "task",
+    }
+    args: dict[str, Any] = {}
+    for a in argv:
+        key, sep, val = a.lstrip("-").partition("=")
+        if not a.startswith("--") or not sep:
+            log.error("arguments look like --key=value, got %r", a)
+            return 2
+        if key not in known:
+            log.error("unknown flag %r (valid: %s)", key, sorted(known))
+            return 2
+        args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out") else val
+    if "checkpoint" not in args:
+        log.error("--checkpoint=DIR is required")
+        return 2
+    res = run_rollouts(
+        args["checkpoint"],
+        rollouts=args.get("rollouts"),
+        workers=args.get("workers"),
+        seed0=args.get("seed0"),
+        max_steps=args.get("max_steps"),
+        sampler=args.get("sampler"),
+        steps=args.get("steps"),
+        task=args.get("task"),
+    )
+    text = json.dumps(res, indent=2)
+    if "out" in args:
+        out = Path(args["out"])
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        log.info("wrote %s", out)
+    else:
+        sys.stdout.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

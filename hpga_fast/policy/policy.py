@@ -1,0 +1,316 @@
+"""One diffusion policy class for every network of the paper's comparison.
+
+Networks (``cfg.network``):
+
+``unet`` / ``transformer``
+    Chi et al.'s baselines on flat state vectors: per-dimension normalised observation vector
+    (global condition for the U-Net, one condition token per step for the Transformer); the
+    diffusion runs on the 8-D flat action (position, quaternion, gripper). Loss: ε-MSE.
+``pgatr``
+    P-GATr as the denoiser on the embedded action multivectors, the observation multivectors
+    as extra tokens. Loss: ε-MSE.
+``hpga_u`` / ``hpga_t``
+    hPGA-DP (paper §IV): P-GATr state encoder ``z_o = E(x_o)``; the clean latent ``z_a,0`` is
+    the embedded action ``x_a``; U-Net (over time, 16·K_a channels) or Transformer (H_p tokens)
+    predicts ε from ``(z_a,k, z_o, k)``; the P-GATr decoder maps
+    ``ẑ_a,0 = (z_a,k − √(1−ᾱ_k) ε̂)/√ᾱ_k`` to ``x̂_a``. Loss: ε-MSE + decoder MSE masked to
+    ``k ≥ K_thresh = K_max − ⌊η·K_max⌋``.
+``mlp_u`` / ``mlp_t`` / ``trans_u`` / ``trans_t``
+    The same layout with MLP or Transformer encoder/decoder and an unmasked decoder MSE.
+
+Batches are dicts of float tensors in the SequenceDataset format (un-normalised, env units):
+``eef_pos (B, H_o, 3), eef_quat (B, H_o, 4), gripper (B, H_o, g), obj_pos (B, H_o, n, 3),
+obj_quat (B, H_o, n, 4), scalars (B, H_o, m), action_pos (B, H_p, 3), action_quat (B, H_p, 4),
+action_grip (B, H_p, 1)``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from hpga_fast.config import Config
+from hpga_fast.policy import tokens as tk
+from hpga_fast.policy.denoisers import ConditionalUnet1D, TransformerForDiffusion
+from hpga_fast.policy.encoders import MLPCodec, PGATrCodec, PGATrDenoiser, TransformerCodec
+from hpga_fast.policy.normalizer import OBS_KEYS, Normalizer
+from hpga_fast.policy.schedule import NoiseSchedule
+
+__all__ = ["DiffusionPolicy", "eta_mask", "count_parameters"]
+
+log = logging.getLogger(__name__)
+
+FLAT = ("unet", "transformer")
+LATENT = ("hpga_u", "hpga_t", "mlp_u", "mlp_t", "trans_u", "trans_t")
+UNET_DENOISER = ("unet", "hpga_u", "mlp_u", "trans_u")
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of parameters (works on the meta device)."""
+    return sum(p.numel() for p in module.parameters())
+
+
+def eta_mask(t: torch.Tensor, num_train_steps: int, eta: float, mode: str = "denoised"):
+    """Decoder-loss indicator ``1{k ≥ K_thresh}``, ``K_thresh = K_max − ⌊η·K_max⌋``.
+
+    Parameters
+    ----------
+    t : LongTensor (B,)
+        Forward-process timesteps in ``[0, K_max)`` (larger = noisier).
+    mode : {"denoised", "timestep"}
+        ``"denoised"``: ``k = K_max − 1 − t`` is the index of the reverse (inference) step, so
+        the mask keeps the last ``⌊η·K_max⌋`` denoising steps, i.e. ``t < ⌊η·K_max⌋``.
+        ``"timestep"``: ``k = t``.
+
+    Returns
+    -------
+    BoolTensor (B,)
+    """
+    k_max = num_train_steps
+    k_thresh = k_max - int(eta * k_max)  # floor for eta >= 0
+    k = (k_max - 1 - t) if mode == "denoised" else t
+    return k >= k_thresh
+
+
+class DiffusionPolicy(nn.Module):
+    """Diffusion policy over action chunks; see the module docstring for the networks.
+
+    Parameters
+    ----------
+    cfg : Config
+    layout : TokenLayout
+        Object / gripper / scalar counts of the task.
+    """
+
+    def __init__(self, cfg: Config, layout: tk.TokenLayout) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.network = cfg.network
+        self.layout = layout
+        d, m = cfg.data, cfg.model
+        self.h_o, self.h_p, self.h_a = d.obs_horizon, d.pred_horizon, d.action_horizon
+        k_o, k_a = layout.k_obs, layout.k_act
+        self.schedule = NoiseSchedule(
+            cfg.diffusion.num_train_steps,
+            cfg.diffusion.beta_schedule,
+            cfg.diffusion.clip_sample,
+            cfg.diffusion.clip_sample_range,
+        )
+        mode = m.flat_normalizer if self.network in FLAT else "multivector"
+        self.normalizer = Normalizer(mode, layout.feature_shapes())
+
+        if self.network in FLAT:
+            sample_dim, cond_step_dim = tk.ACTION_DIM, layout.flat_obs_dim
+        else:
+            sample_dim, cond_step_dim = 16 * k_a, 16 * k_o
+
+        self.encoder: nn.Module | None = None
+        self.decoder: nn.Module | None = None
+        res = m.decoder_residual
+        if self.network in ("hpga_u", "hpga_t"):
+            self.encoder = PGATrCodec(self.h_o, k_o, m.encoder)
+            self.decoder = PGATrCodec(self.h_p, k_a, m.decoder, residual=res)
+        elif self.network in ("mlp_u", "mlp_t"):
+            c = m.codec
+            self.encoder = MLPCodec(self.h_o, k_o, c.hidden_dim, c.num_layers)
+            self.decoder = MLPCodec(self.h_p, k_a, c.hidden_dim, c.num_layers, residual=res)
+        elif self.network in ("trans_u", "trans_t"):
+            c = m.codec
+            self.encoder = TransformerCodec(self.h_o, k_o, c.hidden_dim, c.num_layers, c.num_heads)
+            self.decoder = TransformerCodec(
+                self.h_p, k_a, c.hidden_dim, c.num_layers, c.num_heads, residual=res
+            )
+
+        if self.network == "pgatr":
+            self.denoiser: nn.Module = PGATrDenoiser(self.h_p, k_a, self.h_o, k_o, m.pgatr_denoiser)
+        elif self.network in UNET_DENOISER:
+            u = m.unet
+            self.denoiser = ConditionalUnet1D(
+                sample_dim,
+                self.h_o * cond_step_dim,
+                u.down_dims,
+                u.kernel_size,
+                u.n_groups,
+                u.step_embed_dim,
+                u.cond_predict_scale,
+            )
+        else:
+            t = m.transformer
+            self.denoiser = TransformerForDiffusion(
+                sample_dim,
+                cond_step_dim,
+                self.h_p,
+                self.h_o,
+                t.n_layer,
+                t.n_head,
+                t.n_emb,
+                t.p_drop_emb,
+                t.p_drop_attn,
+                t.causal_attn,
+                t.n_cond_layers,
+            )
+
+    # ------------------------------------------------------------------ info
+    def parameter_counts(self) -> dict[str, int]:
+        out = {"denoiser": count_parameters(self.denoiser)}
+        if self.encoder is not None:
+            out["encoder"] = count_parameters(self.encoder)
+        if self.decoder is not None:
+            out["decoder"] = count_parameters(self.decoder)
+        out["total"] = sum(out.values())
+        return out
+
+    def fit_normalizer(self, data: dict[str, torch.Tensor]) -> None:
+        """Fit the normalizer on the whole training set (tensors ``(N, horizon, ...)``)."""
+        self.normalizer.fit(data)
+
+    # -------------------------------------------------------------- internals
+    def _denoise(self, sample: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """ε̂ for ``sample`` (B, H_p, D) given the condition ``cond`` (B, H_o, C)."""
+        if isinstance(self.denoiser, ConditionalUnet1D):
+            return self.denoiser(sample, t, cond.flatten(1))
+        return self.denoiser(sample, t, cond.reshape(cond.shape[0], cond.shape[1], -1))
+
+    def _encode_obs(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Normalised obs -> condition: flat (B, H_o, D_o) or latent tokens (B, H_o, K_o, 16)."""
+        if self.network in FLAT:
+            return tk.flat_obs(nobs)
+        x_o = tk.obs_to_tokens(nobs, self.layout)
+        if self.encoder is not None:
+            return self.encoder(x_o)
+        return x_o
+
+    def _clean_sample(self, nb: dict[str, torch.Tensor]) -> torch.Tensor:
+        if self.network in FLAT:
+            return tk.flat_action(nb["action_pos"], nb["action_quat"], nb["action_grip"])
+        return tk.action_to_tokens(nb["action_pos"], nb["action_quat"], nb["action_grip"])
+
+    # ------------------------------------------------------------------ train
+    def compute_loss(
+        self,
+        batch: dict[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        return_terms: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Training loss on one batch.
+
+        Parameters
+        ----------
+        batch : dict of tensors (see module docstring), un-normalised.
+        generator : torch.Generator, optional
+            Source of the timesteps and noise (the trainer passes its own so that a resumed
+            run draws the same numbers).
+        return_terms : bool
+            Also return a dict of detached loss terms (``loss_eps``, ``loss_dec``,
+            ``dec_frac`` = fraction of the batch inside the η mask).
+
+        Returns
+        -------
+        Tensor () — total loss; or (total, terms) with ``return_terms``.
+        """
+        nb = self.normalizer.normalize_dict(batch)
+        cond = self._encode_obs(nb)
+        x0 = self._clean_sample(nb)
+        B = x0.shape[0]
+        dev = x0.device
+        t = torch.randint(0, self.schedule.num_train_steps, (B,), device=dev, generator=generator)
+        noise = torch.randn(x0.shape, device=dev, dtype=x0.dtype, generator=generator)
+        x_t = self.schedule.add_noise(x0, noise, t)
+        terms: dict[str, torch.Tensor] = {}
+        if self.network == "pgatr":
+            eps = self.denoiser(x_t, t, cond)
+        else:
+            shp = x_t.shape
+            eps = self._denoise(x_t.reshape(B, self.h_p, -1), t, cond).reshape(shp)
+        loss_eps = F.mse_loss(eps.float(), noise.float())
+        loss = loss_eps
+        terms["loss_eps"] = loss_eps.detach()
+        if self.decoder is not None:
+            z0_hat = self.schedule.predict_x0(x_t, eps, t)
+            if self.cfg.diffusion.detach_decoder_input:
+                z0_hat = z0_hat.detach()
+            if self.cfg.diffusion.clip_decoder_input and self.schedule.clip_sample:
+                r = self.schedule.clip_sample_range
+                z0_hat = z0_hat.clamp(-r, r)
+            x_hat = self.decoder(z0_hat)
+            per_sample = (x_hat.float() - x0.float()).pow(2).flatten(1).mean(1)
+            if self.network in ("hpga_u", "hpga_t"):
+                mask = eta_mask(
+                    t,
+                    self.schedule.num_train_steps,
+                    self.cfg.diffusion.eta,
+                    self.cfg.diffusion.eta_mask,
+                ).to(per_sample.dtype)
+            else:  # ablations: plain MSE over all steps
+                mask = torch.ones_like(per_sample)
+            # E_k[1{k ≥ K_thresh}·‖D(ẑ) − x‖²]: averaged over the whole batch, zeros included.
+            loss_dec = (mask * per_sample).sum() / B
+            loss = loss + loss_dec
+            terms["loss_dec"] = loss_dec.detach()
+            terms["dec_frac"] = mask.mean().detach()
+        terms["loss"] = loss.detach()
+        if return_terms:
+            return loss, terms
+        return loss
+
+    # -------------------------------------------------------------- inference
+    @torch.no_grad()
+    def predict_action(
+        self,
+        obs: dict[str, torch.Tensor],
+        generator: torch.Generator | None = None,
+        sampler: str | None = None,
+        num_inference_steps: int | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Sample an action chunk.
+
+        Parameters
+        ----------
+        obs : dict ``eef_pos (B, H_o, 3), eef_quat (B, H_o, 4), gripper (B, H_o, g),
+            obj_pos (B, H_o, n, 3), obj_quat (B, H_o, n, 4), scalars (B, H_o, m)`` (env units).
+        sampler, num_inference_steps : optional overrides of ``cfg.diffusion``.
+
+        Returns
+        -------
+        dict
+            ``action_pos (B, H_p, 3)``, ``action_quat (B, H_p, 4)`` (unit, xyzw),
+            ``action_grip (B, H_p, 1)`` in env units, and ``start``/``end`` (ints): the slice
+            ``[H_o − 1, H_o − 1 + H_a)`` of the chunk meant for execution.
+        """
+        dcfg = self.cfg.diffusion
+        method = sampler or dcfg.sampler
+        steps = num_inference_steps or dcfg.num_inference_steps
+        nobs = {k: obs[k] for k in OBS_KEYS}
+        nobs = self.normalizer.normalize_dict(nobs)
+        cond = self._encode_obs(nobs)
+        B = cond.shape[0]
+        dev, dt = cond.device, cond.dtype
+        if self.network in FLAT:
+            shape: tuple[int, ...] = (B, self.h_p, tk.ACTION_DIM)
+        else:
+            shape = (B, self.h_p, self.layout.k_act, 16)
+
+        def eps_fn(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            if self.network == "pgatr":
+                return self.denoiser(x_t, t, cond)
+            return self._denoise(x_t.reshape(B, self.h_p, -1), t, cond).reshape(x_t.shape)
+
+        x0 = self.schedule.sample(eps_fn, shape, dev, dt, method, steps, generator)
+        if self.network in FLAT:
+            out = tk.unflat_action(x0)
+            out = {k: self.normalizer.unnormalize(k, v) for k, v in out.items()}
+            out["action_quat"] = F.normalize(out["action_quat"], dim=-1, eps=1e-8)
+        else:
+            x_a = self.decoder(x0) if self.decoder is not None else x0
+            out = tk.tokens_to_action(x_a)
+            # positions / gripper back to env units (quaternions are not rescaled)
+            out["action_pos"] = self.normalizer.unnormalize("action_pos", out["action_pos"])
+            out["action_grip"] = self.normalizer.unnormalize("action_grip", out["action_grip"])
+        start = self.h_o - 1
+        out_any: dict[str, Any] = dict(out)
+        out_any["start"], out_any["end"] = start, start + self.h_a
+        return out_any

@@ -1,0 +1,697 @@
+"""Train a diffusion policy: ``python -m hpga_fast.train [--key=value ...]``.
+
+Flags are LeRobot-style dotted keys into :class:`hpga_fast.config.Config`::
+
+    python -m hpga_fast.train --task=stack --network=hpga_u --train.epochs=30 \\
+        --data.path=data/stack.hdf5 --out_dir=runs/stack_hpga_u --device=cuda --backend=triton
+    python -m hpga_fast.train --preset=stack_hpga_u          # configs/stack_hpga_u.yaml
+    python -m hpga_fast.train --config=my.yaml --seed=1
+    python -m hpga_fast.train --out_dir=runs/x --resume      # continue a killed run
+
+With no arguments: Lift, a small hPGA-U, demos generated if missing, train, evaluate (CPU).
+
+Outputs in ``out_dir``: ``config.yaml``, ``checkpoint.pt`` (atomic, every
+``train.checkpoint_every`` epochs), ``metrics.jsonl`` (one line per epoch: loss terms, MET,
+wall times, success when evaluated), ``export/`` (EMA weights, sharded safetensors),
+``eval.json`` (final rollouts), ``tb/`` (tensorboard, when installed).
+
+MET (paper): mean per-epoch time of forward + backward + optimizer step only — batch indexing,
+EMA, logging and evaluation excluded — timed with CUDA events on GPU and ``perf_counter`` on CPU.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib.util
+import json
+import logging
+import math
+import os
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from hpga_fast.config import Config, from_dict, load_config
+from hpga_fast.policy.ema import EMA
+from hpga_fast.policy.export import load_ema_safetensors, save_ema_safetensors
+from hpga_fast.policy.normalizer import ACTION_KEYS, OBS_KEYS
+from hpga_fast.policy.policy import DiffusionPolicy
+from hpga_fast.policy.tokens import TokenLayout
+
+__all__ = [
+    "main",
+    "train",
+    "Trainer",
+    "save_ema_safetensors",
+    "load_ema_safetensors",
+    "synthetic_tensors",
+    "load_training_tensors",
+    "resolve_device",
+]
+
+log = logging.getLogger("hpga_fast.train")
+DATA_KEYS = OBS_KEYS + ACTION_KEYS
+
+
+# ------------------------------------------------------------------------------ helpers
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available")
+    return torch.device(name)
+
+
+def _backend_ctx(name: str):
+    """``hpga_fast.backend(name)``; "auto" leaves the library's default in place."""
+    if name == "auto":
+        return contextlib.nullcontext()
+    import hpga_fast
+
+    return hpga_fast.backend(name)
+
+
+def _epoch_seed(seed: int, epoch: int) -> int:
+    # Shuffling order depends on (seed, epoch) only, so a resumed run sees the same batches.
+    return (seed * 1_000_003 + epoch * 7919 + 12345) % (2**63 - 1)
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def synthetic_tensors(
+    layout: TokenLayout, n: int, obs_horizon: int, pred_horizon: int, seed: int = 0
+) -> dict[str, torch.Tensor]:
+    """Random but smooth samples in the SequenceDataset format (tests, robosuite-free runs).
+
+    Returns dict of float32 tensors with leading dim ``n``: observation keys ``(n, H_o, ...)``
+    and action keys ``(n, H_p, ...)``. Actions continue the end-effector position, so there is a
+    learnable relation between observation and action.
+    """
+    g = torch.Generator().manual_seed(seed)
+    T = obs_horizon + pred_horizon
+    start = torch.rand(n, 1, 3, generator=g) * 0.4 + torch.tensor([0.0, 0.0, 0.8])
+    vel = (torch.rand(n, 1, 3, generator=g) - 0.5) * 0.02
+    traj = start + vel * torch.arange(T).view(1, T, 1)
+    q = torch.nn.functional.normalize(
+        torch.tensor([1.0, 0.0, 0.0, 0.0]) + 0.1 * torch.randn(n, 1, 4, generator=g), dim=-1
+    ).expand(n, T, 4)
+    grip = torch.sign(vel[..., :1]).expand(n, T, 1)
+    obj = start[:, :, None, :] + 0.05 * torch.randn(n, 1, layout.n_obj, 3, generator=g)
+    oq = torch.nn.functional.normalize(torch.randn(n, 1, layout.n_obj, 4, generator=g), dim=-1)
+    ho = obs_horizon
+    return {
+        "eef_pos": traj[:, :ho].contiguous(),
+        "eef_quat": q[:, :ho].contiguous(),
+        "gripper": torch.cat([grip, -grip], -1)[:, :ho].mul(0.04).contiguous(),
+        "obj_pos": obj.expand(n, ho, layout.n_obj, 3).contiguous(),
+        "obj_quat": oq.expand(n, ho, layout.n_obj, 4).contiguous(),
+        "scalars": torch.rand(n, 1, layout.n_scalars, generator=g).expand(n, ho, -1).contiguous(),
+        "action_pos": traj[:, ho - 1 : ho - 1 + pred_horizon].contiguous(),
+        "action_quat": q[:, :pred_horizon].contiguous(),
+        "action_grip": grip[:, :pred_horizon].contiguous(),
+    }
+
+
+def _generate_demos(cfg: Config, path: Path) -> None:
+    """Run the demo generator (``python -m hpga_fast.data.generate``) as a child process."""
+    from hpga_fast.envs import TASKS
+
+    episodes = cfg.data.episodes or TASKS[cfg.task].default_demos
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [
+        sys.executable,
+        "-m",
+        "hpga_fast.data.generate",
+        f"--task={cfg.task}",
+        f"--episodes={episodes}",
+        f"--seed={cfg.seed}",
+        f"--out={path}",
+        f"--workers={cfg.data.generate_workers}",
+    ]
+    log.info("demos not found at %s: generating %d with %s", path, episodes, " ".join(cmd[1:]))
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    log.info("generated demos in %.1f s", time.perf_counter() - t0)
+
+
+def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLayout]:
+    """The whole training set as stacked CPU tensors, plus the task's token layout.
+
+    Real data: read the hdf5 (generated first if missing and allowed), build the SequenceDataset
+    and stack every sample once — 200 demos × ~150 steps fit in memory many times over, and
+    indexing preloaded device tensors is much faster than a multi-worker DataLoader.
+    """
+    if cfg.data.synthetic:
+        from hpga_fast.envs import TASKS
+
+        spec = TASKS[cfg.task]
+        layout = TokenLayout(n_obj=len(spec.objects), n_scalars=len(spec.extra_scalars))
+        n = cfg.data.synthetic_episodes * 100
+        data = synthetic_tensors(
+            layout, n, cfg.data.obs_horizon, cfg.data.pred_horizon, seed=cfg.seed
+        )
+        return data, layout
+    from hpga_fast.data.dataset import SequenceDataset
+    from hpga_fast.data.hdf5 import read_demos
+
+    path = cfg.resolved_data_path()
+    if not path.exists():
+        if not cfg.data.generate_if_missing:
+            raise FileNotFoundError(
+                f"dataset {str(path)!r} not found and data.generate_if_missing is false"
+            )
+        _generate_demos(cfg, path)
+    demos = read_demos(path)
+    ds = SequenceDataset(
+        demos,
+        obs_horizon=cfg.data.obs_horizon,
+        pred_horizon=cfg.data.pred_horizon,
+        action_horizon=cfg.data.action_horizon,
+        split="train",
+    )
+    data = _stack_dataset(ds)
+    layout = TokenLayout(
+        n_obj=int(data["obj_pos"].shape[2]),
+        n_grip=int(data["gripper"].shape[-1]),
+        n_scalars=int(data["scalars"].shape[-1]),
+    )
+    log.info("loaded %d demos from %s: %d training samples", len(demos), path, len(ds))
+    return data, layout
+
+
+def _stack_dataset(ds) -> dict[str, torch.Tensor]:
+    # A dataset may offer all samples at once; otherwise stack them one by one (once per run).
+    if hasattr(ds, "as_tensors"):
+        full = ds.as_tensors()
+        return {k: torch.as_tensor(full[k], dtype=torch.float32) for k in DATA_KEYS}
+    items = [ds[i] for i in range(len(ds))]
+    return {
+        k: torch.stack([torch.as_tensor(it[k], dtype=torch.float32) for it in items])
+        for k in DATA_KEYS
+    }
+
+
+def _lr_lambda(warmup: int, total: int, kind: str):
+    def f(step: int) -> float:
+        if warmup > 0 and step < warmup:
+            return (step + 1) / warmup
+        if kind == "constant":
+            return 1.0
+        progress = (step - warmup) / max(1, total - warmup)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+    return f
+
+
+def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
+    """Weight decay on matrices / conv kernels only; none on biases, norms, position tables."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        if p.dim() < 2 or name.endswith("pos") or "norm" in name or "ln" in name.split("."):
+            no_decay.append(p)
+        else:
+            decay.append(p)
+    return [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+
+
+class _Timer:
+    """Accumulates the compute time of training steps (CUDA events on GPU, perf_counter on CPU)."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.pairs: list[tuple[Any, Any]] = []
+        self.cpu_total = 0.0
+        self._t0 = 0.0
+        self._ev0 = None
+
+    def start(self) -> None:
+        if self.cuda:
+            self._ev0 = torch.cuda.Event(enable_timing=True)
+            self._ev0.record()
+        else:
+            self._t0 = time.perf_counter()
+
+    def stop(self) -> None:
+        if self.cuda:
+            ev1 = torch.cuda.Event(enable_timing=True)
+            ev1.record()
+            self.pairs.append((self._ev0, ev1))
+        else:
+            self.cpu_total += time.perf_counter() - self._t0
+
+    def total_s(self) -> float:
+        """Seconds accumulated so far (synchronises the GPU) and reset."""
+        if self.cuda:
+            torch.cuda.synchronize()
+            tot = sum(a.elapsed_time(b) for a, b in self.pairs) / 1000.0
+            self.pairs.clear()
+            return tot
+        tot, self.cpu_total = self.cpu_total, 0.0
+        return tot
+
+
+class _TB:
+    """Optional tensorboard writer: a no-op when the package is missing or disabled."""
+
+    def __init__(self, log_dir: Path, enabled: bool) -> None:
+        self.w = None
+        if not enabled:
+            return
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except Exception as e:  # tensorboard not installed
+            log.info("tensorboard not available (%s); scalars go to metrics.jsonl only", e)
+            return
+        self.w = SummaryWriter(str(log_dir))
+
+    def scalar(self, tag: str, value: float, step: int) -> None:
+        if self.w is not None:
+            self.w.add_scalar(tag, value, step)
+
+    def close(self) -> None:
+        if self.w is not None:
+            self.w.close()
+
+
+def robosuite_available() -> bool:
+    return importlib.util.find_spec("robosuite") is not None
+
+
+# ------------------------------------------------------------------------------ trainer
+class Trainer:
+    """Owns model, EMA, optimizer, scheduler and RNG state of one run.
+
+    Parameters
+    ----------
+    cfg : Config
+    data : dict of CPU tensors ``(N, ...)`` (see :func:`load_training_tensors`)
+    layout : TokenLayout
+    """
+
+    def __init__(self, cfg: Config, data: dict[str, torch.Tensor], layout: TokenLayout) -> None:
+        self.cfg = cfg
+        self.layout = layout
+        self.device = resolve_device(cfg.device)
+        self.out_dir = cfg.resolved_out_dir()
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        _seed_everything(cfg.seed)
+        self.data = {k: v.to(self.device) for k, v in data.items()}
+        self.n = int(self.data["eef_pos"].shape[0])
+        self.policy = DiffusionPolicy(cfg, layout).to(self.device)
+        self.policy.fit_normalizer(self.data)
+        counts = self.policy.parameter_counts()
+        log.info(
+            "network %s: %s parameters (%s)",
+            cfg.network,
+            f"{counts['total']:,}",
+            ", ".join(f"{k} {v:,}" for k, v in counts.items() if k != "total"),
+        )
+        self.param_counts = counts
+        t = cfg.train
+        bs = min(t.batch_size, self.n)
+        self.batch_size = bs
+        steps = self.n // bs  # drop the ragged last batch: fixed shapes (CUDA graphs later)
+        if t.max_steps_per_epoch:
+            steps = min(steps, t.max_steps_per_epoch)
+        self.steps_per_epoch = max(1, steps)
+        self.total_steps = self.steps_per_epoch * t.epochs
+        fused = self.device.type == "cuda"
+        self.optimizer = torch.optim.AdamW(
+            _param_groups(self.policy, t.weight_decay),
+            lr=t.lr,
+            betas=tuple(t.betas),
+            **({"fused": True} if fused else {}),
+        )
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, _lr_lambda(t.warmup_steps, self.total_steps, t.lr_schedule)
+        )
+        self.ema = EMA(self.policy, power=t.ema_power, max_value=t.ema_max) if t.ema else None
+        self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)
+        self.epoch = 0  # epochs completed
+        self.step = 0
+        self.train_time_s = 0.0  # cumulative MET-style compute time
+        self.amp = t.amp == "bf16"
+        self._loss_fn = self.policy.compute_loss
+        if t.compile:
+            self._loss_fn = torch.compile(self.policy.compute_loss)
+
+    # -------------------------------------------------------------- checkpoints
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out_dir / "checkpoint.pt"
+
+    def state_dict(self) -> dict:
+        return {
+            "config": self.cfg.to_dict(),
+            "layout": vars(self.layout) if hasattr(self.layout, "__dict__") else None,
+            "epoch": self.epoch,
+            "step": self.step,
+            "train_time_s": self.train_time_s,
+            "model": self.policy.state_dict(),
+            "ema": self.ema.state_dict() if self.ema else None,
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "gen": self.gen.get_state(),
+            "rng_torch": torch.get_rng_state(),
+            "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "rng_numpy": np.random.get_state(),  # noqa: NPY002
+            "rng_python": random.getstate(),
+        }
+
+    def save_checkpoint(self) -> None:
+        _atomic_torch_save(self.state_dict(), self.ckpt_path)
+
+    def load_checkpoint(self, path: Path | None = None) -> None:
+        st = torch.load(path or self.ckpt_path, map_location=self.device, weights_only=False)
+        self.policy.load_state_dict(st["model"])
+        if self.ema and st["ema"]:
+            self.ema.load_state_dict(st["ema"])
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.scheduler.load_state_dict(st["scheduler"])
+        self.gen.set_state(st["gen"].cpu() if self.device.type == "cpu" else st["gen"].cpu())
+        torch.set_rng_state(st["rng_torch"].cpu())
+        if st["rng_cuda"] is not None and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([s.cpu() for s in st["rng_cuda"]])
+        np.random.set_state(st["rng_numpy"])  # noqa: NPY002
+        random.setstate(st["rng_python"])
+        self.epoch, self.step = int(st["epoch"]), int(st["step"])
+        self.train_time_s = float(st["train_time_s"])
+        log.info(
+            "resumed from %s at epoch %d (step %d)", path or self.ckpt_path, self.epoch, self.step
+        )
+
+    def eval_model(self) -> DiffusionPolicy:
+        return self.ema.model if self.ema else self.policy
+
+    def export(self, sub: str = "export") -> Path:
+        d = self.out_dir / sub
+        t = self.cfg.train
+        save_ema_safetensors(
+            self.eval_model(),
+            d,
+            shard_mib=t.export_shard_mib,
+            dtype=t.export_dtype,
+            config_yaml=self.cfg.to_yaml(),
+            extra={
+                "layout": {
+                    "n_obj": self.layout.n_obj,
+                    "n_grip": self.layout.n_grip,
+                    "n_scalars": self.layout.n_scalars,
+                },
+                "parameter_counts": self.param_counts,
+                "epoch": self.epoch,
+                "step": self.step,
+                "ema": self.ema is not None,
+            },
+        )
+        return d
+
+    # ------------------------------------------------------------------- loop
+    def _batch(self, idx: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {k: v.index_select(0, idx) for k, v in self.data.items()}
+
+    def train_epoch(self, tb: _TB) -> dict[str, float]:
+        """One pass; returns the epoch's metrics (MET = summed step compute time)."""
+        cfg, t = self.cfg, self.cfg.train
+        self.policy.train()
+        g = torch.Generator().manual_seed(_epoch_seed(cfg.seed, self.epoch))
+        perm = torch.randperm(self.n, generator=g).to(self.device)
+        timer = _Timer(self.device)
+        sums: dict[str, torch.Tensor] = {}
+        interval_t0 = time.perf_counter()
+        interval_steps = 0
+        epoch_t0 = time.perf_counter()
+        bar = None
+        if t.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(
+                total=self.steps_per_epoch,
+                desc=f"epoch {self.epoch + 1}/{t.epochs}",
+                leave=False,
+                dynamic_ncols=True,
+            )
+        params = [p for p in self.policy.parameters() if p.requires_grad]
+        max_norm = t.grad_clip_norm if t.grad_clip_norm > 0 else float("inf")
+        for i in range(self.steps_per_epoch):
+            idx = perm[i * self.batch_size : (i + 1) * self.batch_size]
+            batch = self._batch(idx)
+            timer.start()
+            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
+                loss, terms = self._loss_fn(batch, generator=self.gen, return_terms=True)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+            self.optimizer.step()
+            self.scheduler.step()
+            timer.stop()
+            if self.ema:
+                self.ema.step(self.policy)
+            self.step += 1
+            interval_steps += 1
+            terms = dict(terms, grad_norm=gnorm.detach())
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v.float()
+            if bar is not None:
+                bar.update(1)
+            if self.step % t.log_every == 0 or i == self.steps_per_epoch - 1:
+                dt = time.perf_counter() - interval_t0
+                ms = 1000.0 * dt / max(interval_steps, 1)
+                sps = self.batch_size * interval_steps / max(dt, 1e-9)
+                vals = {k: float(v) for k, v in terms.items()}  # syncs: once per interval only
+                lr = self.scheduler.get_last_lr()[0]
+                log.info(
+                    "epoch %d step %d loss %.5f (%s) lr %.2e gnorm %.3f | %.1f ms/step "
+                    "%.0f samples/s",
+                    self.epoch + 1,
+                    self.step,
+                    vals["loss"],
+                    " ".join(
+                        f"{k} {v:.5f}" for k, v in vals.items() if k not in ("loss", "grad_norm")
+                    ),
+                    lr,
+                    vals["grad_norm"],
+                    ms,
+                    sps,
+                )
+                for k, v in vals.items():
+                    tb.scalar(f"train/{k}", v, self.step)
+                tb.scalar("train/lr", lr, self.step)
+                tb.scalar("perf/ms_per_step", ms, self.step)
+                tb.scalar("perf/samples_per_s", sps, self.step)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{vals['loss']:.4f}", ms=f"{ms:.0f}")
+                interval_t0 = time.perf_counter()
+                interval_steps = 0
+        if bar is not None:
+            bar.close()
+        met = timer.total_s()
+        wall = time.perf_counter() - epoch_t0
+        self.epoch += 1
+        self.train_time_s += met
+        n = self.steps_per_epoch
+        out = {k: float(v) / n for k, v in sums.items()}
+        out.update(
+            epoch=self.epoch,
+            step=self.step,
+            met_s=met,
+            epoch_wall_s=wall,
+            train_time_s=self.train_time_s,
+            ms_per_step=1000.0 * wall / n,
+            samples_per_s=self.batch_size * n / max(wall, 1e-9),
+            lr=self.scheduler.get_last_lr()[0],
+        )
+        return out
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))  # noqa: NPY002 - legacy global RNG that libraries may use
+    torch.manual_seed(seed)
+
+
+def _append_jsonl(path: Path, rec: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+def _truncate_metrics(path: Path, epoch: int) -> None:
+    """Drop metric lines of epochs after ``epoch`` (from a run killed after its checkpoint)."""
+    if not path.exists():
+        return
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if rec.get("epoch", 0) <= epoch:
+            keep.append(line)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(x + "\n" for x in keep))
+    os.replace(tmp, path)
+
+
+def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None) -> dict | None:
+    """Rollouts of an exported policy (CPU worker processes); None when robosuite is missing."""
+    if not robosuite_available():
+        log.warning(
+            "robosuite is not importable: skipping rollout evaluation (evaluate later on a CPU "
+            "host with: python -m hpga_fast.eval --checkpoint=%s)",
+            export_dir,
+        )
+        return None
+    from hpga_fast.eval import run_rollouts
+
+    return run_rollouts(export_dir, cfg, rollouts=rollouts)
+
+
+# ------------------------------------------------------------------------------ entry
+def train(
+    cfg: Config,
+    data: dict[str, torch.Tensor] | None = None,
+    layout: TokenLayout | None = None,
+    stop_after_epochs: int | None = None,
+) -> dict:
+    """Run (or resume) training as configured; returns a summary dict.
+
+    ``data``/``layout`` may be given directly (tests); otherwise they are loaded per ``cfg``.
+    ``stop_after_epochs`` ends this call after that many epochs *of this call* without the
+    final export/evaluation, as if the process had been killed right after a checkpoint
+    (tests use it to check that ``--resume`` reproduces an unbroken run).
+    """
+    out_dir = cfg.resolved_out_dir()
+    ckpt = out_dir / "checkpoint.pt"
+    if cfg.resume and ckpt.exists():
+        saved = torch.load(ckpt, map_location="cpu", weights_only=False)["config"]
+        # The saved run defines the training; only where/how it runs may change on resume.
+        keep = {k: getattr(cfg, k) for k in ("device", "backend", "out_dir")}
+        cfg = from_dict(dict(saved, **keep, resume=True, eval=dataclasses.asdict(cfg.eval)))
+    elif cfg.resume:
+        log.warning("--resume given but %s does not exist: starting a new run", ckpt)
+    with _backend_ctx(cfg.backend):
+        if data is None or layout is None:
+            data, layout = load_training_tensors(cfg)
+        trainer = Trainer(cfg, data, layout)
+        (trainer.out_dir / "config.yaml").write_text(cfg.to_yaml())
+        metrics_path = trainer.out_dir / "metrics.jsonl"
+        if cfg.resume and ckpt.exists():
+            trainer.load_checkpoint()
+            _truncate_metrics(metrics_path, trainer.epoch)
+        elif metrics_path.exists():
+            metrics_path.unlink()
+        tb = _TB(trainer.out_dir / "tb", cfg.train.tensorboard)
+        log.info(
+            "training %s on %s: %d samples, batch %d, %d steps/epoch, %d epochs, device %s",
+            cfg.network,
+            cfg.task,
+            trainer.n,
+            trainer.batch_size,
+            trainer.steps_per_epoch,
+            cfg.train.epochs,
+            trainer.device,
+        )
+        t_start = time.perf_counter()
+        last_eval = None
+        epochs_this_call = 0
+        while trainer.epoch < cfg.train.epochs:
+            if stop_after_epochs is not None and epochs_this_call >= stop_after_epochs:
+                tb.close()
+                return {"stopped_at_epoch": trainer.epoch, "trainer": trainer}
+            epochs_this_call += 1
+            rec = trainer.train_epoch(tb)
+            e = trainer.epoch
+            log.info(
+                "epoch %d/%d done: loss %.5f | MET %.2f s (wall %.2f s) | %.1f ms/step",
+                e,
+                cfg.train.epochs,
+                rec["loss"],
+                rec["met_s"],
+                rec["epoch_wall_s"],
+                rec["ms_per_step"],
+            )
+            tb.scalar("epoch/loss", rec["loss"], e)
+            tb.scalar("epoch/met_s", rec["met_s"], e)
+            tb.scalar("epoch/wall_s", rec["epoch_wall_s"], e)
+            if cfg.train.eval_every and e % cfg.train.eval_every == 0 and e < cfg.train.epochs:
+                res = evaluate_export(cfg, trainer.export(f"export_epoch{e}"))
+                if res is not None:
+                    rec["success"] = res["success_rate"]
+                    tb.scalar("eval/success", res["success_rate"], e)
+                    log.info("epoch %d: success %.3f", e, res["success_rate"])
+            _append_jsonl(metrics_path, rec)
+            if e % cfg.train.checkpoint_every == 0 or e == cfg.train.epochs:
+                trainer.save_checkpoint()
+        export_dir = trainer.export()
+        train_wall = time.perf_counter() - t_start
+        mets = [json.loads(x)["met_s"] for x in metrics_path.read_text().splitlines() if x.strip()]
+        summary = {
+            "task": cfg.task,
+            "network": cfg.network,
+            "epochs": trainer.epoch,
+            "steps": trainer.step,
+            "met_s": float(np.mean(mets)) if mets else None,
+            "train_time_s": trainer.train_time_s,
+            "train_wall_s": train_wall,
+            "parameters": trainer.param_counts,
+            "export": str(export_dir),
+            "device": str(trainer.device),
+            "cuda_device": torch.cuda.get_device_name() if trainer.device.type == "cuda" else None,
+        }
+        if cfg.eval.after_training:
+            last_eval = evaluate_export(cfg, export_dir)
+            if last_eval is not None:
+                (trainer.out_dir / "eval.json").write_text(json.dumps(last_eval, indent=2))
+                summary["success_rate"] = last_eval["success_rate"]
+                tb.scalar("eval/success", last_eval["success_rate"], trainer.epoch)
+                _append_jsonl(
+                    metrics_path,
+                    {
+                        "epoch": trainer.epoch,
+                        "final_eval": True,
+                        "success": last_eval["success_rate"],
+                        "train_time_s": trainer.train_time_s,
+                    },
+                )
+        tb.close()
+        (trainer.out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        log.info("summary: %s", json.dumps(summary))
+        return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        cfg = load_config(argv)
+    except ValueError as e:
+        log.error("%s", e)
+        return 2
+    t0 = time.perf_counter()
+    summary = train(cfg)
+    log.info("total wall time %.1f s", time.perf_counter() - t0)
+    if "success_rate" in summary:
+        log.info("success rate %.3f", summary["success_rate"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
