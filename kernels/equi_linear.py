@@ -39,6 +39,9 @@ from ._fold import FoldDims, cached_fold_equi_linear_weight, fold_dims
 _INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
 _IMPLS = ("triton", "torch")
 _PRECISIONS = ("ieee", "tf32", "tf32x3")
+# Test hook: when True the launchers fill every buffer they allocate with NaN before the launch,
+# so an element the kernels fail to write shows up as NaN in the equivalence tests.
+_POISON = False
 
 
 def _cfg(bm, bn, bk, warps, stages, group=8):
@@ -279,16 +282,23 @@ def _num_sms(device: torch.device) -> int:
     return 4
 
 
+def _empty(shape, device, dtype):
+    out = torch.empty(shape, device=device, dtype=dtype)
+    if _POISON:
+        out.fill_(float("nan"))
+    return out
+
+
 def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=None,
                bias1_every=16, precision="ieee", out1=None, out2=None):
     """``[out1 | out2] = [a1 | a2] @ B (+ biases)`` with B given as (ptr tensor, strides)."""
     m = a1.shape[0]
     dtype = a1.dtype
     if out1 is None:
-        out1 = torch.empty((m, n1), device=a1.device, dtype=dtype)
+        out1 = _empty((m, n1), a1.device, dtype)
     has_c2 = n2 > 0
     if has_c2 and out2 is None:
-        out2 = torch.empty((m, n2), device=a1.device, dtype=dtype)
+        out2 = _empty((m, n2), a1.device, dtype)
     if m == 0 or n1 + n2 == 0:
         return out1, (out2 if has_c2 else None)
     if k1 + k2 == 0:
@@ -335,8 +345,8 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, colsum: bool, precision="ieee"
         z = torch.zeros((k, n), device=dev, dtype=torch.float32)
         return z, (torch.zeros(n, device=dev, dtype=torch.float32) if colsum else None)
     chunk, split = _split_rows(m, k, n, dev)
-    part = torch.empty((split, k, n), device=dev, dtype=torch.float32)
-    csum = torch.empty((split, n), device=dev, dtype=torch.float32) if colsum else part
+    part = _empty((split, k, n), dev, torch.float32)
+    csum = _empty((split, n), dev, torch.float32) if colsum else part
     has_a2 = a2 is not None and k2 > 0
     has_g2 = g2 is not None and n2 > 0
     a2_ = a2 if has_a2 else a1

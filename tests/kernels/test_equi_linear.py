@@ -1,0 +1,295 @@
+"""Equivalence suite for hpga_kernels.equi_linear(_mixed) against the float64 torch reference.
+
+CPU: Triton interpreter at small shapes. GPU (``pytest tests/kernels -m gpu`` or the whole file):
+real hPGA-DP / large shapes.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import hpga_fast
+from hpga_fast.pga import functional as F
+from hpga_fast.pga import layers as L
+
+K = pytest.importorskip("hpga_kernels.equi_linear")
+from hpga_kernels import _fold  # noqa: E402
+
+CUDA = torch.cuda.is_available()
+DEVICE = "cuda" if CUDA else "cpu"
+TOL = {torch.float32: 1e-5, torch.bfloat16: 1e-2}
+
+# (leading dims, in, out, in_s, out_s)
+CPU_SHAPES = [
+    ((1,), 1, 1, 0, 0),  # one token, one channel
+    ((0,), 3, 5, 2, 2),  # empty batch
+    ((2, 0, 3), 3, 5, 0, 0),
+    ((7,), 13, 11, 0, 0),  # prime channel counts
+    ((3, 5), 3, 7, 5, 3),
+    ((2, 3), 2, 3, 4, 0),  # scalars in, none out
+    ((2, 3), 2, 3, 0, 4),  # no scalars in, scalars out
+    ((5,), 17, 2, 7, 19),
+]
+GPU_SHAPES = CPU_SHAPES + [
+    ((256, 16), 16, 16, 32, 32),
+    ((256, 16), 32, 32, 32, 32),
+    ((1031,), 67, 61, 13, 11),
+]
+SHAPES = GPU_SHAPES if CUDA else CPU_SHAPES
+LARGE = ((4096, 16), 64, 64, 32, 32) if CUDA else ((3, 70), 16, 16, 32, 32)
+
+
+@pytest.fixture(autouse=True)
+def _poison(monkeypatch):
+    monkeypatch.setattr(K, "_POISON", True)
+    _fold.clear_fold_cache()
+    yield
+    _fold.clear_fold_cache()
+
+
+def _rel(out, ref):
+    assert out is not None and ref is not None
+    assert torch.isfinite(out).all(), "non-finite values (NaN poison not overwritten?)"
+    out, ref = out.double(), ref.double()
+    den = ref.norm()
+    if den == 0:
+        return out.norm().item()
+    return ((out - ref).norm() / den).item()
+
+
+def _make(lead, cin, cout, in_s, out_s, dtype, s_given=True, device=DEVICE):
+    x = torch.randn(*lead, cin, 16, device=device).to(dtype).requires_grad_()
+    s = None
+    if s_given and in_s:
+        s = torch.randn(*lead, in_s, device=device).to(dtype).requires_grad_()
+    w = dict(
+        coeffs=torch.randn(cout, cin, 9, device=device),
+        bias=torch.randn(cout, device=device),
+        w_s2mv=torch.randn(cout, in_s, device=device) if in_s else None,
+        w_mv2s=torch.randn(out_s, cin, device=device) if out_s else None,
+        w_s2s=torch.randn(out_s, in_s, device=device) if out_s and in_s else None,
+        b_s=torch.randn(out_s, device=device) if out_s else None,
+    )
+    w = {k: (None if v is None else v.requires_grad_()) for k, v in w.items()}
+    return x, s, w
+
+
+def _check(lead, cin, cout, in_s, out_s, dtype, impl="triton", x=None, s=None, w=None,
+           upstream="random"):
+    if x is None:
+        x, s, w = _make(lead, cin, cout, in_s, out_s, dtype)
+    y, so = K.equi_linear_mixed(x, s, **w, impl=impl)
+    # float64 reference on upcast copies
+    x64 = x.detach().double().requires_grad_()
+    s64 = None if s is None else s.detach().double().requires_grad_()
+    w64 = {k: (None if v is None else v.detach().double().requires_grad_()) for k, v in w.items()}
+    yr, sor = L.equi_linear_mixed(x64, s64, **w64)
+    assert y.shape == yr.shape and y.dtype == x.dtype
+    assert (so is None) == (sor is None)
+    tol = TOL[dtype]
+    assert _rel(y, yr) < tol
+    if so is not None:
+        assert so.shape == sor.shape
+        assert _rel(so, sor) < tol
+    if y.numel() == 0:
+        return
+    # gradients of every input and weight, random upstream gradient
+    ins = [x, s, *w.values()]
+    ins64 = [x64, s64, *w64.values()]
+    if upstream == "random":
+        # upstream gradients rounded to the kernel dtype, so that the reference sees the same values
+        gy = torch.randn_like(yr).to(dtype).double()
+        gs = None if sor is None else torch.randn_like(sor).to(dtype).double()
+        loss = (y * gy.to(y.dtype)).sum() + (0 if so is None else (so * gs.to(so.dtype)).sum())
+        loss64 = (yr * gy).sum() + (0 if sor is None else (sor * gs).sum())
+    else:  # plain sums: the upstream gradients arrive as stride-0 expanded tensors
+        loss = y.sum() + (0 if so is None else so.sum())
+        loss64 = yr.sum() + (0 if sor is None else sor.sum())
+    used = [t for t in ins if t is not None]
+    used64 = [t for t in ins64 if t is not None]
+    g = torch.autograd.grad(loss, used, allow_unused=True)
+    g64 = torch.autograd.grad(loss64, used64, allow_unused=True)
+    for a, b in zip(g, g64):
+        assert (a is None) == (b is None)
+        if b is not None:
+            assert a.shape == b.shape
+            assert _rel(a, b) < tol
+
+
+@pytest.mark.parametrize("impl", ["triton", "torch"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_equi_linear_mixed_matches_reference(shape, dtype, impl):
+    _check(*shape, dtype, impl=impl)
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_equi_linear_mixed_large(dtype):
+    _check(*LARGE, dtype)
+
+
+def test_s_given_but_unused_and_s_none():
+    # s given without any s-weights: s is ignored (no grad); s None with w_s2mv: ignored too.
+    x, s, w = _make((4,), 3, 5, 2, 0, torch.float32)
+    w["w_s2mv"] = None
+    _check((4,), 3, 5, 2, 0, torch.float32, x=x, s=s, w=w)
+    x, _, w = _make((4,), 3, 5, 2, 3, torch.float32)
+    _check((4,), 3, 5, 2, 3, torch.float32, x=x, s=None, w=w)
+
+
+def test_no_bias_and_only_mv_grad_used():
+    x, s, w = _make((3, 4), 5, 3, 3, 2, torch.float32)
+    w["bias"] = None
+    w["b_s"] = None
+    _check((3, 4), 5, 3, 3, 2, torch.float32, x=x, s=s, w=w)
+    # only y enters the loss: s_out's gradient is undefined (not materialised)
+    y, so = K.equi_linear_mixed(x, s, **w)
+    gy = torch.randn_like(y)
+    g = torch.autograd.grad((y * gy).sum(), [x, s, w["coeffs"], w["w_s2mv"]])
+    yr, _ = L.equi_linear_mixed(x.double(), s.double(), **{
+        k: None if v is None else v.double() for k, v in w.items()})
+    gr = torch.autograd.grad((yr * gy).sum(), [x, s, w["coeffs"], w["w_s2mv"]])
+    for a, r in zip(g, gr):
+        assert _rel(a, r) < 1e-5
+
+
+@pytest.mark.parametrize("impl", ["triton", "torch"])
+def test_stride0_upstream_gradient(impl):
+    _check((6,), 4, 3, 3, 2, torch.float32, impl=impl, upstream="sum")
+
+
+def test_non_contiguous_inputs():
+    # x with a row stride twice its row length (reshape stays a view), s strided in its last dim,
+    # and a transposed x (reshape copies).
+    xb = torch.randn(10, 3, 16)
+    xs = xb[::2]
+    assert not xs.is_contiguous()
+    sb = torch.randn(5, 8)
+    ss = sb[:, ::2]
+    assert not ss.is_contiguous()
+    _, _, w = _make((5,), 3, 4, 4, 2, torch.float32)
+    xs_leaf = xb.clone().requires_grad_()
+    sb_leaf = sb.clone().requires_grad_()
+    y, so = K.equi_linear_mixed(xs_leaf[::2], sb_leaf[:, ::2], **w)
+    yr, sor = L.equi_linear_mixed(xs_leaf[::2].double(), sb_leaf[:, ::2].double(),
+                                  **{k: v.double() for k, v in w.items()})
+    assert _rel(y, yr) < 1e-5 and _rel(so, sor) < 1e-5
+    assert K.equi_linear_mixed(xs, ss, **w)[0].shape == y.shape
+    gy, gs = torch.randn_like(y), torch.randn_like(so)
+    gx, gss = torch.autograd.grad((y * gy).sum() + (so * gs).sum(), [xs_leaf, sb_leaf])
+    gxr, gsr = torch.autograd.grad((yr * gy).sum() + (sor * gs).sum(), [xs_leaf, sb_leaf])
+    assert _rel(gx, gxr) < 1e-5 and _rel(gss, gsr) < 1e-5
+    # transposed multivector input
+    xt = torch.randn(3, 6, 16).transpose(0, 1).requires_grad_()
+    _check((6,), 3, 4, 0, 0, torch.float32, x=xt, s=None,
+           w={k: v for k, v in _make((6,), 3, 4, 0, 0, torch.float32)[2].items()})
+
+
+def test_equi_linear_plain_matches_functional():
+    x = torch.randn(4, 5, 6, 16, requires_grad=True)
+    c = torch.randn(7, 6, 9, requires_grad=True)
+    b = torch.randn(7, requires_grad=True)
+    y = K.equi_linear(x, c, b)
+    yr = F.equi_linear(x.double(), c.double(), b.double())
+    assert _rel(y, yr) < 1e-5
+    gy = torch.randn_like(yr)
+    g = torch.autograd.grad((y * gy).sum(), [x, c, b])
+    gr = torch.autograd.grad((yr * gy).sum(), [x, c, b])
+    for a, r in zip(g, gr):
+        assert _rel(a, r) < 1e-5
+
+
+def test_through_ops_backend_triton():
+    x, s, w = _make((2, 3), 4, 5, 3, 2, torch.float32)
+    with hpga_fast.backend("triton"):
+        y, so = hpga_fast.ops.equi_linear_mixed(x, s, **w)
+        y1 = hpga_fast.ops.equi_linear(x, w["coeffs"], w["bias"])
+    yr, sor = L.equi_linear_mixed(x.double(), s.double(),
+                                  **{k: v.double() for k, v in w.items()})
+    assert _rel(y, yr) < 1e-5 and _rel(so, sor) < 1e-5
+    assert _rel(y1, F.equi_linear(x.double(), w["coeffs"].double(), w["bias"].double())) < 1e-5
+
+
+def test_fold_cache_reuse_and_refold_after_step():
+    x, s, w = _make((3,), 4, 5, 3, 2, torch.float32)
+    params = [v for v in w.values() if v is not None]
+    opt = torch.optim.SGD(params, lr=0.1)
+    fold = _fold.cached_fold_equi_linear_weight
+    a = fold(w["coeffs"], None, w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
+    b = fold(w["coeffs"], None, w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
+    assert a.weight is b.weight  # reused within a step
+    # two forward calls sharing the folded W, one backward: grads are the sum
+    y1, s1 = K.equi_linear_mixed(x, s, **w)
+    y2, s2 = K.equi_linear_mixed(2 * x, s, **w)
+    (y1.sum() + y2.square().sum() + s1.sum() + s2.sum()).backward()
+    g_cached = w["coeffs"].grad.clone()
+    for p in params:
+        p.grad = None
+    with _fold_cache_disabled():
+        y1, s1 = K.equi_linear_mixed(x, s, **w)
+        y2, s2 = K.equi_linear_mixed(2 * x, s, **w)
+        (y1.sum() + y2.square().sum() + s1.sum() + s2.sum()).backward()
+    assert torch.allclose(g_cached, w["coeffs"].grad, rtol=1e-5, atol=1e-5)
+    # backward twice through the same cached fold (gradient accumulation, no step between)
+    for p in params:
+        p.grad = None
+    for _ in range(2):
+        y, so = K.equi_linear_mixed(x, s, **w)
+        (y.sum() + so.sum()).backward()
+    # an optimizer step bumps _version: the next call refolds and matches the reference
+    opt.step()
+    c = fold(w["coeffs"], None, w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
+    assert c.weight is not a.weight
+    y, so = K.equi_linear_mixed(x, s, **w)
+    yr, sor = L.equi_linear_mixed(x.double(), s.double(),
+                                  **{k: v.double() for k, v in w.items()})
+    assert _rel(y, yr) < 1e-5 and _rel(so, sor) < 1e-5
+
+
+def test_fold_cache_no_grad_then_grad():
+    # a fold made under no_grad must not be reused where autograd history is needed
+    x, s, w = _make((3,), 4, 5, 0, 0, torch.float32)
+    with torch.no_grad():
+        K.equi_linear_mixed(x, s, **w)
+    y, _ = K.equi_linear_mixed(x, s, **w)
+    y.sum().backward()
+    assert w["coeffs"].grad is not None and w["coeffs"].grad.abs().sum() > 0
+
+
+def test_fold_new_tensor_same_address_not_stale():
+    # fresh weights each call (possibly reusing freed memory) must never hit a stale entry
+    x = torch.randn(3, 4, 16)
+    for _ in range(3):
+        c = torch.randn(5, 4, 9)
+        y = K.equi_linear(x, c)
+        assert _rel(y, F.equi_linear(x.double(), c.double())) < 1e-5
+
+
+def test_precision_argument_and_errors():
+    x, s, w = _make((3,), 2, 2, 0, 0, torch.float32)
+    y, _ = K.equi_linear_mixed(x, s, **w, precision="tf32")
+    assert torch.isfinite(y).all()
+    with pytest.raises(ValueError):
+        K.equi_linear_mixed(x, s, **w, precision="fp8")
+    with pytest.raises(ValueError):
+        K.equi_linear_mixed(x, s, **w, impl="cuda")
+    with pytest.raises(ValueError):
+        K.equi_linear(torch.randn(3, 5, 16), w["coeffs"])
+
+
+class _fold_cache_disabled:
+    def __enter__(self):
+        import os
+
+        self._old = os.environ.get("HPGA_FOLD_CACHE")
+        os.environ["HPGA_FOLD_CACHE"] = "0"
+
+    def __exit__(self, *exc):
+        import os
+
+        if self._old is None:
+            os.environ.pop("HPGA_FOLD_CACHE", None)
+        else:
+            os.environ["HPGA_FOLD_CACHE"] = self._old
