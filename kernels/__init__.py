@@ -7,8 +7,16 @@ signature of its reference in ``hpga_fast.pga`` (functional/layers) and is check
 """
 
 from .equi_linear import equi_linear, equi_linear_mixed
+from .geometric_product import geometric_product
+from .inner_product import inner_product
+from .join import join
+from .outer_product import outer_product
 
 __all__: list[str] = [
     "equi_linear",
     "equi_linear_mixed",
+    "geometric_product",
+    "inner_product",
+    "join",
+    "outer_product",
 ]
