@@ -1,0 +1,880 @@
+"""GATr multivector attention as a Triton flash-attention kernel.
+
+The reference is ``hpga_fast.pga.layers.geometric_attention``: per-token features (the 8
+inner-product components of every query/key channel, optionally 5 distance-aware features per
+channel, then the scalar channels) give the logits ``q_f · k_f / sqrt(F)``; the values are all 16
+components of every value channel plus the value scalars.
+
+How the features are formed without materialising them
+------------------------------------------------------
+A q/k channel chunk is loaded as a ``(rows, BLOCK_C, 16)`` register tile straight from the
+``(..., C, 16)`` layout (contiguous, so every 128-byte line is used; reading only the 8
+inner-product components would touch the same lines). The query's e0-components are zeroed, so
+the 16-wide dot equals the 8-wide inner product. With ``distance_aware`` the 5 extra features of
+a channel go into free e0-slots of that same tile: slot A ``q₀² | −‖k‖²``, slot B
+``‖q‖² | −k₀²`` and the three e0-trivector slots ``2q₀q_j | k₀k_j`` (q, k the e0-trivector
+parts, q₀, k₀ the e123 component). One ``tl.dot`` over ``BLOCK_C·16`` then yields inner product
+plus distance term of every channel in the chunk. The backward maps feature gradients back through
+the same slots (chain rule in registers). Slot indices are derived from ``hpga_fast.pga.tables``.
+
+Kernels
+-------
+- forward (grid: kv-group × row block × [value chunk]): when all keys fit one tile (``M ≤
+  BLOCK_M``, the hPGA-DP case of 16 tokens) the logits are computed once, softmaxed exactly and the
+  values are streamed chunk by chunk; otherwise an online softmax (exp2, log2e folded into the
+  scale) over key blocks, the value features then split over the grid. The log2-domain
+  logsumexp is saved for the backward.
+- backward, fused (all rows of a kv group and all keys in one tile, i.e. short sequences): one
+  program per kv group recomputes P from the saved LSE, streams dO/V chunks for dP and dV, forms
+  ``dS = P ∘ (dP − rowsum(P ∘ dP))`` (that rowsum equals rowsum(dO ∘ O) in exact arithmetic, and
+  saves reading O), then streams q/k chunks again for dQ and dK. Multi-query rows (all H query
+  heads of the one kv head) are rows of the same tile, so dK/dV sum over heads inside the dot:
+  no atomics, no partial buffers.
+- backward, general (longer sequences): kernel A writes P and dS (B·Hk × R × M floats, delta from
+  rowsum(dO ∘ O)); kernel B loops over row blocks for dK/dV of one key block and feature chunk;
+  kernel C loops over key blocks for dQ. This materialises O(R·M) per kv group, which is why
+  ``impl="auto"`` may route long sequences to SDPA once the lead fills ``AUTO_TABLE``.
+
+Rows: query rows of one kv group are ``r = g·N + n`` over the ``G = H / Hk`` query heads that share
+it (G = 1 without multi-query), so a multi-query group is one tall tile.
+
+Bytes-moved floor: forward reads q, k, v (+ scalars) once and writes out (+ 4 B of LSE per row);
+the fused backward reads q, k, v, dO and writes dq, dk, dv (it re-reads q/k chunks, which are
+L2-resident by then; O is not needed). ``_bench_attention`` gives the numbers per benchmark case.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import torch
+import triton
+import triton.language as tl
+
+from hpga_fast.pga import tables
+from hpga_fast.pga.layers import attention_features
+
+__all__ = ["geometric_attention"]
+
+# ----------------------------------------------------------------------------------------------
+# constants (all derived from the blade tables)
+# ----------------------------------------------------------------------------------------------
+_INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
+LOG2E = 1.4426950408889634
+
+# Bit i set = component i is one of the 8 inner-product (e0-free) components.
+_IP_BITS = sum(1 << i for i in tables.INNER_PRODUCT_INDICES)
+# The e0-trivector components q, k of the distance term (attention_features' mv[..., 11:14]) and
+# the e123 component q₀, k₀ (mv[..., 14]).
+_TRI = tuple(tables.BLADE_INDEX[b] for b in ((0, 1, 2), (0, 1, 3), (0, 2, 3)))
+_TRI_BITS = sum(1 << i for i in _TRI)
+_T0_INDEX = tables.BLADE_INDEX[(1, 2, 3)]
+# Two e0-slots that are neither inner-product nor trivector slots carry the two norm features.
+_FREE = tuple(i for i in range(16) if not (_IP_BITS >> i) & 1 and i not in _TRI)
+IP_BITS = tl.constexpr(_IP_BITS)
+TRI_BITS = tl.constexpr(_TRI_BITS)
+T0_INDEX = tl.constexpr(_T0_INDEX)
+SLOT_A = tl.constexpr(_FREE[0])
+SLOT_B = tl.constexpr(_FREE[1])
+
+# fp32 dots: "ieee" is exact-fp32 FMA math (the op is bandwidth-bound at these tile sizes, so
+# tensor cores buy little); "tf32" is the alternative to time on the GPU. Half-precision inputs
+# are upcast in registers and dotted as tf32.
+FP32_DOT_PRECISION = "ieee"
+HALF_DOT_PRECISION = "tf32"
+
+# Largest row / key tile. A whole hPGA-DP sequence (16 tokens; ×H query heads under multi-query)
+# fits, which enables the single-tile forward and the fused backward.
+MAX_BLOCK_R = 128
+MAX_BLOCK_M = 128
+
+# impl="auto": list of (predicate(shape_info) -> bool, impl) rules, first match wins; the lead
+# fills it from GPU timings. shape_info keys: B, H, Hk, N, M, C, Cv, S, Sv, distance_aware,
+# causal, dtype. Until then everything goes to the Triton kernel.
+AUTO_TABLE: list = []
+
+# Test hook: when True every buffer a launcher allocates starts as NaN (unwritten elements fail).
+_POISON = False
+
+
+def _empty(shape, dtype, device):
+    t = torch.empty(shape, dtype=dtype, device=device)
+    if _POISON:
+        t.fill_(float("nan"))
+    return t
+
+
+def _configs():
+    cfgs = [
+        triton.Config({"BLOCK_C": bc, "BLOCK_CV": bcv}, num_warps=w, num_stages=st)
+        for bc, bcv, w, st in (
+            (4, 4, 4, 1),
+            (2, 2, 4, 1),
+            (8, 8, 4, 1),
+            (4, 8, 8, 1),
+            (8, 8, 8, 2),
+            (2, 4, 2, 1),
+            (16, 16, 8, 1),
+        )
+    ]
+    return cfgs[:1] if _INTERPRET else cfgs
+
+
+def _prune(configs, named_args, **kwargs):
+    """Drop chunk widths far beyond the channel counts (pure masked work); keep at least one."""
+    c, cv = named_args["C"], named_args["CV"]
+    keep = [
+        cfg
+        for cfg in configs
+        if cfg.kwargs["BLOCK_C"] <= max(2, triton.next_power_of_2(c))
+        and cfg.kwargs["BLOCK_CV"] <= max(2, triton.next_power_of_2(cv))
+    ]
+    return keep or configs[:1]
+
+
+_KEY = ["R", "M", "C", "CV", "S", "SV", "DA", "CAUSAL"]
+
+
+# ----------------------------------------------------------------------------------------------
+# @triton.jit helpers
+# ----------------------------------------------------------------------------------------------
+@triton.jit
+def _comp_classes():
+    """(1, 1, 16) component index and its inner-product / e0-trivector class."""
+    comp = tl.arange(0, 16)
+    is_ip = ((tl.full((16,), IP_BITS, tl.int32) >> comp) & 1) != 0
+    is_t = ((tl.full((16,), TRI_BITS, tl.int32) >> comp) & 1) != 0
+    return comp[None, None, :], is_ip[None, None, :], is_t[None, None, :]
+
+
+@triton.jit
+def _mv_offsets(row_off, row_mask, c0, C, BLOCK_C: tl.constexpr):
+    """Offsets/mask of a (rows, BLOCK_C, 16) tile of channels c0.. of a (..., C, 16) row."""
+    c = c0 + tl.arange(0, BLOCK_C)
+    comp = tl.arange(0, 16)
+    offs = row_off[:, None, None] + (c * 16)[None, :, None] + comp[None, None, :]
+    mask = row_mask[:, None, None] & (c < C)[None, :, None] & (comp < 16)[None, None, :]
+    return offs, mask
+
+
+@triton.jit
+def _flat_offsets(row_off, row_mask, f0, W, BLOCK_F: tl.constexpr):
+    """Offsets/mask of a (rows, BLOCK_F) tile of features f0.. of a row of W contiguous values."""
+    f = f0 + tl.arange(0, BLOCK_F)
+    return row_off[:, None] + f[None, :], row_mask[:, None] & (f < W)[None, :]
+
+
+@triton.jit
+def _features(x, IS_QUERY: tl.constexpr, DA: tl.constexpr):
+    """Attention features of a (rows, BLOCK_C, 16) multivector tile, in the slots of x."""
+    comp, is_ip, is_t = _comp_classes()
+    f = tl.where(is_ip, x, 0.0)
+    if DA:
+        t0 = tl.sum(tl.where(comp == T0_INDEX, x, 0.0), axis=2)[:, :, None]
+        tt = tl.sum(tl.where(is_t, x * x, 0.0), axis=2)[:, :, None]
+        if IS_QUERY:
+            f = tl.where(comp == SLOT_A, t0 * t0, f)
+            f = tl.where(comp == SLOT_B, tt, f)
+            f = tl.where(is_t, 2.0 * t0 * x, f)
+        else:
+            f = tl.where(comp == SLOT_A, -tt, f)
+            f = tl.where(comp == SLOT_B, -(t0 * t0), f)
+            f = tl.where(is_t, t0 * x, f)
+    return f
+
+
+@triton.jit
+def _features_grad(x, df, IS_QUERY: tl.constexpr, DA: tl.constexpr):
+    """Gradient w.r.t. the multivector tile x given the gradient df of `_features(x)`."""
+    comp, is_ip, is_t = _comp_classes()
+    dx = tl.where(is_ip, df, 0.0)
+    if DA:
+        t0 = tl.sum(tl.where(comp == T0_INDEX, x, 0.0), axis=2)[:, :, None]
+        d_a = tl.sum(tl.where(comp == SLOT_A, df, 0.0), axis=2)[:, :, None]
+        d_b = tl.sum(tl.where(comp == SLOT_B, df, 0.0), axis=2)[:, :, None]
+        xdt = tl.sum(tl.where(is_t, x * df, 0.0), axis=2)[:, :, None]
+        if IS_QUERY:
+            # f_A = t0², f_B = Σ x_j², f_j = 2 t0 x_j
+            dt0 = 2.0 * t0 * d_a + 2.0 * xdt
+            dx = tl.where(is_t, 2.0 * x * d_b + 2.0 * t0 * df, dx)
+        else:
+            # f_A = −Σ x_j², f_B = −t0², f_j = t0 x_j
+            dt0 = -2.0 * t0 * d_b + xdt
+            dx = tl.where(is_t, -2.0 * x * d_a + t0 * df, dx)
+        dx = tl.where(comp == T0_INDEX, dx + dt0, dx)
+    return dx
+
+
+@triton.jit
+def _load_feats(ptr, row_off, row_mask, c0, C, IS_QUERY: tl.constexpr, DA: tl.constexpr,
+                ROWS: tl.constexpr, BLOCK_C: tl.constexpr):  # fmt: skip
+    """(ROWS, BLOCK_C·16) feature tile of channels c0.. (and the raw (ROWS, BLOCK_C, 16) tile)."""
+    offs, mask = _mv_offsets(row_off, row_mask, c0, C, BLOCK_C)
+    x = tl.load(ptr + offs, mask=mask, other=0.0).to(tl.float32)
+    f = _features(x, IS_QUERY, DA)
+    return tl.reshape(f, (ROWS, BLOCK_C * 16)), x
+
+
+@triton.jit
+def _logits(Q, K, QS, KS, q_off, rmask, k_off, kmask, qs_off, ks_off, C, S,
+            DA: tl.constexpr, HAS_S: tl.constexpr, BLOCK_R: tl.constexpr,
+            BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, S_PAD: tl.constexpr,
+            DOT_PREC: tl.constexpr):  # fmt: skip
+    """Unscaled logits (BLOCK_R, BLOCK_M) of one row block against one key block."""
+    s = tl.zeros((BLOCK_R, BLOCK_M), dtype=tl.float32)
+    for c0 in range(0, C, BLOCK_C):
+        qf, _ = _load_feats(Q, q_off, rmask, c0, C, True, DA, BLOCK_R, BLOCK_C)
+        kf, _ = _load_feats(K, k_off, kmask, c0, C, False, DA, BLOCK_M, BLOCK_C)
+        s += tl.dot(qf, tl.trans(kf), input_precision=DOT_PREC)
+    if HAS_S:
+        o, m = _flat_offsets(qs_off, rmask, 0, S, S_PAD)
+        qs = tl.load(QS + o, mask=m, other=0.0).to(tl.float32)
+        o, m = _flat_offsets(ks_off, kmask, 0, S, S_PAD)
+        ks = tl.load(KS + o, mask=m, other=0.0).to(tl.float32)
+        s += tl.dot(qs, tl.trans(ks), input_precision=DOT_PREC)
+    return s
+
+
+@triton.jit
+def _rows(pid_g, pid_r, HK, G, N, R, sb, sh, sn, BLOCK_R: tl.constexpr):
+    """Row indices of a row block of kv group pid_g: query position n, validity, offsets."""
+    b = (pid_g // HK).to(tl.int64)
+    hk = pid_g % HK
+    r = pid_r * BLOCK_R + tl.arange(0, BLOCK_R)
+    h = (hk * G + r // N).to(tl.int64)
+    n = r % N
+    return r, n, r < R, b * sb + h * sh + n.to(tl.int64) * sn
+
+
+@triton.jit
+def _keys(pid_g, start, HK, M, sb, sh, sn, BLOCK_M: tl.constexpr):
+    """Key indices of one key block of kv group pid_g: index, validity, offsets."""
+    b = (pid_g // HK).to(tl.int64)
+    hk = (pid_g % HK).to(tl.int64)
+    m = start + tl.arange(0, BLOCK_M)
+    return m, m < M, b * sb + hk * sh + m.to(tl.int64) * sn
+
+
+@triton.jit
+def _allowed(n, m, kmask, CAUSAL: tl.constexpr):
+    ok = kmask[None, :] & (n[:, None] >= 0)
+    if CAUSAL:
+        ok = ok & (m[None, :] <= n[:, None])
+    return ok
+
+
+# ----------------------------------------------------------------------------------------------
+# forward kernel
+# ----------------------------------------------------------------------------------------------
+@triton.autotune(configs=_configs(), key=_KEY, prune_configs_by={"early_config_prune": _prune})
+@triton.jit
+def _attn_fwd_kernel(
+    Q, K, V, QS, KS, VS, O, OS, LSE,
+    sq_b, sq_h, sq_n, sk_b, sk_h, sk_n, sv_b, sv_h, sv_n,
+    sqs_b, sqs_h, sqs_n, sks_b, sks_h, sks_n, svs_b, svs_h, svs_n,
+    so_b, so_h, so_n, sos_b, sos_h, sos_n,
+    HK, G, N, R, M, C, CV, S, SV, qk_scale,
+    DA: tl.constexpr, CAUSAL: tl.constexpr, HAS_S: tl.constexpr, HAS_VS: tl.constexpr,
+    SINGLE_KV: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_M: tl.constexpr,
+    S_PAD: tl.constexpr, SV_PAD: tl.constexpr, DOT_PREC: tl.constexpr,
+    BLOCK_C: tl.constexpr, BLOCK_CV: tl.constexpr,
+):  # fmt: skip
+    pid_g = tl.program_id(0)
+    pid_r = tl.program_id(1)
+    pid_v = tl.program_id(2)
+    r, n, rmask, q_off = _rows(pid_g, pid_r, HK, G, N, R, sq_b, sq_h, sq_n, BLOCK_R)
+    _, _, _, qs_off = _rows(pid_g, pid_r, HK, G, N, R, sqs_b, sqs_h, sqs_n, BLOCK_R)
+    _, _, _, o_off = _rows(pid_g, pid_r, HK, G, N, R, so_b, so_h, so_n, BLOCK_R)
+    _, _, _, os_off = _rows(pid_g, pid_r, HK, G, N, R, sos_b, sos_h, sos_n, BLOCK_R)
+
+    if SINGLE_KV:
+        # All keys in one tile: exact softmax once, then stream the value chunks.
+        m, kmask, k_off = _keys(pid_g, 0, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
+        _, _, ks_off = _keys(pid_g, 0, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
+        _, _, v_off = _keys(pid_g, 0, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
+        _, _, vs_off = _keys(pid_g, 0, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
+        s = _logits(Q, K, QS, KS, q_off, rmask, k_off, kmask, qs_off, ks_off, C, S,
+                    DA, HAS_S, BLOCK_R, BLOCK_M, BLOCK_C, S_PAD, DOT_PREC)  # fmt: skip
+        s = tl.where(_allowed(n, m, kmask, CAUSAL), s * qk_scale, float("-inf"))
+        m_i = tl.max(s, axis=1)
+        p = tl.exp2(s - m_i[:, None])
+        l_i = tl.sum(p, axis=1)
+        p = p / l_i[:, None]
+        for cv0 in range(0, CV, BLOCK_CV):
+            vo, vm = _flat_offsets(v_off, kmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+            v = tl.load(V + vo, mask=vm, other=0.0).to(tl.float32)
+            acc = tl.dot(p, v, input_precision=DOT_PREC)
+            oo, om = _flat_offsets(o_off, rmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+            tl.store(O + oo, acc.to(O.dtype.element_ty), mask=om)
+        if HAS_VS:
+            vo, vm = _flat_offsets(vs_off, kmask, 0, SV, SV_PAD)
+            vs = tl.load(VS + vo, mask=vm, other=0.0).to(tl.float32)
+            acc_s = tl.dot(p, vs, input_precision=DOT_PREC)
+            oo, om = _flat_offsets(os_off, rmask, 0, SV, SV_PAD)
+            tl.store(OS + oo, acc_s.to(OS.dtype.element_ty), mask=om)
+        tl.store(LSE + pid_g * R + r, m_i + tl.log2(l_i), mask=rmask)
+    else:
+        # Online softmax over key blocks; this program owns value chunk pid_v (and, for
+        # pid_v == 0, the value scalars and the LSE).
+        cv0 = pid_v * BLOCK_CV
+        # Widths that are zero outside program 0 (value scalars, LSE rows): masks stay plain
+        # comparisons.
+        sv_w = tl.where(pid_v == 0, SV, 0)
+        r_w = tl.where(pid_v == 0, R, 0)
+        m_i = tl.full((BLOCK_R,), float("-inf"), dtype=tl.float32)
+        l_i = tl.zeros((BLOCK_R,), dtype=tl.float32)
+        acc = tl.zeros((BLOCK_R, BLOCK_CV * 16), dtype=tl.float32)
+        acc_s = tl.zeros((BLOCK_R, SV_PAD), dtype=tl.float32)
+        for start in range(0, M, BLOCK_M):
+            m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
+            _, _, ks_off = _keys(pid_g, start, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
+            _, _, v_off = _keys(pid_g, start, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
+            _, _, vs_off = _keys(pid_g, start, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
+            s = _logits(Q, K, QS, KS, q_off, rmask, k_off, kmask, qs_off, ks_off, C, S,
+                        DA, HAS_S, BLOCK_R, BLOCK_M, BLOCK_C, S_PAD, DOT_PREC)  # fmt: skip
+            s = tl.where(_allowed(n, m, kmask, CAUSAL), s * qk_scale, float("-inf"))
+            m_new = tl.maximum(m_i, tl.max(s, axis=1))
+            alpha = tl.exp2(m_i - m_new)
+            p = tl.exp2(s - m_new[:, None])
+            l_i = l_i * alpha + tl.sum(p, axis=1)
+            vo, vm = _flat_offsets(v_off, kmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+            v = tl.load(V + vo, mask=vm, other=0.0).to(tl.float32)
+            acc = acc * alpha[:, None] + tl.dot(p, v, input_precision=DOT_PREC)
+            if HAS_VS:
+                vo, vm = _flat_offsets(vs_off, kmask, 0, sv_w, SV_PAD)
+                vs = tl.load(VS + vo, mask=vm, other=0.0).to(tl.float32)
+                acc_s = acc_s * alpha[:, None] + tl.dot(p, vs, input_precision=DOT_PREC)
+            m_i = m_new
+        acc = acc / l_i[:, None]
+        oo, om = _flat_offsets(o_off, rmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+        tl.store(O + oo, acc.to(O.dtype.element_ty), mask=om)
+        if HAS_VS:
+            acc_s = acc_s / l_i[:, None]
+            oo, om = _flat_offsets(os_off, rmask, 0, sv_w, SV_PAD)
+            tl.store(OS + oo, acc_s.to(OS.dtype.element_ty), mask=om)
+        tl.store(LSE + pid_g * R + r, m_i + tl.log2(l_i), mask=r < r_w)
+
+
+# ----------------------------------------------------------------------------------------------
+# backward kernels
+# ----------------------------------------------------------------------------------------------
+@triton.autotune(configs=_configs(), key=_KEY, prune_configs_by={"early_config_prune": _prune})
+@triton.jit
+def _attn_bwd_kernel(
+    Q, K, V, QS, KS, VS, O, OS, DO, DOS, LSE, P, DS,
+    DQ, DK, DV, DQS, DKS, DVS,
+    sq_b, sq_h, sq_n, sk_b, sk_h, sk_n, sv_b, sv_h, sv_n,
+    sqs_b, sqs_h, sqs_n, sks_b, sks_h, sks_n, svs_b, svs_h, svs_n,
+    so_b, so_h, so_n, sos_b, sos_h, sos_n, sdo_b, sdo_h, sdo_n, sdos_b, sdos_h, sdos_n,
+    HK, G, N, R, M, C, CV, S, SV, qk_scale, scale,
+    DA: tl.constexpr, CAUSAL: tl.constexpr, HAS_S: tl.constexpr, HAS_VS: tl.constexpr,
+    SINGLE_KV: tl.constexpr, FUSED: tl.constexpr, BLOCK_R: tl.constexpr,
+    BLOCK_M: tl.constexpr, S_PAD: tl.constexpr, SV_PAD: tl.constexpr, DOT_PREC: tl.constexpr,
+    BLOCK_C: tl.constexpr, BLOCK_CV: tl.constexpr,
+):  # fmt: skip
+    """Recompute P, form dS. FUSED (one row block, one key block): also dV, dQ, dK in place;
+    otherwise write P and dS for `_attn_bwd_dkdv_kernel` / `_attn_bwd_dq_kernel`.
+
+    Gradients DQ/DK/DV/... are contiguous (B, H|Hk, N|M, ·) buffers.
+    """
+    pid_g = tl.program_id(0)
+    pid_r = tl.program_id(1)
+    r, n, rmask, q_off = _rows(pid_g, pid_r, HK, G, N, R, sq_b, sq_h, sq_n, BLOCK_R)
+    _, _, _, qs_off = _rows(pid_g, pid_r, HK, G, N, R, sqs_b, sqs_h, sqs_n, BLOCK_R)
+    _, _, _, do_off = _rows(pid_g, pid_r, HK, G, N, R, sdo_b, sdo_h, sdo_n, BLOCK_R)
+    _, _, _, dos_off = _rows(pid_g, pid_r, HK, G, N, R, sdos_b, sdos_h, sdos_n, BLOCK_R)
+    H = HK * G
+    _, _, _, dq_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * C * 16, N * C * 16, C * 16, BLOCK_R)
+    _, _, _, dqs_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * S, N * S, S, BLOCK_R)
+    lse = tl.load(LSE + pid_g * R + r, mask=rmask, other=0.0)
+
+    if not SINGLE_KV:
+        # delta = rowsum(dO ∘ O), needed before the first key block's dS.
+        _, _, _, o_off = _rows(pid_g, pid_r, HK, G, N, R, so_b, so_h, so_n, BLOCK_R)
+        _, _, _, os_off = _rows(pid_g, pid_r, HK, G, N, R, sos_b, sos_h, sos_n, BLOCK_R)
+        delta = tl.zeros((BLOCK_R,), dtype=tl.float32)
+        for cv0 in range(0, CV, BLOCK_CV):
+            oo, om = _flat_offsets(o_off, rmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+            o = tl.load(O + oo, mask=om, other=0.0).to(tl.float32)
+            oo, om = _flat_offsets(do_off, rmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+            do = tl.load(DO + oo, mask=om, other=0.0).to(tl.float32)
+            delta += tl.sum(o * do, axis=1)
+        if HAS_VS:
+            oo, om = _flat_offsets(os_off, rmask, 0, SV, SV_PAD)
+            o = tl.load(OS + oo, mask=om, other=0.0).to(tl.float32)
+            oo, om = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
+            do = tl.load(DOS + oo, mask=om, other=0.0).to(tl.float32)
+            delta += tl.sum(o * do, axis=1)
+
+    for start in range(0, M, BLOCK_M):
+        m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
+        _, _, ks_off = _keys(pid_g, start, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
+        _, _, v_off = _keys(pid_g, start, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
+        _, _, vs_off = _keys(pid_g, start, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
+        s = _logits(Q, K, QS, KS, q_off, rmask, k_off, kmask, qs_off, ks_off, C, S,
+                    DA, HAS_S, BLOCK_R, BLOCK_M, BLOCK_C, S_PAD, DOT_PREC)  # fmt: skip
+        ok = _allowed(n, m, kmask, CAUSAL) & rmask[:, None]
+        p = tl.where(ok, tl.exp2(s * qk_scale - lse[:, None]), 0.0)
+        # dP = dO · Vᵀ streamed over value chunks (fused: dV = Pᵀ dO in the same pass).
+        dp = tl.zeros((BLOCK_R, BLOCK_M), dtype=tl.float32)
+        if FUSED:
+            # Gradient buffers are contiguous: their offsets follow from the shape.
+            _, _, dk_off = _keys(pid_g, start, HK, M, HK * M * C * 16, M * C * 16, C * 16, BLOCK_M)
+            _, _, dv_off = _keys(pid_g, start, HK, M, HK * M * CV * 16, M * CV * 16, CV * 16,
+                                 BLOCK_M)  # fmt: skip
+            _, _, dks_off = _keys(pid_g, start, HK, M, HK * M * S, M * S, S, BLOCK_M)
+            _, _, dvs_off = _keys(pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M)
+        for cv0 in range(0, CV, BLOCK_CV):
+            vo, vm = _flat_offsets(v_off, kmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+            v = tl.load(V + vo, mask=vm, other=0.0).to(tl.float32)
+            oo, om = _flat_offsets(do_off, rmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+            do = tl.load(DO + oo, mask=om, other=0.0).to(tl.float32)
+            dp += tl.dot(do, tl.trans(v), input_precision=DOT_PREC)
+            if FUSED:
+                dv = tl.dot(tl.trans(p), do, input_precision=DOT_PREC)
+                dvo, _ = _flat_offsets(dv_off, kmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
+                tl.store(DV + dvo, dv.to(DV.dtype.element_ty), mask=vm)
+        if HAS_VS:
+            vo, vm = _flat_offsets(vs_off, kmask, 0, SV, SV_PAD)
+            vs = tl.load(VS + vo, mask=vm, other=0.0).to(tl.float32)
+            oo, om = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
+            dos = tl.load(DOS + oo, mask=om, other=0.0).to(tl.float32)
+            dp += tl.dot(dos, tl.trans(vs), input_precision=DOT_PREC)
+            if FUSED:
+                dvs = tl.dot(tl.trans(p), dos, input_precision=DOT_PREC)
+                dvo, _ = _flat_offsets(dvs_off, kmask, 0, SV, SV_PAD)
+                tl.store(DVS + dvo, dvs.to(DVS.dtype.element_ty), mask=vm)
+        if SINGLE_KV:
+            delta = tl.sum(p * dp, axis=1)
+        ds = p * (dp - delta[:, None]) * scale
+        if FUSED:
+            for c0 in range(0, C, BLOCK_C):
+                qf, q3 = _load_feats(Q, q_off, rmask, c0, C, True, DA, BLOCK_R, BLOCK_C)
+                kf, k3 = _load_feats(K, k_off, kmask, c0, C, False, DA, BLOCK_M, BLOCK_C)
+                dqf = tl.dot(ds, kf, input_precision=DOT_PREC)
+                dkf = tl.dot(tl.trans(ds), qf, input_precision=DOT_PREC)
+                dq = _features_grad(q3, tl.reshape(dqf, (BLOCK_R, BLOCK_C, 16)), True, DA)
+                dk = _features_grad(k3, tl.reshape(dkf, (BLOCK_M, BLOCK_C, 16)), False, DA)
+                qo, qm = _mv_offsets(dq_off, rmask, c0, C, BLOCK_C)
+                tl.store(DQ + qo, dq.to(DQ.dtype.element_ty), mask=qm)
+                ko, km = _mv_offsets(dk_off, kmask, c0, C, BLOCK_C)
+                tl.store(DK + ko, dk.to(DK.dtype.element_ty), mask=km)
+            if HAS_S:
+                o, msk = _flat_offsets(qs_off, rmask, 0, S, S_PAD)
+                qs = tl.load(QS + o, mask=msk, other=0.0).to(tl.float32)
+                o2, msk2 = _flat_offsets(ks_off, kmask, 0, S, S_PAD)
+                ks = tl.load(KS + o2, mask=msk2, other=0.0).to(tl.float32)
+                dqs = tl.dot(ds, ks, input_precision=DOT_PREC)
+                dks = tl.dot(tl.trans(ds), qs, input_precision=DOT_PREC)
+                o, _ = _flat_offsets(dqs_off, rmask, 0, S, S_PAD)
+                tl.store(DQS + o, dqs.to(DQS.dtype.element_ty), mask=msk)
+                o2, _ = _flat_offsets(dks_off, kmask, 0, S, S_PAD)
+                tl.store(DKS + o2, dks.to(DKS.dtype.element_ty), mask=msk2)
+        else:
+            po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
+            pm = rmask[:, None] & kmask[None, :]
+            tl.store(P + po, p, mask=pm)
+            tl.store(DS + po, ds, mask=pm)
+
+
+@triton.autotune(configs=_configs(), key=_KEY, prune_configs_by={"early_config_prune": _prune})
+@triton.jit
+def _attn_bwd_dkdv_kernel(
+    Q, K, QS, DO, DOS, P, DS, DK, DV, DKS, DVS,
+    sq_b, sq_h, sq_n, sk_b, sk_h, sk_n, sqs_b, sqs_h, sqs_n,
+    sdo_b, sdo_h, sdo_n, sdos_b, sdos_h, sdos_n,
+    HK, G, N, R, M, C, CV, S, SV,
+    DA: tl.constexpr, CAUSAL: tl.constexpr, HAS_S: tl.constexpr, HAS_VS: tl.constexpr,
+    BLOCK_R: tl.constexpr, BLOCK_M: tl.constexpr, S_PAD: tl.constexpr, SV_PAD: tl.constexpr,
+    DOT_PREC: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_CV: tl.constexpr,
+):  # fmt: skip
+    """dK / dV / dk_s / dv_s of one key block and one feature chunk, summed over all row blocks
+    (all query heads of the kv group under multi-query: no atomics)."""
+    pid_g = tl.program_id(0)
+    j = tl.program_id(1)
+    start = tl.program_id(2) * BLOCK_M
+    n_qk = tl.cdiv(C, BLOCK_C)
+    n_v = tl.cdiv(CV, BLOCK_CV)
+    m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
+    if j < n_qk:
+        c0 = j * BLOCK_C
+        _, k3 = _load_feats(K, k_off, kmask, c0, C, False, DA, BLOCK_M, BLOCK_C)
+        dkf = tl.zeros((BLOCK_M, BLOCK_C * 16), dtype=tl.float32)
+        for rs in range(0, R, BLOCK_R):
+            r, n, rmask, q_off = _rows(pid_g, rs // BLOCK_R, HK, G, N, R, sq_b, sq_h, sq_n,
+                                       BLOCK_R)  # fmt: skip
+            qf, _ = _load_feats(Q, q_off, rmask, c0, C, True, DA, BLOCK_R, BLOCK_C)
+            po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
+            ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
+            dkf += tl.dot(tl.trans(ds), qf, input_precision=DOT_PREC)
+        dk = _features_grad(k3, tl.reshape(dkf, (BLOCK_M, BLOCK_C, 16)), False, DA)
+        _, _, dk_off = _keys(pid_g, start, HK, M, HK * M * C * 16, M * C * 16, C * 16, BLOCK_M)
+        ko, km = _mv_offsets(dk_off, kmask, c0, C, BLOCK_C)
+        tl.store(DK + ko, dk.to(DK.dtype.element_ty), mask=km)
+    elif j < n_qk + n_v:
+        f0 = (j - n_qk) * BLOCK_CV * 16
+        dv = tl.zeros((BLOCK_M, BLOCK_CV * 16), dtype=tl.float32)
+        for rs in range(0, R, BLOCK_R):
+            r, n, rmask, do_off = _rows(pid_g, rs // BLOCK_R, HK, G, N, R, sdo_b, sdo_h, sdo_n,
+                                        BLOCK_R)  # fmt: skip
+            oo, om = _flat_offsets(do_off, rmask, f0, CV * 16, BLOCK_CV * 16)
+            do = tl.load(DO + oo, mask=om, other=0.0).to(tl.float32)
+            po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
+            p = tl.load(P + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
+            dv += tl.dot(tl.trans(p), do, input_precision=DOT_PREC)
+        _, _, dv_off = _keys(pid_g, start, HK, M, HK * M * CV * 16, M * CV * 16, CV * 16, BLOCK_M)
+        vo, vm = _flat_offsets(dv_off, kmask, f0, CV * 16, BLOCK_CV * 16)
+        tl.store(DV + vo, dv.to(DV.dtype.element_ty), mask=vm)
+    else:
+        jj = j - n_qk - n_v
+        if HAS_S:
+            if jj == 0:
+                dks = tl.zeros((BLOCK_M, S_PAD), dtype=tl.float32)
+                for rs in range(0, R, BLOCK_R):
+                    r, n, rmask, qs_off = _rows(pid_g, rs // BLOCK_R, HK, G, N, R, sqs_b, sqs_h,
+                                                sqs_n, BLOCK_R)  # fmt: skip
+                    o, msk = _flat_offsets(qs_off, rmask, 0, S, S_PAD)
+                    qs = tl.load(QS + o, mask=msk, other=0.0).to(tl.float32)
+                    po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
+                    ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
+                    dks += tl.dot(tl.trans(ds), qs, input_precision=DOT_PREC)
+                _, _, dks_off = _keys(pid_g, start, HK, M, HK * M * S, M * S, S, BLOCK_M)
+                o, msk = _flat_offsets(dks_off, kmask, 0, S, S_PAD)
+                tl.store(DKS + o, dks.to(DKS.dtype.element_ty), mask=msk)
+        if HAS_VS:
+            if jj == HAS_S:
+                dvs = tl.zeros((BLOCK_M, SV_PAD), dtype=tl.float32)
+                for rs in range(0, R, BLOCK_R):
+                    r, n, rmask, dos_off = _rows(pid_g, rs // BLOCK_R, HK, G, N, R, sdos_b, sdos_h,
+                                                 sdos_n, BLOCK_R)  # fmt: skip
+                    o, msk = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
+                    dos = tl.load(DOS + o, mask=msk, other=0.0).to(tl.float32)
+                    po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
+                    p = tl.load(P + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
+                    dvs += tl.dot(tl.trans(p), dos, input_precision=DOT_PREC)
+                _, _, dvs_off = _keys(pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M)
+                o, msk = _flat_offsets(dvs_off, kmask, 0, SV, SV_PAD)
+                tl.store(DVS + o, dvs.to(DVS.dtype.element_ty), mask=msk)
+
+
+@triton.autotune(configs=_configs(), key=_KEY, prune_configs_by={"early_config_prune": _prune})
+@triton.jit
+def _attn_bwd_dq_kernel(
+    Q, K, KS, DS, DQ, DQS,
+    sq_b, sq_h, sq_n, sk_b, sk_h, sk_n, sks_b, sks_h, sks_n,
+    HK, G, N, R, M, C, CV, S, SV,
+    DA: tl.constexpr, CAUSAL: tl.constexpr, HAS_S: tl.constexpr, HAS_VS: tl.constexpr,
+    BLOCK_R: tl.constexpr, BLOCK_M: tl.constexpr, S_PAD: tl.constexpr, SV_PAD: tl.constexpr,
+    DOT_PREC: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_CV: tl.constexpr,
+):  # fmt: skip
+    """dQ / dq_s of one row block and one channel chunk, summed over all key blocks."""
+    pid_g = tl.program_id(0)
+    j = tl.program_id(1)
+    pid_r = tl.program_id(2)
+    n_qk = tl.cdiv(C, BLOCK_C)
+    H = HK * G
+    r, n, rmask, q_off = _rows(pid_g, pid_r, HK, G, N, R, sq_b, sq_h, sq_n, BLOCK_R)
+    if j < n_qk:
+        c0 = j * BLOCK_C
+        _, q3 = _load_feats(Q, q_off, rmask, c0, C, True, DA, BLOCK_R, BLOCK_C)
+        dqf = tl.zeros((BLOCK_R, BLOCK_C * 16), dtype=tl.float32)
+        for start in range(0, M, BLOCK_M):
+            m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
+            kf, _ = _load_feats(K, k_off, kmask, c0, C, False, DA, BLOCK_M, BLOCK_C)
+            po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
+            ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
+            dqf += tl.dot(ds, kf, input_precision=DOT_PREC)
+        dq = _features_grad(q3, tl.reshape(dqf, (BLOCK_R, BLOCK_C, 16)), True, DA)
+        _, _, _, dq_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * C * 16, N * C * 16, C * 16,
+                                BLOCK_R)  # fmt: skip
+        qo, qm = _mv_offsets(dq_off, rmask, c0, C, BLOCK_C)
+        tl.store(DQ + qo, dq.to(DQ.dtype.element_ty), mask=qm)
+    elif HAS_S:
+        dqs = tl.zeros((BLOCK_R, S_PAD), dtype=tl.float32)
+        for start in range(0, M, BLOCK_M):
+            m, kmask, ks_off = _keys(pid_g, start, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
+            o, msk = _flat_offsets(ks_off, kmask, 0, S, S_PAD)
+            ks = tl.load(KS + o, mask=msk, other=0.0).to(tl.float32)
+            po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
+            ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
+            dqs += tl.dot(ds, ks, input_precision=DOT_PREC)
+        _, _, _, dqs_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * S, N * S, S, BLOCK_R)
+        o, msk = _flat_offsets(dqs_off, rmask, 0, S, S_PAD)
+        tl.store(DQS + o, dqs.to(DQS.dtype.element_ty), mask=msk)
+
+
+# ----------------------------------------------------------------------------------------------
+# launchers
+# ----------------------------------------------------------------------------------------------
+def _mv_rows(t):
+    """t with its (C, 16) tail contiguous (the kernels index components as c·16 + i)."""
+    if t.stride(-1) == 1 and (t.shape[-2] <= 1 or t.stride(-2) == 16):
+        return t
+    return t.contiguous()
+
+
+def _s_rows(t):
+    if t is None or t.stride(-1) == 1 or t.shape[-1] <= 1:
+        return t
+    return t.contiguous()
+
+
+def _strides3(t, ref):
+    """(b, h, n) strides of t, or those of ref when t is None (then never dereferenced)."""
+    return tuple((t if t is not None else ref).stride()[:3])
+
+
+def _pad16(n):
+    return max(16, triton.next_power_of_2(max(n, 1)))
+
+
+def _plan(B, H, Hk, N, M, C, Cv, S, Sv, distance_aware, causal, dtype):
+    G = H // Hk
+    R = G * N
+    block_r = min(_pad16(R), MAX_BLOCK_R)
+    block_m = min(_pad16(M), MAX_BLOCK_M)
+    feats = 8 * C + (5 * C if distance_aware else 0) + S
+    scale = 1.0 / math.sqrt(feats)
+    return dict(
+        G=G, R=R, BLOCK_R=block_r, BLOCK_M=block_m, SINGLE_KV=M <= block_m,
+        FUSED=(M <= block_m) and (R <= block_r), scale=scale,
+        S_PAD=_pad16(S), SV_PAD=_pad16(Sv), HAS_S=int(S > 0), HAS_VS=int(Sv > 0),
+        DOT_PREC=FP32_DOT_PRECISION if dtype == torch.float32 else HALF_DOT_PRECISION,
+    )  # fmt: skip
+
+
+def _dims(q, k, v, qs, vs):
+    B, H, N, C, _ = q.shape
+    Hk, M = k.shape[1], k.shape[2]
+    Cv = v.shape[3]
+    S = 0 if qs is None else qs.shape[-1]
+    Sv = 0 if vs is None else vs.shape[-1]
+    return B, H, Hk, N, M, C, Cv, S, Sv
+
+
+def _forward(q, k, v, qs, ks, vs, distance_aware, causal):
+    B, H, Hk, N, M, C, Cv, S, Sv = _dims(q, k, v, qs, vs)
+    pl = _plan(B, H, Hk, N, M, C, Cv, S, Sv, distance_aware, causal, q.dtype)
+    dev = q.device
+    o = _empty((B, H, N, Cv, 16), q.dtype, dev)
+    os_ = None if vs is None else _empty((B, H, N, Sv), q.dtype, dev)
+    lse = _empty((B * Hk, pl["R"]), torch.float32, dev)
+    if B == 0 or N == 0 or H == 0:
+        return o, os_, lse, pl
+    if M == 0:  # softmax over no keys: the reference's einsum gives zeros
+        o.zero_()
+        if os_ is not None:
+            os_.zero_()
+        lse.fill_(float("-inf"))
+        return o, os_, lse, pl
+    R, br = pl["R"], pl["BLOCK_R"]
+
+    def grid(meta):
+        nv = 1 if pl["SINGLE_KV"] else triton.cdiv(Cv, meta["BLOCK_CV"])
+        return (B * Hk, triton.cdiv(R, br), nv)
+
+    _attn_fwd_kernel[grid](
+        q, k, v, qs if qs is not None else q, ks if ks is not None else k,
+        vs if vs is not None else v, o, os_ if os_ is not None else o, lse,
+        *q.stride()[:3], *k.stride()[:3], *v.stride()[:3],
+        *_strides3(qs, q), *_strides3(ks, k), *_strides3(vs, v),
+        *o.stride()[:3], *_strides3(os_, o),
+        Hk, pl["G"], N, R, M, C, Cv, S, Sv, pl["scale"] * LOG2E,
+        DA=bool(distance_aware), CAUSAL=bool(causal), HAS_S=pl["HAS_S"], HAS_VS=pl["HAS_VS"],
+        SINGLE_KV=pl["SINGLE_KV"], BLOCK_R=br, BLOCK_M=pl["BLOCK_M"], S_PAD=pl["S_PAD"],
+        SV_PAD=pl["SV_PAD"], DOT_PREC=pl["DOT_PREC"],
+    )  # fmt: skip
+    return o, os_, lse, pl
+
+
+def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal, pl):
+    B, H, Hk, N, M, C, Cv, S, Sv = _dims(q, k, v, qs, vs)
+    dev, dt = q.device, q.dtype
+    dq = _empty(q.shape, dt, dev)
+    dk = _empty(k.shape, dt, dev)
+    dv = _empty(v.shape, dt, dev)
+    dqs = None if qs is None else _empty(qs.shape, dt, dev)
+    dks = None if ks is None else _empty(ks.shape, dt, dev)
+    dvs = None if vs is None else _empty(vs.shape, dt, dev)
+    grads = (dq, dk, dv, dqs, dks, dvs)
+    if B == 0 or H == 0 or M == 0 or N == 0:
+        for g in grads:
+            if g is not None:
+                g.zero_()
+        return grads
+    R, br, bm = pl["R"], pl["BLOCK_R"], pl["BLOCK_M"]
+    fused = pl["FUSED"]
+    if fused:
+        p_buf = ds_buf = lse  # never dereferenced
+    else:
+        p_buf = _empty((B * Hk, R, M), torch.float32, dev)
+        ds_buf = _empty((B * Hk, R, M), torch.float32, dev)
+    if dos is None and vs is not None:
+        dos = torch.zeros_like(os_)
+    common = dict(
+        DA=bool(distance_aware), CAUSAL=bool(causal), HAS_S=pl["HAS_S"], HAS_VS=pl["HAS_VS"],
+        BLOCK_R=br, BLOCK_M=bm, S_PAD=pl["S_PAD"], SV_PAD=pl["SV_PAD"], DOT_PREC=pl["DOT_PREC"],
+    )  # fmt: skip
+    alt = lambda t, ref: t if t is not None else ref  # noqa: E731
+    _attn_bwd_kernel[(B * Hk, triton.cdiv(R, br))](
+        q, k, v, alt(qs, q), alt(ks, k), alt(vs, v), o, alt(os_, o), do, alt(dos, do), lse,
+        p_buf, ds_buf, dq, dk, dv, alt(dqs, dq), alt(dks, dk), alt(dvs, dv),
+        *q.stride()[:3], *k.stride()[:3], *v.stride()[:3],
+        *_strides3(qs, q), *_strides3(ks, k), *_strides3(vs, v),
+        *o.stride()[:3], *_strides3(os_, o), *do.stride()[:3], *_strides3(dos, do),
+        Hk, pl["G"], N, R, M, C, Cv, S, Sv, pl["scale"] * LOG2E, pl["scale"],
+        SINGLE_KV=pl["SINGLE_KV"], FUSED=fused, **common,
+    )  # fmt: skip
+    if fused:
+        return grads
+
+    def grid_kv(meta):
+        n = triton.cdiv(C, meta["BLOCK_C"]) + triton.cdiv(Cv, meta["BLOCK_CV"])
+        return (B * Hk, n + pl["HAS_S"] + pl["HAS_VS"], triton.cdiv(M, bm))
+
+    _attn_bwd_dkdv_kernel[grid_kv](
+        q, k, alt(qs, q), do, alt(dos, do), p_buf, ds_buf, dk, dv, alt(dks, dk), alt(dvs, dv),
+        *q.stride()[:3], *k.stride()[:3], *_strides3(qs, q),
+        *do.stride()[:3], *_strides3(dos, do),
+        Hk, pl["G"], N, R, M, C, Cv, S, Sv, **common,
+    )  # fmt: skip
+
+    def grid_q(meta):
+        return (B * Hk, triton.cdiv(C, meta["BLOCK_C"]) + pl["HAS_S"], triton.cdiv(R, br))
+
+    _attn_bwd_dq_kernel[grid_q](
+        q, k, alt(ks, k), ds_buf, dq, alt(dqs, dq),
+        *q.stride()[:3], *k.stride()[:3], *_strides3(ks, k),
+        Hk, pl["G"], N, R, M, C, Cv, S, Sv, **common,
+    )  # fmt: skip
+    return grads
+
+
+# ----------------------------------------------------------------------------------------------
+# autograd
+# ----------------------------------------------------------------------------------------------
+class _GeometricAttentionFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, q, k, v, qs, ks, vs, distance_aware, causal):
+        q, k, v = _mv_rows(q), _mv_rows(k), _mv_rows(v)
+        qs, ks, vs = _s_rows(qs), _s_rows(ks), _s_rows(vs)
+        o, os_, lse, pl = _forward(q, k, v, qs, ks, vs, distance_aware, causal)
+        ctx.save_for_backward(q, k, v, qs, ks, vs, o, os_, lse)
+        ctx.flags = (distance_aware, causal, pl)
+        return o, os_
+
+    @staticmethod
+    def backward(ctx, do, dos):
+        q, k, v, qs, ks, vs, o, os_, lse = ctx.saved_tensors
+        distance_aware, causal, pl = ctx.flags
+        do = _mv_rows(do)
+        dos = _s_rows(dos)
+        grads = _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal, pl)
+        return (*grads, None, None)
+
+
+# ----------------------------------------------------------------------------------------------
+# public function
+# ----------------------------------------------------------------------------------------------
+def _sdpa(q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware, causal):
+    """Build the features with torch and call ``scaled_dot_product_attention``."""
+    import torch.nn.functional as F
+
+    qf = attention_features(q_mv, q_s, distance_aware, is_query=True)
+    kf = attention_features(k_mv, k_s, distance_aware, is_query=False)
+    b, hk, m, cv, _ = v_mv.shape
+    v = v_mv.flatten(-2)
+    if v_s is not None:
+        v = torch.cat([v, v_s], dim=-1)
+    h = q_mv.shape[1]
+    if hk != h:  # multi-query: a broadcast view, no copy
+        kf = kf.expand(-1, h, -1, -1)
+        v = v.expand(-1, h, -1, -1)
+    out = F.scaled_dot_product_attention(
+        qf, kf, v, is_causal=causal, scale=1.0 / math.sqrt(qf.shape[-1])
+    )
+    out_mv = out[..., : cv * 16].unflatten(-1, (cv, 16))
+    out_s = None if v_s is None else out[..., cv * 16 :]
+    return out_mv, out_s
+
+
+def _auto_impl(info: dict) -> str:
+    for pred, impl in AUTO_TABLE:
+        if pred(info):
+            return impl
+    return "triton"
+
+
+def _validate(q_mv, k_mv, v_mv, q_s, k_s, v_s):
+    if (q_s is None) != (k_s is None):
+        raise ValueError("q_s and k_s must both be given or both be None")
+    for name, t in (("q_mv", q_mv), ("k_mv", k_mv), ("v_mv", v_mv)):
+        if t.ndim != 5 or t.shape[-1] != 16:
+            raise ValueError(f"{name} must have shape (B, H, N, C, 16), got {tuple(t.shape)}")
+    B, H, N, C, _ = q_mv.shape
+    _, Hk, M, Ck, _ = k_mv.shape
+    if k_mv.shape[0] != B or Ck != C:
+        raise ValueError(f"k_mv {tuple(k_mv.shape)} does not match q_mv {tuple(q_mv.shape)}")
+    if Hk not in (1, H):
+        raise ValueError(f"k_mv must have 1 or {H} heads, got {Hk}")
+    if v_mv.shape[:3] != k_mv.shape[:3]:
+        raise ValueError(f"v_mv {tuple(v_mv.shape)} does not match k_mv {tuple(k_mv.shape)}")
+    if q_s is not None:
+        if q_s.shape[:3] != (B, H, N) or k_s.shape[:3] != (B, Hk, M):
+            raise ValueError(f"q_s {tuple(q_s.shape)} / k_s {tuple(k_s.shape)} do not match")
+        if q_s.shape[-1] != k_s.shape[-1]:
+            raise ValueError("q_s and k_s must have the same number of channels")
+    if v_s is not None and v_s.shape[:3] != (B, Hk, M):
+        raise ValueError(f"v_s {tuple(v_s.shape)} does not match k_mv {tuple(k_mv.shape)}")
+    tensors = [t for t in (q_mv, k_mv, v_mv, q_s, k_s, v_s) if t is not None]
+    if len({t.dtype for t in tensors}) != 1 or len({t.device for t in tensors}) != 1:
+        raise ValueError("all inputs must share one dtype and device")
+
+
+def geometric_attention(
+    q_mv: torch.Tensor,
+    k_mv: torch.Tensor,
+    v_mv: torch.Tensor,
+    q_s: torch.Tensor | None = None,
+    k_s: torch.Tensor | None = None,
+    v_s: torch.Tensor | None = None,
+    distance_aware: bool = False,
+    causal: bool = False,
+    impl: str = "triton",
+):
+    """GATr multivector attention (fused Triton flash attention, or features + torch SDPA).
+
+    Same math as ``hpga_fast.pga.layers.geometric_attention``.
+
+    Parameters
+    ----------
+    q_mv : (B, H, N, C, 16)
+    k_mv : (B, Hk, M, C, 16), Hk in {1, H} (Hk = 1: multi-query)
+    v_mv : (B, Hk, M, Cv, 16)
+    q_s, k_s : (B, H, N, S) and (B, Hk, M, S), or both None
+    v_s : (B, Hk, M, Sv) or None
+    distance_aware : add −‖q·k₀ − k·q₀‖² per channel to the logits
+    causal : key m is visible to query n iff m ≤ n
+    impl : "triton" (fused kernel), "sdpa" (torch features + scaled_dot_product_attention) or
+        "auto" (first matching rule of ``AUTO_TABLE``, else "triton")
+
+    Returns
+    -------
+    out_mv : (B, H, N, Cv, 16); out_s : (B, H, N, Sv) or None. Dtype of the inputs (float32,
+    bfloat16 or float16; accumulation in float32).
+    """
+    _validate(q_mv, k_mv, v_mv, q_s, k_s, v_s)
+    if impl == "auto":
+        B, H, Hk, N, M, C, Cv, S, Sv = _dims(q_mv, k_mv, v_mv, q_s, v_s)
+        impl = _auto_impl(
+            dict(B=B, H=H, Hk=Hk, N=N, M=M, C=C, Cv=Cv, S=S, Sv=Sv, dtype=q_mv.dtype,
+                 distance_aware=bool(distance_aware), causal=bool(causal))
+        )  # fmt: skip
+    if impl == "sdpa":
+        return _sdpa(q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware, causal)
+    if impl != "triton":
+        raise ValueError(f"impl must be 'triton', 'sdpa' or 'auto', got {impl!r}")
+    if q_mv.dtype not in (torch.float32, torch.bfloat16, torch.float16):
+        raise TypeError(f"triton geometric_attention supports fp32/bf16/fp16, got {q_mv.dtype}")
+    return _GeometricAttentionFn.apply(q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware, causal)
