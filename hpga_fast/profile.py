@@ -1,0 +1,388 @@
+"""Profiling entry point: ``python -m hpga_fast.profile {kernels,model,convergence} ...``.
+
+``kernels``: every PGA op, forward and forward+backward, at hPGA-DP and large shapes, for each
+backend: median ms (CUDA events through ``triton.testing.do_bench``), speedup over ``reference``,
+achieved GB/s against the card's measured copy bandwidth, peak memory. Also the whole ``PGATr``
+(4 blocks, 16 multivector + 32 scalar channels). Results: ``profiling/kernels-<card>.json`` and a
+markdown table in ``profiling/README.md``.
+
+``model`` and ``convergence`` live in ``hpga_fast.profiling`` (policy-level profiling).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import pathlib
+import re
+import sys
+import tempfile
+from collections.abc import Callable
+
+import torch
+
+import hpga_fast
+from hpga_fast import ops
+
+log = logging.getLogger("hpga_fast.profile")
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+PROFILING = ROOT / "profiling"
+
+
+def card_name() -> str:
+    if not torch.cuda.is_available():
+        return "cpu"
+    name = torch.cuda.get_device_name().lower()
+    for key in ("h200", "h100", "a100", "l40s", "4090"):
+        if key in name:
+            return key
+    return re.sub(r"[^a-z0-9]+", "-", name).strip("-")
+
+
+def atomic_write(path: pathlib.Path, text: str) -> None:
+    """Write via a temp file in the same folder and rename, so readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _bench(fn: Callable[[], object], warmup_ms: int = 25, rep_ms: int = 100) -> float:
+    """Median milliseconds of ``fn`` (CUDA events on GPU; perf_counter with sync on CPU)."""
+    if torch.cuda.is_available():
+        import triton.testing
+
+        return float(
+            triton.testing.do_bench(fn, warmup=warmup_ms, rep=rep_ms, return_mode="median")
+        )
+    import statistics
+    import time
+
+    fn()
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def copy_bandwidth_gbs(nbytes: int = 1 << 30) -> float:
+    """Device-to-device copy bandwidth (bytes read + bytes written per second), in GB/s."""
+    if not torch.cuda.is_available():
+        return float("nan")
+    src = torch.empty(nbytes // 4, dtype=torch.float32, device="cuda").uniform_()
+    dst = torch.empty_like(src)
+    ms = _bench(lambda: dst.copy_(src))
+    return 2 * nbytes / ms / 1e6
+
+
+@dataclasses.dataclass
+class Case:
+    """One benchmark: ``make()`` returns (positional args, kwargs); ``op`` is the ops function."""
+
+    op: str
+    shape: str
+    make: Callable[[], tuple[list, dict]]
+    fn: Callable[..., object]
+
+
+def _mv(*shape, dtype, device, grad=True):
+    return torch.randn(*shape, 16, dtype=dtype, device=device).requires_grad_(grad)
+
+
+def _p(*shape, dtype, device, scale=0.1):
+    return (torch.randn(*shape, dtype=dtype, device=device) * scale).requires_grad_()
+
+
+def kernel_cases(dtype: torch.dtype, device: str, large: bool = True) -> list[Case]:
+    """The op × shape grid of issue 3: hPGA-DP shapes (256 × 16 tokens × 16/32 channels) and large
+    shapes (4096 × 16 tokens × 64 channels)."""
+    kw = dict(dtype=dtype, device=device)
+    shapes = [("hpga-256x16x16", 256, 16, 16), ("hpga-256x16x32", 256, 16, 32)]
+    if large:
+        shapes.append(("large-4096x16x64", 4096, 16, 64))
+    cases = []
+    for tag, b, t, c in shapes:
+        cases += [
+            Case("geometric_product", tag,
+                 lambda b=b, t=t, c=c: ([_mv(b, t, c, **kw), _mv(b, t, c, **kw)], {}),
+                 ops.geometric_product),
+            Case("join", tag,
+                 lambda b=b, t=t, c=c: (
+                     [_mv(b, t, c, **kw), _mv(b, t, c, **kw), _mv(b, 1, 1, **kw)], {}),
+                 ops.join),
+            Case("equi_linear", tag,
+                 lambda b=b, t=t, c=c: (
+                     [_mv(b, t, c, **kw), _p(c, c, 9, **kw), _p(c, **kw)], {}),
+                 ops.equi_linear),
+            Case("equi_linear_mixed", tag,
+                 lambda b=b, t=t, c=c: (
+                     [_mv(b, t, c, **kw), _p(b, t, 2 * c, **kw, scale=1.0), _p(c, c, 9, **kw),
+                      _p(c, **kw), _p(c, 2 * c, **kw), _p(2 * c, c, **kw),
+                      _p(2 * c, 2 * c, **kw), _p(2 * c, **kw)], {}),
+                 ops.equi_linear_mixed),
+            Case("equi_layer_norm", tag,
+                 lambda b=b, t=t, c=c: ([_mv(b, t, c, **kw), _p(b, t, 2 * c, **kw)], {}),
+                 ops.equi_layer_norm),
+            Case("gated_gelu", tag,
+                 lambda b=b, t=t, c=c: ([_mv(b, t, c, **kw), _p(b, t, 2 * c, **kw)], {}),
+                 ops.gated_gelu),
+            Case("geometric_bilinear", tag,
+                 lambda b=b, t=t, c=c: (
+                     [_mv(b, t, c, **kw), None, _p(4 * max(1, c // 2), c, 9, **kw),
+                      _mv(b, 1, **kw)], {}),
+                 ops.geometric_bilinear),
+            Case("geometric_attention", tag,
+                 lambda b=b, t=t, c=c: (
+                     [_mv(b, 4, t, c // 4, **kw), _mv(b, 4, t, c // 4, **kw),
+                      _mv(b, 4, t, c // 4, **kw), _p(b, 4, t, 8, **kw, scale=1.0),
+                      _p(b, 4, t, 8, **kw, scale=1.0), _p(b, 4, t, 8, **kw, scale=1.0)],
+                     {"distance_aware": True}),
+                 ops.geometric_attention),
+        ]  # fmt: skip
+    return cases
+
+
+def _tensors(obj) -> list[torch.Tensor]:
+    if isinstance(obj, torch.Tensor):
+        return [obj]
+    if isinstance(obj, (list, tuple)):
+        return [t for o in obj for t in _tensors(o)]
+    return []
+
+
+def _fwd_bwd(fn, args, kwargs, grads):
+    def run():
+        out = [o for o in _tensors(fn(*args, **kwargs))]
+        leaves = [a for a in _tensors(args) if a.requires_grad]
+        torch.autograd.grad(out, leaves, grads, allow_unused=True)
+
+    return run
+
+
+def _peak_mb(run) -> float:
+    if not torch.cuda.is_available():
+        return float("nan")
+    torch.cuda.synchronize()
+    base = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    run()
+    torch.cuda.synchronize()
+    return (torch.cuda.max_memory_allocated() - base) / 2**20
+
+
+def bench_case(case: Case, backend: str) -> dict:
+    args, kwargs = case.make()
+    nbytes_in = sum(t.numel() * t.element_size() for t in _tensors(args))
+    with hpga_fast.backend(backend):
+        outs = _tensors(case.fn(*args, **kwargs))
+        grads = [torch.randn_like(o) for o in outs]
+        nbytes_out = sum(o.numel() * o.element_size() for o in outs)
+        fwd = lambda: case.fn(*args, **kwargs)  # noqa: E731
+        fb = _fwd_bwd(case.fn, args, kwargs, grads)
+        ms_f = _bench(fwd)
+        ms_fb = _bench(fb)
+        peak = _peak_mb(fb)
+    # Bytes floors: forward reads inputs and writes outputs once; forward+backward additionally
+    # reads the output grads and writes one grad per input.
+    floor_f = nbytes_in + nbytes_out
+    floor_fb = floor_f + nbytes_out + nbytes_in
+    return {
+        "op": case.op,
+        "shape": case.shape,
+        "backend": backend,
+        "fwd_ms": ms_f,
+        "fwd_bwd_ms": ms_fb,
+        "fwd_gbs": floor_f / ms_f / 1e6,
+        "fwd_bwd_gbs": floor_fb / ms_fb / 1e6,
+        "peak_mem_mb": peak,
+        "bytes_fwd": floor_f,
+        "bytes_fwd_bwd": floor_fb,
+    }
+
+
+def pgatr_case(dtype, device, batch=256, tokens=16):
+    net = hpga_fast.nn.PGATr(16, 16, 16, 4, 32, 32, 32, num_heads=4).to(device=device, dtype=dtype)
+    mv = torch.randn(batch, tokens, 16, 16, dtype=dtype, device=device)
+    s = torch.randn(batch, tokens, 32, dtype=dtype, device=device)
+
+    def run():
+        out_mv, out_s = net(mv, s)
+        (out_mv.square().mean() + out_s.square().mean()).backward()
+
+    return net, run
+
+
+def count_kernel_launches(run) -> int | None:
+    if not torch.cuda.is_available():
+        return None
+    from torch.profiler import ProfilerActivity, profile
+
+    run()
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        run()
+        torch.cuda.synchronize()
+    return sum(e.count for e in prof.key_averages() if e.device_type.name == "CUDA")
+
+
+def bench_pgatr(backend: str, dtype, device) -> dict:
+    import hpga_fast.nn  # noqa: F401  (module attribute used in pgatr_case)
+
+    with hpga_fast.backend(backend):
+        net, run = pgatr_case(dtype, device)
+        run()
+        ms = _bench(run)
+        peak = _peak_mb(run)
+        launches = count_kernel_launches(run)
+    return {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": backend,
+            "fwd_bwd_ms": ms, "peak_mem_mb": peak, "kernel_launches": launches}  # fmt: skip
+
+
+def run_kernels(args) -> dict:
+    import hpga_fast.nn  # noqa: F401
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[args.dtype]
+    backends = args.backends.split(",")
+    for b in backends:
+        if b not in ops.BACKENDS:
+            raise ValueError(f"unknown backend {b!r} in --backends; choose from {ops.BACKENDS}")
+    ops_filter = set(args.ops.split(",")) if args.ops else None
+    bw = copy_bandwidth_gbs()
+    log.info("card %s, copy bandwidth %.0f GB/s", card_name(), bw)
+    rows = []
+    cases = [c for c in kernel_cases(dtype, device, large=not args.small)
+             if ops_filter is None or c.op in ops_filter]  # fmt: skip
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    it = [(c, b) for c in cases for b in backends]
+    for case, b in tqdm(it, desc="kernels") if tqdm else it:
+        try:
+            row = bench_case(case, b)
+        except Exception as exc:  # report, keep going: one failing variant must not hide the rest
+            log.error("%s %s %s failed: %s", case.op, case.shape, b, exc)
+            row = {"op": case.op, "shape": case.shape, "backend": b, "error": repr(exc)[:300]}
+        rows.append(row)
+        torch.cuda.empty_cache() if torch.cuda.is_available() else None
+    if not args.small and (ops_filter is None or "PGATr" in ops_filter):
+        for b in backends:
+            try:
+                rows.append(bench_pgatr(b, dtype, device))
+            except Exception as exc:
+                log.error("PGATr %s failed: %s", b, exc)
+                rows.append({"op": "PGATr(4 blocks, 16mv+32s)", "backend": b, "error": repr(exc)})
+    # speedups relative to reference of the same op/shape
+    ref = {(r["op"], r.get("shape")): r for r in rows if r["backend"] == "reference"}
+    for r in rows:
+        base = ref.get((r["op"], r.get("shape")))
+        if base and "error" not in r and "error" not in base:
+            for k in ("fwd_ms", "fwd_bwd_ms"):
+                if k in r and k in base:
+                    r[f"speedup_{k}"] = base[k] / r[k]
+            if "fwd_gbs" in r and bw == bw:
+                r["fwd_pct_copy_bw"] = 100 * r["fwd_gbs"] / bw
+    import triton  # noqa: F401  (version recorded; only reached on GPU hosts or with triton)
+
+    return {
+        "card": card_name(),
+        "device_name": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
+        "torch": torch.__version__,
+        "triton": sys.modules["triton"].__version__,
+        "dtype": args.dtype,
+        "command": "python -m hpga_fast.profile " + " ".join(args.argv),
+        "copy_bandwidth_gbs": bw,
+        "rows": rows,
+    }
+
+
+def markdown_table(result: dict) -> str:
+    head = (
+        f"Card: {result['device_name']} · torch {result['torch']} · triton {result['triton']} · "
+        f"{result['dtype']} · copy bandwidth {result['copy_bandwidth_gbs']:.0f} GB/s\n"
+        f"Command: `{result['command']}`\n\n"
+        "| op | shape | backend | fwd ms | fwd+bwd ms | speedup fwd+bwd | fwd GB/s | % copy BW "
+        "| peak MB |\n|---|---|---|---|---|---|---|---|---|\n"
+    )
+
+    def f(x, fmt="{:.3f}"):
+        return "" if x is None or x != x else fmt.format(x)
+
+    lines = []
+    for r in result["rows"]:
+        if "error" in r:
+            lines.append(f"| {r['op']} | {r.get('shape', '')} | {r['backend']} | error | | | | | |")
+            continue
+        lines.append(
+            f"| {r['op']} | {r.get('shape', '')} | {r['backend']} | {f(r.get('fwd_ms'))} | "
+            f"{f(r.get('fwd_bwd_ms'))} | {f(r.get('speedup_fwd_bwd_ms'), '{:.1f}×')} | "
+            f"{f(r.get('fwd_gbs'), '{:.0f}')} | {f(r.get('fwd_pct_copy_bw'), '{:.0f}%')} | "
+            f"{f(r.get('peak_mem_mb'), '{:.0f}')} |"
+        )
+    return head + "\n".join(lines) + "\n"
+
+
+def update_readme_section(section: str, body: str, readme: pathlib.Path | None = None) -> None:
+    """Replace the block between ``<!-- section:start -->`` and ``<!-- section:end -->``."""
+    readme = readme or PROFILING / "README.md"
+    text = readme.read_text() if readme.exists() else "# Profiling results\n"
+    start, end = f"<!-- {section}:start -->", f"<!-- {section}:end -->"
+    block = f"{start}\n{body}{end}"
+    if start in text and end in text:
+        text = text[: text.index(start)] + block + text[text.index(end) + len(end) :]
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    atomic_write(readme, text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(prog="python -m hpga_fast.profile", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    k = sub.add_parser("kernels", help="benchmark every PGA op per backend")
+    k.add_argument("--backends", default="reference,compile,triton")
+    k.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
+    k.add_argument("--ops", default="", help="comma list of ops (default all, 'PGATr' included)")
+    k.add_argument("--small", action="store_true", help="hPGA-DP shapes only, no PGATr")
+    k.add_argument("--out", default=None, help="json path (default profiling/kernels-<card>.json)")
+    k.add_argument("--no-readme", action="store_true", help="do not update profiling/README.md")
+    sub.add_parser("model", help="policy-level profiling (see hpga_fast.profiling)", add_help=False)
+    sub.add_parser("convergence", help="plots from run dirs (see hpga_fast.profiling)",
+                   add_help=False)  # fmt: skip
+    args, rest = p.parse_known_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if args.cmd in ("model", "convergence"):
+        from hpga_fast import profiling
+
+        return profiling.main([args.cmd, *rest])
+    if rest:
+        p.error(f"unrecognized arguments: {' '.join(rest)}")
+    args.argv = argv
+    result = run_kernels(args)
+    suffix = "" if args.dtype == "fp32" else f"-{args.dtype}"
+    out = (
+        pathlib.Path(args.out) if args.out else PROFILING / f"kernels-{result['card']}{suffix}.json"
+    )
+    atomic_write(out, json.dumps(result, indent=1))
+    table = markdown_table(result)
+    log.info("wrote %s\n%s", out, table)
+    if not args.no_readme:
+        update_readme_section(f"kernels-{result['card']}{suffix}", table)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
