@@ -6,6 +6,7 @@ signature of its reference in ``hpga_fast.pga`` (functional/layers) and is check
 ``tests/kernels/``. Triton is imported only here, never by ``import hpga_fast``.
 """
 
+from .attention import geometric_attention
 from .equi_linear import equi_linear, equi_linear_mixed
 from .geometric_product import geometric_product
 from .inner_product import inner_product
@@ -13,6 +14,7 @@ from .join import join
 from .outer_product import outer_product
 
 __all__: list[str] = [
+    "geometric_attention",
     "equi_linear",
     "equi_linear_mixed",
     "geometric_product",
