@@ -8,15 +8,19 @@ signature of its reference in ``hpga_fast.pga`` (functional/layers) and is check
 
 from .attention import geometric_attention
 from .equi_linear import equi_linear, equi_linear_mixed
+from .gated_gelu import gated_gelu
 from .geometric_product import geometric_product
 from .inner_product import inner_product
 from .join import join
+from .layer_norm import equi_layer_norm
 from .outer_product import outer_product
 
 __all__: list[str] = [
     "geometric_attention",
     "equi_linear",
+    "equi_layer_norm",
     "equi_linear_mixed",
+    "gated_gelu",
     "geometric_product",
     "inner_product",
     "join",

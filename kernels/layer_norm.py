@@ -1,0 +1,289 @@
+"""EquiLayerNorm: multivector norm and the scalar channels' layer norm in one launch.
+
+``y = x / sqrt(clamp(mean_c <x_c, x_c>, eps))`` per item (the C·16 values of one row), where
+``<·,·>`` sums the 8 components without e0 (``INNER_PRODUCT_INDICES``); scalars ``s (..., S)`` get
+``F.layer_norm`` without affine parameters (eps 1e-5), rows handled by the same programs.
+
+One pass per row group: each program loads a (BLOCK_M rows, C·16) register tile, reduces it in fp32
+and writes the scaled tile, so x is read once and y written once. The backward recomputes the
+statistics from x (nothing but the inputs is saved):
+
+    r = clamp(q, eps)^(-1/2),  q = (1/C) Σ_ip x²
+    dx = r·dy − [q ≥ eps] · (r³ / C) · (Σ_all dy·x) · x · ip_mask
+    ds = rstd · (dy − mean(dy) − ŝ · mean(dy·ŝ)),  ŝ = (s − mean) · rstd
+
+Bytes-moved floor (fp32): forward 8·M·(16C + S) bytes, backward 12·M·(16C + S) (reads x, dy, writes
+dx). hPGA shape 4096 rows × (16·16 + 32): 9.4 MB fwd; large 65536 rows × 16·64: 537 MB fwd.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import triton
+import triton.language as tl
+
+from hpga_fast.pga import tables
+from hpga_fast.pga.layers import NORM_EPS
+
+# ---------------------------------------------------------------------------------------------
+# Constants
+# ---------------------------------------------------------------------------------------------
+
+_INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
+# Bit i set <=> component i enters the invariant inner product (derived, not typed in).
+_IP_MASK = sum(1 << i for i in tables.INNER_PRODUCT_INDICES)
+_SCALAR_LN_EPS = 1e-5  # F.layer_norm's default, which the reference uses
+_MAX_ROW = 1 << 16  # widest row (C·16 values) held in one register tile
+_POISON = False  # test hook: fill allocated outputs with NaN before the launch
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _ip_weight(cols, IP_MASK: tl.constexpr):
+    """1.0 where column ``cols`` (of a flattened (C, 16) row) is an inner-product component."""
+    comp = cols % 16
+    return ((IP_MASK >> comp) & 1).to(tl.float32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward kernel
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _ln_fwd_kernel(
+    x_ptr, y_ptr, s_ptr, so_ptr,
+    M, CK, S,
+    stride_xm, stride_ym, stride_sm, stride_som,
+    inv_c, eps, s_eps,
+    IP_MASK: tl.constexpr, HAS_S: tl.constexpr,
+    BLOCK_M: tl.constexpr, BLOCK_CK: tl.constexpr, BLOCK_S: tl.constexpr,
+):
+    pid = tl.program_id(0)
+    rows = pid * BLOCK_M + tl.arange(0, BLOCK_M)
+    row_ok = rows < M
+    rows64 = rows.to(tl.int64)
+    cols = tl.arange(0, BLOCK_CK)
+    mask = row_ok[:, None] & (cols < CK)[None, :]
+    x = tl.load(x_ptr + rows64[:, None] * stride_xm + cols[None, :], mask=mask, other=0.0)
+    xf = x.to(tl.float32)
+    w = _ip_weight(cols, IP_MASK)
+    q = tl.sum(xf * xf * w[None, :], axis=1) * inv_c
+    r = 1.0 / tl.sqrt(tl.maximum(q, eps))
+    y = xf * r[:, None]
+    tl.store(y_ptr + rows64[:, None] * stride_ym + cols[None, :], y.to(y_ptr.dtype.element_ty),
+             mask=mask)
+    if HAS_S:
+        sc = tl.arange(0, BLOCK_S)
+        smask = row_ok[:, None] & (sc < S)[None, :]
+        s = tl.load(s_ptr + rows64[:, None] * stride_sm + sc[None, :], mask=smask,
+                    other=0.0).to(tl.float32)
+        mean = tl.sum(s, axis=1) / S
+        d = tl.where(smask, s - mean[:, None], 0.0)
+        var = tl.sum(d * d, axis=1) / S
+        rstd = 1.0 / tl.sqrt(var + s_eps)
+        so = d * rstd[:, None]
+        tl.store(so_ptr + rows64[:, None] * stride_som + sc[None, :],
+                 so.to(so_ptr.dtype.element_ty), mask=smask)
+
+
+# ---------------------------------------------------------------------------------------------
+# Backward kernel
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _ln_bwd_kernel(
+    x_ptr, dy_ptr, dx_ptr, s_ptr, dso_ptr, ds_ptr,
+    M, CK, S,
+    stride_xm, stride_dym, stride_dyk, stride_dxm,
+    stride_sm, stride_dsom, stride_dsok, stride_dsm,
+    inv_c, eps, s_eps,
+    IP_MASK: tl.constexpr, HAS_DY: tl.constexpr, HAS_S: tl.constexpr,
+    BLOCK_M: tl.constexpr, BLOCK_CK: tl.constexpr, BLOCK_S: tl.constexpr,
+):
+    pid = tl.program_id(0)
+    rows = pid * BLOCK_M + tl.arange(0, BLOCK_M)
+    row_ok = rows < M
+    rows64 = rows.to(tl.int64)
+    if HAS_DY:
+        cols = tl.arange(0, BLOCK_CK)
+        mask = row_ok[:, None] & (cols < CK)[None, :]
+        xf = tl.load(x_ptr + rows64[:, None] * stride_xm + cols[None, :], mask=mask,
+                     other=0.0).to(tl.float32)
+        dy = tl.load(dy_ptr + rows64[:, None] * stride_dym + cols[None, :] * stride_dyk,
+                     mask=mask, other=0.0).to(tl.float32)
+        w = _ip_weight(cols, IP_MASK)
+        q = tl.sum(xf * xf * w[None, :], axis=1) * inv_c
+        r = 1.0 / tl.sqrt(tl.maximum(q, eps))
+        dot = tl.sum(dy * xf, axis=1)
+        # d r / d q = -r³/2 where the clamp is inactive, d q / d x = 2 x w / C
+        coef = tl.where(q >= eps, r * r * r * dot * inv_c, 0.0)
+        dx = dy * r[:, None] - (coef[:, None] * w[None, :]) * xf
+        tl.store(dx_ptr + rows64[:, None] * stride_dxm + cols[None, :],
+                 dx.to(dx_ptr.dtype.element_ty), mask=mask)
+    if HAS_S:
+        sc = tl.arange(0, BLOCK_S)
+        smask = row_ok[:, None] & (sc < S)[None, :]
+        s = tl.load(s_ptr + rows64[:, None] * stride_sm + sc[None, :], mask=smask,
+                    other=0.0).to(tl.float32)
+        g = tl.load(dso_ptr + rows64[:, None] * stride_dsom + sc[None, :] * stride_dsok,
+                    mask=smask, other=0.0).to(tl.float32)
+        mean = tl.sum(s, axis=1) / S
+        d = tl.where(smask, s - mean[:, None], 0.0)
+        var = tl.sum(d * d, axis=1) / S
+        rstd = 1.0 / tl.sqrt(var + s_eps)
+        sh = d * rstd[:, None]
+        mg = tl.sum(g, axis=1) / S
+        mgs = tl.sum(g * sh, axis=1) / S
+        ds = rstd[:, None] * (g - mg[:, None] - sh * mgs[:, None])
+        tl.store(ds_ptr + rows64[:, None] * stride_dsm + sc[None, :],
+                 ds.to(ds_ptr.dtype.element_ty), mask=smask)
+
+
+# ---------------------------------------------------------------------------------------------
+# Launchers
+# ---------------------------------------------------------------------------------------------
+
+
+def _empty(shape, like):
+    out = torch.empty(shape, device=like.device, dtype=like.dtype)
+    if _POISON:
+        out.fill_(float("nan"))
+    return out
+
+
+def _rows_2d(t: torch.Tensor, m: int, n: int) -> torch.Tensor:
+    """(M, n) view of t with unit column stride (copies only if the layout needs it)."""
+    t2 = t.reshape(m, n)
+    if n > 1 and t2.stride(1) != 1:
+        t2 = t2.contiguous()
+    return t2
+
+
+def _tiles(ck: int, s: int):
+    block_ck = triton.next_power_of_2(max(ck, 1))
+    block_s = triton.next_power_of_2(max(s, 1))
+    width = max(block_ck, block_s)
+    # ~4K fp32 values per program: enough bytes in flight per SM, few registers per thread.
+    block_m = max(1, min(64, 4096 // width))
+    num_warps = 4 if block_m * width <= 4096 else 8 if block_m * width <= 16384 else 16
+    return block_m, block_ck, block_s, num_warps
+
+
+def _launch_fwd(x2, s2, c, eps):
+    m, ck = x2.shape
+    ns = 0 if s2 is None else s2.shape[1]
+    y = _empty((m, ck), x2)
+    so = None if s2 is None else _empty((m, ns), s2)
+    if m == 0:
+        return y, so
+    bm, bck, bs, nw = _tiles(ck, ns)
+    s_ = s2 if s2 is not None else x2
+    so_ = so if so is not None else y
+    _ln_fwd_kernel[(triton.cdiv(m, bm),)](
+        x2, y, s_, so_, m, ck, ns,
+        x2.stride(0), y.stride(0), s_.stride(0), so_.stride(0),
+        1.0 / c, eps, _SCALAR_LN_EPS,
+        IP_MASK=_IP_MASK, HAS_S=s2 is not None,
+        BLOCK_M=bm, BLOCK_CK=bck, BLOCK_S=bs, num_warps=nw,
+    )
+    return y, so
+
+
+def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s):
+    m, ck = x2.shape
+    ns = 0 if s2 is None else s2.shape[1]
+    has_dy = need_x and dy is not None
+    has_s = need_s and dso is not None and s2 is not None
+    dx = _empty((m, ck), x2) if has_dy else None
+    ds = _empty((m, ns), s2) if has_s else None
+    if m == 0 or not (has_dy or has_s):
+        return dx, ds
+    bm, bck, bs, nw = _tiles(ck, ns)
+    dy_ = dy if has_dy else x2
+    dx_ = dx if has_dy else x2
+    s_ = s2 if has_s else x2
+    dso_ = dso if has_s else x2
+    ds_ = ds if has_s else x2
+    _ln_bwd_kernel[(triton.cdiv(m, bm),)](
+        x2, dy_, dx_, s_, dso_, ds_, m, ck, ns,
+        x2.stride(0), dy_.stride(0), dy_.stride(1), dx_.stride(0),
+        s_.stride(0), dso_.stride(0), dso_.stride(1), ds_.stride(0),
+        1.0 / c, eps, _SCALAR_LN_EPS,
+        IP_MASK=_IP_MASK, HAS_DY=has_dy, HAS_S=has_s,
+        BLOCK_M=bm, BLOCK_CK=bck, BLOCK_S=bs, num_warps=nw,
+    )
+    return dx, ds
+
+
+# ---------------------------------------------------------------------------------------------
+# autograd.Function
+# ---------------------------------------------------------------------------------------------
+
+
+class _EquiLayerNorm(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x2, s2, c, eps):
+        ctx.set_materialize_grads(False)
+        y, so = _launch_fwd(x2, s2, c, eps)
+        ctx.save_for_backward(x2, s2)
+        ctx.c, ctx.eps = c, eps
+        return y, so
+
+    @staticmethod
+    def backward(ctx, dy, dso):
+        x2, s2 = ctx.saved_tensors
+        need_x, need_s = ctx.needs_input_grad[:2]
+        dx, ds = _launch_bwd(x2, dy, s2, dso, ctx.c, ctx.eps, need_x, need_s)
+        if need_x and dx is None:
+            dx = torch.zeros_like(x2)
+        if need_s and ds is None and s2 is not None:
+            ds = torch.zeros_like(s2)
+        return dx, ds, None, None
+
+
+# ---------------------------------------------------------------------------------------------
+# Public function
+# ---------------------------------------------------------------------------------------------
+
+
+def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS):
+    """E(3)-equivariant layer norm (``hpga_fast.pga.layers.equi_layer_norm``).
+
+    Parameters
+    ----------
+    x : (..., C, 16), fp32 / bf16 / fp16
+    s : (..., S) or None, same leading dims as x (its own dtype)
+    eps : lower clamp of the mean squared norm (GATr: 0.01)
+
+    Returns
+    -------
+    x_normed : (..., C, 16) in x.dtype; s_normed : (..., S) or None (plain layer norm, no affine)
+    """
+    if not isinstance(x, torch.Tensor) or x.ndim < 2 or x.shape[-1] != 16:
+        raise ValueError(f"x must have shape (..., C, 16), got {tuple(getattr(x, 'shape', ()))}")
+    lead, c = x.shape[:-2], x.shape[-2]
+    if c * 16 > _MAX_ROW:
+        raise ValueError(f"equi_layer_norm holds a row in registers: C·16 ≤ {_MAX_ROW}, got C={c}")
+    m = 1
+    for d in lead:
+        m *= d
+    x2 = _rows_2d(x, m, c * 16)
+    s2 = None
+    if s is not None:
+        if tuple(s.shape[:-1]) != tuple(lead):
+            raise ValueError(f"s must have shape {tuple(lead)} + (S,), got {tuple(s.shape)}")
+        if s.shape[-1] > _MAX_ROW:
+            raise ValueError(f"S ≤ {_MAX_ROW} required, got {s.shape[-1]}")
+        s2 = _rows_2d(s, m, s.shape[-1])
+    if c == 0:
+        raise ValueError("x needs at least one channel")
+    y, so = _EquiLayerNorm.apply(x2, s2, c, float(eps))
+    return y.reshape(x.shape), None if so is None else so.reshape(s.shape)
