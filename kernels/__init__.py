@@ -9,6 +9,7 @@ signature of its reference in ``hpga_fast.pga`` (functional/layers) and is check
 from .attention import geometric_attention
 from .equi_linear import equi_linear, equi_linear_mixed
 from .gated_gelu import gated_gelu
+from .geometric_bilinear import geometric_bilinear
 from .geometric_product import geometric_product
 from .inner_product import inner_product
 from .join import join
@@ -21,6 +22,7 @@ __all__: list[str] = [
     "equi_layer_norm",
     "equi_linear_mixed",
     "gated_gelu",
+    "geometric_bilinear",
     "geometric_product",
     "inner_product",
     "join",

@@ -1,0 +1,536 @@
+"""GeometricBilinear: four equivariant projections, gp of the first two, join of the last two.
+
+``z = equi_linear_mixed(x, s, coeffs, bias, w_s2mv)`` (4h channels) is one GEMM on the folded
+weight ``W (16·in + in_s, 16·4h)`` of `kernels._fold` (cached per weight version); then
+``out[c] = gp(z[c], z[h + c])`` for c < h and ``out[h + c] = r · join(z[2h + c], z[3h + c])``.
+
+Pair order. Output channel c2 ∈ [0, 2h) multiplies z channels ``lo(c2) = c2 + h·[c2 ≥ h]`` and
+``lo(c2) + h``. The kernels compute this index arithmetically, so W and z stay in the natural
+(fold) column order and no permuted copy of the weight is needed.
+
+Two forward paths (``fused=`` per call, default `FUSED`, env ``HPGA_BILINEAR_FUSED``):
+
+- fused (``_fused_fwd_kernel``): one Triton GEMM whose tile holds, for BLOCK_M rows, BLOCK_C
+  output channels × (2 factors × 16 components) = BLOCK_C·32 columns of z (the B tile gathers
+  those columns of W by the pair-order arithmetic); the epilogue adds the bias, splits the
+  accumulator into 32 column vectors and evaluates the 192-term gp and the 81-term join in
+  registers, writing only (rows, 2h, 16). When a gradient is needed it also writes z.
+- unfused: ``hpga_kernels.equi_linear.equi_linear_mixed`` (cuBLAS ``addmm`` on the same folded
+  weight, `UNFUSED_GEMM_IMPL`) writes z, then ``_pairs_fwd_kernel`` reads z and writes the output.
+
+Backward (both paths): saved z -> ``_pairs_bwd_kernel`` gives grad z (gp / join backward per pair,
+recomputed from z, plus per-row partials of the reference-scale gradient, reduced by a torch
+sum), then ``gx = gz Wᵀ``, ``gW = [x | s]ᵀ gz``, ``gb = Σ gz`` (cuBLAS), and the fold's backward
+maps gW to coeffs / w_s2mv.
+
+Why z is saved rather than recomputed: recomputing costs in the backward a GEMM launch, a read of
+x and a write + read of z — the same bytes as saving z (one extra write in the forward, one read
+in the backward) plus a launch and the GEMM FLOPs; saving costs memory of 2× the output
+(4h·16 floats per row), small next to the layer's other activations at these channel counts.
+
+Bytes-moved floor (fp32, M rows, K = 16·in + in_s, N = 64h): fused forward 4·M·(K + 32h)
+(+ 4·M·N to save z); unfused forward 4·M·(K + 2N + 32h). hPGA-DP shape (4096 rows, in = 16, 32
+scalars, h = 8): 4.7 MB fused (13 MB with z), 17 MB unfused; large (65536 rows, in = 64, h = 16):
+0.40 GB fused (0.67 GB with z). The GEMM is 2·M·K·N FLOPs (0.6 GFLOP at the hPGA-DP shape).
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import triton
+import triton.language as tl
+
+from ._bilinear_generated import (
+    gp_bwd_x,
+    gp_bwd_y,
+    gp_fwd,
+    join16,
+    join_bwd_x,
+    join_bwd_y,
+    join_fwd,
+    load16,
+    split32,
+    store16,
+)
+from ._fold import cached_fold_equi_linear_weight, fold_equi_linear_bias
+from ._mv_rows import INTERPRET, bucket, empty, needs_i64, row_configs
+from .join import scale_rows
+
+# ---------------------------------------------------------------------------------------------
+# Constants
+# ---------------------------------------------------------------------------------------------
+
+FUSED = os.environ.get("HPGA_BILINEAR_FUSED", "1") != "0"
+UNFUSED_GEMM_IMPL = "torch"  # the unfused path's projection GEMM: cuBLAS on the folded weight
+LOAD_TILE = True  # row load strategy of the pair kernels (see geometric_product.LOAD_TILE)
+
+
+def _gcfg(bm, bc, bk, warps, stages):
+    return triton.Config(
+        {"BLOCK_M": bm, "BLOCK_C": bc, "BLOCK_K": bk}, num_warps=warps, num_stages=stages
+    )
+
+
+# BLOCK_C output channels -> BLOCK_C·32 accumulator columns. Register budget: the epilogue holds
+# 32 inputs + 32 products per (row, channel), so BLOCK_M·BLOCK_C ≤ 256 per 4 warps.
+_GEMM_CONFIGS = [
+    _gcfg(64, 2, 32, 4, 3),
+    _gcfg(64, 4, 32, 8, 3),
+    _gcfg(128, 2, 32, 8, 3),
+    _gcfg(32, 4, 32, 4, 3),
+    _gcfg(64, 1, 64, 4, 3),
+    _gcfg(128, 1, 32, 4, 4),
+    _gcfg(32, 2, 64, 4, 4),
+]
+# BLOCK_C = 4 so that CPU tests cover channel blocks padded past 2h and straddling gp | join
+_GEMM_CONFIGS_INTERPRET = [_gcfg(32, 4, 32, 4, 1)]
+
+_PAIR_CONFIGS = row_configs(blocks=(64, 128, 256, 512))
+
+# ---------------------------------------------------------------------------------------------
+# Kernels
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.autotune(
+    configs=_GEMM_CONFIGS_INTERPRET if INTERPRET else _GEMM_CONFIGS,
+    key=["M_BUCKET", "K1", "K2", "H", "SAVE_Z"],
+)
+@triton.jit
+def _fused_fwd_kernel(
+    x_ptr, s_ptr, w_ptr, b_ptr, r_ptr, o_ptr, z_ptr,
+    M, M_BUCKET, K1, K2, H, sxm, ssm, swk, sr,
+    HAS_S: tl.constexpr, HAS_BIAS: tl.constexpr, SAVE_Z: tl.constexpr,
+    PRECISION: tl.constexpr, DOT_F32: tl.constexpr, I64: tl.constexpr,
+    BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
+):  # fmt: skip
+    """out[rows, c2] = gp | r·join of the two pair factors of ``[x | s] @ W + b``, in-register."""
+    BN: tl.constexpr = BLOCK_C * 32
+    BR: tl.constexpr = BLOCK_M * BLOCK_C
+    pid_m = tl.program_id(0)
+    pid_c = tl.program_id(1)
+    if I64:
+        rows = pid_m.to(tl.int64) * BLOCK_M + tl.arange(0, BLOCK_M)
+    else:
+        rows = pid_m * BLOCK_M + tl.arange(0, BLOCK_M)
+    rmask = rows < M
+    # accumulator column j -> (pair channel c2, factor f, component m) -> z / W column
+    j = tl.arange(0, BN)
+    c2 = pid_c * BLOCK_C + j // 32
+    zc = c2 + ((j // 16) % 2) * H + tl.where(c2 >= H, H, 0)
+    ncol = zc * 16 + j % 16
+    cmask = c2 < 2 * H
+    ak = tl.arange(0, BLOCK_K)
+
+    acc = tl.zeros((BLOCK_M, BN), dtype=tl.float32)
+    for k0 in range(0, K1, BLOCK_K):
+        kk = k0 + ak
+        kmask = kk < K1
+        a = tl.load(
+            x_ptr + rows[:, None] * sxm + kk[None, :],
+            mask=rmask[:, None] & kmask[None, :], other=0.0,
+        )  # fmt: skip
+        b = tl.load(
+            w_ptr + kk[:, None] * swk + ncol[None, :],
+            mask=kmask[:, None] & cmask[None, :], other=0.0,
+        )  # fmt: skip
+        if DOT_F32:
+            a = a.to(tl.float32)
+            b = b.to(tl.float32)
+        acc = tl.dot(a, b, acc, input_precision=PRECISION)
+    if HAS_S:
+        for k0 in range(0, K2, BLOCK_K):
+            kk = k0 + ak
+            kmask = kk < K2
+            a = tl.load(
+                s_ptr + rows[:, None] * ssm + kk[None, :],
+                mask=rmask[:, None] & kmask[None, :], other=0.0,
+            )  # fmt: skip
+            b = tl.load(
+                w_ptr + (K1 + kk)[:, None] * swk + ncol[None, :],
+                mask=kmask[:, None] & cmask[None, :], other=0.0,
+            )  # fmt: skip
+            if DOT_F32:
+                a = a.to(tl.float32)
+                b = b.to(tl.float32)
+            acc = tl.dot(a, b, acc, input_precision=PRECISION)
+    if HAS_BIAS:
+        acc += tl.load(b_ptr + ncol, mask=cmask, other=0.0).to(tl.float32)[None, :]
+    if SAVE_Z:
+        tl.store(
+            z_ptr + rows[:, None] * (64 * H) + ncol[None, :],
+            acc.to(z_ptr.dtype.element_ty),
+            mask=rmask[:, None] & cmask[None, :],
+        )
+
+    # Epilogue: one (row, channel) pair per element of the flattened [BLOCK_M·BLOCK_C] vectors.
+    (
+        l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+        r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+    ) = split32(tl.reshape(acc, (BR, 32)), BR)  # fmt: skip
+    (p0, p1, p2, p3, p4, p5, p6, p7, p8, p9, p10, p11, p12, p13, p14, p15) = gp_fwd(
+        l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+        r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+    )  # fmt: skip
+    (q0, q1, q2, q3, q4, q5, q6, q7, q8, q9, q10, q11, q12, q13, q14, q15) = join_fwd(
+        l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+        r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+    )  # fmt: skip
+    sc = tl.load(r_ptr + rows * sr, mask=rmask, other=0.0).to(tl.float32)
+    sc = tl.reshape(tl.broadcast_to(sc[:, None], (BLOCK_M, BLOCK_C)), (BR,))
+    ch = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
+    is_gp = tl.reshape(tl.broadcast_to((ch < H)[None, :], (BLOCK_M, BLOCK_C)), (BR,))
+    out = join16(
+        tl.where(is_gp, p0, sc * q0), tl.where(is_gp, p1, sc * q1),
+        tl.where(is_gp, p2, sc * q2), tl.where(is_gp, p3, sc * q3),
+        tl.where(is_gp, p4, sc * q4), tl.where(is_gp, p5, sc * q5),
+        tl.where(is_gp, p6, sc * q6), tl.where(is_gp, p7, sc * q7),
+        tl.where(is_gp, p8, sc * q8), tl.where(is_gp, p9, sc * q9),
+        tl.where(is_gp, p10, sc * q10), tl.where(is_gp, p11, sc * q11),
+        tl.where(is_gp, p12, sc * q12), tl.where(is_gp, p13, sc * q13),
+        tl.where(is_gp, p14, sc * q14), tl.where(is_gp, p15, sc * q15),
+        BR,
+    )  # fmt: skip
+    out = tl.reshape(out, (BLOCK_M, BLOCK_C * 16))
+    oc = pid_c * (BLOCK_C * 16) + tl.arange(0, BLOCK_C * 16)
+    tl.store(
+        o_ptr + rows[:, None] * (32 * H) + oc[None, :],
+        out.to(o_ptr.dtype.element_ty),
+        mask=rmask[:, None] & (oc < 32 * H)[None, :],
+    )
+
+
+@triton.autotune(configs=_PAIR_CONFIGS, key=["M_BUCKET", "H", "TILE"])
+@triton.jit
+def _pairs_fwd_kernel(
+    z_ptr, r_ptr, o_ptr, M, M_BUCKET, H, szm, sr,
+    TILE: tl.constexpr, I64: tl.constexpr, BLOCK: tl.constexpr,
+):  # fmt: skip
+    """out[rows, c2] from z (rows, 4h, 16): one pair channel c2 = program_id(1) per program."""
+    pid = tl.program_id(0)
+    c2 = tl.program_id(1)
+    if I64:
+        rows = pid.to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
+    else:
+        rows = pid * BLOCK + tl.arange(0, BLOCK)
+    mask = rows < M
+    lo = tl.where(c2 >= H, c2 + H, c2)
+    (l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15) = load16(
+        z_ptr + lo * 16, rows, mask, szm, 1, BLOCK, TILE
+    )
+    (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15) = load16(
+        z_ptr + (lo + H) * 16, rows, mask, szm, 1, BLOCK, TILE
+    )
+    if c2 < H:
+        (o0, o1, o2, o3, o4, o5, o6, o7, o8, o9, o10, o11, o12, o13, o14, o15) = gp_fwd(
+            l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+        )  # fmt: skip
+    else:
+        sc = tl.load(r_ptr + rows * sr, mask=mask, other=0.0).to(tl.float32)
+        (o0, o1, o2, o3, o4, o5, o6, o7, o8, o9, o10, o11, o12, o13, o14, o15) = join_fwd(
+            l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+        )  # fmt: skip
+        o0, o1, o2, o3 = sc * o0, sc * o1, sc * o2, sc * o3
+        o4, o5, o6, o7 = sc * o4, sc * o5, sc * o6, sc * o7
+        o8, o9, o10, o11 = sc * o8, sc * o9, sc * o10, sc * o11
+        o12, o13, o14, o15 = sc * o12, sc * o13, sc * o14, sc * o15
+    store16(
+        o_ptr + c2 * 16, rows, mask, 32 * H, 1,
+        o0, o1, o2, o3, o4, o5, o6, o7, o8, o9, o10, o11, o12, o13, o14, o15,
+        BLOCK, TILE,
+    )  # fmt: skip
+
+
+@triton.autotune(configs=_PAIR_CONFIGS, key=["M_BUCKET", "H", "NEED_R", "TILE"])
+@triton.jit
+def _pairs_bwd_kernel(
+    z_ptr, r_ptr, g_ptr, gz_ptr, gr_ptr, M, M_BUCKET, H, szm, sr, sgm, sgc,
+    NEED_R: tl.constexpr, TILE: tl.constexpr, I64: tl.constexpr, BLOCK: tl.constexpr,
+):  # fmt: skip
+    """grad z (rows, 4h, 16) of one pair channel per program, and the scale partials (h, rows)."""
+    pid = tl.program_id(0)
+    c2 = tl.program_id(1)
+    if I64:
+        rows = pid.to(tl.int64) * BLOCK + tl.arange(0, BLOCK)
+    else:
+        rows = pid * BLOCK + tl.arange(0, BLOCK)
+    mask = rows < M
+    lo = tl.where(c2 >= H, c2 + H, c2)
+    (g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15) = load16(
+        g_ptr + c2 * 16 * sgc, rows, mask, sgm, sgc, BLOCK, TILE
+    )
+    (l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15) = load16(
+        z_ptr + lo * 16, rows, mask, szm, 1, BLOCK, TILE
+    )
+    (r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15) = load16(
+        z_ptr + (lo + H) * 16, rows, mask, szm, 1, BLOCK, TILE
+    )
+    if c2 < H:
+        (a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15) = gp_bwd_x(
+            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+            g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15,
+        )  # fmt: skip
+        (b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13, b14, b15) = gp_bwd_y(
+            l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+            g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15,
+        )  # fmt: skip
+    else:
+        sc = tl.load(r_ptr + rows * sr, mask=mask, other=0.0).to(tl.float32)
+        (a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15) = join_bwd_x(
+            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+            g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15,
+        )  # fmt: skip
+        (b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13, b14, b15) = join_bwd_y(
+            l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+            g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15,
+        )  # fmt: skip
+        if NEED_R:
+            # Σ_o g[o]·J[o] = Σ_j l[j]·Jx(g)[j] (bilinearity): 16 FMAs, no forward recompute
+            part = (
+                l0 * a0 + l1 * a1 + l2 * a2 + l3 * a3 + l4 * a4 + l5 * a5 + l6 * a6 + l7 * a7
+                + l8 * a8 + l9 * a9 + l10 * a10 + l11 * a11 + l12 * a12 + l13 * a13
+                + l14 * a14 + l15 * a15
+            )
+            tl.store(gr_ptr + (c2 - H) * M + rows, part, mask=mask)
+        a0, a1, a2, a3 = sc * a0, sc * a1, sc * a2, sc * a3
+        a4, a5, a6, a7 = sc * a4, sc * a5, sc * a6, sc * a7
+        a8, a9, a10, a11 = sc * a8, sc * a9, sc * a10, sc * a11
+        a12, a13, a14, a15 = sc * a12, sc * a13, sc * a14, sc * a15
+        b0, b1, b2, b3 = sc * b0, sc * b1, sc * b2, sc * b3
+        b4, b5, b6, b7 = sc * b4, sc * b5, sc * b6, sc * b7
+        b8, b9, b10, b11 = sc * b8, sc * b9, sc * b10, sc * b11
+        b12, b13, b14, b15 = sc * b12, sc * b13, sc * b14, sc * b15
+    store16(
+        gz_ptr + lo * 16, rows, mask, 64 * H, 1,
+        a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15,
+        BLOCK, TILE,
+    )  # fmt: skip
+    store16(
+        gz_ptr + (lo + H) * 16, rows, mask, 64 * H, 1,
+        b0, b1, b2, b3, b4, b5, b6, b7, b8, b9, b10, b11, b12, b13, b14, b15,
+        BLOCK, TILE,
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# Launchers
+# ---------------------------------------------------------------------------------------------
+
+
+def _dot_f32(dtype: torch.dtype) -> bool:
+    # Triton's interpreter mis-computes tl.dot on bf16/fp16 operands; upcast there only (exact:
+    # bf16 products are exact in fp32, as in a tensor-core dot with fp32 accumulation).
+    return INTERPRET and dtype in (torch.bfloat16, torch.float16)
+
+
+def _precision(dtype: torch.dtype, device: torch.device) -> str:
+    from .equi_linear import default_precision
+
+    return default_precision(dtype, device)
+
+
+def fused_forward(x2, s2, w, bvec, r1, h: int, save_z: bool, precision: str | None = None):
+    """``out (M, 32h)`` and, if ``save_z``, ``z (M, 64h)`` of the fused GEMM + gp/join."""
+    m, k1 = x2.shape
+    k2 = 0 if s2 is None else s2.shape[1]
+    out = empty((m, 32 * h), x2.device, x2.dtype)
+    z = empty((m, 64 * h), x2.device, x2.dtype) if save_z else None
+    if m == 0:
+        return out, z
+    if w.stride(1) != 1:
+        w = w.contiguous()
+    precision = precision or _precision(x2.dtype, x2.device)
+    i64 = needs_i64(m, x2.stride(0), 64 * h)
+
+    def grid(meta):
+        return (triton.cdiv(m, meta["BLOCK_M"]), triton.cdiv(2 * h, meta["BLOCK_C"]))
+
+    _fused_fwd_kernel[grid](
+        x2, x2 if s2 is None else s2, w, w if bvec is None else bvec, r1, out,
+        out if z is None else z,
+        m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
+        w.stride(0), r1.stride(0),
+        HAS_S=s2 is not None, HAS_BIAS=bvec is not None, SAVE_Z=save_z,
+        PRECISION=precision, DOT_F32=_dot_f32(x2.dtype), I64=i64,
+    )  # fmt: skip
+    return out, z
+
+
+def pairs_forward(z2, r1, h: int, tile: bool | None = None):
+    """``out (M, 32h)`` from the projections ``z2 (M, 64h)`` (component stride 1)."""
+    m = z2.shape[0]
+    out = empty((m, 32 * h), z2.device, z2.dtype)
+    if m == 0:
+        return out
+    tile = LOAD_TILE if tile is None else tile
+
+    def grid(meta):
+        return (triton.cdiv(m, meta["BLOCK"]), 2 * h)
+
+    _pairs_fwd_kernel[grid](
+        z2, r1, out, m, bucket(m), h, z2.stride(0), r1.stride(0),
+        TILE=tile, I64=needs_i64(m, z2.stride(0), 64 * h),
+    )  # fmt: skip
+    return out
+
+
+def pairs_backward(z2, r1, g2, h: int, need_r: bool, tile: bool | None = None):
+    """``(gz (M, 64h), gr (h, M) float32 partials or None)`` from ``g2 (M, 32h)``."""
+    m = z2.shape[0]
+    gz = empty((m, 64 * h), z2.device, z2.dtype)
+    gr = empty((h, m), z2.device, torch.float32) if need_r else None
+    if m == 0:
+        return gz, gr
+    tile = LOAD_TILE if tile is None else tile
+
+    def grid(meta):
+        return (triton.cdiv(m, meta["BLOCK"]), 2 * h)
+
+    _pairs_bwd_kernel[grid](
+        z2, r1, g2, gz, gz if gr is None else gr, m, bucket(m), h,
+        z2.stride(0), r1.stride(0), g2.stride(0), g2.stride(1),
+        NEED_R=need_r, TILE=tile, I64=needs_i64(m, z2.stride(0), g2.stride(0), 64 * h),
+    )  # fmt: skip
+    return gz, gr
+
+
+# ---------------------------------------------------------------------------------------------
+# autograd
+# ---------------------------------------------------------------------------------------------
+
+
+class PairsFunction(torch.autograd.Function):
+    """``out = [gp(z_l, z_r) | r·join(z_l, z_r)]`` over pair channels of ``z2 (M, 64h)``."""
+
+    @staticmethod
+    def forward(ctx, z2, r1, h: int):
+        if z2.stride(1) != 1:
+            z2 = z2.contiguous()
+        ctx.save_for_backward(z2, r1)
+        ctx.h = h
+        return pairs_forward(z2, r1, h)
+
+    @staticmethod
+    def backward(ctx, g):
+        z2, r1 = ctx.saved_tensors
+        need_z, need_r = ctx.needs_input_grad[:2]
+        gz, gr = pairs_backward(z2, r1, g.to(z2.dtype), ctx.h, need_r)
+        gr1 = gr.sum(0).to(r1.dtype) if need_r else None
+        return (gz if need_z else None), gr1, None
+
+
+class FusedBilinearFunction(torch.autograd.Function):
+    """Fused GEMM + gp/join forward; backward through the saved projections z."""
+
+    @staticmethod
+    def forward(ctx, x2, s2, w, bvec, r1, h: int):
+        # forward runs under no_grad: ask autograd whether a backward can follow
+        save_z = any(ctx.needs_input_grad[:5])
+        out, z = fused_forward(x2, s2, w, bvec, r1, h, save_z=save_z)
+        ctx.save_for_backward(x2, s2, w, z, r1)
+        ctx.h = h
+        ctx.has_bias = bvec is not None
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        x2, s2, w, z, r1 = ctx.saved_tensors
+        need_x, need_s, need_w, need_b, need_r = ctx.needs_input_grad[:5]
+        gz, gr = pairs_backward(z, r1, g.to(z.dtype), ctx.h, need_r)
+        k1 = x2.shape[1]
+        gx = gz @ w[:k1].T if need_x else None
+        gs = gz @ w[k1:].T if (need_s and s2 is not None) else None
+        gw = None
+        if need_w:
+            gw = x2.T @ gz
+            if s2 is not None:
+                gw = torch.cat([gw, s2.T @ gz], dim=0)
+        gb = gz.sum(0) if (need_b and ctx.has_bias) else None
+        gr1 = gr.sum(0).to(r1.dtype) if need_r else None
+        return gx, gs, gw, gb, gr1, None
+
+
+# ---------------------------------------------------------------------------------------------
+# Public function
+# ---------------------------------------------------------------------------------------------
+
+
+def geometric_bilinear(
+    x: torch.Tensor,
+    s: torch.Tensor | None,
+    coeffs: torch.Tensor,
+    reference: torch.Tensor,
+    bias: torch.Tensor | None = None,
+    w_s2mv: torch.Tensor | None = None,
+    *,
+    fused: bool | None = None,
+) -> torch.Tensor:
+    """Four equivariant projections; geometric product of the first two, join of the last two.
+
+    Same math as ``hpga_fast.pga.layers.geometric_bilinear``.
+
+    Parameters
+    ----------
+    x : (..., in, 16)
+        float32 / bfloat16 / float16.
+    s : (..., in_s) or None
+        Scalar channels (used only with ``w_s2mv``; broadcast to x's leading dims).
+    coeffs : (4h, in, 9)
+        Channels [0:h] / [h:2h] the gp's left / right factors, [2h:3h] / [3h:4h] the join's.
+    reference : (..., 16)
+        Broadcastable to ``x[..., 0, :]``; its e123 component scales the join.
+    bias : (4h,) or None
+        On component 0 of each projection.
+    w_s2mv : (4h, in_s) or None
+    fused : bool or None
+        True: GEMM with gp/join in its epilogue (one Triton kernel); False: cuBLAS GEMM on the
+        folded weight, then the gp/join pair kernel. Default `FUSED`.
+
+    Returns
+    -------
+    (..., 2h, 16)
+        ``cat(gp(l, r), join(jl, jr, reference))`` over channels, in x.dtype. Differentiable in
+        x, s, coeffs, reference, bias and w_s2mv.
+    """
+    if x.ndim < 2 or x.shape[-1] != 16:
+        raise ValueError(f"x must have shape (..., in, 16), got {tuple(x.shape)}")
+    if coeffs.ndim != 3 or coeffs.shape[-1] != 9 or coeffs.shape[0] % 4:
+        raise ValueError(f"coeffs must have shape (4h, in, 9), got {tuple(coeffs.shape)}")
+    if x.shape[-2] != coeffs.shape[1]:
+        raise ValueError(
+            f"x must have shape (..., {coeffs.shape[1]}, 16) to match coeffs "
+            f"{tuple(coeffs.shape)}, got {tuple(x.shape)}"
+        )
+    if x.dtype not in (torch.float32, torch.bfloat16, torch.float16):
+        raise TypeError(f"the triton geometric_bilinear takes fp32/bf16/fp16 x, got {x.dtype}")
+    if reference.ndim < 1 or reference.shape[-1] != 16:
+        raise ValueError(f"reference must have shape (..., 16), got {tuple(reference.shape)}")
+    fused = FUSED if fused is None else fused
+    h = coeffs.shape[0] // 4
+    lead = x.shape[:-2]
+    m = 1
+    for d in lead:
+        m *= d
+    r1 = scale_rows(reference, lead)
+    if s is None:
+        w_s2mv = None
+    if not fused:
+        from .equi_linear import equi_linear_mixed
+
+        z, _ = equi_linear_mixed(x, s, coeffs, bias, w_s2mv, impl=UNFUSED_GEMM_IMPL)
+        out = PairsFunction.apply(z.reshape(m, 64 * h), r1, h)
+        return out.view(*lead, 2 * h, 16)
+    x2 = x.reshape(m, 16 * coeffs.shape[1])
+    s2 = None
+    if w_s2mv is not None:
+        if s.shape[-1] != w_s2mv.shape[1]:
+            raise ValueError(f"s must have shape (..., {w_s2mv.shape[1]}), got {tuple(s.shape)}")
+        s2 = s.to(x.dtype).expand(*lead, s.shape[-1]).reshape(m, s.shape[-1])
+    folded = cached_fold_equi_linear_weight(coeffs, None, w_s2mv, dtype=x.dtype)
+    bvec = fold_equi_linear_bias(bias, None, 4 * h, 0, x.dtype)
+    out = FusedBilinearFunction.apply(x2, s2, folded.weight, bvec, r1, h)
+    return out.view(*lead, 2 * h, 16)
