@@ -41,10 +41,16 @@ HANDLE_TO_INNER_FRONT = 0.040
 HANDLE_BAR_RADIUS = 0.007
 #: Half of the closed fingers' extent along the push direction (Panda finger width ~2 cm).
 FINGER_HALF_DEPTH = 0.010
-#: Mug half height (mug.xml).
+#: Mug half height, outer radius and reach from its axis to the handle's outer side (mug.xml).
 MUG_HALF_HEIGHT = 0.035
+MUG_RADIUS = 0.033
+MUG_REACH = 0.0565
 #: Lower end of the grasp-yaw window (site x-axis heading, rad); see ``_plan_stage``.
-YAW_LO = -np.pi / 8
+YAW_LO = -np.pi / 18
+#: Settling tolerances of the grip site (m, rad), see :class:`Segment`.
+SETTLE_POS, SETTLE_ROT = 0.008, 0.08
+#: Wrist turn rate of the plan (rad/s): faster turns make the OSC lag in position.
+TURN_RATE = np.pi / 3
 
 
 def down_rotation(yaw: float) -> np.ndarray:
@@ -88,6 +94,10 @@ class Segment:
         Gripper command during the segment.
     hold : int
         Extra steps holding the end pose (lets the gripper close or the arm settle).
+    settle : int
+        After the hold, up to this many more steps holding the end pose until the grip site
+        is within ``SETTLE_POS`` / ``SETTLE_ROT`` of it (the OSC lags behind large moves,
+        especially wrist turns; the next stage must not start from a lagging hand).
     """
 
     p0: np.ndarray
@@ -97,6 +107,7 @@ class Segment:
     steps: int
     grip: float
     hold: int = 0
+    settle: int = 0
 
     def __post_init__(self):
         self._slerp = Slerp([0.0, 1.0], Rotation.concatenate([self.r0, self.r1]))
@@ -152,22 +163,38 @@ class MugExpert:
         }
 
     def _duration(self, p0: np.ndarray, p1: np.ndarray, speed: float, r0=None, r1=None) -> int:
-        """Steps for a move at ``speed`` (m/s) and at most ~90°/s of rotation, at 20 Hz."""
+        """Steps for a move at ``speed`` (m/s) and at most ``TURN_RATE`` of rotation."""
         dist = float(np.linalg.norm(p1 - p0))
         steps = dist / speed * self.freq
         if r0 is not None and r1 is not None:
             ang = float((r1 * r0.inv()).magnitude())
-            steps = max(steps, ang / (np.pi / 2) * self.freq)
+            steps = max(steps, ang / TURN_RATE * self.freq)
         return max(int(np.ceil(steps)), 3)
 
-    def _move(self, p1, r1=None, speed=None, grip=None, hold=0) -> Segment:
-        """Segment from the current command to ``p1`` (and ``r1``)."""
+    def _move(self, p1, r1=None, speed=None, grip=None, hold=0, settle=0) -> Segment:
+        """Segment from the current command to ``p1`` (and ``r1``); advances the command."""
         r1 = self.cmd_rot if r1 is None else r1
         speed = self.p["speed"] if speed is None else speed
         grip = self.grip if grip is None else grip
         p1 = np.asarray(p1, dtype=float)
         steps = self._duration(self.cmd_pos, p1, speed, self.cmd_rot, r1)
-        return Segment(self.cmd_pos.copy(), p1, self.cmd_rot, r1, steps, grip, hold)
+        seg = Segment(self.cmd_pos.copy(), p1, self.cmd_rot, r1, steps, grip, hold, settle)
+        # Planning several segments at once chains them: the next starts where this one ends.
+        self.cmd_pos, self.cmd_rot, self.grip = p1.copy(), r1, grip
+        return seg
+
+    def _segment_done(self, env) -> bool:
+        """Whether the current segment (move, hold, settling) is over."""
+        seg = self.seg
+        if seg is None:
+            return True
+        if self.t < seg.length:
+            return False
+        if self.t >= seg.length + seg.settle:
+            return True
+        pos, mat = self._site_pose(env)
+        rot_err = (seg.r1 * Rotation.from_matrix(mat).inv()).magnitude()
+        return bool(np.linalg.norm(pos - seg.p1) < SETTLE_POS and rot_err < SETTLE_ROT)
 
     def _site_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
         ctrl = env.robots[0].part_controllers["right"]
@@ -225,9 +252,9 @@ class MugExpert:
         np.ndarray
             (7,) absolute target: position, axis-angle, gripper.
         """
-        while self.seg is None or self.t >= self.seg.length:
+        while self._segment_done(env):
             self._plan_next(obs_raw, env)
-        pos, rot = self.seg.pose(self.t)
+        pos, rot = self.seg.pose(min(self.t, self.seg.steps - 1))
         self.t += 1
         self.cmd_pos, self.cmd_rot, self.grip = pos, rot, self.seg.grip
         return self._to_action(env, pos, rot, self.seg.grip)
@@ -244,6 +271,7 @@ class MugExpert:
         self.t = 0
 
     def _plan_stage(self, obs: dict, env) -> None:
+        """Queue the segments of the stage that follows ``self.phase``."""
         p = self.p
         mug_pos = np.asarray(obs["mug_pos"], dtype=float)
         handle = np.asarray(obs["drawer_pos"], dtype=float)
@@ -256,24 +284,22 @@ class MugExpert:
             phi = np.arctan2(handle_dir[1], handle_dir[0])
             # Fingers close perpendicular to the handle. The hand is symmetric, so yaw and
             # yaw + pi are equivalent; take the one in [YAW_LO, YAW_LO + pi). That window holds
-            # the start and place yaw (pi/2) and stays clear of yaw = pi, where the action
-            # quaternion canonicalised against EEF_QUAT_REF (hpga_fast.envs.geometry) flips
-            # sign -- a flip would make the demonstrated actions discontinuous.
+            # the start and place yaw (pi/2), keeps the last wrist joint away from its upper
+            # limit, and stays clear of yaw = pi, where the action quaternion canonicalised
+            # against EEF_QUAT_REF (hpga_fast.envs.geometry) flips sign -- a flip would make
+            # the demonstrated actions discontinuous.
             yaw = float(np.mod(phi + np.pi / 2 - YAW_LO, np.pi) + YAW_LO)
-            self.grasp_rot = Rotation.from_matrix(down_rotation(yaw))
+            grasp_rot = Rotation.from_matrix(down_rotation(yaw))
             grasp = mug_pos + np.array([0.0, 0.0, p["grasp_dz"]])
             above = grasp + np.array([0.0, 0.0, p["hover"]])
             # Go up first when starting low (a retry), so that the hand never sweeps the mug.
             if self.cmd_pos[2] < above[2] - 0.02:
                 q.append(("clear", self._move([*self.cmd_pos[:2], above[2]], grip=OPEN)))
-                self.cmd_pos = q[-1][1].p1
-            q.append(("approach", self._move(above, self.grasp_rot, grip=OPEN, hold=2)))
-            self.cmd_pos, self.cmd_rot = above, self.grasp_rot
-            q.append(("descend", self._move(grasp, speed=0.5 * p["speed"], grip=OPEN, hold=3)))
-            self.cmd_pos = grasp
+            q.append(("approach", self._move(above, grasp_rot, grip=OPEN, hold=2, settle=20)))
+            q.append(("descend", self._move(grasp, speed=0.5 * p["speed"], hold=2, settle=10)))
             q.append(("grasp", self._move(grasp, grip=CLOSE, hold=p["grasp_hold"])))
-            lift = np.array([*grasp[:2], grasp[2] + 0.06])
-            q.append(("lift", self._move(lift, speed=0.6 * p["speed"], grip=CLOSE)))
+            lift = grasp + np.array([0.0, 0.0, 0.06])
+            q.append(("lift", self._move(lift, speed=0.6 * p["speed"])))
             return
 
         if self.phase == "lift":
@@ -289,40 +315,35 @@ class MugExpert:
                 q.append(("retry", self._move(self.cmd_pos, grip=OPEN, hold=12)))
                 return
             high = np.array([*self.cmd_pos[:2], p["lift_z"]])
-            q.append(("raise", self._move(high, speed=0.7 * p["speed"], grip=CLOSE)))
+            q.append(("raise", self._move(high, speed=0.7 * p["speed"])))
             return
 
         if self.phase == "raise":
-            # Where the mug must end: centred in the exposed part of the drawer, resting on the
-            # bottom. Command the grip site through the observed mug-in-hand offset.
-            site_id = env.inner_site_id
-            bottom_z = float(env.sim.data.site_xpos[site_id][2])
-            inner_front_x = handle[0] + HANDLE_TO_INNER_FRONT
-            goal_mug = np.array(
-                [
-                    inner_front_x + 0.5 * opening + p["place_dx"],
-                    handle[1] + p["place_dy"],
-                    bottom_z + MUG_HALF_HEIGHT + p["place_drop"],
-                ]
-            )
+            # Carry to above the drawer, turning the fingers to close along the drawer's width.
+            goal = self._place_goal(obs, env, handle, opening)
             eef = np.asarray(obs["robot0_eef_pos"], dtype=float)
-            offset = eef - mug_pos
-            place = goal_mug + offset
-            self.place_rot = Rotation.from_matrix(down_rotation(np.pi / 2))
-            over = np.array([place[0], place[1], self.cmd_pos[2]])
-            q.append(("carry", self._move(over, self.place_rot, grip=CLOSE, hold=3)))
-            self.cmd_pos, self.cmd_rot = over, self.place_rot
-            near = place + np.array([0.0, 0.0, 0.04])
-            q.append(("lower", self._move(near, speed=0.6 * p["speed"], grip=CLOSE)))
-            self.cmd_pos = near
-            q.append(("place", self._move(place, speed=0.2 * p["speed"], grip=CLOSE, hold=4)))
+            over = np.array([*(goal + eef - mug_pos)[:2], self.cmd_pos[2]])
+            place_rot = Rotation.from_matrix(down_rotation(np.pi / 2))
+            q.append(("carry", self._move(over, place_rot, hold=3, settle=20)))
+            return
+
+        if self.phase in ("carry", "lower"):
+            # Re-aim through the mug-in-hand offset observed now (the grasp may have slipped or
+            # the mug swung during the carry); lower fast to 4 cm above, then slowly.
+            goal = self._place_goal(obs, env, handle, opening)
+            eef = np.asarray(obs["robot0_eef_pos"], dtype=float)
+            place = goal + eef - mug_pos
+            if self.phase == "carry":
+                near = place + np.array([0.0, 0.0, 0.04])
+                q.append(("lower", self._move(near, speed=0.6 * p["speed"], settle=10)))
+            else:
+                q.append(("place", self._move(place, speed=0.2 * p["speed"], hold=4)))
             return
 
         if self.phase == "place":
             q.append(("release", self._move(self.cmd_pos, grip=OPEN, hold=p["release_hold"])))
             up = np.array([*self.cmd_pos[:2], p["rise_z"]])
-            self.grip = OPEN
-            q.append(("rise", self._move(up, speed=0.6 * p["speed"], grip=OPEN)))
+            q.append(("rise", self._move(up, speed=0.6 * p["speed"])))
             return
 
         if self.phase == "rise":
@@ -333,26 +354,45 @@ class MugExpert:
             z = handle[2] + p["push_dz"]
             front = np.array([contact_x - 0.05, y, self.cmd_pos[2]])
             q.append(("to_handle", self._move(front, grip=CLOSE)))
-            self.cmd_pos = front
             low = np.array([front[0], y, z])
-            q.append(("down_handle", self._move(low, speed=0.7 * p["speed"], grip=CLOSE, hold=2)))
-            self.cmd_pos = low
+            q.append(("down_handle", self._move(low, speed=0.7 * p["speed"], hold=2, settle=10)))
             end = np.array([contact_x + opening + 0.01, y, z])
-            q.append(("push", self._move(end, speed=p["push_speed"], grip=CLOSE, hold=4)))
+            q.append(("push", self._move(end, speed=p["push_speed"], hold=4)))
             return
 
         if self.phase == "push":
             if opening > 0.004 and self.push_tries < 2:
                 self.push_tries += 1
                 end = self.cmd_pos + np.array([opening + 0.01, 0.0, 0.0])
-                q.append(("push", self._move(end, speed=p["push_speed"], grip=CLOSE, hold=4)))
+                q.append(("push", self._move(end, speed=p["push_speed"], hold=4)))
                 return
             back = self.cmd_pos + np.array([-p["retreat"], 0.0, 0.5 * p["retreat"]])
-            q.append(("retreat", self._move(back, speed=0.6 * p["speed"], grip=CLOSE)))
+            q.append(("retreat", self._move(back, speed=0.6 * p["speed"])))
             return
 
         # done: hold still
-        q.append(("done", self._move(self.cmd_pos, grip=self.grip, hold=1000)))
+        q.append(("done", self._move(self.cmd_pos, hold=1000)))
+
+    def _place_goal(self, obs: dict, env, handle: np.ndarray, opening: float) -> np.ndarray:
+        """Where the mug centre must end: in the exposed part of the open drawer, resting on
+        its bottom, with equal clearance to the drawer front and to the cabinet on both sides
+        of the mug (its handle included) -- the handle direction after the carry's wrist turn
+        is predicted from the current mug and hand yaws."""
+        p = self.p
+        bottom_z = float(env.sim.data.site_xpos[env.inner_site_id][2])
+        inner_front_x = handle[0] + HANDLE_TO_INNER_FRONT
+        # Handle direction once the fingers close along world y (site x-axis heading pi/2).
+        _, mat = self._site_pose(env)
+        hand_yaw = np.arctan2(mat[1, 0], mat[0, 0])
+        mug_dir = Rotation.from_quat(obs["mug_quat"]).as_matrix()[:, 0]
+        handle_yaw = np.arctan2(mug_dir[1], mug_dir[0]) + (np.pi / 2 - hand_yaw)
+        toward_front = np.cos(handle_yaw) < 0.0  # handle points at the drawer front (-x)
+        back_ext = MUG_RADIUS if toward_front else MUG_REACH
+        front_ext = MUG_REACH if toward_front else MUG_RADIUS
+        slack = max(opening - front_ext - back_ext, 0.0)
+        x = inner_front_x + front_ext + 0.5 * slack + p["place_dx"]
+        y = handle[1] + p["place_dy"]
+        return np.array([x, y, bottom_z + MUG_HALF_HEIGHT + p["place_drop"]])
 
 
 class MugDrawerExpert:
