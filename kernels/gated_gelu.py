@@ -195,10 +195,6 @@ class _GatedGelu(torch.autograd.Function):
         x2, s1 = ctx.saved_tensors
         need_x, need_s = ctx.needs_input_grad[:2]
         dx, ds = _launch_bwd(x2, dy, s1, dso, need_x, need_s)
-        if need_x and dx is None:
-            dx = torch.zeros_like(x2)
-        if need_s and ds is None and s1 is not None:
-            ds = torch.zeros_like(s1)
         return dx, ds
 
 

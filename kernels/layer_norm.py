@@ -242,10 +242,6 @@ class _EquiLayerNorm(torch.autograd.Function):
         x2, s2 = ctx.saved_tensors
         need_x, need_s = ctx.needs_input_grad[:2]
         dx, ds = _launch_bwd(x2, dy, s2, dso, ctx.c, ctx.eps, need_x, need_s)
-        if need_x and dx is None:
-            dx = torch.zeros_like(x2)
-        if need_s and ds is None and s2 is not None:
-            ds = torch.zeros_like(s2)
         return dx, ds, None, None
 
 
