@@ -37,6 +37,7 @@ from hpga_fast.envs.registry import (
     make_env,
     registered_expert,
     reset_env,
+    robomimic_object_vector,
     task_success,
 )
 
@@ -371,9 +372,18 @@ def run_expert_episode(env, task: str, seed: int, max_steps: int | None = None,
     keys = [k for k in ROBOT_KEYS if k in raw]
     keys += [f"{o}_{s}" for o in spec.objects for s in ("pos", "quat")]
     keys += list(spec.extra_scalars)
-    if "object-state" in raw:
-        keys.append("object-state")
     obs: dict[str, list] = {k: [] for k in keys}
+    # robomimic's flat object vector: its documented layout, else robosuite's object-state.
+    has_layout = robomimic_object_vector(spec.name, raw) is not None
+    has_object = has_layout or "object-state" in raw
+    if has_object:
+        obs["object"] = []
+
+    def object_vec(r):
+        if has_layout:
+            return robomimic_object_vector(spec.name, r)
+        return np.asarray(r["object-state"], dtype=np.float64)
+
     actions, rewards, states = [], [], []
     success, left = False, None
     t0 = time.perf_counter()
@@ -383,6 +393,8 @@ def run_expert_episode(env, task: str, seed: int, max_steps: int | None = None,
         if record:
             for k in keys:
                 obs[k].append(np.array(raw[k], dtype=np.float64).reshape(-1))
+            if has_object:
+                obs["object"].append(object_vec(raw))
             states.append(np.array(env.sim.get_state().flatten()))
             actions.append(a)
         raw, r, _, _ = env.step(a)

@@ -171,6 +171,36 @@ for _spec in (
 del _spec
 
 
+# Layout of robomimic's flat ``object`` observation (robosuite's object-state as robomimic's
+# released low_dim datasets store it, robosuite <= 1.4): (raw key, size) in order. Only the pose
+# entries are read back; robosuite 1.5 reordered PickPlace/NutAssembly's object-state (relative
+# poses first), so the generator composes ``object`` from this table instead of copying it.
+ROBOMIMIC_OBJECT_LAYOUT: dict[str, tuple[tuple[str, int], ...]] = {
+    "lift": (("cube_pos", 3), ("cube_quat", 4), ("gripper_to_cube_pos", 3)),
+    "stack": (
+        ("cubeA_pos", 3), ("cubeA_quat", 4), ("cubeB_pos", 3), ("cubeB_quat", 4),
+        ("gripper_to_cubeA", 3), ("gripper_to_cubeB", 3), ("cubeA_to_cubeB", 3),
+    ),
+    "can": (
+        ("Can_pos", 3), ("Can_quat", 4), ("Can_to_robot0_eef_pos", 3),
+        ("Can_to_robot0_eef_quat", 4),
+    ),
+    "square": (
+        ("SquareNut_pos", 3), ("SquareNut_quat", 4), ("SquareNut_to_robot0_eef_pos", 3),
+        ("SquareNut_to_robot0_eef_quat", 4),
+    ),
+}
+
+
+def robomimic_object_vector(task: str, raw_obs: Mapping[str, np.ndarray]) -> np.ndarray | None:
+    """robomimic's flat ``object`` vector for a raw observation (None for tasks without a
+    documented layout, e.g. mug)."""
+    layout = ROBOMIMIC_OBJECT_LAYOUT.get(get_task(task).name)
+    if layout is None:
+        return None
+    return np.concatenate([np.asarray(raw_obs[k], dtype=np.float64).reshape(-1) for k, _ in layout])
+
+
 def get_task(task: str | TaskSpec) -> TaskSpec:
     """Look a task up by name; unknown names raise ValueError listing the valid ones."""
     if isinstance(task, TaskSpec):

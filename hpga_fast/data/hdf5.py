@@ -1,0 +1,397 @@
+"""robomimic low_dim hdf5 layout: reader, writer and layout check.
+
+Layout (robomimic's, plus per-object pose keys of our own)::
+
+    data                     attrs: env_args (JSON: env_name, type, env_kwargs [, task]),
+                                    total (sum of num_samples)
+    data/demo_<i>            attrs: num_samples (T) [, seed]
+        actions      (T, 7)  absolute OSC_POSE targets (pos 3, axis-angle 3, gripper 1)
+        rewards      (T,)
+        dones        (T,)    1 at the last step
+        states       (T, S)  robosuite flattened sim states (time, qpos, qvel), before actions
+        obs/robot0_eef_pos       (T, 3)
+        obs/robot0_eef_quat      (T, 4) xyzw (hand body, robosuite's key)
+        obs/robot0_gripper_qpos  (T, 2)
+        obs/obj_<name>_pos       (T, 3)  per TaskSpec.objects (ours)
+        obs/obj_<name>_quat      (T, 4)  xyzw
+        obs/object               (T, D)  robomimic's flat object vector
+        obs/<scalar key>         (T, k)  per TaskSpec.extra_scalars
+        (obs/robot0_joint_pos, ..._vel, ..._eef_quat_site, ..._gripper_qvel: stored, unused)
+    mask/train, mask/valid   byte strings of demo names
+
+What :func:`read_demos` needs per demo: ``actions``, ``obs/robot0_eef_pos``,
+``obs/robot0_eef_quat``, ``obs/robot0_gripper_qpos``, the scalar keys, and each object's pose
+from the first source present: ``obs/obj_<name>_pos|_quat`` (ours), ``obs/<name>_pos|_quat``
+(robosuite's raw keys), or robomimic's ``obs/object`` decoded with
+:data:`hpga_fast.envs.registry.ROBOMIMIC_OBJECT_LAYOUT` (lift, can, stack, square; pose entries
+first, as in robomimic's released datasets -- not available for mug). ``rewards``, ``dones`` and
+``states`` are read when present; ``num_samples`` and every per-step array must agree in length.
+``data.attrs["env_args"]`` names the task (our ``task`` field, or ``env_name`` matched against
+the registry) unless ``task=`` is given. ``mask/*`` is optional: without it every demo counts as
+``train``. ``next_obs`` (robomimic) is neither written nor needed.
+
+Every problem with a file raises one ``ValueError`` naming the file, the demo and the key.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+ROBOT_OBS_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+LAYOUT_KEYS = ("actions", "rewards", "dones", "states")
+
+
+@dataclass
+class Demo:
+    """One demonstration as the policies consume it.
+
+    Attributes
+    ----------
+    name : hdf5 group name (``demo_<i>``).
+    obs : :func:`extract_obs` keys stacked over time: eef_pos (T, 3), eef_quat (T, 4),
+        gripper (T, 2), obj_pos (T, n, 3), obj_quat (T, n, 4), scalars (T, m).
+    actions : (T, 7).
+    rewards, dones : (T,) or None when the file lacks them.
+    states : (T, S) or None.
+    env_args : parsed ``data.attrs["env_args"]``.
+    task : registry task name.
+    splits : mask names that list this demo ("train", "valid").
+    attrs : the demo group's attributes.
+    """
+
+    name: str
+    obs: dict[str, np.ndarray]
+    actions: np.ndarray
+    rewards: np.ndarray | None
+    dones: np.ndarray | None
+    states: np.ndarray | None
+    env_args: dict
+    task: str
+    splits: frozenset = field(default_factory=frozenset)
+    attrs: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def _err(path, demo, key, msg) -> ValueError:
+    where = f"{path}"
+    if demo is not None:
+        where += f", demo {demo!r}"
+    if key is not None:
+        where += f", key {key!r}"
+    return ValueError(f"{where}: {msg}")
+
+
+def _open(path):
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        return h5py.File(path, "r")
+    except OSError as e:
+        raise ValueError(f"{path}: not a readable HDF5 file ({e})") from None
+
+
+def _demo_sort_key(name: str):
+    m = re.search(r"(\d+)$", name)
+    return (0, int(m.group(1)), name) if m else (1, 0, name)
+
+
+def _parse_env_args(path, f) -> dict:
+    if "data" not in f:
+        raise _err(path, None, "data", "missing group")
+    raw = f["data"].attrs.get("env_args")
+    if raw is None:
+        raise _err(path, None, "data.attrs['env_args']", "missing attribute")
+    if isinstance(raw, bytes):
+        raw = raw.decode()
+    try:
+        env_args = json.loads(raw)
+    except (TypeError, json.JSONDecodeError) as e:
+        raise _err(path, None, "data.attrs['env_args']", f"not valid JSON ({e})") from None
+    if not isinstance(env_args, dict) or "env_name" not in env_args:
+        raise _err(path, None, "data.attrs['env_args']", "needs a JSON object with 'env_name'")
+    return env_args
+
+
+def _infer_task(path, env_args: dict, task: str | None) -> str:
+    from hpga_fast.envs.registry import TASKS, get_task
+
+    if task is not None:
+        return get_task(task).name
+    if env_args.get("task") in TASKS:
+        return env_args["task"]
+    matches = [s.name for s in TASKS.values() if s.env_name == env_args["env_name"]]
+    if len(matches) != 1:
+        raise _err(path, None, "data.attrs['env_args']",
+                   f"cannot tell the task from env_name {env_args['env_name']!r}; pass task=")
+    return matches[0]
+
+
+def _read_masks(path, f) -> dict[str, set]:
+    masks: dict[str, set] = {}
+    if "mask" not in f:
+        return masks
+    for k in f["mask"]:
+        names = set()
+        for n in np.asarray(f["mask"][k][()]).reshape(-1):
+            names.add(n.decode() if isinstance(n, bytes) else str(n))
+        masks[k] = names
+    return masks
+
+
+def _get(path, demo, grp, key) -> np.ndarray:
+    if key not in grp:
+        raise _err(path, demo, key, "missing dataset")
+    return np.asarray(grp[key][()])
+
+
+def _object_poses(path, demo, obs_grp, task) -> dict[str, np.ndarray]:
+    """Raw-style ``<name>_pos`` / ``<name>_quat`` arrays for every task object."""
+    from hpga_fast.envs.registry import ROBOMIMIC_OBJECT_LAYOUT, get_task
+
+    spec = get_task(task)
+    out = {}
+    layout = ROBOMIMIC_OBJECT_LAYOUT.get(spec.name)
+    flat = None
+    for o in spec.objects:
+        for s in ("pos", "quat"):
+            ours, raw = f"obj_{o}_{s}", f"{o}_{s}"
+            if ours in obs_grp:
+                out[raw] = np.asarray(obs_grp[ours][()])
+            elif raw in obs_grp:
+                out[raw] = np.asarray(obs_grp[raw][()])
+            elif layout is not None and "object" in obs_grp:
+                if flat is None:
+                    flat = np.asarray(obs_grp["object"][()])
+                    need = sum(n for _, n in layout)
+                    if flat.ndim != 2 or flat.shape[1] < need:
+                        raise _err(path, demo, "obs/object",
+                                   f"expected (T, >={need}) for task {spec.name!r}, "
+                                   f"got {flat.shape}")
+                start = 0
+                for k, n in layout:
+                    if k == raw:
+                        out[raw] = flat[:, start:start + n]
+                        break
+                    start += n
+                else:
+                    raise _err(path, demo, f"obs/{ours}", "missing, and not in the object layout")
+            else:
+                raise _err(path, demo, f"obs/{ours}",
+                           "missing dataset (nor obs/" + raw
+                           + (", obs/object" if layout is not None else "") + ")")
+    return out
+
+
+def read_demos(path, task: str | None = None, demos: Iterable[str] | None = None) -> list[Demo]:
+    """Read every demo (or the named ones) of a robomimic-layout file.
+
+    Parameters
+    ----------
+    path : hdf5 file.
+    task : registry task name; inferred from ``env_args`` when None.
+    demos : subset of demo names (default: all, in numeric order).
+
+    Returns
+    -------
+    list of :class:`Demo`. Raises ValueError (file, demo, key) on any missing key or length
+    mismatch, FileNotFoundError for a missing file.
+    """
+    from hpga_fast.envs.registry import extract_obs, get_task
+
+    with _open(path) as f:
+        env_args = _parse_env_args(path, f)
+        task = _infer_task(path, env_args, task)
+        spec = get_task(task)
+        masks = _read_masks(path, f)
+        data = f["data"]
+        names = sorted((k for k in data if k.startswith("demo")), key=_demo_sort_key)
+        if demos is not None:
+            want = list(demos)
+            missing = [d for d in want if d not in data]
+            if missing:
+                raise _err(path, missing[0], None, "no such demo")
+            names = want
+        if not names:
+            raise _err(path, None, "data", "holds no demo_* groups")
+        for k, members in masks.items():
+            unknown = sorted(members - set(data))
+            if unknown:
+                raise _err(path, unknown[0], f"mask/{k}", "lists a demo the file does not hold")
+        out = []
+        for name in names:
+            g = data[name]
+            if "obs" not in g:
+                raise _err(path, name, "obs", "missing group")
+            og = g["obs"]
+            actions = _get(path, name, g, "actions").astype(np.float64)
+            if actions.ndim != 2 or actions.shape[1] != 7:
+                raise _err(path, name, "actions", f"expected shape (T, 7), got {actions.shape}")
+            T = len(actions)
+            if T == 0:
+                raise _err(path, name, "actions", "empty demo")
+            if "num_samples" in g.attrs and int(g.attrs["num_samples"]) != T:
+                raise _err(path, name, "num_samples",
+                           f"attribute says {int(g.attrs['num_samples'])}, actions have {T}")
+            raw = {k: _get(path, name, og, k) for k in ROBOT_OBS_KEYS}
+            raw.update(_object_poses(path, name, og, spec.name))
+            for k in spec.extra_scalars:
+                raw[k] = _get(path, name, og, k)
+            for k, v in raw.items():
+                key = f"obs/{k}" if k in og else f"obs/(object pose) {k}"
+                if len(v) != T:
+                    raise _err(path, name, key, f"has {len(v)} steps, actions have {T}")
+            opt = {}
+            for k in ("rewards", "dones", "states"):
+                if k in g:
+                    v = np.asarray(g[k][()])
+                    if len(v) != T:
+                        raise _err(path, name, k, f"has {len(v)} steps, actions have {T}")
+                    opt[k] = v
+                else:
+                    opt[k] = None
+            raw = {k: (v.reshape(T, -1) if k in spec.extra_scalars else v) for k, v in raw.items()}
+            obs = extract_obs(spec, raw)
+            out.append(Demo(
+                name=name, obs=obs, actions=actions,
+                rewards=opt["rewards"], dones=opt["dones"], states=opt["states"],
+                env_args=env_args, task=spec.name,
+                splits=frozenset(k for k, m in masks.items() if name in m) if masks
+                else frozenset({"train"}),
+                attrs={k: (v.item() if hasattr(v, "item") else v) for k, v in g.attrs.items()},
+            ))
+    return out
+
+
+def check_layout(path) -> dict:
+    """Strict check of the full robomimic low_dim layout (what :func:`write_demos` makes).
+
+    Checks: ``data.attrs['env_args']`` JSON with env_name/env_kwargs, ``data.attrs['total']``,
+    per demo ``num_samples`` and ``actions/rewards/dones/states`` and the robot obs keys with
+    matching lengths, ``mask/train`` and ``mask/valid`` present, disjoint and covering known
+    demos; then a full :func:`read_demos`. Returns a summary dict (task, n_demos, total).
+    """
+    with _open(path) as f:
+        env_args = _parse_env_args(path, f)
+        if "env_kwargs" not in env_args:
+            raise _err(path, None, "data.attrs['env_args']", "lacks 'env_kwargs'")
+        data = f["data"]
+        names = [k for k in data if k.startswith("demo")]
+        total = 0
+        for name in names:
+            g = data[name]
+            if "num_samples" not in g.attrs:
+                raise _err(path, name, "num_samples", "missing attribute")
+            T = int(g.attrs["num_samples"])
+            for k in LAYOUT_KEYS:
+                v = _get(path, name, g, k)
+                if len(v) != T:
+                    raise _err(path, name, k, f"has {len(v)} steps, num_samples is {T}")
+            if "obs" not in g:
+                raise _err(path, name, "obs", "missing group")
+            for k in ROBOT_OBS_KEYS:
+                v = _get(path, name, g["obs"], k)
+                if len(v) != T:
+                    raise _err(path, name, f"obs/{k}", f"has {len(v)} steps, num_samples is {T}")
+            total += T
+        if "total" not in data.attrs:
+            raise _err(path, None, "data.attrs['total']", "missing attribute")
+        if int(data.attrs["total"]) != total:
+            raise _err(path, None, "data.attrs['total']",
+                       f"says {int(data.attrs['total'])}, demos sum to {total}")
+        masks = _read_masks(path, f)
+        for k in ("train", "valid"):
+            if k not in masks:
+                raise _err(path, None, f"mask/{k}", "missing dataset")
+        if masks["train"] & masks["valid"]:
+            raise _err(path, sorted(masks["train"] & masks["valid"])[0], "mask",
+                       "demo is in both mask/train and mask/valid")
+    demos = read_demos(path)
+    return {"task": demos[0].task, "n_demos": len(demos), "total": total,
+            "env_name": env_args["env_name"]}
+
+
+def split_names(names: Sequence[str], seed: int, valid_frac: float = 0.1) -> dict[str, list[str]]:
+    """Deterministic train/valid split; at least one valid demo when there are >= 2."""
+    names = list(names)
+    rng = np.random.default_rng([int(seed), 0x5EED])
+    perm = rng.permutation(len(names))
+    n_valid = int(round(valid_frac * len(names)))
+    if len(names) >= 2:
+        n_valid = max(1, n_valid)
+    valid = sorted((names[i] for i in perm[:n_valid]), key=_demo_sort_key)
+    train = sorted((names[i] for i in perm[n_valid:]), key=_demo_sort_key)
+    return {"train": train, "valid": valid}
+
+
+def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_seed: int = 0,
+                valid_frac: float = 0.1) -> None:
+    """Write episodes in the robomimic layout, atomically (temp file + ``os.replace``).
+
+    Parameters
+    ----------
+    path : destination file (parent folders are created).
+    task : registry task name (fixes which raw object keys become ``obj_<name>_*``).
+    episodes : objects with ``actions (T, 7)``, ``rewards (T,)``, ``states (T, S)``,
+        ``obs`` (raw robosuite key -> (T, ...)) and ``seed`` (see experts.Episode).
+    env_args : robomimic env metadata (env_name, type, env_kwargs, ...), stored as JSON.
+    split_seed : seed of the train/valid split.
+    valid_frac : share of demos in ``mask/valid``.
+    """
+    import h5py
+
+    from hpga_fast.envs.registry import get_task
+
+    spec = get_task(task)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    renames = {f"{o}_{s}": f"obj_{o}_{s}" for o in spec.objects for s in ("pos", "quat")}
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            names, total = [], 0
+            for i, ep in enumerate(episodes):
+                name = f"demo_{i}"
+                g = data.create_group(name)
+                T = len(ep.actions)
+                g.attrs["num_samples"] = T
+                if getattr(ep, "seed", None) is not None:
+                    g.attrs["seed"] = int(ep.seed)
+                g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float64))
+                g.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64))
+                dones = np.zeros(T, dtype=np.int64)
+                dones[-1] = 1
+                g.create_dataset("dones", data=dones)
+                g.create_dataset("states", data=np.asarray(ep.states, dtype=np.float64))
+                og = g.create_group("obs")
+                for k, v in ep.obs.items():
+                    og.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
+                names.append(name)
+                total += T
+            data.attrs["total"] = total
+            data.attrs["env_args"] = json.dumps(dict(env_args))
+            split = split_names(names, split_seed, valid_frac)
+            mask = f.create_group("mask")
+            for k, v in split.items():
+                mask.create_dataset(k, data=np.array(v, dtype="S"))
+        os.replace(tmp, path)
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+    log.info("wrote %d demos (%d steps) to %s", len(names), total, path)
