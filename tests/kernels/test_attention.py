@@ -1,0 +1,219 @@
+"""Equivalence suite for hpga_kernels.geometric_attention against the float64 torch reference.
+
+CPU: Triton interpreter at small shapes. GPU (``pytest tests/kernels/test_attention.py``, or
+``-m gpu`` for the large cases only): real hPGA-DP / large shapes.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import hpga_fast
+from hpga_fast.pga import layers as L
+
+A = pytest.importorskip("hpga_kernels.attention")
+
+CUDA = torch.cuda.is_available()
+DEVICE = "cuda" if CUDA else "cpu"
+TOL = {torch.float32: 1e-5, torch.bfloat16: 1e-2}
+
+# (B, H, Hk, N, M, C, Cv, S, Sv)
+CPU_SHAPES = [
+    (2, 2, 2, 5, 5, 3, 2, 5, 3),  # scalars everywhere
+    (1, 1, 1, 1, 1, 1, 1, 0, 0),  # one token, one channel
+    (0, 2, 2, 4, 4, 3, 3, 2, 2),  # empty batch
+    (1, 2, 2, 7, 7, 3, 3, 5, 5),  # prime sizes
+    (2, 3, 1, 4, 4, 5, 3, 0, 0),  # multi-query, no scalars
+    (1, 3, 1, 3, 6, 2, 2, 3, 0),  # multi-query, N != M, scalars only in the logits
+    (1, 2, 2, 5, 5, 2, 3, 0, 4),  # value scalars only
+]
+GPU_SHAPES = CPU_SHAPES + [
+    (256, 8, 8, 16, 16, 2, 2, 4, 4),  # hPGA-DP: 16 mv channels over 8 heads
+    (256, 8, 1, 16, 16, 4, 4, 4, 4),  # hPGA-DP, 32 channels, multi-query
+    (67, 5, 5, 61, 59, 13, 11, 7, 3),  # primes, several key blocks
+]
+SHAPES = GPU_SHAPES if CUDA else CPU_SHAPES
+# "large": whole benchmark shape on the GPU; on the CPU the same test at a size the
+# interpreter runs quickly (one tile of 16 tokens, 4 heads sharing one kv head).
+LARGE = (4096, 8, 8, 16, 16, 8, 8, 4, 4) if CUDA else (3, 4, 1, 16, 16, 4, 4, 4, 4)
+# Forces the general path (online softmax, several row/key blocks, P/dS buffers).
+GENERAL_SHAPES = [
+    (1, 3, 1, 7, 7, 3, 5, 5, 3),  # 21 rows > 16: several row blocks, one key block
+    (1, 2, 2, 37, 37, 3, 5, 5, 3),  # several key blocks
+    (1, 2, 1, 9, 20, 2, 3, 0, 2),
+]
+
+
+@pytest.fixture(autouse=True)
+def _poison(monkeypatch):
+    monkeypatch.setattr(A, "_POISON", True)
+
+
+def _rel(out, ref):
+    assert out is not None and ref is not None
+    assert out.shape == ref.shape
+    assert torch.isfinite(out).all(), "non-finite values (NaN poison not overwritten?)"
+    out, ref = out.double(), ref.double()
+    den = ref.norm()
+    if den == 0:
+        return out.norm().item()
+    return ((out - ref).norm() / den).item()
+
+
+def _make(shape, dtype, device=DEVICE, noncontig=False):
+    """Random leaf tensors and a function building the six attention inputs from them.
+
+    With ``noncontig`` the inputs are views as GeometricAttention builds them: heads split off a
+    (B, N, heads·C, 16) projection and transposed, k and v slices of one projection, strided
+    scalars.
+    """
+    b, h, hk, n, m, c, cv, s, sv = shape
+
+    def mk(*sh):
+        return torch.randn(*sh, device=device).to(dtype).requires_grad_()
+
+    if noncontig:
+        leaves = [mk(b, n, h, c, 16), mk(b, m, 2 * hk, max(c, cv) + 1, 16)]
+        leaves += [mk(b, n, h, s + 2), mk(b, m, hk, 2 * s)] if s else []
+        leaves += [mk(b, m, hk, sv)] if sv else []
+
+        def build(lv):
+            q = lv[0].transpose(1, 2)
+            kv = lv[1].transpose(1, 2)
+            k, v = kv[:, :hk, :, :c], kv[:, hk:, :, 1 : cv + 1]
+            qs = lv[2].transpose(1, 2)[..., 1 : s + 1] if s else None
+            ks = lv[3].transpose(1, 2)[..., ::2] if s else None
+            vs = lv[-1].transpose(1, 2) if sv else None
+            return q, k, v, qs, ks, vs
+
+        return leaves, build
+    leaves = [mk(b, h, n, c, 16), mk(b, hk, m, c, 16), mk(b, hk, m, cv, 16)]
+    leaves += [mk(b, h, n, s), mk(b, hk, m, s)] if s else []
+    leaves += [mk(b, hk, m, sv)] if sv else []
+
+    def build(lv):
+        return (*lv[:3], lv[3] if s else None, lv[4] if s else None, lv[-1] if sv else None)
+
+    return leaves, build
+
+
+def _check(shape, dtype=torch.float32, da=False, causal=False, impl="triton", noncontig=False,
+           fn=None):  # fmt: skip
+    torch.manual_seed(hash((shape, da, causal, noncontig)) % 2**31)
+    leaves, build = _make(shape, dtype, noncontig=noncontig)
+    fn = fn or (lambda *a, **kw: A.geometric_attention(*a, **kw, impl=impl))
+    out_mv, out_s = fn(*build(leaves), distance_aware=da, causal=causal)
+
+    leaves64 = [t.detach().double().requires_grad_() for t in leaves]
+    inputs64 = build(leaves64)
+    ref_mv, ref_s = L.geometric_attention(*inputs64, distance_aware=da, causal=causal)
+    tol = TOL[dtype]
+    assert _rel(out_mv, ref_mv) < tol
+    assert (out_s is None) == (ref_s is None)
+    if ref_s is not None:
+        assert _rel(out_s, ref_s) < tol
+
+    # Random upstream gradients (non-contiguous for the multivector output).
+    g_mv = torch.randn(*ref_mv.shape[:-1], 32, dtype=torch.float64, device=DEVICE)[..., ::2]
+    g_s = None if ref_s is None else torch.randn_like(ref_s)
+    loss = (out_mv * g_mv.to(dtype)).sum()
+    ref_loss = (ref_mv * g_mv).sum()
+    if g_s is not None:
+        loss = loss + (out_s * g_s.to(dtype)).sum()
+        ref_loss = ref_loss + (ref_s * g_s).sum()
+    grads = torch.autograd.grad(loss, leaves, allow_unused=True)
+    ref_grads = torch.autograd.grad(ref_loss, leaves64, allow_unused=True)
+    for i, (g, rg) in enumerate(zip(grads, ref_grads)):
+        if rg is None:
+            continue
+        assert _rel(g, rg) < tol, f"grad of input {i}"
+    return out_mv, out_s
+
+
+def _make_ids(shapes):
+    return ["x".join(map(str, s)) for s in shapes]
+
+
+@pytest.mark.parametrize("causal", [False, True], ids=["full", "causal"])
+@pytest.mark.parametrize("da", [False, True], ids=["ip", "dist"])
+@pytest.mark.parametrize("shape", SHAPES, ids=_make_ids(SHAPES))
+def test_forward_backward(shape, da, causal):
+    _check(shape, da=da, causal=causal)
+
+
+@pytest.mark.parametrize("causal", [False, True], ids=["full", "causal"])
+@pytest.mark.parametrize("shape", GENERAL_SHAPES, ids=_make_ids(GENERAL_SHAPES))
+def test_general_path(shape, causal, monkeypatch):
+    """Online softmax over key blocks, several row blocks, the unfused dK/dV and dQ kernels."""
+    if not CUDA:
+        monkeypatch.setattr(A, "MAX_BLOCK_M", 16)
+        monkeypatch.setattr(A, "MAX_BLOCK_R", 16)
+    else:
+        shape = (3, shape[1], shape[2], 150, 170, *shape[5:])
+    _check(shape, da=True, causal=causal)
+
+
+@pytest.mark.parametrize("noncontig", [False, True], ids=["contig", "strided"])
+def test_noncontiguous(noncontig):
+    _check((2, 3, 3, 5, 5, 3, 2, 3, 2), da=True, causal=True, noncontig=noncontig)
+    _check((2, 3, 1, 5, 5, 3, 2, 3, 2), da=False, causal=False, noncontig=noncontig)
+
+
+@pytest.mark.parametrize("da", [False, True], ids=["ip", "dist"])
+def test_bf16(da):
+    _check((2, 2, 1, 5, 5, 3, 3, 3, 2), dtype=torch.bfloat16, da=da, causal=True)
+
+
+@pytest.mark.parametrize("impl", ["sdpa", "auto"])
+@pytest.mark.parametrize("shape", [(2, 3, 1, 5, 5, 3, 2, 3, 2), (1, 2, 2, 4, 4, 2, 3, 0, 0)])
+def test_other_impls(shape, impl):
+    _check(shape, da=True, causal=True, impl=impl)
+
+
+def test_auto_table(monkeypatch):
+    seen = []
+    monkeypatch.setattr(A, "AUTO_TABLE", [(lambda info: seen.append(info) or True, "sdpa")])
+    _check((1, 2, 2, 3, 3, 2, 2, 0, 0), impl="auto")
+    assert seen and seen[0]["N"] == 3 and seen[0]["Hk"] == 2
+
+
+def test_no_keys():
+    """M = 0: the reference's softmax over nothing gives zero outputs and zero gradients."""
+    q = torch.randn(1, 2, 3, 2, 16, device=DEVICE, requires_grad=True)
+    k = torch.randn(1, 2, 0, 2, 16, device=DEVICE, requires_grad=True)
+    v = torch.randn(1, 2, 0, 3, 16, device=DEVICE, requires_grad=True)
+    o, _ = A.geometric_attention(q, k, v)
+    ref, _ = L.geometric_attention(q, k, v)
+    assert torch.equal(o, ref)
+    (gq,) = torch.autograd.grad((o * torch.randn_like(o)).sum(), [q])
+    assert torch.equal(gq, torch.zeros_like(q))
+
+
+@pytest.mark.gpu
+def test_large():
+    """hPGA-DP-scale case on the GPU (batch 4096 × 8 heads × 16 tokens); CPU: small stand-in."""
+    _check(LARGE, da=True, causal=False)
+    _check(LARGE, da=False, causal=True)
+
+
+def test_through_ops_backend_triton():
+    def fn(*a, **kw):
+        with hpga_fast.backend("triton"):
+            return hpga_fast.ops.geometric_attention(*a, **kw)
+
+    _check((2, 2, 1, 4, 4, 3, 2, 3, 2), da=True, causal=True, fn=fn)
+
+
+def test_errors():
+    q = torch.randn(1, 2, 3, 2, 16, device=DEVICE)
+    k = torch.randn(1, 2, 3, 2, 16, device=DEVICE)
+    s = torch.randn(1, 2, 3, 4, device=DEVICE)
+    with pytest.raises(ValueError, match="both"):
+        A.geometric_attention(q, k, k, q_s=s)
+    with pytest.raises(ValueError, match="heads"):
+        A.geometric_attention(q, torch.randn(1, 3, 3, 2, 16, device=DEVICE), k)
+    with pytest.raises(ValueError, match="impl"):
+        A.geometric_attention(q, k, k, impl="flash")
+    with pytest.raises(TypeError):
+        A.geometric_attention(q.double(), k.double(), k.double())
