@@ -30,8 +30,9 @@ in the backward) plus a launch and the GEMM FLOPs; saving costs memory of 2× th
 
 Bytes-moved floor (fp32, M rows, K = 16·in + in_s, N = 64h): fused forward 4·M·(K + 32h)
 (+ 4·M·N to save z); unfused forward 4·M·(K + 2N + 32h). hPGA-DP shape (4096 rows, in = 16, 32
-scalars, h = 8): 4.7 MB fused (13 MB with z), 17 MB unfused; large (65536 rows, in = 64, h = 16):
-0.40 GB fused (0.67 GB with z). The GEMM is 2·M·K·N FLOPs (0.6 GFLOP at the hPGA-DP shape).
+scalars, h = 8): 8.9 MB fused (17.3 MB with z), 25.7 MB unfused; large (65536 rows, in = 64,
+h = 32): 0.55 GB fused (1.08 GB with z), 1.62 GB unfused. The GEMM is 2·M·K·N FLOPs (1.2 GFLOP
+at the hPGA-DP shape, 142 GFLOP at the large one: compute bound there unless TF32 or bf16).
 """
 
 from __future__ import annotations
@@ -411,14 +412,14 @@ class PairsFunction(torch.autograd.Function):
         if z2.stride(1) != 1:
             z2 = z2.contiguous()
         ctx.save_for_backward(z2, r1)
-        ctx.h = h
-        return pairs_forward(z2, r1, h)
+        ctx.h, ctx.tile = h, LOAD_TILE
+        return pairs_forward(z2, r1, h, ctx.tile)
 
     @staticmethod
     def backward(ctx, g):
         z2, r1 = ctx.saved_tensors
         need_z, need_r = ctx.needs_input_grad[:2]
-        gz, gr = pairs_backward(z2, r1, g.to(z2.dtype), ctx.h, need_r)
+        gz, gr = pairs_backward(z2, r1, g.to(z2.dtype), ctx.h, need_r, ctx.tile)
         gr1 = gr.sum(0).to(r1.dtype) if need_r else None
         return (gz if need_z else None), gr1, None
 
@@ -432,7 +433,7 @@ class FusedBilinearFunction(torch.autograd.Function):
         save_z = any(ctx.needs_input_grad[:5])
         out, z = fused_forward(x2, s2, w, bvec, r1, h, save_z=save_z)
         ctx.save_for_backward(x2, s2, w, z, r1)
-        ctx.h = h
+        ctx.h, ctx.tile = h, LOAD_TILE
         ctx.has_bias = bvec is not None
         return out
 
@@ -440,7 +441,7 @@ class FusedBilinearFunction(torch.autograd.Function):
     def backward(ctx, g):
         x2, s2, w, z, r1 = ctx.saved_tensors
         need_x, need_s, need_w, need_b, need_r = ctx.needs_input_grad[:5]
-        gz, gr = pairs_backward(z, r1, g.to(z.dtype), ctx.h, need_r)
+        gz, gr = pairs_backward(z, r1, g.to(z.dtype), ctx.h, need_r, ctx.tile)
         k1 = x2.shape[1]
         gx = gz @ w[:k1].T if need_x else None
         gs = gz @ w[k1:].T if (need_s and s2 is not None) else None

@@ -219,7 +219,11 @@ class BilinearProductFunction(torch.autograd.Function):
         check_mv(y, "y")
         shape = torch.broadcast_shapes(x.shape, y.shape)
         dtype = float_dtype(x, y)
-        z = bilinear_forward(as_rows(x.to(dtype), shape), as_rows(y.to(dtype), shape), kind)
+        # the load strategy is fixed at forward time so that the backward (run later) matches it
+        ctx.tile = LOAD_TILE
+        z = bilinear_forward(
+            as_rows(x.to(dtype), shape), as_rows(y.to(dtype), shape), kind, ctx.tile
+        )
         ctx.save_for_backward(x, y)
         ctx.kind, ctx.shape, ctx.dtype = kind, shape, dtype
         return z.view(shape)
@@ -231,7 +235,7 @@ class BilinearProductFunction(torch.autograd.Function):
         shape, dtype = ctx.shape, ctx.dtype
         gx, gy = bilinear_backward(
             as_rows(x.to(dtype), shape), as_rows(y.to(dtype), shape),
-            as_rows(g.to(dtype), shape), ctx.kind, need_x, need_y,
+            as_rows(g.to(dtype), shape), ctx.kind, need_x, need_y, ctx.tile,
         )  # fmt: skip
         gx = reduce_to(gx.view(shape), x.shape, x.dtype) if need_x else None
         gy = reduce_to(gy.view(shape), y.shape, y.dtype) if need_y else None

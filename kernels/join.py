@@ -215,7 +215,8 @@ class JoinFunction(torch.autograd.Function):
         shape = torch.broadcast_shapes(x.shape, y.shape, (*reference.shape[:-1], 1))
         dtype = float_dtype(x, y)
         r1 = scale_rows(reference, shape[:-1])
-        z = join_forward(as_rows(x.to(dtype), shape), as_rows(y.to(dtype), shape), r1)
+        ctx.tile = LOAD_TILE  # fixed at forward time, so the backward matches it
+        z = join_forward(as_rows(x.to(dtype), shape), as_rows(y.to(dtype), shape), r1, ctx.tile)
         ctx.save_for_backward(x, y, reference)
         ctx.shape, ctx.dtype = shape, dtype
         return z.view(shape)
@@ -228,7 +229,7 @@ class JoinFunction(torch.autograd.Function):
         gx, gy, gr = join_backward(
             as_rows(x.to(dtype), shape), as_rows(y.to(dtype), shape),
             scale_rows(reference, shape[:-1]), as_rows(g.to(dtype), shape),
-            need_x, need_y, need_r,
+            need_x, need_y, need_r, ctx.tile,
         )  # fmt: skip
         gx = reduce_to(gx.view(shape), x.shape, x.dtype) if need_x else None
         gy = reduce_to(gy.view(shape), y.shape, y.dtype) if need_y else None
