@@ -250,6 +250,9 @@ class DiffusionConfig:
     # Clamp ẑ_a,0 to the clip range before decoding in training, as the sampler's final x_0 is
     # clamped at inference; without it the unmasked ablations see ẑ_a,0 blown up by 1/√ᾱ_k.
     clip_decoder_input: bool = True
+    # Run the decoder only on the batch rows inside the η mask (same loss and gradients, ~1/η
+    # cheaper decoder). Off gives fixed shapes (CUDA graphs / torch.compile without recompiles).
+    decode_masked_only: bool = True
 
     def validate(self, p: str) -> None:
         _check(self.num_train_steps >= 2, f"{p}.num_train_steps", self.num_train_steps, ">= 2")
@@ -371,6 +374,7 @@ class Config:
     device: str = "auto"  # auto: cuda if available else cpu
     backend: str = "auto"  # hpga_fast.backend name; auto: reference on CPU, triton on CUDA
     out_dir: str | None = None  # None: runs/{task}_{network}_s{seed}
+    cpu_threads: int = 0  # torch intra-op threads on CPU; 0: torch's default
     resume: bool = False
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -396,6 +400,7 @@ class Config:
             self.device,
             "'auto', 'cpu' or 'cuda[:N]'",
         )
+        _check(self.cpu_threads >= 0, "cpu_threads", self.cpu_threads, ">= 0")
         for k in ("data", "model", "diffusion", "train", "eval"):
             getattr(self, k).validate(k)
 

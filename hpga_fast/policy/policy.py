@@ -230,28 +230,40 @@ class DiffusionPolicy(nn.Module):
         loss = loss_eps
         terms["loss_eps"] = loss_eps.detach()
         if self.decoder is not None:
-            z0_hat = self.schedule.predict_x0(x_t, eps, t)
-            if self.cfg.diffusion.detach_decoder_input:
-                z0_hat = z0_hat.detach()
-            if self.cfg.diffusion.clip_decoder_input and self.schedule.clip_sample:
-                r = self.schedule.clip_sample_range
-                z0_hat = z0_hat.clamp(-r, r)
-            x_hat = self.decoder(z0_hat)
-            per_sample = (x_hat.float() - x0.float()).pow(2).flatten(1).mean(1)
             if self.network in ("hpga_u", "hpga_t"):
                 mask = eta_mask(
                     t,
                     self.schedule.num_train_steps,
                     self.cfg.diffusion.eta,
                     self.cfg.diffusion.eta_mask,
-                ).to(per_sample.dtype)
+                )
             else:  # ablations: plain MSE over all steps
-                mask = torch.ones_like(per_sample)
-            # E_k[1{k ≥ K_thresh}·‖D(ẑ) − x‖²]: averaged over the whole batch, zeros included.
-            loss_dec = (mask * per_sample).sum() / B
+                mask = torch.ones_like(t, dtype=torch.bool)
+            z0_hat = self.schedule.predict_x0(x_t, eps, t)
+            target = x0
+            if self.cfg.diffusion.decode_masked_only:
+                # Rows outside the mask add exactly zero to the loss: skip decoding them.
+                # (index_select keeps the graph; an empty selection yields a zero loss.)
+                rows = mask.nonzero().squeeze(-1)
+                z0_hat, target = z0_hat.index_select(0, rows), x0.index_select(0, rows)
+                weight = torch.ones(rows.shape[0], device=dev, dtype=torch.float32)
+            else:
+                weight = mask.float()
+            if self.cfg.diffusion.detach_decoder_input:
+                z0_hat = z0_hat.detach()
+            if self.cfg.diffusion.clip_decoder_input and self.schedule.clip_sample:
+                r = self.schedule.clip_sample_range
+                z0_hat = z0_hat.clamp(-r, r)
+            if z0_hat.shape[0] > 0:
+                x_hat = self.decoder(z0_hat)
+                per_sample = (x_hat.float() - target.float()).pow(2).flatten(1).mean(1)
+                # E_k[1{k ≥ K_thresh}·‖D(ẑ) − x‖²]: averaged over the whole batch, zeros included.
+                loss_dec = (weight * per_sample).sum() / B
+            else:
+                loss_dec = eps.sum() * 0.0  # keeps a graph, so backward() still works
             loss = loss + loss_dec
             terms["loss_dec"] = loss_dec.detach()
-            terms["dec_frac"] = mask.mean().detach()
+            terms["dec_frac"] = mask.float().mean().detach()
         terms["loss"] = loss.detach()
         if return_terms:
             return loss, terms

@@ -1,0 +1,47 @@
+# Generated from hpga_fast.config.paper_preset('can', 'hpga_t'); tests check they stay equal.
+task: can
+network: hpga_t
+data:
+  obs_horizon: 2
+  pred_horizon: 16
+  action_horizon: 8
+model:
+  transformer:
+    n_layer: 8
+    n_head: 8
+    n_emb: 512
+    p_drop_emb: 0.0
+    p_drop_attn: 0.3
+    causal_attn: true
+    n_cond_layers: 0
+  encoder:
+    hidden_mv_channels: 16
+    hidden_s_channels: 32
+    num_blocks: 2
+    num_heads: 4
+    multi_query: false
+    distance_aware: false
+  decoder:
+    hidden_mv_channels: 16
+    hidden_s_channels: 32
+    num_blocks: 2
+    num_heads: 4
+    multi_query: false
+    distance_aware: false
+diffusion:
+  num_train_steps: 100
+  beta_schedule: squaredcos_cap_v2
+  clip_sample: true
+  sampler: ddpm
+  num_inference_steps: 100
+  eta: 0.25
+train:
+  epochs: 90
+  batch_size: 256
+  lr: 0.0001
+  weight_decay: 0.001
+  warmup_steps: 500
+  ema: true
+  eval_every: 0
+eval:
+  rollouts: 50

@@ -1,0 +1,326 @@
+"""Policies, diffusion schedule, EMA, normalizer, configuration and weight export (CPU)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from hpga_fast.config import (
+    NETWORKS,
+    PRESET_DIR,
+    TASKS,
+    from_dict,
+    load_config,
+    paper_preset,
+    tiny_preset,
+)
+from hpga_fast.policy.ema import EMA
+from hpga_fast.policy.export import load_ema_safetensors, load_policy, save_ema_safetensors
+from hpga_fast.policy.normalizer import Normalizer
+from hpga_fast.policy.policy import DiffusionPolicy, eta_mask
+from hpga_fast.policy.schedule import NoiseSchedule
+from hpga_fast.policy.tokens import TokenLayout, action_to_tokens, tokens_to_action
+from hpga_fast.train import synthetic_tensors
+
+LAYOUT = TokenLayout(n_obj=2, n_scalars=1)
+
+
+def _tiny(network: str, **over) -> object:
+    return from_dict(dict(tiny_preset(), network=network, **over))
+
+
+def _batch(n: int = 12, seed: int = 0) -> dict[str, torch.Tensor]:
+    return synthetic_tensors(LAYOUT, n, 2, 16, seed=seed)
+
+
+# ------------------------------------------------------------------------- networks
+@pytest.mark.parametrize("network", NETWORKS)
+def test_network_loss_and_predict(network):
+    torch.manual_seed(0)
+    cfg = _tiny(network)
+    policy = DiffusionPolicy(cfg, LAYOUT)
+    data = _batch(24)
+    policy.fit_normalizer(data)
+    batch = {k: v[:8] for k, v in data.items()}
+    loss, terms = policy.compute_loss(batch, return_terms=True)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    assert torch.allclose(terms["loss"], loss.detach())
+    loss.backward()
+    grads = [p.grad for p in policy.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    if network in ("hpga_u", "hpga_t", "mlp_u", "mlp_t", "trans_u", "trans_t"):
+        assert "loss_dec" in terms
+        # the encoder receives gradient through the denoiser's condition
+        assert any(
+            p.grad is not None and p.grad.abs().sum() > 0 for p in policy.encoder.parameters()
+        )
+    # plain compute_loss returns a Tensor
+    assert isinstance(policy.compute_loss(batch), torch.Tensor)
+    policy.eval()
+    out = policy.predict_action({k: v[:3] for k, v in data.items() if not k.startswith("action")})
+    assert out["action_pos"].shape == (3, 16, 3)
+    assert out["action_quat"].shape == (3, 16, 4)
+    assert out["action_grip"].shape == (3, 16, 1)
+    assert torch.allclose(out["action_quat"].norm(dim=-1), torch.ones(3, 16), atol=1e-5)
+    assert torch.isfinite(out["action_pos"]).all()
+    assert (out["start"], out["end"]) == (1, 9)
+
+
+def test_ablation_decoder_loss_is_unmasked():
+    cfg = _tiny("mlp_u")
+    policy = DiffusionPolicy(cfg, LAYOUT)
+    data = _batch(16)
+    policy.fit_normalizer(data)
+    _, terms = policy.compute_loss(data, return_terms=True)
+    assert float(terms["dec_frac"]) == 1.0
+
+
+# ------------------------------------------------------------------------- η mask
+def test_eta_mask_selects_exactly_the_last_steps():
+    t = torch.arange(100)
+    k_thresh = 100 - math.floor(0.25 * 100)
+    m = eta_mask(t, 100, 0.25, "denoised")
+    # k = K_max - 1 - t is the reverse-step index; exactly k >= K_thresh, i.e. t <= 24
+    k = 99 - t
+    assert torch.equal(m, k >= k_thresh)
+    assert int(m.sum()) == 25 and bool(m[24]) and not bool(m[25])
+    m_lit = eta_mask(t, 100, 0.25, "timestep")
+    assert torch.equal(m_lit, t >= k_thresh) and int(m_lit.sum()) == 25 and bool(m_lit[75])
+    assert int(eta_mask(t, 100, 0.0).sum()) == 0
+    assert int(eta_mask(t, 100, 1.0).sum()) == 100
+    # floor: eta = 0.255 -> floor(25.5) = 25 steps, not 26
+    assert int(eta_mask(t, 100, 0.255).sum()) == 25
+
+
+@pytest.mark.parametrize("masked_only", [True, False])
+def test_decoder_loss_uses_only_masked_rows(masked_only):
+    torch.manual_seed(0)
+    cfg = _tiny(
+        "hpga_u",
+        diffusion=dict(tiny_preset()["diffusion"], eta=0.4, decode_masked_only=masked_only),
+    )
+    policy = DiffusionPolicy(cfg, LAYOUT)
+    data = _batch(64)
+    policy.fit_normalizer(data)
+    seen = []
+    dec = policy.decoder
+    policy.decoder = _Recorder(dec, seen)
+    g = torch.Generator().manual_seed(123)
+    _, terms = policy.compute_loss(data, generator=g, return_terms=True)
+    # replay the same draws to know t
+    g2 = torch.Generator().manual_seed(123)
+    t = torch.randint(0, 100, (64,), generator=g2)
+    mask = eta_mask(t, 100, 0.4)
+    assert 0 < int(mask.sum()) < 64
+    assert abs(float(terms["dec_frac"]) - float(mask.float().mean())) < 1e-7
+    if masked_only:
+        assert seen == [int(mask.sum())]
+    else:
+        assert seen == [64]
+    # the decoder loss equals the masked per-sample MSE recomputed by hand
+    nb = policy.normalizer.normalize_dict(data)
+    x0 = action_to_tokens(nb["action_pos"], nb["action_quat"], nb["action_grip"])
+    noise = torch.randn(x0.shape, generator=g2)
+    assert torch.equal(t, t)
+    policy.decoder = dec
+    with torch.no_grad():
+        cond = policy._encode_obs(nb)
+        x_t = policy.schedule.add_noise(x0, noise, t)
+        eps = policy._denoise(x_t.reshape(64, 16, -1), t, cond).reshape(x0.shape)
+        z0 = policy.schedule.predict_x0(x_t, eps, t).clamp(-1, 1)
+        per = (dec(z0) - x0).pow(2).flatten(1).mean(1)
+        expect = (per * mask.float()).sum() / 64
+    assert torch.allclose(terms["loss_dec"], expect, rtol=1e-4, atol=1e-7)
+
+
+class _Recorder(torch.nn.Module):
+    def __init__(self, inner, seen):
+        super().__init__()
+        self.inner = inner
+        self.seen = seen
+
+    def forward(self, x):
+        self.seen.append(int(x.shape[0]))
+        return self.inner(x)
+
+
+# ------------------------------------------------------------------------- schedule / EMA
+def test_schedule_forward_inverse_and_oracle_sampling():
+    s = NoiseSchedule(100, "squaredcos_cap_v2", clip_sample=True)
+    ab = s.alpha_bars
+    assert (ab[1:] < ab[:-1]).all() and ab[0] < 1 and ab[-1] > 0
+    x0 = torch.rand(5, 16, 3) * 1.6 - 0.8
+    eps = torch.randn_like(x0)
+    t = torch.tensor([0, 10, 50, 90, 99])
+    xt = s.add_noise(x0, eps, t)
+    assert torch.allclose(s.predict_x0(xt, eps, t), x0, atol=1e-3)
+    # An oracle ε network recovers x0 with DDIM (deterministic) and DDPM (last step is exact).
+    for method, steps in (("ddim", 10), ("ddpm", 100), ("ddpm", 20)):
+
+        def oracle(x, tt):
+            a = s.alpha_bars[tt].float().view(-1, 1, 1)
+            return (x - a.sqrt() * x0) / (1 - a).sqrt()
+
+        out = s.sample(
+            oracle,
+            tuple(x0.shape),
+            "cpu",
+            torch.float32,
+            method,
+            steps,
+            torch.Generator().manual_seed(0),
+        )
+        assert torch.allclose(out, x0, atol=1e-4), method
+    assert s.inference_timesteps(10, "ddim") == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+    with pytest.raises(ValueError, match="101"):
+        s.inference_timesteps(101, "ddim")
+
+
+def test_ema_decay_schedule():
+    m = torch.nn.Linear(2, 2)
+    ema = EMA(m, power=0.75, max_value=0.9999)
+    assert ema.get_decay(0) == 0.0 and ema.get_decay(1) == 0.0
+    assert abs(ema.get_decay(11) - (1 - 11**-0.75)) < 1e-12
+    assert ema.get_decay(10**9) == 0.9999
+    with torch.no_grad():
+        m.weight.fill_(1.0)
+    ema.step(m)  # decay 0: copy
+    assert torch.equal(ema.model.weight, m.weight)
+
+
+# ------------------------------------------------------------------------- normalizer / tokens
+def test_multivector_normalizer_is_a_similarity():
+    data = _batch(50)
+    n = Normalizer("multivector", LAYOUT.feature_shapes())
+    n.fit(data)
+    inv = n.action_pos__inv_scale
+    assert torch.allclose(inv, inv[0].expand(3)) and torch.equal(n.eef_pos__inv_scale, inv)
+    assert torch.equal(n.obj_pos__inv_scale, inv.expand(2, 3))
+    allp = torch.cat(
+        [n.normalize(k, data[k]).reshape(-1, 3) for k in ("eef_pos", "obj_pos", "action_pos")]
+    )
+    assert allp.abs().max() <= 1 + 1e-6 and allp.abs().max() > 0.99
+    q = n.normalize("action_quat", data["action_quat"])
+    assert torch.equal(q, data["action_quat"])
+    back = n.unnormalize("action_pos", n.normalize("action_pos", data["action_pos"]))
+    assert torch.allclose(back, data["action_pos"], atol=1e-6)
+    flat = Normalizer("minmax", LAYOUT.feature_shapes())
+    flat.fit(data)
+    assert not torch.allclose(flat.action_pos__inv_scale, flat.action_pos__inv_scale[0])
+
+
+def test_token_round_trip():
+    d = _batch(4)
+    x = action_to_tokens(d["action_pos"], d["action_quat"], d["action_grip"])
+    assert x.shape == (4, 16, 3, 16)
+    back = tokens_to_action(x)
+    assert torch.allclose(back["action_pos"], d["action_pos"], atol=1e-6)
+    assert torch.allclose(back["action_quat"], d["action_quat"], atol=1e-6)
+    assert torch.allclose(back["action_grip"], d["action_grip"])
+
+
+# ------------------------------------------------------------------------- config
+def test_unknown_key_rejected_naming_it():
+    with pytest.raises(ValueError, match="train.epochz"):
+        load_config(["--train.epochz=3"])
+    with pytest.raises(ValueError, match="'bogus'"):
+        from_dict({"bogus": 1})
+    with pytest.raises(ValueError, match="model.unet.kernel"):
+        from_dict({"model": {"unet": {"kernel": 3}}})
+
+
+def test_bad_value_rejected_quoting_it():
+    with pytest.raises(ValueError, match="-3"):
+        load_config(["--train.epochs=-3"])
+    with pytest.raises(ValueError, match="'hpga_x'"):
+        load_config(["--network=hpga_x"])
+    with pytest.raises(ValueError, match="'fast'"):
+        load_config(["--train.batch_size=fast"])
+    with pytest.raises(ValueError, match="1.5"):
+        load_config(["--diffusion.eta=1.5"])
+    with pytest.raises(ValueError, match="'nope'"):
+        load_config(["--preset=nope"])
+
+
+def test_config_layers_and_types():
+    cfg = load_config(
+        [
+            "--preset=stack_hpga_u",
+            "--train.epochs=3",
+            "--train.lr=3e-4",
+            "--model.unet.down_dims=[32,64]",
+            "--resume",
+        ]
+    )
+    assert cfg.task == "stack" and cfg.train.epochs == 3 and cfg.train.lr == 3e-4
+    assert cfg.model.unet.down_dims == [32, 64] and cfg.resume is True
+    assert cfg.model.encoder.num_blocks == 2  # from the preset
+    again = from_dict(yaml.safe_load(cfg.to_yaml()))
+    assert again == cfg
+
+
+def test_preset_files_match_generator():
+    for task in TASKS:
+        for net in NETWORKS:
+            path = PRESET_DIR / f"{task}_{net}.yaml"
+            assert yaml.safe_load(path.read_text()) == paper_preset(task, net), path
+            from_dict(paper_preset(task, net))
+    assert yaml.safe_load((PRESET_DIR / "tiny.yaml").read_text()) == tiny_preset()
+
+
+# ------------------------------------------------------------------------- parameter counts
+def _count(task: str, net: str) -> int:
+    from hpga_fast.envs import TASKS as SPECS
+
+    spec = SPECS[task]
+    layout = TokenLayout(n_obj=len(spec.objects), n_scalars=len(spec.extra_scalars))
+    with torch.device("meta"):
+        p = DiffusionPolicy(from_dict(paper_preset(task, net)), layout)
+    return p.parameter_counts()["total"]
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_paper_parameter_counts_matched(task):
+    unet, hu = _count(task, "unet"), _count(task, "hpga_u")
+    trans, ht = _count(task, "transformer"), _count(task, "hpga_t")
+    assert 21e6 <= unet <= 24e6 and 21e6 <= hu <= 24e6, (unet, hu)
+    assert 34e6 <= trans <= 38e6 and 34e6 <= ht <= 38e6, (trans, ht)
+    assert abs(hu / unet - 1) < 0.05, (hu, unet)
+    assert abs(ht / trans - 1) < 0.05, (ht, trans)
+
+
+# ------------------------------------------------------------------------- export
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_safetensors_round_trip(tmp_path: Path, dtype):
+    cfg = _tiny("hpga_t")
+    policy = DiffusionPolicy(cfg, LAYOUT)
+    policy.fit_normalizer(_batch(20))
+    shard_mib = 0.05  # ~52 kB: forces several shards and split tensors
+    files = save_ema_safetensors(
+        policy,
+        tmp_path,
+        shard_mib=shard_mib,
+        dtype=dtype,
+        config_yaml=cfg.to_yaml(),
+        extra={"layout": {"n_obj": 2, "n_grip": 2, "n_scalars": 1}},
+    )
+    assert len(files) > 1
+    assert all(f.stat().st_size <= shard_mib * 2**20 for f in files)
+    sd = load_ema_safetensors(tmp_path)
+    ref = policy.state_dict()
+    assert set(sd) == set(ref)
+    for k, v in ref.items():
+        assert sd[k].shape == v.shape, k
+        if dtype == "float32" or k.startswith("normalizer"):
+            assert torch.equal(sd[k].to(v.dtype), v), k
+        else:
+            assert torch.allclose(sd[k], v.float(), rtol=1e-2, atol=1e-2), k
+    loaded = load_policy(tmp_path)
+    assert loaded.network == "hpga_t"
+    obs = {k: v[:2] for k, v in _batch(2).items() if not k.startswith("action")}
+    out = loaded.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    assert out["action_pos"].shape == (2, 16, 3)
