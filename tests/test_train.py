@@ -10,8 +10,8 @@ import torch
 
 from hpga_fast.config import load_config
 from hpga_fast.policy.export import load_ema_safetensors
-from hpga_fast.train import main, synthetic_tensors, train
 from hpga_fast.policy.tokens import TokenLayout
+from hpga_fast.train import main, synthetic_tensors, train
 
 LAYOUT = TokenLayout(n_obj=1)
 
