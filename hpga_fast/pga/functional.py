@@ -7,8 +7,6 @@ how GATr computes them, so `reference` doubles as the "generic PyTorch" baseline
 
 from __future__ import annotations
 
-import functools
-
 import torch
 
 from hpga_fast.pga import tables
@@ -21,23 +19,28 @@ def _check_mv(x: torch.Tensor, name: str = "x") -> None:
         raise ValueError(f"{name} must have shape (..., 16), got {tuple(x.shape)}")
 
 
-@functools.lru_cache(maxsize=64)
-def _cached(name: str, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
-    arrays = {
-        "gp": lambda: tables.dense_table("gp"),
-        "outer": lambda: tables.dense_table("outer"),
-        "join": tables.dense_join_table,
-        "dual": tables.dual_signs,
-        "reverse": tables.reverse_signs,
-        "involution": tables.involution_signs,
-        "basis": tables.equi_linear_basis,
-    }
-    return torch.as_tensor(arrays[name](), device=device, dtype=dtype)
+_BUILDERS = {
+    "gp": lambda: tables.dense_table("gp"),
+    "outer": lambda: tables.dense_table("outer"),
+    "join": tables.dense_join_table,
+    "dual": tables.dual_signs,
+    "reverse": tables.reverse_signs,
+    "involution": tables.involution_signs,
+    "basis": tables.equi_linear_basis,
+}
+# A plain dict rather than lru_cache: torch.compile traces through lru_cache wrappers (rebuilding
+# the tables in Python on every trace) but treats a hit in a global dict as a constant.
+_TABLE_CACHE: dict[tuple[str, torch.device, torch.dtype], torch.Tensor] = {}
 
 
 def table(name: str, like: torch.Tensor) -> torch.Tensor:
     """A derived table as a tensor on ``like``'s device and dtype (cached)."""
-    return _cached(name, like.device, like.dtype)
+    key = (name, like.device, like.dtype)
+    t = _TABLE_CACHE.get(key)
+    if t is None:
+        t = torch.as_tensor(_BUILDERS[name](), device=like.device, dtype=like.dtype)
+        _TABLE_CACHE[key] = t
+    return t
 
 
 def _bilinear(name: str, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
