@@ -35,7 +35,8 @@ Public API
 ----------
 fold_equi_linear_weight(coeffs, bias=None, w_s2mv=None, w_mv2s=None, w_s2s=None, b_s=None,
                         dtype=None) -> Folded(weight (K, N), bias (N,) or None, dims)
-cached_fold_equi_linear_weight(...same...) -> Folded
+cached_fold_equi_linear_weight(...same..., differentiable=True) -> Folded
+unfold_partials(part (SPLIT, K+1, N), dims) -> all six parameter gradients in one launch
 fold_equi_linear_bias(bias, b_s, out_mv, out_s) -> (N,) or None
 unfold_equi_linear_grad(dW, dims) -> (d coeffs, d w_s2mv, d w_mv2s, d w_s2s)
 clear_fold_cache()
@@ -50,7 +51,10 @@ import threading
 import weakref
 from typing import NamedTuple
 
+import numpy as np
 import torch
+import triton
+import triton.language as tl
 
 from hpga_fast.pga import tables
 
@@ -83,6 +87,206 @@ class Folded(NamedTuple):
 @functools.lru_cache(maxsize=16)
 def _basis(device: torch.device, dtype: torch.dtype) -> torch.Tensor:
     return torch.as_tensor(tables.equi_linear_basis(), device=device, dtype=dtype)
+
+
+# ---------------------------------------------------------------------------------------------
+# Triton fold / un-fold (one launch each; the torch versions below are the CPU path)
+# ---------------------------------------------------------------------------------------------
+
+_UNFOLD_L = 6  # the largest basis map (grade-2 projection) has 6 non-zero entries
+
+
+@functools.lru_cache(maxsize=1)
+def _sparse_basis():
+    """Derived from the basis: every (m, n) has at most one map a with basis[a, m, n] != 0.
+
+    Returns (aidx (16, 16) int32, -1 where no map; aval (16, 16); tab_m, tab_n, tab_v (9, L):
+    the (m, n, value) entries of each map, zero-padded)."""
+    b = tables.equi_linear_basis()
+    nz = b != 0
+    if nz.sum(0).max() > 1 or nz.sum((1, 2)).max() > _UNFOLD_L:
+        raise AssertionError("equi_linear_basis is not in the expected sparse form")
+    aidx = np.where(nz.any(0), nz.argmax(0), -1).astype(np.int32)
+    aval = b.sum(0)
+    tab = np.zeros((3, 9, _UNFOLD_L))
+    for a in range(9):
+        ms, ns = np.nonzero(nz[a])
+        tab[0, a, : len(ms)] = ms
+        tab[1, a, : len(ms)] = ns
+        tab[2, a, : len(ms)] = b[a, ms, ns]
+    return aidx, aval, tab[0].astype(np.int32), tab[1].astype(np.int32), tab[2]
+
+
+@functools.lru_cache(maxsize=16)
+def _sparse_tables(device: torch.device):
+    aidx, aval, tm, tn, tv = _sparse_basis()
+    f = dict(device=device)
+    return (torch.as_tensor(aidx, **f), torch.as_tensor(aval, dtype=torch.float32, **f),
+            torch.as_tensor(tm, **f), torch.as_tensor(tn, **f),
+            torch.as_tensor(tv, dtype=torch.float32, **f))
+
+
+@triton.jit
+def _fold_kernel(
+    c_ptr, s2mv_ptr, mv2s_ptr, s2s_ptr, aidx_ptr, aval_ptr, w_ptr,
+    K1, K, N1, N,
+    sc_o, sc_i, sc_a, s1_o, s1_j, s2_t, s2_i, s3_t, s3_j,
+    HAS_S2MV: tl.constexpr, HAS_MV2S: tl.constexpr, HAS_S2S: tl.constexpr,
+    BLOCK_K: tl.constexpr, BLOCK_N: tl.constexpr,
+):
+    """W tile (BLOCK_K, BLOCK_N) from the weights: each element has at most one source."""
+    rk = tl.program_id(0) * BLOCK_K + tl.arange(0, BLOCK_K)
+    rn = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
+    kk = rk[:, None]
+    nn = rn[None, :]
+    i = kk // 16
+    n = kk % 16
+    o = nn // 16
+    m = nn % 16
+    mv = (kk < K1) & (nn < N1)
+    a = tl.load(aidx_ptr + m * 16 + n, mask=mv, other=-1)
+    v = tl.load(aval_ptr + m * 16 + n, mask=mv, other=0.0)
+    ok = mv & (a >= 0)
+    c = tl.load(c_ptr + o * sc_o + i * sc_i + a * sc_a, mask=ok, other=0.0)
+    val = c.to(tl.float32) * v
+    if HAS_S2MV:
+        msk = (kk >= K1) & (kk < K) & (nn < N1) & (m == 0)
+        val += tl.load(s2mv_ptr + o * s1_o + (kk - K1) * s1_j, mask=msk, other=0.0).to(tl.float32)
+    if HAS_MV2S:
+        msk = (kk < K1) & (n == 0) & (nn >= N1) & (nn < N)
+        val += tl.load(mv2s_ptr + (nn - N1) * s2_t + i * s2_i, mask=msk, other=0.0).to(tl.float32)
+    if HAS_S2S:
+        msk = (kk >= K1) & (kk < K) & (nn >= N1) & (nn < N)
+        val += tl.load(s2s_ptr + (nn - N1) * s3_t + (kk - K1) * s3_j, mask=msk,
+                       other=0.0).to(tl.float32)
+    tl.store(w_ptr + kk.to(tl.int64) * N + nn, val.to(w_ptr.dtype.element_ty),
+             mask=(kk < K) & (nn < N))
+
+
+@triton.jit
+def _unfold_kernel(
+    part_ptr, out_ptr, tab_m_ptr, tab_n_ptr, tab_v_ptr,
+    SPLIT, split_stride, N, K1, N1, KROW, IN_MV, IN_S_D, IN_MV_D,
+    E0, E1, E2, E3, E4, E5,
+    L: tl.constexpr, BLOCK: tl.constexpr,
+):
+    """Flat output [dcoeffs | dw_s2mv | dw_mv2s | dw_s2s | dbias | db_s] from the per-split
+    partials ``part (SPLIT, K+1, N)`` (row K = column sums): each output element is a weighted
+    sum of at most L entries of Σ_split part."""
+    e = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
+    live = e < E5
+    # region 0: coeffs[o, i, a]
+    in0 = e < E0
+    o0 = e // (IN_MV_D * 9)
+    i0 = (e // 9) % IN_MV_D
+    a0 = e % 9
+    # regions 1..5: the scalar weights and biases, one source each
+    in1 = (e >= E0) & (e < E1)
+    in2 = (e >= E1) & (e < E2)
+    in3 = (e >= E2) & (e < E3)
+    in4 = (e >= E3) & (e < E4)
+    in5 = (e >= E4) & live
+    r1 = e - E0
+    r2 = e - E1
+    r3 = e - E2
+    r4 = e - E3
+    r5 = e - E4
+    acc = tl.zeros((BLOCK,), dtype=tl.float32)
+    for l in tl.static_range(L):
+        tm = tl.load(tab_m_ptr + a0 * L + l, mask=in0, other=0)
+        tn = tl.load(tab_n_ptr + a0 * L + l, mask=in0, other=0)
+        v = tl.load(tab_v_ptr + a0 * L + l, mask=in0, other=0.0)
+        row = 16 * i0 + tn
+        col = 16 * o0 + tm
+        if l == 0:
+            # w_s2mv[o, j] = W[K1 + j, 16 o]
+            row = tl.where(in1, K1 + r1 % IN_S_D, row)
+            col = tl.where(in1, 16 * (r1 // IN_S_D), col)
+            # w_mv2s[t, i] = W[16 i, N1 + t]
+            row = tl.where(in2, 16 * (r2 % IN_MV_D), row)
+            col = tl.where(in2, N1 + r2 // IN_MV_D, col)
+            # w_s2s[t, j] = W[K1 + j, N1 + t]
+            row = tl.where(in3, K1 + r3 % IN_S_D, row)
+            col = tl.where(in3, N1 + r3 // IN_S_D, col)
+            # bias[o] = colsum[16 o];  b_s[t] = colsum[N1 + t]
+            row = tl.where(in4 | in5, KROW, row)
+            col = tl.where(in4, 16 * r4, col)
+            col = tl.where(in5, N1 + r5, col)
+            v = tl.where(in0, v, 1.0)
+        ok = live & (v != 0.0)
+        ptrs = part_ptr + row.to(tl.int64) * N + col
+        tot = tl.zeros((BLOCK,), dtype=tl.float32)
+        for sp in range(SPLIT):
+            tot += tl.load(ptrs + sp * split_stride, mask=ok, other=0.0)
+        acc += v * tot
+    tl.store(out_ptr + e, acc, mask=live)
+
+
+def _use_triton(t: torch.Tensor) -> bool:
+    impl = os.environ.get("HPGA_FOLD_IMPL", "auto")
+    if impl not in ("auto", "torch", "triton"):
+        raise ValueError(f"HPGA_FOLD_IMPL must be auto|torch|triton, got {impl!r}")
+    if t.dtype == torch.float64:
+        return False
+    return impl == "triton" or (impl == "auto" and t.is_cuda)
+
+
+def _fold_triton(coeffs, w_s2mv, w_mv2s, w_s2s, dims: FoldDims, dtype: torch.dtype):
+    aidx, aval, *_ = _sparse_tables(coeffs.device)
+    k, n = dims.k, dims.n
+    w = torch.empty((k, n), device=coeffs.device, dtype=dtype)
+    if k == 0 or n == 0:
+        return w
+    dummy = coeffs
+    s1 = w_s2mv if w_s2mv is not None else dummy
+    s2 = w_mv2s if w_mv2s is not None else dummy
+    s3 = w_s2s if w_s2s is not None else dummy
+    st = lambda t: (t.stride(0), t.stride(1))  # noqa: E731
+    bk, bn = 32, 64
+    _fold_kernel[(triton.cdiv(k, bk), triton.cdiv(n, bn))](
+        coeffs, s1, s2, s3, aidx, aval, w,
+        16 * dims.in_mv, k, 16 * dims.out_mv, n,
+        coeffs.stride(0), coeffs.stride(1), coeffs.stride(2), *st(s1), *st(s2), *st(s3),
+        HAS_S2MV=w_s2mv is not None, HAS_MV2S=w_mv2s is not None, HAS_S2S=w_s2s is not None,
+        BLOCK_K=bk, BLOCK_N=bn, num_warps=4,
+    )
+    return w
+
+
+def unfold_partials(part: torch.Tensor, dims: FoldDims):
+    """All weight and bias gradients from per-split partials, in one launch.
+
+    Parameters
+    ----------
+    part : (SPLIT, K + 1, N) float32, contiguous in its last two dims; ``Σ_split part[:, :K]`` is
+        dW and ``Σ_split part[:, K]`` the column sums of the output gradient.
+    dims : FoldDims of the folded weight
+
+    Returns
+    -------
+    (d coeffs (out, in, 9), d w_s2mv (out, in_s), d w_mv2s (out_s, in), d w_s2s (out_s, in_s),
+    d bias (out,), d b_s (out_s,)) float32 contiguous views of one buffer; blocks of size 0 when
+    the channel count is 0.
+    """
+    _, _, tm, tn, tv = _sparse_tables(part.device)
+    o, i, si, so = dims.out_mv, dims.in_mv, dims.in_s, dims.out_s
+    sizes = [o * i * 9, o * si, so * i, so * si, o, so]
+    bounds = np.cumsum(sizes).tolist()
+    out = torch.empty(bounds[-1], device=part.device, dtype=torch.float32)
+    if bounds[-1]:
+        block = 256
+        _unfold_kernel[(triton.cdiv(bounds[-1], block),)](
+            part, out, tm, tn, tv,
+            part.shape[0], part.stride(0), dims.n, 16 * i, 16 * o, dims.k, i, max(si, 1),
+            max(i, 1), *bounds,
+            L=_UNFOLD_L, BLOCK=block, num_warps=4,
+        )
+    shapes = [(o, i, 9), (o, si), (so, i), (so, si), (o,), (so,)]
+    views, start = [], 0
+    for size, shape in zip(sizes, shapes):
+        views.append(out[start : start + size].view(shape))
+        start += size
+    return tuple(views)
 
 
 def _acc_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -119,6 +323,8 @@ def fold_dims(
 
 
 def _fold_dense(coeffs, w_s2mv, w_mv2s, w_s2s, dims: FoldDims, dtype: torch.dtype):
+    if _use_triton(coeffs):
+        return _fold_triton(coeffs, w_s2mv, w_mv2s, w_s2s, dims, dtype)
     acc = _acc_dtype(coeffs.dtype)
     basis = _basis(coeffs.device, acc)
     k1, n1 = 16 * dims.in_mv, 16 * dims.out_mv
@@ -267,6 +473,7 @@ def cached_fold_equi_linear_weight(
     w_s2s: torch.Tensor | None = None,
     b_s: torch.Tensor | None = None,
     dtype: torch.dtype | None = None,
+    differentiable: bool = True,
 ) -> Folded:
     """`fold_equi_linear_weight` with the folded weight cached until a weight changes.
 
@@ -274,19 +481,34 @@ def cached_fold_equi_linear_weight(
     result must carry autograd history. The cached entry holds weak references to the weights and
     is only used while they are still the same tensor objects. Only the weight matrix is cached;
     the bias vector is rebuilt (it is tiny). Inference-mode tensors are never cached.
+
+    With ``differentiable=False`` the weight is returned without autograd history (and the bias
+    is None): for kernels whose backward returns the parameter gradients themselves (through
+    `unfold_partials`), so that the cache keeps no autograd graph alive.
     """
     if w_mv2s is None:
         w_s2s, b_s = None, None
     weights = (coeffs, w_s2mv, w_mv2s, w_s2s)
     dtype = dtype or coeffs.dtype
+
+    def fresh():
+        if differentiable:
+            return fold_equi_linear_weight(coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s, dtype)
+        dims = fold_dims(coeffs, w_s2mv, w_mv2s, w_s2s)
+        with torch.no_grad():
+            w = _fold_dense(coeffs, w_s2mv, w_mv2s, w_s2s, dims, dtype)
+        return Folded(w, None, dims)
+
     if (
         not _cache_enabled()
         or torch.is_inference_mode_enabled()
         or any(t is not None and t.is_inference() for t in weights)
     ):
-        return fold_equi_linear_weight(coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s, dtype)
-    grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in weights)
-    key = (tuple(_tensor_key(t) for t in weights), dtype, coeffs.device, grad)
+        return fresh()
+    grad = differentiable and torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for t in weights
+    )
+    key = (tuple(_tensor_key(t) for t in weights), dtype, coeffs.device, grad, differentiable)
     with _lock:
         hit = _cache.get(key)
         if hit is not None:
@@ -294,10 +516,12 @@ def cached_fold_equi_linear_weight(
             if all((r is None and t is None) or (r is not None and r() is t)
                    for r, t in zip(refs, weights)):
                 _cache.move_to_end(key)
-                b = fold_equi_linear_bias(bias, b_s, dims.out_mv, dims.out_s, dtype)
+                b = None
+                if differentiable:
+                    b = fold_equi_linear_bias(bias, b_s, dims.out_mv, dims.out_s, dtype)
                 return Folded(w, b, dims)
             del _cache[key]
-    folded = fold_equi_linear_weight(coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s, dtype)
+    folded = fresh()
     refs = tuple(None if t is None else weakref.ref(t) for t in weights)
     with _lock:
         # One live entry per coeffs tensor: a new version replaces the old one at once, so a

@@ -30,7 +30,12 @@ import torch
 import triton
 import triton.language as tl
 
-from ._fold import FoldDims, cached_fold_equi_linear_weight, fold_dims
+from ._fold import (
+    cached_fold_equi_linear_weight,
+    fold_dims,
+    fold_equi_linear_bias,
+    unfold_partials,
+)
 
 # ---------------------------------------------------------------------------------------------
 # Constants
@@ -191,19 +196,19 @@ def _mm_kernel(
 )
 @triton.jit
 def _wgrad_kernel(
-    a1_ptr, a2_ptr, g1_ptr, g2_ptr, part_ptr, colsum_ptr,
+    a1_ptr, a2_ptr, g1_ptr, g2_ptr, part_ptr,
     M, K1, K2, N1, N2, CHUNK,
     stride_a1m, stride_a1k, stride_a2m, stride_a2k,
     stride_g1m, stride_g1n, stride_g2m, stride_g2n,
-    HAS_A2: tl.constexpr, HAS_G2: tl.constexpr, HAS_COLSUM: tl.constexpr,
+    HAS_A2: tl.constexpr, HAS_G2: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr,
     BLOCK_K: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_M: tl.constexpr,
 ):
-    """part[split] = [A1 | A2][rows of split]ᵀ @ [G1 | G2][rows of split]  (K, N) per split.
+    """part[split, :K] = [A1 | A2][rows]ᵀ @ [G1 | G2][rows] over the split's CHUNK rows, and
+    part[split, K] = the column sums of [G1 | G2] over those rows (the bias gradients).
 
-    Program (tile, split): tile indexes a (BLOCK_K, BLOCK_N) block of the (K, N) result, split a
-    chunk of CHUNK rows. With HAS_COLSUM the programs of the first K tile also write the column
-    sums of G over their chunk (the bias gradients) to colsum[split].
+    Program (tile, split): tile indexes a (BLOCK_K, BLOCK_N) block of the (K, N) result; the
+    programs of the first K tile also write the column sums (row K of the (K + 1, N) partial).
     """
     K = K1 + K2
     N = N1 + N2
@@ -252,16 +257,14 @@ def _wgrad_kernel(
             at = at.to(tl.float32)
             g = g.to(tl.float32)
         acc = tl.dot(at, g, acc, input_precision=PRECISION)
-        if HAS_COLSUM:
+        if pid_k == 0:
             csum += tl.sum(g.to(tl.float32), axis=0)
 
-    base = split.to(tl.int64) * K * N
+    base = split.to(tl.int64) * (K + 1) * N
     p_ptrs = part_ptr + base + rk[:, None] * N + rn[None, :]
     tl.store(p_ptrs, acc, mask=(rk < K)[:, None] & (rn < N)[None, :])
-    if HAS_COLSUM:
-        if pid_k == 0:
-            c_ptrs = colsum_ptr + split.to(tl.int64) * N + rn
-            tl.store(c_ptrs, csum, mask=rn < N)
+    if pid_k == 0:
+        tl.store(part_ptr + base + K * N + rn, csum, mask=rn < N)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -336,17 +339,16 @@ def _split_rows(m: int, k: int, n: int, device: torch.device) -> tuple[int, int]
     return chunk, triton.cdiv(m, chunk)
 
 
-def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, colsum: bool, precision="ieee"):
-    """dW (K, N) fp32 = [a1|a2]ᵀ [g1|g2], and the column sums of [g1|g2] (N,) fp32 or None."""
+def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
+    """Per-split partials ``part (SPLIT, K + 1, N)`` fp32: ``Σ_split part[:, :K] = [a1|a2]ᵀ
+    [g1|g2]`` and ``Σ_split part[:, K]`` = column sums of [g1|g2] (see `_fold.unfold_partials`)."""
     m = a1.shape[0]
     k, n = k1 + k2, n1 + n2
     dev = a1.device
     if m == 0:
-        z = torch.zeros((k, n), device=dev, dtype=torch.float32)
-        return z, (torch.zeros(n, device=dev, dtype=torch.float32) if colsum else None)
+        return torch.zeros((1, k + 1, n), device=dev, dtype=torch.float32)
     chunk, split = _split_rows(m, k, n, dev)
-    part = _empty((split, k, n), dev, torch.float32)
-    csum = _empty((split, n), dev, torch.float32) if colsum else part
+    part = _empty((split, k + 1, n), dev, torch.float32)
     has_a2 = a2 is not None and k2 > 0
     has_g2 = g2 is not None and n2 > 0
     a2_ = a2 if has_a2 else a1
@@ -356,18 +358,14 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, colsum: bool, precision="ieee"
         return (triton.cdiv(k, meta["BLOCK_K"]) * triton.cdiv(n, meta["BLOCK_N"]), split)
 
     _wgrad_kernel[grid](
-        a1, a2_, g1, g2_, part, csum,
+        a1, a2_, g1, g2_, part,
         m, k1, k2, n1, n2, chunk,
         a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
         g1.stride(0), g1.stride(1), g2_.stride(0), g2_.stride(1),
-        HAS_A2=has_a2, HAS_G2=has_g2, HAS_COLSUM=colsum, PRECISION=precision,
+        HAS_A2=has_a2, HAS_G2=has_g2, PRECISION=precision,
         DOT_F32=_dot_f32(a1.dtype),
     )
-    dw = part[0] if split == 1 else part.sum(0)
-    cs = None
-    if colsum:
-        cs = csum[0] if split == 1 else csum.sum(0)
-    return dw, cs
+    return part
 
 
 # ---------------------------------------------------------------------------------------------
@@ -376,11 +374,11 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, colsum: bool, precision="ieee"
 
 
 class _FoldedGemm(torch.autograd.Function):
-    """(x2 (M, K1), s2 (M, K2)|None, W (K1+K2, N1+N2), bias (out,)|None, b_s (N2,)|None)
-    -> (y2 (M, N1), s_out (M, N2) | None)."""
+    """(x2 (M, K1), s2 (M, K2)|None, the raw weights, their folded W (K, N) without history)
+    -> (y2 (M, N1), s_out (M, N2) | None); backward returns the raw weights' gradients."""
 
     @staticmethod
-    def forward(ctx, x2, s2, w, bias, b_s, dims: FoldDims, precision: str):
+    def forward(ctx, x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims, precision):
         ctx.set_materialize_grads(False)
         k1, k2 = 16 * dims.in_mv, dims.in_s
         n1, n2 = 16 * dims.out_mv, dims.out_s
@@ -390,7 +388,9 @@ class _FoldedGemm(torch.autograd.Function):
         )
         ctx.save_for_backward(x2, s2, w)
         ctx.dims, ctx.precision = dims, precision
-        ctx.bias_dtypes = (None if bias is None else bias.dtype, None if b_s is None else b_s.dtype)
+        ctx.wdtypes = tuple(
+            None if t is None else t.dtype for t in (coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s)
+        )
         return y2, so
 
     @staticmethod
@@ -399,36 +399,30 @@ class _FoldedGemm(torch.autograd.Function):
         dims, prec = ctx.dims, ctx.precision
         k1, k2 = 16 * dims.in_mv, dims.in_s
         n1, n2 = 16 * dims.out_mv, dims.out_s
-        need_x, need_s, need_w, need_b, need_bs = ctx.needs_input_grad[:5]
+        need = ctx.needs_input_grad
         m = x2.shape[0]
         if gy is None:
             gy = x2.new_zeros(()).expand(m, n1)  # stride-0 view: no memory
-        if gso is not None and gso.dtype != gy.dtype:
-            gso = gso.to(gy.dtype)
-        if gy.dtype != x2.dtype:
-            gy = gy.to(x2.dtype)
-            gso = None if gso is None else gso.to(x2.dtype)
-        has_gs = gso is not None and n2 > 0
-        gx = gs = dw = db = dbs = None
-        if need_x or need_s:
+        gy = gy.to(x2.dtype)
+        gso = None if gso is None or n2 == 0 else gso.to(x2.dtype)
+        gx = gs = None
+        if need[0] or need[1]:
             # [gx | gs] = [gy | gso] @ Wᵀ: W read transposed through its strides.
             gx, gs = _launch_mm(
-                gy, gso if has_gs else None, w, k1, k2, n1, n2 if has_gs else 0,
+                gy, gso, w, k1, k2, n1, n2 if gso is not None else 0,
                 (w.stride(1), w.stride(0)), precision=prec,
             )
-            if not need_s:
-                gs = None
-        if need_w or need_b or need_bs:
-            dw, cs = _launch_wgrad(
-                x2, s2, gy, gso if has_gs else None, k1, k2, n1, n2,
-                colsum=need_b or need_bs, precision=prec,
-            )
-            if need_b:
-                db = cs[0:n1:16].to(ctx.bias_dtypes[0])
-            if need_bs:
-                dbs = (cs[n1:] if has_gs else torch.zeros_like(cs[n1:])).to(ctx.bias_dtypes[1])
-            dw = dw.to(w.dtype) if need_w else None
-        return gx, gs, dw, db, dbs, None, None
+            gx = gx if need[0] else None
+            gs = gs if need[1] else None
+        wgrads = [None] * 6
+        if any(need[2:8]):
+            part = _launch_wgrad(x2, s2, gy, gso, k1, k2, n1, n2, precision=prec)
+            full = unfold_partials(part, dims)
+            wgrads = [
+                g.to(dt) if (dt is not None and nd) else None
+                for g, dt, nd in zip(full, ctx.wdtypes, need[2:8])
+            ]
+        return (gx, gs, *wgrads, None, None, None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -527,14 +521,13 @@ def equi_linear_mixed(
         if s.shape[-1] != dims.in_s:
             raise ValueError(f"s must have shape (..., {dims.in_s}), got {tuple(s.shape)}")
         s2 = s.to(x.dtype).expand(*lead, dims.in_s).reshape(m, dims.in_s)
-    folded = cached_fold_equi_linear_weight(
-        coeffs, None, w_s2mv, w_mv2s, w_s2s, None, dtype=x.dtype
-    )
-    w = folded.weight
     k1, n1 = 16 * dims.in_mv, 16 * dims.out_mv
+    # torch: autograd runs through the fold; triton: the GEMM's backward returns the parameter
+    # gradients itself, so the cache holds a plain tensor.
+    w = cached_fold_equi_linear_weight(
+        coeffs, None, w_s2mv, w_mv2s, w_s2s, None, dtype=x.dtype, differentiable=impl == "torch"
+    ).weight
     if impl == "torch":
-        from ._fold import fold_equi_linear_bias
-
         bvec = fold_equi_linear_bias(bias, b_s, dims.out_mv, dims.out_s, x.dtype)
         y = x2 @ w[:k1] if bvec is None else torch.addmm(bvec, x2, w[:k1])
         if s2 is not None:
@@ -545,7 +538,9 @@ def equi_linear_mixed(
         prec = precision or default_precision(x.dtype, x.device)
         if prec not in _PRECISIONS:
             raise ValueError(f"precision must be one of {_PRECISIONS}, got {prec!r}")
-        y2, so = _FoldedGemm.apply(x2, s2, w, bias, b_s, dims, prec)
+        y2, so = _FoldedGemm.apply(
+            x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims, prec
+        )
     mv = y2.reshape(*lead, dims.out_mv, 16)
     s_out = None if so is None else so.reshape(*lead, dims.out_s)
     return mv, s_out

@@ -293,3 +293,50 @@ class _fold_cache_disabled:
             os.environ.pop("HPGA_FOLD_CACHE", None)
         else:
             os.environ["HPGA_FOLD_CACHE"] = self._old
+
+
+@pytest.mark.parametrize("dims", [(3, 5, 4, 6), (7, 2, 0, 0), (2, 3, 0, 5), (4, 1, 3, 0)], ids=str)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_triton_fold_matches_torch_fold(dims, dtype, monkeypatch):
+    cin, cout, in_s, out_s = dims
+    _, _, w = _make((1,), cin, cout, in_s, out_s, torch.float32)
+    args = (w["coeffs"], w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
+    fd = _fold.fold_dims(*args)
+    monkeypatch.setenv("HPGA_FOLD_IMPL", "torch")
+    ref = _fold._fold_dense(*args, fd, torch.float64)
+    got = _fold._fold_triton(*args, fd, dtype)
+    assert got.shape == (fd.k, fd.n) and got.dtype == dtype
+    # (the interpreter rounds fp32 -> bf16 toward zero; a GPU rounds to nearest)
+    assert _rel(got, ref) < TOL[dtype]
+
+
+@pytest.mark.parametrize("dims", [(3, 5, 4, 6), (7, 2, 0, 0), (2, 3, 0, 5)], ids=str)
+def test_unfold_partials_matches_adjoint(dims):
+    cin, cout, in_s, out_s = dims
+    _, _, w = _make((1,), cin, cout, in_s, out_s, torch.float32)
+    fd = _fold.fold_dims(w["coeffs"], w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
+    part = torch.randn(3, fd.k + 1, fd.n)
+    got = _fold.unfold_partials(part, fd)
+    tot = part.double().sum(0)
+    ref = _fold.unfold_equi_linear_grad(tot[: fd.k], fd)
+    cs = tot[fd.k]
+    ref = (*ref, cs[0 : 16 * fd.out_mv : 16], cs[16 * fd.out_mv :])
+    for a, r in zip(got, ref):
+        if r is None:
+            assert a.numel() == 0
+        else:
+            assert a.shape == r.shape and _rel(a, r) < 1e-6
+
+
+def test_mixed_with_triton_fold(monkeypatch):
+    monkeypatch.setenv("HPGA_FOLD_IMPL", "triton")
+    _check((3, 5), 3, 7, 5, 3, torch.float32)
+    _check((2, 3), 4, 3, 0, 2, torch.bfloat16)
+
+
+def test_triton_cache_holds_no_graph():
+    x, s, w = _make((3,), 4, 5, 3, 2, torch.float32)
+    K.equi_linear_mixed(x, s, **w)
+    f = _fold.cached_fold_equi_linear_weight(
+        w["coeffs"], None, w["w_s2mv"], w["w_mv2s"], w["w_s2s"], differentiable=False)
+    assert f.weight.grad_fn is None and not f.weight.requires_grad
