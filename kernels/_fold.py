@@ -31,6 +31,10 @@ in-place update, e.g. ``optimizer.step()``), dtype, device and grad mode are unc
 write that bypasses the version counter (``p.data.copy_(...)``) is not seen; call
 `clear_fold_cache` after such writes, or set ``HPGA_FOLD_CACHE=0`` to fold on every call.
 
+On CUDA tensors the fold is one Triton launch (`_fold_kernel`: every W element has at most one
+source, found through the (16, 16) map-index table derived from the basis); on CPU it is the torch
+einsum. ``HPGA_FOLD_IMPL=torch|triton`` overrides (``triton`` also runs under the interpreter).
+
 Public API
 ----------
 fold_equi_linear_weight(coeffs, bias=None, w_s2mv=None, w_mv2s=None, w_s2s=None, b_s=None,

@@ -538,6 +538,10 @@ def equi_linear_mixed(
         prec = precision or default_precision(x.dtype, x.device)
         if prec not in _PRECISIONS:
             raise ValueError(f"precision must be one of {_PRECISIONS}, got {prec!r}")
+        if x.dtype != torch.float32 and not _INTERPRET:
+            # Only fp32 operands read the precision; Triton's own default keeps bf16/fp16 dots on
+            # the MMA path (the interpreter runs its upcast fp32 dot exactly: "ieee").
+            prec = "tf32"
         y2, so = _FoldedGemm.apply(
             x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims, prec
         )
