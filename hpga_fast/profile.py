@@ -182,26 +182,21 @@ def _peak_mb(run) -> float:
     return (torch.cuda.max_memory_allocated() - base) / 2**20
 
 
-def bench_case(case: Case, backend: str) -> dict:
-    args, kwargs = case.make()
+def time_call(fn, args, kwargs) -> dict:
+    """Forward and forward+backward medians, bytes floors and peak memory of one call."""
     nbytes_in = sum(t.numel() * t.element_size() for t in _tensors(args))
-    with hpga_fast.backend(backend):
-        outs = _tensors(case.fn(*args, **kwargs))
-        grads = [torch.randn_like(o) for o in outs]
-        nbytes_out = sum(o.numel() * o.element_size() for o in outs)
-        fwd = lambda: case.fn(*args, **kwargs)  # noqa: E731
-        fb = _fwd_bwd(case.fn, args, kwargs, grads)
-        ms_f = _bench(fwd)
-        ms_fb = _bench(fb)
-        peak = _peak_mb(fb)
+    outs = _tensors(fn(*args, **kwargs))
+    grads = [torch.randn_like(o) for o in outs]
+    nbytes_out = sum(o.numel() * o.element_size() for o in outs)
+    fb = _fwd_bwd(fn, args, kwargs, grads)
+    ms_f = _bench(lambda: fn(*args, **kwargs))
+    ms_fb = _bench(fb)
+    peak = _peak_mb(fb)
     # Bytes floors: forward reads inputs and writes outputs once; forward+backward additionally
     # reads the output grads and writes one grad per input.
     floor_f = nbytes_in + nbytes_out
     floor_fb = floor_f + nbytes_out + nbytes_in
     return {
-        "op": case.op,
-        "shape": case.shape,
-        "backend": backend,
         "fwd_ms": ms_f,
         "fwd_bwd_ms": ms_fb,
         "fwd_gbs": floor_f / ms_f / 1e6,
@@ -210,6 +205,54 @@ def bench_case(case: Case, backend: str) -> dict:
         "bytes_fwd": floor_f,
         "bytes_fwd_bwd": floor_fb,
     }
+
+
+def bench_case(case: Case, backend: str) -> dict:
+    args, kwargs = case.make()
+    with hpga_fast.backend(backend):
+        row = time_call(case.fn, args, kwargs)
+    return {"op": case.op, "shape": case.shape, "backend": backend, **row}
+
+
+def run_variants(args) -> dict:
+    """Time every candidate of every ``hpga_kernels._bench_*`` module against its reference."""
+    import importlib
+    import pkgutil
+
+    import hpga_kernels
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[args.dtype]
+    rows = []
+    mods = [
+        m.name for m in pkgutil.iter_modules(hpga_kernels.__path__) if m.name.startswith("_bench_")
+    ]
+    wanted = set(args.modules.split(",")) if getattr(args, "modules", "") else None
+    for name in sorted(mods):
+        if wanted is not None and name.removeprefix("_bench_") not in wanted:
+            continue
+        mod = importlib.import_module(f"hpga_kernels.{name}")
+        shapes = list(mod.SHAPES)
+        for cname, ref_fn, cand_fn, make in mod.bench_cases():
+            for shape in shapes:
+                ref_label = f"reference[{getattr(ref_fn, '__name__', 'ref')}]"
+                for label, fn in ((ref_label, ref_fn), (cname, cand_fn)):
+                    done = {(r["variant"], r["module"], r["shape"]) for r in rows}
+                    if (label, name, str(shape)) in done:
+                        continue
+                    try:
+                        a, kw = make(shape, dtype, device)
+                        row = time_call(fn, a, kw)
+                    except Exception as exc:  # keep going; the row records the failure
+                        log.error("%s %s %s failed: %s", name, label, shape, exc)
+                        row = {"error": repr(exc)[:300]}
+                    rows.append({"module": name, "variant": label, "shape": str(shape), **row})
+                    log.info("%s", rows[-1])
+                    if torch.cuda.is_available():
+                        torch.cuda.empty_cache()
+    cmd = "python -m hpga_fast.profile " + " ".join(args.argv)
+    return {"card": card_name(), "torch": torch.__version__, "dtype": args.dtype,
+            "command": cmd, "rows": rows}  # fmt: skip
 
 
 def pgatr_case(dtype, device, batch=256, tokens=16):
@@ -362,6 +405,10 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("model", help="policy-level profiling (see hpga_fast.profiling)", add_help=False)
     sub.add_parser("convergence", help="plots from run dirs (see hpga_fast.profiling)",
                    add_help=False)  # fmt: skip
+    v = sub.add_parser("variants", help="time every kernel variant of hpga_kernels._bench_*")
+    v.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
+    v.add_argument("--out", required=True)
+    v.add_argument("--modules", default="", help="e.g. geometric_product,attention (default all)")
     args, rest = p.parse_known_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     if args.cmd in ("model", "convergence"):
@@ -371,6 +418,9 @@ def main(argv: list[str] | None = None) -> int:
     if rest:
         p.error(f"unrecognized arguments: {' '.join(rest)}")
     args.argv = argv
+    if args.cmd == "variants":
+        atomic_write(pathlib.Path(args.out), json.dumps(run_variants(args), indent=1))
+        return 0
     result = run_kernels(args)
     suffix = "" if args.dtype == "fp32" else f"-{args.dtype}"
     out = (
