@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 SITE_DOWN = G.quat_multiply(np.array([1.0, 0.0, 0.0, 0.0]), SITE_FROM_BODY)
 
 OPEN, CLOSE = -1.0, 1.0
+# Largest wrist yaw (rad) the experts command away from the rest pose.
+YAW_LIMIT = np.deg2rad(50.0)
 
 
 def _wrap(a: float, period: float) -> float:
@@ -145,23 +147,94 @@ class Expert:
     def obj(self, key: str) -> np.ndarray:
         return np.asarray(self.raw[key], dtype=np.float64)
 
-    def grasp_block(self, pos_key: str, quat_key: str, half: float):
-        """Approach a box from above, descend and close; returns nothing (generator)."""
+    def grip_width(self) -> float:
+        q = np.asarray(self.raw["robot0_gripper_qpos"], dtype=np.float64)
+        return float(q[0] - q[1])
+
+    def retreat(self, dz: float = 0.08):
+        """Open and move up (after a missed grasp)."""
+        yield from self.hold(6, grip=OPEN)
+        yield from self.move(self.pos + np.array([0.0, 0.0, dz]), grip=OPEN)
+
+    def settle(self, tol: float = 0.01, max_n: int = 15):
+        """Hold the command until the grip site is within ``tol`` (m) and 5 deg of it."""
+        for _ in range(max_n):
+            err = np.linalg.norm(np.asarray(self.raw["robot0_eef_pos"]) - self.pos)
+            q = self.raw.get("robot0_eef_quat_site")
+            ang = 0.0 if q is None else float(G.quat_angle(q, self.quat))
+            if err < tol and ang < np.deg2rad(5.0):
+                return
+            yield self._action()
+
+    def block_yaw(self, quat_key: str, avoid_key: str | None = None) -> float:
+        """Grasp yaw for a box: fingers close across a pair of faces. Among the face pairs
+        reachable with a small wrist turn (|yaw| < 50 deg: larger turns make the redundant arm
+        reconfigure), prefer the one whose closing axis is across the line to a close neighbour
+        (the open fingers then pass beside it), else the one nearer the rest yaw."""
+        yaw0 = _wrap(float(G.quat_yaw(self.obj(quat_key))), np.pi / 2)
+        cands = [y for y in (yaw0, yaw0 + np.pi / 2, yaw0 - np.pi / 2) if abs(y) < YAW_LIMIT]
+        if avoid_key is not None and len(cands) > 1:
+            d = self.obj(avoid_key)[:2] - self.obj(quat_key.replace("_quat", "_pos"))[:2]
+            if np.linalg.norm(d) < 0.14:
+                phi = np.arctan2(d[1], d[0])
+                # closing axis at yaw + 90 deg; |cos| of its angle to the neighbour: small is good
+                return min(cands, key=lambda y: abs(np.cos(y + np.pi / 2 - phi)))
+        return min(cands, key=abs)
+
+    def clear_offset(self, center: np.ndarray, yaw: float, avoid: np.ndarray | None,
+                     avoid_half: float = 0.025) -> np.ndarray:
+        """Shift (3,) of the grasp point away from a neighbour lying on the closing axis, so
+        that the open finger on that side (reaching ~5.8 cm from the grip centre) clears it
+        (at most 1.2 cm: the other finger must still pass outside the grasped object)."""
+        if avoid is None:
+            return np.zeros(3)
+        axis = np.array([np.cos(yaw + np.pi / 2), np.sin(yaw + np.pi / 2), 0.0])
+        d = np.asarray(avoid, dtype=np.float64)[:3] - center
+        along = float(d[:2] @ axis[:2])
+        across = float(np.linalg.norm(d[:2] - along * axis[:2]))
+        face = abs(along) - avoid_half  # neighbour's near face, along the closing axis
+        if across < 0.05 and face < 0.058:
+            return -np.sign(along) * axis * float(np.clip(0.058 - face, 0.0, 0.012))
+        return np.zeros(3)
+
+    def try_grasp(self, hover, target_fn, q, pos_key: str, min_width: float, lift: float):
+        """One grasp attempt: hover, descend to ``target_fn()`` (evaluated after hovering, so it
+        sees the object's current pose), close, lift by ``lift``. True if the fingers stopped on
+        the object (width > min_width) and it rose with them."""
         rng = self.rng
-        p = self.obj(pos_key)
-        # Box faces repeat every 90 deg; choose the grasp yaw closest to the rest pose.
-        yaw = _wrap(float(G.quat_yaw(self.obj(quat_key))), np.pi / 2)
-        yaw += rng.uniform(-0.05, 0.05)
-        q = self.down(yaw)
-        hover = p + np.array([*rng.normal(0, 0.01, 2), rng.uniform(0.06, 0.12)])
         yield from self.move(hover, q, OPEN)
+        yield from self.settle()
         yield from self.hold(rng.integers(0, 4))
-        # Re-read the box: it may have been nudged; grasp slightly below its centre top half.
-        p = self.obj(pos_key)
-        target = p + np.array([0.0, 0.0, rng.uniform(-0.2, 0.2) * half])
-        yield from self.move(target, q, OPEN, speed=self.speed * rng.uniform(0.5, 0.8))
-        yield from self.hold(rng.integers(2, 5))
-        yield from self.hold(rng.integers(8, 12), grip=CLOSE)
+        yield from self.move(target_fn(), q, OPEN, speed=self.speed * rng.uniform(0.5, 0.8))
+        yield from self.settle(0.005, 10)
+        yield from self.hold(rng.integers(1, 4))
+        z0 = float(self.obj(pos_key)[2])
+        yield from self.hold(rng.integers(10, 14), grip=CLOSE)
+        yield from self.move(self.pos + np.array([0.0, 0.0, lift]),
+                             speed=self.speed * rng.uniform(0.5, 0.8))
+        return self.grip_width() > min_width and self.obj(pos_key)[2] > z0 + 0.5 * lift
+
+    def grasp_block(self, pos_key: str, quat_key: str, half: float, avoid_key: str | None = None,
+                    tries: int = 3, lift: float = 0.05):
+        """Grasp a box from above (faces aligned), retrying a grasp that does not lift it.
+        Returns (via StopIteration) whether the box is held."""
+        rng = self.rng
+        for _ in range(tries):
+            p = self.obj(pos_key)
+            yaw = self.block_yaw(quat_key, avoid_key) + rng.uniform(-0.05, 0.05)
+            q = self.down(yaw)
+            hover = p + np.array([*rng.normal(0, 0.01, 2), rng.uniform(0.06, 0.12)])
+
+            def target(yaw=yaw):
+                p = self.obj(pos_key)
+                avoid = self.obj(avoid_key) if avoid_key is not None else None
+                return (p + np.array([0.0, 0.0, rng.uniform(-0.2, 0.2) * half])
+                        + self.clear_offset(p, yaw, avoid))
+
+            if (yield from self.try_grasp(hover, target, q, pos_key, half, lift)):
+                return True
+            yield from self.retreat()
+        return False
 
 
 class LiftExpert(Expert):
@@ -180,7 +253,7 @@ class StackExpert(Expert):
 
     def plan(self):
         rng = self.rng
-        yield from self.grasp_block("cubeA_pos", "cubeA_quat", 0.02)
+        yield from self.grasp_block("cubeA_pos", "cubeA_quat", 0.02, avoid_key="cubeB_pos")
         up = self.pos + np.array([0.0, 0.0, rng.uniform(0.08, 0.14)])
         yield from self.move(up, grip=CLOSE)
         b = self.obj("cubeB_pos")
@@ -193,7 +266,8 @@ class StackExpert(Expert):
         yaw_now = float(G.quat_yaw(G.quat_multiply(self.quat, G.quat_conjugate(SITE_DOWN))))
         # Turning the held cube to cubeB's yaw is not needed for success; a partial turn
         # varies the motion.
-        q = self.down(yaw_now + rng.uniform(0.0, 1.0) * _wrap(yaw_b - yaw_now, np.pi / 2))
+        yaw = yaw_now + rng.uniform(0.0, 1.0) * _wrap(yaw_b - yaw_now, np.pi / 2)
+        q = self.down(float(np.clip(yaw, -YAW_LIMIT, YAW_LIMIT)))
         yield from self.move(above, q)
         yield from self.hold(rng.integers(1, 4))
         # Lower with the target re-computed from the live cube poses.
@@ -219,17 +293,17 @@ class CanExpert(Expert):
     def plan(self):
         rng = self.rng
         env = self.env
-        can = self.obj("Can_pos")
-        yaw = rng.uniform(-0.7, 0.7)  # a cylinder: any yaw works; vary it
-        q = self.down(yaw)
-        hover = can + np.array([*rng.normal(0, 0.01, 2), rng.uniform(0.08, 0.14)])
-        yield from self.move(hover, q, OPEN)
-        yield from self.hold(rng.integers(0, 4))
-        can = self.obj("Can_pos")
-        grasp = can + np.array([0.0, 0.0, rng.uniform(0.0, 0.02)])
-        yield from self.move(grasp, q, OPEN, speed=self.speed * rng.uniform(0.5, 0.8))
-        yield from self.hold(rng.integers(2, 5))
-        yield from self.hold(rng.integers(8, 12), grip=CLOSE)
+        for _ in range(3):
+            can = self.obj("Can_pos")
+            q = self.down(rng.uniform(-0.7, 0.7))  # a cylinder: any yaw works; vary it
+            hover = can + np.array([*rng.normal(0, 0.01, 2), rng.uniform(0.08, 0.14)])
+
+            def target():
+                return self.obj("Can_pos") + np.array([0.0, 0.0, rng.uniform(0.0, 0.02)])
+
+            if (yield from self.try_grasp(hover, target, q, "Can_pos", 0.03, 0.06)):
+                break
+            yield from self.retreat()
         z_carry = rng.uniform(1.0, 1.08)
         yield from self.move(self.pos + np.array([0, 0, z_carry - self.pos[2]]), grip=CLOSE)
         # Target: this object's quadrant of bin 2, with a random spot near its centre.
@@ -262,17 +336,23 @@ class SquareExpert(Expert):
         # Fingers must close across the handle: psi = theta (mod 180 deg).
         psi = _wrap(theta, np.pi)
         q = self.down(psi)
-        handle = np.array(env.sim.data.site_xpos[handle_site])
-        hover = handle + np.array([*rng.normal(0, 0.005, 2), rng.uniform(0.06, 0.1)])
-        yield from self.move(hover, q, OPEN)
-        yield from self.hold(rng.integers(0, 4))
-        handle = np.array(env.sim.data.site_xpos[handle_site])
-        # Grip the handle's outer part, a little above the table.
-        direc = np.array([np.cos(theta), np.sin(theta), 0.0])
-        grasp = handle + direc * rng.uniform(-0.004, 0.008) + np.array([0, 0, 0.003])
-        yield from self.move(grasp, q, OPEN, speed=self.speed * rng.uniform(0.5, 0.7))
-        yield from self.hold(rng.integers(2, 5))
-        yield from self.hold(rng.integers(8, 12), grip=CLOSE)
+        for _ in range(3):
+            handle = np.array(env.sim.data.site_xpos[handle_site])
+            hover = handle + np.array([*rng.normal(0, 0.005, 2), rng.uniform(0.06, 0.1)])
+
+            def target():
+                # Grip the handle's middle-to-outer part, a little above the table.
+                handle = np.array(env.sim.data.site_xpos[handle_site])
+                th = float(G.quat_yaw(self.obj("SquareNut_quat")))
+                direc = np.array([np.cos(th), np.sin(th), 0.0])
+                return handle + direc * rng.uniform(-0.004, 0.008) + np.array([0, 0, 0.003])
+
+            if (yield from self.try_grasp(hover, target, q, "SquareNut_pos", 0.015, 0.05)):
+                break
+            yield from self.retreat()
+            theta = float(G.quat_yaw(self.obj("SquareNut_quat")))
+            psi = _wrap(theta, np.pi)
+            q = self.down(psi)
         # Lift clear of the peg top (z 0.95).
         yield from self.move(self.pos + np.array([0, 0, rng.uniform(1.04, 1.1) - self.pos[2]]))
         # Nut yaw to a multiple of 90 deg (square peg), turning the gripper the short way that
