@@ -38,8 +38,10 @@ def _poison(monkeypatch):
 def _rel(out, ref):
     assert torch.isfinite(out).all(), "non-finite values (NaN poison not overwritten?)"
     out, ref = out.double(), ref.double()
-    den = ref.norm()
-    return out.norm().item() if den == 0 else ((out - ref).norm() / den).item()
+    # Absolute floor: fp32 GELU (torch's too) loses its relative accuracy deep in the negative tail
+    # (1 + erf(x) cancels), which only matters when a tensor holds a handful of tail values.
+    den = max(ref.norm().item(), 1e-2 * ref.numel() ** 0.5)
+    return 0.0 if den == 0 else ((out - ref).norm() / den).item()
 
 
 def _make(lead, c, s_ch, dtype):
