@@ -1,8 +1,11 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!-- hpga_fast Mug-in-drawer task: a mug built from primitive geoms (written for this project).
-     Body origin = centre of the mug (height 0.07 m, outer radius 0.033 m); +x points at the handle.
-     Twelve wall boxes make a dodecagonal shell so that the gripper pads meet a flat face when they
-     close perpendicular to the handle; the walls carry the contacts with the support (box-box contacts give a stable multi-point footprint) and a slightly raised cylinder closes the bottom; three capsules are the handle. -->
+     Body origin = centre of the mug (height 0.07 m, outer radius 0.033 m); +x points at the
+     handle, whose outer side is 0.0565 m from the axis. Twelve wall boxes make a dodecagonal
+     shell, so the gripper pads meet a flat face when they close perpendicular to the handle.
+     The walls carry the contacts with the support (box-box contacts give a stable multi-point
+     footprint); a cylinder 2 mm above the support closes the bottom; three capsules make the
+     handle. -->
 <mujoco model="mug">
   <worldbody>
     <body>
