@@ -284,16 +284,16 @@ def _attn_fwd_kernel(
     pid_r = tl.program_id(1)
     pid_v = tl.program_id(2)
     r, n, rmask, q_off = _rows(pid_g, pid_r, HK, G, N, R, sq_b, sq_h, sq_n, BLOCK_R)
-    _, _, _, qs_off = _rows(pid_g, pid_r, HK, G, N, R, sqs_b, sqs_h, sqs_n, BLOCK_R)
-    _, _, _, o_off = _rows(pid_g, pid_r, HK, G, N, R, so_b, so_h, so_n, BLOCK_R)
-    _, _, _, os_off = _rows(pid_g, pid_r, HK, G, N, R, sos_b, sos_h, sos_n, BLOCK_R)
+    _u1_0, _u1_1, _u1_2, qs_off = _rows(pid_g, pid_r, HK, G, N, R, sqs_b, sqs_h, sqs_n, BLOCK_R)
+    _u2_0, _u2_1, _u2_2, o_off = _rows(pid_g, pid_r, HK, G, N, R, so_b, so_h, so_n, BLOCK_R)
+    _u3_0, _u3_1, _u3_2, os_off = _rows(pid_g, pid_r, HK, G, N, R, sos_b, sos_h, sos_n, BLOCK_R)
 
     if SINGLE_KV:
         # All keys in one tile: exact softmax once, then stream the value chunks.
         m, kmask, k_off = _keys(pid_g, 0, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
-        _, _, ks_off = _keys(pid_g, 0, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
-        _, _, v_off = _keys(pid_g, 0, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
-        _, _, vs_off = _keys(pid_g, 0, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
+        _u4_0, _u4_1, ks_off = _keys(pid_g, 0, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
+        _u5_0, _u5_1, v_off = _keys(pid_g, 0, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
+        _u6_0, _u6_1, vs_off = _keys(pid_g, 0, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
         s = _logits(Q, K, QS, KS, q_off, rmask, k_off, kmask, qs_off, ks_off, C, S,
                     DA, HAS_S, BLOCK_R, BLOCK_M, BLOCK_C, S_PAD, DOT_PREC)  # fmt: skip
         s = tl.where(_allowed(n, m, kmask, CAUSAL), s * qk_scale, float("-inf"))
@@ -328,9 +328,9 @@ def _attn_fwd_kernel(
         acc_s = tl.zeros((BLOCK_R, SV_PAD), dtype=tl.float32)
         for start in range(0, M, BLOCK_M):
             m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
-            _, _, ks_off = _keys(pid_g, start, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
-            _, _, v_off = _keys(pid_g, start, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
-            _, _, vs_off = _keys(pid_g, start, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
+            _u7_0, _u7_1, ks_off = _keys(pid_g, start, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
+            _u8_0, _u8_1, v_off = _keys(pid_g, start, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
+            _u9_0, _u9_1, vs_off = _keys(pid_g, start, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
             s = _logits(Q, K, QS, KS, q_off, rmask, k_off, kmask, qs_off, ks_off, C, S,
                         DA, HAS_S, BLOCK_R, BLOCK_M, BLOCK_C, S_PAD, DOT_PREC)  # fmt: skip
             s = tl.where(_allowed(n, m, kmask, CAUSAL), s * qk_scale, float("-inf"))
@@ -381,18 +381,24 @@ def _attn_bwd_kernel(
     pid_g = tl.program_id(0)
     pid_r = tl.program_id(1)
     r, n, rmask, q_off = _rows(pid_g, pid_r, HK, G, N, R, sq_b, sq_h, sq_n, BLOCK_R)
-    _, _, _, qs_off = _rows(pid_g, pid_r, HK, G, N, R, sqs_b, sqs_h, sqs_n, BLOCK_R)
-    _, _, _, do_off = _rows(pid_g, pid_r, HK, G, N, R, sdo_b, sdo_h, sdo_n, BLOCK_R)
-    _, _, _, dos_off = _rows(pid_g, pid_r, HK, G, N, R, sdos_b, sdos_h, sdos_n, BLOCK_R)
+    _u10_0, _u10_1, _u10_2, qs_off = _rows(pid_g, pid_r, HK, G, N, R, sqs_b, sqs_h, sqs_n, BLOCK_R)
+    _u11_0, _u11_1, _u11_2, do_off = _rows(pid_g, pid_r, HK, G, N, R, sdo_b, sdo_h, sdo_n, BLOCK_R)
+    _u12_0, _u12_1, _u12_2, dos_off = _rows(
+        pid_g, pid_r, HK, G, N, R, sdos_b, sdos_h, sdos_n, BLOCK_R
+    )
     H = HK * G
-    _, _, _, dq_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * C * 16, N * C * 16, C * 16, BLOCK_R)
-    _, _, _, dqs_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * S, N * S, S, BLOCK_R)
+    _u13_0, _u13_1, _u13_2, dq_off = _rows(
+        pid_g, pid_r, HK, G, N, R, H * N * C * 16, N * C * 16, C * 16, BLOCK_R
+    )
+    _u14_0, _u14_1, _u14_2, dqs_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * S, N * S, S, BLOCK_R)
     lse = tl.load(LSE + pid_g * R + r, mask=rmask, other=0.0)
 
     if not SINGLE_KV:
         # delta = rowsum(dO ∘ O), needed before the first key block's dS.
-        _, _, _, o_off = _rows(pid_g, pid_r, HK, G, N, R, so_b, so_h, so_n, BLOCK_R)
-        _, _, _, os_off = _rows(pid_g, pid_r, HK, G, N, R, sos_b, sos_h, sos_n, BLOCK_R)
+        _u15_0, _u15_1, _u15_2, o_off = _rows(pid_g, pid_r, HK, G, N, R, so_b, so_h, so_n, BLOCK_R)
+        _u16_0, _u16_1, _u16_2, os_off = _rows(
+            pid_g, pid_r, HK, G, N, R, sos_b, sos_h, sos_n, BLOCK_R
+        )
         delta = tl.zeros((BLOCK_R,), dtype=tl.float32)
         for cv0 in range(0, CV, BLOCK_CV):
             oo, om = _flat_offsets(o_off, rmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
@@ -409,9 +415,9 @@ def _attn_bwd_kernel(
 
     for start in range(0, M, BLOCK_M):
         m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
-        _, _, ks_off = _keys(pid_g, start, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
-        _, _, v_off = _keys(pid_g, start, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
-        _, _, vs_off = _keys(pid_g, start, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
+        _u17_0, _u17_1, ks_off = _keys(pid_g, start, HK, M, sks_b, sks_h, sks_n, BLOCK_M)
+        _u18_0, _u18_1, v_off = _keys(pid_g, start, HK, M, sv_b, sv_h, sv_n, BLOCK_M)
+        _u19_0, _u19_1, vs_off = _keys(pid_g, start, HK, M, svs_b, svs_h, svs_n, BLOCK_M)
         s = _logits(Q, K, QS, KS, q_off, rmask, k_off, kmask, qs_off, ks_off, C, S,
                     DA, HAS_S, BLOCK_R, BLOCK_M, BLOCK_C, S_PAD, DOT_PREC)  # fmt: skip
         ok = _allowed(n, m, kmask, CAUSAL) & rmask[:, None]
@@ -420,11 +426,14 @@ def _attn_bwd_kernel(
         dp = tl.zeros((BLOCK_R, BLOCK_M), dtype=tl.float32)
         if FUSED:
             # Gradient buffers are contiguous: their offsets follow from the shape.
-            _, _, dk_off = _keys(pid_g, start, HK, M, HK * M * C * 16, M * C * 16, C * 16, BLOCK_M)
-            _, _, dv_off = _keys(pid_g, start, HK, M, HK * M * CV * 16, M * CV * 16, CV * 16,
-                                 BLOCK_M)  # fmt: skip
-            _, _, dks_off = _keys(pid_g, start, HK, M, HK * M * S, M * S, S, BLOCK_M)
-            _, _, dvs_off = _keys(pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M)
+            _u20_0, _u20_1, dk_off = _keys(
+                pid_g, start, HK, M, HK * M * C * 16, M * C * 16, C * 16, BLOCK_M
+            )
+            _u21_0, _u21_1, dv_off = _keys(
+                pid_g, start, HK, M, HK * M * CV * 16, M * CV * 16, CV * 16, BLOCK_M
+            )
+            _u22_0, _u22_1, dks_off = _keys(pid_g, start, HK, M, HK * M * S, M * S, S, BLOCK_M)
+            _u23_0, _u23_1, dvs_off = _keys(pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M)
         for cv0 in range(0, CV, BLOCK_CV):
             vo, vm = _flat_offsets(v_off, kmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
             v = tl.load(V + vo, mask=vm, other=0.0).to(tl.float32)
@@ -509,7 +518,9 @@ def _attn_bwd_dkdv_kernel(
             ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dkf += tl.dot(tl.trans(ds), qf, input_precision=DOT_PREC)
         dk = _features_grad(k3, tl.reshape(dkf, (BLOCK_M, BLOCK_C, 16)), False, DA)
-        _, _, dk_off = _keys(pid_g, start, HK, M, HK * M * C * 16, M * C * 16, C * 16, BLOCK_M)
+        _u24_0, _u24_1, dk_off = _keys(
+            pid_g, start, HK, M, HK * M * C * 16, M * C * 16, C * 16, BLOCK_M
+        )
         ko, km = _mv_offsets(dk_off, kmask, c0, C, BLOCK_C)
         tl.store(DK + ko, dk.to(DK.dtype.element_ty), mask=km)
     elif j < n_qk + n_v:
@@ -523,7 +534,9 @@ def _attn_bwd_dkdv_kernel(
             po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
             p = tl.load(P + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dv += tl.dot(tl.trans(p), do, input_precision=DOT_PREC)
-        _, _, dv_off = _keys(pid_g, start, HK, M, HK * M * CV * 16, M * CV * 16, CV * 16, BLOCK_M)
+        _u25_0, _u25_1, dv_off = _keys(
+            pid_g, start, HK, M, HK * M * CV * 16, M * CV * 16, CV * 16, BLOCK_M
+        )
         vo, vm = _flat_offsets(dv_off, kmask, f0, CV * 16, BLOCK_CV * 16)
         tl.store(DV + vo, dv.to(DV.dtype.element_ty), mask=vm)
     else:
@@ -539,7 +552,7 @@ def _attn_bwd_dkdv_kernel(
                     po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
                     ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
                     dks += tl.dot(tl.trans(ds), qs, input_precision=DOT_PREC)
-                _, _, dks_off = _keys(pid_g, start, HK, M, HK * M * S, M * S, S, BLOCK_M)
+                _u26_0, _u26_1, dks_off = _keys(pid_g, start, HK, M, HK * M * S, M * S, S, BLOCK_M)
                 o, msk = _flat_offsets(dks_off, kmask, 0, S, S_PAD)
                 tl.store(DKS + o, dks.to(DKS.dtype.element_ty), mask=msk)
         if HAS_VS:
@@ -553,7 +566,9 @@ def _attn_bwd_dkdv_kernel(
                     po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
                     p = tl.load(P + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
                     dvs += tl.dot(tl.trans(p), dos, input_precision=DOT_PREC)
-                _, _, dvs_off = _keys(pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M)
+                _u27_0, _u27_1, dvs_off = _keys(
+                    pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M
+                )
                 o, msk = _flat_offsets(dvs_off, kmask, 0, SV, SV_PAD)
                 tl.store(DVS + o, dvs.to(DVS.dtype.element_ty), mask=msk)
 
@@ -586,8 +601,9 @@ def _attn_bwd_dq_kernel(
             ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dqf += tl.dot(ds, kf, input_precision=DOT_PREC)
         dq = _features_grad(q3, tl.reshape(dqf, (BLOCK_R, BLOCK_C, 16)), True, DA)
-        _, _, _, dq_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * C * 16, N * C * 16, C * 16,
-                                BLOCK_R)  # fmt: skip
+        _u28_0, _u28_1, _u28_2, dq_off = _rows(
+            pid_g, pid_r, HK, G, N, R, H * N * C * 16, N * C * 16, C * 16, BLOCK_R
+        )
         qo, qm = _mv_offsets(dq_off, rmask, c0, C, BLOCK_C)
         tl.store(DQ + qo, dq.to(DQ.dtype.element_ty), mask=qm)
     elif HAS_S:
@@ -599,7 +615,9 @@ def _attn_bwd_dq_kernel(
             po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
             ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dqs += tl.dot(ds, ks, input_precision=DOT_PREC)
-        _, _, _, dqs_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * S, N * S, S, BLOCK_R)
+        _u29_0, _u29_1, _u29_2, dqs_off = _rows(
+            pid_g, pid_r, HK, G, N, R, H * N * S, N * S, S, BLOCK_R
+        )
         o, msk = _flat_offsets(dqs_off, rmask, 0, S, S_PAD)
         tl.store(DQS + o, dqs.to(DQS.dtype.element_ty), mask=msk)
 

@@ -53,11 +53,21 @@ def _gate(g, C: tl.constexpr, CUBIC: tl.constexpr):
 
 @triton.jit
 def _gelu_fwd_kernel(
-    x_ptr, y_ptr, s_ptr, so_ptr,
-    R, NS, n_x_blocks,
-    stride_xr, stride_yr,
-    C: tl.constexpr, CUBIC: tl.constexpr, INV_SQRT2: tl.constexpr,
-    HAS_S: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_S: tl.constexpr,
+    x_ptr,
+    y_ptr,
+    s_ptr,
+    so_ptr,
+    R,
+    NS,
+    n_x_blocks,
+    stride_xr,
+    stride_yr,
+    C: tl.constexpr,
+    CUBIC: tl.constexpr,
+    INV_SQRT2: tl.constexpr,
+    HAS_S: tl.constexpr,
+    BLOCK_R: tl.constexpr,
+    BLOCK_S: tl.constexpr,
 ):
     pid = tl.program_id(0)
     if pid < n_x_blocks:
@@ -69,8 +79,11 @@ def _gelu_fwd_kernel(
         xf = x.to(tl.float32)
         g = tl.sum(tl.where(comp[None, :] == 0, xf, 0.0), axis=1)
         y = xf * _gate(g, C, CUBIC)[:, None]
-        tl.store(y_ptr + rows64[:, None] * stride_yr + comp[None, :],
-                 y.to(y_ptr.dtype.element_ty), mask=mask)
+        tl.store(
+            y_ptr + rows64[:, None] * stride_yr + comp[None, :],
+            y.to(y_ptr.dtype.element_ty),
+            mask=mask,
+        )
     elif HAS_S:
         offs = (pid - n_x_blocks).to(tl.int64) * BLOCK_S + tl.arange(0, BLOCK_S)
         smask = offs < NS
@@ -86,11 +99,26 @@ def _gelu_fwd_kernel(
 
 @triton.jit
 def _gelu_bwd_kernel(
-    x_ptr, dy_ptr, dx_ptr, s_ptr, dso_ptr, ds_ptr,
-    R, NS, n_x_blocks,
-    stride_xr, stride_dyr, stride_dyk, stride_dxr,
-    C: tl.constexpr, CUBIC: tl.constexpr, INV_SQRT2: tl.constexpr, INV_SQRT_2PI: tl.constexpr,
-    HAS_S: tl.constexpr, BLOCK_R: tl.constexpr, BLOCK_S: tl.constexpr,
+    x_ptr,
+    dy_ptr,
+    dx_ptr,
+    s_ptr,
+    dso_ptr,
+    ds_ptr,
+    R,
+    NS,
+    n_x_blocks,
+    stride_xr,
+    stride_dyr,
+    stride_dyk,
+    stride_dxr,
+    C: tl.constexpr,
+    CUBIC: tl.constexpr,
+    INV_SQRT2: tl.constexpr,
+    INV_SQRT_2PI: tl.constexpr,
+    HAS_S: tl.constexpr,
+    BLOCK_R: tl.constexpr,
+    BLOCK_S: tl.constexpr,
 ):
     pid = tl.program_id(0)
     if pid < n_x_blocks:
@@ -98,26 +126,33 @@ def _gelu_bwd_kernel(
         rows64 = rows.to(tl.int64)
         comp = tl.arange(0, 16)
         mask = (rows < R)[:, None]
-        xf = tl.load(x_ptr + rows64[:, None] * stride_xr + comp[None, :], mask=mask,
-                     other=0.0).to(tl.float32)
-        dy = tl.load(dy_ptr + rows64[:, None] * stride_dyr + comp[None, :] * stride_dyk,
-                     mask=mask, other=0.0).to(tl.float32)
+        xf = tl.load(x_ptr + rows64[:, None] * stride_xr + comp[None, :], mask=mask, other=0.0).to(
+            tl.float32
+        )
+        dy = tl.load(
+            dy_ptr + rows64[:, None] * stride_dyr + comp[None, :] * stride_dyk, mask=mask, other=0.0
+        ).to(tl.float32)
         is0 = comp[None, :] == 0
         g = tl.sum(tl.where(is0, xf, 0.0), axis=1)
         sig = _gate(g, C, CUBIC)
         dot = tl.sum(dy * xf, axis=1)
         dg = dot * sig * (1.0 - sig) * C * (1.0 + 3.0 * CUBIC * g * g)
         dx = dy * sig[:, None] + tl.where(is0, dg[:, None], 0.0)
-        tl.store(dx_ptr + rows64[:, None] * stride_dxr + comp[None, :],
-                 dx.to(dx_ptr.dtype.element_ty), mask=mask)
+        tl.store(
+            dx_ptr + rows64[:, None] * stride_dxr + comp[None, :],
+            dx.to(dx_ptr.dtype.element_ty),
+            mask=mask,
+        )
     elif HAS_S:
         offs = (pid - n_x_blocks).to(tl.int64) * BLOCK_S + tl.arange(0, BLOCK_S)
         smask = offs < NS
         s = tl.load(s_ptr + offs, mask=smask, other=0.0).to(tl.float32)
-        g = tl.load(dso_ptr + offs, mask=smask, other=0.0).to(tl.float32)
+        # Names differ from the multivector branch: Triton merges both branches' variables and
+        # rejects one name with two block shapes.
+        gs = tl.load(dso_ptr + offs, mask=smask, other=0.0).to(tl.float32)
         cdf = 0.5 * (1.0 + tl.math.erf(s * INV_SQRT2))
         pdf = INV_SQRT_2PI * tl.exp(-0.5 * s * s)
-        tl.store(ds_ptr + offs, (g * (cdf + s * pdf)).to(ds_ptr.dtype.element_ty), mask=smask)
+        tl.store(ds_ptr + offs, (gs * (cdf + s * pdf)).to(ds_ptr.dtype.element_ty), mask=smask)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -142,10 +177,22 @@ def _launch_fwd(x2, s1):
     if nbx + nbs == 0:
         return y, so
     _gelu_fwd_kernel[(nbx + nbs,)](
-        x2, y, s1 if s1 is not None else x2, so if so is not None else y,
-        r, ns, nbx, x2.stride(0), y.stride(0),
-        C=_GELU_C, CUBIC=_CUBIC, INV_SQRT2=_INV_SQRT2,
-        HAS_S=s1 is not None, BLOCK_R=_BLOCK_R, BLOCK_S=_BLOCK_S, num_warps=4,
+        x2,
+        y,
+        s1 if s1 is not None else x2,
+        so if so is not None else y,
+        r,
+        ns,
+        nbx,
+        x2.stride(0),
+        y.stride(0),
+        C=_GELU_C,
+        CUBIC=_CUBIC,
+        INV_SQRT2=_INV_SQRT2,
+        HAS_S=s1 is not None,
+        BLOCK_R=_BLOCK_R,
+        BLOCK_S=_BLOCK_S,
+        num_warps=4,
     )
     return y, so
 
@@ -167,12 +214,27 @@ def _launch_bwd(x2, dy, s1, dso, need_x, need_s):
             dso = dso.contiguous()
     dy_ = dy if has_dy else x2
     _gelu_bwd_kernel[(nbx + nbs,)](
-        x2, dy_, dx if has_dy else x2, s1 if has_s else x2, dso if has_s else x2,
+        x2,
+        dy_,
+        dx if has_dy else x2,
+        s1 if has_s else x2,
+        dso if has_s else x2,
         ds if has_s else x2,
-        r, ns, nbx, x2.stride(0), dy_.stride(0), dy_.stride(1),
+        r,
+        ns,
+        nbx,
+        x2.stride(0),
+        dy_.stride(0),
+        dy_.stride(1),
         dx.stride(0) if has_dy else 0,
-        C=_GELU_C, CUBIC=_CUBIC, INV_SQRT2=_INV_SQRT2, INV_SQRT_2PI=_INV_SQRT_2PI,
-        HAS_S=has_s, BLOCK_R=_BLOCK_R, BLOCK_S=_BLOCK_S, num_warps=4,
+        C=_GELU_C,
+        CUBIC=_CUBIC,
+        INV_SQRT2=_INV_SQRT2,
+        INV_SQRT_2PI=_INV_SQRT_2PI,
+        HAS_S=has_s,
+        BLOCK_R=_BLOCK_R,
+        BLOCK_S=_BLOCK_S,
+        num_warps=4,
     )
     return dx, ds
 
