@@ -228,6 +228,7 @@ def run_variants(args) -> dict:
         m.name for m in pkgutil.iter_modules(hpga_kernels.__path__) if m.name.startswith("_bench_")
     ]
     wanted = set(args.modules.split(",")) if getattr(args, "modules", "") else None
+    torch.backends.cuda.matmul.allow_tf32 = getattr(args, "tf32", True)
     for name in sorted(mods):
         if wanted is not None and name.removeprefix("_bench_") not in wanted:
             continue
@@ -280,17 +281,49 @@ def count_kernel_launches(run) -> int | None:
     return sum(e.count for e in prof.key_averages() if e.device_type.name == "CUDA")
 
 
+def graph_replay_ms(run) -> float:
+    """Capture ``run`` (one fwd+bwd) in a CUDA graph and time its replays.
+
+    The equi-linear fold cache is switched off while capturing, so the weight folds are part of
+    the graph (as they would be in a training step whose optimizer changes the weights).
+    """
+    old = os.environ.get("HPGA_FOLD_CACHE")
+    os.environ["HPGA_FOLD_CACHE"] = "0"
+    try:
+        stream = torch.cuda.Stream()
+        stream.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(stream):
+            for _ in range(3):
+                run()
+        torch.cuda.current_stream().wait_stream(stream)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            run()
+        return _bench(graph.replay)
+    finally:
+        if old is None:
+            os.environ.pop("HPGA_FOLD_CACHE", None)
+        else:
+            os.environ["HPGA_FOLD_CACHE"] = old
+
+
 def bench_pgatr(backend: str, dtype, device) -> dict:
     import hpga_fast.nn  # noqa: F401  (module attribute used in pgatr_case)
 
+    row = {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": backend}
     with hpga_fast.backend(backend):
         net, run = pgatr_case(dtype, device)
         run()
-        ms = _bench(run)
-        peak = _peak_mb(run)
-        launches = count_kernel_launches(run)
-    return {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": backend,
-            "fwd_bwd_ms": ms, "peak_mem_mb": peak, "kernel_launches": launches}  # fmt: skip
+        row["fwd_bwd_ms"] = _bench(run)
+        row["peak_mem_mb"] = _peak_mb(run)
+        row["kernel_launches"] = count_kernel_launches(run)
+        if torch.cuda.is_available():
+            try:
+                row["fwd_bwd_graph_ms"] = graph_replay_ms(run)
+            except Exception as exc:  # capture can fail for a backend; record, don't hide
+                log.error("PGATr %s graph capture failed: %s", backend, exc)
+                row["graph_error"] = repr(exc)[:300]
+    return row
 
 
 def run_kernels(args) -> dict:
@@ -303,6 +336,10 @@ def run_kernels(args) -> dict:
         if b not in ops.BACKENDS:
             raise ValueError(f"unknown backend {b!r} in --backends; choose from {ops.BACKENDS}")
     ops_filter = set(args.ops.split(",")) if args.ops else None
+    # TF32 for fp32 matrix products applies to every backend alike (cuBLAS in reference/compile,
+    # the Triton GEMMs follow torch's flag), so the comparison stays fair.
+    torch.backends.cuda.matmul.allow_tf32 = args.tf32
+    torch.backends.cudnn.allow_tf32 = args.tf32
     bw = copy_bandwidth_gbs()
     log.info("card %s, copy bandwidth %.0f GB/s", card_name(), bw)
     rows = []
@@ -346,6 +383,7 @@ def run_kernels(args) -> dict:
         "torch": torch.__version__,
         "triton": sys.modules["triton"].__version__,
         "dtype": args.dtype,
+        "tf32": args.tf32,
         "command": "python -m hpga_fast.profile " + " ".join(args.argv),
         "copy_bandwidth_gbs": bw,
         "rows": rows,
@@ -364,18 +402,30 @@ def markdown_table(result: dict) -> str:
     def f(x, fmt="{:.3f}"):
         return "" if x is None or x != x else fmt.format(x)
 
-    lines = []
+    lines, extra = [], []
     for r in result["rows"]:
         if "error" in r:
             lines.append(f"| {r['op']} | {r.get('shape', '')} | {r['backend']} | error | | | | | |")
             continue
+        if "fwd_bwd_graph_ms" in r or "kernel_launches" in r:
+            extra.append(
+                f"| {r['op']} | {r['backend']} | {f(r.get('fwd_bwd_ms'))} | "
+                f"{f(r.get('fwd_bwd_graph_ms'))} | {r.get('kernel_launches')} | "
+                f"{f(r.get('peak_mem_mb'), '{:.0f}')} |"
+            )
         lines.append(
             f"| {r['op']} | {r.get('shape', '')} | {r['backend']} | {f(r.get('fwd_ms'))} | "
             f"{f(r.get('fwd_bwd_ms'))} | {f(r.get('speedup_fwd_bwd_ms'), '{:.1f}×')} | "
             f"{f(r.get('fwd_gbs'), '{:.0f}')} | {f(r.get('fwd_pct_copy_bw'), '{:.0f}%')} | "
             f"{f(r.get('peak_mem_mb'), '{:.0f}')} |"
         )
-    return head + "\n".join(lines) + "\n"
+    net = ""
+    if extra:
+        net = (
+            "\n| network | backend | fwd+bwd ms (eager) | fwd+bwd ms (CUDA graph) | kernels/step "
+            "| peak MB |\n|---|---|---|---|---|---|\n" + "\n".join(extra) + "\n"
+        )
+    return head + "\n".join(lines) + "\n" + net
 
 
 def update_readme_section(section: str, body: str, readme: pathlib.Path | None = None) -> None:
@@ -399,6 +449,12 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--backends", default="reference,compile,triton")
     k.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
     k.add_argument("--ops", default="", help="comma list of ops (default all, 'PGATr' included)")
+    k.add_argument(
+        "--no-tf32",
+        dest="tf32",
+        action="store_false",
+        help="exact fp32 matrix products (default: TF32 on, for every backend)",
+    )
     k.add_argument("--small", action="store_true", help="hPGA-DP shapes only, no PGATr")
     k.add_argument("--out", default=None, help="json path (default profiling/kernels-<card>.json)")
     k.add_argument("--no-readme", action="store_true", help="do not update profiling/README.md")
@@ -408,6 +464,7 @@ def main(argv: list[str] | None = None) -> int:
     v = sub.add_parser("variants", help="time every kernel variant of hpga_kernels._bench_*")
     v.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
     v.add_argument("--out", required=True)
+    v.add_argument("--no-tf32", dest="tf32", action="store_false")
     v.add_argument("--modules", default="", help="e.g. geometric_product,attention (default all)")
     args, rest = p.parse_known_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
