@@ -73,6 +73,9 @@ class DataConfig:
     obs_horizon: int = 2
     pred_horizon: int = 16
     action_horizon: int = 8
+    # Demo split to train on ("train" = the file's train mask); None: every demo. Success is
+    # measured by rollouts, so by default no demos are held out.
+    split: str | None = None
     synthetic: bool = False  # random in-memory demos (smoke tests, profiling without robosuite)
     synthetic_episodes: int = 8
 
@@ -247,6 +250,11 @@ class DiffusionConfig:
     # "timestep": k is the forward-noise index t itself (the formula read literally).
     eta_mask: str = "denoised"
     detach_decoder_input: bool = False
+    # Multivector networks: diffuse only the components that vary between actions (point
+    # e021/e013/e032, rotor scalar + bivectors, gripper scalar: 8 of the 48), keeping the constant
+    # ones (zeros, e123 = 1) pinned. The denoiser still sees all 16·K_a channels; the ε-MSE
+    # averages over the diffused components. False: noise on all 48 (the DESIGN.md reading).
+    active_blades_only: bool = True
     # Clamp ẑ_a,0 to the clip range before decoding in training, as the sampler's final x_0 is
     # clamped at inference; without it the unmasked ablations see ẑ_a,0 blown up by 1/√ᾱ_k.
     clip_decoder_input: bool = True
@@ -351,7 +359,7 @@ class EvalConfig:
 
     rollouts: int = 20
     workers: int = 2
-    seed0: int = 1_000_000  # rollout seeds seed0 .. seed0+n-1, disjoint from demo seeds
+    seed0: int = 0  # rollout seeds: envs.rollout.EVAL_SEED_OFFSET + seed0 + i (disjoint from demos)
     max_steps: int | None = None  # None: the task's max_steps
     after_training: bool = True  # one evaluation when training ends (skipped without robosuite)
 

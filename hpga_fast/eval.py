@@ -4,7 +4,7 @@
 
 ``DIR`` is an export folder (``config.yaml``, ``policy.json``, safetensors shards) or a run folder
 holding ``export/``. Other flags: ``--workers=N`` (rollout processes), ``--seed0=S`` (first
-rollout seed; the default 1_000_000 stays clear of demo seeds), ``--max_steps=T`` (default: the
+rollout seed offset; rollout seeds are disjoint from demo seeds), ``--max_steps=T`` (default: the
 task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps), ``--task=NAME`` (override).
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as

@@ -178,7 +178,7 @@ def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLa
         obs_horizon=cfg.data.obs_horizon,
         pred_horizon=cfg.data.pred_horizon,
         action_horizon=cfg.data.action_horizon,
-        split="train",
+        split=cfg.data.split,
     )
     data = _stack_dataset(ds)
     layout = TokenLayout(
@@ -191,10 +191,16 @@ def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLa
 
 
 def _stack_dataset(ds) -> dict[str, torch.Tensor]:
-    # A dataset may offer all samples at once; otherwise stack them one by one (once per run).
-    if hasattr(ds, "as_tensors"):
-        full = ds.as_tensors()
-        return {k: torch.as_tensor(full[k], dtype=torch.float32) for k in DATA_KEYS}
+    """All samples of a SequenceDataset as stacked tensors ``(N, horizon, ...)``."""
+    if hasattr(ds, "arrays") and hasattr(ds, "indices"):
+        # Vectorised: gather every window from the concatenated arrays in one indexing op.
+        idx = np.stack([ds.indices(i) for i in range(len(ds))])  # (N, H_p)
+        ho = ds.obs_horizon
+        out = {}
+        for k in DATA_KEYS:
+            rows = idx[:, :ho] if k in OBS_KEYS else idx
+            out[k] = torch.from_numpy(np.ascontiguousarray(ds.arrays[k][rows], dtype=np.float32))
+        return out
     items = [ds[i] for i in range(len(ds))]
     return {
         k: torch.stack([torch.as_tensor(it[k], dtype=torch.float32) for it in items])

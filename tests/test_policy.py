@@ -125,13 +125,15 @@ def test_decoder_loss_uses_only_masked_rows(masked_only):
     nb = policy.normalizer.normalize_dict(data)
     x0 = action_to_tokens(nb["action_pos"], nb["action_quat"], nb["action_grip"])
     noise = torch.randn(x0.shape, generator=g2)
-    assert torch.equal(t, t)
     policy.decoder = dec
     with torch.no_grad():
         cond = policy._encode_obs(nb)
         x_t = policy.schedule.add_noise(x0, noise, t)
+        pin_mask, _ = policy._pinned()  # active_blades_only (default): constants stay pinned
+        x_t = torch.where(pin_mask, x_t, x0)
         eps = policy._denoise(x_t.reshape(64, 16, -1), t, cond).reshape(x0.shape)
-        z0 = policy.schedule.predict_x0(x_t, eps, t).clamp(-1, 1)
+        z0 = policy.schedule.predict_x0(x_t, eps, t)
+        z0 = torch.where(pin_mask, z0, x0).clamp(-1, 1)
         per = (dec(z0) - x0).pow(2).flatten(1).mean(1)
         expect = (per * mask.float()).sum() / 64
     assert torch.allclose(terms["loss_dec"], expect, rtol=1e-4, atol=1e-7)

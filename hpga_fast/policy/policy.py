@@ -184,6 +184,13 @@ class DiffusionPolicy(nn.Module):
             return self.encoder(x_o)
         return x_o
 
+    def _pinned(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(mask (K_a, 16), constants (K_a, 16)) when only active blades are diffused."""
+        if self.network in FLAT or not self.cfg.diffusion.active_blades_only:
+            return None
+        dev = self.normalizer.fitted.device
+        return tk.action_blade_mask(dev), tk.action_constants(dev)
+
     def _clean_sample(self, nb: dict[str, torch.Tensor]) -> torch.Tensor:
         if self.network in FLAT:
             return tk.flat_action(nb["action_pos"], nb["action_quat"], nb["action_grip"])
@@ -220,13 +227,21 @@ class DiffusionPolicy(nn.Module):
         t = torch.randint(0, self.schedule.num_train_steps, (B,), device=dev, generator=generator)
         noise = torch.randn(x0.shape, device=dev, dtype=x0.dtype, generator=generator)
         x_t = self.schedule.add_noise(x0, noise, t)
+        pin = self._pinned()
+        if pin is not None:  # constant components stay exact; no noise to predict there
+            mask, _ = pin
+            x_t = torch.where(mask, x_t, x0)
         terms: dict[str, torch.Tensor] = {}
         if self.network == "pgatr":
             eps = self.denoiser(x_t, t, cond)
         else:
             shp = x_t.shape
             eps = self._denoise(x_t.reshape(B, self.h_p, -1), t, cond).reshape(shp)
-        loss_eps = F.mse_loss(eps.float(), noise.float())
+        if pin is not None:
+            mask = pin[0].expand(x0.shape)
+            loss_eps = (eps.float() - noise.float()).pow(2)[mask].mean()
+        else:
+            loss_eps = F.mse_loss(eps.float(), noise.float())
         loss = loss_eps
         terms["loss_eps"] = loss_eps.detach()
         if self.decoder is not None:
@@ -240,6 +255,8 @@ class DiffusionPolicy(nn.Module):
             else:  # ablations: plain MSE over all steps
                 mask = torch.ones_like(t, dtype=torch.bool)
             z0_hat = self.schedule.predict_x0(x_t, eps, t)
+            if pin is not None:
+                z0_hat = torch.where(pin[0], z0_hat, x0)
             target = x0
             if self.cfg.diffusion.decode_masked_only:
                 # Rows outside the mask add exactly zero to the loss: skip decoding them.
@@ -311,7 +328,15 @@ class DiffusionPolicy(nn.Module):
                 return self.denoiser(x_t, t, cond)
             return self._denoise(x_t.reshape(B, self.h_p, -1), t, cond).reshape(x_t.shape)
 
-        x0 = self.schedule.sample(eps_fn, shape, dev, dt, method, steps, generator)
+        pin = self._pinned()
+        project = None
+        if pin is not None:
+            mask, const = pin[0], pin[1].to(dt)
+
+            def project(x: torch.Tensor) -> torch.Tensor:
+                return torch.where(mask, x, const)
+
+        x0 = self.schedule.sample(eps_fn, shape, dev, dt, method, steps, generator, project)
         if self.network in FLAT:
             out = tk.unflat_action(x0)
             out = {k: self.normalizer.unnormalize(k, v) for k, v in out.items()}

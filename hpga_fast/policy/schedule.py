@@ -188,6 +188,7 @@ class NoiseSchedule:
         method: str = "ddim",
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
+        project=None,
     ) -> torch.Tensor:
         """Run the reverse process from Gaussian noise.
 
@@ -195,16 +196,23 @@ class NoiseSchedule:
         ----------
         eps_fn : callable (x_t (B, ...), t (B,) long) -> ε̂ (B, ...)
         shape : (B, ...)
+        project : callable x -> x, optional
+            Applied to the initial noise and after every step (e.g. to pin components that are
+            not diffused to their constant values).
 
         Returns
         -------
         Tensor ``shape``: the clean sample estimate x_0.
         """
         x = torch.randn(shape, device=device, dtype=dtype, generator=generator)
+        if project is not None:
+            x = project(x)
         ts = self.inference_timesteps(num_inference_steps, method)
         for i, t in enumerate(ts):
             t_prev = ts[i + 1] if i + 1 < len(ts) else -1
             tt = torch.full((shape[0],), t, device=device, dtype=torch.long)
             eps = eps_fn(x, tt)
             x = self.step(eps.to(dtype), t, t_prev, x, method=method, generator=generator)
+            if project is not None:
+                x = project(x)
         return x

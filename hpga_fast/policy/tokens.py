@@ -29,6 +29,9 @@ __all__ = [
     "flat_action",
     "unflat_action",
     "ACTION_DIM",
+    "ACTIVE_BLADES",
+    "action_blade_mask",
+    "action_constants",
 ]
 
 ACTION_DIM = 8  # flat action: position 3 + quaternion 4 + gripper 1
@@ -110,6 +113,27 @@ def tokens_to_action(x_a: torch.Tensor) -> dict[str, torch.Tensor]:
     quat = F.normalize(pga.extract_rotation(x_a[..., 1, :]), dim=-1, eps=1e-8)
     grip = pga.extract_scalar(x_a[..., 2, :]).unsqueeze(-1)
     return {"action_pos": pos, "action_quat": quat, "action_grip": grip}
+
+
+# Blades that carry data in each action token; the rest are constant for every action
+# (point: e0ij trivector part, e123 = 1; rotor: scalar + bivector e12, e13, e23; gripper: scalar).
+ACTIVE_BLADES = ((11, 12, 13), (0, 8, 9, 10), (0,))
+
+
+def action_blade_mask(device=None) -> torch.Tensor:
+    """(K_a, 16) bool: True on the components that vary between actions."""
+    m = torch.zeros(K_A, 16, dtype=torch.bool, device=device)
+    for k, idx in enumerate(ACTIVE_BLADES):
+        m[k, list(idx)] = True
+    return m
+
+
+def action_constants(device=None, dtype=torch.float32) -> torch.Tensor:
+    """(K_a, 16): the values of the constant components (embedded point has e123 = 1)."""
+    z = torch.zeros(1, 1, 3, device=device, dtype=dtype)
+    q = torch.zeros(1, 1, 4, device=device, dtype=dtype)
+    g = torch.zeros(1, 1, 1, device=device, dtype=dtype)
+    return action_to_tokens(z, q, g)[0, 0] * (~action_blade_mask(device))
 
 
 def flat_obs(obs: dict[str, torch.Tensor]) -> torch.Tensor:
