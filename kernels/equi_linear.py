@@ -430,10 +430,19 @@ class _FoldedGemm(torch.autograd.Function):
 # ---------------------------------------------------------------------------------------------
 
 
-def _pick_impl(impl: str | None) -> str:
-    impl = impl or os.environ.get("HPGA_EQUI_LINEAR_IMPL") or "triton"
+# Measured on an H100 (torch 2.11, triton 3.6, TF32 on; profiling/variants-h100.json): the
+# Triton GEMM wins fwd+bwd at hPGA-DP shapes (4096 rows x 288 -> 288: 1.0 vs 1.55 ms) and cuBLAS
+# wins at large ones (65536 rows x 1056 -> 1056: 3.1 vs 6.4 ms). "auto" splits between the two
+# by multiply-adds per call.
+_AUTO_TORCH_MACS = 4e9
+
+
+def _pick_impl(impl: str | None, macs: float = 0.0) -> str:
+    impl = impl or os.environ.get("HPGA_EQUI_LINEAR_IMPL") or "auto"
+    if impl == "auto":
+        return "torch" if macs >= _AUTO_TORCH_MACS else "triton"
     if impl not in _IMPLS:
-        raise ValueError(f"impl must be one of {_IMPLS}, got {impl!r}")
+        raise ValueError(f"impl must be one of {_IMPLS} or 'auto', got {impl!r}")
     return impl
 
 
@@ -496,8 +505,8 @@ def equi_linear_mixed(
     coeffs : (out, in, 9); bias : (out,) or None
     w_s2mv : (out, in_s) or None; w_mv2s : (out_s, in) or None; w_s2s : (out_s, in_s) or None;
     b_s : (out_s,) or None
-    impl : "triton" (default) or "torch" (``torch.addmm`` on the cached folded weight);
-        default from ``HPGA_EQUI_LINEAR_IMPL``
+    impl : "auto" (default; by multiply-adds, see ``_AUTO_TORCH_MACS``), "triton", or "torch"
+        (``torch.addmm`` on the cached folded weight); default from ``HPGA_EQUI_LINEAR_IMPL``
     precision : fp32 ``tl.dot`` precision, "ieee" | "tf32" | "tf32x3"; default `default_precision`
 
     Returns
@@ -505,7 +514,6 @@ def equi_linear_mixed(
     mv : (..., out, 16) in x.dtype; s_out : (..., out_s) or None
     """
     _check_inputs(x, s, coeffs)
-    impl = _pick_impl(impl)
     if s is None:
         w_s2mv = w_s2s = None
     if w_mv2s is None:
@@ -522,6 +530,7 @@ def equi_linear_mixed(
             raise ValueError(f"s must have shape (..., {dims.in_s}), got {tuple(s.shape)}")
         s2 = s.to(x.dtype).expand(*lead, dims.in_s).reshape(m, dims.in_s)
     k1, n1 = 16 * dims.in_mv, 16 * dims.out_mv
+    impl = _pick_impl(impl, m * (k1 + dims.in_s) * (n1 + dims.out_s))
     # torch: autograd runs through the fold; triton: the GEMM's backward returns the parameter
     # gradients itself, so the cache holds a plain tensor.
     w = cached_fold_equi_linear_weight(

@@ -43,6 +43,20 @@ def table(name: str, like: torch.Tensor) -> torch.Tensor:
     return t
 
 
+def inner_index(like: torch.Tensor) -> torch.Tensor:
+    """The 8 components without e0 as an index tensor on ``like``'s device (cached).
+
+    Indexing with a Python list would copy a fresh index tensor host-to-device on every call,
+    which also breaks CUDA-graph capture.
+    """
+    key = ("inner_idx", like.device, torch.long)
+    t = _TABLE_CACHE.get(key)
+    if t is None:
+        t = torch.tensor(tables.INNER_PRODUCT_INDICES, device=like.device, dtype=torch.long)
+        _TABLE_CACHE[key] = t
+    return t
+
+
 def _bilinear(name: str, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     _check_mv(x, "x")
     _check_mv(y, "y")
@@ -83,7 +97,7 @@ def inner_product(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Invariant inner product ``Σ_{i without e0} x[i] y[i]``: (..., 16) × (..., 16) -> (..., 1)."""
     _check_mv(x, "x")
     _check_mv(y, "y")
-    idx = list(tables.INNER_PRODUCT_INDICES)
+    idx = inner_index(x)
     return (x[..., idx] * y[..., idx]).sum(-1, keepdim=True)
 
 
@@ -104,7 +118,11 @@ def grade_project(x: torch.Tensor, grade: int) -> torch.Tensor:
     _check_mv(x)
     if grade not in range(5):
         raise ValueError(f"grade must be in 0..4, got {grade!r}")
-    mask = torch.as_tensor(tables.GRADES == grade, device=x.device, dtype=x.dtype)
+    key = (f"grade{grade}", x.device, x.dtype)
+    mask = _TABLE_CACHE.get(key)
+    if mask is None:
+        mask = torch.as_tensor(tables.GRADES == grade, device=x.device, dtype=x.dtype)
+        _TABLE_CACHE[key] = mask
     return x * mask
 
 

@@ -14,8 +14,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from hpga_fast.pga import tables
-from hpga_fast.pga.functional import _check_mv, equi_linear, geometric_product, join
+from hpga_fast.pga.functional import _check_mv, equi_linear, geometric_product, inner_index, join
 
 # GATr's normalisation clamps the mean squared norm from below at this value.
 NORM_EPS = 0.01
@@ -76,7 +75,7 @@ def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float =
     (x_normed (..., C, 16), s_normed (..., S) or None)
     """
     _check_mv(x)
-    idx = list(tables.INNER_PRODUCT_INDICES)
+    idx = inner_index(x)
     sq = (x[..., idx] ** 2).sum(-1).mean(-1, keepdim=True)
     y = x / torch.sqrt(torch.clamp(sq, min=eps))[..., None]
     s_out = None if s is None else F.layer_norm(s, s.shape[-1:])
@@ -139,7 +138,7 @@ def attention_features(
 
     Returns (..., 8C [+5C] [+S]).
     """
-    idx = list(tables.INNER_PRODUCT_INDICES)
+    idx = inner_index(mv)
     feats = [mv[..., idx].flatten(-2)]
     if distance_aware:
         t = mv[..., 11:14]
