@@ -12,5 +12,5 @@ cp /tmp/runs/lift_hpga_u/metrics.jsonl /tmp/runs/lift_hpga_u/summary.json "$OUT/
 timeout "${UNET_S:-120}" python3 -m hpga_fast.train --preset=lift_unet \
     --out_dir=/tmp/runs/lift_unet "${common[@]}" 2>&1 | grep -v robosuite | tail -6
 mkdir -p "$OUT/lift_unet"
-cp /tmp/runs/lift_unet/metrics.jsonl /tmp/runs/lift_unet/summary.json "$OUT/lift_unet/" 2>/dev/null
+cp /tmp/runs/lift_unet/metrics.jsonl "$OUT/lift_unet/" 2>/dev/null
 ls -la "$OUT"/*
