@@ -211,6 +211,16 @@ def bench_case(case: Case, backend: str) -> dict:
     args, kwargs = case.make()
     with hpga_fast.backend(backend):
         row = time_call(case.fn, args, kwargs)
+        if torch.cuda.is_available() and getattr(case, "graph", True):
+            # Per-op capture: launch overhead drops out, and an op that cannot be captured is
+            # named here rather than only failing the whole network's capture.
+            outs = _tensors(case.fn(*args, **kwargs))
+            fb = _fwd_bwd(case.fn, args, kwargs, [torch.randn_like(o) for o in outs])
+            try:
+                row["fwd_bwd_graph_ms"] = graph_replay_ms(fb)
+            except Exception as exc:
+                row["graph_error"] = repr(exc)[:300]
+                torch.cuda.synchronize()
     return {"op": case.op, "shape": case.shape, "backend": backend, **row}
 
 
@@ -395,8 +405,8 @@ def markdown_table(result: dict) -> str:
         f"Card: {result['device_name']} · torch {result['torch']} · triton {result['triton']} · "
         f"{result['dtype']} · copy bandwidth {result['copy_bandwidth_gbs']:.0f} GB/s\n"
         f"Command: `{result['command']}`\n\n"
-        "| op | shape | backend | fwd ms | fwd+bwd ms | speedup fwd+bwd | fwd GB/s | % copy BW "
-        "| peak MB |\n|---|---|---|---|---|---|---|---|---|\n"
+        "| op | shape | backend | fwd ms | fwd+bwd ms | fwd+bwd ms (graph) | speedup fwd+bwd "
+        "| fwd GB/s | % copy BW | peak MB |\n|---|---|---|---|---|---|---|---|---|---|\n"
     )
 
     def f(x, fmt="{:.3f}"):
@@ -405,7 +415,9 @@ def markdown_table(result: dict) -> str:
     lines, extra = [], []
     for r in result["rows"]:
         if "error" in r:
-            lines.append(f"| {r['op']} | {r.get('shape', '')} | {r['backend']} | error | | | | | |")
+            lines.append(
+                f"| {r['op']} | {r.get('shape', '')} | {r['backend']} | error | | | | | | |"
+            )
             continue
         if "fwd_bwd_graph_ms" in r or "kernel_launches" in r:
             extra.append(
@@ -415,7 +427,9 @@ def markdown_table(result: dict) -> str:
             )
         lines.append(
             f"| {r['op']} | {r.get('shape', '')} | {r['backend']} | {f(r.get('fwd_ms'))} | "
-            f"{f(r.get('fwd_bwd_ms'))} | {f(r.get('speedup_fwd_bwd_ms'), '{:.1f}×')} | "
+            f"{f(r.get('fwd_bwd_ms'))} | "
+            f"{f(r.get('fwd_bwd_graph_ms')) or ('capture failed' if 'graph_error' in r else '')} | "
+            f"{f(r.get('speedup_fwd_bwd_ms'), '{:.1f}×')} | "
             f"{f(r.get('fwd_gbs'), '{:.0f}')} | {f(r.get('fwd_pct_copy_bw'), '{:.0f}%')} | "
             f"{f(r.get('peak_mem_mb'), '{:.0f}')} |"
         )
