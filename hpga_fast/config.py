@@ -167,10 +167,10 @@ class TransformerConfig:
 class PGATrConfig:
     """A P-GATr stack (state encoder, action decoder, or the P-GATr-only denoiser)."""
 
-    hidden_mv_channels: int = 8
-    hidden_s_channels: int = 16
+    hidden_mv_channels: int = 4
+    hidden_s_channels: int = 8
     num_blocks: int = 1
-    num_heads: int = 4
+    num_heads: int = 2
     multi_query: bool = False
     distance_aware: bool = False
 
@@ -241,8 +241,10 @@ class DiffusionConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     clip_sample_range: float = 1.0
-    sampler: str = "ddim"
-    num_inference_steps: int = 10
+    # CPU default: strided DDPM with 20 steps (measured ~2x lower action error than DDIM-10 on
+    # Lift after a few epochs); paper presets use DDPM with all 100 steps.
+    sampler: str = "ddpm"
+    num_inference_steps: int = 20
     eta: float = 0.25  # η: decoder MSE only on the last η fraction of the denoising steps
     # Which end of the chain "k ≥ K_thresh" refers to. "denoised" (default): k counts reverse
     # (inference) steps, k = K_max − 1 − t, so the mask keeps the ⌊η·K_max⌋ least-noisy
@@ -291,12 +293,14 @@ class DiffusionConfig:
 class TrainConfig:
     """Optimisation (AdamW, cosine with warm-up, EMA), logging, checkpoints, in-training eval."""
 
-    epochs: int = 60
-    batch_size: int = 256
-    lr: float = 1e-4
+    # Defaults = the no-argument CPU run (small batches and a higher LR for few epochs); the
+    # paper presets set batch 256, lr 1e-4, warm-up 500.
+    epochs: int = 10
+    batch_size: int = 64
+    lr: float = 3e-4
     weight_decay: float = 1e-6
     betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
-    warmup_steps: int = 500
+    warmup_steps: int = 50
     lr_schedule: str = "cosine"
     grad_clip_norm: float = 0.0  # 0: off (the norm is still computed and logged)
     ema: bool = True
@@ -382,7 +386,9 @@ class Config:
     device: str = "auto"  # auto: cuda if available else cpu
     backend: str = "auto"  # hpga_fast.backend name; auto: reference on CPU, triton on CUDA
     out_dir: str | None = None  # None: runs/{task}_{network}_s{seed}
-    cpu_threads: int = 0  # torch intra-op threads on CPU; 0: torch's default
+    # torch intra-op threads on CPU; 0: torch's default. 1 by default: on small 2-core hosts
+    # two threads contend with the demo/rollout processes and each other (measured much slower).
+    cpu_threads: int = 1
     resume: bool = False
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)

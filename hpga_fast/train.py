@@ -316,7 +316,7 @@ class Trainer:
         self.device = resolve_device(cfg.device)
         self.out_dir = cfg.resolved_out_dir()
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        if cfg.cpu_threads:
+        if cfg.cpu_threads and self.device.type == "cpu":
             torch.set_num_threads(cfg.cpu_threads)
         _seed_everything(cfg.seed)
         self.data = {k: v.to(self.device) for k, v in data.items()}
