@@ -367,11 +367,15 @@ def run_kernels(args) -> dict:
             log.error("%s %s %s failed: %s", case.op, case.shape, b, exc)
             row = {"op": case.op, "shape": case.shape, "backend": b, "error": repr(exc)[:300]}
         rows.append(row)
+        if args.partial:  # progress survives a killed run
+            atomic_write(pathlib.Path(args.partial), json.dumps(rows, indent=1))
         torch.cuda.empty_cache() if torch.cuda.is_available() else None
     if not args.small and (ops_filter is None or "PGATr" in ops_filter):
         for b in backends:
             try:
                 rows.append(bench_pgatr(b, dtype, device))
+                if args.partial:
+                    atomic_write(pathlib.Path(args.partial), json.dumps(rows, indent=1))
             except Exception as exc:
                 log.error("PGATr %s failed: %s", b, exc)
                 rows.append({"op": "PGATr(4 blocks, 16mv+32s)", "backend": b, "error": repr(exc)})
@@ -472,6 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     k.add_argument("--small", action="store_true", help="hPGA-DP shapes only, no PGATr")
     k.add_argument("--out", default=None, help="json path (default profiling/kernels-<card>.json)")
     k.add_argument("--no-readme", action="store_true", help="do not update profiling/README.md")
+    k.add_argument("--partial", default=None, help="rows so far, rewritten after each case")
     sub.add_parser("model", help="policy-level profiling (see hpga_fast.profiling)", add_help=False)
     sub.add_parser("convergence", help="plots from run dirs (see hpga_fast.profiling)",
                    add_help=False)  # fmt: skip

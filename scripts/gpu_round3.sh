@@ -10,5 +10,5 @@ timeout "${HPGA_S:-240}" python3 -m hpga_fast.train --preset=lift_hpga_u --backe
 mkdir -p "$OUT/lift_hpga_u"
 cp /tmp/runs/lift_hpga_u/export/* /tmp/runs/lift_hpga_u/metrics.jsonl "$OUT/lift_hpga_u/" 2>/dev/null
 timeout "${KERNELS_S:-150}" python3 -m hpga_fast.profile kernels --backends reference,triton,compile \
-    --ops geometric_product,PGATr --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|"
+    --ops PGATr,geometric_product --partial "$OUT/partial.json" --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|"
 ls -la "$OUT"/*
