@@ -202,6 +202,8 @@ class DiffusionPolicy(nn.Module):
         batch: dict[str, torch.Tensor],
         generator: torch.Generator | None = None,
         return_terms: bool = False,
+        draw_batch: int | None = None,
+        draw_offset: int = 0,
     ) -> torch.Tensor | tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Training loss on one batch.
 
@@ -214,6 +216,11 @@ class DiffusionPolicy(nn.Module):
         return_terms : bool
             Also return a dict of detached loss terms (``loss_eps``, ``loss_dec``,
             ``dec_frac`` = fraction of the batch inside the η mask).
+        draw_batch, draw_offset : int, optional
+            Data-parallel training (:mod:`hpga_fast.distributed`): draw the timesteps and
+            noise for a global batch of ``draw_batch`` rows, exactly as a single process would,
+            and use rows ``[draw_offset, draw_offset + B)``. Every rank then trains on its slice
+            of the very same draw, whatever the world size. Default: the batch's own size.
 
         Returns
         -------
@@ -224,8 +231,19 @@ class DiffusionPolicy(nn.Module):
         x0 = self._clean_sample(nb)
         B = x0.shape[0]
         dev = x0.device
-        t = torch.randint(0, self.schedule.num_train_steps, (B,), device=dev, generator=generator)
-        noise = torch.randn(x0.shape, device=dev, dtype=x0.dtype, generator=generator)
+        n_draw = B if draw_batch is None else int(draw_batch)
+        if not 0 <= draw_offset <= n_draw - B:
+            raise ValueError(
+                f"draw_offset={draw_offset} with a batch of {B} exceeds draw_batch={n_draw}"
+            )
+        t = torch.randint(
+            0, self.schedule.num_train_steps, (n_draw,), device=dev, generator=generator
+        )
+        noise = torch.randn(
+            (n_draw, *x0.shape[1:]), device=dev, dtype=x0.dtype, generator=generator
+        )
+        if n_draw != B:
+            t, noise = t[draw_offset : draw_offset + B], noise[draw_offset : draw_offset + B]
         x_t = self.schedule.add_noise(x0, noise, t)
         pin = self._pinned()
         if pin is not None:  # constant components stay exact; no noise to predict there
