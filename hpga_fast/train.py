@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hpga_fast import distributed as ddp
 from hpga_fast.config import Config, from_dict, load_config
 from hpga_fast.policy.ema import EMA
 from hpga_fast.policy.export import load_ema_safetensors, save_ema_safetensors
@@ -80,7 +81,7 @@ def _backend_ctx(name: str):
 
 def _epoch_seed(seed: int, epoch: int) -> int:
     # Shuffling order depends on (seed, epoch) only, so a resumed run sees the same batches.
-    return (seed * 1_000_003 + epoch * 7919 + 12345) % (2**63 - 1)
+    return ddp.epoch_seed(seed, epoch)
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
@@ -313,7 +314,7 @@ class Trainer:
     def __init__(self, cfg: Config, data: dict[str, torch.Tensor], layout: TokenLayout) -> None:
         self.cfg = cfg
         self.layout = layout
-        self.device = resolve_device(cfg.device)
+        self.device = ddp.device_for_rank(resolve_device(cfg.device))  # cuda:LOCAL_RANK in DDP
         self.out_dir = cfg.resolved_out_dir()
         self.out_dir.mkdir(parents=True, exist_ok=True)
         if cfg.cpu_threads and self.device.type == "cpu":
@@ -333,11 +334,14 @@ class Trainer:
         self.param_counts = counts
         t = cfg.train
         bs = min(t.batch_size, self.n)
-        self.batch_size = bs
-        steps = self.n // bs  # drop the ragged last batch: fixed shapes (CUDA graphs later)
-        if t.max_steps_per_epoch:
-            steps = min(steps, t.max_steps_per_epoch)
-        self.steps_per_epoch = max(1, steps)
+        self.batch_size = bs  # global batch: split over the ranks under torchrun
+        self.rank, self.world_size = ddp.rank(), ddp.world_size()
+        # Drops the ragged last batch (fixed shapes, CUDA graphs later); shards under DDP.
+        self.sampler = ddp.DistributedBatchSampler(
+            self.n, bs, cfg.seed, self.rank, self.world_size, t.max_steps_per_epoch, self.device
+        )
+        self.local_batch_size = self.sampler.local_batch_size
+        self.steps_per_epoch = self.sampler.steps_per_epoch
         self.total_steps = self.steps_per_epoch * t.epochs
         fused = self.device.type == "cuda"
         self.optimizer = torch.optim.AdamW(
@@ -356,8 +360,20 @@ class Trainer:
         self.train_time_s = 0.0  # cumulative MET-style compute time
         self.amp = t.amp == "bf16"
         self._loss_fn = self.policy.compute_loss
+        self._draw: dict[str, int] = {}  # DDP: noise drawn for the global batch, rank's slice
+        if ddp.is_distributed():
+            self._loss_fn = ddp.wrap_ddp(self.policy, self.device)
+            self._draw = {"draw_batch": bs, "draw_offset": self.sampler.local_offset}
+            if self.rank > 0:  # own dropout stream per rank (weights already initialised)
+                torch.manual_seed(ddp.rank_seed(cfg.seed, self.rank))
+            log.info(
+                "data parallel: %d ranks x batch %d = global batch %d",
+                self.world_size,
+                self.local_batch_size,
+                bs,
+            )
         if t.compile:
-            self._loss_fn = torch.compile(self.policy.compute_loss)
+            self._loss_fn = torch.compile(self._loss_fn)
 
     # -------------------------------------------------------------- checkpoints
     @property
@@ -383,10 +399,23 @@ class Trainer:
         }
 
     def save_checkpoint(self) -> None:
-        _atomic_torch_save(self.state_dict(), self.ckpt_path)
+        """Write the checkpoint (rank 0 only); under DDP every rank must call it."""
+        rng_ranks = ddp.gather_objects(ddp.rng_state(self.device))  # collective
+        if ddp.is_distributed():
+            ok, diff = ddp.replicas_in_sync([self.eval_model(), self.policy])
+            if not ok:
+                log.warning("rank %d: replicas differ from rank 0 by %.3g", self.rank, diff)
+        if ddp.is_main():
+            st = self.state_dict()
+            st["rng_ranks"] = rng_ranks
+            st["distributed"] = {"world_size": self.world_size, "rank": self.rank}
+            _atomic_torch_save(st, self.ckpt_path)
+        ddp.barrier()
 
-    def load_checkpoint(self, path: Path | None = None) -> None:
-        st = torch.load(path or self.ckpt_path, map_location=self.device, weights_only=False)
+    def load_checkpoint(self, path: Path | None = None, state: dict | None = None) -> None:
+        st = state
+        if st is None:
+            st = torch.load(path or self.ckpt_path, map_location=self.device, weights_only=False)
         self.policy.load_state_dict(st["model"])
         if self.ema and st["ema"]:
             self.ema.load_state_dict(st["ema"])
@@ -398,6 +427,12 @@ class Trainer:
             torch.cuda.set_rng_state_all([s.cpu() for s in st["rng_cuda"]])
         np.random.set_state(st["rng_numpy"])  # noqa: NPY002
         random.setstate(st["rng_python"])
+        if self.rank > 0:  # this rank's dropout stream (re-derived if the world size changed)
+            ranks = st.get("rng_ranks") or []
+            if len(ranks) == self.world_size:
+                ddp.set_rng_state(ranks[self.rank], self.device)
+            else:
+                torch.manual_seed(ddp.rank_seed(self.cfg.seed + int(st["step"]), self.rank))
         self.epoch, self.step = int(st["epoch"]), int(st["step"])
         self.train_time_s = float(st["train_time_s"])
         log.info(
@@ -436,17 +471,16 @@ class Trainer:
 
     def train_epoch(self, tb: _TB) -> dict[str, float]:
         """One pass; returns the epoch's metrics (MET = summed step compute time)."""
-        cfg, t = self.cfg, self.cfg.train
+        t = self.cfg.train
         self.policy.train()
-        g = torch.Generator().manual_seed(_epoch_seed(cfg.seed, self.epoch))
-        perm = torch.randperm(self.n, generator=g).to(self.device)
+        batches = self.sampler.batches(self.epoch)  # this rank's rows of each global batch
         timer = _Timer(self.device)
         sums: dict[str, torch.Tensor] = {}
         interval_t0 = time.perf_counter()
         interval_steps = 0
         epoch_t0 = time.perf_counter()
         bar = None
-        if t.progress:
+        if t.progress and ddp.is_main():
             from tqdm.auto import tqdm
 
             bar = tqdm(
@@ -458,11 +492,12 @@ class Trainer:
         params = [p for p in self.policy.parameters() if p.requires_grad]
         max_norm = t.grad_clip_norm if t.grad_clip_norm > 0 else float("inf")
         for i in range(self.steps_per_epoch):
-            idx = perm[i * self.batch_size : (i + 1) * self.batch_size]
-            batch = self._batch(idx)
+            batch = self._batch(next(batches))
             timer.start()
             with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-                loss, terms = self._loss_fn(batch, generator=self.gen, return_terms=True)
+                loss, terms = self._loss_fn(
+                    batch, generator=self.gen, return_terms=True, **self._draw
+                )
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(params, max_norm)
@@ -482,7 +517,8 @@ class Trainer:
                 dt = time.perf_counter() - interval_t0
                 ms = 1000.0 * dt / max(interval_steps, 1)
                 sps = self.batch_size * interval_steps / max(dt, 1e-9)
-                vals = {k: float(v) for k, v in terms.items()}  # syncs: once per interval only
+                # Global-batch means over ranks; syncs once per interval only.
+                vals = {k: float(v) for k, v in ddp.all_reduce_mean(terms).items()}
                 lr = self.scheduler.get_last_lr()[0]
                 log.info(
                     "epoch %d step %d loss %.5f (%s) lr %.2e gnorm %.3f | %.1f ms/step "
@@ -514,7 +550,7 @@ class Trainer:
         self.epoch += 1
         self.train_time_s += met
         n = self.steps_per_epoch
-        out = {k: float(v) / n for k, v in sums.items()}
+        out = {k: float(v) / n for k, v in ddp.all_reduce_mean(sums).items()}
         out.update(
             epoch=self.epoch,
             step=self.step,
@@ -583,11 +619,26 @@ def train(
     ``stop_after_epochs`` ends this call after that many epochs *of this call* without the
     final export/evaluation, as if the process had been killed right after a checkpoint
     (tests use it to check that ``--resume`` reproduces an unbroken run).
+
+    Under ``torchrun`` (``WORLD_SIZE`` set) this joins the process group and trains with
+    DistributedDataParallel (:mod:`hpga_fast.distributed`); only rank 0 writes files.
     """
+    with ddp.process_group(ddp.device_for_rank(resolve_device(cfg.device))):
+        ddp.quiet_other_ranks()
+        return _train(cfg, data, layout, stop_after_epochs)
+
+
+def _train(
+    cfg: Config,
+    data: dict[str, torch.Tensor] | None,
+    layout: TokenLayout | None,
+    stop_after_epochs: int | None,
+) -> dict:
     out_dir = cfg.resolved_out_dir()
     ckpt = out_dir / "checkpoint.pt"
-    if cfg.resume and ckpt.exists():
-        saved = torch.load(ckpt, map_location="cpu", weights_only=False)["config"]
+    state = ddp.load_checkpoint_shared(ckpt) if cfg.resume else None  # rank 0 reads, broadcasts
+    if state is not None:
+        saved = state["config"]
         # The saved run defines the training; only where/how it runs may change on resume.
         keep = {k: getattr(cfg, k) for k in ("device", "backend", "out_dir")}
         cfg = from_dict(dict(saved, **keep, resume=True, eval=dataclasses.asdict(cfg.eval)))
@@ -595,16 +646,20 @@ def train(
         log.warning("--resume given but %s does not exist: starting a new run", ckpt)
     with _backend_ctx(cfg.backend):
         if data is None or layout is None:
-            data, layout = load_training_tensors(cfg)
+            with ddp.main_first():  # rank 0 generates missing demos before the others read
+                data, layout = load_training_tensors(cfg)
         trainer = Trainer(cfg, data, layout)
-        (trainer.out_dir / "config.yaml").write_text(cfg.to_yaml())
+        main_rank = ddp.is_main()
+        if main_rank:
+            (trainer.out_dir / "config.yaml").write_text(cfg.to_yaml())
         metrics_path = trainer.out_dir / "metrics.jsonl"
-        if cfg.resume and ckpt.exists():
-            trainer.load_checkpoint()
-            _truncate_metrics(metrics_path, trainer.epoch)
-        elif metrics_path.exists():
+        if state is not None:
+            trainer.load_checkpoint(state=state)
+            if main_rank:
+                _truncate_metrics(metrics_path, trainer.epoch)
+        elif metrics_path.exists() and main_rank:
             metrics_path.unlink()
-        tb = _TB(trainer.out_dir / "tb", cfg.train.tensorboard)
+        tb = _TB(trainer.out_dir / "tb", cfg.train.tensorboard and main_rank)
         log.info(
             "training %s on %s: %d samples, batch %d, %d steps/epoch, %d epochs, device %s",
             cfg.network,
@@ -637,15 +692,20 @@ def train(
             tb.scalar("epoch/loss", rec["loss"], e)
             tb.scalar("epoch/met_s", rec["met_s"], e)
             tb.scalar("epoch/wall_s", rec["epoch_wall_s"], e)
-            if cfg.train.eval_every and e % cfg.train.eval_every == 0 and e < cfg.train.epochs:
+            evaluate_now = cfg.train.eval_every and e % cfg.train.eval_every == 0
+            if main_rank and evaluate_now and e < cfg.train.epochs:
                 res = evaluate_export(cfg, trainer.export(f"export_epoch{e}"))
                 if res is not None:
                     rec["success"] = res["success_rate"]
                     tb.scalar("eval/success", res["success_rate"], e)
                     log.info("epoch %d: success %.3f", e, res["success_rate"])
-            _append_jsonl(metrics_path, rec)
+            if main_rank:
+                _append_jsonl(metrics_path, rec)
             if e % cfg.train.checkpoint_every == 0 or e == cfg.train.epochs:
-                trainer.save_checkpoint()
+                trainer.save_checkpoint()  # every rank (gathers RNG states), rank 0 writes
+        if not main_rank:  # export, evaluation and summary are rank 0's
+            tb.close()
+            return {"rank": trainer.rank, "epochs": trainer.epoch, "steps": trainer.step}
         export_dir = trainer.export()
         train_wall = time.perf_counter() - t_start
         mets = [json.loads(x)["met_s"] for x in metrics_path.read_text().splitlines() if x.strip()]
@@ -660,6 +720,7 @@ def train(
             "parameters": trainer.param_counts,
             "export": str(export_dir),
             "device": str(trainer.device),
+            "world_size": trainer.world_size,
             "cuda_device": torch.cuda.get_device_name() if trainer.device.type == "cuda" else None,
         }
         if cfg.eval.after_training:
