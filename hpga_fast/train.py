@@ -748,6 +748,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    ddp.quiet_other_ranks()  # under torchrun: INFO logs from rank 0 only
     argv = sys.argv[1:] if argv is None else argv
     try:
         cfg = load_config(argv)
