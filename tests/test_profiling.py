@@ -1,0 +1,250 @@
+"""Tests of ``python -m hpga_fast.profile model|convergence`` (hpga_fast.profiling), CPU only."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import logging
+import time
+
+import pytest
+import torch
+from torch import nn
+
+from hpga_fast import profiling
+from hpga_fast.profile import main as profile_main
+
+HAS_MPL = importlib.util.find_spec("matplotlib") is not None
+
+
+# ---------------------------------------------------------------------------- step split
+class _Sleep(torch.autograd.Function):
+    """Identity whose forward and backward each take a known time."""
+
+    @staticmethod
+    def forward(ctx, x, fwd_s, bwd_s):
+        ctx.bwd_s = bwd_s
+        time.sleep(fwd_s)
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, g):
+        time.sleep(ctx.bwd_s)
+        return g, None, None
+
+
+class _Slow(nn.Module):
+    def __init__(self, fwd_s: float, bwd_s: float) -> None:
+        super().__init__()
+        self.lin = nn.Linear(4, 4)
+        self.fwd_s, self.bwd_s = fwd_s, bwd_s
+
+    def forward(self, x):
+        return _Sleep.apply(self.lin(x), self.fwd_s, self.bwd_s)
+
+
+class _Toy(nn.Module):
+    """encoder (input without grad) -> denoiser -> decoder, with known sleeps."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.encoder = _Slow(0.010, 0.040)
+        self.denoiser = _Slow(0.020, 0.005)
+        self.decoder = _Slow(0.005, 0.025)
+
+
+def test_split_hooks_charge_forward_and_backward_to_the_right_module():
+    toy = _Toy()
+    rec = profiling.SplitRecorder(cuda=False)
+    x = torch.randn(8, 4)
+    with profiling.split_hooks(toy, rec) as names:
+        assert names == ["encoder", "denoiser", "decoder"]
+        for _ in range(2):
+            rec.begin("other_fwd")
+            y = toy.decoder(toy.denoiser(toy.encoder(x)))
+            loss = y.square().mean()
+            rec.mark("other_bwd")
+            loss.backward()
+            rec.mark("optimizer")
+            time.sleep(0.003)
+            rec.end()
+    steps = rec.resolve()
+    assert len(steps) == 2
+    for s in steps:
+        parts = sum(v for k, v in s.items() if k != "total")
+        assert parts == pytest.approx(s["total"], rel=1e-9)
+        # lower bounds are the sleeps; the upper bounds would be crossed by a mis-attribution
+        assert 9.0 <= s["encoder_fwd"] < 19.0
+        assert 19.0 <= s["denoiser_fwd"]
+        assert 4.5 <= s["decoder_fwd"] < 14.0
+        # encoder input needs no grad: its backward is charged until the end of backward
+        assert 38.0 <= s["encoder_bwd"]
+        assert 4.5 <= s["denoiser_bwd"] < 20.0
+        assert 24.0 <= s["decoder_bwd"] < 38.0
+        assert 2.5 <= s["optimizer"]
+    # hooks are gone after the context
+    assert not toy.encoder._forward_pre_hooks and not toy.decoder._backward_hooks
+
+
+# ---------------------------------------------------------------------------- model
+TINY = [
+    "--task=lift",
+    "--preset=tiny",
+    "--data.synthetic=true",
+    "--data.synthetic_episodes=2",
+    "--device=cpu",
+    "--max-steps=2",
+    "--warmup=1",
+]
+
+
+def test_model_tiny_writes_schema_split_and_readme(tmp_path):
+    out, readme = tmp_path / "model.json", tmp_path / "README.md"
+    rc = profile_main(
+        ["model", *TINY, "--networks=unet,hpga_u", "--backends=reference",
+         f"--out={out}", f"--readme={readme}"]
+    )  # fmt: skip
+    assert rc == 0
+    res = json.loads(out.read_text())
+    for k in ("card", "torch", "triton", "command", "networks", "ratios"):
+        assert k in res
+    assert res["card"] == "cpu" and "--networks=unet,hpga_u" in res["command"]
+    nets = res["networks"]
+    assert set(nets) == {"unet@none", "hpga_u@reference"}
+    for key, e in nets.items():
+        for k in ("met_s", "ms_per_step", "peak_mem_mb", "split_ms", "backend"):
+            assert k in e, (key, k)
+        assert e["met_s"] > 0 and e["ms_per_step"] > 0 and e["timed_steps"] == 2
+        split = e["split_ms"]
+        parts = sum(v for k, v in split.items() if k != "total")
+        assert parts == pytest.approx(split["total"], rel=1e-6)
+        # MET of a truncated epoch: mean step × full steps per epoch
+        assert e["met_extrapolated"] is True
+        assert e["met_s"] == pytest.approx(split["total"] * e["steps_per_epoch"] / 1e3, rel=1e-6)
+        assert split["optimizer"] > 0 and split["denoiser_fwd"] > 0 and split["denoiser_bwd"] > 0
+    h = nets["hpga_u@reference"]
+    assert h["backend"] == "reference" and nets["unet@none"]["backend"] == "none"
+    for k in ("encoder_fwd", "encoder_bwd", "decoder_fwd", "decoder_bwd"):
+        assert h["split_ms"][k] > 0
+    assert not any(k.startswith(("encoder", "decoder")) for k in nets["unet@none"]["split_ms"])
+    (ratio,) = [r for r in res["ratios"] if r["ratio"] == "hpga_u/unet"]
+    assert ratio["met_ratio"] == pytest.approx(h["met_s"] / nets["unet@none"]["met_s"])
+    assert ratio["paper_label"] == "1.39"
+    text = readme.read_text()
+    assert "<!-- model-cpu:start -->" in text and "<!-- model-cpu:end -->" in text
+    assert "| hpga_u@reference |" in text and "| hpga_u/unet |" in text
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only error records")
+def test_model_records_unrunnable_combinations_and_continues(tmp_path):
+    out = tmp_path / "m.json"
+    rc = profile_main(
+        ["model", *TINY, "--networks=transformer,hpga_t", "--backends=reference,triton",
+         "--modes=eager,graph", f"--out={out}", "--no-readme"]
+    )  # fmt: skip
+    assert rc == 0
+    nets = json.loads(out.read_text())["networks"]
+    # the Transformer has no P-GATr parts: one entry per mode, not one per backend
+    assert set(nets) == {
+        "transformer@none", "hpga_t@reference", "hpga_t@triton",
+        "transformer@none+graph", "hpga_t@reference+graph", "hpga_t@triton+graph",
+    }  # fmt: skip
+    assert "error" not in nets["hpga_t@reference"] and nets["hpga_t@reference"]["met_s"] > 0
+    assert "error" in nets["hpga_t@triton"]
+    assert "CUDA" in nets["hpga_t@reference+graph"]["error"]
+
+
+def test_model_rejects_unknown_network():
+    assert profile_main(["model", *TINY, "--networks=unet,nope", "--no-readme"]) == 2
+
+
+# ---------------------------------------------------------------------------- convergence
+def _write_run(d, recs, summary=None, config=None, evals=None):
+    d.mkdir(parents=True)
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    if summary is not None:
+        (d / "summary.json").write_text(json.dumps(summary))
+    if config is not None:
+        (d / "config.yaml").write_text(config)
+    for name, ev in (evals or {}).items():
+        (d / name).write_text(json.dumps(ev))
+    return d
+
+
+def _two_runs(tmp_path):
+    a = _write_run(
+        tmp_path / "stack_hpga_u",
+        [
+            {"epoch": 1, "met_s": 2.0, "train_time_s": 2.0, "loss": 0.3},
+            {"epoch": 2, "met_s": 2.0, "train_time_s": 4.0, "loss": 0.2, "success": 0.5},
+            {"epoch": 3, "met_s": 2.0, "train_time_s": 6.0, "loss": 0.1},
+            {"epoch": 3, "final_eval": True, "success": 0.9, "train_time_s": 6.0},
+        ],
+        summary={"task": "stack", "network": "hpga_u", "met_s": 2.0, "success_rate": 0.9},
+        evals={"eval.json": {"success_rate": 0.9, "policy": {"epoch": 3}}},
+    )
+    b = _write_run(
+        tmp_path / "stack_unet",
+        [{"epoch": e, "met_s": 1.0, "train_time_s": 1.0 * e} for e in (1, 2, 3)],
+        config="task: stack\nnetwork: unet\n",
+        evals={"eval_final.json": {"success_rate": 0.3, "outcomes": [1, 0, 0]}},
+    )
+    return a, b
+
+
+def test_convergence_table_plots_and_json(tmp_path):
+    a, b = _two_runs(tmp_path)
+    plots, out, readme = tmp_path / "plots", tmp_path / "conv.json", tmp_path / "README.md"
+    rc = profile_main(
+        ["convergence", str(a), str(b), f"--out-dir={plots}", f"--out={out}",
+         f"--readme={readme}"]
+    )  # fmt: skip
+    assert rc == 0
+    res = json.loads(out.read_text())
+    t = res["table"]
+    assert t["hpga_u"]["stack"]["success"] == pytest.approx(0.9)
+    assert t["hpga_u"]["stack"]["met_s"] == pytest.approx(2.0)
+    assert t["unet"]["stack"]["success"] == pytest.approx(0.3)
+    assert t["unet"]["stack"]["met_s"] == pytest.approx(1.0)
+    runs = {r["network"]: r for r in res["runs"]}
+    # epoch 2 from metrics, epoch 3 from the final eval (metrics and eval.json agree: one point)
+    assert [tuple(p) for p in runs["hpga_u"]["points"]] == [(2, 4.0, 0.5), (3, 6.0, 0.9)]
+    # only an eval JSON without an epoch: it is the last point, at the last epoch
+    assert [tuple(p) for p in runs["unet"]["points"]] == [(3, 3.0, 0.3)]
+    md = readme.read_text()
+    assert "<!-- convergence:start -->" in md
+    rows = {line.split("|")[1].strip(): line for line in md.splitlines() if line.startswith("| ")}
+    assert "0.90 (0.98)" in rows["hpga_u"] and "stack 2.00 (4.35)" in rows["hpga_u"]
+    assert "0.30 (0.22)" in rows["unet"] and "stack 1.00 (3.12)" in rows["unet"]
+    assert rows["network"].split("|")[2].strip() == "stack"
+    if HAS_MPL:
+        for kind in ("epoch", "time"):
+            png = plots / f"convergence-stack-{kind}.png"
+            assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 2000
+            assert f"plots/convergence-stack-{kind}.png" in md
+
+
+def test_convergence_bad_run_dir_gives_one_clear_error(tmp_path, caplog):
+    a, _ = _two_runs(tmp_path)
+    bad = tmp_path / "empty_run"
+    bad.mkdir()
+    with caplog.at_level(logging.ERROR, logger="hpga_fast.profiling"):
+        rc = profile_main(
+            ["convergence", str(a), str(bad), f"--out-dir={tmp_path / 'p'}",
+             f"--out={tmp_path / 'c.json'}", "--no-readme"]
+        )  # fmt: skip
+    assert rc == 2
+    errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errs) == 1 and str(bad) in errs[0] and "metrics.jsonl" in errs[0]
+    assert not (tmp_path / "c.json").exists()
+    with pytest.raises(profiling.ConvergenceError, match="not a directory"):
+        profiling.read_run(tmp_path / "missing")
+    no_eval = _write_run(
+        tmp_path / "no_eval", [{"epoch": 1, "met_s": 1.0, "train_time_s": 1.0}],
+        summary={"task": "lift", "network": "unet"},
+    )  # fmt: skip
+    with pytest.raises(profiling.ConvergenceError, match="no success measurements"):
+        profiling.read_run(no_eval)
+    no_meta = _write_run(tmp_path / "no_meta", [{"epoch": 1, "success": 0.1}])
+    with pytest.raises(profiling.ConvergenceError, match="summary.json and config.yaml"):
+        profiling.read_run(no_meta)
