@@ -15,10 +15,11 @@ What is checked:
 
 Tolerances: a 2-process step sums each rank's half-batch gradient, then all-reduces (sum, /2);
 one process reduces the whole batch at once. Both are float32 sums of the same terms in a
-different order, so they differ by a few ulp of the summed magnitudes (observed ≤ ~1e-7 of the
-largest gradient entry of a tensor). The bounds below (1e-5 relative to each tensor's scale)
-leave two orders of margin while a wrong shard, noise slice or normalisation (errors of order
-one) fails them.
+different order, so they differ by rounding of the summed magnitudes: observed at most 4e-6 of
+a tensor's largest entry (worst on conv biases ahead of GroupNorm, whose per-sample terms nearly
+cancel) and 2.5e-7 absolute. The bound ``3e-5 · scale + 1e-7`` keeps a ~10x margin, while a
+wrong shard, noise slice or loss normalisation gives errors of order one. Logged losses differ
+by ~1e-7 (bound 1e-5).
 """
 
 from __future__ import annotations
@@ -266,7 +267,6 @@ def test_first_step_gradients_match_single_process(two_process_run: Path, one_pr
     assert [r["local_batch"] for r in ranks] == [8, 8]
     assert [r["world_size"] for r in ranks] == [2, 2]
     assert set(ranks[0]["grads"]) == set(ref)
-    worst = 0.0
     nonzero = 0
     for name, g1 in ref.items():
         g2 = ranks[0]["grads"][name]
@@ -275,10 +275,8 @@ def test_first_step_gradients_match_single_process(two_process_run: Path, one_pr
         scale = float(g1.abs().max())
         nonzero += scale > 0
         err = float((g2 - g1).abs().max())
-        worst = max(worst, err / max(scale, 1e-12))
-        assert err <= 1e-5 * scale + 1e-8, (name, err, scale)
+        assert err <= 3e-5 * scale + 1e-7, (name, err, scale)
     assert nonzero > len(ref) // 2  # the comparison is not vacuous
-    assert worst < 1e-5
 
 
 def test_replicas_identical_after_steps(two_process_run: Path):
