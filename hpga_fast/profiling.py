@@ -132,7 +132,12 @@ NETWORK_ORDER = (
 TASK_ORDER = ("lift", "can", "stack", "square", "mug")
 
 
+_PROGRESS = {"on": True}
+
+
 def _tqdm(iterable, **kw):
+    if not _PROGRESS["on"]:
+        return iterable
     try:
         from tqdm.auto import tqdm
     except ImportError:  # pragma: no cover
@@ -731,8 +736,14 @@ def _ratio_rows(networks: dict[str, dict], eager_unet: dict | None) -> list[dict
     return rows
 
 
-def run_model(opts: ModelOptions, command: str) -> dict:
-    """Profile every requested network × backend × mode; returns the result document."""
+def run_model(
+    opts: ModelOptions, command: str, on_entry: Callable[[dict], None] | None = None
+) -> dict:
+    """Profile every requested network × backend × mode; returns the result document.
+
+    ``on_entry`` receives the partial document (``"partial": true``) after every entry, so a
+    run cut short by a time limit still leaves its finished entries behind.
+    """
     from hpga_fast.config import NETWORKS
 
     for n in opts.networks:
@@ -781,11 +792,19 @@ def run_model(opts: ModelOptions, command: str) -> dict:
                 e["samples_per_s"],
                 "–" if e["peak_mem_mb"] is None else f"{e['peak_mem_mb']:.0f}",
             )
+        if on_entry is not None:
+            on_entry(_model_doc(opts, command, n_samples, networks, partial=True))
+    return _model_doc(opts, command, n_samples, networks, partial=False)
+
+
+def _model_doc(
+    opts: ModelOptions, command: str, n_samples: int, networks: dict, partial: bool
+) -> dict:
     eager_unet = networks.get(entry_key("unet", "none", "eager"))
     if eager_unet is not None and "error" in eager_unet:
         eager_unet = None
     cuda = torch.cuda.is_available()
-    return {
+    doc = {
         "card": card_name(),
         "device_name": torch.cuda.get_device_name() if cuda else "cpu",
         "torch": torch.__version__,
@@ -797,9 +816,12 @@ def run_model(opts: ModelOptions, command: str) -> dict:
         "modes": list(opts.modes),
         "tf32": opts.tf32,
         "key_format": "<network>@<backend>[+<mode>]; backend 'none' = no P-GATr parts",
-        "networks": networks,
+        "networks": dict(networks),
         "ratios": _ratio_rows(networks, eager_unet),
     }
+    if partial:
+        doc["partial"] = True
+    return doc
 
 
 def _triton_version() -> str | None:
@@ -1167,6 +1189,7 @@ def _model_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default=None, help="json (default profiling/results/model-<card>.json)")
     p.add_argument("--merge", action="store_true", help="add entries to an existing --out file")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm bars")
     p.add_argument("--readme", default=str(PROFILING / "README.md"))
     p.add_argument("--no-readme", action="store_true")
     return p
@@ -1223,14 +1246,21 @@ def main(argv: list[str]) -> int:
         tf32=args.tf32,
         split=args.split,
     )
+    _PROGRESS["on"] = args.progress
+    out = pathlib.Path(args.out) if args.out else RESULTS / f"model-{card_name()}.json"
+    previous = json.loads(out.read_text()) if args.merge and out.exists() else None
+
+    def write_partial(doc: dict) -> None:
+        if previous is None:  # a merge target is only rewritten once, complete
+            atomic_write(out, json.dumps(doc, indent=1))
+
     try:
-        result = run_model(opts, command)
+        result = run_model(opts, command, on_entry=write_partial)
     except ValueError as exc:
         log.error("%s", exc)
         return 2
-    out = pathlib.Path(args.out) if args.out else RESULTS / f"model-{result['card']}.json"
-    if args.merge and out.exists():
-        old = json.loads(out.read_text())
+    if previous is not None:
+        old = previous
         old_nets = old.get("networks", {})
         for k, v in old_nets.items():
             result["networks"].setdefault(k, v)

@@ -48,9 +48,9 @@ class _Toy(nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
-        self.encoder = _Slow(0.010, 0.040)
-        self.denoiser = _Slow(0.020, 0.005)
-        self.decoder = _Slow(0.005, 0.025)
+        self.encoder = _Slow(0.010, 0.060)
+        self.denoiser = _Slow(0.030, 0.005)
+        self.decoder = _Slow(0.005, 0.030)
 
 
 def test_split_hooks_charge_forward_and_backward_to_the_right_module():
@@ -73,15 +73,16 @@ def test_split_hooks_charge_forward_and_backward_to_the_right_module():
     for s in steps:
         parts = sum(v for k, v in s.items() if k != "total")
         assert parts == pytest.approx(s["total"], rel=1e-9)
-        # lower bounds are the sleeps; the upper bounds would be crossed by a mis-attribution
-        assert 9.0 <= s["encoder_fwd"] < 19.0
-        assert 19.0 <= s["denoiser_fwd"]
-        assert 4.5 <= s["decoder_fwd"] < 14.0
+        # Lower bounds are the sleeps; an interval charged to the wrong module would carry a
+        # neighbour's sleep (>= 30 ms more) past the upper bounds, which leave room for noise.
+        assert 9.5 <= s["encoder_fwd"] < 30.0
+        assert 29.5 <= s["denoiser_fwd"] < 60.0
+        assert 4.5 <= s["decoder_fwd"] < 30.0
         # encoder input needs no grad: its backward is charged until the end of backward
-        assert 38.0 <= s["encoder_bwd"]
-        assert 4.5 <= s["denoiser_bwd"] < 20.0
-        assert 24.0 <= s["decoder_bwd"] < 38.0
-        assert 2.5 <= s["optimizer"]
+        assert 59.5 <= s["encoder_bwd"]
+        assert 4.5 <= s["denoiser_bwd"] < 50.0
+        assert 29.5 <= s["decoder_bwd"] < 60.0
+        assert 2.5 <= s["optimizer"] < 30.0
     # hooks are gone after the context
     assert not toy.encoder._forward_pre_hooks and not toy.decoder._backward_hooks
 
@@ -95,6 +96,7 @@ TINY = [
     "--device=cpu",
     "--max-steps=2",
     "--warmup=1",
+    "--no-progress",
 ]
 
 
@@ -109,6 +111,7 @@ def test_model_tiny_writes_schema_split_and_readme(tmp_path):
     for k in ("card", "torch", "triton", "command", "networks", "ratios"):
         assert k in res
     assert res["card"] == "cpu" and "--networks=unet,hpga_u" in res["command"]
+    assert "partial" not in res  # the per-entry partial writes end with the complete document
     nets = res["networks"]
     assert set(nets) == {"unet@none", "hpga_u@reference"}
     for key, e in nets.items():
