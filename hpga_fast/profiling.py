@@ -1190,6 +1190,12 @@ def _model_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="json (default profiling/results/model-<card>.json)")
     p.add_argument("--merge", action="store_true", help="add entries to an existing --out file")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm bars")
+    p.add_argument(
+        "--render",
+        default=None,
+        metavar="JSON",
+        help="only write the README table of an existing result file",
+    )
     p.add_argument("--readme", default=str(PROFILING / "README.md"))
     p.add_argument("--no-readme", action="store_true")
     return p
@@ -1228,6 +1234,12 @@ def main(argv: list[str]) -> int:
     if bad:
         log.error("unexpected arguments %s (config overrides look like --data.path=...)", bad)
         return 2
+    if args.render:
+        result = json.loads(pathlib.Path(args.render).read_text())
+        md = model_markdown(result)
+        log.info("%s", md)
+        update_readme_section(f"model-{result['card']}", md, pathlib.Path(args.readme))
+        return 0
     modes = _csv(args.modes) or (
         ("eager",)
         + (("graph",) if args.graph else ())

@@ -136,6 +136,13 @@ def test_model_tiny_writes_schema_split_and_readme(tmp_path):
     text = readme.read_text()
     assert "<!-- model-cpu:start -->" in text and "<!-- model-cpu:end -->" in text
     assert "| hpga_u@reference |" in text and "| hpga_u/unet |" in text
+    # --render rebuilds the same section from the JSON alone (results fetched from a GPU host)
+    readme2 = tmp_path / "R2.md"
+    assert profile_main(["model", f"--render={out}", f"--readme={readme2}"]) == 0
+    assert (
+        readme2.read_text().split("<!-- model-cpu:start -->")[1]
+        == text.split("<!-- model-cpu:start -->")[1]
+    )
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only error records")
