@@ -146,7 +146,10 @@ def test_model_tiny_writes_schema_split_and_readme(tmp_path):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the CPU-only error records")
-def test_model_records_unrunnable_combinations_and_continues(tmp_path):
+def test_model_records_unrunnable_combinations_and_continues(tmp_path, monkeypatch):
+    # The kernel suite's conftest turns on Triton's interpreter for the whole session; without it
+    # (as a user on a CPU machine has it) the triton backend must be recorded as unrunnable.
+    monkeypatch.setenv("TRITON_INTERPRET", "0")
     out = tmp_path / "m.json"
     rc = profile_main(
         ["model", *TINY, "--networks=transformer,hpga_t", "--backends=reference,triton",
