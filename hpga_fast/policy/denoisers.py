@@ -297,5 +297,7 @@ class TransformerForDiffusion(nn.Module):
         T = sample.shape[1]
         tgt_mask = None if self.tgt_mask is None else self.tgt_mask[:T, :T].to(x.dtype)
         mem_mask = None if self.mem_mask is None else self.mem_mask[:T, : mem.shape[1]].to(x.dtype)
-        h = self.decoder(x, mem, tgt_mask=tgt_mask, memory_mask=mem_mask)
+        # tgt_is_causal=False: the mask is passed explicitly; without the flag torch inspects the
+        # mask on the host every call (a sync per step that also breaks CUDA-graph capture).
+        h = self.decoder(x, mem, tgt_mask=tgt_mask, memory_mask=mem_mask, tgt_is_causal=False)
         return self.head(self.ln_f(h))

@@ -256,8 +256,11 @@ class DiffusionPolicy(nn.Module):
             shp = x_t.shape
             eps = self._denoise(x_t.reshape(B, self.h_p, -1), t, cond).reshape(shp)
         if pin is not None:
+            # Mean over the diffused components only, without boolean indexing (a nonzero()
+            # host sync that would also break CUDA-graph capture).
             mask = pin[0].expand(x0.shape)
-            loss_eps = (eps.float() - noise.float()).pow(2)[mask].mean()
+            sq = (eps.float() - noise.float()).pow(2)
+            loss_eps = (sq * mask).sum() / mask.sum()
         else:
             loss_eps = F.mse_loss(eps.float(), noise.float())
         loss = loss_eps

@@ -120,20 +120,34 @@ def tokens_to_action(x_a: torch.Tensor) -> dict[str, torch.Tensor]:
 ACTIVE_BLADES = ((11, 12, 13), (0, 8, 9, 10), (0,))
 
 
+# Built once per (device, dtype): rebuilding them per step would copy index lists host-to-device
+# every training step, which costs a sync-free but real copy and breaks CUDA-graph capture.
+_CONST_CACHE: dict[tuple, torch.Tensor] = {}
+
+
 def action_blade_mask(device=None) -> torch.Tensor:
-    """(K_a, 16) bool: True on the components that vary between actions."""
-    m = torch.zeros(K_A, 16, dtype=torch.bool, device=device)
-    for k, idx in enumerate(ACTIVE_BLADES):
-        m[k, list(idx)] = True
+    """(K_a, 16) bool: True on the components that vary between actions (cached per device)."""
+    key = ("mask", torch.device(device) if device is not None else None)
+    m = _CONST_CACHE.get(key)
+    if m is None:
+        m = torch.zeros(K_A, 16, dtype=torch.bool)
+        for k, idx in enumerate(ACTIVE_BLADES):
+            m[k, list(idx)] = True
+        m = _CONST_CACHE[key] = m.to(device)
     return m
 
 
 def action_constants(device=None, dtype=torch.float32) -> torch.Tensor:
     """(K_a, 16): the values of the constant components (embedded point has e123 = 1)."""
-    z = torch.zeros(1, 1, 3, device=device, dtype=dtype)
-    q = torch.zeros(1, 1, 4, device=device, dtype=dtype)
-    g = torch.zeros(1, 1, 1, device=device, dtype=dtype)
-    return action_to_tokens(z, q, g)[0, 0] * (~action_blade_mask(device))
+    key = ("const", torch.device(device) if device is not None else None, dtype)
+    c = _CONST_CACHE.get(key)
+    if c is None:
+        z = torch.zeros(1, 1, 3, dtype=dtype)
+        q = torch.zeros(1, 1, 4, dtype=dtype)
+        g = torch.zeros(1, 1, 1, dtype=dtype)
+        c = action_to_tokens(z, q, g)[0, 0] * (~action_blade_mask(None))
+        c = _CONST_CACHE[key] = c.to(device)
+    return c
 
 
 def flat_obs(obs: dict[str, torch.Tensor]) -> torch.Tensor:
