@@ -750,6 +750,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     ddp.quiet_other_ranks()  # under torchrun: INFO logs from rank 0 only
     argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        # Usage plus every settable key with its default, so users need not read config.py.
+        sys.stdout.write(__doc__ + "\nKeys (defaults of the no-argument run):\n")
+        sys.stdout.write(Config().to_yaml())
+        return 0
     try:
         cfg = load_config(argv)
     except ValueError as e:

@@ -30,3 +30,11 @@ def test_import_does_not_pull_heavy_optionals():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "", out.stdout
+
+
+def test_train_help_lists_keys(capsys):
+    from hpga_fast.train import main
+
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "python -m hpga_fast.train" in out and "epochs:" in out and "network: hpga_u" in out
