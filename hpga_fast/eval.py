@@ -181,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     import yaml
 
     argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        sys.stdout.write(__doc__)
+        return 0
     known = {
         "checkpoint",
         "rollouts",
