@@ -326,13 +326,16 @@ def bench_pgatr(backend: str, dtype, device) -> dict:
         run()
         row["fwd_bwd_ms"] = _bench(run)
         row["peak_mem_mb"] = _peak_mb(run)
-        row["kernel_launches"] = count_kernel_launches(run)
         if torch.cuda.is_available():
+            # Capture before the launch count: the profiler's CUPTI session is not to be active
+            # around a capture.
             try:
                 row["fwd_bwd_graph_ms"] = graph_replay_ms(run)
             except Exception as exc:  # capture can fail for a backend; record, don't hide
                 log.error("PGATr %s graph capture failed: %s", backend, exc)
                 row["graph_error"] = repr(exc)[:300]
+                torch.cuda.synchronize()
+        row["kernel_launches"] = count_kernel_launches(run)
     return row
 
 
