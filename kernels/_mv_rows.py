@@ -14,6 +14,10 @@ import torch
 import triton
 
 INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
+# One autotune config per kernel: always under the interpreter (fast CPU tests), and on a GPU when
+# HPGA_AUTOTUNE=0 (quick start-up, e.g. the equivalence suite at real shapes, which otherwise
+# compiles every config for every new shape). Read at import.
+SINGLE_CONFIG = INTERPRET or os.environ.get("HPGA_AUTOTUNE", "1") == "0"
 
 # Test hook: when True every output/gradient buffer the launchers allocate starts as NaN, so an
 # element a kernel forgets to write fails the equivalence tests instead of passing by luck.
@@ -65,7 +69,7 @@ def bucket(n: int) -> int:
 def row_configs(blocks=(128, 256, 512, 1024), warps=(4, 8)) -> list[triton.Config]:
     """Autotune configs of the row kernels (one config under the interpreter: fast CPU tests)."""
     configs = [triton.Config({"BLOCK": b}, num_warps=w) for b in blocks for w in warps]
-    return configs[:1] if INTERPRET else configs
+    return configs[:1] if SINGLE_CONFIG else configs
 
 
 def float_dtype(*tensors: torch.Tensor) -> torch.dtype:

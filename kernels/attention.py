@@ -61,6 +61,7 @@ __all__ = ["geometric_attention"]
 # constants (all derived from the blade tables)
 # ----------------------------------------------------------------------------------------------
 _INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
+_SINGLE = os.environ.get("HPGA_AUTOTUNE", "1") == "0"  # see _mv_rows.SINGLE_CONFIG
 LOG2E = 1.4426950408889634
 
 # Bit i set = component i is one of the 8 inner-product (e0-free) components.
@@ -118,7 +119,7 @@ def _configs():
             (16, 16, 8, 1),
         )
     ]
-    return cfgs[:1] if _INTERPRET else cfgs
+    return cfgs[:1] if (_INTERPRET or _SINGLE) else cfgs
 
 
 def _prune(configs, named_args, **kwargs):

@@ -42,6 +42,7 @@ from ._fold import (
 # ---------------------------------------------------------------------------------------------
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
+_SINGLE = os.environ.get("HPGA_AUTOTUNE", "1") == "0"  # see _mv_rows.SINGLE_CONFIG
 _IMPLS = ("triton", "torch")
 _PRECISIONS = ("ieee", "tf32", "tf32x3")
 # Test hook: when True the launchers fill every buffer they allocate with NaN before the launch,
@@ -98,7 +99,7 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 
 
 @triton.autotune(
-    configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS,
+    configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS[: 1 if _SINGLE else None],
     key=["M", "N1", "N2", "K1", "K2"],
 )
 @triton.jit
@@ -191,7 +192,7 @@ def _mm_kernel(
 
 
 @triton.autotune(
-    configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS,
+    configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS[: 1 if _SINGLE else None],
     key=["K1", "K2", "N1", "N2", "CHUNK"],
 )
 @triton.jit

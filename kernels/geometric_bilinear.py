@@ -56,7 +56,7 @@ from ._bilinear_generated import (
     store16,
 )
 from ._fold import cached_fold_equi_linear_weight, fold_equi_linear_bias
-from ._mv_rows import INTERPRET, bucket, empty, needs_i64, row_configs
+from ._mv_rows import INTERPRET, SINGLE_CONFIG, bucket, empty, needs_i64, row_configs
 from .join import scale_rows
 
 # ---------------------------------------------------------------------------------------------
@@ -96,7 +96,7 @@ _PAIR_CONFIGS = row_configs(blocks=(64, 128, 256, 512))
 
 
 @triton.autotune(
-    configs=_GEMM_CONFIGS_INTERPRET if INTERPRET else _GEMM_CONFIGS,
+    configs=_GEMM_CONFIGS_INTERPRET if INTERPRET else _GEMM_CONFIGS[: 1 if SINGLE_CONFIG else None],
     key=["M_BUCKET", "K1", "K2", "H", "SAVE_Z"],
 )
 @triton.jit

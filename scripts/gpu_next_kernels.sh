@@ -9,4 +9,4 @@ timeout 200 python3 -m hpga_fast.profile kernels --backends reference,triton,com
 timeout 100 python3 -m hpga_fast.profile variants --modules geometric_product,geometric_bilinear \
     --out "$OUT/variants-2.json" > "$OUT/variants-2.log" 2>&1
 python3 scripts/show_variants.py "$OUT/variants-2.json"
-timeout 160 python3 -m pytest tests/kernels -q -p no:cacheprovider -x 2>&1 | tail -15
+HPGA_AUTOTUNE=0 timeout 160 python3 -m pytest tests/kernels -q -p no:cacheprovider -x 2>&1 | tail -15
