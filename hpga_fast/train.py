@@ -55,6 +55,7 @@ __all__ = [
     "synthetic_tensors",
     "load_training_tensors",
     "resolve_device",
+    "export_checkpoint",
 ]
 
 log = logging.getLogger("hpga_fast.train")
@@ -444,24 +445,8 @@ class Trainer:
 
     def export(self, sub: str = "export") -> Path:
         d = self.out_dir / sub
-        t = self.cfg.train
-        save_ema_safetensors(
-            self.eval_model(),
-            d,
-            shard_mib=t.export_shard_mib,
-            dtype=t.export_dtype,
-            config_yaml=self.cfg.to_yaml(),
-            extra={
-                "layout": {
-                    "n_obj": self.layout.n_obj,
-                    "n_grip": self.layout.n_grip,
-                    "n_scalars": self.layout.n_scalars,
-                },
-                "parameter_counts": self.param_counts,
-                "epoch": self.epoch,
-                "step": self.step,
-                "ema": self.ema is not None,
-            },
+        _write_export(
+            self.eval_model(), self.cfg, self.layout, d, self.epoch, self.step, self.ema is not None
         )
         return d
 
@@ -604,6 +589,68 @@ def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None) 
     from hpga_fast.eval import run_rollouts
 
     return run_rollouts(export_dir, cfg, rollouts=rollouts)
+
+
+def _write_export(
+    model: DiffusionPolicy,
+    cfg: Config,
+    layout: TokenLayout,
+    d: Path,
+    epoch: int,
+    step: int,
+    ema: bool,
+    **extra: Any,
+) -> None:
+    t = cfg.train
+    save_ema_safetensors(
+        model,
+        d,
+        shard_mib=t.export_shard_mib,
+        dtype=t.export_dtype,
+        config_yaml=cfg.to_yaml(),
+        extra={
+            "layout": {
+                "n_obj": layout.n_obj,
+                "n_grip": layout.n_grip,
+                "n_scalars": layout.n_scalars,
+            },
+            "parameter_counts": model.parameter_counts(),
+            "epoch": epoch,
+            "step": step,
+            "ema": ema,
+            **extra,
+        },
+    )
+
+
+def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path | None = None) -> Path:
+    """Export the EMA weights of a saved ``checkpoint.pt`` (e.g. of a run killed mid-way).
+
+    Writes the same folder :meth:`Trainer.export` would have written at the checkpoint's epoch
+    (shard size and dtype from the run's config) to ``out_dir``, default ``<run>/export``.
+    No data is needed: the checkpoint holds the config, the token layout and the normalizer.
+    """
+    ckpt_path = Path(ckpt_path)
+    if not ckpt_path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {str(ckpt_path)!r}")
+    st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    cfg = from_dict(st["config"])
+    layout = TokenLayout(**st["layout"])
+    policy = DiffusionPolicy(cfg, layout)
+    has_ema = bool(st.get("ema"))
+    policy.load_state_dict(st["ema"]["model"] if has_ema else st["model"])
+    d = Path(out_dir) if out_dir is not None else ckpt_path.parent / "export"
+    _write_export(
+        policy,
+        cfg,
+        layout,
+        d,
+        int(st["epoch"]),
+        int(st["step"]),
+        has_ema,
+        from_checkpoint=str(ckpt_path),
+    )
+    return d
 
 
 # ------------------------------------------------------------------------------ entry

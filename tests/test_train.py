@@ -11,7 +11,7 @@ import torch
 from hpga_fast.config import load_config
 from hpga_fast.policy.export import load_ema_safetensors
 from hpga_fast.policy.tokens import TokenLayout
-from hpga_fast.train import main, synthetic_tensors, train
+from hpga_fast.train import export_checkpoint, main, synthetic_tensors, train
 
 LAYOUT = TokenLayout(n_obj=1)
 
@@ -86,6 +86,21 @@ def test_metrics_and_export(tmp_path: Path):
     ck = torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=False)
     for k, v in ck["ema"]["model"].items():
         assert torch.equal(sd[k].to(v.dtype), v), k
+
+
+def test_export_checkpoint_matches_trainer_export(tmp_path: Path):
+    part = train(_cfg(tmp_path / "r"), _data(), LAYOUT, stop_after_epochs=2)
+    assert part["stopped_at_epoch"] == 2
+    d = export_checkpoint(tmp_path / "r" / "checkpoint.pt", tmp_path / "x")
+    meta = json.loads((d / "policy.json").read_text())
+    assert (meta["epoch"], meta["step"], meta["ema"]) == (2, 6, True)
+    ref_dir = part["trainer"].export("export_ref")
+    ref, got = load_ema_safetensors(ref_dir), load_ema_safetensors(d)
+    assert ref.keys() == got.keys()
+    for k, v in ref.items():
+        assert torch.equal(v, got[k]), k
+    with pytest.raises(FileNotFoundError, match="nope"):
+        export_checkpoint(tmp_path / "nope" / "checkpoint.pt")
 
 
 def test_cli_rejects_bad_flags(caplog):

@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# One GPU call under one deadline: train TASK NET (paper preset, triton backend for the geometric
+# networks) and return its EMA export, then run the named extra measurements while time is left.
+#   scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|kernels_suite ...]
+# carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1).
+# A paper-size export in bf16 is ~45 MB and a call returns at most 64 MiB: one model per call.
+# If the training timeout hits, the last checkpoint (every 10 epochs) is exported instead and
+# policy.json says which epoch it is.
+set -u
+task=$1 net=$2; shift 2
+source "$(dirname "$0")/gpu_env.sh"
+t0=$(date +%s)
+deadline=$((t0 + ${CALL_S:-570}))
+left() { echo $((deadline - $(date +%s) - ${1:-0})); }
+run=/tmp/runs/${task}_${net}
+backend=triton; case $net in unet|transformer) backend=auto;; esac
+timeout "$(left "${RESERVE_S:-30}")" python3 -m hpga_fast.train --preset="${task}_${net}" \
+    --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
+    --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
+    --train.checkpoint_every=10 --data.path="data/${task}.hdf5" 2>&1 | grep -v robosuite | tail -14
+if [ ! -f "$run/summary.json" ] && [ -f "$run/checkpoint.pt" ]; then
+    echo "training did not finish: exporting the last checkpoint"
+    python3 -c "from hpga_fast.train import export_checkpoint; export_checkpoint('$run/checkpoint.pt')"
+fi
+mkdir -p "$OUT/${task}_${net}"
+cp "$run"/export/* "$run"/metrics.jsonl "$run"/summary.json "$OUT/${task}_${net}/" 2>/dev/null
+ls -la "$OUT/${task}_${net}"
+echo "training part took $(( $(date +%s) - t0 )) s"
+for x in "$@"; do
+    l=$(left 10)
+    [ "$l" -gt 30 ] || { echo "skip $x: ${l}s left"; continue; }
+    echo "== $x (${l}s left)"
+    case $x in
+    kernels_compile)
+        timeout "$l" python3 -m hpga_fast.profile kernels --backends reference,triton,compile \
+            --ops PGATr,geometric_product --partial "$OUT/partial.json" \
+            --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|" ;;
+    model_profile)
+        timeout "$l" python3 -m hpga_fast.profile model --task=stack \
+            --networks=unet,hpga_u,transformer,hpga_t --backends=reference,triton --epochs=1 \
+            --graph --data.path=data/stack.hdf5 --no-progress --out="$OUT/model-h100.json" \
+            --readme="$OUT/README-model.md" 2>&1 | grep -v robosuite | tail -40 ;;
+    ddp1)
+        timeout "$l" python3 -m torch.distributed.run --nproc_per_node=1 -m hpga_fast.train \
+            --preset=stack_hpga_u --backend=triton --device=cuda --data.path=data/stack.hdf5 \
+            --train.epochs=3 --train.log_every=50 --train.progress=false \
+            --eval.after_training=false --train.tensorboard=false --out_dir=/tmp/runs/ddp1 \
+            2>&1 | grep -v robosuite | tail -12
+        cp /tmp/runs/ddp1/metrics.jsonl "$OUT/ddp1-metrics.jsonl" 2>/dev/null ;;
+    variants)
+        timeout "$l" python3 -m hpga_fast.profile variants \
+            --modules geometric_product,geometric_bilinear --out "$OUT/variants-2.json" \
+            > "$OUT/variants-2.log" 2>&1
+        python3 scripts/show_variants.py "$OUT/variants-2.json" ;;
+    kernels_suite)
+        HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest tests/kernels -q -p no:cacheprovider \
+            2>&1 | tail -15 ;;
+    *) echo "unknown extra $x" ;;
+    esac
+done
+echo "call took $(( $(date +%s) - t0 )) s"
