@@ -36,6 +36,7 @@ from ._fold import (
     fold_equi_linear_bias,
     unfold_partials,
 )
+from ._mv_rows import bucket
 
 # ---------------------------------------------------------------------------------------------
 # Constants
@@ -100,12 +101,14 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 
 @triton.autotune(
     configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS[: 1 if _SINGLE else None],
-    key=["M", "N1", "N2", "K1", "K2"],
+    # Bucketed row count: a new batch size (e.g. the masked decoder rows of hPGA-DP, which vary
+    # every step) reuses the tuned config instead of re-running the autotuner.
+    key=["M_BUCKET", "N1", "N2", "K1", "K2"],
 )
 @triton.jit
 def _mm_kernel(
     a1_ptr, a2_ptr, b_ptr, c1_ptr, c2_ptr, bias1_ptr, bias2_ptr,
-    M, N1, N2, K1, K2,
+    M, N1, N2, K1, K2, M_BUCKET,
     stride_a1m, stride_a1k, stride_a2m, stride_a2k,
     stride_bk, stride_bn,
     stride_c1m, stride_c1n, stride_c2m, stride_c2n,
@@ -193,12 +196,12 @@ def _mm_kernel(
 
 @triton.autotune(
     configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS[: 1 if _SINGLE else None],
-    key=["K1", "K2", "N1", "N2", "CHUNK"],
+    key=["K1", "K2", "N1", "N2", "M_BUCKET"],
 )
 @triton.jit
 def _wgrad_kernel(
     a1_ptr, a2_ptr, g1_ptr, g2_ptr, part_ptr,
-    M, K1, K2, N1, N2, CHUNK,
+    M, K1, K2, N1, N2, CHUNK, M_BUCKET,
     stride_a1m, stride_a1k, stride_a2m, stride_a2k,
     stride_g1m, stride_g1n, stride_g2m, stride_g2n,
     HAS_A2: tl.constexpr, HAS_G2: tl.constexpr,
@@ -318,7 +321,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     _mm_kernel[grid](
         a1, a2_, b, out1, c2_,
         bias1 if bias1 is not None else out1, bias2 if bias2 is not None else out1,
-        m, n1, n2, k1, k2,
+        m, n1, n2, k1, k2, bucket(m),
         a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
         s_bk, s_bn,
         out1.stride(0), out1.stride(1), c2_.stride(0), c2_.stride(1),
@@ -360,7 +363,7 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
 
     _wgrad_kernel[grid](
         a1, a2_, g1, g2_, part,
-        m, k1, k2, n1, n2, chunk,
+        m, k1, k2, n1, n2, chunk, bucket(m),
         a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
         g1.stride(0), g1.stride(1), g2_.stride(0), g2_.stride(1),
         HAS_A2=has_a2, HAS_G2=has_g2, PRECISION=precision,

@@ -6,6 +6,8 @@ real hPGA-DP / large shapes.
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 
@@ -340,3 +342,12 @@ def test_triton_cache_holds_no_graph():
     f = _fold.cached_fold_equi_linear_weight(
         w["coeffs"], None, w["w_s2mv"], w["w_mv2s"], w["w_s2s"], differentiable=False)
     assert f.weight.grad_fn is None and not f.weight.requires_grad
+
+
+def test_autotune_keys_bucket_the_row_count():
+    # hPGA-DP decodes a different number of rows every step (the η mask); an exact row count in
+    # the key re-ran the autotuner on every step (seen on an H100: ~1 s/step instead of ~0.1 s).
+    mod = importlib.import_module("hpga_kernels.equi_linear")
+
+    for kern in (mod._mm_kernel, mod._wgrad_kernel):
+        assert "M_BUCKET" in kern.keys and "M" not in kern.keys and "CHUNK" not in kern.keys
