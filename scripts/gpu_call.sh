@@ -5,7 +5,8 @@
 # carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1).
 # A paper-size export in bf16 is ~45 MB and a call returns at most 64 MiB: one model per call.
 # If the training timeout hits, the last checkpoint (every 10 epochs) is exported instead and
-# policy.json says which epoch it is.
+# policy.json says which epoch it is. HPGA_AUTOTUNE=0 skips the autotuner (on an H100 it took
+# ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length.
 set -u
 task=$1 net=$2; shift 2
 source "$(dirname "$0")/gpu_env.sh"
@@ -37,8 +38,8 @@ for x in "$@"; do
             --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|" ;;
     model_profile)
         timeout "$l" python3 -m hpga_fast.profile model --task=stack \
-            --networks=unet,hpga_u,transformer,hpga_t --backends=reference,triton --epochs=1 \
-            --graph --data.path=data/stack.hdf5 --no-progress --out="$OUT/model-h100.json" \
+            --networks=unet,hpga_u,transformer,hpga_t --backends=triton,reference \
+            ${MODEL_ARGS:---epochs=1} --graph --data.path=data/stack.hdf5 --no-progress --out="$OUT/model-h100.json" \
             --readme="$OUT/README-model.md" 2>&1 | grep -v robosuite | tail -40 ;;
     ddp1)
         timeout "$l" python3 -m torch.distributed.run --nproc_per_node=1 -m hpga_fast.train \
