@@ -165,6 +165,22 @@ gated_gelu = _make("gated_gelu")
 geometric_bilinear = _make("geometric_bilinear")
 geometric_attention = _make("geometric_attention")
 
+@contextlib.contextmanager
+def frozen_weights():
+    """Scope in which layer weights do not change, so backends may reuse work derived from them.
+
+    The triton backend then keeps each equi-linear layer's folded weight matrix across calls
+    (``hpga_kernels.fold_cache``); samplers wrap their denoising loop in it. Do not update the
+    weights inside (an optimizer step, ``load_state_dict``). Elsewhere it is a no-op; it never
+    imports Triton where Triton is unavailable.
+    """
+    if triton_status() is not None:
+        yield
+        return
+    with importlib.import_module("hpga_kernels").fold_cache():
+        yield
+
+
 # Elementwise sign flips and gathers are not kernels: every backend uses the torch versions.
 dual = _F.dual
 reverse = _F.reverse
@@ -180,6 +196,7 @@ __all__ = [
     "equi_layer_norm",
     "equi_linear",
     "equi_linear_mixed",
+    "frozen_weights",
     "gated_gelu",
     "geometric_attention",
     "geometric_bilinear",

@@ -6,6 +6,7 @@ signature of its reference in ``hpga_fast.pga`` (functional/layers) and is check
 ``tests/kernels/``. Triton is imported only here, never by ``import hpga_fast``.
 """
 
+from ._fold import clear_fold_cache, fold_cache
 from .attention import geometric_attention
 from .equi_linear import equi_linear, equi_linear_mixed
 from .gated_gelu import gated_gelu
@@ -17,6 +18,8 @@ from .layer_norm import equi_layer_norm
 from .outer_product import outer_product
 
 __all__: list[str] = [
+    "clear_fold_cache",
+    "fold_cache",
     "geometric_attention",
     "equi_linear",
     "equi_layer_norm",

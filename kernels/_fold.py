@@ -25,11 +25,16 @@ The fold is a ``torch.autograd.Function`` whose backward is the un-fold
 from their rows/columns). It saves no tensors, so one folded W can feed many forward calls and
 several backward passes (e.g. gradient accumulation without an optimizer step in between).
 
-`cached_fold_equi_linear_weight` keeps the folded W across calls within a training step: the cache
-entry of a weight tensor is reused while its ``data_ptr`` and ``_version`` (bumped by every
-in-place update, e.g. ``optimizer.step()``), dtype, device and grad mode are unchanged. Caveat: a
-write that bypasses the version counter (``p.data.copy_(...)``) is not seen; call
-`clear_fold_cache` after such writes, or set ``HPGA_FOLD_CACHE=0`` to fold on every call.
+`cached_fold_equi_linear_weight` reuses a folded W only inside a `fold_cache()` scope (e.g. the
+denoising loop of a sampler, where the same weights serve many calls); outside one it folds on
+every call. Inside, an entry is reused while the weight tensor's identity, ``data_ptr``,
+``_version``, dtype, device and grad mode are unchanged, and the outermost scope's exit drops
+every entry. The cache is scoped, not global, because weights can change without a version bump:
+fused optimizers (``torch.optim.AdamW(fused=True)``, the trainer's CUDA default) and
+``p.data.copy_()`` write in place without bumping ``_version`` — a global cache served the
+initial weights to every training step of a GPU run that way. Inside a scope, do not update the
+weights (or call `clear_fold_cache` after doing so). ``HPGA_FOLD_CACHE=0`` disables the cache even
+inside scopes.
 
 On CUDA tensors the fold is one Triton launch (`_fold_kernel`: every W element has at most one
 source, found through the (16, 16) map-index table derived from the basis); on CPU it is the torch
@@ -43,12 +48,14 @@ cached_fold_equi_linear_weight(...same..., differentiable=True) -> Folded
 unfold_partials(part (SPLIT, K+1, N), dims) -> all six parameter gradients in one launch
 fold_equi_linear_bias(bias, b_s, out_mv, out_s) -> (N,) or None
 unfold_equi_linear_grad(dW, dims) -> (d coeffs, d w_s2mv, d w_mv2s, d w_s2s)
+fold_cache() -> context manager: reuse folded weights inside it
 clear_fold_cache()
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import functools
 import os
 import threading
@@ -445,7 +452,7 @@ def fold_equi_linear_weight(
 
 
 # ---------------------------------------------------------------------------------------------
-# Per-step cache of the folded weight
+# Scoped cache of the folded weight
 # ---------------------------------------------------------------------------------------------
 
 _CACHE_SIZE = 256
@@ -459,8 +466,28 @@ def clear_fold_cache() -> None:
         _cache.clear()
 
 
+_scope = threading.local()
+
+
+@contextlib.contextmanager
+def fold_cache():
+    """Scope inside which folded equi-linear weights are reused across calls (see module doc).
+
+    The weights must not change inside the scope except by ops that bump ``_version``. Scopes
+    nest; leaving the outermost one (of this thread) clears the cache.
+    """
+    depth = getattr(_scope, "depth", 0)
+    _scope.depth = depth + 1
+    try:
+        yield
+    finally:
+        _scope.depth = depth
+        if depth == 0:
+            clear_fold_cache()
+
+
 def _cache_enabled() -> bool:
-    return os.environ.get("HPGA_FOLD_CACHE", "1") != "0"
+    return getattr(_scope, "depth", 0) > 0 and os.environ.get("HPGA_FOLD_CACHE", "1") != "0"
 
 
 def _tensor_key(t: torch.Tensor | None):

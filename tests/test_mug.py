@@ -9,8 +9,8 @@ import pytest
 
 pytestmark = pytest.mark.sim
 
-pytest.importorskip("robosuite")
 os.environ.setdefault("NUMBA_CACHE_DIR", "/tmp/numba-cache")
+import robosuite  # noqa: E402, F401  (the sim extra; CI installs it)
 
 from hpga_fast.envs import mug  # noqa: E402
 from hpga_fast.envs.mug_expert import MugExpert  # noqa: E402
@@ -113,7 +113,8 @@ def test_expert_succeeds(env, seed):
 
 
 def test_registry_hookup():
-    registry = pytest.importorskip("hpga_fast.envs.registry")
+    from hpga_fast.envs import registry
+
     spec = registry.get_task("mug")
     assert spec.env_name == "MugDrawer" and spec.max_steps == 500
     assert spec.objects == ("mug", "drawer") and spec.extra_scalars == ("drawer_qpos",)

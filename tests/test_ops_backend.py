@@ -51,3 +51,4 @@ def test_compile_backend_matches_reference():
     with hpga_fast.backend("compile"):
         out = ops.geometric_product(x, y)
     assert torch.allclose(out, ref, atol=1e-5)
+

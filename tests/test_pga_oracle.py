@@ -1,13 +1,12 @@
 """The algebra against an independent GA library (clifford), used only here, in float64."""
 
+import clifford  # the test extra: an independent GA library
 import numpy as np
 import pytest
 import torch
 
 from hpga_fast import pga
 from hpga_fast.pga import tables
-
-clifford = pytest.importorskip("clifford", reason="the oracle test needs clifford (test extra)")
 
 LAYOUT, _ = clifford.Cl(3, 0, 1)  # clifford's e1 is the null vector: our e0
 VECS = [LAYOUT.blades[f"e{i + 1}"] for i in range(4)]

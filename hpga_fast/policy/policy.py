@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hpga_fast import ops
 from hpga_fast.config import Config
 from hpga_fast.policy import tokens as tk
 from hpga_fast.policy.denoisers import ConditionalUnet1D, TransformerForDiffusion
@@ -357,7 +358,8 @@ class DiffusionPolicy(nn.Module):
             def project(x: torch.Tensor) -> torch.Tensor:
                 return torch.where(mask, x, const)
 
-        x0 = self.schedule.sample(eps_fn, shape, dev, dt, method, steps, generator, project)
+        with ops.frozen_weights():  # the same weights serve every denoising step
+            x0 = self.schedule.sample(eps_fn, shape, dev, dt, method, steps, generator, project)
         if self.network in FLAT:
             out = tk.unflat_action(x0)
             out = {k: self.normalizer.unnormalize(k, v) for k, v in out.items()}

@@ -6,13 +6,15 @@ CPU: Triton interpreter at small shapes. GPU (``pytest tests/kernels/test_attent
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 
 import hpga_fast
 from hpga_fast.pga import layers as L
 
-A = pytest.importorskip("hpga_kernels.attention")
+A = importlib.import_module("hpga_kernels.attention")
 
 CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if CUDA else "cpu"

@@ -15,7 +15,7 @@ import hpga_fast
 from hpga_fast.pga import functional as F
 from hpga_fast.pga import layers as L
 
-K = pytest.importorskip("hpga_kernels.equi_linear")
+K = importlib.import_module("hpga_kernels.equi_linear")
 from hpga_kernels import _fold  # noqa: E402
 
 CUDA = torch.cuda.is_available()
@@ -219,9 +219,11 @@ def test_fold_cache_reuse_and_refold_after_step():
     params = [v for v in w.values() if v is not None]
     opt = torch.optim.SGD(params, lr=0.1)
     fold = _fold.cached_fold_equi_linear_weight
+    scope = _fold.fold_cache()
+    scope.__enter__()
     a = fold(w["coeffs"], None, w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
     b = fold(w["coeffs"], None, w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
-    assert a.weight is b.weight  # reused within a step
+    assert a.weight is b.weight  # reused inside a scope
     # two forward calls sharing the folded W, one backward: grads are the sum
     y1, s1 = K.equi_linear_mixed(x, s, **w)
     y2, s2 = K.equi_linear_mixed(2 * x, s, **w)
@@ -248,6 +250,40 @@ def test_fold_cache_reuse_and_refold_after_step():
     yr, sor = L.equi_linear_mixed(x.double(), s.double(),
                                   **{k: v.double() for k, v in w.items()})
     assert _rel(y, yr) < 1e-5 and _rel(so, sor) < 1e-5
+    scope.__exit__(None, None, None)
+    assert not _fold._cache  # leaving the outermost scope drops every entry
+
+
+@pytest.mark.parametrize("opt_kw", [{"fused": True}, {"foreach": True}, {}], ids=str)
+def test_weights_updated_without_version_bump_are_seen(opt_kw):
+    # Fused AdamW (the trainer's CUDA default) writes parameters without bumping _version. A
+    # global version-keyed cache served the initial folded weights to every later step; outside
+    # a fold_cache scope each call must fold the current weights.
+    x, s, w = _make((3,), 4, 5, 3, 2, torch.float32)
+    params = [v for v in w.values() if v is not None]
+    opt = torch.optim.AdamW(params, lr=0.1, **opt_kw)
+    for _ in range(3):
+        for p in params:
+            p.grad = None
+        y, so = K.equi_linear_mixed(x, s, **w)
+        (y.square().sum() + so.square().sum()).backward()
+        opt.step()
+        y, so = K.equi_linear_mixed(x, s, **w)
+        yr, sor = L.equi_linear_mixed(x.double(), s.double(),
+                                      **{k: v.double() for k, v in w.items()})
+        assert _rel(y, yr) < 1e-5 and _rel(so, sor) < 1e-5
+    # the same holds for the geometric bilinear layer, which folds its projections too
+    kb = importlib.import_module("hpga_kernels.geometric_bilinear")
+    xb, ref = torch.randn(5, 4, 16), torch.randn(5, 16)
+    coeffs = torch.nn.Parameter(torch.randn(8, 4, 9))
+    opt = torch.optim.AdamW([coeffs], lr=0.5, **opt_kw)
+    first = kb.geometric_bilinear(xb, None, coeffs, ref)
+    first.square().sum().backward()
+    opt.step()
+    again = kb.geometric_bilinear(xb, None, coeffs, ref)
+    want = L.geometric_bilinear(xb.double(), None, coeffs.double(), ref.double())
+    assert _rel(again, want) < 1e-5
+    assert _rel(again, first) > 1e-3
 
 
 def test_fold_cache_no_grad_then_grad():
@@ -351,3 +387,21 @@ def test_autotune_keys_bucket_the_row_count():
 
     for kern in (mod._mm_kernel, mod._wgrad_kernel):
         assert "M_BUCKET" in kern.keys and "M" not in kern.keys and "CHUNK" not in kern.keys
+
+
+def test_ops_frozen_weights_scopes_the_fold_cache():
+    # The fold cache lives only inside ops.frozen_weights() (the samplers' denoising loops);
+    # outside it nothing is kept between calls, and an inner scope's exit keeps the outer's.
+    from hpga_fast import ops
+
+    x, c = torch.randn(3, 4, 16, device=DEVICE), torch.randn(5, 4, 9, device=DEVICE)
+    _fold.clear_fold_cache()
+    with hpga_fast.backend("triton"):
+        ops.equi_linear(x, c)
+        assert not _fold._cache
+        with ops.frozen_weights():
+            ops.equi_linear(x, c)
+            with ops.frozen_weights():
+                ops.equi_linear(x, c)
+            assert len(_fold._cache) == 1
+        assert not _fold._cache

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 
 import hpga_fast
 from hpga_fast.pga import layers as L
 
-K = pytest.importorskip("hpga_kernels.gated_gelu")
+K = importlib.import_module("hpga_kernels.gated_gelu")
 
 CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if CUDA else "cpu"

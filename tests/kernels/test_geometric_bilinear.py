@@ -5,6 +5,8 @@ Gradients of every input and weight: x, s, coeffs, reference, bias, w_s2mv.
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 from _mv_testing import CUDA, DEVICE, TOL, check_against_reference, make
@@ -13,7 +15,7 @@ import hpga_fast
 from hpga_fast import ops
 from hpga_fast.pga import layers as L
 
-K = pytest.importorskip("hpga_kernels.geometric_bilinear")
+K = importlib.import_module("hpga_kernels.geometric_bilinear")
 from hpga_kernels import _fold, _mv_rows  # noqa: E402
 
 NAMES = ["x", "s", "coeffs", "reference", "bias", "w_s2mv"]

@@ -6,6 +6,8 @@ test_geometric_product.py -q`` runs the same tests at real shapes (the ``gpu`` o
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 from _mv_testing import CUDA, DEVICE, TOL, check_against_reference, make
@@ -14,7 +16,7 @@ import hpga_fast
 from hpga_fast import ops
 from hpga_fast.pga import functional as F
 
-K = pytest.importorskip("hpga_kernels.geometric_product")
+K = importlib.import_module("hpga_kernels.geometric_product")
 from hpga_kernels import _bilinear_codegen, _mv_rows  # noqa: E402
 from hpga_kernels.outer_product import outer_product  # noqa: E402
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+
 import pytest
 import torch
 from _mv_testing import CUDA, TOL, check_against_reference, make
@@ -10,7 +12,7 @@ import hpga_fast
 from hpga_fast import ops
 from hpga_fast.pga import functional as F
 
-K = pytest.importorskip("hpga_kernels.join")
+K = importlib.import_module("hpga_kernels.join")
 from hpga_kernels import _mv_rows  # noqa: E402
 
 # (x, y, reference)
