@@ -19,6 +19,20 @@ INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
 # compiles every config for every new shape). Read at import.
 SINGLE_CONFIG = INTERPRET or os.environ.get("HPGA_AUTOTUNE", "1") == "0"
 
+# Per-config benchmark of the autotuner, in ms. Triton's default (25 ms warm-up + 100 ms timed per
+# config) made the first hPGA-U training epoch on an H100 take ~300 s (dozens of kernels x shape
+# buckets x 8 configs); these kernels run for microseconds, so short runs rank configs as well.
+TUNE_WARMUP_MS = float(os.environ.get("HPGA_TUNE_WARMUP_MS", "5"))
+TUNE_REP_MS = float(os.environ.get("HPGA_TUNE_REP_MS", "20"))
+
+
+def tune_bench(kernel_call, quantiles=None, **kwargs):
+    """The ``do_bench`` every ``triton.autotune`` here uses (short runs, see `TUNE_REP_MS`)."""
+    return triton.testing.do_bench(
+        kernel_call, warmup=TUNE_WARMUP_MS, rep=TUNE_REP_MS, quantiles=quantiles, **kwargs
+    )
+
+
 # Test hook: when True every output/gradient buffer the launchers allocate starts as NaN, so an
 # element a kernel forgets to write fails the equivalence tests instead of passing by luck.
 POISON = False

@@ -55,6 +55,8 @@ import triton.language as tl
 from hpga_fast.pga import tables
 from hpga_fast.pga.layers import attention_features
 
+from ._mv_rows import tune_bench
+
 __all__ = ["geometric_attention"]
 
 # ----------------------------------------------------------------------------------------------
@@ -268,7 +270,12 @@ def _allowed(n, m, kmask, CAUSAL: tl.constexpr):
 # ----------------------------------------------------------------------------------------------
 # forward kernel
 # ----------------------------------------------------------------------------------------------
-@triton.autotune(configs=_configs(), key=_KEY, prune_configs_by={"early_config_prune": _prune})
+@triton.autotune(
+    configs=_configs(),
+    key=_KEY,
+    prune_configs_by={"early_config_prune": _prune},
+    do_bench=tune_bench,
+)
 @triton.jit
 def _attn_fwd_kernel(
     Q, K, V, QS, KS, VS, O, OS, LSE,
@@ -360,7 +367,12 @@ def _attn_fwd_kernel(
 # ----------------------------------------------------------------------------------------------
 # backward kernels
 # ----------------------------------------------------------------------------------------------
-@triton.autotune(configs=_configs(), key=_KEY, prune_configs_by={"early_config_prune": _prune})
+@triton.autotune(
+    configs=_configs(),
+    key=_KEY,
+    prune_configs_by={"early_config_prune": _prune},
+    do_bench=tune_bench,
+)
 @triton.jit
 def _attn_bwd_kernel(
     Q, K, V, QS, KS, VS, O, OS, DO, DOS, LSE, P, DS,
@@ -488,7 +500,12 @@ def _attn_bwd_kernel(
             tl.store(DS + po, ds, mask=pm)
 
 
-@triton.autotune(configs=_configs(), key=_KEY, prune_configs_by={"early_config_prune": _prune})
+@triton.autotune(
+    configs=_configs(),
+    key=_KEY,
+    prune_configs_by={"early_config_prune": _prune},
+    do_bench=tune_bench,
+)
 @triton.jit
 def _attn_bwd_dkdv_kernel(
     Q, K, QS, DO, DOS, P, DS, DK, DV, DKS, DVS,
@@ -574,7 +591,12 @@ def _attn_bwd_dkdv_kernel(
                 tl.store(DVS + o, dvs.to(DVS.dtype.element_ty), mask=msk)
 
 
-@triton.autotune(configs=_configs(), key=_KEY, prune_configs_by={"early_config_prune": _prune})
+@triton.autotune(
+    configs=_configs(),
+    key=_KEY,
+    prune_configs_by={"early_config_prune": _prune},
+    do_bench=tune_bench,
+)
 @triton.jit
 def _attn_bwd_dq_kernel(
     Q, K, KS, DS, DQ, DQS,

@@ -36,7 +36,7 @@ from ._fold import (
     fold_equi_linear_bias,
     unfold_partials,
 )
-from ._mv_rows import bucket
+from ._mv_rows import bucket, tune_bench
 
 # ---------------------------------------------------------------------------------------------
 # Constants
@@ -104,6 +104,7 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
     # Bucketed row count: a new batch size (e.g. the masked decoder rows of hPGA-DP, which vary
     # every step) reuses the tuned config instead of re-running the autotuner.
     key=["M_BUCKET", "N1", "N2", "K1", "K2"],
+    do_bench=tune_bench,
 )
 @triton.jit
 def _mm_kernel(
@@ -197,6 +198,7 @@ def _mm_kernel(
 @triton.autotune(
     configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS[: 1 if _SINGLE else None],
     key=["K1", "K2", "N1", "N2", "M_BUCKET"],
+    do_bench=tune_bench,
 )
 @triton.jit
 def _wgrad_kernel(

@@ -56,7 +56,7 @@ from ._bilinear_generated import (
     store16,
 )
 from ._fold import cached_fold_equi_linear_weight, fold_equi_linear_bias
-from ._mv_rows import INTERPRET, SINGLE_CONFIG, bucket, empty, needs_i64, row_configs
+from ._mv_rows import INTERPRET, SINGLE_CONFIG, bucket, empty, needs_i64, row_configs, tune_bench
 from .join import scale_rows
 
 # ---------------------------------------------------------------------------------------------
@@ -98,6 +98,7 @@ _PAIR_CONFIGS = row_configs(blocks=(64, 128, 256, 512))
 @triton.autotune(
     configs=_GEMM_CONFIGS_INTERPRET if INTERPRET else _GEMM_CONFIGS[: 1 if SINGLE_CONFIG else None],
     key=["M_BUCKET", "K1", "K2", "H", "SAVE_Z"],
+    do_bench=tune_bench,
 )
 @triton.jit
 def _fused_fwd_kernel(
@@ -203,7 +204,7 @@ def _fused_fwd_kernel(
     )
 
 
-@triton.autotune(configs=_PAIR_CONFIGS, key=["M_BUCKET", "H", "TILE"])
+@triton.autotune(configs=_PAIR_CONFIGS, key=["M_BUCKET", "H", "TILE"], do_bench=tune_bench)
 @triton.jit
 def _pairs_fwd_kernel(
     z_ptr, r_ptr, o_ptr, M, M_BUCKET, H, szm, sr,
@@ -246,7 +247,11 @@ def _pairs_fwd_kernel(
     )  # fmt: skip
 
 
-@triton.autotune(configs=_PAIR_CONFIGS, key=["M_BUCKET", "H", "NEED_R", "TILE"])
+@triton.autotune(
+    configs=_PAIR_CONFIGS,
+    key=["M_BUCKET", "H", "NEED_R", "TILE"],
+    do_bench=tune_bench,
+)
 @triton.jit
 def _pairs_bwd_kernel(
     z_ptr, r_ptr, g_ptr, gz_ptr, gr_ptr, M, M_BUCKET, H, szm, sr, sgm, sgc,

@@ -40,6 +40,7 @@ from ._mv_rows import (
     needs_i64,
     reduce_to,
     row_configs,
+    tune_bench,
 )
 
 # ---------------------------------------------------------------------------------------------
@@ -65,7 +66,7 @@ _CONFIGS = row_configs()
 # ---------------------------------------------------------------------------------------------
 
 
-@triton.autotune(configs=_CONFIGS, key=["N_BUCKET", "KIND", "TILE"])
+@triton.autotune(configs=_CONFIGS, key=["N_BUCKET", "KIND", "TILE"], do_bench=tune_bench)
 @triton.jit
 def _bilinear_fwd_kernel(
     x_ptr, y_ptr, z_ptr, n_rows, N_BUCKET,
@@ -102,7 +103,11 @@ def _bilinear_fwd_kernel(
     )  # fmt: skip
 
 
-@triton.autotune(configs=_CONFIGS, key=["N_BUCKET", "KIND", "NEED_X", "NEED_Y", "TILE"])
+@triton.autotune(
+    configs=_CONFIGS,
+    key=["N_BUCKET", "KIND", "NEED_X", "NEED_Y", "TILE"],
+    do_bench=tune_bench,
+)
 @triton.jit
 def _bilinear_bwd_kernel(
     x_ptr, y_ptr, g_ptr, gx_ptr, gy_ptr, n_rows, N_BUCKET,

@@ -24,6 +24,7 @@ from ._mv_rows import (
     needs_i64,
     reduce_to,
     row_configs,
+    tune_bench,
 )
 
 # ---------------------------------------------------------------------------------------------
@@ -40,7 +41,7 @@ _CONFIGS = row_configs()
 # ---------------------------------------------------------------------------------------------
 
 
-@triton.autotune(configs=_CONFIGS, key=["N_BUCKET"])
+@triton.autotune(configs=_CONFIGS, key=["N_BUCKET"], do_bench=tune_bench)
 @triton.jit
 def _inner_fwd_kernel(
     x_ptr, y_ptr, o_ptr, n_rows, N_BUCKET, sxr, sxc, syr, syc,
@@ -60,7 +61,7 @@ def _inner_fwd_kernel(
     tl.store(o_ptr + rows, tl.sum(p, axis=1).to(o_ptr.dtype.element_ty), mask=rmask)
 
 
-@triton.autotune(configs=_CONFIGS, key=["N_BUCKET", "NEED_X", "NEED_Y"])
+@triton.autotune(configs=_CONFIGS, key=["N_BUCKET", "NEED_X", "NEED_Y"], do_bench=tune_bench)
 @triton.jit
 def _inner_bwd_kernel(
     x_ptr, y_ptr, g_ptr, gx_ptr, gy_ptr, n_rows, N_BUCKET, sxr, sxc, syr, syc, sg,

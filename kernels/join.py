@@ -31,6 +31,7 @@ from ._mv_rows import (
     needs_i64,
     reduce_to,
     row_configs,
+    tune_bench,
 )
 
 # ---------------------------------------------------------------------------------------------
@@ -48,7 +49,7 @@ _CONFIGS = row_configs()
 # ---------------------------------------------------------------------------------------------
 
 
-@triton.autotune(configs=_CONFIGS, key=["N_BUCKET", "TILE"])
+@triton.autotune(configs=_CONFIGS, key=["N_BUCKET", "TILE"], do_bench=tune_bench)
 @triton.jit
 def _join_fwd_kernel(
     x_ptr, y_ptr, r_ptr, z_ptr, n_rows, N_BUCKET,
@@ -81,7 +82,11 @@ def _join_fwd_kernel(
     )  # fmt: skip
 
 
-@triton.autotune(configs=_CONFIGS, key=["N_BUCKET", "NEED_X", "NEED_Y", "NEED_R", "TILE"])
+@triton.autotune(
+    configs=_CONFIGS,
+    key=["N_BUCKET", "NEED_X", "NEED_Y", "NEED_R", "TILE"],
+    do_bench=tune_bench,
+)
 @triton.jit
 def _join_bwd_kernel(
     x_ptr, y_ptr, r_ptr, g_ptr, gx_ptr, gy_ptr, gr_ptr, n_rows, N_BUCKET,

@@ -380,15 +380,6 @@ def test_triton_cache_holds_no_graph():
     assert f.weight.grad_fn is None and not f.weight.requires_grad
 
 
-def test_autotune_keys_bucket_the_row_count():
-    # hPGA-DP decodes a different number of rows every step (the η mask); an exact row count in
-    # the key re-ran the autotuner on every step (seen on an H100: ~1 s/step instead of ~0.1 s).
-    mod = importlib.import_module("hpga_kernels.equi_linear")
-
-    for kern in (mod._mm_kernel, mod._wgrad_kernel):
-        assert "M_BUCKET" in kern.keys and "M" not in kern.keys and "CHUNK" not in kern.keys
-
-
 def test_ops_frozen_weights_scopes_the_fold_cache():
     # The fold cache lives only inside ops.frozen_weights() (the samplers' denoising loops);
     # outside it nothing is kept between calls, and an inner scope's exit keeps the outer's.

@@ -1,0 +1,44 @@
+"""Autotuner settings shared by every kernel: short per-config benchmarks, bucketed row keys."""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+
+import pytest
+from triton.runtime.autotuner import Autotuner
+
+rows = importlib.import_module("hpga_kernels._mv_rows")
+PKG = importlib.import_module("hpga_kernels")
+
+
+def _autotuners():
+    found = []
+    for info in pkgutil.iter_modules(PKG.__path__):
+        if info.name.startswith("_bench"):
+            continue
+        mod = importlib.import_module(f"hpga_kernels.{info.name}")
+        for name, obj in vars(mod).items():
+            if isinstance(obj, Autotuner):
+                found.append((f"{info.name}.{name}", obj))
+    return found
+
+
+TUNERS = _autotuners()
+
+
+def test_all_kernels_found():
+    names = {n.split(".")[0] for n, _ in TUNERS}
+    assert {"attention", "equi_linear", "geometric_bilinear", "geometric_product", "join"} <= names
+    assert len(TUNERS) >= 15
+
+
+@pytest.mark.parametrize("name, tuner", TUNERS, ids=[n for n, _ in TUNERS])
+def test_short_benchmark_and_bucketed_rows(name, tuner):
+    # Triton's default benchmark (25 + 100 ms per config) made the first hPGA-U epoch ~300 s.
+    assert tuner._do_bench is rows.tune_bench, name
+    # Row counts vary with the batch (and with the hPGA-DP decoder mask every step): an exact
+    # row count in the key re-runs the autotuner for every new value.
+    # (In attention R and M are one sequence's query and key lengths; the batch is in the grid.)
+    forbidden = {"N", "n_rows", "CHUNK"} | (set() if name.startswith("attention.") else {"M"})
+    assert not forbidden & set(tuner.keys), (name, tuner.keys)
