@@ -26,6 +26,11 @@ fi
 mkdir -p "$OUT/${task}_${net}"
 cp "$run"/export/* "$run"/metrics.jsonl "$run"/summary.json "$OUT/${task}_${net}/" 2>/dev/null
 ls -la "$OUT/${task}_${net}"
+if [ "$backend" = triton ] && [ -f "$run/export/policy.json" ]; then
+    # the trained weights must score the same under the reference ops (catches kernel/cache bugs)
+    timeout 120 python3 scripts/check_export.py "$run/export" "data/${task}.hdf5" 2>&1 \
+        | grep check_export | tee "$OUT/${task}_${net}/check_export.txt"
+fi
 echo "training part took $(( $(date +%s) - t0 )) s"
 for x in "$@"; do
     l=$(left 10)

@@ -1,0 +1,56 @@
+"""Loss of an exported policy on a data batch under each backend (same batch, same noise).
+
+    python3 scripts/check_export.py EXPORT_DIR DATA.hdf5 [--backends reference,triton] [--n 256]
+
+A model trained under one backend must score the same under the others; a gap means a kernel
+(or a cache of derived weights) differs from the reference. Exits 1 when the losses differ by
+more than --rtol (default 2 %, loose enough for TF32/bf16 weights).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import torch
+import yaml
+
+import hpga_fast
+from hpga_fast.config import from_dict
+from hpga_fast.policy.export import load_policy
+from hpga_fast.train import load_training_tensors
+
+
+def main() -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("export")
+    p.add_argument("data")
+    p.add_argument("--backends", default="reference,triton")
+    p.add_argument("--n", type=int, default=256)
+    p.add_argument("--rtol", type=float, default=0.02)
+    a = p.parse_args()
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    pol = load_policy(a.export, dev)
+    with open(f"{a.export}/config.yaml") as f:
+        cfg = from_dict(yaml.safe_load(f))
+    cfg.data.path = a.data
+    data, _ = load_training_tensors(cfg)
+    idx = torch.randint(
+        0, data["eef_pos"].shape[0], (a.n,), generator=torch.Generator().manual_seed(0)
+    )
+    batch = {k: v[idx].to(dev) for k, v in data.items()}
+    losses = {}
+    for b in a.backends.split(","):
+        g = torch.Generator(device=dev).manual_seed(1)
+        with hpga_fast.backend(b), torch.no_grad():
+            _, terms = pol.compute_loss(batch, generator=g, return_terms=True)
+        losses[b] = {k: round(float(v), 6) for k, v in terms.items()}
+        print(f"check_export {cfg.task} {cfg.network} backend={b}: {losses[b]}")
+    vals = [v["loss"] for v in losses.values()]
+    gap = (max(vals) - min(vals)) / max(min(vals), 1e-12)
+    print(f"check_export relative loss gap {gap:.3g} ({'ok' if gap <= a.rtol else 'MISMATCH'})")
+    return 0 if gap <= a.rtol else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
