@@ -797,6 +797,9 @@ def run_model(
     return _model_doc(opts, command, n_samples, networks, partial=False)
 
 
+_ENV_KEYS = ("HPGA_AUTOTUNE", "HPGA_FOLD_CACHE", "HPGA_BACKEND", "HPGA_TUNE_REP_MS")
+
+
 def _model_doc(
     opts: ModelOptions, command: str, n_samples: int, networks: dict, partial: bool
 ) -> dict:
@@ -816,6 +819,8 @@ def _model_doc(
         "modes": list(opts.modes),
         "tf32": opts.tf32,
         "key_format": "<network>@<backend>[+<mode>]; backend 'none' = no P-GATr parts",
+        # settings that change what the numbers mean (autotuning, the fold cache, the backend)
+        "env": {k: os.environ[k] for k in _ENV_KEYS if k in os.environ},
         "networks": dict(networks),
         "ratios": _ratio_rows(networks, eager_unet),
     }
@@ -844,8 +849,11 @@ def model_markdown(result: dict) -> str:
         f"task {result['task']} ({result['samples']} samples) · "
         f"{'TF32 on (matmul + cuDNN)' if result['tf32'] else 'torch defaults (TF32 matmul off)'}"
         f" · modes {', '.join(result['modes'])}\n"
-        f"Command: `{result['command']}`\n\n"
-        "Split columns: mean ms per step, forward+backward of each part; other = normalisation, "
+        f"Command: `{result['command']}`"
+        + "".join(f" · {k}={v}" for k, v in result.get("env", {}).items())
+        + "\n\n"
+        + (f"**Caveat:** {result['caveat']}\n\n" if result.get("caveat") else "")
+        + "Split columns: mean ms per step, forward+backward of each part; other = normalisation, "
         "noising and loss glue; opt = clip + AdamW + schedule. Graph / compile rows time only "
         "the whole step.\n\n"
         "| entry | params | ms/step | MET s | samples/s | peak MB | encoder | denoiser | decoder "
