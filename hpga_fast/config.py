@@ -308,6 +308,10 @@ class TrainConfig:
     ema_max: float = 0.9999
     amp: str = "none"  # "bf16": autocast forward/backward in bfloat16 (CUDA)
     compile: bool = False  # torch.compile the loss function
+    # Replay the whole step (fwd, bwd, clip, AdamW) as one CUDA graph after 3 eager steps
+    # (hpga_fast.graphstep): ~2.8x faster hPGA-U steps on an H100. Needs CUDA, no compile, one
+    # process; sets diffusion.decode_masked_only=false (same loss, fixed shapes).
+    cuda_graph: bool = False
     log_every: int = 50  # optimisation steps between log lines
     checkpoint_every: int = 1  # epochs; the last epoch is always saved
     eval_every: int = 0  # epochs; 0: evaluate only after training (see eval.after_training)
@@ -339,6 +343,12 @@ class TrainConfig:
         _check(0 < self.ema_power, f"{p}.ema_power", self.ema_power, "> 0")
         _check(0 < self.ema_max < 1, f"{p}.ema_max", self.ema_max, "in (0, 1)")
         _check(self.amp in ("none", "bf16"), f"{p}.amp", self.amp, "'none' or 'bf16'")
+        _check(
+            not (self.cuda_graph and self.compile),
+            f"{p}.cuda_graph",
+            self.cuda_graph,
+            f"false when {p}.compile is true (choose one)",
+        )
         _check(self.log_every >= 1, f"{p}.log_every", self.log_every, ">= 1")
         _check(self.checkpoint_every >= 1, f"{p}.checkpoint_every", self.checkpoint_every, ">= 1")
         _check(self.eval_every >= 0, f"{p}.eval_every", self.eval_every, ">= 0")
@@ -415,6 +425,12 @@ class Config:
             "'auto', 'cpu' or 'cuda[:N]'",
         )
         _check(self.cpu_threads >= 0, "cpu_threads", self.cpu_threads, ">= 0")
+        _check(
+            not (self.train.cuda_graph and self.device == "cpu"),
+            "train.cuda_graph",
+            self.train.cuda_graph,
+            "false with device 'cpu' (CUDA graphs need a CUDA device)",
+        )
         for k in ("data", "model", "diffusion", "train", "eval"):
             getattr(self, k).validate(k)
 

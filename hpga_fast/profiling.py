@@ -27,16 +27,15 @@
 
     ``eager`` (always, unless ``--modes`` says otherwise): the trainer's own step, with the split.
     ``graph`` (``--graph``): the whole step (forward, backward, clip, AdamW) captured as one CUDA
-        graph and replayed on static batch buffers. AdamW runs with ``capturable=True`` and a
-        tensor lr per group that is refilled from the trainer's schedule before every replay.
+        graph with :class:`hpga_fast.graphstep.CapturedStep` (the trainer's
+        ``--train.cuda_graph`` path) and replayed on static batch buffers; the tensor lr of each
+        group is refilled from the trainer's schedule before every replay.
         ``diffusion.decode_masked_only`` is switched off (its ``nonzero()`` syncs with the host;
-        the masked rows are then weighted by zero instead: same loss value). Noise and timesteps
-        come from the default CUDA generator (graph-safe). ``HPGA_FOLD_CACHE=0`` during warm-up
-        and capture puts the equi-linear weight folds inside the graph. Before capturing, one
-        step runs under ``torch.cuda.set_sync_debug_mode("error")``; if the loss still syncs
-        (the policy's active-blade ε-MSE uses boolean-mask indexing), the run is retried with
-        ``diffusion.active_blades_only=false`` (same work, noise on all 48 components) and the
-        entry's ``graph_overrides`` says so. Only the step total is timed (no split).
+        the masked rows are then weighted by zero instead: same loss value). The last warm-up
+        step runs under ``torch.cuda.set_sync_debug_mode("error")``; if the step still syncs,
+        the run is retried with ``diffusion.active_blades_only=false`` (same work, noise on all
+        48 components) and the entry's ``graph_overrides`` says so. Only the step total is timed
+        (no split).
     ``compile_step`` (``--compile-step``): ``torch.compile(compute_loss, mode="reduce-overhead")``
         with the same loss settings as ``graph``; backward and optimizer stay eager.
 
@@ -265,19 +264,6 @@ def split_hooks(policy: torch.nn.Module, rec: SplitRecorder) -> Iterator[list[st
             h.remove()
 
 
-@contextlib.contextmanager
-def _env(key: str, value: str) -> Iterator[None]:
-    old = os.environ.get(key)
-    os.environ[key] = value
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = old
-
-
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -429,49 +415,28 @@ def run_eager(tr, opts: ModelOptions, desc: str) -> dict:
     return out
 
 
-def _graph_probe(tr, step_fn: Callable[[], Any]) -> str | None:
-    """Run one step with host syncs turned into errors; the error text, or None when clean."""
-    if tr.device.type != "cuda":
-        return None
-    torch.cuda.synchronize()
-    torch.cuda.set_sync_debug_mode("error")
-    try:
-        step_fn()
-    except Exception as exc:  # noqa: BLE001 - the text is the result
-        return f"{type(exc).__name__}: {exc}"[:400]
-    finally:
-        torch.cuda.set_sync_debug_mode(0)
-    torch.cuda.synchronize()
-    return None
-
-
 def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
-    """Whole training step as one CUDA graph (fwd + bwd + clip + capturable AdamW).
+    """Whole training step as one CUDA graph (:class:`hpga_fast.graphstep.CapturedStep`).
 
     Raises
     ------
     RuntimeError
-        When the step is not capturable (the probe's message), or the capture itself fails.
+        When the step is not capturable (it names the host sync), or the capture itself fails.
     """
+    from hpga_fast.graphstep import CapturedStep, capturable_adamw
+
     dev = tr.device
     if dev.type != "cuda":
         raise RuntimeError("--graph needs a CUDA device")
     t = tr.cfg.train
     groups = [
-        {
-            "params": g["params"],
-            "weight_decay": g["weight_decay"],
-            "lr": torch.tensor(float(t.lr), device=dev),
-        }
+        {"params": g["params"], "weight_decay": g["weight_decay"]}
         for g in tr.optimizer.param_groups
     ]
-    opt = torch.optim.AdamW(
-        groups, lr=float(t.lr), betas=tuple(t.betas), capturable=True, fused=True
-    )
+    opt = capturable_adamw(groups, t.lr, t.betas, dev)
     tr.optimizer = opt  # the trainer's own (non-capturable) state is not needed any more
     lambdas = list(tr.scheduler.lr_lambdas)
     params, max_norm = _clip_args(tr)
-    static = {k: v[: tr.batch_size].clone() for k, v in tr.data.items()}
     autocast = dict(device_type="cuda", dtype=torch.bfloat16, enabled=tr.amp, cache_enabled=False)
     policy = tr.policy
     policy.train()
@@ -481,37 +446,24 @@ def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
         for g, lam in zip(opt.param_groups, lambdas, strict=True):
             g["lr"].fill_(float(t.lr) * lam(sched_step))
 
-    def body() -> torch.Tensor:
+    def body(batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        opt.zero_grad(set_to_none=True)
         with torch.autocast(**autocast):
-            loss, _terms = policy.compute_loss(static, generator=None, return_terms=True)
+            loss, _terms = policy.compute_loss(batch, generator=None, return_terms=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, max_norm)
         opt.step()
         return loss.detach()
 
-    def load(idx: torch.Tensor) -> None:
-        for k, v in tr.data.items():
-            torch.index_select(v, 0, idx, out=static[k])
-
-    with _env("HPGA_FOLD_CACHE", "0"):
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):
-            for idx in _perm_batches(tr, -1, max(3, opts.warmup)):
-                load(idx)
-                set_lr()
-                opt.zero_grad(set_to_none=True)
-                body()
-                sched_step += 1
-            opt.zero_grad(set_to_none=True)
-            err = _graph_probe(tr, body)
-        torch.cuda.current_stream().wait_stream(side)
-        if err is not None:
-            raise RuntimeError(f"training step is not capturable (host sync): {err}")
-        opt.zero_grad(set_to_none=True)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            static_loss = body()
+    n_warm = max(3, opts.warmup)
+    step = CapturedStep(
+        body, tr.data, tr.batch_size, lambda: opt.zero_grad(set_to_none=True), warmup=n_warm
+    )
+    # warm-up eager steps, then one more call that captures (and runs) the graph
+    for idx in _perm_batches(tr, -1, n_warm + 1):
+        set_lr()
+        step(idx)
+        sched_step += 1
     timed, full = _steps_per_epoch(tr, opts)
     _reset_peak(dev)
     totals: list[float] = []
@@ -519,12 +471,12 @@ def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
     for ep in range(opts.epochs):
         pairs = []
         for idx in _tqdm(list(_perm_batches(tr, ep, timed)), desc=desc, leave=False):
-            load(idx)
+            step.load(idx)
             e0 = torch.cuda.Event(enable_timing=True)
             e1 = torch.cuda.Event(enable_timing=True)
             e0.record()
             set_lr()
-            graph.replay()
+            static_loss = step.run()
             e1.record()
             sched_step += 1
             pairs.append((e0, e1))
@@ -535,8 +487,8 @@ def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
     out = _summarise(totals, epoch_sums, timed, full, tr.batch_size)
     out["split_ms"] = {"total": statistics.fmean(totals)}
     out["peak_mem_mb"] = _peak_mem_mb(dev)
-    out["final_loss"] = float(static_loss)
-    del graph
+    out["final_loss"] = float(static_loss) if totals else None
+    del step
     return out
 
 
@@ -669,7 +621,7 @@ def profile_one(network: str, backend: str, mode: str, opts: ModelOptions, data,
             return entry
         except Exception as exc:  # record and go on: one failure must not hide the rest
             msg = f"{type(exc).__name__}: {exc}"[:600]
-            retry = mode == "graph" and i + 1 < len(attempts) and "not capturable" in msg
+            retry = mode == "graph" and i + 1 < len(attempts) and "cannot be captured" in msg
             log.log(
                 logging.WARNING if retry else logging.ERROR,
                 "%s failed%s: %s",

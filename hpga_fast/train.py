@@ -40,6 +40,7 @@ import torch
 
 from hpga_fast import distributed as ddp
 from hpga_fast.config import Config, from_dict, load_config
+from hpga_fast.graphstep import CapturedStep, capturable_adamw
 from hpga_fast.policy.ema import EMA
 from hpga_fast.policy.export import load_ema_safetensors, save_ema_safetensors
 from hpga_fast.policy.normalizer import ACTION_KEYS, OBS_KEYS
@@ -344,13 +345,32 @@ class Trainer:
         self.local_batch_size = self.sampler.local_batch_size
         self.steps_per_epoch = self.sampler.steps_per_epoch
         self.total_steps = self.steps_per_epoch * t.epochs
-        fused = self.device.type == "cuda"
-        self.optimizer = torch.optim.AdamW(
-            _param_groups(self.policy, t.weight_decay),
-            lr=t.lr,
-            betas=tuple(t.betas),
-            **({"fused": True} if fused else {}),
-        )
+        self.cuda_graph = t.cuda_graph
+        if self.cuda_graph:
+            if self.device.type != "cuda":
+                raise ValueError(
+                    f"train.cuda_graph=true needs a CUDA device, got device {str(self.device)!r}"
+                )
+            if ddp.is_distributed():
+                raise ValueError("train.cuda_graph=true is not supported under torchrun yet")
+            if cfg.diffusion.decode_masked_only:
+                # Decoding only the masked rows has a data-dependent shape (and a host sync);
+                # weighting all rows by the 0/1 mask gives the same loss with fixed shapes.
+                log.info("train.cuda_graph: using diffusion.decode_masked_only=false (same loss)")
+                cfg.diffusion.decode_masked_only = False
+                self.policy.cfg.diffusion.decode_masked_only = False
+            self.optimizer = capturable_adamw(
+                _param_groups(self.policy, t.weight_decay), t.lr, t.betas, self.device
+            )
+        else:
+            fused = self.device.type == "cuda"
+            self.optimizer = torch.optim.AdamW(
+                _param_groups(self.policy, t.weight_decay),
+                lr=t.lr,
+                betas=tuple(t.betas),
+                **({"fused": True} if fused else {}),
+            )
+        self._captured: CapturedStep | None = None
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, _lr_lambda(t.warmup_steps, self.total_steps, t.lr_schedule)
         )
@@ -476,17 +496,31 @@ class Trainer:
             )
         params = [p for p in self.policy.parameters() if p.requires_grad]
         max_norm = t.grad_clip_norm if t.grad_clip_norm > 0 else float("inf")
+        if self.cuda_graph and self._captured is None:
+            self._captured = CapturedStep(
+                lambda b: self._graph_body(b, params, max_norm),
+                self.data,
+                self.batch_size,
+                lambda: self.optimizer.zero_grad(set_to_none=True),
+            )
         for i in range(self.steps_per_epoch):
-            batch = self._batch(next(batches))
+            idx = next(batches)
+            if self._captured is not None:
+                self._captured.load(idx)
+            else:
+                batch = self._batch(idx)
             timer.start()
-            with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-                loss, terms = self._loss_fn(
-                    batch, generator=self.gen, return_terms=True, **self._draw
-                )
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(params, max_norm)
-            self.optimizer.step()
+            if self._captured is not None:
+                terms, gnorm = self._captured.run()
+            else:
+                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
+                    loss, terms = self._loss_fn(
+                        batch, generator=self.gen, return_terms=True, **self._draw
+                    )
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+                self.optimizer.step()
             self.scheduler.step()
             timer.stop()
             if self.ema:
@@ -504,7 +538,7 @@ class Trainer:
                 sps = self.batch_size * interval_steps / max(dt, 1e-9)
                 # Global-batch means over ranks; syncs once per interval only.
                 vals = {k: float(v) for k, v in ddp.all_reduce_mean(terms).items()}
-                lr = self.scheduler.get_last_lr()[0]
+                lr = float(self.scheduler.get_last_lr()[0])
                 log.info(
                     "epoch %d step %d loss %.5f (%s) lr %.2e gnorm %.3f | %.1f ms/step "
                     "%.0f samples/s",
@@ -544,9 +578,20 @@ class Trainer:
             train_time_s=self.train_time_s,
             ms_per_step=1000.0 * wall / n,
             samples_per_s=self.batch_size * n / max(wall, 1e-9),
-            lr=self.scheduler.get_last_lr()[0],
+            lr=float(self.scheduler.get_last_lr()[0]),
         )
         return out
+
+    def _graph_body(self, batch: dict[str, torch.Tensor], params, max_norm: float):
+        """One step as captured by :class:`CapturedStep` (noise from the default CUDA
+        generator, which graph replays advance; the trainer's own generator is not capturable)."""
+        self.optimizer.zero_grad(set_to_none=True)
+        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.amp, cache_enabled=False):
+            loss, terms = self.policy.compute_loss(batch, generator=None, return_terms=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+        self.optimizer.step()
+        return {k: v.detach() for k, v in terms.items()}, gnorm.detach()
 
 
 def _seed_everything(seed: int) -> None:

@@ -108,3 +108,35 @@ def test_cli_rejects_bad_flags(caplog):
     assert "train.nope" in caplog.text
     assert main(["--train.epochs=zero"]) == 2
     assert "'zero'" in caplog.text
+
+
+def test_cuda_graph_option_errors(tmp_path: Path):
+    # a CUDA graph needs a CUDA device and excludes torch.compile; each error names the value
+    with pytest.raises(ValueError, match="train.cuda_graph"):
+        _cfg(tmp_path / "a", "--train.cuda_graph=true", "--device=cpu")
+    with pytest.raises(ValueError, match="train.cuda_graph"):
+        _cfg(tmp_path / "b", "--train.cuda_graph=true", "--train.compile=true")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="needs a CUDA device, got device 'cpu'"):
+            train(_cfg(tmp_path / "c", "--train.cuda_graph=true"), _data(), LAYOUT)
+        assert not (tmp_path / "c" / "checkpoint.pt").exists()
+
+
+@pytest.mark.filterwarnings("ignore:Detected call of `lr_scheduler.step")
+def test_captured_step_and_capturable_adamw_on_cpu():
+    from hpga_fast.graphstep import CapturedStep, capturable_adamw
+
+    with pytest.raises(ValueError, match="needs CUDA tensors, got device cpu"):
+        CapturedStep(lambda b: None, {"x": torch.zeros(4, 2)}, 2, lambda: None)
+    # one lr tensor per group, updated in place by LambdaLR (a replayed graph reads it there)
+    a, b = torch.nn.Parameter(torch.randn(3)), torch.nn.Parameter(torch.randn(2))
+    groups = [{"params": [a], "weight_decay": 0.1}, {"params": [b], "weight_decay": 0.0}]
+    opt = capturable_adamw(groups, 1e-3, (0.9, 0.99), torch.device("cpu"))
+    lrs = [g["lr"] for g in opt.param_groups]
+    assert all(isinstance(x, torch.Tensor) for x in lrs) and lrs[0] is not lrs[1]
+    assert [g["weight_decay"] for g in opt.param_groups] == [0.1, 0.0]
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: (s + 1) / 10)
+    for _ in range(3):
+        sched.step()
+    assert all(g["lr"] is x for g, x in zip(opt.param_groups, lrs))
+    assert [float(x) for x in lrs] == pytest.approx([4e-4, 4e-4])
