@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # One GPU call under one deadline: train TASK NET (paper preset, triton backend for the geometric
 # networks) and return its EMA export, then run the named extra measurements while time is left.
-#   scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|kernels_suite ...]
+#   [PRE="graph_check ..."] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|kernels_suite|graph_check ...]
 # carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1).
 # A paper-size export in bf16 is ~45 MB and a call returns at most 64 MiB: one model per call.
 # If the training timeout hits, the last checkpoint (every 10 epochs) is exported instead and
 # policy.json says which epoch it is. HPGA_AUTOTUNE=0 skips the autotuner (on an H100 it took
-# ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length.
+# ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length,
+# TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true).
 set -u
 task=$1 net=$2; shift 2
 source "$(dirname "$0")/gpu_env.sh"
@@ -15,26 +16,10 @@ deadline=$((t0 + ${CALL_S:-570}))
 left() { echo $((deadline - $(date +%s) - ${1:-0})); }
 run=/tmp/runs/${task}_${net}
 backend=triton; case $net in unet|transformer) backend=auto;; esac
-timeout "$(left "${RESERVE_S:-30}")" python3 -m hpga_fast.train --preset="${task}_${net}" \
-    --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
-    --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
-    --train.checkpoint_every=10 --data.path="data/${task}.hdf5" 2>&1 | grep -v robosuite | tail -14
-if [ ! -f "$run/summary.json" ] && [ -f "$run/checkpoint.pt" ]; then
-    echo "training did not finish: exporting the last checkpoint"
-    python3 -c "from hpga_fast.train import export_checkpoint; export_checkpoint('$run/checkpoint.pt')"
-fi
-mkdir -p "$OUT/${task}_${net}"
-cp "$run"/export/* "$run"/metrics.jsonl "$run"/summary.json "$OUT/${task}_${net}/" 2>/dev/null
-ls -la "$OUT/${task}_${net}"
-if [ "$backend" = triton ] && [ -f "$run/export/policy.json" ]; then
-    # the trained weights must score the same under the reference ops (catches kernel/cache bugs)
-    timeout 120 python3 scripts/check_export.py "$run/export" "data/${task}.hdf5" 2>&1 \
-        | grep check_export | tee "$OUT/${task}_${net}/check_export.txt"
-fi
-echo "training part took $(( $(date +%s) - t0 )) s"
-for x in "$@"; do
+extra() {
+    local x=$1 l
     l=$(left 10)
-    [ "$l" -gt 30 ] || { echo "skip $x: ${l}s left"; continue; }
+    [ "$l" -gt 30 ] || { echo "skip $x: ${l}s left"; return; }
     echo "== $x (${l}s left)"
     case $x in
     kernels_compile)
@@ -61,7 +46,38 @@ for x in "$@"; do
     kernels_suite)
         HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest tests/kernels -q -p no:cacheprovider \
             2>&1 | tail -15 ;;
+    graph_check)
+        # --train.cuda_graph against eager on the same short run: losses alike, export consistent
+        for g in false true; do
+            timeout "$(left 10)" python3 -m hpga_fast.train --preset=lift_hpga_u --backend=triton \
+                --device=cuda --train.epochs=4 --train.log_every=34 --train.progress=false \
+                --train.tensorboard=false --eval.after_training=false --train.cuda_graph=$g \
+                --out_dir=/tmp/runs/gcheck_$g --data.path=data/lift.hdf5 2>&1 \
+                | grep -E "epoch [0-9]+/|Error|error" | tail -5
+            python3 scripts/check_export.py /tmp/runs/gcheck_$g/export data/lift.hdf5 2>&1 \
+                | grep check_export
+        done ;;
     *) echo "unknown extra $x" ;;
     esac
-done
+}
+for x in ${PRE:-}; do extra "$x"; done  # measurements wanted before the training
+timeout "$(left "${RESERVE_S:-30}")" python3 -m hpga_fast.train --preset="${task}_${net}" \
+    --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
+    --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
+    --train.checkpoint_every=10 --data.path="data/${task}.hdf5" ${TRAIN_ARGS:-} 2>&1 \
+    | grep -v robosuite | tail -14
+if [ ! -f "$run/summary.json" ] && [ -f "$run/checkpoint.pt" ]; then
+    echo "training did not finish: exporting the last checkpoint"
+    python3 -c "from hpga_fast.train import export_checkpoint; export_checkpoint('$run/checkpoint.pt')"
+fi
+mkdir -p "$OUT/${task}_${net}"
+cp "$run"/export/* "$run"/metrics.jsonl "$run"/summary.json "$OUT/${task}_${net}/" 2>/dev/null
+ls -la "$OUT/${task}_${net}"
+if [ "$backend" = triton ] && [ -f "$run/export/policy.json" ]; then
+    # the trained weights must score the same under the reference ops (catches kernel/cache bugs)
+    timeout 120 python3 scripts/check_export.py "$run/export" "data/${task}.hdf5" 2>&1 \
+        | grep check_export | tee "$OUT/${task}_${net}/check_export.txt"
+fi
+echo "training part took $(( $(date +%s) - t0 )) s"
+for x in "$@"; do extra "$x"; done
 echo "call took $(( $(date +%s) - t0 )) s"
