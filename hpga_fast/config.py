@@ -315,6 +315,9 @@ class TrainConfig:
     log_every: int = 50  # optimisation steps between log lines
     checkpoint_every: int = 1  # epochs; the last epoch is always saved
     eval_every: int = 0  # epochs; 0: evaluate only after training (see eval.after_training)
+    # epochs; also write export_epoch{E}/ every N epochs (evaluate later, e.g. on another host,
+    # for success-vs-epoch curves); 0: only the final export/
+    export_every: int = 0
     max_steps_per_epoch: int = 0  # 0: a full pass over the data
     progress: bool = True  # tqdm bars
     tensorboard: bool = True  # used when the package is importable
@@ -352,6 +355,7 @@ class TrainConfig:
         _check(self.log_every >= 1, f"{p}.log_every", self.log_every, ">= 1")
         _check(self.checkpoint_every >= 1, f"{p}.checkpoint_every", self.checkpoint_every, ">= 1")
         _check(self.eval_every >= 0, f"{p}.eval_every", self.eval_every, ">= 0")
+        _check(self.export_every >= 0, f"{p}.export_every", self.export_every, ">= 0")
         _check(
             self.max_steps_per_epoch >= 0,
             f"{p}.max_steps_per_epoch",

@@ -785,6 +785,9 @@ def _train(
             tb.scalar("epoch/met_s", rec["met_s"], e)
             tb.scalar("epoch/wall_s", rec["epoch_wall_s"], e)
             evaluate_now = cfg.train.eval_every and e % cfg.train.eval_every == 0
+            export_now = cfg.train.export_every and e % cfg.train.export_every == 0
+            if main_rank and export_now and e < cfg.train.epochs and not evaluate_now:
+                trainer.export(f"export_epoch{e}")
             if main_rank and evaluate_now and e < cfg.train.epochs:
                 res = evaluate_export(cfg, trainer.export(f"export_epoch{e}"))
                 if res is not None:

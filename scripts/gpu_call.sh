@@ -9,12 +9,21 @@
 # ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length,
 # TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true).
 set -u
+if [ "$1" = fetch ]; then
+    # scripts/gpu_call.sh fetch TASK NET EPOCH: return an intermediate export of the last run
+    # (TRAIN_ARGS=--train.export_every=N). Only while the machine is still warm: it keeps the
+    # git-ignored runs/ folder between calls for ~30 s of idle time, no longer.
+    src="runs/gpu/${2}_${3}/export_epoch${4}"
+    [ -d "$src" ] || { echo "no $src (machine not warm any more?)"; ls runs/gpu/*/ 2>&1; exit 1; }
+    mkdir -p "$OUT/${2}_${3}_epoch${4}" && cp "$src"/* "$OUT/${2}_${3}_epoch${4}/"
+    ls -la "$OUT/${2}_${3}_epoch${4}"; exit 0
+fi
 task=$1 net=$2; shift 2
 source "$(dirname "$0")/gpu_env.sh"
 t0=$(date +%s)
 deadline=$((t0 + ${CALL_S:-570}))
 left() { echo $((deadline - $(date +%s) - ${1:-0})); }
-run=/tmp/runs/${task}_${net}
+run=runs/gpu/${task}_${net}  # git-ignored; kept while the machine stays warm
 backend=triton; case $net in unet|transformer) backend=auto;; esac
 extra() {
     local x=$1 l

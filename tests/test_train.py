@@ -88,6 +88,14 @@ def test_metrics_and_export(tmp_path: Path):
         assert torch.equal(sd[k].to(v.dtype), v), k
 
 
+def test_export_every(tmp_path: Path):
+    train(_cfg(tmp_path / "r", "--train.epochs=3", "--train.export_every=2"), _data(), LAYOUT)
+    meta = json.loads((tmp_path / "r" / "export_epoch2" / "policy.json").read_text())
+    assert (meta["epoch"], meta["step"]) == (2, 6)
+    assert json.loads((tmp_path / "r" / "export" / "policy.json").read_text())["epoch"] == 3
+    assert sorted(p.name for p in (tmp_path / "r").glob("export*")) == ["export", "export_epoch2"]
+
+
 def test_export_checkpoint_matches_trainer_export(tmp_path: Path):
     part = train(_cfg(tmp_path / "r"), _data(), LAYOUT, stop_after_epochs=2)
     assert part["stopped_at_epoch"] == 2
