@@ -36,10 +36,17 @@ extra() {
             --ops PGATr,geometric_product --partial "$OUT/partial.json" \
             --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|" ;;
     model_profile)
+        # every network with the triton and reference backends first (~2 min with
+        # HPGA_AUTOTUNE=0), then the compile backend merged into the same file (slow to compile)
         timeout "$l" python3 -m hpga_fast.profile model --task=stack \
-            --networks=unet,hpga_u,transformer,hpga_t --backends=triton,reference \
-            ${MODEL_ARGS:---epochs=1} --graph --data.path=data/stack.hdf5 --no-progress --out="$OUT/model-h100.json" \
-            --readme="$OUT/README-model.md" 2>&1 | grep -v robosuite | tail -40 ;;
+            --networks=unet,hpga_u,transformer,hpga_t,pgatr --backends=triton,reference \
+            ${MODEL_ARGS:---epochs=1} --graph --data.path=data/stack.hdf5 --no-progress \
+            --out="$OUT/model-h100.json" --no-readme 2>&1 | grep -v robosuite | tail -40
+        l=$(left 10)
+        [ "$l" -gt 60 ] && timeout "$l" python3 -m hpga_fast.profile model --task=stack \
+            --networks=hpga_u,hpga_t,pgatr --backends=compile ${MODEL_ARGS:---epochs=1} \
+            --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-h100.json" \
+            --no-readme 2>&1 | grep -v robosuite | tail -12 ;;
     ddp1)
         timeout "$l" python3 -m torch.distributed.run --nproc_per_node=1 -m hpga_fast.train \
             --preset=stack_hpga_u --backend=triton --device=cuda --data.path=data/stack.hdf5 \
