@@ -68,19 +68,27 @@ extra() {
             timeout "$(left 10)" python3 -m hpga_fast.train --preset=lift_hpga_u --backend=triton \
                 --device=cuda --train.epochs=4 --train.log_every=34 --train.progress=false \
                 --train.tensorboard=false --eval.after_training=false --train.cuda_graph=$g \
-                --out_dir=/tmp/runs/gcheck_$g --data.path=data/lift.hdf5 2>&1 \
+                --out_dir=runs/gpu/gcheck_$g --data.path=data/lift.hdf5 2>&1 \
                 | grep -E "epoch [0-9]+/|Error|error" | tail -5
-            python3 scripts/check_export.py /tmp/runs/gcheck_$g/export data/lift.hdf5 2>&1 \
-                | grep check_export
-        done ;;
+            python3 scripts/check_export.py runs/gpu/gcheck_$g/export data/lift.hdf5 2>&1 \
+                | grep check_export | tee runs/gpu/gcheck_$g.txt
+        done
+        # the main training uses --train.cuda_graph only if the captured run trained and exported
+        # a model that scores the same under the reference ops
+        if grep -q "(ok)" runs/gpu/gcheck_true.txt 2>/dev/null; then GRAPH_OK=1; else
+            GRAPH_OK=0; echo "graph_check failed: training without --train.cuda_graph"; fi ;;
     *) echo "unknown extra $x" ;;
     esac
 }
+GRAPH_OK=1
+mkdir -p runs/gpu
 for x in ${PRE:-}; do extra "$x"; done  # measurements wanted before the training
+TRAIN_ARGS=${TRAIN_ARGS:-}
+[ "$GRAPH_OK" = 1 ] || TRAIN_ARGS=${TRAIN_ARGS//--train.cuda_graph=true/}
 timeout "$(left "${RESERVE_S:-30}")" python3 -m hpga_fast.train --preset="${task}_${net}" \
     --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
     --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
-    --train.checkpoint_every=10 --data.path="data/${task}.hdf5" ${TRAIN_ARGS:-} 2>&1 \
+    --train.checkpoint_every=10 --data.path="data/${task}.hdf5" $TRAIN_ARGS 2>&1 \
     | grep -v robosuite | tail -14
 if [ ! -f "$run/summary.json" ] && [ -f "$run/checkpoint.pt" ]; then
     echo "training did not finish: exporting the last checkpoint"
