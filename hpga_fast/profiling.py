@@ -38,6 +38,8 @@
         (no split).
     ``compile_step`` (``--compile-step``): ``torch.compile(compute_loss, mode="reduce-overhead")``
         with the same loss settings as ``graph``; backward and optimizer stay eager.
+    ``trace`` (``--modes ...,trace``): five eager steps under ``torch.profiler``: kernel launches
+        per step, summed kernel time, and the heaviest kernels (torch ops on a CPU). No MET.
 
     Backends change only the P-GATr parts (``pgatr``, ``hpga_u``, ``hpga_t``); every other network
     runs once per mode with ``backend: "none"``. Result keys: ``"<network>@<backend>"`` for eager
@@ -93,7 +95,7 @@ log = logging.getLogger("hpga_fast.profiling")
 
 RESULTS = PROFILING / "results"
 PGA_NETWORKS = ("pgatr", "hpga_u", "hpga_t")
-MODES = ("eager", "graph", "compile_step")
+MODES = ("eager", "graph", "compile_step", "trace")
 MODULES = ("encoder", "denoiser", "decoder")
 # (numerator, denominator): paper ratio of MET (RTX 4090) and this project's target (issue 6).
 RATIOS = {
@@ -415,6 +417,82 @@ def run_eager(tr, opts: ModelOptions, desc: str) -> dict:
     return out
 
 
+TRACE_STEPS = 5
+TRACE_TOP = 25
+
+
+def _event_time_us(e, device: bool) -> float:
+    """Self time of a profiler average (the attribute names moved between torch versions)."""
+    names = (
+        ("self_device_time_total", "self_cuda_time_total") if device else ("self_cpu_time_total",)
+    )
+    for n in names:
+        v = getattr(e, n, None)
+        if v is not None:
+            return float(v)
+    return 0.0
+
+
+def run_trace(tr, opts: ModelOptions, desc: str) -> dict:
+    """A few eager training steps under ``torch.profiler``: where the time goes, per kernel.
+
+    Returns kernel launches per step, summed GPU kernel time per step, and the kernels (or, on a
+    CPU, the torch ops) with the most self time, each with calls and ms per step. This is what
+    tells launch-bound (many kernels, little time each) from compute-bound steps.
+    """
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+
+    dev = tr.device
+    cuda = dev.type == "cuda"
+    params, max_norm = _clip_args(tr)
+    autocast = dict(device_type=dev.type, dtype=torch.bfloat16, enabled=tr.amp)
+    tr.policy.train()
+
+    def step(batch):
+        with torch.autocast(**autocast):
+            loss = tr.policy.compute_loss(batch, generator=tr.gen)
+        tr.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, max_norm)
+        tr.optimizer.step()
+        tr.scheduler.step()
+
+    for idx in _perm_batches(tr, -1, max(1, opts.warmup)):
+        step(_gather(tr, idx))
+    n = TRACE_STEPS
+    batches = [_gather(tr, idx) for idx in _perm_batches(tr, 0, n)]
+    if cuda:
+        torch.cuda.synchronize()
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    t0 = time.perf_counter()
+    with profile(activities=acts) as prof:
+        for b in batches:
+            step(b)
+        if cuda:
+            torch.cuda.synchronize()
+    wall_ms = 1e3 * (time.perf_counter() - t0) / n
+    rows = []
+    for e in prof.key_averages():
+        on_device = getattr(e, "device_type", None) == DeviceType.CUDA
+        if cuda != on_device:
+            continue
+        us = _event_time_us(e, cuda)
+        rows.append({"name": e.key[:160], "calls": e.count / n, "ms": us / 1e3 / n})
+    rows.sort(key=lambda r: -r["ms"])
+    total = sum(r["ms"] for r in rows)
+    for r in rows:
+        r["share"] = r["ms"] / total if total > 0 else 0.0
+    return {
+        "trace_steps": n,
+        "wall_ms_per_step": wall_ms,
+        "timeline": "cuda kernels" if cuda else "cpu ops",
+        "launches_per_step": sum(r["calls"] for r in rows),
+        "busy_ms_per_step": total,
+        "top": rows[:TRACE_TOP],
+    }
+
+
 def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
     """Whole training step as one CUDA graph (:class:`hpga_fast.graphstep.CapturedStep`).
 
@@ -583,14 +661,19 @@ def _backend_ctx(backend: str):
 
 def _mode_overrides(mode: str) -> dict:
     """Config changes that make the loss capture-safe (fixed shapes, no host sync)."""
-    if mode == "eager":
+    if mode in ("eager", "trace"):
         return {}
     return {"diffusion": {"decode_masked_only": False}}
 
 
 def profile_one(network: str, backend: str, mode: str, opts: ModelOptions, data, layout) -> dict:
     """Build, warm up and time one network × backend × mode; returns its result entry."""
-    runner = {"eager": run_eager, "graph": run_graph, "compile_step": run_compile_step}[mode]
+    runner = {
+        "eager": run_eager,
+        "graph": run_graph,
+        "compile_step": run_compile_step,
+        "trace": run_trace,
+    }[mode]
     attempts = [_mode_overrides(mode)]
     if mode == "graph":
         fallback = json.loads(json.dumps(attempts[0]))
@@ -610,7 +693,7 @@ def profile_one(network: str, backend: str, mode: str, opts: ModelOptions, data,
                 entry["amp"] = cfg.train.amp
                 if extra:
                     entry["graph_overrides" if mode != "eager" else "overrides"] = extra
-                if mode != "eager":
+                if mode not in ("eager", "trace"):
                     shims = capture_shims(tr.policy)
                     if shims:
                         entry["shims"] = shims
@@ -649,7 +732,7 @@ def profile_one(network: str, backend: str, mode: str, opts: ModelOptions, data,
 def _ratio_rows(networks: dict[str, dict], eager_unet: dict | None) -> list[dict]:
     rows = []
     for key, e in networks.items():
-        if "error" in e:
+        if "error" in e or e.get("mode") == "trace":
             continue
         for (num, den), (paper, target) in RATIOS.items():
             if e["network"] != num:
@@ -735,7 +818,16 @@ def run_model(
         log.info("profiling %s (%d samples of %s)", key, n_samples, opts.task)
         networks[key] = profile_one(net, backend, mode, opts, data, layout)
         e = networks[key]
-        if "error" not in e:
+        if "error" not in e and mode == "trace":
+            log.info(
+                "%s: %.0f %s per step, %.2f ms busy per step; top: %s",
+                key,
+                e["launches_per_step"],
+                e["timeline"],
+                e["busy_ms_per_step"],
+                "; ".join(f"{r['name'][:40]} {r['ms']:.2f} ms" for r in e["top"][:3]),
+            )
+        elif "error" not in e:
             log.info(
                 "%s: %.2f ms/step, MET %.2f s, %.0f samples/s, peak %s MB",
                 key,
@@ -812,7 +904,11 @@ def model_markdown(result: dict) -> str:
         "| other | opt |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = []
+    traces = []
     for key, e in result["networks"].items():
+        if e.get("mode") == "trace":
+            traces.append((key, e))
+            continue
         if "error" in e:
             lines.append(f"| {key} | error: {e['error'][:120]} | | | | | | | | | |")
             continue
@@ -852,7 +948,32 @@ def model_markdown(result: dict) -> str:
             )
             + "\n"
         )
-    return head + "\n".join(lines) + "\n" + foot + rat
+    return head + "\n".join(lines) + "\n" + foot + rat + _trace_markdown(traces)
+
+
+def _trace_markdown(traces: list[tuple[str, dict]], top: int = 8) -> str:
+    """The ``trace`` entries: launches and busy time per step, then the heaviest kernels."""
+    if not traces:
+        return ""
+    out = [
+        "\n### Where the step's time goes (`--modes trace`, torch.profiler, "
+        f"{traces[0][1].get('trace_steps', TRACE_STEPS)} eager steps)\n",
+        "| entry | launches / step | busy ms / step | wall ms / step "
+        "| heaviest (ms / step, calls) |",
+        "|---|---|---|---|---|",
+    ]
+    for key, e in traces:
+        if "error" in e:
+            out.append(f"| {key} | error: {e['error'][:120]} | | | |")
+            continue
+        heavy = "; ".join(
+            f"`{r['name'][:48]}` {r['ms']:.2f} ({r['calls']:.0f})" for r in e["top"][:top]
+        )
+        out.append(
+            f"| {key} | {e['launches_per_step']:.0f} {e['timeline']} | "
+            f"{e['busy_ms_per_step']:.2f} | {e['wall_ms_per_step']:.2f} | {heavy} |"
+        )
+    return "\n".join(out) + "\n"
 
 
 # ============================================================================ convergence
@@ -1133,7 +1254,12 @@ def _model_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also time torch.compile(compute_loss, mode='reduce-overhead')",
     )
-    p.add_argument("--modes", default="", help="explicit modes, e.g. graph (overrides the two)")
+    p.add_argument(
+        "--modes",
+        default="",
+        help="explicit modes, e.g. graph,trace (overrides --graph/--compile-step); trace = "
+        "torch.profiler of a few eager steps: launches and the heaviest kernels",
+    )
     p.add_argument(
         "--no-split", dest="split", action="store_false", help="eager without the split hooks"
     )

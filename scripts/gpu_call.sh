@@ -40,8 +40,8 @@ extra() {
         # HPGA_AUTOTUNE=0), then the compile backend merged into the same file (slow to compile)
         timeout "$l" python3 -m hpga_fast.profile model --task=stack \
             --networks=unet,hpga_u,transformer,hpga_t,pgatr --backends=triton,reference \
-            ${MODEL_ARGS:---epochs=1} --graph --data.path=data/stack.hdf5 --no-progress \
-            --out="$OUT/model-h100.json" --no-readme 2>&1 | grep -v robosuite | tail -40
+            ${MODEL_ARGS:---epochs=1} --modes=eager,graph,trace --data.path=data/stack.hdf5 \
+            --no-progress --out="$OUT/model-h100.json" --no-readme 2>&1 | grep -v robosuite | tail -40
         l=$(left 10)
         [ "$l" -gt 60 ] && timeout "$l" python3 -m hpga_fast.profile model --task=stack \
             --networks=hpga_u,hpga_t,pgatr --backends=compile ${MODEL_ARGS:---epochs=1} \

@@ -167,6 +167,27 @@ def test_model_records_unrunnable_combinations_and_continues(tmp_path, monkeypat
     assert "CUDA" in nets["hpga_t@reference+graph"]["error"]
 
 
+def test_model_trace_mode(tmp_path):
+    out, readme = tmp_path / "m.json", tmp_path / "README.md"
+    rc = profile_main(
+        ["model", *TINY, "--networks=unet,hpga_u", "--backends=reference",
+         "--modes=eager,trace", f"--out={out}", f"--readme={readme}"]
+    )  # fmt: skip
+    assert rc == 0
+    res = json.loads(out.read_text())
+    tr = res["networks"]["hpga_u@reference+trace"]
+    assert tr["mode"] == "trace" and tr["timeline"] == "cpu ops" and tr["trace_steps"] == 5
+    top = tr["top"]
+    assert top and [r["ms"] for r in top] == sorted((r["ms"] for r in top), reverse=True)
+    assert 0 < tr["busy_ms_per_step"] and 0 < sum(r["share"] for r in top) <= 1 + 1e-9
+    # the geometric network runs many more ops per step than the U-Net of the same preset
+    assert tr["launches_per_step"] > res["networks"]["unet@none+trace"]["launches_per_step"]
+    # trace entries have no MET: they stay out of the ratio rows and get their own table
+    assert all("trace" not in r["numerator"] for r in res["ratios"])
+    text = readme.read_text()
+    assert "Where the step's time goes" in text and "hpga_u@reference+trace" in text
+
+
 def test_model_rejects_unknown_network():
     assert profile_main(["model", *TINY, "--networks=unet,nope", "--no-readme"]) == 2
 
