@@ -194,6 +194,30 @@ def test_ema_decay_schedule():
     assert torch.equal(ema.model.weight, m.weight)
 
 
+def test_ema_step_matches_the_per_tensor_formula():
+    torch.manual_seed(0)
+    m = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 2))
+    m[2].bias.requires_grad_(False)  # frozen parameters are copied, not averaged
+    ema = EMA(m, power=0.75, max_value=0.9999)
+    ref = {k: v.clone() for k, v in ema.model.state_dict().items()}
+    for step in range(4):
+        with torch.no_grad():
+            for p in m.parameters():
+                p.add_(torch.randn_like(p))
+            m[1].running_mean.add_(1.0)
+        d = ema.get_decay(step)
+        ema.step(m)
+        assert ema.decay == d
+        for k, v in m.state_dict().items():
+            frozen = k == "2.bias"
+            if d == 0.0 or frozen or not v.is_floating_point() or "running" in k:
+                ref[k] = v.clone()
+            else:
+                ref[k] = d * ref[k] + (1 - d) * v
+        for k, v in ema.model.state_dict().items():
+            assert torch.allclose(v, ref[k], atol=1e-6, rtol=0), (step, k)
+
+
 # ------------------------------------------------------------------------- normalizer / tokens
 def test_multivector_normalizer_is_a_similarity():
     data = _batch(50)

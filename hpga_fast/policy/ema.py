@@ -55,22 +55,33 @@ class EMA:
 
     @torch.no_grad()
     def step(self, model: nn.Module) -> None:
-        """Fold the current weights of ``model`` into the average."""
+        """Fold the current weights of ``model`` into the average.
+
+        Multi-tensor (``torch._foreach_*``) updates: one launch per group of tensors instead of
+        one per parameter (hundreds per step for hPGA-DP, which dominated a CUDA-graph step's
+        host time).
+        """
         self.decay = self.get_decay(self.optimization_step)
         d = self.decay
         ema_params = dict(self.model.named_parameters())
+        lerp_dst, lerp_src, copy_dst, copy_src = [], [], [], []
         for name, p in model.named_parameters():
             e = ema_params[name]
-            if not p.requires_grad or not p.is_floating_point():
-                e.copy_(p)
-            elif d == 0.0:
-                e.copy_(p)
+            if d == 0.0 or not p.requires_grad or not p.is_floating_point():
+                copy_dst.append(e)
+                copy_src.append(p.detach())
             else:
-                e.lerp_(p.detach().to(e.dtype), 1.0 - d)
+                lerp_dst.append(e)
+                lerp_src.append(p.detach().to(e.dtype))
         # Buffers (normalizer statistics) are copied, not averaged.
         ema_bufs = dict(self.model.named_buffers())
         for name, b in model.named_buffers():
-            ema_bufs[name].copy_(b)
+            copy_dst.append(ema_bufs[name])
+            copy_src.append(b)
+        if lerp_dst:
+            torch._foreach_lerp_(lerp_dst, lerp_src, 1.0 - d)
+        if copy_dst:
+            torch._foreach_copy_(copy_dst, copy_src)
         self.optimization_step += 1
 
     def state_dict(self) -> dict:
