@@ -1010,9 +1010,12 @@ def _read_json(path: pathlib.Path, run_dir: pathlib.Path) -> dict:
         ) from None
 
 
-def read_run(run_dir: str | pathlib.Path) -> RunRecord:
-    """Read one run directory (``metrics.jsonl`` + ``summary.json``/``config.yaml`` +
-    ``eval*.json``).
+def read_run(run_dir: str | pathlib.Path, evals: str = "eval*.json") -> RunRecord:
+    """Read one run directory (``metrics.jsonl`` + ``summary.json``/``config.yaml`` + the
+    evaluation JSONs matching ``evals``, each at the epoch its ``policy.epoch`` names).
+
+    Success measured with different samplers (e.g. DDIM-16 for intermediate exports, DDPM-100
+    for the final one) should not share a curve unless meant to: choose with ``evals``.
 
     Raises
     ------
@@ -1058,7 +1061,7 @@ def read_run(run_dir: str | pathlib.Path) -> RunRecord:
             e = int(r["epoch"])
             points[e] = (e, r.get("train_time_s", time_at.get(e)), float(r["success"]))
     last_epoch = max(time_at)
-    for p in sorted(d.glob("eval*.json")):
+    for p in sorted(d.glob(evals)):
         ev = _read_json(p, d)
         if "success_rate" not in ev:
             raise ConvergenceError(f"run {str(d)!r}: {p.name} has no 'success_rate'")
@@ -1205,7 +1208,7 @@ def plot_runs(runs: list[RunRecord], out_dir: pathlib.Path) -> dict[str, list[pa
 
 
 def run_convergence(args) -> dict:
-    runs = [read_run(d) for d in args.run_dirs]
+    runs = [read_run(d, args.evals) for d in args.run_dirs]
     out_dir = pathlib.Path(args.out_dir)
     plots = plot_runs(runs, out_dir)
     table = convergence_table(runs)
@@ -1293,6 +1296,11 @@ def _convergence_parser() -> argparse.ArgumentParser:
         description="success vs epoch / training time from run dirs",
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    p.add_argument(
+        "--evals",
+        default="eval*.json",
+        help="which evaluation JSONs of each run to read (glob), e.g. 'ddim16-*.json'",
+    )
     p.add_argument("--out-dir", default=str(PROFILING / "plots"), help="PNG folder")
     p.add_argument("--out", default=str(RESULTS / "convergence.json"))
     p.add_argument("--readme", default=str(PROFILING / "README.md"))

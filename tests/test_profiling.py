@@ -258,6 +258,21 @@ def test_convergence_table_plots_and_json(tmp_path):
             assert f"plots/convergence-stack-{kind}.png" in md
 
 
+def test_convergence_eval_glob_selects_the_sampler(tmp_path):
+    d = _write_run(
+        tmp_path / "lift_unet",
+        [{"epoch": e, "met_s": 1.0, "train_time_s": float(e)} for e in (1, 2)],
+        summary={"task": "lift", "network": "unet"},
+        evals={
+            "eval.json": {"success_rate": 0.8, "policy": {"epoch": 2}},
+            "ddim16-e1.json": {"success_rate": 0.4, "policy": {"epoch": 1}},
+            "ddim16-e2.json": {"success_rate": 0.9, "policy": {"epoch": 2}},
+        },
+    )
+    assert profiling.read_run(d).points == [(2, 2.0, 0.8)]
+    assert profiling.read_run(d, "ddim16-*.json").points == [(1, 1.0, 0.4), (2, 2.0, 0.9)]
+
+
 def test_convergence_bad_run_dir_gives_one_clear_error(tmp_path, caplog):
     a, _ = _two_runs(tmp_path)
     bad = tmp_path / "empty_run"
