@@ -35,7 +35,7 @@ def capturable_adamw(
     groups = [dict(g, lr=torch.tensor(float(g.get("lr", lr)), device=device)) for g in param_groups]
     return torch.optim.AdamW(
         groups,
-        lr=torch.tensor(float(lr), device=device),
+        lr=float(lr),
         betas=tuple(betas),
         capturable=True,
         fused=True,

@@ -371,6 +371,7 @@ class Trainer:
                 **({"fused": True} if fused else {}),
             )
         self._captured: CapturedStep | None = None
+        self._graph_lrs: list[torch.Tensor] = []  # set when the step is first captured
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, _lr_lambda(t.warmup_steps, self.total_steps, t.lr_schedule)
         )
@@ -497,6 +498,8 @@ class Trainer:
         params = [p for p in self.policy.parameters() if p.requires_grad]
         max_norm = t.grad_clip_norm if t.grad_clip_norm > 0 else float("inf")
         if self.cuda_graph and self._captured is None:
+            # after a resume: load_state_dict may have replaced the groups' lr tensors
+            self._graph_lrs = [g["lr"] for g in self.optimizer.param_groups]
             self._captured = CapturedStep(
                 lambda b: self._graph_body(b, params, max_norm),
                 self.data,
@@ -523,6 +526,16 @@ class Trainer:
                 self.optimizer.step()
             self.scheduler.step()
             timer.stop()
+            if self._captured is not None and self._graph_lrs:
+                # the replayed graph reads these very tensors: the schedule must refill them in
+                # place (torch >= 2.4 does), never swap in new objects
+                if any(
+                    g["lr"] is not t for g, t in zip(self.optimizer.param_groups, self._graph_lrs)
+                ):
+                    raise RuntimeError(
+                        "the lr scheduler replaced the optimizer's lr tensors; a captured step "
+                        "would keep the old learning rate (torch >= 2.4 updates them in place)"
+                    )
             if self.ema:
                 self.ema.step(self.policy)
             self.step += 1
