@@ -446,16 +446,10 @@ def run_trace(tr, opts: ModelOptions, desc: str) -> dict:
     dev = tr.device
     cuda = dev.type == "cuda"
     params, max_norm = _clip_args(tr)
-    autocast = dict(device_type=dev.type, dtype=torch.bfloat16, enabled=tr.amp)
     tr.policy.train()
 
-    def step(batch):
-        with torch.autocast(**autocast):
-            loss = tr.policy.compute_loss(batch, generator=tr.gen)
-        tr.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, max_norm)
-        tr.optimizer.step()
+    def step(batch):  # the trainer's own step
+        tr.train_step(batch, params, max_norm)
         tr.scheduler.step()
 
     for idx in _perm_batches(tr, -1, max(1, opts.warmup)):
@@ -515,23 +509,15 @@ def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
     tr.optimizer = opt  # the trainer's own (non-capturable) state is not needed any more
     lambdas = list(tr.scheduler.lr_lambdas)
     params, max_norm = _clip_args(tr)
-    autocast = dict(device_type="cuda", dtype=torch.bfloat16, enabled=tr.amp, cache_enabled=False)
-    policy = tr.policy
-    policy.train()
+    tr.policy.train()
     sched_step = 0
 
     def set_lr() -> None:
         for g, lam in zip(opt.param_groups, lambdas, strict=True):
             g["lr"].fill_(float(t.lr) * lam(sched_step))
 
-    def body(batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        opt.zero_grad(set_to_none=True)
-        with torch.autocast(**autocast):
-            loss, _terms = policy.compute_loss(batch, generator=None, return_terms=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, max_norm)
-        opt.step()
-        return loss.detach()
+    def body(batch: dict[str, torch.Tensor]):  # the trainer's captured step
+        return tr.train_step(batch, params, max_norm, capture=True)
 
     n_warm = max(3, opts.warmup)
     step = CapturedStep(
@@ -554,7 +540,7 @@ def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
             e1 = torch.cuda.Event(enable_timing=True)
             e0.record()
             set_lr()
-            static_loss = step.run()
+            terms, _gnorm = step.run()
             e1.record()
             sched_step += 1
             pairs.append((e0, e1))
@@ -565,7 +551,7 @@ def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
     out = _summarise(totals, epoch_sums, timed, full, tr.batch_size)
     out["split_ms"] = {"total": statistics.fmean(totals)}
     out["peak_mem_mb"] = _peak_mem_mb(dev)
-    out["final_loss"] = float(static_loss) if totals else None
+    out["final_loss"] = float(terms["loss"]) if totals else None
     del step
     return out
 

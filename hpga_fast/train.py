@@ -501,7 +501,7 @@ class Trainer:
             # after a resume: load_state_dict may have replaced the groups' lr tensors
             self._graph_lrs = [g["lr"] for g in self.optimizer.param_groups]
             self._captured = CapturedStep(
-                lambda b: self._graph_body(b, params, max_norm),
+                lambda b: self.train_step(b, params, max_norm, capture=True),
                 self.data,
                 self.batch_size,
                 lambda: self.optimizer.zero_grad(set_to_none=True),
@@ -516,26 +516,11 @@ class Trainer:
             if self._captured is not None:
                 terms, gnorm = self._captured.run()
             else:
-                with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
-                    loss, terms = self._loss_fn(
-                        batch, generator=self.gen, return_terms=True, **self._draw
-                    )
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                gnorm = torch.nn.utils.clip_grad_norm_(params, max_norm)
-                self.optimizer.step()
+                terms, gnorm = self.train_step(batch, params, max_norm)
             self.scheduler.step()
             timer.stop()
-            if self._captured is not None and self._graph_lrs:
-                # the replayed graph reads these very tensors: the schedule must refill them in
-                # place (torch >= 2.4 does), never swap in new objects
-                if any(
-                    g["lr"] is not t for g, t in zip(self.optimizer.param_groups, self._graph_lrs)
-                ):
-                    raise RuntimeError(
-                        "the lr scheduler replaced the optimizer's lr tensors; a captured step "
-                        "would keep the old learning rate (torch >= 2.4 updates them in place)"
-                    )
+            if self._graph_lrs:
+                self._check_graph_lrs()
             if self.ema:
                 self.ema.step(self.policy)
             self.step += 1
@@ -595,16 +580,37 @@ class Trainer:
         )
         return out
 
-    def _graph_body(self, batch: dict[str, torch.Tensor], params, max_norm: float):
-        """One step as captured by :class:`CapturedStep` (noise from the default CUDA
-        generator, which graph replays advance; the trainer's own generator is not capturable)."""
+    def train_step(
+        self, batch: dict[str, torch.Tensor], params, max_norm: float, capture: bool = False
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Forward, backward, clip and AdamW on one batch; returns (loss terms, grad norm).
+
+        ``capture=True`` is the form :class:`CapturedStep` records: noise from the default CUDA
+        generator (graph replays advance it; the trainer's own generator is not capturable), no
+        autocast weight cache, and the plain policy loss (graph mode excludes compile and DDP).
+        """
         self.optimizer.zero_grad(set_to_none=True)
-        with torch.autocast("cuda", dtype=torch.bfloat16, enabled=self.amp, cache_enabled=False):
-            loss, terms = self.policy.compute_loss(batch, generator=None, return_terms=True)
+        loss_fn, draw = (self.policy.compute_loss, {}) if capture else (self._loss_fn, self._draw)
+        with torch.autocast(
+            self.device.type, dtype=torch.bfloat16, enabled=self.amp, cache_enabled=not capture
+        ):
+            loss, terms = loss_fn(
+                batch, generator=None if capture else self.gen, return_terms=True, **draw
+            )
         loss.backward()
         gnorm = torch.nn.utils.clip_grad_norm_(params, max_norm)
         self.optimizer.step()
-        return {k: v.detach() for k, v in terms.items()}, gnorm.detach()
+        return terms, gnorm.detach()
+
+    def _check_graph_lrs(self) -> None:
+        """Once, after the first scheduler step of a captured run: the replayed graph reads the
+        groups' lr tensors, so the schedule must refill them in place (torch >= 2.4 does)."""
+        if any(g["lr"] is not t for g, t in zip(self.optimizer.param_groups, self._graph_lrs)):
+            raise RuntimeError(
+                "the lr scheduler replaced the optimizer's lr tensors; a captured step would "
+                "keep the old learning rate (torch >= 2.4 updates them in place)"
+            )
+        self._graph_lrs = []
 
 
 def _seed_everything(seed: int) -> None:
