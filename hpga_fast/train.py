@@ -673,11 +673,7 @@ def _write_export(
         dtype=t.export_dtype,
         config_yaml=cfg.to_yaml(),
         extra={
-            "layout": {
-                "n_obj": layout.n_obj,
-                "n_grip": layout.n_grip,
-                "n_scalars": layout.n_scalars,
-            },
+            "layout": dataclasses.asdict(layout),
             "parameter_counts": model.parameter_counts(),
             "epoch": epoch,
             "step": step,
