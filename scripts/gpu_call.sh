@@ -32,7 +32,8 @@ extra() {
     echo "== $x (${l}s left)"
     case $x in
     kernels_compile)
-        timeout "$l" python3 -m hpga_fast.profile kernels --backends reference,triton,compile \
+        # kernel benchmarks always autotune (HPGA_AUTOTUNE=0 is for the trainings' start-up)
+        HPGA_AUTOTUNE=1 timeout "$l" python3 -m hpga_fast.profile kernels --backends reference,triton,compile \
             --ops PGATr,geometric_product --partial "$OUT/partial.json" \
             --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|" ;;
     model_profile)
@@ -55,7 +56,7 @@ extra() {
             2>&1 | grep -v robosuite | tail -12
         cp /tmp/runs/ddp1/metrics.jsonl "$OUT/ddp1-metrics.jsonl" 2>/dev/null ;;
     variants)
-        timeout "$l" python3 -m hpga_fast.profile variants \
+        HPGA_AUTOTUNE=1 timeout "$l" python3 -m hpga_fast.profile variants \
             --modules geometric_product,geometric_bilinear --out "$OUT/variants-2.json" \
             > "$OUT/variants-2.log" 2>&1
         python3 scripts/show_variants.py "$OUT/variants-2.json" ;;
