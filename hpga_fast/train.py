@@ -12,7 +12,8 @@ With no arguments: Lift, a small hPGA-U, demos generated if missing, train, eval
 
 Outputs in ``out_dir``: ``config.yaml``, ``checkpoint.pt`` (atomic, every
 ``train.checkpoint_every`` epochs), ``metrics.jsonl`` (one line per epoch: loss terms, MET,
-wall times, success when evaluated), ``export/`` (EMA weights, sharded safetensors),
+wall times, success when evaluated), ``intervals.jsonl`` (one line per log interval: loss
+terms, lr, ms/step, samples/s), ``export/`` (EMA weights, sharded safetensors),
 ``eval.json`` (final rollouts), ``tb/`` (tensorboard, when installed).
 
 MET (paper): mean per-epoch time of forward + backward + optimizer step only — batch indexing,
@@ -371,6 +372,8 @@ class Trainer:
                 **({"fused": True} if fused else {}),
             )
         self._captured: CapturedStep | None = None
+        # one JSON line per log interval (the loss curve at log_every resolution); set by train()
+        self.interval_log: Path | None = None
         self._graph_lrs: list[torch.Tensor] = []  # set when the step is first captured
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, _lr_lambda(t.warmup_steps, self.total_steps, t.lr_schedule)
@@ -556,6 +559,18 @@ class Trainer:
                 tb.scalar("train/lr", lr, self.step)
                 tb.scalar("perf/ms_per_step", ms, self.step)
                 tb.scalar("perf/samples_per_s", sps, self.step)
+                if self.interval_log is not None:
+                    _append_jsonl(
+                        self.interval_log,
+                        dict(
+                            vals,
+                            epoch=self.epoch + 1,
+                            step=self.step,
+                            lr=lr,
+                            ms_per_step=ms,
+                            samples_per_s=sps,
+                        ),
+                    )
                 if bar is not None:
                     bar.set_postfix(loss=f"{vals['loss']:.4f}", ms=f"{ms:.0f}")
                 interval_t0 = time.perf_counter()
@@ -760,12 +775,17 @@ def _train(
         if main_rank:
             (trainer.out_dir / "config.yaml").write_text(cfg.to_yaml())
         metrics_path = trainer.out_dir / "metrics.jsonl"
+        intervals_path = trainer.out_dir / "intervals.jsonl"
         if state is not None:
             trainer.load_checkpoint(state=state)
             if main_rank:
                 _truncate_metrics(metrics_path, trainer.epoch)
-        elif metrics_path.exists() and main_rank:
-            metrics_path.unlink()
+                _truncate_metrics(intervals_path, trainer.epoch)
+        elif main_rank:
+            metrics_path.unlink(missing_ok=True)
+            intervals_path.unlink(missing_ok=True)
+        if main_rank:
+            trainer.interval_log = intervals_path
         tb = _TB(trainer.out_dir / "tb", cfg.train.tensorboard and main_rank)
         log.info(
             "training %s on %s: %d samples, batch %d, %d steps/epoch, %d epochs, device %s",

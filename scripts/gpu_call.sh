@@ -42,11 +42,11 @@ extra() {
         timeout "$l" python3 -m hpga_fast.profile model --task=stack \
             --networks=unet,hpga_u,transformer,hpga_t,pgatr --backends=triton,reference \
             ${MODEL_ARGS:---epochs=1} --modes=eager,graph,trace --data.path=data/stack.hdf5 \
-            --no-progress --out="$OUT/model-h100.json" --no-readme 2>&1 | grep -v robosuite | tail -40
+            --no-progress --out="$OUT/model-gpu.json" --no-readme 2>&1 | grep -v robosuite | tail -40
         l=$(left 10)
         [ "$l" -gt 60 ] && timeout "$l" python3 -m hpga_fast.profile model --task=stack \
             --networks=hpga_u,hpga_t,pgatr --backends=compile ${MODEL_ARGS:---epochs=1} \
-            --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-h100.json" \
+            --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-gpu.json" \
             --no-readme 2>&1 | grep -v robosuite | tail -12 ;;
     ddp1)
         timeout "$l" python3 -m torch.distributed.run --nproc_per_node=1 -m hpga_fast.train \

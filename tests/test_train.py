@@ -57,6 +57,13 @@ def test_resume_matches_unbroken_run(tmp_path: Path):
     assert [r["epoch"] for r in la] == [r["epoch"] for r in lb] == [1, 2, 3]
     for ra, rb in zip(la, lb):
         assert abs(ra["loss"] - rb["loss"]) < 1e-6
+    # the per-interval curve of the resumed run has no duplicated or missing steps
+    ia = [json.loads(x) for x in (tmp_path / "a" / "intervals.jsonl").read_text().splitlines()]
+    ib = [json.loads(x) for x in (tmp_path / "b" / "intervals.jsonl").read_text().splitlines()]
+    # log_every=2 with 3 steps/epoch: step 2, the epoch's last step 3, then 4, 6, 8, 9
+    assert [r["step"] for r in ia] == [r["step"] for r in ib] == [2, 3, 4, 6, 8, 9]
+    for ra, rb in zip(ia, ib):
+        assert abs(ra["loss"] - rb["loss"]) < 1e-6
 
 
 def test_metrics_and_export(tmp_path: Path):
@@ -79,6 +86,11 @@ def test_metrics_and_export(tmp_path: Path):
             assert key in rec, key
         assert 0 < rec["met_s"] <= rec["epoch_wall_s"]
     assert s["met_s"] == pytest.approx(sum(r["met_s"] for r in lines) / 2)
+    ivals = [json.loads(x) for x in (tmp_path / "r" / "intervals.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in ivals] == [2, 3, 4, 6]
+    for rec in ivals:
+        assert rec["samples_per_s"] > 0 and rec["ms_per_step"] > 0 and rec["lr"] >= 0
+        assert torch.isfinite(torch.tensor(rec["loss"]))
     exp = tmp_path / "r" / "export"
     shards = sorted(exp.glob("*.safetensors"))
     assert shards and all(f.stat().st_size <= 16 * 2**20 for f in shards)
