@@ -1,4 +1,4 @@
-"""Profiling entry point: ``python -m hpga_fast.profile {kernels,model,convergence} ...``.
+"""Profiling entry point: ``python -m hpga_fast.profile {kernels,model,convergence,ddp} ...``.
 
 ``kernels``: every PGA op, forward and forward+backward, at hPGA-DP and large shapes, for each
 backend: median ms (CUDA events through ``triton.testing.do_bench``), speedup over ``reference``,
@@ -6,7 +6,8 @@ achieved GB/s against the card's measured copy bandwidth, peak memory. Also the 
 (4 blocks, 16 multivector + 32 scalar channels). Results: ``profiling/kernels-<card>.json`` and a
 markdown table in ``profiling/README.md``.
 
-``model`` and ``convergence`` live in ``hpga_fast.profiling`` (policy-level profiling).
+``model`` and ``convergence`` live in ``hpga_fast.profiling`` (policy-level profiling), ``ddp``
+(data-parallel scaling under torchrun) in ``hpga_fast.scaling``.
 """
 
 from __future__ import annotations
@@ -483,6 +484,8 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("model", help="policy-level profiling (see hpga_fast.profiling)", add_help=False)
     sub.add_parser("convergence", help="plots from run dirs (see hpga_fast.profiling)",
                    add_help=False)  # fmt: skip
+    sub.add_parser("ddp", help="data-parallel scaling under torchrun (see hpga_fast.scaling)",
+                   add_help=False)  # fmt: skip
     v = sub.add_parser("variants", help="time every kernel variant of hpga_kernels._bench_*")
     v.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
     v.add_argument("--out", required=True)
@@ -494,6 +497,10 @@ def main(argv: list[str] | None = None) -> int:
         from hpga_fast import profiling
 
         return profiling.main([args.cmd, *rest])
+    if args.cmd == "ddp":
+        from hpga_fast import scaling
+
+        return scaling.main(rest)
     if rest:
         p.error(f"unrecognized arguments: {' '.join(rest)}")
     args.argv = argv

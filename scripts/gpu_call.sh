@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # One GPU call under one deadline: train TASK NET (paper preset, triton backend for the geometric
 # networks) and return its EMA export, then run the named extra measurements while time is left.
-#   [PRE="graph_check ..."] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|kernels_suite|graph_check ...]
+#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|kernels_suite|graph_check ...]
+# ALSO trains more models after the first; only their small files come back (metrics, summary,
+# check_export); `scripts/gpu_call.sh fetch TASK NET final|EPOCH` returns an export afterwards.
 # carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1).
 # A paper-size export in bf16 is ~45 MB and a call returns at most 64 MiB: one model per call.
 # If the training timeout hits, the last checkpoint (every 10 epochs) is exported instead and
@@ -14,6 +16,7 @@ if [ "$1" = fetch ]; then
     # (TRAIN_ARGS=--train.export_every=N). Only while the machine is still warm: it keeps the
     # git-ignored runs/ folder between calls for ~30 s of idle time, no longer.
     src="runs/gpu/${2}_${3}/export_epoch${4}"
+    [ "$4" = final ] && src="runs/gpu/${2}_${3}/export"
     [ -d "$src" ] || { echo "no $src (machine not warm any more?)"; ls runs/gpu/*/ 2>&1; exit 1; }
     mkdir -p "$OUT/${2}_${3}_epoch${4}" && cp "$src"/* "$OUT/${2}_${3}_epoch${4}/"
     ls -la "$OUT/${2}_${3}_epoch${4}"; exit 0
@@ -23,8 +26,6 @@ source "$(dirname "$0")/gpu_env.sh"
 t0=$(date +%s)
 deadline=$((t0 + ${CALL_S:-570}))
 left() { echo $((deadline - $(date +%s) - ${1:-0})); }
-run=runs/gpu/${task}_${net}  # git-ignored; kept while the machine stays warm
-backend=triton; case $net in unet|transformer) backend=auto;; esac
 extra() {
     local x=$1 l
     l=$(left 10)
@@ -81,28 +82,42 @@ extra() {
     *) echo "unknown extra $x" ;;
     esac
 }
+train_one() {
+    # train TASK NET into runs/gpu/TASK_NET; MAIN=1 copies the export to $OUT, otherwise only the
+    # small files (the export stays for `fetch TASK NET final` while the machine is warm)
+    local task=$1 net=$2 main=$3 run=runs/gpu/${1}_${2} backend=triton every
+    case $net in unet|transformer) backend=auto;; esac
+    case $task in lift) every=20;; *) every=10;; esac  # intermediate exports (convergence)
+    local l; l=$(left "${RESERVE_S:-30}")
+    [ "$l" -gt 60 ] || { echo "skip training $task $net: ${l}s left"; return; }
+    echo "== train $task $net (${l}s left)"
+    timeout "$l" python3 -m hpga_fast.train --preset="${task}_${net}" \
+        --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
+        --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
+        --train.checkpoint_every=10 --train.export_every=$every --data.path="data/${task}.hdf5" \
+        $TRAIN_ARGS 2>&1 | grep -v robosuite | grep -E "epoch [0-9]+/|summary|Error|error|wall" \
+        | tail -8
+    if [ ! -f "$run/summary.json" ] && [ -f "$run/checkpoint.pt" ]; then
+        echo "training did not finish: exporting the last checkpoint"
+        python3 -c "from hpga_fast.train import export_checkpoint; export_checkpoint('$run/checkpoint.pt')"
+    fi
+    local dst="$OUT/${task}_${net}"
+    mkdir -p "$dst"
+    cp "$run"/metrics.jsonl "$run"/intervals.jsonl "$run"/summary.json "$run"/config.yaml "$dst/" 2>/dev/null
+    if [ "$main" = 1 ]; then cp "$run"/export/* "$dst/"; else cp "$run"/export/policy.json "$dst/" 2>/dev/null; fi
+    if [ "$backend" = triton ] && [ -f "$run/export/policy.json" ]; then
+        # the trained weights must score the same under the reference ops (catches kernel/cache bugs)
+        timeout 120 python3 scripts/check_export.py "$run/export" "data/${task}.hdf5" 2>&1 \
+            | grep check_export | tee "$dst/check_export.txt"
+    fi
+}
 GRAPH_OK=1
 mkdir -p runs/gpu
 for x in ${PRE:-}; do extra "$x"; done  # measurements wanted before the training
 TRAIN_ARGS=${TRAIN_ARGS:-}
 [ "$GRAPH_OK" = 1 ] || TRAIN_ARGS=${TRAIN_ARGS//--train.cuda_graph=true/}
-timeout "$(left "${RESERVE_S:-30}")" python3 -m hpga_fast.train --preset="${task}_${net}" \
-    --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
-    --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
-    --train.checkpoint_every=10 --data.path="data/${task}.hdf5" $TRAIN_ARGS 2>&1 \
-    | grep -v robosuite | tail -14
-if [ ! -f "$run/summary.json" ] && [ -f "$run/checkpoint.pt" ]; then
-    echo "training did not finish: exporting the last checkpoint"
-    python3 -c "from hpga_fast.train import export_checkpoint; export_checkpoint('$run/checkpoint.pt')"
-fi
-mkdir -p "$OUT/${task}_${net}"
-cp "$run"/export/* "$run"/metrics.jsonl "$run"/summary.json "$OUT/${task}_${net}/" 2>/dev/null
-ls -la "$OUT/${task}_${net}"
-if [ "$backend" = triton ] && [ -f "$run/export/policy.json" ]; then
-    # the trained weights must score the same under the reference ops (catches kernel/cache bugs)
-    timeout 120 python3 scripts/check_export.py "$run/export" "data/${task}.hdf5" 2>&1 \
-        | grep check_export | tee "$OUT/${task}_${net}/check_export.txt"
-fi
+train_one "$task" "$net" 1
+for tn in ${ALSO:-}; do train_one "${tn%%:*}" "${tn##*:}" 0; done  # ALSO="stack:unet ..."
 echo "training part took $(( $(date +%s) - t0 )) s"
 for x in "$@"; do extra "$x"; done
 echo "call took $(( $(date +%s) - t0 )) s"
