@@ -50,12 +50,11 @@ extra() {
             --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-gpu.json" \
             --no-readme 2>&1 | grep -v robosuite | tail -12 ;;
     ddp1)
-        timeout "$l" python3 -m torch.distributed.run --nproc_per_node=1 -m hpga_fast.train \
-            --preset=stack_hpga_u --backend=triton --device=cuda --data.path=data/stack.hdf5 \
-            --train.epochs=3 --train.log_every=50 --train.progress=false \
-            --eval.after_training=false --train.tensorboard=false --out_dir=/tmp/runs/ddp1 \
-            2>&1 | grep -v robosuite | tail -12
-        cp /tmp/runs/ddp1/metrics.jsonl "$OUT/ddp1-metrics.jsonl" 2>/dev/null ;;
+        # 1-GPU NCCL run through torchrun against the plain trainer (issue 8 without a multi-GPU host)
+        timeout "$l" python3 -m hpga_fast.profile ddp --task=stack --network=hpga_u --nprocs=1 \
+            --steps=${DDP_STEPS:-300} --device=cuda --backend=triton --data.path=data/stack.hdf5 \
+            --work-dir=runs/gpu/ddp --out="$OUT/ddp-gpu-x1.json" --no-readme 2>&1 \
+            | grep -v robosuite | tail -8 ;;
     variants)
         HPGA_AUTOTUNE=1 timeout "$l" python3 -m hpga_fast.profile variants \
             --modules geometric_product,geometric_bilinear --out "$OUT/variants-2.json" \

@@ -1,0 +1,782 @@
+"""Data-parallel scaling: ``python -m hpga_fast.profile ddp ...`` (issue 8).
+
+Trains the same preset with 1, 2, ... processes under ``torchrun`` (DistributedDataParallel,
+:mod:`hpga_fast.distributed`) plus one plain single-process run, and reports the steady
+samples/s of each, the scaling efficiency and how far each loss curve strays from the
+1-process one::
+
+    python -m hpga_fast.profile ddp [--task=stack] [--network=hpga_u] [--preset=NAME]
+        [--nprocs=1,2] [--batch-per-proc=256] [--steps=500] [--log-every=10]
+        [--scaling=weak|strong] [--device=auto|cpu|cuda] [--backend=auto]
+        [--data.path=...] [--work-dir=runs/ddp] [--out=...] [--readme=... | --no-readme]
+        [--extra='--train.lr=1e-4 ...']
+
+Every run is a child process (``python -m torch.distributed.run --standalone
+--nproc_per_node=N -m hpga_fast.train ...``, or plain ``python -m hpga_fast.train ...`` for the
+``plain`` baseline); nothing of the trainer is imported here, so what is measured is exactly
+what a user launches. Each run keeps its ``train.log``, ``intervals.jsonl`` and
+``summary.json`` under ``<work-dir>/<preset>-<scaling>/<label>/``.
+
+Scaling modes
+    ``weak`` (default, what the issue asks): every process trains on ``--batch-per-proc`` rows,
+    so N processes use the global batch ``N * batch_per_proc``. The loss curves then belong to
+    different global batches: close in trend, not equal point by point.
+    ``strong``: the global batch stays ``batch_per_proc * max(nprocs)`` for every N (it must
+    divide by every N). By the design of :mod:`hpga_fast.distributed` the curves are then equal
+    to float rounding (dropout aside), so the comparison doubles as a correctness check.
+
+Steps
+    Every run makes exactly ``--steps`` optimisation steps, as ``E`` epochs of ``S`` steps:
+    ``S`` is the largest divisor of ``steps`` that is at most ``min(50, steps // 2)``, so there
+    are always at least two epochs (the first is discarded as warm-up, see below) and the same
+    step grid for every N. The run's ``summary.json`` must report ``steps`` steps; a dataset
+    too small for ``S`` global batches per epoch is an error, not a silently shorter run.
+
+Numbers
+    steady samples/s: median of the per-interval global samples/s of ``intervals.jsonl``
+    (wall clock between log lines, rank 0) after dropping the first epoch's intervals, which
+    carry start-up, allocator warm-up, Triton autotuning and CUDA-graph capture.
+    ms/step: median of the same intervals.
+    efficiency(N) = sps(N) / (N * sps(1)), against the ``torchrun`` N=1 run, so the DDP
+    machinery present at N=1 cancels; the ``plain`` run shows what that machinery costs.
+    curve gap: at the logged steps both runs share, mean and max of ``|loss_N - loss_1|`` and of
+    the same divided by ``|loss_1|`` (each logged loss is one step's global-batch loss, not an
+    interval mean, so weak-scaling gaps include that step's sampling noise).
+
+Threads on CPU
+    The processes share the host's cores, so CPU numbers show gloo/DDP overhead and core
+    contention, not GPU scaling. Each child gets ``OMP_NUM_THREADS = max(1, cpu_count // N)``
+    and the same value as ``--cpu_threads`` (the trainer otherwise pins torch to one thread);
+    ``--extra=--cpu_threads=K`` overrides the latter. On CUDA the environment is left as is
+    (torchrun sets ``OMP_NUM_THREADS=1`` itself when unset) and N may not exceed the number of
+    visible GPUs.
+
+Results: ``profiling/results/ddp-<card>-x<maxN>.json`` (atomic write) and a table in
+``profiling/README.md`` between ``<!-- ddp-<card>-x<maxN>:start/end -->`` markers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import os
+import pathlib
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Iterable, Sequence
+
+import torch
+
+from hpga_fast.profile import PROFILING, atomic_write, card_name, update_readme_section
+
+__all__ = [
+    "RunFailed",
+    "ScalingOptions",
+    "build_result",
+    "check_devices",
+    "compare_curves",
+    "efficiency",
+    "global_batches",
+    "loss_curve",
+    "main",
+    "markdown",
+    "parse_nprocs",
+    "run_scaling",
+    "steady_rate",
+    "steps_per_epoch",
+]
+
+log = logging.getLogger("hpga_fast.scaling")
+
+RESULTS = PROFILING / "results"
+TARGET_EFFICIENCY_2 = 0.9  # issue 8: at least 90 % at 2 GPUs
+MAX_STEPS_PER_EPOCH = 50
+# Environment torchrun sets for its children; a parent that runs under torchrun itself must not
+# hand them on, or the plain baseline would believe it is one rank of the parent's job.
+_DIST_ENV = (
+    "RANK",
+    "WORLD_SIZE",
+    "LOCAL_RANK",
+    "LOCAL_WORLD_SIZE",
+    "GROUP_RANK",
+    "ROLE_RANK",
+    "ROLE_WORLD_SIZE",
+    "MASTER_ADDR",
+    "MASTER_PORT",
+    "TORCHELASTIC_RUN_ID",
+)
+
+
+class RunFailed(RuntimeError):
+    """A training run exited non-zero or did not produce what was asked of it."""
+
+
+# ------------------------------------------------------------------------------ validation
+def parse_nprocs(text: str) -> tuple[int, ...]:
+    """Process counts from ``"1,2,4"``, sorted; N=1 is added when missing (the reference).
+
+    Raises
+    ------
+    ValueError
+        On an empty list, a non-integer, a value below 1 or a repeated value; the message
+        quotes ``text``.
+    """
+    items = [s.strip() for s in str(text).split(",")]
+    if not any(items):
+        raise ValueError(f"--nprocs={text!r}: give a comma list of process counts, e.g. 1,2")
+    out = []
+    for s in items:
+        try:
+            n = int(s)
+        except ValueError:
+            raise ValueError(f"--nprocs={text!r}: {s!r} is not an integer") from None
+        if n < 1:
+            raise ValueError(f"--nprocs={text!r}: process counts must be >= 1, got {n}")
+        if n in out:
+            raise ValueError(f"--nprocs={text!r}: {n} is given twice")
+        out.append(n)
+    if 1 not in out:
+        # Efficiency is defined against the torchrun N=1 run, so it is always measured.
+        log.info("--nprocs=%s has no 1: adding the N=1 run the efficiencies refer to", text)
+        out.append(1)
+    return tuple(sorted(out))
+
+
+def global_batches(
+    nprocs: Sequence[int], batch_per_proc: int, scaling: str = "weak"
+) -> dict[int, int]:
+    """Global batch of each process count.
+
+    Parameters
+    ----------
+    nprocs : process counts
+    batch_per_proc : rows per process (weak) or the per-process rows at ``max(nprocs)``
+        (strong)
+    scaling : ``"weak"`` (``N * batch_per_proc``) or ``"strong"``
+        (``batch_per_proc * max(nprocs)`` for every N)
+
+    Raises
+    ------
+    ValueError
+        On a non-positive batch, an unknown mode, or a strong-scaling batch that does not
+        divide by some N.
+    """
+    if batch_per_proc < 1:
+        raise ValueError(f"--batch-per-proc must be >= 1, got {batch_per_proc}")
+    if scaling == "weak":
+        return {n: n * batch_per_proc for n in nprocs}
+    if scaling != "strong":
+        raise ValueError(f"--scaling={scaling!r}: choose 'weak' or 'strong'")
+    gb = batch_per_proc * max(nprocs)
+    bad = [n for n in nprocs if gb % n]
+    if bad:
+        raise ValueError(
+            f"strong scaling: global batch {gb} (= batch_per_proc {batch_per_proc} x "
+            f"{max(nprocs)}) is not divisible by N={bad}; choose process counts that divide "
+            f"{max(nprocs)}"
+        )
+    return {n: gb for n in nprocs}
+
+
+def steps_per_epoch(steps: int, cap: int = MAX_STEPS_PER_EPOCH) -> int:
+    """Largest divisor of ``steps`` that is ``<= min(cap, steps // 2)`` (hence >= 2 epochs).
+
+    Raises
+    ------
+    ValueError
+        When ``steps < 2`` (one epoch would be all warm-up).
+    """
+    if steps < 2:
+        raise ValueError(f"--steps must be >= 2 (the first epoch is warm-up), got {steps}")
+    top = max(1, min(cap, steps // 2))
+    return next(d for d in range(top, 0, -1) if steps % d == 0)
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` → ``cuda`` when available, else ``cpu``; ``cuda`` without CUDA is an error."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"--device={device!r}: choose auto, cpu or cuda (ranks pick cuda:RANK)")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device=cuda but CUDA is not available")
+    return device
+
+
+def check_devices(nprocs: Sequence[int], device: str) -> str:
+    """The resolved device; on CUDA every N must fit the visible GPUs (one per process).
+
+    Raises
+    ------
+    ValueError
+        When ``max(nprocs)`` exceeds ``torch.cuda.device_count()`` on a CUDA device.
+    """
+    dev = resolve_device(device)
+    if dev == "cuda":
+        have = torch.cuda.device_count()
+        if max(nprocs) > have:
+            raise ValueError(
+                f"--nprocs asks for {max(nprocs)} processes but only {have} CUDA device(s) are "
+                f"visible (one GPU per process); use --nprocs up to {have}"
+            )
+    return dev
+
+
+def threads_for(n: int, device: str, cpu_count: int | None = None) -> int | None:
+    """OMP threads per child on CPU (the cores split evenly); None on CUDA (env untouched)."""
+    if device != "cpu":
+        return None
+    return max(1, (cpu_count or os.cpu_count() or 1) // n)
+
+
+# ------------------------------------------------------------------------------ pure analysis
+def read_intervals(path: pathlib.Path) -> list[dict]:
+    """The records of an ``intervals.jsonl``."""
+    return [json.loads(x) for x in pathlib.Path(path).read_text().splitlines() if x.strip()]
+
+
+def steady_rate(records: Sequence[dict]) -> dict:
+    """Median samples/s and ms/step of the intervals after the first epoch.
+
+    Parameters
+    ----------
+    records : interval records with ``epoch``, ``samples_per_s`` and ``ms_per_step``
+
+    Returns
+    -------
+    dict
+        ``samples_per_s``, ``ms_per_step`` (medians), ``intervals`` (how many were used),
+        ``discarded`` (first-epoch intervals dropped).
+
+    Raises
+    ------
+    ValueError
+        When no interval is left after the first epoch.
+    """
+    if not records:
+        raise ValueError("no interval records (empty intervals.jsonl)")
+    first = min(int(r["epoch"]) for r in records)
+    steady = [r for r in records if int(r["epoch"]) > first]
+    if not steady:
+        raise ValueError(
+            f"all {len(records)} intervals are in the first epoch (warm-up): run at least two "
+            "epochs"
+        )
+    return {
+        "samples_per_s": float(statistics.median(float(r["samples_per_s"]) for r in steady)),
+        "ms_per_step": float(statistics.median(float(r["ms_per_step"]) for r in steady)),
+        "intervals": len(steady),
+        "discarded": len(records) - len(steady),
+    }
+
+
+def loss_curve(records: Iterable[dict]) -> list[list[float]]:
+    """``[[step, loss], ...]`` in step order (a repeated step keeps its last record)."""
+    by_step = {int(r["step"]): float(r["loss"]) for r in records}
+    return [[s, by_step[s]] for s in sorted(by_step)]
+
+
+def efficiency(sps_n: float, n: int, sps_1: float) -> float:
+    """``sps_n / (n * sps_1)``: 1.0 is perfect linear scaling."""
+    if n < 1 or sps_1 <= 0:
+        raise ValueError(f"efficiency needs n >= 1 and a positive N=1 rate (n={n}, sps_1={sps_1})")
+    return sps_n / (n * sps_1)
+
+
+def compare_curves(curve: Sequence[Sequence[float]], ref: Sequence[Sequence[float]]) -> dict:
+    """Gap between a loss curve and the reference (N=1) curve at the steps both logged.
+
+    Returns
+    -------
+    dict
+        ``matched`` (number of shared steps), ``only_in_run`` / ``only_in_ref`` (steps logged by
+        one side only), ``mean_abs``, ``max_abs``, ``max_abs_step``, ``mean_rel``, ``max_rel``
+        (relative to ``|loss_1|``); the gap fields are None when no step is shared.
+    """
+    a = {int(s): float(v) for s, v in curve}
+    b = {int(s): float(v) for s, v in ref}
+    shared = sorted(a.keys() & b.keys())
+    out: dict = {
+        "matched": len(shared),
+        "only_in_run": len(a.keys() - b.keys()),
+        "only_in_ref": len(b.keys() - a.keys()),
+        "mean_abs": None,
+        "max_abs": None,
+        "max_abs_step": None,
+        "mean_rel": None,
+        "max_rel": None,
+    }
+    if not shared:
+        return out
+    gaps = [abs(a[s] - b[s]) for s in shared]
+    # A zero reference loss would make the relative gap meaningless; count it as absolute.
+    rels = [g / abs(b[s]) if b[s] else g for g, s in zip(gaps, shared)]
+    worst = max(range(len(gaps)), key=gaps.__getitem__)
+    out.update(
+        mean_abs=sum(gaps) / len(gaps),
+        max_abs=gaps[worst],
+        max_abs_step=shared[worst],
+        mean_rel=sum(rels) / len(rels),
+        max_rel=max(rels),
+    )
+    return out
+
+
+def _tail_mean(curve: Sequence[Sequence[float]], frac: float = 0.1) -> float | None:
+    """Mean loss over the last ``frac`` of the logged points (at least one): the trend's end."""
+    if not curve:
+        return None
+    k = max(1, math.ceil(frac * len(curve)))
+    return sum(v for _, v in curve[-k:]) / k
+
+
+def build_result(meta: dict, runs: dict[str, dict]) -> dict:
+    """The result document from the run metadata and the measured runs.
+
+    Parameters
+    ----------
+    meta : top-level fields (card, command, task, scaling, steps, ...), copied in
+    runs : ``{"plain": {...}, "1": {...}, "2": {...}}``, each with at least ``world_size``,
+        ``samples_per_s`` and ``curve``
+
+    Returns
+    -------
+    dict
+        ``meta`` plus ``runs`` (with ``efficiency`` and ``final_loss`` filled in),
+        ``curve_vs_1`` (every run except ``"1"`` against ``"1"``), ``ddp_overhead_1`` (how much
+        slower torchrun N=1 is than the plain run, as a fraction), ``target_efficiency_2`` and
+        ``meets_target_2`` (None without an N=2 run).
+
+    Raises
+    ------
+    ValueError
+        Without a ``"1"`` run.
+    """
+    if "1" not in runs:
+        raise ValueError(f"no torchrun N=1 run among {sorted(runs)}: efficiency needs it")
+    ref = runs["1"]
+    out_runs = {}
+    for label, r in runs.items():
+        r = dict(r)
+        r["efficiency"] = (
+            None
+            if label == "plain"
+            else efficiency(r["samples_per_s"], int(r["world_size"]), ref["samples_per_s"])
+        )
+        r["final_loss"] = _tail_mean(r["curve"])
+        out_runs[label] = r
+    vs1 = {}
+    for label, r in out_runs.items():
+        if label == "1":
+            continue
+        c = compare_curves(r["curve"], ref["curve"])
+        f, f1 = r["final_loss"], out_runs["1"]["final_loss"]
+        c["final_loss_gap"] = None if f is None or f1 is None else f - f1
+        vs1[label] = c
+    plain = out_runs.get("plain")
+    overhead = 1.0 - ref["samples_per_s"] / plain["samples_per_s"] if plain else None
+    eff2 = out_runs["2"]["efficiency"] if "2" in out_runs else None
+    return {
+        **meta,
+        "runs": out_runs,
+        "curve_vs_1": vs1,
+        "ddp_overhead_1": overhead,
+        "target_efficiency_2": TARGET_EFFICIENCY_2,
+        "meets_target_2": None if eff2 is None else bool(eff2 >= TARGET_EFFICIENCY_2),
+    }
+
+
+def _f(x: float | None, fmt: str = "{:.0f}") -> str:
+    return "" if x is None else fmt.format(x)
+
+
+def _order(label: str) -> tuple[int, int]:
+    return (0, 0) if label == "plain" else (1, int(label))
+
+
+def markdown(result: dict) -> str:
+    """The README block: header lines and one table row per run."""
+    threads = sorted(
+        {(lab, r.get("omp_threads"), r.get("cpu_threads")) for lab, r in result["runs"].items()},
+        key=lambda t: _order(t[0]),
+    )
+    thr = ""
+    if any(t[1] is not None for t in threads):
+        thr = " · threads/process " + ", ".join(f"{lab}: {c}" for lab, _, c in threads)
+    head = (
+        f"Card: {result['device_name']} · torch {result['torch']} · {result['preset']} "
+        f"({result['task']}/{result['network']}) · backend {result['backend']} · "
+        f"{result['scaling']} scaling, {result['batch_per_proc']} rows/process · "
+        f"{result['steps']} steps ({result['epochs']} × {result['steps_per_epoch']}, first epoch "
+        f"discarded){thr}\n"
+        f"Command: `{result['command']}`\n\n"
+        "| run | processes | global batch | samples/s | ms/step | efficiency | mean / max "
+        "abs loss gap vs N=1 | max rel gap | final loss |\n"
+        "|---|---|---|---|---|---|---|---|---|\n"
+    )
+    rows = []
+    for label in sorted(result["runs"], key=_order):
+        r = result["runs"][label]
+        c = result["curve_vs_1"].get(label)
+        gap = "—" if c is None else f"{_f(c['mean_abs'], '{:.4f}')} / {_f(c['max_abs'], '{:.4f}')}"
+        rel = "—" if c is None else _f(c["max_rel"], "{:.1%}")
+        eff = "—" if r["efficiency"] is None else f"{r['efficiency']:.1%}"
+        rows.append(
+            f"| {'plain (no torchrun)' if label == 'plain' else 'torchrun'} | {r['world_size']} | "
+            f"{r['global_batch']} | {_f(r['samples_per_s'])} | {_f(r['ms_per_step'], '{:.1f}')} "
+            f"| {eff} | {gap} | {rel} | {_f(r['final_loss'], '{:.4f}')} |"
+        )
+    tail = []
+    if result.get("ddp_overhead_1") is not None:
+        o = result["ddp_overhead_1"]
+        tail.append(
+            f"torchrun N=1 is {abs(o):.1%} {'slower' if o >= 0 else 'faster'} than plain "
+            "(DDP wrapper and process group; gloo on CPU, NCCL on GPU)."
+        )
+    if result.get("meets_target_2") is not None:
+        tail.append(
+            f"Target ≥ {result['target_efficiency_2']:.0%} at N=2: "
+            f"{'met' if result['meets_target_2'] else 'not met'}."
+        )
+    if result.get("note"):
+        tail.append(result["note"])
+    return head + "\n".join(rows) + "\n\n" + " ".join(tail) + "\n"
+
+
+# ------------------------------------------------------------------------------ running
+@dataclasses.dataclass(frozen=True)
+class ScalingOptions:
+    """What :func:`run_scaling` measures (see the module docstring for each field)."""
+
+    task: str = "stack"
+    network: str = "hpga_u"
+    preset: str | None = None
+    nprocs: tuple[int, ...] = (1, 2)
+    batch_per_proc: int = 256
+    steps: int = 500
+    log_every: int = 10
+    scaling: str = "weak"
+    device: str = "auto"
+    backend: str = "auto"
+    data_path: str | None = None
+    work_dir: str = "runs/ddp"
+    extra: tuple[str, ...] = ()
+    plain: bool = True
+    seed: int = 0
+
+    @property
+    def preset_name(self) -> str:
+        return self.preset or f"{self.task}_{self.network}"
+
+
+def _child_env(threads: int | None) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if k not in _DIST_ENV}
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
+    return env
+
+
+def _extra_cpu_threads(extra: Sequence[str]) -> int | None:
+    """A ``--cpu_threads=K`` among the pass-through flags (the last one wins, as in the CLI)."""
+    val = None
+    for a in extra:
+        if a.startswith("--cpu_threads="):
+            val = int(a.split("=", 1)[1])
+    return val
+
+
+def train_command(
+    opts: ScalingOptions,
+    n: int | None,
+    global_batch: int,
+    out_dir: pathlib.Path,
+    threads: int | None,
+) -> list[str]:
+    """argv of one run: torchrun with ``n`` processes, or the plain trainer when ``n`` is None."""
+    spe = steps_per_epoch(opts.steps)
+    launcher = (
+        [sys.executable, "-m", "hpga_fast.train"]
+        if n is None
+        else [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--standalone",
+            f"--nproc_per_node={n}",
+            "-m",
+            "hpga_fast.train",
+        ]
+    )
+    flags = [
+        f"--preset={opts.preset_name}",
+        f"--task={opts.task}",
+        f"--network={opts.network}",
+        f"--device={opts.device}",
+        f"--backend={opts.backend}",
+        f"--seed={opts.seed}",
+        f"--out_dir={out_dir}",
+        f"--train.batch_size={global_batch}",
+        f"--train.epochs={opts.steps // spe}",
+        f"--train.max_steps_per_epoch={spe}",
+        f"--train.log_every={opts.log_every}",
+        # Only the last epoch's checkpoint; no exports, evaluations or bars between epochs.
+        f"--train.checkpoint_every={opts.steps // spe}",
+        "--train.export_every=0",
+        "--train.eval_every=0",
+        "--train.progress=false",
+        "--train.tensorboard=false",
+        "--eval.after_training=false",
+    ]
+    if threads is not None:
+        # The trainer pins torch to cpu_threads (default 1) on CPU, which would override
+        # OMP_NUM_THREADS; pass the same count so the recorded threads are the ones used.
+        flags.append(f"--cpu_threads={threads}")
+    if opts.data_path:
+        flags.append(f"--data.path={opts.data_path}")
+    return launcher + flags + list(opts.extra)  # pass-through last: the user's flags win
+
+
+def _tail(path: pathlib.Path, lines: int = 40) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return "(no log)"
+
+
+def run_one(opts: ScalingOptions, label: str, global_batch: int, root: pathlib.Path) -> dict:
+    """Launch one run (``label`` "plain" or the process count), wait, and measure it.
+
+    Raises
+    ------
+    RunFailed
+        On a non-zero exit, missing outputs, or a step count other than ``opts.steps``; the
+        message names the run and ends with the tail of its log.
+    """
+    n = 1 if label == "plain" else int(label)
+    out_dir = root / ("plain" if label == "plain" else f"x{n}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in ("intervals.jsonl", "summary.json", "metrics.jsonl", "checkpoint.pt"):
+        # A previous run's files must not pass for this one's (the trainer would also resume
+        # from a stale checkpoint only with --resume, but the summary check below reads it).
+        (out_dir / stale).unlink(missing_ok=True)
+    threads = threads_for(n, opts.device)
+    cmd = train_command(opts, None if label == "plain" else n, global_batch, out_dir, threads)
+    log_path = out_dir / "train.log"
+    what = "plain run (1 process, no torchrun)" if label == "plain" else f"torchrun N={n}"
+    log.info(
+        "%s: started, global batch %d, %s; log %s",
+        what,
+        global_batch,
+        f"OMP_NUM_THREADS={threads}" if threads is not None else "threads untouched",
+        log_path,
+    )
+    t0 = time.perf_counter()
+    with open(log_path, "w") as fh:
+        fh.write("$ " + shlex.join(cmd) + "\n")
+        fh.flush()
+        rc = subprocess.run(
+            cmd, env=_child_env(threads), stdout=fh, stderr=subprocess.STDOUT
+        ).returncode
+    wall = time.perf_counter() - t0
+
+    def fail(why: str) -> RunFailed:
+        return RunFailed(f"{what} {why}; log {log_path}, last lines:\n{_tail(log_path)}")
+
+    if rc != 0:
+        raise fail(f"failed with exit code {rc}")
+    intervals, summary_path = out_dir / "intervals.jsonl", out_dir / "summary.json"
+    if not intervals.exists() or not summary_path.exists():
+        raise fail("exited 0 but wrote no intervals.jsonl / summary.json")
+    summary = json.loads(summary_path.read_text())
+    if summary.get("steps") != opts.steps:
+        raise fail(
+            f"made {summary.get('steps')} steps, not {opts.steps}: the dataset holds fewer than "
+            f"{steps_per_epoch(opts.steps)} global batches of {global_batch}"
+        )
+    ws = 1 if label == "plain" else n
+    if summary.get("world_size") != ws:
+        raise fail(f"reports world_size {summary.get('world_size')}, expected {ws}")
+    records = read_intervals(intervals)
+    try:
+        rate = steady_rate(records)
+    except ValueError as exc:
+        raise fail(str(exc)) from None
+    extra_threads = _extra_cpu_threads(opts.extra)
+    entry = {
+        "world_size": ws,
+        "launcher": "plain" if label == "plain" else "torchrun",
+        "global_batch": global_batch,
+        "batch_per_proc": global_batch // ws,
+        "samples_per_s": rate["samples_per_s"],
+        "ms_per_step": rate["ms_per_step"],
+        "steady_intervals": rate["intervals"],
+        "warmup_intervals": rate["discarded"],
+        "curve": loss_curve(records),
+        "omp_threads": threads,
+        "cpu_threads": extra_threads if extra_threads is not None else threads,
+        "wall_s": wall,
+        "met_s": summary.get("met_s"),
+        "cuda_device": summary.get("cuda_device"),
+        "out_dir": str(out_dir),
+        # "python" for the interpreter's path: the JSON is committed, the log has the full argv.
+        "command": shlex.join(["python", *cmd[1:]]),
+    }
+    log.info(
+        "%s: done in %.0f s: %.0f samples/s, %.1f ms/step (median of %d intervals)",
+        what,
+        wall,
+        entry["samples_per_s"],
+        entry["ms_per_step"],
+        rate["intervals"],
+    )
+    return entry
+
+
+def run_scaling(opts: ScalingOptions, command: str) -> dict:
+    """Run the plain baseline and every N of ``opts.nprocs``; return the result document.
+
+    Raises
+    ------
+    ValueError
+        On bad options (see :func:`global_batches`, :func:`check_devices`,
+        :func:`steps_per_epoch`).
+    RunFailed
+        When a run fails.
+    """
+    device = check_devices(opts.nprocs, opts.device)
+    opts = dataclasses.replace(opts, device=device)
+    batches = global_batches(opts.nprocs, opts.batch_per_proc, opts.scaling)
+    spe = steps_per_epoch(opts.steps)
+    if opts.log_every < 1:
+        raise ValueError(f"--log-every must be >= 1, got {opts.log_every}")
+    ncpu = os.cpu_count() or 1
+    if device == "cpu":
+        log.warning(
+            "CPU: the processes share this host's %d cores (each gets max(1, %d // N) threads), "
+            "so these numbers show gloo/DDP overhead and core contention, not GPU scaling%s",
+            ncpu,
+            ncpu,
+            f"; N={max(opts.nprocs)} oversubscribes the cores" if max(opts.nprocs) > ncpu else "",
+        )
+    root = pathlib.Path(opts.work_dir).resolve() / f"{opts.preset_name}-{opts.scaling}"
+    labels = (["plain"] if opts.plain else []) + [str(n) for n in opts.nprocs]
+    runs = {}
+    for label in labels:
+        gb = batches[1] if label == "plain" else batches[int(label)]
+        runs[label] = run_one(opts, label, gb, root)
+    cuda = next((r["cuda_device"] for r in runs.values() if r.get("cuda_device")), None)
+    note = (
+        "Weak scaling: each N trains a different global batch (N × rows/process), so the loss "
+        "curves agree in trend, not point by point."
+        if opts.scaling == "weak"
+        else "Strong scaling: one global batch for every N, so by the DDP design the curves "
+        "agree to float rounding (dropout aside)."
+    )
+    meta = {
+        "card": "cpu" if device == "cpu" else card_name(),
+        "device_name": cuda or (f"cpu ({ncpu} cores)" if device == "cpu" else card_name()),
+        "torch": torch.__version__,
+        "command": command,
+        "task": opts.task,
+        "network": opts.network,
+        "preset": opts.preset_name,
+        "device": device,
+        "backend": opts.backend,
+        "scaling": opts.scaling,
+        "steps": opts.steps,
+        "steps_per_epoch": spe,
+        "epochs": opts.steps // spe,
+        "log_every": opts.log_every,
+        "batch_per_proc": opts.batch_per_proc,
+        "cpu_count": ncpu,
+        "extra": list(opts.extra),
+        "steady": "median over the log intervals after epoch 1 (warm-up discarded)",
+        "note": note,
+    }
+    return build_result(meta, runs)
+
+
+# ------------------------------------------------------------------------------ CLI
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m hpga_fast.profile ddp",
+        description="data-parallel (torchrun/DDP) scaling: samples/s, efficiency, loss curves",
+    )
+    p.add_argument("--task", default="stack")
+    p.add_argument("--network", default="hpga_u")
+    p.add_argument("--preset", default=None, help="configs/NAME.yaml (default <task>_<network>)")
+    p.add_argument("--nprocs", default="1,2", help="comma list of process counts (1 is added)")
+    p.add_argument("--batch-per-proc", type=int, default=256)
+    p.add_argument("--steps", type=int, default=500, help="optimisation steps of every run")
+    p.add_argument("--log-every", type=int, default=10, help="steps per logged interval")
+    p.add_argument("--scaling", default="weak", choices=["weak", "strong"])
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--backend", default="auto", choices=["auto", "reference", "compile", "triton"])
+    p.add_argument("--data.path", dest="data_path", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--work-dir", default="runs/ddp", help="run folders (logs, intervals)")
+    p.add_argument("--no-plain", dest="plain", action="store_false", help="skip the plain run")
+    p.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        help="trainer flags passed through to every run, e.g. --extra='--train.lr=1e-4'",
+    )
+    p.add_argument("--out", default=None, help="json (default results/ddp-<card>-x<maxN>.json)")
+    p.add_argument("--readme", default=str(PROFILING / "README.md"))
+    p.add_argument("--no-readme", action="store_true")
+    return p
+
+
+def options_from_args(args: argparse.Namespace) -> ScalingOptions:
+    """:class:`ScalingOptions` from parsed flags (validates ``--nprocs``)."""
+    return ScalingOptions(
+        task=args.task,
+        network=args.network,
+        preset=args.preset,
+        nprocs=parse_nprocs(args.nprocs),
+        batch_per_proc=args.batch_per_proc,
+        steps=args.steps,
+        log_every=args.log_every,
+        scaling=args.scaling,
+        device=args.device,
+        backend=args.backend,
+        data_path=args.data_path,
+        work_dir=args.work_dir,
+        extra=tuple(a for s in args.extra for a in shlex.split(s)),
+        plain=args.plain,
+        seed=args.seed,
+    )
+
+
+def main(argv: list[str]) -> int:
+    """``python -m hpga_fast.profile ddp`` (``argv``: the flags after ``ddp``)."""
+    args = _parser().parse_args(argv)
+    command = "python -m hpga_fast.profile " + shlex.join(["ddp", *argv])
+    try:
+        opts = options_from_args(args)
+        result = run_scaling(opts, command)
+    except (ValueError, RunFailed) as exc:
+        log.error("%s", exc)
+        return 2
+    default = RESULTS / f"ddp-{result['card']}-x{max(opts.nprocs)}.json"
+    out = pathlib.Path(args.out) if args.out else default
+    atomic_write(out, json.dumps(result, indent=1))
+    md = markdown(result)
+    log.info("wrote %s\n%s", out, md)
+    if not args.no_readme:
+        update_readme_section(
+            f"ddp-{result['card']}-x{max(opts.nprocs)}", md, pathlib.Path(args.readme)
+        )
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    raise SystemExit(main(sys.argv[1:]))
