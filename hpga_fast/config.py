@@ -245,6 +245,9 @@ class DiffusionConfig:
     # Lift after a few epochs); paper presets use DDPM with all 100 steps.
     sampler: str = "ddpm"
     num_inference_steps: int = 20
+    # Timesteps of a chain shorter than K_max: "leading" (t = i·⌊K_max/n⌋, Chi et al.'s default)
+    # or "trailing" (starts at K_max − 1; see NoiseSchedule.inference_timesteps).
+    timestep_spacing: str = "leading"
     eta: float = 0.25  # η: decoder MSE only on the last η fraction of the denoising steps
     # Which end of the chain "k ≥ K_thresh" refers to. "denoised" (default): k counts reverse
     # (inference) steps, k = K_max − 1 − t, so the mask keeps the ⌊η·K_max⌋ least-noisy
@@ -278,6 +281,12 @@ class DiffusionConfig:
             f"{p}.num_inference_steps",
             self.num_inference_steps,
             f"in [1, num_train_steps={self.num_train_steps}]",
+        )
+        _check(
+            self.timestep_spacing in ("leading", "trailing"),
+            f"{p}.timestep_spacing",
+            self.timestep_spacing,
+            "'leading' or 'trailing'",
         )
         _check(0.0 <= self.eta <= 1.0, f"{p}.eta", self.eta, "in [0, 1]")
         _check(

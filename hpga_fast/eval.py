@@ -5,7 +5,8 @@
 ``DIR`` is an export folder (``config.yaml``, ``policy.json``, safetensors shards) or a run folder
 holding ``export/``. Other flags: ``--workers=N`` (rollout processes), ``--seed0=S`` (first
 rollout seed offset; rollout seeds are disjoint from demo seeds), ``--max_steps=T`` (default: the
-task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps), ``--task=NAME`` (override).
+task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps),
+``--spacing=leading|trailing`` (timesteps of a short chain), ``--task=NAME`` (override).
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
@@ -56,6 +57,7 @@ class RolloutPolicy:
         steps: int | None = None,
         threads: int | None = 1,
         seed: int = 0,
+        spacing: str | None = None,
     ) -> None:
         from hpga_fast.policy.export import load_policy
 
@@ -64,7 +66,7 @@ class RolloutPolicy:
             torch.set_num_threads(threads)
         self.policy = load_policy(export_dir, device)
         self.device = torch.device(device)
-        self.sampler, self.steps = sampler, steps
+        self.sampler, self.steps, self.spacing = sampler, steps, spacing
         self.h_o = self.policy.h_o
         self.seed = seed
         self.gen = torch.Generator(device=self.device).manual_seed(seed)
@@ -92,6 +94,7 @@ class RolloutPolicy:
             generator=self.gen,
             sampler=self.sampler,
             num_inference_steps=self.steps,
+            spacing=self.spacing,
         )
         s, e = out["start"], out["end"]
         pos = out["action_pos"][0, s:e].double().cpu().numpy()
@@ -109,9 +112,17 @@ class PolicyFactory:
     sampler: str | None = None
     steps: int | None = None
     threads: int | None = 1
+    spacing: str | None = None
 
     def __call__(self) -> RolloutPolicy:
-        return RolloutPolicy(self.export_dir, self.device, self.sampler, self.steps, self.threads)
+        return RolloutPolicy(
+            self.export_dir,
+            self.device,
+            self.sampler,
+            self.steps,
+            self.threads,
+            spacing=self.spacing,
+        )
 
 
 def run_rollouts(
@@ -124,6 +135,7 @@ def run_rollouts(
     sampler: str | None = None,
     steps: int | None = None,
     task: str | None = None,
+    spacing: str | None = None,
 ) -> dict:
     """Roll the exported policy out; returns the evaluate() result plus provenance and timing."""
     import yaml
@@ -136,7 +148,9 @@ def run_rollouts(
         cfg = from_dict(yaml.safe_load((export_dir / "config.yaml").read_text()))
     ev = cfg.eval
     n = rollouts or ev.rollouts
-    factory = PolicyFactory(str(export_dir), "cpu", sampler, steps)
+    if spacing is not None and spacing not in ("leading", "trailing"):
+        raise ValueError(f"spacing must be 'leading' or 'trailing', got {spacing!r}")
+    factory = PolicyFactory(str(export_dir), "cpu", sampler, steps, spacing=spacing)
     t0 = time.perf_counter()
     log.info("evaluating %s: %d rollouts on %s", export_dir, n, task or cfg.task)
     res = evaluate(
@@ -157,6 +171,7 @@ def run_rollouts(
         "epoch": meta.get("epoch"),
         "sampler": sampler or cfg.diffusion.sampler,
         "inference_steps": steps or cfg.diffusion.num_inference_steps,
+        "timestep_spacing": spacing or cfg.diffusion.timestep_spacing,
     }
     log.info("success rate %.3f over %d rollouts (%.1f s)", res["success_rate"], n, res["wall_s"])
     return _jsonable(res)
@@ -194,6 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         "sampler",
         "steps",
         "task",
+        "spacing",
     }
     args: dict[str, Any] = {}
     for a in argv:
@@ -217,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         sampler=args.get("sampler"),
         steps=args.get("steps"),
         task=args.get("task"),
+        spacing=args.get("spacing"),
     )
     text = json.dumps(res, indent=2)
     if "out" in args:

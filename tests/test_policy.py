@@ -182,6 +182,43 @@ def test_schedule_forward_inverse_and_oracle_sampling():
         s.inference_timesteps(101, "ddim")
 
 
+@pytest.mark.parametrize("n", [1, 7, 10, 16, 20, 99, 100])
+@pytest.mark.parametrize("method", ["ddim", "ddpm"])
+def test_trailing_spacing(n, method):
+    s = NoiseSchedule(100)
+    ts = s.inference_timesteps(n, method, "trailing")
+    assert len(ts) == len(set(ts)) == n
+    assert ts[0] == 99 and ts == sorted(ts, reverse=True) and ts[-1] >= 0
+    lead = s.inference_timesteps(n, method, "leading")
+    assert len(lead) == n and lead[-1] == 0
+    if n == 100:
+        assert ts == lead == list(range(99, -1, -1))
+    else:
+        assert lead[0] < 99  # the leading chain starts short of K_max − 1
+    x0 = torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(n))
+
+    def oracle(x, tt):
+        a = s.alpha_bars[tt].float().view(-1, 1, 1)
+        return (x - a.sqrt() * x0) / (1 - a).sqrt()
+
+    out = s.sample(
+        oracle,
+        tuple(x0.shape),
+        "cpu",
+        torch.float32,
+        method,
+        n,
+        torch.Generator().manual_seed(1),
+        spacing="trailing",
+    )
+    assert torch.allclose(out, x0.clamp(-1, 1), atol=1e-4)
+
+
+def test_bad_spacing_is_rejected():
+    with pytest.raises(ValueError, match="'middle'"):
+        NoiseSchedule(100).inference_timesteps(10, "ddim", "middle")
+
+
 def test_ema_decay_schedule():
     m = torch.nn.Linear(2, 2)
     ema = EMA(m, power=0.75, max_value=0.9999)

@@ -316,6 +316,7 @@ class DiffusionPolicy(nn.Module):
         generator: torch.Generator | None = None,
         sampler: str | None = None,
         num_inference_steps: int | None = None,
+        spacing: str | None = None,
     ) -> dict[str, torch.Tensor]:
         """Sample an action chunk.
 
@@ -323,7 +324,8 @@ class DiffusionPolicy(nn.Module):
         ----------
         obs : dict ``eef_pos (B, H_o, 3), eef_quat (B, H_o, 4), gripper (B, H_o, g),
             obj_pos (B, H_o, n, 3), obj_quat (B, H_o, n, 4), scalars (B, H_o, m)`` (env units).
-        sampler, num_inference_steps : optional overrides of ``cfg.diffusion``.
+        sampler, num_inference_steps, spacing : optional overrides of ``cfg.diffusion``
+            (``spacing`` overrides ``timestep_spacing``).
 
         Returns
         -------
@@ -335,6 +337,7 @@ class DiffusionPolicy(nn.Module):
         dcfg = self.cfg.diffusion
         method = sampler or dcfg.sampler
         steps = num_inference_steps or dcfg.num_inference_steps
+        spacing = spacing or dcfg.timestep_spacing
         nobs = {k: obs[k] for k in OBS_KEYS}
         nobs = self.normalizer.normalize_dict(nobs)
         cond = self._encode_obs(nobs)
@@ -359,7 +362,9 @@ class DiffusionPolicy(nn.Module):
                 return torch.where(mask, x, const)
 
         with ops.frozen_weights():  # the same weights serve every denoising step
-            x0 = self.schedule.sample(eps_fn, shape, dev, dt, method, steps, generator, project)
+            x0 = self.schedule.sample(
+                eps_fn, shape, dev, dt, method, steps, generator, project, spacing
+            )
         if self.network in FLAT:
             out = tk.unflat_action(x0)
             out = {k: self.normalizer.unnormalize(k, v) for k, v in out.items()}

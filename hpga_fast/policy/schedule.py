@@ -113,20 +113,31 @@ class NoiseSchedule:
         return (x_t - (1.0 - ab).sqrt() * eps) / ab.sqrt()
 
     # ---------------------------------------------------------------- samplers
-    def inference_timesteps(self, num_inference_steps: int | None, method: str) -> list[int]:
+    def inference_timesteps(
+        self, num_inference_steps: int | None, method: str, spacing: str = "leading"
+    ) -> list[int]:
         """Descending timesteps visited by the sampler.
 
-        DDPM with ``num_inference_steps`` < K_max and DDIM both use evenly strided steps
-        ``t = i · (K_max // n)`` for i = n−1 .. 0 (the "leading" spacing).
+        ``spacing="leading"`` (the default; Chi et al.'s and diffusers' DDIM default): evenly
+        strided ``t = i · (K_max // n)`` for i = n−1 .. 0, so the chain starts at
+        ``(n−1)·(K_max // n)`` (90 for n = 16), where ᾱ_t is not yet ≈ 0 although the sampler
+        starts from pure noise. ``"trailing"``: ``t = round(K_max − i·K_max/n) − 1`` for
+        i = 0 .. n−1, which starts at K_max − 1 (Lin et al. 2024, "Common diffusion noise
+        schedules and sample steps are flawed"). With n = K_max both give K_max−1 .. 0.
         """
         n = self.num_train_steps if num_inference_steps is None else int(num_inference_steps)
         if not 1 <= n <= self.num_train_steps:
             raise ValueError(
                 f"num_inference_steps must be in [1, {self.num_train_steps}], got {n!r}"
             )
-        if method == "ddpm" and n == self.num_train_steps:
-            return list(range(self.num_train_steps - 1, -1, -1))
-        stride = self.num_train_steps // n
+        if spacing not in ("leading", "trailing"):
+            raise ValueError(f"spacing must be 'leading' or 'trailing', got {spacing!r}")
+        k = self.num_train_steps
+        if n == k:
+            return list(range(k - 1, -1, -1))
+        if spacing == "trailing":
+            return [int(round(k - i * k / n)) - 1 for i in range(n)]
+        stride = k // n
         return [i * stride for i in range(n - 1, -1, -1)]
 
     def _clip(self, x0: torch.Tensor) -> torch.Tensor:
@@ -189,6 +200,7 @@ class NoiseSchedule:
         num_inference_steps: int | None = None,
         generator: torch.Generator | None = None,
         project=None,
+        spacing: str = "leading",
     ) -> torch.Tensor:
         """Run the reverse process from Gaussian noise.
 
@@ -199,6 +211,8 @@ class NoiseSchedule:
         project : callable x -> x, optional
             Applied to the initial noise and after every step (e.g. to pin components that are
             not diffused to their constant values).
+        spacing : {"leading", "trailing"}
+            Which timesteps a chain of fewer than K_max steps visits (`inference_timesteps`).
 
         Returns
         -------
@@ -207,7 +221,7 @@ class NoiseSchedule:
         x = torch.randn(shape, device=device, dtype=dtype, generator=generator)
         if project is not None:
             x = project(x)
-        ts = self.inference_timesteps(num_inference_steps, method)
+        ts = self.inference_timesteps(num_inference_steps, method, spacing)
         for i, t in enumerate(ts):
             t_prev = ts[i + 1] if i + 1 < len(ts) else -1
             tt = torch.full((shape[0],), t, device=device, dtype=torch.long)
