@@ -65,7 +65,9 @@ extra() {
             2>&1 | tail -15 ;;
     graph_check)
         # --train.cuda_graph against eager on the same short run: losses alike, export consistent
-        for g in false true; do
+        # (GCHECK_EAGER=0: the captured run only, gated on its export check)
+        gs="false true"; [ "${GCHECK_EAGER:-1}" = 0 ] && gs=true
+        for g in $gs; do
             timeout "$(left 10)" python3 -m hpga_fast.train --preset=lift_hpga_u --backend=triton \
                 --device=cuda --train.epochs=4 --train.log_every=34 --train.progress=false \
                 --train.tensorboard=false --eval.after_training=false --train.cuda_graph=$g \
