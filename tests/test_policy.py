@@ -151,6 +151,16 @@ class _Recorder(torch.nn.Module):
 
 
 # ------------------------------------------------------------------------- schedule / EMA
+def _oracle_eps(s: NoiseSchedule, x0: torch.Tensor):
+    """The exact ε of x_t for a known clean sample x0 (B, ...)."""
+
+    def eps(x, tt):
+        a = s.alpha_bars[tt].float().view(-1, *([1] * (x0.dim() - 1)))
+        return (x - a.sqrt() * x0) / (1 - a).sqrt()
+
+    return eps
+
+
 def test_schedule_forward_inverse_and_oracle_sampling():
     s = NoiseSchedule(100, "squaredcos_cap_v2", clip_sample=True)
     ab = s.alpha_bars
@@ -162,13 +172,8 @@ def test_schedule_forward_inverse_and_oracle_sampling():
     assert torch.allclose(s.predict_x0(xt, eps, t), x0, atol=1e-3)
     # An oracle ε network recovers x0 with DDIM (deterministic) and DDPM (last step is exact).
     for method, steps in (("ddim", 10), ("ddpm", 100), ("ddpm", 20)):
-
-        def oracle(x, tt):
-            a = s.alpha_bars[tt].float().view(-1, 1, 1)
-            return (x - a.sqrt() * x0) / (1 - a).sqrt()
-
         out = s.sample(
-            oracle,
+            _oracle_eps(s, x0),
             tuple(x0.shape),
             "cpu",
             torch.float32,
@@ -196,13 +201,8 @@ def test_trailing_spacing(n, method):
     else:
         assert lead[0] < 99  # the leading chain starts short of K_max − 1
     x0 = torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(n))
-
-    def oracle(x, tt):
-        a = s.alpha_bars[tt].float().view(-1, 1, 1)
-        return (x - a.sqrt() * x0) / (1 - a).sqrt()
-
     out = s.sample(
-        oracle,
+        _oracle_eps(s, x0),
         tuple(x0.shape),
         "cpu",
         torch.float32,
