@@ -41,8 +41,8 @@ extra() {
         # every network with the triton and reference backends first (~2 min with
         # HPGA_AUTOTUNE=0), then the compile backend merged into the same file (slow to compile)
         timeout "$l" python3 -m hpga_fast.profile model --task=stack \
-            --networks=unet,hpga_u,transformer,hpga_t,pgatr --backends=triton,reference \
-            ${MODEL_ARGS:---epochs=1} --modes=eager,graph,trace --data.path=data/stack.hdf5 \
+            --networks=${MODEL_NETS:-unet,hpga_u,transformer,hpga_t,pgatr} --backends=${MODEL_BACKENDS:-triton,reference} \
+            ${MODEL_ARGS:---epochs=1} --modes=${MODEL_MODES:-eager,graph,trace} --data.path=data/stack.hdf5 \
             --no-progress --out="$OUT/model-gpu.json" --no-readme 2>&1 | grep -v robosuite | tail -40
         l=$(left 10)
         [ "$l" -gt 60 ] && timeout "$l" python3 -m hpga_fast.profile model --task=stack \
