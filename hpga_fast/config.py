@@ -386,6 +386,9 @@ class EvalConfig:
 
     rollouts: int = 20
     workers: int = 2
+    # episodes a worker runs side by side, with one batched policy call for all of them (the
+    # denoising loop dominates CPU rollouts; a batch of 8 costs ~3x one episode's call)
+    batch: int = 8
     seed0: int = 0  # rollout seeds: envs.rollout.EVAL_SEED_OFFSET + seed0 + i (disjoint from demos)
     max_steps: int | None = None  # None: the task's max_steps
     after_training: bool = True  # one evaluation when training ends (skipped without robosuite)
@@ -393,6 +396,7 @@ class EvalConfig:
     def validate(self, p: str) -> None:
         _check(self.rollouts >= 1, f"{p}.rollouts", self.rollouts, ">= 1")
         _check(self.workers >= 1, f"{p}.workers", self.workers, ">= 1")
+        _check(self.batch >= 1, f"{p}.batch", self.batch, ">= 1")
         _check(self.seed0 >= 0, f"{p}.seed0", self.seed0, ">= 0")
         _check(
             self.max_steps is None or self.max_steps >= 1, f"{p}.max_steps", self.max_steps, ">= 1"

@@ -6,7 +6,9 @@
 holding ``export/``. Other flags: ``--workers=N`` (rollout processes), ``--seed0=S`` (first
 rollout seed offset; rollout seeds are disjoint from demo seeds), ``--max_steps=T`` (default: the
 task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps),
-``--spacing=leading|trailing`` (timesteps of a short chain), ``--task=NAME`` (override).
+``--spacing=leading|trailing`` (timesteps of a short chain), ``--batch=K`` (episodes a worker
+runs side by side with one batched policy call; default ``eval.batch``), ``--task=NAME``
+(override).
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
@@ -85,22 +87,28 @@ class RolloutPolicy:
             for k in _OBS_KEYS
         }
 
-    @torch.no_grad()
     def act(self, obs_history: list[dict]) -> np.ndarray:
+        return self.act_batch([obs_history])[0]
+
+    @torch.no_grad()
+    def act_batch(self, histories: list[list[dict]]) -> list[np.ndarray]:
+        """One denoising run for several episodes: their executable chunks ``(H_a, 7)`` each."""
         from hpga_fast.envs.geometry import pose_to_action
 
+        stacks = [self._stack(h) for h in histories]
+        obs = {k: torch.cat([st[k] for st in stacks]) for k in _OBS_KEYS}
         out = self.policy.predict_action(
-            self._stack(obs_history),
+            obs,
             generator=self.gen,
             sampler=self.sampler,
             num_inference_steps=self.steps,
             spacing=self.spacing,
         )
         s, e = out["start"], out["end"]
-        pos = out["action_pos"][0, s:e].double().cpu().numpy()
-        quat = out["action_quat"][0, s:e].double().cpu().numpy()
-        grip = out["action_grip"][0, s:e].double().cpu().numpy()
-        return pose_to_action(pos, quat, np.clip(grip, -1.0, 1.0))
+        pos = out["action_pos"][:, s:e].double().cpu().numpy()
+        quat = out["action_quat"][:, s:e].double().cpu().numpy()
+        grip = np.clip(out["action_grip"][:, s:e].double().cpu().numpy(), -1.0, 1.0)
+        return [pose_to_action(pos[i], quat[i], grip[i]) for i in range(len(histories))]
 
 
 @dataclass(frozen=True)
@@ -136,6 +144,7 @@ def run_rollouts(
     steps: int | None = None,
     task: str | None = None,
     spacing: str | None = None,
+    batch: int | None = None,
 ) -> dict:
     """Roll the exported policy out; returns the evaluate() result plus provenance and timing."""
     import yaml
@@ -160,6 +169,7 @@ def run_rollouts(
         seed0=ev.seed0 if seed0 is None else seed0,
         workers=workers or ev.workers,
         max_steps=max_steps if max_steps is not None else ev.max_steps,
+        batch=batch or ev.batch,
     )
     res = dict(res)
     res.setdefault("wall_s", time.perf_counter() - t0)
@@ -210,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         "steps",
         "task",
         "spacing",
+        "batch",
     }
     args: dict[str, Any] = {}
     for a in argv:
@@ -234,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         steps=args.get("steps"),
         task=args.get("task"),
         spacing=args.get("spacing"),
+        batch=args.get("batch"),
     )
     text = json.dumps(res, indent=2)
     if "out" in args:

@@ -284,6 +284,63 @@ class HoldPolicy:
         return np.repeat(self.a[None], self.chunk, axis=0)
 
 
+class HoldFirstPolicy:
+    """Stateless: holds the episode's first pose; answers batched calls (records their sizes)."""
+
+    batch_sizes: list[int] = []
+
+    def act(self, history):
+        o = history[0]
+        q = G.quat_multiply(o["eef_quat"], np.array([0, 0, -np.sqrt(0.5), np.sqrt(0.5)]))
+        # a small per-episode drift, so that episodes that get each other's chunks would differ
+        pos = o["eef_pos"] + 0.01 * len(history) / 10
+        return np.repeat(G.pose_to_action(pos, q, -1.0)[0][None], 3, axis=0)
+
+    def act_batch(self, histories):
+        HoldFirstPolicy.batch_sizes.append(len(histories))
+        return [self.act(h) for h in histories]
+
+
+_LAST_EEF: dict[int, np.ndarray] = {}
+
+
+def _record_eef(seed):
+    def wrap(obs):
+        _LAST_EEF[seed] = np.array(obs["eef_pos"])
+        return obs
+
+    return wrap
+
+
+@pytest.mark.sim
+@needs_sim
+def test_rollout_batch_matches_one_at_a_time():
+    from hpga_fast.envs.rollout import evaluate
+
+    kw = dict(n_rollouts=5, seed0=2, workers=1, max_steps=8, progress=False,
+              obs_wrapper=_record_eef)
+    HoldFirstPolicy.batch_sizes = []
+    one = evaluate("lift", HoldFirstPolicy, batch=1, **kw)
+    eef_one = dict(_LAST_EEF)
+    assert HoldFirstPolicy.batch_sizes == []  # batch 1: act() only
+    many = evaluate("lift", HoldFirstPolicy, batch=3, **kw)
+    # every episode ends in the same state as when run alone (its own env, its own chunks)
+    assert sorted(eef_one) == sorted(_LAST_EEF) and len(eef_one) == 5
+    for seed, p in eef_one.items():
+        np.testing.assert_allclose(_LAST_EEF[seed], p, rtol=0, atol=1e-9)
+    # and the episodes differ from each other, so a mix-up would show
+    assert len({tuple(np.round(p, 6)) for p in eef_one.values()}) == 5
+    # groups of 3 and 2 episodes, each queried at steps 0, 3, 6 (chunks of 3, 8 steps)
+    assert HoldFirstPolicy.batch_sizes == [3, 3, 3, 2, 2, 2]
+    assert many["batch"] == 3 and one["batch"] == 1
+    for a, b in zip(one["outcomes"], many["outcomes"]):
+        assert (a["seed"], a["length"], a["success"], a["policy_calls"]) == (
+            b["seed"], b["length"], b["success"], b["policy_calls"]
+        )
+    with pytest.raises(ValueError, match="batch must be positive, got 0"):
+        evaluate("lift", HoldFirstPolicy, batch=0, **kw)
+
+
 @pytest.mark.sim
 @needs_sim
 def test_rollout_evaluate_in_process_and_workers():

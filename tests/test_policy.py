@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -27,6 +28,7 @@ from hpga_fast.policy.tokens import TokenLayout, action_to_tokens, tokens_to_act
 from hpga_fast.train import synthetic_tensors
 
 LAYOUT = TokenLayout(n_obj=2, n_scalars=1)
+_OBS = ("eef_pos", "eef_quat", "gripper", "obj_pos", "obj_quat", "scalars")
 
 
 def _tiny(network: str, **over) -> object:
@@ -387,3 +389,45 @@ def test_safetensors_round_trip(tmp_path: Path, dtype):
     obs = {k: v[:2] for k, v in _batch(2).items() if not k.startswith("action")}
     out = loaded.predict_action(obs, generator=torch.Generator().manual_seed(0))
     assert out["action_pos"].shape == (2, 16, 3)
+
+
+# ------------------------------------------------------------------------- rollout policy
+@pytest.mark.parametrize("network", ["hpga_u", "unet"])
+def test_rollout_policy_act_batch_rows_are_independent(tmp_path: Path, network):
+    from hpga_fast.eval import RolloutPolicy
+
+    cfg = _tiny(network)
+    policy = DiffusionPolicy(cfg, LAYOUT)
+    data = _batch(20)
+    policy.fit_normalizer(data)
+    save_ema_safetensors(
+        policy,
+        tmp_path,
+        config_yaml=cfg.to_yaml(),
+        extra={"layout": {"n_obj": 2, "n_grip": 2, "n_scalars": 1}},
+    )
+    rp = RolloutPolicy(tmp_path, threads=None, sampler="ddpm", steps=3)
+
+    def history(i: int, length: int) -> list[dict]:
+        # per-step observation dicts (extract_obs format) from sample i of the synthetic data
+        return [
+            {k: data[k][i, min(j, data[k].shape[1] - 1)].numpy() for k in _OBS}
+            for j in range(length)
+        ]
+
+    hs = [history(0, 1), history(1, 3), history(2, 2)]
+    rp.gen.manual_seed(7)
+    a = rp.act_batch(hs)
+    assert len(a) == 3
+    for c in a:
+        assert c.shape == (rp.policy.h_a, 7) and np.isfinite(c).all()
+    # changing the last episode's observations leaves the other rows as they were (same noise)
+    rp.gen.manual_seed(7)
+    b = rp.act_batch(hs[:2] + [history(5, 2)])
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert not np.allclose(a[2], b[2])
+    # act() is a batch of one
+    rp.gen.manual_seed(3)
+    single = rp.act(hs[1])
+    assert single.shape == (rp.policy.h_a, 7) and np.isfinite(single).all()

@@ -13,7 +13,11 @@ when the chunk is used up. ``obs_history`` holds the :func:`extract_obs` dicts o
 far, the current one last (after ``obs_wrapper``, if any).
 
 Workers use the ``spawn`` start method (safe with torch and MuJoCo); ``workers=1`` runs in this
-process. Each worker builds its env and policy once and reuses them across its episodes.
+process. Each worker builds its envs and policy once and reuses them across its episodes.
+``batch=k`` runs up to k episodes of a worker side by side (one env each) and, for a policy
+with ``act_batch(histories: list[list[dict]]) -> list[np.ndarray]``, asks it once for every
+episode whose chunk is used up (such a policy must not keep per-episode state: ``reset()`` is
+called once per group).
 """
 
 from __future__ import annotations
@@ -55,60 +59,110 @@ def _init_worker(task: str, policy_factory: Callable, env_seed: int, env_kw: dic
                  n_threads: int | None) -> None:
     _W.clear()
     _W["task"] = task
-    _W["env"] = make_env(task, env_seed, **env_kw)
+    _W["envs"] = [make_env(task, env_seed, **env_kw)]
+    _W["env_seed"], _W["env_kw"] = env_seed, env_kw
     _W["policy"] = policy_factory()
     if n_threads is not None and "torch" in sys.modules:
         # Several workers on few cores: torch's default one-thread-per-core oversubscribes.
         sys.modules["torch"].set_num_threads(n_threads)
 
 
-def _run_one(args) -> dict:
-    seed, max_steps, obs_wrapper = args
-    task, env, policy = _W["task"], _W["env"], _W["policy"]
-    wrapper = _make_wrapper(obs_wrapper, seed)
-    t_pol = t_sim = 0.0
-    t0 = time.perf_counter()
-    raw = reset_env(env, seed)
+def _worker_envs(n: int) -> list:
+    """The worker's first ``n`` envs, built on first use and kept (reset reseeds them)."""
+    envs = _W["envs"]
+    while len(envs) < n:
+        envs.append(make_env(_W["task"], _W["env_seed"] + len(envs), **_W["env_kw"]))
+    return envs[:n]
+
+
+class _Episode:
+    """One seeded episode in progress: its env, observation history and action queue."""
+
+    def __init__(self, task: str, env, seed: int, obs_wrapper) -> None:
+        self.task, self.env, self.seed = task, env, int(seed)
+        self.wrapper = _make_wrapper(obs_wrapper, seed)
+        self.t0 = time.perf_counter()
+        self.t_pol = self.t_sim = 0.0
+        self.success, self.length, self.calls = False, 0, 0
+        self.queue: list[np.ndarray] = []
+        self.history = [self._observe(reset_env(env, seed))]
+
+    def _observe(self, raw) -> dict:
+        o = extract_obs(self.task, raw)
+        return self.wrapper(o) if self.wrapper is not None else o
+
+    def give(self, chunk, seconds: float) -> None:
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if chunk.ndim == 1:
+            chunk = chunk[None]
+        if chunk.ndim != 2 or chunk.shape[1] != 7 or len(chunk) == 0:
+            raise ValueError(f"policy.act must return (n, 7) actions, got {chunk.shape}")
+        self.queue = list(chunk)
+        self.calls += 1
+        self.t_pol += seconds
+
+    def step(self) -> None:
+        ts = time.perf_counter()
+        raw, _, _, _ = self.env.step(self.queue.pop(0))
+        self.length += 1
+        self.success = task_success(self.env)
+        self.t_sim += time.perf_counter() - ts
+        if not self.success:
+            self.history.append(self._observe(raw))
+
+    def result(self) -> dict:
+        return {
+            "seed": self.seed,
+            "success": bool(self.success),
+            "length": int(self.length),
+            "policy_calls": self.calls,
+            "policy_s": self.t_pol,
+            "sim_s": self.t_sim,
+            "episode_s": time.perf_counter() - self.t0,
+        }
+
+
+def _lockstep(seeds: list[int], max_steps: int, obs_wrapper) -> list[dict]:
+    """Run the episodes of ``seeds`` side by side, one env each, until success or max_steps.
+
+    Whenever episodes have used up their action chunks, the policy is asked once for all of
+    them: ``act_batch(histories)`` when there are several, ``act(history)`` for one. A batched
+    call's time is shared evenly among its episodes' ``policy_s``.
+    """
+    task, policy = _W["task"], _W["policy"]
     if hasattr(policy, "reset"):
         policy.reset()
-
-    def observe(raw):
-        o = extract_obs(task, raw)
-        return wrapper(o) if wrapper is not None else o
-
-    history = [observe(raw)]
-    queue: list[np.ndarray] = []
-    success, length, calls = False, 0, 0
-    for _ in range(max_steps):
-        if not queue:
+    envs = _worker_envs(len(seeds))
+    active = [_Episode(task, env, s, obs_wrapper) for env, s in zip(envs, seeds)]
+    done = []
+    while active:
+        need = [e for e in active if not e.queue]
+        if need:
             tp = time.perf_counter()
-            chunk = np.asarray(policy.act(history), dtype=np.float64)
-            t_pol += time.perf_counter() - tp
-            calls += 1
-            if chunk.ndim == 1:
-                chunk = chunk[None]
-            if chunk.ndim != 2 or chunk.shape[1] != 7 or len(chunk) == 0:
-                raise ValueError(f"policy.act must return (n, 7) actions, got {chunk.shape}")
-            queue = list(chunk)
-        a = queue.pop(0)
-        ts = time.perf_counter()
-        raw, _, _, _ = env.step(a)
-        length += 1
-        if task_success(env):
-            success = True
-        t_sim += time.perf_counter() - ts
-        if success:
-            break
-        history.append(observe(raw))
-    return {
-        "seed": int(seed),
-        "success": bool(success),
-        "length": int(length),
-        "policy_calls": calls,
-        "policy_s": t_pol,
-        "sim_s": t_sim,
-        "episode_s": time.perf_counter() - t0,
-    }
+            if len(need) == 1:
+                chunks = [policy.act(need[0].history)]
+            else:
+                chunks = list(policy.act_batch([e.history for e in need]))
+            dt = (time.perf_counter() - tp) / len(need)
+            if len(chunks) != len(need):
+                raise ValueError(
+                    f"act_batch returned {len(chunks)} chunks for {len(need)} histories"
+                )
+            for e, c in zip(need, chunks):
+                e.give(c, dt)
+        for e in active:
+            e.step()
+        done += [e for e in active if e.success or e.length >= max_steps]
+        active = [e for e in active if not (e.success or e.length >= max_steps)]
+    return [e.result() for e in done]
+
+
+def _run_group(args) -> list[dict]:
+    seeds, max_steps, obs_wrapper = args
+    if hasattr(_W["policy"], "act_batch"):
+        return _lockstep(list(seeds), max_steps, obs_wrapper)
+    # a policy without act_batch may keep per-episode state: one episode at a time
+    return [r for s in seeds for r in _lockstep([s], max_steps, obs_wrapper)]
 
 
 def evaluate(
@@ -121,6 +175,7 @@ def evaluate(
     obs_wrapper=None,
     progress: bool = True,
     env_kw: dict | None = None,
+    batch: int = 1,
 ) -> dict:
     """Evaluate a policy on ``n_rollouts`` seeded episodes.
 
@@ -136,6 +191,10 @@ def evaluate(
         with the episode seed), or a picklable ``factory(seed) -> callable(obs) -> obs``.
     progress : show a tqdm bar.
     env_kw : extra keyword arguments for :func:`make_env`.
+    batch : episodes a worker runs side by side (one env each), querying a policy that has
+        ``act_batch`` once for all of them: on a CPU the policy's denoising loop, not the
+        simulator, dominates, and a batch of 8 costs ~3x one episode's call, not 8x. Policies
+        without ``act_batch`` run one episode at a time whatever ``batch`` says.
 
     Returns
     -------
@@ -156,7 +215,11 @@ def evaluate(
     seeds = [base + i for i in range(int(n_rollouts))]
     workers = min(int(workers), len(seeds))
     env_kw = dict(env_kw or {})
-    jobs = [(s, max_steps, obs_wrapper) for s in seeds]
+    if int(batch) <= 0:
+        raise ValueError(f"batch must be positive, got {batch!r}")
+    # at most ceil(n / workers) per group, so that every worker gets work
+    per = max(1, min(int(batch), -(-len(seeds) // workers)))
+    jobs = [(seeds[i : i + per], max_steps, obs_wrapper) for i in range(0, len(seeds), per)]
     t0 = time.perf_counter()
     bar = tqdm(total=len(seeds), desc=f"eval {spec.name}", disable=not progress, leave=False)
     outcomes = []
@@ -164,8 +227,8 @@ def evaluate(
         _init_worker(spec.name, policy_factory, base, env_kw, None)
         try:
             for j in jobs:
-                outcomes.append(_run_one(j))
-                bar.update(1)
+                outcomes += _run_group(j)
+                bar.update(len(j[0]))
                 bar.set_postfix(success=np.mean([o["success"] for o in outcomes]))
         finally:
             _W.clear()
@@ -174,9 +237,9 @@ def evaluate(
         n_threads = max(1, (os.cpu_count() or 1) // workers)
         with ctx.Pool(workers, initializer=_init_worker,
                       initargs=(spec.name, policy_factory, base, env_kw, n_threads)) as pool:
-            for o in pool.imap_unordered(_run_one, jobs):
-                outcomes.append(o)
-                bar.update(1)
+            for group in pool.imap_unordered(_run_group, jobs):
+                outcomes += group
+                bar.update(len(group))
                 bar.set_postfix(success=np.mean([x["success"] for x in outcomes]))
     bar.close()
     wall = time.perf_counter() - t0
@@ -194,6 +257,7 @@ def evaluate(
         "policy_s": float(sum(o["policy_s"] for o in outcomes)),
         "sim_s": float(sum(o["sim_s"] for o in outcomes)),
         "workers": workers,
+        "batch": per,
         "max_steps": max_steps,
     }
     log.info("eval %s: success %.3f over %d rollouts, %.1f s, %.0f env steps/s",
