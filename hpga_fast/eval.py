@@ -151,14 +151,15 @@ def run_rollouts(
 
     from hpga_fast.config import from_dict
     from hpga_fast.envs.rollout import evaluate
+    from hpga_fast.policy.schedule import check_spacing
 
     export_dir = resolve_export_dir(export_dir)
     if cfg is None:
         cfg = from_dict(yaml.safe_load((export_dir / "config.yaml").read_text()))
     ev = cfg.eval
     n = rollouts or ev.rollouts
-    if spacing is not None and spacing not in ("leading", "trailing"):
-        raise ValueError(f"spacing must be 'leading' or 'trailing', got {spacing!r}")
+    if spacing is not None:
+        check_spacing(spacing)  # before the workers start, not inside each of them
     factory = PolicyFactory(str(export_dir), "cpu", sampler, steps, spacing=spacing)
     t0 = time.perf_counter()
     log.info("evaluating %s: %d rollouts on %s", export_dir, n, task or cfg.task)

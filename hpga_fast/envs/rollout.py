@@ -150,10 +150,11 @@ def _lockstep(seeds: list[int], max_steps: int, obs_wrapper) -> list[dict]:
                 )
             for e, c in zip(need, chunks):
                 e.give(c, dt)
+        running = []
         for e in active:
             e.step()
-        done += [e for e in active if e.success or e.length >= max_steps]
-        active = [e for e in active if not (e.success or e.length >= max_steps)]
+            (done if e.success or e.length >= max_steps else running).append(e)
+        active = running
     return [e.result() for e in done]
 
 

@@ -42,6 +42,16 @@ def linear_betas(num_steps: int, beta_start: float = 1e-4, beta_end: float = 0.0
     return torch.linspace(beta_start, beta_end, num_steps, dtype=torch.float64)
 
 
+SPACINGS = ("leading", "trailing")  # see NoiseSchedule.inference_timesteps
+
+
+def check_spacing(spacing: str) -> str:
+    """``spacing`` if it names a timestep spacing, else a ValueError quoting it."""
+    if spacing not in SPACINGS:
+        raise ValueError(f"spacing must be 'leading' or 'trailing', got {spacing!r}")
+    return spacing
+
+
 class NoiseSchedule:
     """Forward process and reverse samplers for ε-prediction diffusion.
 
@@ -130,8 +140,7 @@ class NoiseSchedule:
             raise ValueError(
                 f"num_inference_steps must be in [1, {self.num_train_steps}], got {n!r}"
             )
-        if spacing not in ("leading", "trailing"):
-            raise ValueError(f"spacing must be 'leading' or 'trailing', got {spacing!r}")
+        check_spacing(spacing)
         k = self.num_train_steps
         if n == k:
             return list(range(k - 1, -1, -1))
