@@ -321,6 +321,10 @@ class TrainConfig:
     # (hpga_fast.graphstep): ~2.8x faster hPGA-U steps on an H100. Needs CUDA, no compile, one
     # process; sets diffusion.decode_masked_only=false (same loss, fixed shapes).
     cuda_graph: bool = False
+    # fp32 math of matmuls, convolutions and the Triton GEMMs (hpga_fast.ops.set_fp32_precision):
+    # "torch" keeps torch's defaults (cuDNN convs in TF32, matmuls exact), "tf32" or "ieee" the
+    # same for all of them (fair timings across networks).
+    fp32_precision: str = "torch"
     log_every: int = 50  # optimisation steps between log lines
     checkpoint_every: int = 1  # epochs; the last epoch is always saved
     eval_every: int = 0  # epochs; 0: evaluate only after training (see eval.after_training)
@@ -360,6 +364,12 @@ class TrainConfig:
             f"{p}.cuda_graph",
             self.cuda_graph,
             f"false when {p}.compile is true (choose one)",
+        )
+        _check(
+            self.fp32_precision in ("torch", "tf32", "ieee"),
+            f"{p}.fp32_precision",
+            self.fp32_precision,
+            "'torch', 'tf32' or 'ieee'",
         )
         _check(self.log_every >= 1, f"{p}.log_every", self.log_every, ">= 1")
         _check(self.checkpoint_every >= 1, f"{p}.checkpoint_every", self.checkpoint_every, ">= 1")

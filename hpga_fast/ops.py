@@ -181,6 +181,32 @@ def frozen_weights():
         yield
 
 
+# How fp32 matmuls and convolutions run. A profile or a training run sets one mode for every
+# network alike: torch's own defaults are mixed (cuDNN convolutions in TF32, matmuls exact), which
+# would give a convolutional U-Net tensor cores while the P-GATr GEMMs ran in exact fp32.
+FP32_PRECISIONS = ("torch", "tf32", "ieee")
+
+
+def set_fp32_precision(mode: str) -> None:
+    """Set the fp32 math of torch matmuls, cuDNN convolutions and the Triton GEMMs together.
+
+    Parameters
+    ----------
+    mode : {"torch", "tf32", "ieee"}
+        ``"torch"`` leaves torch's settings as they are (by default: cuDNN convolutions in TF32,
+        matmuls and the Triton equi-linear / bilinear GEMMs in exact fp32); ``"tf32"`` uses TF32
+        tensor cores for all three; ``"ieee"`` exact fp32 for all three. The Triton attention
+        kernel dots fp32 inputs in exact fp32 in every mode. bf16 inputs are not affected.
+    """
+    if mode not in FP32_PRECISIONS:
+        raise ValueError(f"fp32 precision must be one of {FP32_PRECISIONS}, got {mode!r}")
+    if mode == "torch":
+        return
+    on = mode == "tf32"
+    torch.backends.cuda.matmul.allow_tf32 = on  # the Triton GEMMs follow this flag
+    torch.backends.cudnn.allow_tf32 = on
+
+
 # Elementwise sign flips and gathers are not kernels: every backend uses the torch versions.
 dual = _F.dual
 reverse = _F.reverse
@@ -192,6 +218,7 @@ __all__ = [
     "BACKENDS",
     "BackendUnavailable",
     "backend",
+    "FP32_PRECISIONS",
     "dual",
     "equi_layer_norm",
     "equi_linear",
@@ -210,5 +237,6 @@ __all__ = [
     "reverse",
     "sandwich",
     "set_backend",
+    "set_fp32_precision",
     "triton_status",
 ]

@@ -76,6 +76,7 @@ from typing import Any
 
 import torch
 
+from hpga_fast.ops import FP32_PRECISIONS
 from hpga_fast.profile import PROFILING, atomic_write, card_name, update_readme_section
 
 __all__ = [
@@ -285,7 +286,7 @@ class ModelOptions:
     max_steps: int = 0  # 0: full epochs
     preset: str | None = None  # None: configs/<task>_<network>.yaml
     overrides: tuple[str, ...] = ()  # dotted config flags, e.g. --data.path=...
-    tf32: bool = False
+    precision: str = "tf32"  # hpga_fast.ops.set_fp32_precision: same fp32 math for every network
     split: bool = True
 
 
@@ -778,9 +779,7 @@ def run_model(
     for m in opts.modes:
         if m not in MODES:
             raise ValueError(f"unknown mode {m!r}; choose from {list(MODES)}")
-    if torch.cuda.is_available():
-        torch.backends.cuda.matmul.allow_tf32 = opts.tf32
-        torch.backends.cudnn.allow_tf32 = opts.tf32 or torch.backends.cudnn.allow_tf32
+    ops.set_fp32_precision(opts.precision)
     from hpga_fast.train import load_training_tensors
 
     data, layout = load_training_tensors(build_config(opts, opts.networks[0]))
@@ -847,7 +846,8 @@ def _model_doc(
         "samples": n_samples,
         "epochs": opts.epochs,
         "modes": list(opts.modes),
-        "tf32": opts.tf32,
+        "precision": opts.precision,
+        "tf32": torch.backends.cuda.matmul.allow_tf32 and torch.backends.cudnn.allow_tf32,
         "key_format": "<network>@<backend>[+<mode>]; backend 'none' = no P-GATr parts",
         # settings that change what the numbers mean (autotuning, the fold cache, the backend)
         "env": {k: os.environ[k] for k in _ENV_KEYS if k in os.environ},
@@ -872,12 +872,25 @@ def _f(x: float | None, fmt: str = "{:.2f}") -> str:
     return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
 
 
+_PRECISION_TEXT = {
+    "tf32": "TF32 for every network (torch matmuls, cuDNN convolutions, Triton GEMMs)",
+    "ieee": "exact fp32 for every network (TF32 off in torch, cuDNN and the Triton GEMMs)",
+    "torch": "torch defaults (cuDNN convolutions in TF32; matmuls and Triton GEMMs exact fp32)",
+}
+
+
+def _precision_text(result: dict) -> str:
+    # results written before --precision existed carry only the tf32 flag
+    mode = result.get("precision") or ("tf32" if result.get("tf32") else "torch")
+    return _PRECISION_TEXT[mode]
+
+
 def model_markdown(result: dict) -> str:
     """The ``model`` result as markdown: one row per entry, then the ratios against the paper."""
     head = (
         f"Card: {result['device_name']} · torch {result['torch']} · triton {result['triton']} · "
         f"task {result['task']} ({result['samples']} samples) · "
-        f"{'TF32 on (matmul + cuDNN)' if result['tf32'] else 'torch defaults (TF32 matmul off)'}"
+        f"{_precision_text(result)}"
         f" · modes {', '.join(result['modes'])}\n"
         f"Command: `{result['command']}`"
         + "".join(f" · {k}={v}" for k, v in result.get("env", {}).items())
@@ -1253,9 +1266,15 @@ def _model_parser() -> argparse.ArgumentParser:
         "--no-split", dest="split", action="store_false", help="eager without the split hooks"
     )
     p.add_argument(
-        "--tf32",
-        action="store_true",
-        help="TF32 matmuls/convs for every network (default: torch defaults)",
+        "--precision",
+        choices=FP32_PRECISIONS,
+        default="tf32",
+        help="fp32 math, the same for every network: tf32 (default) = TF32 matmuls, cuDNN convs "
+        "and Triton GEMMs; ieee = exact fp32 everywhere; torch = torch's mixed defaults "
+        "(cuDNN convs TF32, matmuls exact)",
+    )
+    p.add_argument(
+        "--tf32", dest="precision", action="store_const", const="tf32", help="--precision=tf32"
     )
     p.add_argument(
         "--preset",
@@ -1335,7 +1354,7 @@ def main(argv: list[str]) -> int:
         max_steps=args.max_steps,
         preset=args.preset,
         overrides=tuple(overrides),
-        tf32=args.tf32,
+        precision=args.precision,
         split=args.split,
     )
     _PROGRESS["on"] = args.progress

@@ -323,6 +323,9 @@ class Trainer:
         if cfg.cpu_threads and self.device.type == "cpu":
             torch.set_num_threads(cfg.cpu_threads)
         _seed_everything(cfg.seed)
+        from hpga_fast.ops import set_fp32_precision
+
+        set_fp32_precision(cfg.train.fp32_precision)
         self.data = {k: v.to(self.device) for k, v in data.items()}
         self.n = int(self.data["eef_pos"].shape[0])
         self.policy = DiffusionPolicy(cfg, layout).to(self.device)

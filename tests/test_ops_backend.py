@@ -52,3 +52,31 @@ def test_compile_backend_matches_reference():
         out = ops.geometric_product(x, y)
     assert torch.allclose(out, ref, atol=1e-5)
 
+
+
+@pytest.fixture
+def restore_tf32_flags():
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    yield
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+
+
+@pytest.mark.parametrize("mode, want", [("tf32", True), ("ieee", False)])
+def test_set_fp32_precision_sets_matmul_and_cudnn_alike(restore_tf32_flags, mode, want):
+    # start from torch's mixed defaults (convs TF32, matmuls exact) and the opposite extreme
+    for start in ((False, True), (not want, not want)):
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = start
+        ops.set_fp32_precision(mode)
+        assert torch.backends.cuda.matmul.allow_tf32 is want
+        assert torch.backends.cudnn.allow_tf32 is want
+
+
+def test_set_fp32_precision_torch_leaves_flags(restore_tf32_flags):
+    torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = False, True
+    ops.set_fp32_precision("torch")
+    assert (torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32) == (False, True)
+
+
+def test_set_fp32_precision_rejects_unknown_mode():
+    with pytest.raises(ValueError, match="'fp16'"):
+        ops.set_fp32_precision("fp16")

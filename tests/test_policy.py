@@ -309,6 +309,9 @@ def test_bad_value_rejected_quoting_it():
         load_config(["--diffusion.eta=1.5"])
     with pytest.raises(ValueError, match="'nope'"):
         load_config(["--preset=nope"])
+    with pytest.raises(ValueError, match="'tf16' for 'train.fp32_precision'"):
+        load_config(["--train.fp32_precision=tf16"])
+    assert load_config(["--train.fp32_precision=ieee"]).train.fp32_precision == "ieee"
 
 
 def test_config_layers_and_types():
