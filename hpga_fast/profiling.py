@@ -1360,6 +1360,12 @@ def main(argv: list[str]) -> int:
     _PROGRESS["on"] = args.progress
     out = pathlib.Path(args.out) if args.out else RESULTS / f"model-{card_name()}.json"
     previous = json.loads(out.read_text()) if args.merge and out.exists() else None
+    if previous is not None:
+        was = previous.get("precision") or ("tf32" if previous.get("tf32") else "torch")
+        if was != opts.precision:
+            log.error("--merge: %s was measured with --precision=%s, this run uses %s; write "
+                      "another --out instead", out, was, opts.precision)
+            return 2
 
     def write_partial(doc: dict) -> None:
         if previous is None:  # a merge target is only rewritten once, complete

@@ -9,7 +9,8 @@
 # If the training timeout hits, the last checkpoint (every 10 epochs) is exported instead and
 # policy.json says which epoch it is. HPGA_AUTOTUNE=0 skips the autotuner (on an H100 it took
 # ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length,
-# TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true).
+# TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true), MODEL_PRECISION the model
+# profile's --precision (tf32 | ieee | torch; default tf32, the same for every network).
 set -u
 if [ "$1" = fetch ]; then
     # scripts/gpu_call.sh fetch TASK NET EPOCH: return an intermediate export of the last run
@@ -43,11 +44,13 @@ extra() {
         timeout "$l" python3 -m hpga_fast.profile model --task=stack \
             --networks=${MODEL_NETS:-unet,hpga_u,transformer,hpga_t,pgatr} --backends=${MODEL_BACKENDS:-triton,reference} \
             ${MODEL_ARGS:---epochs=1} --modes=${MODEL_MODES:-eager,graph,trace} --data.path=data/stack.hdf5 \
-            --no-progress --out="$OUT/model-gpu.json" --no-readme 2>&1 | grep -v robosuite | tail -40
+            --precision=${MODEL_PRECISION:-tf32} \
+            --no-progress --out="$OUT/model-gpu-${MODEL_PRECISION:-tf32}.json" --no-readme 2>&1 | grep -v robosuite | tail -40
         l=$(left 10)
         [ "$l" -gt 60 ] && timeout "$l" python3 -m hpga_fast.profile model --task=stack \
             --networks=hpga_u,hpga_t,pgatr --backends=compile ${MODEL_ARGS:---epochs=1} \
-            --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-gpu.json" \
+            --precision=${MODEL_PRECISION:-tf32} \
+            --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-gpu-${MODEL_PRECISION:-tf32}.json" \
             --no-readme 2>&1 | grep -v robosuite | tail -12 ;;
     ddp1)
         # 1-GPU NCCL run through torchrun against the plain trainer (issue 8 without a multi-GPU host)

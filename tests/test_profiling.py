@@ -111,6 +111,7 @@ def test_model_tiny_writes_schema_split_and_readme(tmp_path):
     for k in ("card", "torch", "triton", "command", "networks", "ratios"):
         assert k in res
     assert res["card"] == "cpu" and "--networks=unet,hpga_u" in res["command"]
+    assert res["precision"] == "tf32"  # the default: same fp32 math for every network
     assert "partial" not in res  # the per-entry partial writes end with the complete document
     nets = res["networks"]
     assert set(nets) == {"unet@none", "hpga_u@reference"}
@@ -190,6 +191,15 @@ def test_model_trace_mode(tmp_path):
 
 def test_model_rejects_unknown_network():
     assert profile_main(["model", *TINY, "--networks=unet,nope", "--no-readme"]) == 2
+
+
+def test_model_merge_refuses_another_precision(tmp_path):
+    out = tmp_path / "model.json"
+    before = json.dumps({"precision": "ieee", "networks": {}})
+    out.write_text(before)
+    rc = profile_main(["model", *TINY, "--networks=unet", "--backends=reference", "--merge",
+                       "--precision=tf32", f"--out={out}", "--no-readme"])
+    assert rc == 2 and out.read_text() == before
 
 
 # ---------------------------------------------------------------------------- convergence
