@@ -4,7 +4,8 @@
 #   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|kernels_suite|graph_check ...]
 # ALSO trains more models after the first; only their small files come back (metrics, summary,
 # check_export); `scripts/gpu_call.sh fetch TASK NET final|EPOCH` returns an export afterwards.
-# carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1).
+# carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1). Everything in $OUT but
+# the safetensors shards comes back packed in small.tar ($OUT returns at most 8 files).
 # A paper-size export in bf16 is ~45 MB and a call returns at most 64 MiB: one model per call.
 # If the training timeout hits, the last checkpoint (every 10 epochs) is exported instead and
 # policy.json says which epoch it is. HPGA_AUTOTUNE=0 skips the autotuner (on an H100 it took
@@ -12,6 +13,16 @@
 # TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true), MODEL_PRECISION the model
 # profile's --precision (tf32 | ieee | torch; default tf32, the same for every network).
 set -u
+pack_out() {
+    # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
+    # (unpack here with: tar xf small.tar)
+    [ -n "${OUT:-}" ] && [ -d "$OUT" ] || return 0
+    (cd "$OUT" && find . -type f ! -name '*.safetensors' ! -name small.tar | sed 's|^\./||' \
+        > /tmp/small.list && [ -s /tmp/small.list ] && tar cf small.tar -T /tmp/small.list \
+        && xargs -d '\n' rm -f < /tmp/small.list)
+    echo "== \$OUT:"; (cd "$OUT" && find . -type f -printf '%s %p\n')
+}
+trap pack_out EXIT
 if [ "$1" = fetch ]; then
     # scripts/gpu_call.sh fetch TASK NET EPOCH: return an intermediate export of the last run
     # (TRAIN_ARGS=--train.export_every=N). Only while the machine is still warm: it keeps the
