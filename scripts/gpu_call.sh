@@ -106,12 +106,22 @@ train_one() {
     local l; l=$(left "${RESERVE_S:-30}")
     [ "$l" -gt 60 ] || { echo "skip training $task $net: ${l}s left"; return; }
     echo "== train $task $net (${l}s left)"
-    timeout "$l" python3 -m hpga_fast.train --preset="${task}_${net}" \
-        --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
-        --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
-        --train.checkpoint_every=10 --train.export_every=$every --data.path="data/${task}.hdf5" \
-        $TRAIN_ARGS 2>&1 | grep -v robosuite | grep -E "epoch [0-9]+/|summary|Error|error|wall" \
-        | tail -8
+    local args=$TRAIN_ARGS
+    for try in 1 2; do
+        timeout "$l" python3 -m hpga_fast.train --preset="${task}_${net}" \
+            --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
+            --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
+            --train.checkpoint_every=10 --train.export_every=$every --data.path="data/${task}.hdf5" \
+            $args 2>&1 | grep -v robosuite | grep -E "epoch [0-9]+/|summary|Error|error|wall" \
+            | tail -8
+        # a captured step that fails does so within the first steps: then train eager instead
+        if [ -f "$run/summary.json" ] || [ -f "$run/checkpoint.pt" ] \
+            || [[ "$args" != *cuda_graph=true* ]]; then break; fi
+        args=${args//--train.cuda_graph=true/}; l=$(left "${RESERVE_S:-30}")
+        [ "$l" -gt 60 ] || break
+        echo "training with --train.cuda_graph=true failed: again eager (${l}s left)"
+        rm -rf "$run"; TRAIN_ARGS=$args  # the later trainings too
+    done
     if [ ! -f "$run/summary.json" ] && [ -f "$run/checkpoint.pt" ]; then
         echo "training did not finish: exporting the last checkpoint"
         python3 -c "from hpga_fast.train import export_checkpoint; export_checkpoint('$run/checkpoint.pt')"
