@@ -1,0 +1,102 @@
+"""scripts/gpu_call.sh, the one-call GPU driver, run here against a stub ``python3``.
+
+The GPU host is rarely available, so its driver's control flow is checked on the CPU: a training
+whose captured step fails is retried eager (and the later trainings skip the capture), and
+``$OUT`` comes back as the safetensors shards plus one ``small.tar`` (a call returns at most 8
+files).
+"""
+
+import os
+import pathlib
+import shutil
+import subprocess
+import tarfile
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+# Stands in for python3 on the GPU host: a training fails when asked for a CUDA graph if
+# FAIL_GRAPH=1, else writes the files a real run leaves; check_export reports ok.
+STUB = r"""#!/usr/bin/env bash
+echo "$*" >> "$CALLS"
+out=""
+for a in "$@"; do case $a in --out_dir=*) out=${a#--out_dir=};; esac; done
+if [[ "$*" == *hpga_fast.train* ]]; then
+    if [[ "$*" == *cuda_graph=true* && "$FAIL_GRAPH" == 1 ]]; then
+        echo "RuntimeError: capture failed"; exit 1
+    fi
+    mkdir -p "$out/export"
+    echo '{}' > "$out/summary.json"; echo '{}' > "$out/metrics.jsonl"
+    echo '{}' > "$out/intervals.jsonl"; echo 'task: x' > "$out/config.yaml"
+    echo '{}' > "$out/export/policy.json"; echo 'task: x' > "$out/export/config.yaml"
+    for i in 1 2 3; do echo w > "$out/export/model-0000$i-of-00003.safetensors"; done
+    echo "epoch 1/1 loss 0.1"
+fi
+[[ "$*" == *check_export* ]] && echo "check_export: max rel diff 1e-6 (ok)"
+exit 0
+"""
+
+
+def _run_call(tmp_path, fail_graph: bool):
+    if shutil.which("bash") is None:
+        pytest.fail("bash is needed to run scripts/gpu_call.sh")
+    work = tmp_path / "repo"
+    (work / "scripts").mkdir(parents=True)
+    shutil.copy(ROOT / "scripts" / "gpu_call.sh", work / "scripts" / "gpu_call.sh")
+    (work / "scripts" / "gpu_env.sh").write_text("")  # the real one prints the card
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    stub = bindir / "python3"
+    stub.write_text(STUB)
+    stub.chmod(0o755)
+    out, calls = tmp_path / "out", tmp_path / "calls.log"
+    out.mkdir()
+    env = dict(
+        os.environ,
+        PATH=f"{bindir}:{os.environ['PATH']}",
+        OUT=str(out),
+        CALLS=str(calls),
+        FAIL_GRAPH="1" if fail_graph else "0",
+        CALL_S="300",
+        ALSO="stack:unet",
+        TRAIN_ARGS="--train.cuda_graph=true --train.fp32_precision=tf32",
+    )
+    res = subprocess.run(
+        ["bash", "scripts/gpu_call.sh", "lift", "hpga_u"],
+        cwd=work, env=env, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stdout + res.stderr
+    trains = [c for c in calls.read_text().splitlines() if "hpga_fast.train" in c]
+    return out, trains, res.stdout
+
+
+def test_failed_capture_is_retried_eager_and_later_trainings_skip_it(tmp_path):
+    out, trains, log = _run_call(tmp_path, fail_graph=True)
+    assert len(trains) == 3, trains  # lift captured (fails), lift eager, stack eager
+    assert "--preset=lift_hpga_u" in trains[0] and "cuda_graph=true" in trains[0]
+    assert "--preset=lift_hpga_u" in trains[1] and "cuda_graph" not in trains[1]
+    assert "--preset=stack_unet" in trains[2] and "cuda_graph" not in trains[2]
+    assert all("--train.fp32_precision=tf32" in t for t in trains)  # other flags are kept
+    assert "again eager" in log
+
+
+def test_working_capture_runs_once_per_model(tmp_path):
+    _, trains, _ = _run_call(tmp_path, fail_graph=False)
+    assert len(trains) == 2 and all("cuda_graph=true" in t for t in trains), trains
+
+
+def test_out_holds_only_shards_and_one_tar(tmp_path):
+    out, _, _ = _run_call(tmp_path, fail_graph=False)
+    files = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    shards = [f for f in files if f.endswith(".safetensors")]
+    assert sorted(set(files) - set(shards)) == ["small.tar"], files
+    # the main model's export comes back whole; the ALSO model's shards stay on the host
+    assert shards == [f"lift_hpga_u/model-0000{i}-of-00003.safetensors" for i in (1, 2, 3)]
+    assert len(files) <= 8
+    with tarfile.open(out / "small.tar") as tar:
+        names = set(tar.getnames())
+    for f in ("summary.json", "metrics.jsonl", "intervals.jsonl", "policy.json", "config.yaml",
+              "check_export.txt"):
+        assert f"lift_hpga_u/{f}" in names, (f, names)
+    assert {"stack_unet/summary.json", "stack_unet/policy.json"} <= names
