@@ -22,6 +22,8 @@ from typing import Any
 
 import yaml
 
+from hpga_fast.ops import FP32_PRECISIONS
+
 __all__ = [
     "NETWORKS",
     "TASKS",
@@ -366,10 +368,10 @@ class TrainConfig:
             f"false when {p}.compile is true (choose one)",
         )
         _check(
-            self.fp32_precision in ("torch", "tf32", "ieee"),
+            self.fp32_precision in FP32_PRECISIONS,
             f"{p}.fp32_precision",
             self.fp32_precision,
-            "'torch', 'tf32' or 'ieee'",
+            "one of " + ", ".join(map(repr, FP32_PRECISIONS)),
         )
         _check(self.log_every >= 1, f"{p}.log_every", self.log_every, ">= 1")
         _check(self.checkpoint_every >= 1, f"{p}.checkpoint_every", self.checkpoint_every, ">= 1")

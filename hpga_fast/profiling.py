@@ -879,10 +879,13 @@ _PRECISION_TEXT = {
 }
 
 
-def _precision_text(result: dict) -> str:
+def _result_precision(result: dict) -> str:
     # results written before --precision existed carry only the tf32 flag
-    mode = result.get("precision") or ("tf32" if result.get("tf32") else "torch")
-    return _PRECISION_TEXT[mode]
+    return result.get("precision") or ("tf32" if result.get("tf32") else "torch")
+
+
+def _precision_text(result: dict) -> str:
+    return _PRECISION_TEXT[_result_precision(result)]
 
 
 def model_markdown(result: dict) -> str:
@@ -1361,7 +1364,7 @@ def main(argv: list[str]) -> int:
     out = pathlib.Path(args.out) if args.out else RESULTS / f"model-{card_name()}.json"
     previous = json.loads(out.read_text()) if args.merge and out.exists() else None
     if previous is not None:
-        was = previous.get("precision") or ("tf32" if previous.get("tf32") else "torch")
+        was = _result_precision(previous)
         if was != opts.precision:
             log.error("--merge: %s was measured with --precision=%s, this run uses %s; write "
                       "another --out instead", out, was, opts.precision)

@@ -42,6 +42,7 @@ import torch
 from hpga_fast import distributed as ddp
 from hpga_fast.config import Config, from_dict, load_config
 from hpga_fast.graphstep import CapturedStep, capturable_adamw
+from hpga_fast.ops import set_fp32_precision
 from hpga_fast.policy.ema import EMA
 from hpga_fast.policy.export import load_ema_safetensors, save_ema_safetensors
 from hpga_fast.policy.normalizer import ACTION_KEYS, OBS_KEYS
@@ -323,8 +324,6 @@ class Trainer:
         if cfg.cpu_threads and self.device.type == "cpu":
             torch.set_num_threads(cfg.cpu_threads)
         _seed_everything(cfg.seed)
-        from hpga_fast.ops import set_fp32_precision
-
         set_fp32_precision(cfg.train.fp32_precision)
         self.data = {k: v.to(self.device) for k, v in data.items()}
         self.n = int(self.data["eef_pos"].shape[0])

@@ -163,6 +163,14 @@ def _oracle_eps(s: NoiseSchedule, x0: torch.Tensor):
     return eps
 
 
+def _oracle_sample(s, x0, method, steps, seed, **kw):
+    """Sample with the oracle ε network of ``x0`` (CPU, fp32, seeded)."""
+    gen = torch.Generator().manual_seed(seed)
+    return s.sample(
+        _oracle_eps(s, x0), tuple(x0.shape), "cpu", torch.float32, method, steps, gen, **kw
+    )
+
+
 def test_schedule_forward_inverse_and_oracle_sampling():
     s = NoiseSchedule(100, "squaredcos_cap_v2", clip_sample=True)
     ab = s.alpha_bars
@@ -174,15 +182,7 @@ def test_schedule_forward_inverse_and_oracle_sampling():
     assert torch.allclose(s.predict_x0(xt, eps, t), x0, atol=1e-3)
     # An oracle ε network recovers x0 with DDIM (deterministic) and DDPM (last step is exact).
     for method, steps in (("ddim", 10), ("ddpm", 100), ("ddpm", 20)):
-        out = s.sample(
-            _oracle_eps(s, x0),
-            tuple(x0.shape),
-            "cpu",
-            torch.float32,
-            method,
-            steps,
-            torch.Generator().manual_seed(0),
-        )
+        out = _oracle_sample(s, x0, method, steps, seed=0)
         assert torch.allclose(out, x0, atol=1e-4), method
     assert s.inference_timesteps(10, "ddim") == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
     with pytest.raises(ValueError, match="101"):
@@ -203,16 +203,7 @@ def test_trailing_spacing(n, method):
     else:
         assert lead[0] < 99  # the leading chain starts short of K_max − 1
     x0 = torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(n))
-    out = s.sample(
-        _oracle_eps(s, x0),
-        tuple(x0.shape),
-        "cpu",
-        torch.float32,
-        method,
-        n,
-        torch.Generator().manual_seed(1),
-        spacing="trailing",
-    )
+    out = _oracle_sample(s, x0, method, n, seed=1, spacing="trailing")
     assert torch.allclose(out, x0.clamp(-1, 1), atol=1e-4)
 
 
