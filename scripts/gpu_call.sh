@@ -11,7 +11,8 @@
 # policy.json says which epoch it is. HPGA_AUTOTUNE=0 skips the autotuner (on an H100 it took
 # ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length,
 # TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true), MODEL_PRECISION the model
-# profile's --precision (tf32 | ieee | torch; default tf32, the same for every network).
+# profile's --precision (tf32 | ieee | torch; default tf32, the same for every network), MODEL_COMPILE=0
+# skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends.
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -46,7 +47,7 @@ extra() {
     case $x in
     kernels_compile)
         # kernel benchmarks always autotune (HPGA_AUTOTUNE=0 is for the trainings' start-up)
-        HPGA_AUTOTUNE=1 timeout "$l" python3 -m hpga_fast.profile kernels --backends reference,triton,compile \
+        HPGA_AUTOTUNE=1 timeout "$l" python3 -m hpga_fast.profile kernels --backends ${KERNEL_BACKENDS:-reference,triton,compile} \
             --ops PGATr,geometric_product --partial "$OUT/partial.json" \
             --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|" ;;
     model_profile)
@@ -58,7 +59,7 @@ extra() {
             --precision=${MODEL_PRECISION:-tf32} \
             --no-progress --out="$OUT/model-gpu-${MODEL_PRECISION:-tf32}.json" --no-readme 2>&1 | grep -v robosuite | tail -40
         l=$(left 10)
-        [ "$l" -gt 60 ] && timeout "$l" python3 -m hpga_fast.profile model --task=stack \
+        [ "$l" -gt 60 ] && [ "${MODEL_COMPILE:-1}" = 1 ] && timeout "$l" python3 -m hpga_fast.profile model --task=stack \
             --networks=hpga_u,hpga_t,pgatr --backends=compile ${MODEL_ARGS:---epochs=1} \
             --precision=${MODEL_PRECISION:-tf32} \
             --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-gpu-${MODEL_PRECISION:-tf32}.json" \
