@@ -268,6 +268,12 @@ class DiffusionConfig:
     # Run the decoder only on the batch rows inside the η mask (same loss and gradients, ~1/η
     # cheaper decoder). Off gives fixed shapes (CUDA graphs / torch.compile without recompiles).
     decode_masked_only: bool = True
+    # With decode_masked_only=false (fixed shapes), decode only ⌈B·p + σ·√(B·p(1−p))⌉ rows, the
+    # masked ones first (p = the mask's share of timesteps; the masked count is Binomial(B, p)):
+    # the same loss whenever the mask has no more rows than that, which at σ = 6 fails about once
+    # in 10⁹ batches (B = 256, η = 0.25: 106 of 256 rows). Masked rows left out are counted as
+    # the loss term dec_overflow and warned about. null: decode every row with a 0/1 weight.
+    decode_cap_sigma: float | None = 6.0
 
     def validate(self, p: str) -> None:
         _check(self.num_train_steps >= 2, f"{p}.num_train_steps", self.num_train_steps, ">= 2")
@@ -291,6 +297,12 @@ class DiffusionConfig:
             "'leading' or 'trailing'",
         )
         _check(0.0 <= self.eta <= 1.0, f"{p}.eta", self.eta, "in [0, 1]")
+        _check(
+            self.decode_cap_sigma is None or 0.0 <= self.decode_cap_sigma < float("inf"),
+            f"{p}.decode_cap_sigma",
+            self.decode_cap_sigma,
+            "a finite float >= 0 or null",
+        )
         _check(
             self.eta_mask in ("denoised", "timestep"),
             f"{p}.eta_mask",

@@ -31,11 +31,12 @@
         ``--train.cuda_graph`` path) and replayed on static batch buffers; the tensor lr of each
         group is refilled from the trainer's schedule before every replay.
         ``diffusion.decode_masked_only`` is switched off (its ``nonzero()`` syncs with the host;
-        the masked rows are then weighted by zero instead: same loss value). The last warm-up
-        step runs under ``torch.cuda.set_sync_debug_mode("error")``; if the step still syncs,
-        the run is retried with ``diffusion.active_blades_only=false`` (same work, noise on all
-        48 components) and the entry's ``graph_overrides`` says so. Only the step total is timed
-        (no split).
+        a fixed number of rows is decoded instead, masked first, the others weighted by zero:
+        same loss value; ``decoder_rows`` records how many, see ``diffusion.decode_cap_sigma``).
+        The last warm-up step runs under ``torch.cuda.set_sync_debug_mode("error")``; if the step
+        still syncs, the run is retried with ``diffusion.active_blades_only=false`` (same work,
+        noise on all 48 components) and the entry's ``graph_overrides`` says so. Only the step
+        total is timed (no split).
     ``compile_step`` (``--compile-step``): ``torch.compile(compute_loss, mode="reduce-overhead")``
         with the same loss settings as ``graph``; backward and optimizer stay eager.
     ``trace`` (``--modes ...,trace``): five eager steps under ``torch.profiler``: kernel launches
@@ -681,6 +682,8 @@ def profile_one(network: str, backend: str, mode: str, opts: ModelOptions, data,
                 if extra:
                     entry["graph_overrides" if mode != "eager" else "overrides"] = extra
                 if mode not in ("eager", "trace"):
+                    if tr.policy.decoder is not None:
+                        entry["decoder_rows"] = tr.policy.decoder_rows(tr.batch_size)
                     shims = capture_shims(tr.policy)
                     if shims:
                         entry["shims"] = shims

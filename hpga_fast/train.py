@@ -357,9 +357,15 @@ class Trainer:
             if ddp.is_distributed():
                 raise ValueError("train.cuda_graph=true is not supported under torchrun yet")
             if cfg.diffusion.decode_masked_only:
-                # Decoding only the masked rows has a data-dependent shape (and a host sync);
-                # weighting all rows by the 0/1 mask gives the same loss with fixed shapes.
-                log.info("train.cuda_graph: using diffusion.decode_masked_only=false (same loss)")
+                # Decoding only the masked rows has a data-dependent shape (and a host sync); a
+                # fixed number of rows, masked first, weighted 0/1, gives the same loss with
+                # fixed shapes (diffusion.decode_cap_sigma).
+                log.info(
+                    "train.cuda_graph: using diffusion.decode_masked_only=false (same loss; "
+                    "decoding %d of %d rows)",
+                    self.policy.decoder_rows(t.batch_size),
+                    t.batch_size,
+                )
                 cfg.diffusion.decode_masked_only = False
                 self.policy.cfg.diffusion.decode_masked_only = False
             self.optimizer = capturable_adamw(
@@ -585,6 +591,15 @@ class Trainer:
         self.train_time_s += met
         n = self.steps_per_epoch
         out = {k: float(v) / n for k, v in ddp.all_reduce_mean(sums).items()}
+        if out.get("dec_overflow", 0.0) > 0.0:
+            log.warning(
+                "epoch %d: %.0f masked rows were left out of the decoder loss (more rows in the "
+                "η mask than the %d decoded; raise diffusion.decode_cap_sigma=%r or set it null)",
+                self.epoch,
+                out["dec_overflow"] * n,
+                self.policy.decoder_rows(self.batch_size),
+                self.cfg.diffusion.decode_cap_sigma,
+            )
         out.update(
             epoch=self.epoch,
             step=self.step,

@@ -22,7 +22,7 @@ from hpga_fast.config import (
 from hpga_fast.policy.ema import EMA
 from hpga_fast.policy.export import load_ema_safetensors, load_policy, save_ema_safetensors
 from hpga_fast.policy.normalizer import Normalizer
-from hpga_fast.policy.policy import DiffusionPolicy, eta_mask
+from hpga_fast.policy.policy import DiffusionPolicy, _masked_first, eta_mask, fixed_decode_rows
 from hpga_fast.policy.schedule import NoiseSchedule
 from hpga_fast.policy.tokens import TokenLayout, action_to_tokens, tokens_to_action
 from hpga_fast.train import synthetic_tensors
@@ -98,12 +98,17 @@ def test_eta_mask_selects_exactly_the_last_steps():
     assert int(eta_mask(t, 100, 0.255).sum()) == 25
 
 
-@pytest.mark.parametrize("masked_only", [True, False])
-def test_decoder_loss_uses_only_masked_rows(masked_only):
+@pytest.mark.parametrize("masked_only,sigma", [(True, 6.0), (False, None), (False, 6.0)])
+def test_decoder_loss_uses_only_masked_rows(masked_only, sigma):
     torch.manual_seed(0)
     cfg = _tiny(
         "hpga_u",
-        diffusion=dict(tiny_preset()["diffusion"], eta=0.4, decode_masked_only=masked_only),
+        diffusion=dict(
+            tiny_preset()["diffusion"],
+            eta=0.4,
+            decode_masked_only=masked_only,
+            decode_cap_sigma=sigma,
+        ),
     )
     policy = DiffusionPolicy(cfg, LAYOUT)
     data = _batch(64)
@@ -121,8 +126,12 @@ def test_decoder_loss_uses_only_masked_rows(masked_only):
     assert abs(float(terms["dec_frac"]) - float(mask.float().mean())) < 1e-7
     if masked_only:
         assert seen == [int(mask.sum())]
-    else:
-        assert seen == [64]
+        assert "dec_overflow" not in terms
+    elif sigma is None:
+        assert seen == [64] and "dec_overflow" not in terms
+    else:  # fixed shapes, capped: ⌈64·0.4 + 6·√(64·0.4·0.6)⌉ = 50 rows, none of the mask lost
+        assert seen == [50] == [policy.decoder_rows(64)]
+        assert int(mask.sum()) <= 50 and float(terms["dec_overflow"]) == 0.0
     # the decoder loss equals the masked per-sample MSE recomputed by hand
     nb = policy.normalizer.normalize_dict(data)
     x0 = action_to_tokens(nb["action_pos"], nb["action_quat"], nb["action_grip"])
@@ -139,6 +148,101 @@ def test_decoder_loss_uses_only_masked_rows(masked_only):
         per = (dec(z0) - x0).pow(2).flatten(1).mean(1)
         expect = (per * mask.float()).sum() / 64
     assert torch.allclose(terms["loss_dec"], expect, rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize(
+    "batch,share,sigma,expect",
+    [
+        (256, 0.25, 6.0, 106),  # 64 + 6·6.93 = 105.6
+        (256, 0.25, None, 256),
+        (256, 1.0, 6.0, 256),
+        (256, 0.0, 6.0, 0),
+        (16, 0.5, 6.0, 16),  # clipped to the batch
+        (7, 0.25, 0.0, 2),  # ⌈1.75⌉
+        (0, 0.25, 6.0, 0),
+    ],
+)
+def test_fixed_decode_rows(batch, share, sigma, expect):
+    assert fixed_decode_rows(batch, share, sigma) == expect
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 13, 64])
+def test_masked_first_is_a_stable_partition(n):
+    g = torch.Generator().manual_seed(n)
+    for mask in (
+        torch.rand(n, generator=g) < 0.3,
+        torch.ones(n, dtype=torch.bool),
+        torch.zeros(n, dtype=torch.bool),
+    ):
+        order = _masked_first(mask)
+        inside = torch.nonzero(mask).squeeze(-1)
+        outside = torch.nonzero(~mask).squeeze(-1)
+        assert torch.equal(order, torch.cat([inside, outside]))
+
+
+def test_capped_decode_matches_masked_decode_in_loss_and_every_grad():
+    """Fixed shapes with the cap give the masked-only loss and the same gradient everywhere."""
+    data = _batch(48, seed=3)
+    results = []
+    for masked_only in (True, False):
+        torch.manual_seed(0)
+        cfg = _tiny(
+            "hpga_u",
+            diffusion=dict(tiny_preset()["diffusion"], eta=0.3, decode_masked_only=masked_only),
+        )
+        policy = DiffusionPolicy(cfg, LAYOUT)
+        policy.fit_normalizer(data)
+        assert masked_only or policy.decoder_rows(48) < 48
+        runs = []
+        for seed in (5, 6):  # fresh draws; .grad cleared in between
+            policy.zero_grad(set_to_none=True)
+            loss, terms = policy.compute_loss(
+                data, generator=torch.Generator().manual_seed(seed), return_terms=True
+            )
+            loss.backward()
+            grads = {k: p.grad.clone() for k, p in policy.named_parameters() if p.grad is not None}
+            runs.append((loss.detach(), terms, grads))
+        results.append(runs)
+    for (l_m, t_m, g_m), (l_c, t_c, g_c) in zip(*results, strict=True):
+        assert 0.0 < float(t_m["dec_frac"]) < 1.0 and float(t_c["dec_overflow"]) == 0.0
+        assert torch.allclose(l_m, l_c, rtol=1e-6, atol=0.0)
+        assert torch.allclose(t_m["loss_dec"], t_c["loss_dec"], rtol=1e-5, atol=1e-9)
+        assert g_m.keys() == g_c.keys() and any("decoder" in k for k in g_m)
+        for k in g_m:
+            err = (g_m[k] - g_c[k]).norm() / g_m[k].norm().clamp_min(1e-30)
+            assert err < 1e-5, (k, float(err))
+
+
+def test_capped_decode_counts_the_masked_rows_it_leaves_out():
+    torch.manual_seed(0)
+    cfg = _tiny(
+        "hpga_u",
+        diffusion=dict(
+            tiny_preset()["diffusion"], eta=0.5, decode_masked_only=False, decode_cap_sigma=0.0
+        ),
+    )
+    policy = DiffusionPolicy(cfg, LAYOUT)
+    data = _batch(16)
+    policy.fit_normalizer(data)
+    assert policy.decoder_rows(16) == 8
+    seen = []
+    policy.decoder = _Recorder(policy.decoder, seen)
+    overflowed = 0
+    for seed in range(20):
+        _, terms = policy.compute_loss(
+            data, generator=torch.Generator().manual_seed(seed), return_terms=True
+        )
+        count = round(float(terms["dec_frac"]) * 16)
+        assert float(terms["dec_overflow"]) == max(0, count - 8)
+        overflowed += count > 8
+    assert seen == [8] * 20
+    assert overflowed > 0  # the cap did bind in some draws, so the counting was exercised
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+def test_decode_cap_sigma_rejects_bad_values(bad):
+    with pytest.raises(ValueError, match="decode_cap_sigma"):
+        _tiny("hpga_u", diffusion=dict(tiny_preset()["diffusion"], decode_cap_sigma=bad))
 
 
 class _Recorder(torch.nn.Module):

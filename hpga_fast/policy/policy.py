@@ -27,6 +27,7 @@ action_grip (B, H_p, 1)``.
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 import torch
@@ -75,6 +76,31 @@ def eta_mask(t: torch.Tensor, num_train_steps: int, eta: float, mode: str = "den
     k_thresh = k_max - int(eta * k_max)  # floor for eta >= 0
     k = (k_max - 1 - t) if mode == "denoised" else t
     return k >= k_thresh
+
+
+def fixed_decode_rows(batch: int, share: float, sigma: float | None) -> int:
+    """Rows a fixed-shape decoder loss decodes: ``⌈B·p + σ·√(B·p(1−p))⌉``, clipped to [0, B].
+
+    The number of batch rows inside the η mask is Binomial(B, p), p = ``share`` (the mask's share
+    of the timesteps), so the bound leaves masked rows out with probability about the normal tail
+    at σ (B = 256, p = 0.25, σ = 6: 106 rows, P ≈ 3·10⁻⁹). ``sigma=None`` or p = 1: every row.
+    """
+    if sigma is None or share >= 1.0:
+        return batch
+    share = max(share, 0.0)
+    n = math.ceil(batch * share + sigma * math.sqrt(batch * share * (1.0 - share)))
+    return max(0, min(batch, n))
+
+
+def _masked_first(mask: torch.Tensor) -> torch.Tensor:
+    """Row order (B,) with the masked rows first, each group in batch order.
+
+    cumsum and scatter only: no sort, no host sync, so a CUDA graph can capture it.
+    """
+    m = mask.to(torch.int64)
+    pos = torch.where(mask, m.cumsum(0) - 1, m.sum() + (1 - m).cumsum(0) - 1)
+    rows = torch.arange(mask.shape[0], device=mask.device)
+    return torch.empty_like(rows).scatter_(0, pos, rows)
 
 
 class DiffusionPolicy(nn.Module):
@@ -216,7 +242,8 @@ class DiffusionPolicy(nn.Module):
             run draws the same numbers).
         return_terms : bool
             Also return a dict of detached loss terms (``loss_eps``, ``loss_dec``,
-            ``dec_frac`` = fraction of the batch inside the η mask).
+            ``dec_frac`` = fraction of the batch inside the η mask; with a capped fixed-shape
+            decode (`decoder_rows`), ``dec_overflow`` = masked rows left out of the decoder loss).
         draw_batch, draw_offset : int, optional
             Data-parallel training (:mod:`hpga_fast.distributed`): draw the timesteps and
             noise for a global batch of ``draw_batch`` rows, exactly as a single process would,
@@ -288,6 +315,14 @@ class DiffusionPolicy(nn.Module):
                 weight = torch.ones(rows.shape[0], device=dev, dtype=torch.float32)
             else:
                 weight = mask.float()
+                cap = self.decoder_rows(B)
+                if cap < B:
+                    # fixed shapes (CUDA graphs): the masked rows first, then unmasked ones at
+                    # weight 0; masked rows beyond `cap` are dropped and counted
+                    rows = _masked_first(mask)[:cap]
+                    z0_hat, target = z0_hat.index_select(0, rows), x0.index_select(0, rows)
+                    weight = weight.index_select(0, rows)
+                    terms["dec_overflow"] = (mask.sum() - weight.sum()).detach()
             if self.cfg.diffusion.detach_decoder_input:
                 z0_hat = z0_hat.detach()
             if self.cfg.diffusion.clip_decoder_input and self.schedule.clip_sample:
@@ -307,6 +342,17 @@ class DiffusionPolicy(nn.Module):
         if return_terms:
             return loss, terms
         return loss
+
+    def decoder_rows(self, batch: int) -> int:
+        """Batch rows the decoder loss decodes with ``decode_masked_only=false`` (fixed shapes)."""
+        if self.decoder is None:
+            return 0
+        if self.network not in ("hpga_u", "hpga_t"):
+            return batch  # the ablations decode every row
+        d = self.cfg.diffusion
+        k = torch.arange(self.schedule.num_train_steps)
+        share = float(eta_mask(k, self.schedule.num_train_steps, d.eta, d.eta_mask).float().mean())
+        return fixed_decode_rows(batch, share, d.decode_cap_sigma)
 
     # -------------------------------------------------------------- inference
     @torch.no_grad()
