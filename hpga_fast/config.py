@@ -270,8 +270,8 @@ class DiffusionConfig:
     decode_masked_only: bool = True
     # With decode_masked_only=false (fixed shapes), decode only ⌈B·p + σ·√(B·p(1−p))⌉ rows, the
     # masked ones first (p = the mask's share of timesteps; the masked count is Binomial(B, p)):
-    # the same loss whenever the mask has no more rows than that, which at σ = 6 fails about once
-    # in 10⁹ batches (B = 256, η = 0.25: 106 of 256 rows). Masked rows left out are counted as
+    # the same loss whenever the mask has no more rows than that, which at σ = 6 fails for about
+    # 3 batches in 10⁹ (B = 256, η = 0.25: 106 of 256 rows). Masked rows left out are counted as
     # the loss term dec_overflow and warned about. null: decode every row with a 0/1 weight.
     decode_cap_sigma: float | None = 6.0
 

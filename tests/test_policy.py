@@ -239,10 +239,18 @@ def test_capped_decode_counts_the_masked_rows_it_leaves_out():
     assert overflowed > 0  # the cap did bind in some draws, so the counting was exercised
 
 
-@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf")])
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), "abc"])
 def test_decode_cap_sigma_rejects_bad_values(bad):
     with pytest.raises(ValueError, match="decode_cap_sigma"):
         _tiny("hpga_u", diffusion=dict(tiny_preset()["diffusion"], decode_cap_sigma=bad))
+
+
+def test_decode_cap_sigma_from_the_command_line():
+    def sigma(flag):
+        return load_config(["--preset=tiny", flag]).diffusion.decode_cap_sigma
+
+    assert sigma("--diffusion.decode_cap_sigma=null") is None
+    assert sigma("--diffusion.decode_cap_sigma=4") == 4.0
 
 
 class _Recorder(torch.nn.Module):
