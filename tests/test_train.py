@@ -100,6 +100,26 @@ def test_metrics_and_export(tmp_path: Path):
         assert torch.equal(sd[k].to(v.dtype), v), k
 
 
+def test_capped_decode_overflow_is_logged_and_warned(tmp_path: Path, caplog):
+    # σ = 0 decodes ⌈16·0.25⌉ = 4 rows (tiny preset η = 0.25): some batches hold more masked rows
+    cfg = _cfg(
+        tmp_path / "r",
+        "--train.epochs=2",
+        "--diffusion.decode_masked_only=false",
+        "--diffusion.decode_cap_sigma=0",
+    )
+    assert cfg.diffusion.eta == 0.25
+    with caplog.at_level("WARNING", logger="hpga_fast.train"):
+        train(cfg, _data(), LAYOUT)
+    lines = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    over = [rec["dec_overflow"] for rec in lines]
+    warned = [
+        r.getMessage() for r in caplog.records if "left out of the decoder loss" in r.getMessage()
+    ]
+    assert len(warned) == sum(o > 0 for o in over) and warned  # one warning per such epoch
+    assert "decode_cap_sigma=0.0" in warned[0] and "the 4 decoded" in warned[0]
+
+
 def test_export_every(tmp_path: Path):
     train(_cfg(tmp_path / "r", "--train.epochs=3", "--train.export_every=2"), _data(), LAYOUT)
     meta = json.loads((tmp_path / "r" / "export_epoch2" / "policy.json").read_text())
