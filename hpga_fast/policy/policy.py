@@ -49,6 +49,7 @@ log = logging.getLogger(__name__)
 FLAT = ("unet", "transformer")
 LATENT = ("hpga_u", "hpga_t", "mlp_u", "mlp_t", "trans_u", "trans_t")
 UNET_DENOISER = ("unet", "hpga_u", "mlp_u", "trans_u")
+STAGED = ("hpga_u", "hpga_t")  # P-GATr codecs, decoder loss under the η mask
 
 
 def count_parameters(module: nn.Module) -> int:
@@ -127,6 +128,12 @@ class DiffusionPolicy(nn.Module):
             cfg.diffusion.clip_sample,
             cfg.diffusion.clip_sample_range,
         )
+        # share of the timesteps inside the η mask (sizes the fixed-shape decode, `decoder_rows`)
+        k_all = torch.arange(self.schedule.num_train_steps, device="cpu")  # also under a meta ctx
+        dc = cfg.diffusion
+        self._mask_share = float(
+            eta_mask(k_all, self.schedule.num_train_steps, dc.eta, dc.eta_mask).float().mean()
+        )
         mode = m.flat_normalizer if self.network in FLAT else "multivector"
         self.normalizer = Normalizer(mode, layout.feature_shapes())
 
@@ -138,7 +145,7 @@ class DiffusionPolicy(nn.Module):
         self.encoder: nn.Module | None = None
         self.decoder: nn.Module | None = None
         res = m.decoder_residual
-        if self.network in ("hpga_u", "hpga_t"):
+        if self.network in STAGED:
             self.encoder = PGATrCodec(self.h_o, k_o, m.encoder)
             self.decoder = PGATrCodec(self.h_p, k_a, m.decoder, residual=res)
         elif self.network in ("mlp_u", "mlp_t"):
@@ -294,7 +301,7 @@ class DiffusionPolicy(nn.Module):
         loss = loss_eps
         terms["loss_eps"] = loss_eps.detach()
         if self.decoder is not None:
-            if self.network in ("hpga_u", "hpga_t"):
+            if self.network in STAGED:
                 mask = eta_mask(
                     t,
                     self.schedule.num_train_steps,
@@ -347,12 +354,9 @@ class DiffusionPolicy(nn.Module):
         """Batch rows the decoder loss decodes with ``decode_masked_only=false`` (fixed shapes)."""
         if self.decoder is None:
             return 0
-        if self.network not in ("hpga_u", "hpga_t"):
+        if self.network not in STAGED:
             return batch  # the ablations decode every row
-        d = self.cfg.diffusion
-        k = torch.arange(self.schedule.num_train_steps)
-        share = float(eta_mask(k, self.schedule.num_train_steps, d.eta, d.eta_mask).float().mean())
-        return fixed_decode_rows(batch, share, d.decode_cap_sigma)
+        return fixed_decode_rows(batch, self._mask_share, self.cfg.diffusion.decode_cap_sigma)
 
     # -------------------------------------------------------------- inference
     @torch.no_grad()
