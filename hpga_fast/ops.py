@@ -194,9 +194,9 @@ def set_fp32_precision(mode: str) -> None:
     ----------
     mode : {"torch", "tf32", "ieee"}
         ``"torch"`` leaves torch's settings as they are (by default: cuDNN convolutions in TF32,
-        matmuls and the Triton equi-linear / bilinear GEMMs in exact fp32); ``"tf32"`` uses TF32
-        tensor cores for all three; ``"ieee"`` exact fp32 for all three. The Triton attention
-        kernel dots fp32 inputs in exact fp32 in every mode. bf16 inputs are not affected.
+        matmuls and the Triton equi-linear / bilinear / attention dots in exact fp32); ``"tf32"``
+        uses TF32 tensor cores for all of them; ``"ieee"`` exact fp32 for all of them. bf16
+        inputs are not affected.
     """
     if mode not in FP32_PRECISIONS:
         raise ValueError(f"fp32 precision must be one of {FP32_PRECISIONS}, got {mode!r}")

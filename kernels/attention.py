@@ -24,15 +24,18 @@ Kernels
   values are streamed chunk by chunk; otherwise an online softmax (exp2, log2e folded into the
   scale) over key blocks, the value features then split over the grid. The log2-domain
   logsumexp is saved for the backward.
-- backward, fused (all rows of a kv group and all keys in one tile, i.e. short sequences): one
+- backward, fused (all rows of a kv group and all keys in one tile of at most
+  ``FUSED_BWD_MAX_TILE`` elements, i.e. hPGA-DP's 16-token sequences): one
   program per kv group recomputes P from the saved LSE, streams dO/V chunks for dP and dV, forms
   ``dS = P ∘ (dP − rowsum(P ∘ dP))`` (that rowsum equals rowsum(dO ∘ O) in exact arithmetic, and
   saves reading O), then streams q/k chunks again for dQ and dK. Multi-query rows (all H query
   heads of the one kv head) are rows of the same tile, so dK/dV sum over heads inside the dot:
   no atomics, no partial buffers.
-- backward, general (longer sequences): kernel A writes P and dS (B·Hk × R × M floats, delta from
+- backward, split (longer sequences, row blocks of at most ``SPLIT_BLOCK_R``): kernel A writes P
+  and dS (B·Hk × R × M floats; delta from rowsum(P ∘ dP) when all keys fit one tile, else from
   rowsum(dO ∘ O)); kernel B loops over row blocks for dK/dV of one key block and feature chunk;
-  kernel C loops over key blocks for dQ. This materialises O(R·M) per kv group, which is why
+  kernel C loops over key blocks for dQ. The fused kernel's register pressure grows with the
+  tile, the split kernels' far less (see ``FUSED_BWD_MAX_TILE``). This materialises O(R·M) per kv group, which is why
   ``impl="auto"`` may route long sequences to SDPA once the lead fills ``AUTO_TABLE``.
 
 Rows: query rows of one kv group are ``r = g·N + n`` over the ``G = H / Hk`` query heads that share
@@ -81,11 +84,25 @@ T0_INDEX = tl.constexpr(_T0_INDEX)
 SLOT_A = tl.constexpr(_FREE[0])
 SLOT_B = tl.constexpr(_FREE[1])
 
-# fp32 dots: "ieee" is exact-fp32 FMA math (the op is bandwidth-bound at these tile sizes, so
-# tensor cores buy little); "tf32" is the alternative to time on the GPU. Half-precision inputs
-# are upcast in registers and dotted as tf32.
-FP32_DOT_PRECISION = "ieee"
+# fp32 dots: None follows the other Triton GEMMs (``equi_linear.default_precision``: TF32 on a
+# CUDA device when ``torch.backends.cuda.matmul.allow_tf32`` is on, else exact "ieee";
+# ``HPGA_FP32_PRECISION`` overrides), so `hpga_fast.ops.set_fp32_precision` sets the attention's
+# math too. Exact-fp32 dots are FMA loops with blocked register layouts: at 64-token tiles they
+# spilled tens of KB per thread in the backward (ptxas, sm_90), where the TF32 MMA layouts did
+# not. "ieee" / "tf32" force one. Half-precision inputs are upcast in registers and dotted as tf32.
+FP32_DOT_PRECISION: str | None = None
 HALF_DOT_PRECISION = "tf32"
+
+# The fused backward (one program per kv group holds P, dP and dS of the whole sequence, plus the
+# dO/V and q/k chunks) only for tiles up to this many row x key elements; larger ones take the
+# three-kernel backward with row blocks of at most SPLIT_BLOCK_R. Why: register pressure. ptxas
+# (sm_90, Triton 3.9) reports for the P-GATr denoiser's 64-token heads (64 x 64 tiles, 8 channels)
+# 23-78 KB of spills per thread in the fused kernel with exact-fp32 dots and 0.6-2.2 KB with TF32,
+# and none for the split kernels at 32 rows with 8 warps; on an H100 that fused backward took
+# 7.7 ms per call (23x its forward). At 16 x 16 (hPGA-DP's 16-token encoder) fusing saves two
+# launches and the P/dS round trip for a few bytes of spill.
+FUSED_BWD_MAX_TILE = 16 * 16
+SPLIT_BLOCK_R = 32
 
 # Largest row / key tile. A whole hPGA-DP sequence (16 tokens; ×H query heads under multi-query)
 # fits, which enables the single-tile forward and the fused backward.
@@ -136,7 +153,7 @@ def _prune(configs, named_args, **kwargs):
     return keep or configs[:1]
 
 
-_KEY = ["R", "M", "C", "CV", "S", "SV", "DA", "CAUSAL"]
+_KEY = ["R", "M", "C", "CV", "S", "SV", "DA", "CAUSAL", "DOT_PREC"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -526,12 +543,12 @@ def _attn_bwd_dkdv_kernel(
     m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
     if j < n_qk:
         c0 = j * BLOCK_C
-        _, k3 = _load_feats(K, k_off, kmask, c0, C, False, DA, BLOCK_M, BLOCK_C)
+        _kf, k3 = _load_feats(K, k_off, kmask, c0, C, False, DA, BLOCK_M, BLOCK_C)
         dkf = tl.zeros((BLOCK_M, BLOCK_C * 16), dtype=tl.float32)
         for rs in range(0, R, BLOCK_R):
             r, n, rmask, q_off = _rows(pid_g, rs // BLOCK_R, HK, G, N, R, sq_b, sq_h, sq_n,
                                        BLOCK_R)  # fmt: skip
-            qf, _ = _load_feats(Q, q_off, rmask, c0, C, True, DA, BLOCK_R, BLOCK_C)
+            qf, _q3 = _load_feats(Q, q_off, rmask, c0, C, True, DA, BLOCK_R, BLOCK_C)
             po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
             ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dkf += tl.dot(tl.trans(ds), qf, input_precision=DOT_PREC)
@@ -615,11 +632,11 @@ def _attn_bwd_dq_kernel(
     r, n, rmask, q_off = _rows(pid_g, pid_r, HK, G, N, R, sq_b, sq_h, sq_n, BLOCK_R)
     if j < n_qk:
         c0 = j * BLOCK_C
-        _, q3 = _load_feats(Q, q_off, rmask, c0, C, True, DA, BLOCK_R, BLOCK_C)
+        _qf, q3 = _load_feats(Q, q_off, rmask, c0, C, True, DA, BLOCK_R, BLOCK_C)
         dqf = tl.zeros((BLOCK_R, BLOCK_C * 16), dtype=tl.float32)
         for start in range(0, M, BLOCK_M):
             m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
-            kf, _ = _load_feats(K, k_off, kmask, c0, C, False, DA, BLOCK_M, BLOCK_C)
+            kf, _k3 = _load_feats(K, k_off, kmask, c0, C, False, DA, BLOCK_M, BLOCK_C)
             po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
             ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dqf += tl.dot(ds, kf, input_precision=DOT_PREC)
@@ -670,18 +687,30 @@ def _pad16(n):
     return max(16, triton.next_power_of_2(max(n, 1)))
 
 
-def _plan(B, H, Hk, N, M, C, Cv, S, Sv, distance_aware, causal, dtype):
+def _dot_precision(dtype, device) -> str:
+    if dtype != torch.float32:
+        return HALF_DOT_PRECISION
+    if FP32_DOT_PRECISION is not None:
+        return FP32_DOT_PRECISION
+    from .equi_linear import default_precision
+
+    return default_precision(dtype, device)
+
+
+def _plan(B, H, Hk, N, M, C, Cv, S, Sv, distance_aware, causal, dtype, device):
     G = H // Hk
     R = G * N
     block_r = min(_pad16(R), MAX_BLOCK_R)
     block_m = min(_pad16(M), MAX_BLOCK_M)
     feats = 8 * C + (5 * C if distance_aware else 0) + S
     scale = 1.0 / math.sqrt(feats)
+    fused = (M <= block_m) and (R <= block_r) and block_r * block_m <= FUSED_BWD_MAX_TILE
     return dict(
-        G=G, R=R, BLOCK_R=block_r, BLOCK_M=block_m, SINGLE_KV=M <= block_m,
-        FUSED=(M <= block_m) and (R <= block_r), scale=scale,
-        S_PAD=_pad16(S), SV_PAD=_pad16(Sv), HAS_S=int(S > 0), HAS_VS=int(Sv > 0),
-        DOT_PREC=FP32_DOT_PRECISION if dtype == torch.float32 else HALF_DOT_PRECISION,
+        G=G, R=R, BLOCK_R=block_r, BLOCK_M=block_m, SINGLE_KV=M <= block_m, FUSED=fused,
+        # the backward's row tile: whole rows when fused, else at most SPLIT_BLOCK_R
+        BWD_BLOCK_R=block_r if fused else min(block_r, max(16, SPLIT_BLOCK_R)),
+        scale=scale, S_PAD=_pad16(S), SV_PAD=_pad16(Sv), HAS_S=int(S > 0), HAS_VS=int(Sv > 0),
+        DOT_PREC=_dot_precision(dtype, device),
     )  # fmt: skip
 
 
@@ -696,7 +725,7 @@ def _dims(q, k, v, qs, vs):
 
 def _forward(q, k, v, qs, ks, vs, distance_aware, causal):
     B, H, Hk, N, M, C, Cv, S, Sv = _dims(q, k, v, qs, vs)
-    pl = _plan(B, H, Hk, N, M, C, Cv, S, Sv, distance_aware, causal, q.dtype)
+    pl = _plan(B, H, Hk, N, M, C, Cv, S, Sv, distance_aware, causal, q.dtype, q.device)
     dev = q.device
     o = _empty((B, H, N, Cv, 16), q.dtype, dev)
     os_ = None if vs is None else _empty((B, H, N, Sv), q.dtype, dev)
@@ -744,7 +773,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
             if g is not None:
                 g.zero_()
         return grads
-    R, br, bm = pl["R"], pl["BLOCK_R"], pl["BLOCK_M"]
+    R, br, bm = pl["R"], pl["BWD_BLOCK_R"], pl["BLOCK_M"]
     fused = pl["FUSED"]
     if fused:
         p_buf = ds_buf = lse  # never dereferenced

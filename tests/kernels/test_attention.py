@@ -156,6 +156,62 @@ def test_general_path(shape, causal, monkeypatch):
     _check(shape, da=True, causal=causal)
 
 
+# Sequences whose keys fit one tile but whose backward is split (tile above FUSED_BWD_MAX_TILE):
+# kernel A's delta from rowsum(P ∘ dP), several row blocks of SPLIT_BLOCK_R.
+SPLIT_SHAPES = [
+    (2, 2, 2, 5, 5, 3, 2, 5, 3),  # one row block
+    (1, 2, 2, 37, 37, 3, 5, 5, 3),  # 37 rows: three row blocks of 16 (CPU) / two of 32 (GPU)
+    (2, 3, 1, 13, 11, 2, 3, 0, 2),  # multi-query: 39 rows of one kv group, value scalars only
+    (0, 2, 2, 20, 20, 3, 3, 2, 2),  # empty batch
+]
+
+
+@pytest.mark.parametrize("causal", [False, True], ids=["full", "causal"])
+@pytest.mark.parametrize("da", [False, True], ids=["ip", "dist"])
+@pytest.mark.parametrize("shape", SPLIT_SHAPES, ids=_make_ids(SPLIT_SHAPES))
+def test_split_backward(shape, da, causal, monkeypatch):
+    monkeypatch.setattr(A, "FUSED_BWD_MAX_TILE", 0)
+    if not CUDA:
+        monkeypatch.setattr(A, "SPLIT_BLOCK_R", 16)
+    pl = A._plan(*shape, da, causal, torch.float32, torch.device(DEVICE))
+    assert not pl["FUSED"] and pl["BWD_BLOCK_R"] <= max(16, A.SPLIT_BLOCK_R)
+    _check(shape, da=da, causal=causal)
+
+
+def test_fused_backward_rule():
+    """Fused only while the whole (rows x keys) tile is small; split row blocks stay capped."""
+    dev = torch.device(DEVICE)
+    small = A._plan(256, 4, 4, 16, 16, 4, 4, 8, 8, False, False, torch.float32, dev)
+    assert small["FUSED"] and small["BWD_BLOCK_R"] == small["BLOCK_R"] == 16
+    big = A._plan(256, 8, 8, 64, 64, 8, 8, 16, 16, False, False, torch.float32, dev)
+    assert big["SINGLE_KV"] and not big["FUSED"]
+    assert big["BLOCK_R"] == 64 and big["BWD_BLOCK_R"] == A.SPLIT_BLOCK_R
+    mq = A._plan(2, 4, 1, 16, 16, 4, 4, 8, 8, False, False, torch.float32, dev)  # 64 rows
+    assert not mq["FUSED"]
+
+
+def test_dot_precision_follows_allow_tf32(monkeypatch):
+    """fp32 dots follow torch's TF32 flag on CUDA (as the Triton GEMMs do), can be forced, and
+    stay exact under the interpreter / on the CPU; half inputs always use tf32."""
+    monkeypatch.delenv("HPGA_FP32_PRECISION", raising=False)
+    saved = torch.backends.cuda.matmul.allow_tf32
+    try:
+        for flag in (False, True):
+            torch.backends.cuda.matmul.allow_tf32 = flag
+            got = A._dot_precision(torch.float32, torch.device(DEVICE))
+            want = "tf32" if (flag and CUDA and not A._INTERPRET) else "ieee"
+            assert got == want
+        assert A._dot_precision(torch.float32, torch.device("cpu")) == "ieee"
+        assert A._dot_precision(torch.bfloat16, torch.device(DEVICE)) == "tf32"
+        monkeypatch.setattr(A, "FP32_DOT_PRECISION", "ieee")
+        assert A._dot_precision(torch.float32, torch.device(DEVICE)) == "ieee"
+        monkeypatch.setenv("HPGA_FP32_PRECISION", "tf32x3")
+        monkeypatch.setattr(A, "FP32_DOT_PRECISION", None)
+        assert A._dot_precision(torch.float32, torch.device(DEVICE)) == "tf32x3"
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = saved
+
+
 @pytest.mark.parametrize("noncontig", [False, True], ids=["contig", "strided"])
 def test_noncontiguous(noncontig):
     _check((2, 3, 3, 5, 5, 3, 2, 3, 2), da=True, causal=True, noncontig=noncontig)

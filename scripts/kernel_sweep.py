@@ -1,0 +1,172 @@
+"""GPU sweep at the networks' real shapes: which attention / bilinear variant wins where.
+
+The model trace (``profile model --modes trace``) showed the GA-attention backward and the fused
+bilinear forward as the heaviest kernels of the P-GATr-only step. This times, per shape, the
+variants the code can choose between: Triton attention with exact-fp32 (``ieee``) or TF32 dots,
+fused or three-kernel backward, the autotuner on or its first config only (``HPGA_AUTOTUNE=0``,
+what the short GPU runs used), against features + torch SDPA; and the bilinear fused / unfused.
+
+    python3 scripts/kernel_sweep.py OUT.json [--budget-s 200]
+
+Run on the GPU host (``source scripts/gpu_env.sh`` first). Medians of ``triton.testing.do_bench``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("HPGA_AUTOTUNE", "1")
+
+import functools  # noqa: E402
+import importlib  # noqa: E402
+
+import torch  # noqa: E402
+import triton  # noqa: E402
+
+# (the package exports functions under the modules' names: import the modules themselves)
+A = importlib.import_module("hpga_kernels.attention")
+GB = importlib.import_module("hpga_kernels.geometric_bilinear")
+make_inputs = importlib.import_module("hpga_kernels._bench_attention").make_inputs
+
+# tag -> ((B, H, Hk, N, M, C, Cv, S, Sv), distance_aware): the three networks' attention calls
+ATTN = {
+    "hpga_u-encoder": ((256, 4, 4, 16, 16, 4, 4, 8, 8), False),
+    "hpga_u-decoder": ((106, 4, 4, 48, 48, 4, 4, 8, 8), False),
+    "pgatr-denoiser": ((256, 8, 8, 64, 64, 8, 8, 16, 16), False),
+}
+# tag -> (x shape, in_s, 4h): the bilinear calls
+BILINEAR = {
+    "hpga_u-encoder": ((256, 16, 16), 32, 64),
+    "pgatr-denoiser": ((256, 64, 64), 128, 256),
+}
+
+
+def _tuners(mod, names):
+    return [getattr(mod, n) for n in names]
+
+
+def _set_single(tuners, single: bool, full: dict):
+    for t in tuners:
+        t.configs = full[id(t)][:1] if single else list(full[id(t)])
+        t.cache.clear()
+
+
+def _time(fn, grad: bool, inputs):
+    def run():
+        out = fn()
+        if grad:
+            outs = [o for o in (out if isinstance(out, tuple) else (out,)) if o is not None]
+            torch.autograd.backward(outs, [torch.ones_like(o) for o in outs])
+            for x in inputs:
+                if x is not None:
+                    x.grad = None
+
+    run()  # autotune / compile outside the timing
+    torch.cuda.synchronize()
+    return triton.testing.do_bench(run, warmup=25, rep=100, return_mode="median")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out")
+    ap.add_argument("--budget-s", type=float, default=200.0)
+    ap.add_argument("--shapes", default=",".join(ATTN), help="attention shape tags")
+    ap.add_argument(
+        "--variants",
+        default="ieee/fused,auto/default,tf32/split,sdpa",
+        help="attention variants PREC/BWD[/cfg0]: PREC ieee | tf32 | auto (follow allow_tf32), "
+        "BWD fused (fused backward wherever it fits, the old rule) | default | split (never "
+        "fused); /cfg0 = the autotuner's first config only; or sdpa",
+    )
+    ap.add_argument("--no-bilinear", action="store_true")
+    a = ap.parse_args()
+    t0 = time.time()
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    res = {"card": torch.cuda.get_device_name(), "torch": torch.__version__,
+           "triton": triton.__version__, "command": " ".join(sys.argv), "rows": []}  # fmt: skip
+
+    def save():
+        tmp = a.out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(res, f, indent=1)
+        os.replace(tmp, a.out)
+
+    att = _tuners(A, ["_attn_fwd_kernel", "_attn_bwd_kernel", "_attn_bwd_dkdv_kernel",
+                      "_attn_bwd_dq_kernel"])  # fmt: skip
+    bil = [getattr(GB, n) for n in dir(GB) if isinstance(getattr(GB, n), triton.runtime.Autotuner)]
+    full = {id(t): list(t.configs) for t in att + bil}
+    max_tile = A.FUSED_BWD_MAX_TILE
+    tiles = {"fused": 1 << 30, "default": max_tile, "split": 0}
+
+    for tag in a.shapes.split(","):
+        shape, da = ATTN[tag]
+        args, kw = make_inputs(shape, distance_aware=da)
+        kw["distance_aware"] = da
+        for variant in a.variants.split(","):
+            if time.time() - t0 > a.budget_s:
+                print("budget spent: stop", flush=True)
+                save()
+                return 0
+            parts = variant.split("/")
+            impl = "sdpa" if parts[0] == "sdpa" else "triton"
+            if impl == "triton":
+                A.FP32_DOT_PRECISION = None if parts[0] == "auto" else parts[0]
+                A.FUSED_BWD_MAX_TILE = tiles[parts[1]]
+            _set_single(att, parts[-1] == "cfg0", full)
+            row = {"op": "attention", "shape": tag, "variant": variant}
+            try:
+                fn = functools.partial(A.geometric_attention, *args, **kw, impl=impl)
+                row["fwd_ms"] = _time(fn, False, args)
+                row["fwdbwd_ms"] = _time(fn, True, args)
+                row["configs"] = {
+                    t.fn.__name__: [str(c) for c in t.cache.values()] for t in att if t.cache
+                }
+            except Exception as e:  # noqa: BLE001 - recorded, the sweep goes on
+                row["error"] = f"{type(e).__name__}: {e}"[:300]
+            print(json.dumps(row), flush=True)
+            res["rows"].append(row)
+            save()
+    A.FP32_DOT_PRECISION, A.FUSED_BWD_MAX_TILE = None, max_tile
+    _set_single(att, False, full)
+    if a.no_bilinear:
+        res["wall_s"] = time.time() - t0
+        save()
+        return 0
+    for tag, (xs, ins, h4) in BILINEAR.items():
+        x = torch.randn(*xs, 16, device="cuda").requires_grad_()
+        s = torch.randn(*xs[:-1], ins, device="cuda").requires_grad_()
+        coeffs = (torch.randn(h4, xs[-1], 9, device="cuda") / xs[-1] ** 0.5).requires_grad_()
+        ref = torch.randn(xs[0], 1, 16, device="cuda")
+        bias = torch.randn(h4, device="cuda").requires_grad_()
+        w = (torch.randn(h4, ins, device="cuda") / ins**0.5).requires_grad_()
+        inputs = [x, s, coeffs, bias, w]
+        for variant in ("fused", "unfused", "fused-cfg0", "unfused-cfg0"):
+            if time.time() - t0 > a.budget_s:
+                print("budget spent: stop", flush=True)
+                save()
+                return 0
+            _set_single(bil, variant.endswith("cfg0"), full)
+            fused = variant.startswith("fused")
+            row = {"op": "geometric_bilinear", "shape": tag, "variant": variant}
+            try:
+                fn = functools.partial(GB.geometric_bilinear, x, s, coeffs, ref, bias, w,
+                                       fused=fused)  # fmt: skip
+                row["fwd_ms"] = _time(fn, False, inputs)
+                row["fwdbwd_ms"] = _time(fn, True, inputs)
+            except Exception as e:  # noqa: BLE001
+                row["error"] = f"{type(e).__name__}: {e}"[:300]
+            print(json.dumps(row), flush=True)
+            res["rows"].append(row)
+            save()
+    res["wall_s"] = time.time() - t0
+    save()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
