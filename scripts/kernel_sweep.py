@@ -83,6 +83,8 @@ def main() -> int:
         "fused); /cfg0 = the autotuner's first config only; or sdpa",
     )
     ap.add_argument("--no-bilinear", action="store_true")
+    ap.add_argument("--bilinear-shapes", default=",".join(BILINEAR))
+    ap.add_argument("--bilinear-variants", default="fused,unfused,fused-cfg0,unfused-cfg0")
     a = ap.parse_args()
     t0 = time.time()
     torch.backends.cuda.matmul.allow_tf32 = True
@@ -137,7 +139,8 @@ def main() -> int:
         res["wall_s"] = time.time() - t0
         save()
         return 0
-    for tag, (xs, ins, h4) in BILINEAR.items():
+    for tag in a.bilinear_shapes.split(","):
+        xs, ins, h4 = BILINEAR[tag]
         x = torch.randn(*xs, 16, device="cuda").requires_grad_()
         s = torch.randn(*xs[:-1], ins, device="cuda").requires_grad_()
         coeffs = (torch.randn(h4, xs[-1], 9, device="cuda") / xs[-1] ** 0.5).requires_grad_()
@@ -145,7 +148,7 @@ def main() -> int:
         bias = torch.randn(h4, device="cuda").requires_grad_()
         w = (torch.randn(h4, ins, device="cuda") / ins**0.5).requires_grad_()
         inputs = [x, s, coeffs, bias, w]
-        for variant in ("fused", "unfused", "fused-cfg0", "unfused-cfg0"):
+        for variant in a.bilinear_variants.split(","):
             if time.time() - t0 > a.budget_s:
                 print("budget spent: stop", flush=True)
                 save()
