@@ -35,8 +35,9 @@ Kernels
   and dS (B·Hk × R × M floats; delta from rowsum(P ∘ dP) when all keys fit one tile, else from
   rowsum(dO ∘ O)); kernel B loops over row blocks for dK/dV of one key block and feature chunk;
   kernel C loops over key blocks for dQ. The fused kernel's register pressure grows with the
-  tile, the split kernels' far less (see ``FUSED_BWD_MAX_TILE``). This materialises O(R·M) per kv group, which is why
-  ``impl="auto"`` may route long sequences to SDPA once the lead fills ``AUTO_TABLE``.
+  tile, the split kernels' far less (see ``FUSED_BWD_MAX_TILE``). P and dS are O(R·M) floats
+  per kv group, which is why ``impl="auto"`` may route long sequences to SDPA once the lead fills
+  ``AUTO_TABLE``.
 
 Rows: query rows of one kv group are ``r = g·N + n`` over the ``G = H / Hk`` query heads that share
 it (G = 1 without multi-query), so a multi-query group is one tall tile.

@@ -1,0 +1,154 @@
+"""Registers and spills of our Triton kernels for a GPU target, compiled offline (no GPU needed).
+
+Triton ships ptxas; this compiles a kernel of ``hpga_kernels`` at given constexprs for ``sm_90``
+(H100/H200) and prints what ptxas reports: registers per thread, spill stores/loads and the stack
+frame in bytes, plus Triton's shared-memory size. Spills are what made the fused attention
+backward at 64-token tiles 23x slower than its forward on an H100 (see profiling/README.md).
+
+    python scripts/ptxas_report.py attention --tile 64 64 --prec ieee,tf32
+    python scripts/ptxas_report.py bilinear
+
+Each line: kernel, constexprs, num_warps, regs, spill stores / loads (bytes), stack, shared.
+Run with the interpreter off (``TRITON_INTERPRET`` unset); needs no CUDA device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import re
+import subprocess
+import sys
+import tempfile
+
+import triton
+from triton.backends.compiler import GPUTarget
+from triton.compiler import ASTSource
+
+_REGS = re.compile(r"Used (\d+) registers")
+_FRAME = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads")
+
+
+def _jit(fn):
+    while not isinstance(fn, triton.runtime.JITFunction):  # unwrap autotune / heuristics
+        fn = fn.fn
+    return fn
+
+
+def _ptxas() -> str:
+    base = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin")
+    # the PTX ISA Triton emits may be newer than the Hopper ptxas understands
+    for name in ("ptxas-blackwell", "ptxas"):
+        path = os.path.join(base, name)
+        if os.path.exists(path):
+            return path
+    raise SystemExit(f"no ptxas under {base}: this triton build has no NVIDIA backend")
+
+
+def report(kernel, constexprs: dict, pointers: set[str], floats: set[str], num_warps: int,
+           num_stages: int = 1, arch: int = 90) -> dict:  # fmt: skip
+    """Compile ``kernel`` (JIT or autotuned) for ``sm_<arch>`` and return ptxas' resource use.
+
+    Arguments not in ``constexprs`` are fp32 pointers (``pointers``), fp32 scalars (``floats``)
+    or int32.
+    """
+    fn = _jit(kernel)
+    unknown = set(constexprs) - set(fn.arg_names)
+    if unknown:
+        raise ValueError(f"{fn.__name__} has no arguments {sorted(unknown)}")
+    sig = {}
+    for n in fn.arg_names:
+        if n in constexprs:
+            sig[n] = "constexpr"
+        elif n in pointers:
+            sig[n] = "*fp32"
+        elif n in floats:
+            sig[n] = "fp32"
+        else:
+            sig[n] = "i32"
+    consts = {(fn.arg_names.index(k),): v for k, v in constexprs.items()}
+    src = ASTSource(fn, signature=sig, constexprs=consts)
+    k = triton.compile(
+        src,
+        target=GPUTarget("cuda", arch, 32),
+        options={"num_warps": num_warps, "num_stages": num_stages},
+    )
+    with tempfile.TemporaryDirectory() as d:
+        ptx = os.path.join(d, "k.ptx")
+        with open(ptx, "w") as f:
+            f.write(k.asm["ptx"])
+        arch_flag = f"-arch=sm_{arch}a" if arch >= 90 else f"-arch=sm_{arch}"
+        out = subprocess.run(
+            [_ptxas(), arch_flag, "-v", ptx, "-o", os.devnull], capture_output=True, text=True
+        )
+    text = out.stderr + out.stdout
+    m, f = _REGS.search(text), _FRAME.search(text)
+    if m is None or f is None:
+        raise RuntimeError(f"ptxas gave no resource lines:\n{text[-600:]}")
+    regs = int(m.group(1))
+    stack, st, ld = map(int, f.groups())
+    return {"regs": regs, "stack": stack, "spill_st": st, "spill_ld": ld,
+            "shared": k.metadata.shared}  # fmt: skip
+
+
+def _attention(a) -> list[tuple]:
+    att = importlib.import_module("hpga_kernels.attention")
+    ptrs = set("Q K V QS KS VS O OS DO DOS LSE P DS DQ DK DV DQS DKS DVS".split())
+    br, bm = a.tile
+    cases = []
+    for prec in a.prec.split(","):
+        for cfg in att._configs() if a.all_configs else [att._configs()[0]]:
+            base = dict(DA=a.distance_aware, CAUSAL=False, HAS_S=1, HAS_VS=1, SINGLE_KV=True,
+                        BLOCK_R=br, BLOCK_M=bm, S_PAD=16, SV_PAD=16, DOT_PREC=prec,
+                        **cfg.kwargs)  # fmt: skip
+            kern = [("fwd", att._attn_fwd_kernel, {}),
+                    ("bwd-fused", att._attn_bwd_kernel, {"FUSED": True}),
+                    ("bwd-split-A", att._attn_bwd_kernel, {"FUSED": False}),
+                    ("bwd-split-dkdv", att._attn_bwd_dkdv_kernel, {}),
+                    ("bwd-split-dq", att._attn_bwd_dq_kernel, {})]  # fmt: skip
+            for name, k, extra in kern:
+                names = set(_jit(k).arg_names)
+                c = {key: v for key, v in {**base, **extra}.items() if key in names}
+                cases.append((name, k, c, ptrs, {"qk_scale", "scale"}, cfg.num_warps, 1))
+    return cases
+
+
+def _bilinear(a) -> list[tuple]:
+    gb = importlib.import_module("hpga_kernels.geometric_bilinear")
+    ptrs = set("x_ptr s_ptr w_ptr b_ptr r_ptr o_ptr z_ptr".split())
+    cases = []
+    for prec in a.prec.split(","):
+        for cfg in gb._GEMM_CONFIGS:
+            c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, PRECISION=prec, DOT_F32=False,
+                     I64=False, **cfg.kwargs)  # fmt: skip
+            cases.append(("fused-fwd", gb._fused_fwd_kernel, c, ptrs, set(), cfg.num_warps,
+                          cfg.num_stages))  # fmt: skip
+    return cases
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("kernel", choices=("attention", "bilinear"))
+    ap.add_argument("--tile", type=int, nargs=2, default=(64, 64), metavar=("ROWS", "KEYS"),
+                    help="attention BLOCK_R BLOCK_M (64 64: the P-GATr denoiser)")  # fmt: skip
+    ap.add_argument("--prec", default="ieee,tf32", help="fp32 dot precisions, comma-separated")
+    ap.add_argument("--all-configs", action="store_true", help="every autotune config")
+    ap.add_argument("--distance-aware", action="store_true")
+    ap.add_argument("--arch", type=int, default=90)
+    a = ap.parse_args(argv)
+    if os.environ.get("TRITON_INTERPRET") == "1":
+        raise SystemExit("unset TRITON_INTERPRET: this compiles for a GPU target")
+    cases = _attention(a) if a.kernel == "attention" else _bilinear(a)
+    for name, k, c, ptrs, floats, warps, stages in cases:
+        r = report(k, c, ptrs, floats, warps, stages, a.arch)
+        shown = {key: v for key, v in c.items() if key.startswith("BLOCK") or key == "DOT_PREC"}
+        shown.update({key: v for key, v in c.items() if key == "PRECISION"})
+        print(f"{name:15s} {shown} warps={warps} regs={r['regs']} "
+              f"spill={r['spill_st']}/{r['spill_ld']} B stack={r['stack']} B "
+              f"shared={r['shared']} B", flush=True)  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
