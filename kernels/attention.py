@@ -97,11 +97,11 @@ HALF_DOT_PRECISION = "tf32"
 # The fused backward (one program per kv group holds P, dP and dS of the whole sequence, plus the
 # dO/V and q/k chunks) only for tiles up to this many row x key elements; larger ones take the
 # three-kernel backward with row blocks of at most SPLIT_BLOCK_R. Why: register pressure. ptxas
-# (sm_90, Triton 3.9) reports for the P-GATr denoiser's 64-token heads (64 x 64 tiles, 8 channels)
-# 23-78 KB of spills per thread in the fused kernel with exact-fp32 dots and 0.6-2.2 KB with TF32,
-# and none for the split kernels at 32 rows with 8 warps; on an H100 that fused backward took
-# 7.7 ms per call (23x its forward). At 16 x 16 (hPGA-DP's 16-token encoder) fusing saves two
-# launches and the P/dS round trip for a few bytes of spill.
+# (sm_90, Triton 3.9; scripts/ptxas_report.py) reports for the P-GATr denoiser's 64-token heads
+# (64 x 64 tiles) 4-78 KB of spills per thread in the fused kernel with exact-fp32 dots and
+# 0.6-2.2 KB with TF32, and at most 0.5 KB for the split kernels at 32 rows (none at 8 warps); on
+# an H100 that fused backward took 7.7 ms per call (23x its forward). At 16 x 16 (hPGA-DP's
+# 16-token encoder) fusing saves two launches and the P/dS round trip for a few bytes of spill.
 FUSED_BWD_MAX_TILE = 16 * 16
 SPLIT_BLOCK_R = 32
 
