@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call under one deadline: train TASK NET (paper preset, triton backend for the geometric
 # networks) and return its EMA export, then run the named extra measurements while time is left.
-#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|kernels_suite|graph_check ...]
+#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|graph_check ...]
 # ALSO trains more models after the first; only their small files come back (metrics, summary,
 # check_export); `scripts/gpu_call.sh fetch TASK NET final|EPOCH` returns an export afterwards.
 # carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1). Everything in $OUT but
@@ -12,7 +12,8 @@
 # ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length,
 # TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true), MODEL_PRECISION the model
 # profile's --precision (tf32 | ieee | torch; default tf32, the same for every network), MODEL_COMPILE=0
-# skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends.
+# skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends, SWEEP_ARGS the
+# kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default).
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -75,6 +76,10 @@ extra() {
             --modules geometric_product,geometric_bilinear --out "$OUT/variants-2.json" \
             > "$OUT/variants-2.log" 2>&1
         python3 scripts/show_variants.py "$OUT/variants-2.json" ;;
+    sweep)
+        # attention / bilinear variants at the networks' shapes (scripts/kernel_sweep.py)
+        timeout "$l" python3 scripts/kernel_sweep.py "$OUT/sweep.json" --budget-s $((l - 20)) \
+            ${SWEEP_ARGS:-} 2>&1 | grep -v Warn | cut -c1-200 ;;
     kernels_suite)
         HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest tests/kernels -q -p no:cacheprovider \
             2>&1 | tail -15 ;;

@@ -38,7 +38,7 @@ exit 0
 """
 
 
-def _run_call(tmp_path, fail_graph: bool):
+def _run_call(tmp_path, fail_graph: bool, **env_over):
     if shutil.which("bash") is None:
         pytest.fail("bash is needed to run scripts/gpu_call.sh")
     work = tmp_path / "repo"
@@ -62,12 +62,16 @@ def _run_call(tmp_path, fail_graph: bool):
         ALSO="stack:unet",
         TRAIN_ARGS="--train.cuda_graph=true --train.fp32_precision=tf32",
     )
+    env.update(env_over)
     res = subprocess.run(
         ["bash", "scripts/gpu_call.sh", "lift", "hpga_u"],
         cwd=work, env=env, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert res.returncode == 0, res.stdout + res.stderr
-    trains = [c for c in calls.read_text().splitlines() if "hpga_fast.train" in c]
+    lines = calls.read_text().splitlines() if calls.exists() else []
+    trains = [c for c in lines if "hpga_fast.train" in c]
+    if env_over:
+        return out, trains, res.stdout, lines
     return out, trains, res.stdout
 
 
@@ -120,3 +124,16 @@ def test_ptxas_report_parses_register_and_spill_counts():
         assert 0 < int(fields["regs"]) <= 255, ln
         st, ld = fields["spill"].split("/")
         assert int(st) >= 0 and int(ld) >= 0 and int(fields["shared"]) > 0, ln
+
+
+def test_sweep_extra_alone_passes_its_flags(tmp_path):
+    """PRE=sweep RESERVE_S=1000: only the kernel sweep runs, with SWEEP_ARGS, writing to $OUT."""
+    _, trains, log, calls = _run_call(
+        tmp_path, fail_graph=False, PRE="sweep", RESERVE_S="1000", ALSO="",
+        SWEEP_ARGS="--shapes pgatr-denoiser --variants ieee/fused,auto/default",
+    )  # fmt: skip
+    assert trains == [] and "skip training" in log, log
+    sweeps = [c for c in calls if "kernel_sweep.py" in c]
+    assert len(sweeps) == 1, calls
+    assert "--shapes pgatr-denoiser --variants ieee/fused,auto/default" in sweeps[0]
+    assert f"{tmp_path / 'out'}/sweep.json" in sweeps[0]
