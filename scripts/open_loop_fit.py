@@ -32,8 +32,11 @@ def chunk_errors(out: dict, batch: dict) -> dict[str, float]:
         k: (out[k][:, s:e] - batch[k][:, s:e]).norm(dim=-1).mean().item()
         for k in ("action_pos", "action_grip")
     }
-    dot = (out["action_quat"][:, s:e] * batch["action_quat"][:, s:e]).sum(-1).abs().clamp(max=1)
-    res["rot_deg"] = (2 * torch.rad2deg(torch.acos(dot))).mean().item()
+    q, r = out["action_quat"][:, s:e], batch["action_quat"][:, s:e]
+    r = r * torch.where((q * r).sum(-1, keepdim=True) < 0, -1.0, 1.0)  # q and -q: one rotation
+    # rotation angle = 2 x the 4-D angle between the unit quaternions; atan2 stays exact near 0
+    ang = 4 * torch.atan2((q - r).norm(dim=-1), (q + r).norm(dim=-1))
+    res["rot_deg"] = torch.rad2deg(ang).mean().item()
     return res
 
 
