@@ -23,9 +23,12 @@ os.environ.setdefault("HPGA_AUTOTUNE", "1")
 
 import functools  # noqa: E402
 import importlib  # noqa: E402
+import pathlib  # noqa: E402
 
 import torch  # noqa: E402
 import triton  # noqa: E402
+
+from hpga_fast.profile import atomic_write  # noqa: E402
 
 # (the package exports functions under the modules' names: import the modules themselves)
 A = importlib.import_module("hpga_kernels.attention")
@@ -43,10 +46,6 @@ BILINEAR = {
     "hpga_u-encoder": ((256, 16, 16), 32, 64),
     "pgatr-denoiser": ((256, 64, 64), 128, 256),
 }
-
-
-def _tuners(mod, names):
-    return [getattr(mod, n) for n in names]
 
 
 def _set_single(tuners, single: bool, full: dict):
@@ -93,13 +92,31 @@ def main() -> int:
            "triton": triton.__version__, "command": " ".join(sys.argv), "rows": []}  # fmt: skip
 
     def save():
-        tmp = a.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(res, f, indent=1)
-        os.replace(tmp, a.out)
+        atomic_write(pathlib.Path(a.out), json.dumps(res, indent=1))
 
-    att = _tuners(A, ["_attn_fwd_kernel", "_attn_bwd_kernel", "_attn_bwd_dkdv_kernel",
-                      "_attn_bwd_dq_kernel"])  # fmt: skip
+    def measure(row, fn, inputs, tuners=()):
+        """Time one variant into ``row`` (an error is recorded and the sweep goes on)."""
+        try:
+            row["fwd_ms"] = _time(fn, False, inputs)
+            row["fwdbwd_ms"] = _time(fn, True, inputs)
+            if tuners:
+                row["configs"] = {
+                    t.fn.__name__: [str(c) for c in t.cache.values()] for t in tuners if t.cache
+                }
+        except Exception as e:  # noqa: BLE001 - recorded, the sweep goes on
+            row["error"] = f"{type(e).__name__}: {e}"[:300]
+        print(json.dumps(row), flush=True)
+        res["rows"].append(row)
+        save()
+
+    def spent() -> bool:
+        if time.time() - t0 > a.budget_s:
+            print("budget spent: stop", flush=True)
+            return True
+        return False
+
+    names = ["_attn_fwd_kernel", "_attn_bwd_kernel", "_attn_bwd_dkdv_kernel", "_attn_bwd_dq_kernel"]
+    att = [getattr(A, n) for n in names]
     bil = [getattr(GB, n) for n in dir(GB) if isinstance(getattr(GB, n), triton.runtime.Autotuner)]
     full = {id(t): list(t.configs) for t in att + bil}
     max_tile = A.FUSED_BWD_MAX_TILE
@@ -110,8 +127,7 @@ def main() -> int:
         args, kw = make_inputs(shape, distance_aware=da)
         kw["distance_aware"] = da
         for variant in a.variants.split(","):
-            if time.time() - t0 > a.budget_s:
-                print("budget spent: stop", flush=True)
+            if spent():
                 save()
                 return 0
             parts = variant.split("/")
@@ -120,26 +136,11 @@ def main() -> int:
                 A.FP32_DOT_PRECISION = None if parts[0] == "auto" else parts[0]
                 A.FUSED_BWD_MAX_TILE = tiles[parts[1]]
             _set_single(att, parts[-1] == "cfg0", full)
-            row = {"op": "attention", "shape": tag, "variant": variant}
-            try:
-                fn = functools.partial(A.geometric_attention, *args, **kw, impl=impl)
-                row["fwd_ms"] = _time(fn, False, args)
-                row["fwdbwd_ms"] = _time(fn, True, args)
-                row["configs"] = {
-                    t.fn.__name__: [str(c) for c in t.cache.values()] for t in att if t.cache
-                }
-            except Exception as e:  # noqa: BLE001 - recorded, the sweep goes on
-                row["error"] = f"{type(e).__name__}: {e}"[:300]
-            print(json.dumps(row), flush=True)
-            res["rows"].append(row)
-            save()
+            fn = functools.partial(A.geometric_attention, *args, **kw, impl=impl)
+            measure({"op": "attention", "shape": tag, "variant": variant}, fn, args, att)
     A.FP32_DOT_PRECISION, A.FUSED_BWD_MAX_TILE = None, max_tile
     _set_single(att, False, full)
-    if a.no_bilinear:
-        res["wall_s"] = time.time() - t0
-        save()
-        return 0
-    for tag in a.bilinear_shapes.split(","):
+    for tag in [] if a.no_bilinear else a.bilinear_shapes.split(","):
         xs, ins, h4 = BILINEAR[tag]
         x = torch.randn(*xs, 16, device="cuda").requires_grad_()
         s = torch.randn(*xs[:-1], ins, device="cuda").requires_grad_()
@@ -147,25 +148,15 @@ def main() -> int:
         ref = torch.randn(xs[0], 1, 16, device="cuda")
         bias = torch.randn(h4, device="cuda").requires_grad_()
         w = (torch.randn(h4, ins, device="cuda") / ins**0.5).requires_grad_()
-        inputs = [x, s, coeffs, bias, w]
         for variant in a.bilinear_variants.split(","):
-            if time.time() - t0 > a.budget_s:
-                print("budget spent: stop", flush=True)
+            if spent():
                 save()
                 return 0
             _set_single(bil, variant.endswith("cfg0"), full)
-            fused = variant.startswith("fused")
+            fn = functools.partial(GB.geometric_bilinear, x, s, coeffs, ref, bias, w,
+                                   fused=variant.startswith("fused"))  # fmt: skip
             row = {"op": "geometric_bilinear", "shape": tag, "variant": variant}
-            try:
-                fn = functools.partial(GB.geometric_bilinear, x, s, coeffs, ref, bias, w,
-                                       fused=fused)  # fmt: skip
-                row["fwd_ms"] = _time(fn, False, inputs)
-                row["fwdbwd_ms"] = _time(fn, True, inputs)
-            except Exception as e:  # noqa: BLE001
-                row["error"] = f"{type(e).__name__}: {e}"[:300]
-            print(json.dumps(row), flush=True)
-            res["rows"].append(row)
-            save()
+            measure(row, fn, [x, s, coeffs, bias, w])
     res["wall_s"] = time.time() - t0
     save()
     return 0

@@ -2,7 +2,9 @@
 
 import importlib.util
 import math
+import os
 import pathlib
+import subprocess
 
 import torch
 
@@ -46,3 +48,23 @@ def test_open_loop_chunk_errors_count_only_the_executed_steps():
     assert abs(err["action_pos"] - 0.02) < 1e-5
     assert abs(err["action_grip"] - 0.5) < 1e-5
     assert abs(err["rot_deg"] - 90.0) < 1e-2
+
+
+def test_ptxas_report_parses_register_and_spill_counts():
+    """scripts/ptxas_report.py compiles for sm_90 with Triton's own ptxas (no GPU needed)."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_DEFAULT_FP_FUSION"] = "1"
+    res = subprocess.run(
+        ["python", str(ROOT / "scripts" / "ptxas_report.py"), "attention", "--tile", "16", "16",
+         "--prec", "tf32"],
+        capture_output=True, text=True, env=env, cwd=ROOT, timeout=600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
+    names = [ln.split()[0] for ln in lines]
+    assert names == ["fwd", "bwd-fused", "bwd-split-A", "bwd-split-dkdv", "bwd-split-dq"]
+    for ln in lines:
+        fields = dict(f.split("=", 1) for f in ln.split() if "=" in f and "{" not in f)
+        assert 0 < int(fields["regs"]) <= 255, ln
+        st, ld = fields["spill"].split("/")
+        assert int(st) >= 0 and int(ld) >= 0 and int(fields["shared"]) > 0, ln
