@@ -13,7 +13,8 @@
 # TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true), MODEL_PRECISION the model
 # profile's --precision (tf32 | ieee | torch; default tf32, the same for every network), MODEL_COMPILE=0
 # skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends, SWEEP_ARGS the
-# kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default).
+# kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default
+# --linear-shapes hpga_u-encoder-proj).
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -77,8 +78,9 @@ extra() {
             > "$OUT/variants-2.log" 2>&1
         python3 scripts/show_variants.py "$OUT/variants-2.json" ;;
     sweep)
-        # attention / bilinear variants at the networks' shapes (scripts/kernel_sweep.py)
-        timeout "$l" python3 scripts/kernel_sweep.py "$OUT/sweep.json" --budget-s $((l - 20)) \
+        # attention / bilinear / equi-linear variants at the networks' shapes
+        # (scripts/kernel_sweep.py); autotuner on, so that its /cfg0 variants differ from the rest
+        HPGA_AUTOTUNE=1 timeout "$l" python3 scripts/kernel_sweep.py "$OUT/sweep.json" --budget-s $((l - 20)) \
             ${SWEEP_ARGS:-} 2>&1 | grep -v Warn | cut -c1-200 ;;
     kernels_suite)
         HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest tests/kernels -q -p no:cacheprovider \

@@ -33,6 +33,7 @@ from hpga_fast.profile import atomic_write  # noqa: E402
 # (the package exports functions under the modules' names: import the modules themselves)
 A = importlib.import_module("hpga_kernels.attention")
 GB = importlib.import_module("hpga_kernels.geometric_bilinear")
+EL = importlib.import_module("hpga_kernels.equi_linear")
 make_inputs = importlib.import_module("hpga_kernels._bench_attention").make_inputs
 
 # tag -> ((B, H, Hk, N, M, C, Cv, S, Sv), distance_aware): the three networks' attention calls
@@ -45,6 +46,15 @@ ATTN = {
 BILINEAR = {
     "hpga_u-encoder": ((256, 16, 16), 32, 64),
     "pgatr-denoiser": ((256, 64, 64), 128, 256),
+}
+# tag -> (rows, in_mv, in_s, out_mv, out_s): the equi-linear calls (attention projections and
+# the block MLP's output layer; rows = batch x tokens)
+LINEAR = {
+    "hpga_u-encoder-proj": (4096, 16, 32, 16, 32),
+    "hpga_u-encoder-lin": (4096, 32, 64, 16, 32),
+    "hpga_u-decoder-proj": (5088, 16, 32, 16, 32),
+    "pgatr-denoiser-proj": (16384, 64, 128, 64, 128),
+    "pgatr-denoiser-lin": (16384, 128, 256, 64, 128),
 }
 
 
@@ -84,6 +94,13 @@ def main() -> int:
     ap.add_argument("--no-bilinear", action="store_true")
     ap.add_argument("--bilinear-shapes", default=",".join(BILINEAR))
     ap.add_argument("--bilinear-variants", default="fused,unfused,fused-cfg0,unfused-cfg0")
+    ap.add_argument(
+        "--linear-shapes", default="", help=f"equi-linear shape tags ({','.join(LINEAR)})"
+    )
+    ap.add_argument(
+        "--linear-variants", default="triton,triton-cfg0,torch",
+        help="equi-linear impls: triton (autotuned), triton-cfg0 (first config), torch (cuBLAS)",
+    )
     a = ap.parse_args()
     t0 = time.time()
     torch.backends.cuda.matmul.allow_tf32 = True
@@ -118,7 +135,8 @@ def main() -> int:
     names = ["_attn_fwd_kernel", "_attn_bwd_kernel", "_attn_bwd_dkdv_kernel", "_attn_bwd_dq_kernel"]
     att = [getattr(A, n) for n in names]
     bil = [getattr(GB, n) for n in dir(GB) if isinstance(getattr(GB, n), triton.runtime.Autotuner)]
-    full = {id(t): list(t.configs) for t in att + bil}
+    lin = [getattr(EL, n) for n in dir(EL) if isinstance(getattr(EL, n), triton.runtime.Autotuner)]
+    full = {id(t): list(t.configs) for t in att + bil + lin}
     max_tile = A.FUSED_BWD_MAX_TILE
     tiles = {"fused": 1 << 30, "default": max_tile, "split": 0}
 
@@ -157,6 +175,29 @@ def main() -> int:
                                    fused=variant.startswith("fused"))  # fmt: skip
             row = {"op": "geometric_bilinear", "shape": tag, "variant": variant}
             measure(row, fn, [x, s, coeffs, bias, w])
+    _set_single(bil, False, full)
+    for tag in [t for t in a.linear_shapes.split(",") if t]:
+        m, ci, si, co, so = LINEAR[tag]
+        dev = "cuda"
+        x = torch.randn(m, ci, 16, device=dev).requires_grad_()
+        s = torch.randn(m, si, device=dev).requires_grad_()
+        ws = [(torch.randn(*sh, device=dev) / sh[1] ** 0.5).requires_grad_()
+              for sh in ((co, ci, 9), (co, si), (so, ci), (so, si))]  # fmt: skip
+        bias = torch.zeros(co, device=dev).requires_grad_()
+        b_s = torch.zeros(so, device=dev).requires_grad_()
+        dense_macs = m * (16 * ci + si) * (16 * co + so)
+        for variant in a.linear_variants.split(","):
+            if spent():
+                save()
+                return 0
+            _set_single(lin, variant.endswith("cfg0"), full)
+            fn = functools.partial(
+                EL.equi_linear_mixed, x, s, ws[0], bias, ws[1], ws[2], ws[3], b_s,
+                impl=variant.split("-")[0],
+            )
+            row = {"op": "equi_linear_mixed", "shape": tag, "variant": variant,
+                   "dense_gmac": dense_macs / 1e9}  # fmt: skip
+            measure(row, fn, [x, s, *ws, bias, b_s], lin)
     res["wall_s"] = time.time() - t0
     save()
     return 0
