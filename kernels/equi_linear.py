@@ -17,9 +17,10 @@ Bytes-moved floor (fp32, weights negligible): forward reads x, s and writes y, s
 65536 rows × (16·64 → 16·64) ≈ 537 MB. Backward reads x, s, gy, gso twice (grad-input and weight
 grad) and writes gx, gs: ``≈ 4·M·(2K + 2N + K)`` bytes.
 
-Two implementations, selectable per call (``impl=``) or by ``HPGA_EQUI_LINEAR_IMPL``:
+Three implementations, selectable per call (``impl=``) or by ``HPGA_EQUI_LINEAR_IMPL``:
 ``"triton"`` (default; the kernels below) and ``"torch"`` (``torch.addmm`` on the same cached
-folded weight) so the GPU benchmark can pick the faster one per shape.
+folded weight), and ``"blade"`` (`equi_linear_blade`: blade-grouped sparse GEMMs on the
+unfolded coefficients, ≈ 10× fewer multiply-adds) so the GPU benchmark can pick per shape.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from ._fold import (
     unfold_partials,
 )
 from ._mv_rows import bucket, tune_bench
+from .equi_linear_blade import equi_linear_blade
 
 # ---------------------------------------------------------------------------------------------
 # Constants
@@ -44,7 +46,7 @@ from ._mv_rows import bucket, tune_bench
 
 _INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
 _SINGLE = os.environ.get("HPGA_AUTOTUNE", "1") == "0"  # see _mv_rows.SINGLE_CONFIG
-_IMPLS = ("triton", "torch")
+_IMPLS = ("triton", "torch", "blade")
 _PRECISIONS = ("ieee", "tf32", "tf32x3")
 # Test hook: when True the launchers fill every buffer they allocate with NaN before the launch,
 # so an element the kernels fail to write shows up as NaN in the equivalence tests.
@@ -471,6 +473,17 @@ def default_precision(dtype: torch.dtype, device: torch.device) -> str:
     return "ieee"
 
 
+def _triton_precision(precision: str | None, x: torch.Tensor) -> str:
+    prec = precision or default_precision(x.dtype, x.device)
+    if prec not in _PRECISIONS:
+        raise ValueError(f"precision must be one of {_PRECISIONS}, got {prec!r}")
+    if x.dtype != torch.float32 and not _INTERPRET:
+        # Only fp32 operands read the precision; Triton's own default keeps bf16/fp16 dots on
+        # the MMA path (the interpreter runs its upcast fp32 dot exactly: "ieee").
+        prec = "tf32"
+    return prec
+
+
 def _check_inputs(x, s, coeffs):
     if not isinstance(x, torch.Tensor) or x.ndim < 2 or x.shape[-1] != 16:
         raise ValueError(f"x must have shape (..., in, 16), got {tuple(getattr(x, 'shape', ()))}")
@@ -511,8 +524,9 @@ def equi_linear_mixed(
     coeffs : (out, in, 9); bias : (out,) or None
     w_s2mv : (out, in_s) or None; w_mv2s : (out_s, in) or None; w_s2s : (out_s, in_s) or None;
     b_s : (out_s,) or None
-    impl : "auto" (default; by multiply-adds, see ``_AUTO_TORCH_MACS``), "triton", or "torch"
-        (``torch.addmm`` on the cached folded weight); default from ``HPGA_EQUI_LINEAR_IMPL``
+    impl : "auto" (default; by multiply-adds, see ``_AUTO_TORCH_MACS``), "triton", "torch"
+        (``torch.addmm`` on the cached folded weight) or "blade" (`equi_linear_blade`: sparse
+        blade-grouped GEMMs, no folded weight); default from ``HPGA_EQUI_LINEAR_IMPL``
     precision : fp32 ``tl.dot`` precision, "ieee" | "tf32" | "tf32x3"; default `default_precision`
 
     Returns
@@ -537,6 +551,11 @@ def equi_linear_mixed(
         s2 = s.to(x.dtype).expand(*lead, dims.in_s).reshape(m, dims.in_s)
     k1, n1 = 16 * dims.in_mv, 16 * dims.out_mv
     impl = _pick_impl(impl, m * (k1 + dims.in_s) * (n1 + dims.out_s))
+    if impl == "blade":
+        return equi_linear_blade(
+            x, s, coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s,
+            precision=_triton_precision(precision, x),
+        )
     # torch: autograd runs through the fold; triton: the GEMM's backward returns the parameter
     # gradients itself, so the cache holds a plain tensor.
     w = cached_fold_equi_linear_weight(
@@ -550,15 +569,9 @@ def equi_linear_mixed(
         y2 = y[:, :n1]
         so = y[:, n1:] if dims.out_s else None
     else:
-        prec = precision or default_precision(x.dtype, x.device)
-        if prec not in _PRECISIONS:
-            raise ValueError(f"precision must be one of {_PRECISIONS}, got {prec!r}")
-        if x.dtype != torch.float32 and not _INTERPRET:
-            # Only fp32 operands read the precision; Triton's own default keeps bf16/fp16 dots on
-            # the MMA path (the interpreter runs its upcast fp32 dot exactly: "ieee").
-            prec = "tf32"
         y2, so = _FoldedGemm.apply(
-            x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims, prec
+            x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims,
+            _triton_precision(precision, x),
         )
     mv = y2.reshape(*lead, dims.out_mv, 16)
     s_out = None if so is None else so.reshape(*lead, dims.out_s)

@@ -7,6 +7,7 @@ backward at 64-token tiles 23x slower than its forward on an H100 (see profiling
 
     python scripts/ptxas_report.py attention --tile 64 64 --prec ieee,tf32
     python scripts/ptxas_report.py bilinear
+    python scripts/ptxas_report.py blade         # the blade-grouped equi-linear kernels
 
 Each line: kernel, constexprs, num_warps, regs, spill stores / loads (bytes), stack, shared.
 Run with the interpreter off (``TRITON_INTERPRET`` unset); needs no CUDA device.
@@ -47,11 +48,11 @@ def _ptxas() -> str:
 
 
 def report(kernel, constexprs: dict, pointers: set[str], floats: set[str], num_warps: int,
-           num_stages: int = 1, arch: int = 90) -> dict:  # fmt: skip
+           num_stages: int = 1, arch: int = 90, types: dict | None = None) -> dict:  # fmt: skip
     """Compile ``kernel`` (JIT or autotuned) for ``sm_<arch>`` and return ptxas' resource use.
 
     Arguments not in ``constexprs`` are fp32 pointers (``pointers``), fp32 scalars (``floats``)
-    or int32.
+    or int32; ``types`` overrides single arguments (e.g. ``{"tab_ptr": "*i32"}``).
     """
     fn = _jit(kernel)
     unknown = set(constexprs) - set(fn.arg_names)
@@ -67,6 +68,7 @@ def report(kernel, constexprs: dict, pointers: set[str], floats: set[str], num_w
             sig[n] = "fp32"
         else:
             sig[n] = "i32"
+        sig[n] = (types or {}).get(n, sig[n])
     consts = {(fn.arg_names.index(k),): v for k, v in constexprs.items()}
     src = ASTSource(fn, signature=sig, constexprs=consts)
     k = triton.compile(
@@ -127,9 +129,30 @@ def _bilinear(a) -> list[tuple]:
     return cases
 
 
+def _blade(a) -> list[tuple]:
+    bl = importlib.import_module("hpga_kernels.equi_linear_blade")
+    ptrs = set("a_ptr as_ptr w_ptr wsm_ptr wms_ptr wss_ptr bias_ptr bs_ptr y_ptr ys_ptr "
+               "scale_ptr x_ptr s_ptr gy_ptr gs_ptr part_ptr".split())  # fmt: skip
+    ints = {"tab_ptr": "*i32", "ent_ptr": "*i32"}
+    cases = []
+    for prec in a.prec.split(","):
+        for cfg in bl._MM_CONFIGS:
+            c = dict(HAS_SM=True, HAS_MS=True, HAS_SS=True, HAS_S_OUT=True, HAS_BIAS=True,
+                     HAS_BIAS_S=True, TAB_W=bl._TAB_W, W_MAX=bl._W_MAX, PRECISION=prec,
+                     DOT_F32=False, **cfg.kwargs)  # fmt: skip
+            cases.append(("blade-mm", bl._blade_mm_kernel, c, ptrs, set(), cfg.num_warps,
+                          cfg.num_stages, ints))  # fmt: skip
+        for cfg in bl._WG_CONFIGS:
+            c = dict(ENT_W=bl._ENT_W, W_MAX=bl._W_MAX, PRECISION=prec, DOT_F32=False,
+                     **cfg.kwargs)  # fmt: skip
+            cases.append(("blade-wgrad", bl._blade_wgrad_kernel, c, ptrs, set(), cfg.num_warps,
+                          cfg.num_stages, ints))  # fmt: skip
+    return cases
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("kernel", choices=("attention", "bilinear"))
+    ap.add_argument("kernel", choices=("attention", "bilinear", "blade"))
     ap.add_argument("--tile", type=int, nargs=2, default=(64, 64), metavar=("ROWS", "KEYS"),
                     help="attention BLOCK_R BLOCK_M (64 64: the P-GATr denoiser)")  # fmt: skip
     ap.add_argument("--prec", default="ieee,tf32", help="fp32 dot precisions, comma-separated")
@@ -139,9 +162,9 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if os.environ.get("TRITON_INTERPRET") == "1":
         raise SystemExit("unset TRITON_INTERPRET: this compiles for a GPU target")
-    cases = _attention(a) if a.kernel == "attention" else _bilinear(a)
-    for name, k, c, ptrs, floats, warps, stages in cases:
-        r = report(k, c, ptrs, floats, warps, stages, a.arch)
+    cases = {"attention": _attention, "bilinear": _bilinear, "blade": _blade}[a.kernel](a)
+    for name, k, c, ptrs, floats, warps, stages, *types in cases:
+        r = report(k, c, ptrs, floats, warps, stages, a.arch, *types)
         shown = {key: v for key, v in c.items() if key.startswith("BLOCK") or key == "DOT_PREC"}
         shown.update({key: v for key, v in c.items() if key == "PRECISION"})
         print(f"{name:15s} {shown} warps={warps} regs={r['regs']} "

@@ -119,7 +119,7 @@ def _check(lead, cin, cout, in_s, out_s, dtype, impl="triton", x=None, s=None, w
             assert _rel(a, b) < tol
 
 
-@pytest.mark.parametrize("impl", ["triton", "torch"])
+@pytest.mark.parametrize("impl", ["triton", "torch", "blade"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("shape", SHAPES, ids=str)
 def test_equi_linear_mixed_matches_reference(shape, dtype, impl):
@@ -127,9 +127,10 @@ def test_equi_linear_mixed_matches_reference(shape, dtype, impl):
 
 
 @pytest.mark.gpu
+@pytest.mark.parametrize("impl", ["triton", "blade"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_equi_linear_mixed_large(dtype):
-    _check(*LARGE, dtype)
+def test_equi_linear_mixed_large(dtype, impl):
+    _check(*LARGE, dtype, impl=impl)
 
 
 def test_s_given_but_unused_and_s_none():
@@ -157,9 +158,70 @@ def test_no_bias_and_only_mv_grad_used():
         assert _rel(a, r) < 1e-5
 
 
-@pytest.mark.parametrize("impl", ["triton", "torch"])
+@pytest.mark.parametrize("impl", ["triton", "torch", "blade"])
 def test_stride0_upstream_gradient(impl):
     _check((6,), 4, 3, 3, 2, torch.float32, impl=impl, upstream="sum")
+
+
+@pytest.mark.parametrize("impl", ["triton", "blade"])
+def test_blade_no_bias_and_one_output_used(impl):
+    # no biases; then only y or only s_out enters the loss (the other's gradient is None)
+    x, s, w = _make((3, 4), 5, 3, 3, 2, torch.float32)
+    w["bias"] = w["b_s"] = None
+    _check((3, 4), 5, 3, 3, 2, torch.float32, impl=impl, x=x, s=s, w=w)
+    ins = [x, s, w["coeffs"], w["w_s2mv"], w["w_mv2s"], w["w_s2s"]]
+    w64 = {k: None if v is None else v.double() for k, v in w.items()}
+    for pick in (0, 1):
+        out = K.equi_linear_mixed(x, s, **w, impl=impl)[pick]
+        ref = L.equi_linear_mixed(x.double(), s.double(), **w64)[pick]
+        g = torch.randn_like(ref)
+        got = torch.autograd.grad((out * g).sum(), ins, allow_unused=True)
+        exp = torch.autograd.grad((ref * g).sum(), ins, allow_unused=True)
+        for a, r in zip(got, exp):
+            if r is None or not r.abs().sum():
+                assert a is None or not a.abs().sum()
+            else:
+                assert _rel(a, r) < 1e-5
+
+
+def test_blade_tables_cover_the_basis():
+    """Every output blade sits in exactly one group, each (map, dst, src) entry of the basis is
+    one term slot, and the transposed groups are the adjoint's (the kernel's assumptions)."""
+    import numpy as np
+
+    from hpga_fast.pga import tables
+
+    B = importlib.import_module("hpga_kernels.equi_linear_blade")
+    scale, fwd, bwd, entries = B._basis_structure()
+    basis = tables.equi_linear_basis()
+    for groups, b in ((fwd, basis), (bwd, basis.transpose(0, 2, 1))):
+        assert groups[0][0] == [0]
+        assert sorted(d for dst, _ in groups for d in dst) == list(range(16))
+        rebuilt = np.zeros_like(b)
+        for dst, terms in groups:
+            for a, src in terms:
+                assert len(src) == len(dst)
+                for d, j in zip(dst, src):
+                    rebuilt[a, d, j] = scale[a]
+        np.testing.assert_allclose(rebuilt, b, atol=1e-12)
+    assert sum(len(d) for d, _ in entries) == 24
+
+
+@pytest.mark.parametrize("impl", ["triton", "blade"])
+def test_non_contiguous_inputs_impl(impl):
+    # x with a row stride twice its row length, s strided in its last dim, transposed weights
+    xb = torch.randn(10, 3, 16)
+    sb = torch.randn(5, 8)
+    _, _, w = _make((5,), 3, 4, 4, 2, torch.float32)
+    w = {k: v.detach() for k, v in w.items()}
+    w["coeffs"] = w["coeffs"].transpose(0, 1).contiguous().transpose(0, 1).requires_grad_()
+    w["w_s2mv"] = w["w_s2mv"].T.contiguous().T.requires_grad_()
+    for k in ("bias", "w_mv2s", "w_s2s", "b_s"):
+        w[k].requires_grad_()
+    assert not w["coeffs"].is_contiguous() and not w["w_s2mv"].is_contiguous()
+    x = xb.clone().requires_grad_()
+    s = sb.clone().requires_grad_()
+    _check((5,), 3, 4, 4, 2, torch.float32, impl=impl, x=x[::2], s=s[:, ::2], w=w)
 
 
 def test_non_contiguous_inputs():
