@@ -212,7 +212,7 @@ def bench_case(case: Case, backend: str) -> dict:
     args, kwargs = case.make()
     with hpga_fast.backend(backend):
         row = time_call(case.fn, args, kwargs)
-        if torch.cuda.is_available() and getattr(case, "graph", True):
+        if _op_graphs() and getattr(case, "graph", True) and backend in GRAPH_BACKENDS:
             # Per-op capture: launch overhead drops out, and an op that cannot be captured is
             # named here rather than only failing the whole network's capture.
             outs = _tensors(case.fn(*args, **kwargs))
@@ -292,6 +292,19 @@ def count_kernel_launches(run) -> int | None:
     return sum(e.count for e in prof.key_averages() if e.device_type.name == "CUDA")
 
 
+# Backends whose kernel rows are also timed as one captured CUDA graph. Only ours: on an H100
+# (2026-12-15) a failed capture of the reference geometric product invalidated the CUDA RNG
+# state for the rest of the process ("Offset increment outside graph capture"), so every later
+# row of the run errored.
+GRAPH_BACKENDS = ("triton",)
+
+
+def _op_graphs() -> bool:
+    # HPGA_BENCH_OP_GRAPH=0 skips the per-op captures (the whole-PGATr capture stays): on an H100
+    # the per-op capture of the geometric product failed and left the process unusable.
+    return torch.cuda.is_available() and os.environ.get("HPGA_BENCH_OP_GRAPH", "1") != "0"
+
+
 def graph_replay_ms(run) -> float:
     """Capture ``run`` (one fwd+bwd) in a CUDA graph and time its replays.
 
@@ -327,7 +340,7 @@ def bench_pgatr(backend: str, dtype, device) -> dict:
         run()
         row["fwd_bwd_ms"] = _bench(run)
         row["peak_mem_mb"] = _peak_mb(run)
-        if torch.cuda.is_available():
+        if torch.cuda.is_available() and backend in GRAPH_BACKENDS:
             # Capture before the launch count: the profiler's CUPTI session is not to be active
             # around a capture.
             try:

@@ -334,11 +334,11 @@ def _attn_fwd_kernel(
             oo, om = _flat_offsets(o_off, rmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
             tl.store(O + oo, acc.to(O.dtype.element_ty), mask=om)
         if HAS_VS:
-            vo, vm = _flat_offsets(vs_off, kmask, 0, SV, SV_PAD)
-            vs = tl.load(VS + vo, mask=vm, other=0.0).to(tl.float32)
+            vso, vsm = _flat_offsets(vs_off, kmask, 0, SV, SV_PAD)
+            vs = tl.load(VS + vso, mask=vsm, other=0.0).to(tl.float32)
             acc_s = tl.dot(p, vs, input_precision=DOT_PREC)
-            oo, om = _flat_offsets(os_off, rmask, 0, SV, SV_PAD)
-            tl.store(OS + oo, acc_s.to(OS.dtype.element_ty), mask=om)
+            oso, osm = _flat_offsets(os_off, rmask, 0, SV, SV_PAD)
+            tl.store(OS + oso, acc_s.to(OS.dtype.element_ty), mask=osm)
         tl.store(LSE + pid_g * R + r, m_i + tl.log2(l_i), mask=rmask)
     else:
         # Online softmax over key blocks; this program owns value chunk pid_v (and, for
@@ -368,8 +368,8 @@ def _attn_fwd_kernel(
             v = tl.load(V + vo, mask=vm, other=0.0).to(tl.float32)
             acc = acc * alpha[:, None] + tl.dot(p, v, input_precision=DOT_PREC)
             if HAS_VS:
-                vo, vm = _flat_offsets(vs_off, kmask, 0, sv_w, SV_PAD)
-                vs = tl.load(VS + vo, mask=vm, other=0.0).to(tl.float32)
+                vso, vsm = _flat_offsets(vs_off, kmask, 0, sv_w, SV_PAD)
+                vs = tl.load(VS + vso, mask=vsm, other=0.0).to(tl.float32)
                 acc_s = acc_s * alpha[:, None] + tl.dot(p, vs, input_precision=DOT_PREC)
             m_i = m_new
         acc = acc / l_i[:, None]
@@ -377,8 +377,8 @@ def _attn_fwd_kernel(
         tl.store(O + oo, acc.to(O.dtype.element_ty), mask=om)
         if HAS_VS:
             acc_s = acc_s / l_i[:, None]
-            oo, om = _flat_offsets(os_off, rmask, 0, sv_w, SV_PAD)
-            tl.store(OS + oo, acc_s.to(OS.dtype.element_ty), mask=om)
+            oso, osm = _flat_offsets(os_off, rmask, 0, sv_w, SV_PAD)
+            tl.store(OS + oso, acc_s.to(OS.dtype.element_ty), mask=osm)
         tl.store(LSE + pid_g * R + r, m_i + tl.log2(l_i), mask=r < r_w)
 
 
@@ -438,11 +438,11 @@ def _attn_bwd_kernel(
             do = tl.load(DO + oo, mask=om, other=0.0).to(tl.float32)
             delta += tl.sum(o * do, axis=1)
         if HAS_VS:
-            oo, om = _flat_offsets(os_off, rmask, 0, SV, SV_PAD)
-            o = tl.load(OS + oo, mask=om, other=0.0).to(tl.float32)
-            oo, om = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
-            do = tl.load(DOS + oo, mask=om, other=0.0).to(tl.float32)
-            delta += tl.sum(o * do, axis=1)
+            oso, osm = _flat_offsets(os_off, rmask, 0, SV, SV_PAD)
+            o_s = tl.load(OS + oso, mask=osm, other=0.0).to(tl.float32)
+            oso, osm = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
+            do_s = tl.load(DOS + oso, mask=osm, other=0.0).to(tl.float32)
+            delta += tl.sum(o_s * do_s, axis=1)
 
     for start in range(0, M, BLOCK_M):
         m, kmask, k_off = _keys(pid_g, start, HK, M, sk_b, sk_h, sk_n, BLOCK_M)
@@ -476,15 +476,15 @@ def _attn_bwd_kernel(
                 dvo, _ = _flat_offsets(dv_off, kmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
                 tl.store(DV + dvo, dv.to(DV.dtype.element_ty), mask=vm)
         if HAS_VS:
-            vo, vm = _flat_offsets(vs_off, kmask, 0, SV, SV_PAD)
-            vs = tl.load(VS + vo, mask=vm, other=0.0).to(tl.float32)
-            oo, om = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
-            dos = tl.load(DOS + oo, mask=om, other=0.0).to(tl.float32)
+            vso, vsm = _flat_offsets(vs_off, kmask, 0, SV, SV_PAD)
+            vs = tl.load(VS + vso, mask=vsm, other=0.0).to(tl.float32)
+            oso, osm = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
+            dos = tl.load(DOS + oso, mask=osm, other=0.0).to(tl.float32)
             dp += tl.dot(dos, tl.trans(vs), input_precision=DOT_PREC)
             if FUSED:
                 dvs = tl.dot(tl.trans(p), dos, input_precision=DOT_PREC)
                 dvo, _ = _flat_offsets(dvs_off, kmask, 0, SV, SV_PAD)
-                tl.store(DVS + dvo, dvs.to(DVS.dtype.element_ty), mask=vm)
+                tl.store(DVS + dvo, dvs.to(DVS.dtype.element_ty), mask=vsm)
         if SINGLE_KV:
             delta = tl.sum(p * dp, axis=1)
         ds = p * (dp - delta[:, None]) * scale
@@ -597,16 +597,16 @@ def _attn_bwd_dkdv_kernel(
                 for rs in range(0, R, BLOCK_R):
                     r, n, rmask, dos_off = _rows(pid_g, rs // BLOCK_R, HK, G, N, R, sdos_b, sdos_h,
                                                  sdos_n, BLOCK_R)  # fmt: skip
-                    o, msk = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
-                    dos = tl.load(DOS + o, mask=msk, other=0.0).to(tl.float32)
+                    o_s, msk = _flat_offsets(dos_off, rmask, 0, SV, SV_PAD)
+                    dos = tl.load(DOS + o_s, mask=msk, other=0.0).to(tl.float32)
                     po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
                     p = tl.load(P + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
                     dvs += tl.dot(tl.trans(p), dos, input_precision=DOT_PREC)
                 _u27_0, _u27_1, dvs_off = _keys(
                     pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M
                 )
-                o, msk = _flat_offsets(dvs_off, kmask, 0, SV, SV_PAD)
-                tl.store(DVS + o, dvs.to(DVS.dtype.element_ty), mask=msk)
+                o_s, msk = _flat_offsets(dvs_off, kmask, 0, SV, SV_PAD)
+                tl.store(DVS + o_s, dvs.to(DVS.dtype.element_ty), mask=msk)
 
 
 @triton.autotune(

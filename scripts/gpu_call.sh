@@ -48,8 +48,8 @@ extra() {
     echo "== $x (${l}s left)"
     case $x in
     kernels_compile)
-        # kernel benchmarks always autotune (HPGA_AUTOTUNE=0 is for the trainings' start-up)
-        HPGA_AUTOTUNE=1 timeout "$l" python3 -m hpga_fast.profile kernels --backends ${KERNEL_BACKENDS:-reference,triton,compile} \
+        # kernel benchmarks autotune unless KERNEL_AUTOTUNE=0 (HPGA_AUTOTUNE=0 is for the trainings)
+        HPGA_AUTOTUNE=${KERNEL_AUTOTUNE:-1} timeout "$l" python3 -m hpga_fast.profile kernels --backends ${KERNEL_BACKENDS:-reference,triton,compile} \
             --ops PGATr,geometric_product --partial "$OUT/partial.json" \
             --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|" ;;
     model_profile)

@@ -143,7 +143,7 @@ def main() -> int:
     max_tile = A.FUSED_BWD_MAX_TILE
     tiles = {"fused": 1 << 30, "default": max_tile, "split": 0}
 
-    for tag in a.shapes.split(","):
+    for tag in [t for t in a.shapes.split(",") if t]:
         shape, da = ATTN[tag]
         args, kw = make_inputs(shape, distance_aware=da)
         kw["distance_aware"] = da
@@ -161,7 +161,7 @@ def main() -> int:
             measure({"op": "attention", "shape": tag, "variant": variant}, fn, args, att)
     A.FP32_DOT_PRECISION, A.FUSED_BWD_MAX_TILE = None, max_tile
     _set_single(att, False, full)
-    for tag in [] if a.no_bilinear else a.bilinear_shapes.split(","):
+    for tag in [] if a.no_bilinear else [t for t in a.bilinear_shapes.split(",") if t]:
         xs, ins, h4 = BILINEAR[tag]
         x = torch.randn(*xs, 16, device="cuda").requires_grad_()
         s = torch.randn(*xs[:-1], ins, device="cuda").requires_grad_()

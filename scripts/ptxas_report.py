@@ -101,7 +101,8 @@ def _attention(a) -> list[tuple]:
     cases = []
     for prec in a.prec.split(","):
         for cfg in att._configs() if a.all_configs else [att._configs()[0]]:
-            base = dict(DA=a.distance_aware, CAUSAL=False, HAS_S=1, HAS_VS=1, SINGLE_KV=True,
+            base = dict(DA=a.distance_aware, CAUSAL=False, HAS_S=1, HAS_VS=1,
+                        SINGLE_KV=not a.multi_kv,
                         BLOCK_R=br, BLOCK_M=bm, S_PAD=16, SV_PAD=16, DOT_PREC=prec,
                         **cfg.kwargs)  # fmt: skip
             kern = [("fwd", att._attn_fwd_kernel, {}),
@@ -158,6 +159,8 @@ def main(argv=None) -> int:
     ap.add_argument("--prec", default="ieee,tf32", help="fp32 dot precisions, comma-separated")
     ap.add_argument("--all-configs", action="store_true", help="every autotune config")
     ap.add_argument("--distance-aware", action="store_true")
+    ap.add_argument("--multi-kv", action="store_true",
+                    help="attention: the path with several key blocks (SINGLE_KV=False)")
     ap.add_argument("--arch", type=int, default=90)
     a = ap.parse_args(argv)
     if os.environ.get("TRITON_INTERPRET") == "1":

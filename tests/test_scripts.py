@@ -6,6 +6,7 @@ import os
 import pathlib
 import subprocess
 
+import pytest
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -68,3 +69,26 @@ def test_ptxas_report_parses_register_and_spill_counts():
         assert 0 < int(fields["regs"]) <= 255, ln
         st, ld = fields["spill"].split("/")
         assert int(st) >= 0 and int(ld) >= 0 and int(fields["shared"]) > 0, ln
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["attention", "--tile", "16", "16", "--prec", "tf32", "--multi-kv"],
+        ["blade", "--prec", "tf32"],
+    ],
+    ids=["attention-multi-kv", "blade"],
+)
+def test_kernels_compile_for_sm90(args):
+    """Compiled for the GPU, not only interpreted: on an H100 the several-key-block attention
+    backward failed to compile (a loop-carried offset changed shape), which the interpreter
+    cannot see; every kernel here must compile for sm_90 without that."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_DEFAULT_FP_FUSION"] = "1"
+    res = subprocess.run(
+        ["python", str(ROOT / "scripts" / "ptxas_report.py"), *args],
+        capture_output=True, text=True, env=env, cwd=ROOT, timeout=900,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
+    assert len(lines) == (5 if args[0] == "attention" else 11), res.stdout
