@@ -14,7 +14,7 @@
 # profile's --precision (tf32 | ieee | torch; default tf32, the same for every network), MODEL_COMPILE=0
 # skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends, SWEEP_ARGS the
 # kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default
-# --linear-shapes hpga_u-encoder-proj).
+# --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments.
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -83,8 +83,11 @@ extra() {
         HPGA_AUTOTUNE=1 timeout "$l" python3 scripts/kernel_sweep.py "$OUT/sweep.json" --budget-s $((l - 20)) \
             ${SWEEP_ARGS:-} 2>&1 | grep -v Warn | cut -c1-200 ;;
     kernels_suite)
-        HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest tests/kernels -q -p no:cacheprovider \
-            2>&1 | tail -15 ;;
+        # the equivalence suite at GPU shapes; KSUITE_ARGS picks files / -k (the whole suite
+        # takes > 4 min on an H100: split it over calls). Full log in $OUT/kernels-suite.log.
+        HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -q \
+            -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite.log" \
+            | grep -vE "^\.+ *(\[|$)" | tail -20 ;;
     graph_check)
         # --train.cuda_graph against eager on the same short run: losses alike, export consistent
         # (GCHECK_EAGER=0: the captured run only, gated on its export check)

@@ -80,6 +80,21 @@ def _time(fn, grad: bool, inputs):
     return triton.testing.do_bench(run, warmup=25, rep=100, return_mode="median")
 
 
+def _graph_time(fn, inputs) -> float:
+    """fwd+bwd replayed as one captured CUDA graph: GPU time without the host's launch cost
+    (the eager numbers at hPGA-DP sizes are host-bound)."""
+    from hpga_fast.profile import graph_replay_ms
+
+    leaves = [x for x in inputs if x is not None and x.requires_grad]
+
+    def run():
+        out = fn()
+        outs = [o for o in (out if isinstance(out, tuple) else (out,)) if o is not None]
+        torch.autograd.grad(outs, leaves, [torch.ones_like(o) for o in outs], allow_unused=True)
+
+    return graph_replay_ms(run)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("out")
@@ -93,6 +108,8 @@ def main() -> int:
         "fused); /cfg0 = the autotuner's first config only; or sdpa",
     )
     ap.add_argument("--no-bilinear", action="store_true")
+    ap.add_argument("--graph", action="store_true",
+                    help="also time fwd+bwd as one captured CUDA graph (fwdbwd_graph_ms)")
     ap.add_argument("--bilinear-shapes", default=",".join(BILINEAR))
     ap.add_argument("--bilinear-variants", default="fused,unfused,fused-cfg0,unfused-cfg0")
     ap.add_argument(
@@ -118,6 +135,12 @@ def main() -> int:
         try:
             row["fwd_ms"] = _time(fn, False, inputs)
             row["fwdbwd_ms"] = _time(fn, True, inputs)
+            if a.graph:
+                try:
+                    row["fwdbwd_graph_ms"] = _graph_time(fn, inputs)
+                except Exception as e:  # noqa: BLE001 - a failed capture is recorded
+                    row["graph_error"] = f"{type(e).__name__}: {e}"[:300]
+                    torch.cuda.synchronize()
             if tuners:
                 row["configs"] = {
                     t.fn.__name__: [str(c) for c in t.cache.values()] for t in tuners if t.cache
