@@ -280,9 +280,8 @@ def unfold_partials(part: torch.Tensor, dims: FoldDims):
     the channel count is 0.
     """
     _, _, tm, tn, tv = _sparse_tables(part.device)
-    o, i, si, so = dims.out_mv, dims.in_mv, dims.in_s, dims.out_s
-    sizes = [o * i * 9, o * si, so * i, so * si, o, so]
-    bounds = np.cumsum(sizes).tolist()
+    o, i, si = dims.out_mv, dims.in_mv, dims.in_s
+    bounds = grad_bounds(dims)
     out = torch.empty(bounds[-1], device=part.device, dtype=torch.float32)
     if bounds[-1]:
         block = 256
@@ -292,11 +291,26 @@ def unfold_partials(part: torch.Tensor, dims: FoldDims):
             max(i, 1), *bounds,
             L=_UNFOLD_L, BLOCK=block, num_warps=4,
         )
-    shapes = [(o, i, 9), (o, si), (so, i), (so, si), (o,), (so,)]
+    return grad_views(out, dims)
+
+
+def _grad_shapes(dims: FoldDims) -> list[tuple[int, ...]]:
+    o, i, si, so = dims.out_mv, dims.in_mv, dims.in_s, dims.out_s
+    return [(o, i, 9), (o, si), (so, i), (so, si), (o,), (so,)]
+
+
+def grad_bounds(dims: FoldDims) -> list[int]:
+    """Ends of the six gradient blocks in the flat layout
+    ``[d coeffs | d w_s2mv | d w_mv2s | d w_s2s | d bias | d b_s]``."""
+    return np.cumsum([int(np.prod(s)) for s in _grad_shapes(dims)]).tolist()
+
+
+def grad_views(flat: torch.Tensor, dims: FoldDims) -> tuple[torch.Tensor, ...]:
+    """The six parameter gradients as views of ``flat`` (laid out as in `grad_bounds`)."""
     views, start = [], 0
-    for size, shape in zip(sizes, shapes):
-        views.append(out[start : start + size].view(shape))
-        start += size
+    for end, shape in zip(grad_bounds(dims), _grad_shapes(dims)):
+        views.append(flat[start:end].view(shape))
+        start = end
     return tuple(views)
 
 

@@ -93,3 +93,18 @@ def float_dtype(*tensors: torch.Tensor) -> torch.dtype:
     if dt not in (torch.float32, torch.bfloat16, torch.float16):
         raise TypeError(f"the Triton kernels take float32/bfloat16/float16 inputs, got {dt}")
     return dt
+
+
+def dot_f32(dtype: torch.dtype) -> bool:
+    """Whether a GEMM kernel must upcast its operands for ``tl.dot``: Triton 3.9's interpreter
+    computes tl.dot on bf16 operands wrongly (garbage magnitudes), so under the interpreter they
+    run upcast (bf16 products are exact in fp32: the result equals a bf16 tensor-core dot with
+    fp32 accumulation). Never on a GPU."""
+    return INTERPRET and dtype in (torch.bfloat16, torch.float16)
+
+
+def num_sms(device: torch.device) -> int:
+    """Streaming multiprocessors of ``device`` (4 off CUDA): sizes the split-K grids."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).multi_processor_count
+    return 4

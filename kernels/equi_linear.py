@@ -37,7 +37,7 @@ from ._fold import (
     fold_equi_linear_bias,
     unfold_partials,
 )
-from ._mv_rows import bucket, tune_bench
+from ._mv_rows import bucket, dot_f32, num_sms, tune_bench
 from .equi_linear_blade import equi_linear_blade
 
 # ---------------------------------------------------------------------------------------------
@@ -280,19 +280,6 @@ def _wgrad_kernel(
 # ---------------------------------------------------------------------------------------------
 
 
-def _dot_f32(dtype: torch.dtype) -> bool:
-    # Triton 3.9's interpreter computes tl.dot on bf16 operands wrongly (garbage magnitudes);
-    # under the interpreter the operands are upcast (bf16 products are exact in fp32, so the
-    # result equals a bf16 tensor-core dot with fp32 accumulation). Never on a GPU.
-    return _INTERPRET and dtype in (torch.bfloat16, torch.float16)
-
-
-def _num_sms(device: torch.device) -> int:
-    if device.type == "cuda":
-        return torch.cuda.get_device_properties(device).multi_processor_count
-    return 4
-
-
 def _empty(shape, device, dtype):
     out = torch.empty(shape, device=device, dtype=dtype)
     if _POISON:
@@ -331,7 +318,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
         out1.stride(0), out1.stride(1), c2_.stride(0), c2_.stride(1),
         HAS_A2=has_a2, HAS_C2=has_c2,
         HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
-        PRECISION=precision, DOT_F32=_dot_f32(dtype),
+        PRECISION=precision, DOT_F32=dot_f32(dtype),
     )
     return out1, (out2 if has_c2 else None)
 
@@ -340,7 +327,7 @@ def _split_rows(m: int, k: int, n: int, device: torch.device) -> tuple[int, int]
     """Row chunk and number of splits for the weight gradient: enough programs to fill the GPU
     (≈ 4 waves of 64×64 tiles), chunks of whole 128-row blocks, partial buffer ≤ 256 MiB."""
     tiles = triton.cdiv(k, 64) * triton.cdiv(n, 64)
-    target = max(1, triton.cdiv(4 * _num_sms(device), tiles))
+    target = max(1, triton.cdiv(4 * num_sms(device), tiles))
     max_split_mem = max(1, (256 << 20) // (4 * k * n))
     split = max(1, min(target, triton.cdiv(m, _WG_ROW_ALIGN), max_split_mem))
     chunk = triton.cdiv(triton.cdiv(m, split), _WG_ROW_ALIGN) * _WG_ROW_ALIGN
@@ -371,7 +358,7 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
         a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
         g1.stride(0), g1.stride(1), g2_.stride(0), g2_.stride(1),
         HAS_A2=has_a2, HAS_G2=has_g2, PRECISION=precision,
-        DOT_F32=_dot_f32(a1.dtype),
+        DOT_F32=dot_f32(a1.dtype),
     )
     return part
 

@@ -34,8 +34,8 @@ import triton.language as tl
 
 from hpga_fast.pga import tables
 
-from ._fold import fold_dims
-from ._mv_rows import bucket, tune_bench
+from ._fold import fold_dims, grad_bounds, grad_views
+from ._mv_rows import bucket, dot_f32, num_sms, tune_bench
 
 # ---------------------------------------------------------------------------------------------
 # Constants: group tables derived from the basis
@@ -155,21 +155,19 @@ _WG_CONFIGS = [
 _WG_CONFIGS_INTERPRET = [_wcfg(16, 16, 32, 4, 1)]
 
 
-def _prune_mm(configs, named_args, **kwargs):
-    # no output tile wider than the channel count needs (16 is tl.dot's minimum)
-    n = max(named_args["C_OUT"], named_args["S_OUT"], 1)
-    k = max(named_args["C_IN"], named_args["S_IN"], 1)
-    lim_n, lim_k = max(16, triton.next_power_of_2(n)), max(16, triton.next_power_of_2(k))
-    kept = [c for c in configs if c.kwargs["BLOCK_N"] <= lim_n and c.kwargs["BLOCK_K"] <= lim_k]
-    return kept or configs[:1]
+def _pruner(tile_out: str, tile_in: str):
+    """Autotune pruning: no tile wider than the channel counts need (16 is tl.dot's minimum)."""
 
+    def prune(configs, named_args, **kwargs):
+        lim = {
+            tile_out: max(named_args["C_OUT"], named_args["S_OUT"], 1),
+            tile_in: max(named_args["C_IN"], named_args["S_IN"], 1),
+        }
+        lim = {k: max(16, triton.next_power_of_2(v)) for k, v in lim.items()}
+        kept = [c for c in configs if all(c.kwargs[k] <= v for k, v in lim.items())]
+        return kept or configs[:1]
 
-def _prune_wg(configs, named_args, **kwargs):
-    o = max(named_args["C_OUT"], named_args["S_OUT"], 1)
-    i = max(named_args["C_IN"], named_args["S_IN"], 1)
-    lim_o, lim_i = max(16, triton.next_power_of_2(o)), max(16, triton.next_power_of_2(i))
-    kept = [c for c in configs if c.kwargs["BLOCK_O"] <= lim_o and c.kwargs["BLOCK_I"] <= lim_i]
-    return kept or configs[:1]
+    return prune
 
 
 # ---------------------------------------------------------------------------------------------
@@ -208,7 +206,7 @@ def _gemm_term(acc, a_ptr, s_am, s_ac, s_ab, rows, src, col_ok, b_ptr, s_bk, s_b
 @triton.autotune(
     configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS[: 1 if _SINGLE else None],
     key=["M_BUCKET", "C_IN", "S_IN", "C_OUT", "S_OUT"],
-    prune_configs_by={"early_config_prune": _prune_mm},
+    prune_configs_by={"early_config_prune": _pruner("BLOCK_N", "BLOCK_K")},
     do_bench=tune_bench,
 )
 @triton.jit
@@ -304,7 +302,7 @@ def _blade_mm_kernel(
 @triton.autotune(
     configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS[: 1 if _SINGLE else None],
     key=["M_BUCKET", "C_IN", "S_IN", "C_OUT", "S_OUT"],
-    prune_configs_by={"early_config_prune": _prune_wg},
+    prune_configs_by={"early_config_prune": _pruner("BLOCK_O", "BLOCK_I")},
     do_bench=tune_bench,
 )
 @triton.jit
@@ -411,15 +409,6 @@ def _empty(shape, device, dtype):
     return out
 
 
-def _dot_f32(dtype: torch.dtype) -> bool:
-    # see equi_linear._dot_f32: the interpreter's bf16 tl.dot is wrong, so it runs upcast
-    return _INTERPRET and dtype in (torch.bfloat16, torch.float16)
-
-
-def _st(t, n):
-    return tuple(t.stride()) if t is not None else (0,) * n
-
-
 def _launch_mm(a, a_s, w, w_strides, wsm, sm_strides, wms, ms_strides, wss, ss_strides,
                bias, b_s, c_out, s_out, transposed, precision):
     """``(y (M, c_out, 16), ys (M, s_out) | None)`` from A (M, C_IN, 16) and A_s (M, S_IN)|None.
@@ -457,27 +446,20 @@ def _launch_mm(a, a_s, w, w_strides, wsm, sm_strides, wms, ms_strides, wss, ss_s
         *y.stride(), *(ys.stride() if ys is not None else (0, 0)),
         HAS_SM=has_sm, HAS_MS=has_ms, HAS_SS=has_ss, HAS_S_OUT=s_out > 0,
         HAS_BIAS=bias is not None, HAS_BIAS_S=b_s is not None and s_out > 0,
-        TAB_W=_TAB_W, W_MAX=_W_MAX, PRECISION=precision, DOT_F32=_dot_f32(dtype),
+        TAB_W=_TAB_W, W_MAX=_W_MAX, PRECISION=precision, DOT_F32=dot_f32(dtype),
     )
     return y, ys
-
-
-def _num_sms(device: torch.device) -> int:
-    if device.type == "cuda":
-        return torch.cuda.get_device_properties(device).multi_processor_count
-    return 4
 
 
 def _launch_wgrad(x, s, gy, gs, dims, precision):
     """All six parameter gradients (float32 views of one buffer, `unfold_partials`' layout)."""
     m = x.shape[0]
     o, i, si, so = dims.out_mv, dims.in_mv, dims.in_s, dims.out_s
-    sizes = [o * i * 9, o * si, so * i, so * si, o, so]
-    bounds = np.cumsum(sizes).tolist()
+    bounds = grad_bounds(dims)
     dev = x.device
     # enough programs to fill the GPU: ≈ 4 waves over the 12 maps' 32 × 32 tiles
     tiles = 12 * triton.cdiv(max(o, so, 1), 32) * triton.cdiv(max(i, si, 1), 32)
-    split = max(1, min(triton.cdiv(4 * _num_sms(dev), tiles), triton.cdiv(m, 256),
+    split = max(1, min(triton.cdiv(4 * num_sms(dev), tiles), triton.cdiv(m, 256),
                        (256 << 20) // max(4 * bounds[-1], 1)))  # fmt: skip
     chunk = triton.cdiv(max(m, 1), split)
     split = triton.cdiv(max(m, 1), chunk)
@@ -496,15 +478,9 @@ def _launch_wgrad(x, s, gy, gs, dims, precision):
             *x.stride(), *(s.stride() if s is not None else (0, 0)),
             *gy.stride(), *(gs.stride() if gs is not None else (0, 0)),
             int(s is not None and si > 0), int(gs is not None and so > 0),
-            ENT_W=_ENT_W, W_MAX=_W_MAX, PRECISION=precision, DOT_F32=_dot_f32(x.dtype),
+            ENT_W=_ENT_W, W_MAX=_W_MAX, PRECISION=precision, DOT_F32=dot_f32(x.dtype),
         )
-    full = part[0] if split == 1 else part.sum(0)
-    shapes = [(o, i, 9), (o, si), (so, i), (so, si), (o,), (so,)]
-    views, start = [], 0
-    for size, shape in zip(sizes, shapes):
-        views.append(full[start : start + size].view(shape))
-        start += size
-    return tuple(views)
+    return grad_views(part[0] if split == 1 else part.sum(0), dims)
 
 
 # ---------------------------------------------------------------------------------------------

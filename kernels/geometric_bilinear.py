@@ -56,7 +56,16 @@ from ._bilinear_generated import (
     store16,
 )
 from ._fold import cached_fold_equi_linear_weight, fold_equi_linear_bias
-from ._mv_rows import INTERPRET, SINGLE_CONFIG, bucket, empty, needs_i64, row_configs, tune_bench
+from ._mv_rows import (
+    INTERPRET,
+    SINGLE_CONFIG,
+    bucket,
+    dot_f32,
+    empty,
+    needs_i64,
+    row_configs,
+    tune_bench,
+)
 from .join import scale_rows
 
 # ---------------------------------------------------------------------------------------------
@@ -327,12 +336,6 @@ def _pairs_bwd_kernel(
 # ---------------------------------------------------------------------------------------------
 
 
-def _dot_f32(dtype: torch.dtype) -> bool:
-    # Triton's interpreter mis-computes tl.dot on bf16/fp16 operands; upcast there only (exact:
-    # bf16 products are exact in fp32, as in a tensor-core dot with fp32 accumulation).
-    return INTERPRET and dtype in (torch.bfloat16, torch.float16)
-
-
 def _precision(dtype: torch.dtype, device: torch.device) -> str:
     from .equi_linear import default_precision
 
@@ -361,7 +364,7 @@ def fused_forward(x2, s2, w, bvec, r1, h: int, save_z: bool, precision: str | No
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
         w.stride(0), r1.stride(0),
         HAS_S=s2 is not None, HAS_BIAS=bvec is not None, SAVE_Z=save_z,
-        PRECISION=precision, DOT_F32=_dot_f32(x2.dtype), I64=i64,
+        PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
     return out, z
 
