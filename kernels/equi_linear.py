@@ -19,8 +19,8 @@ grad) and writes gx, gs: ``≈ 4·M·(2K + 2N + K)`` bytes.
 
 Three implementations, selectable per call (``impl=``) or by ``HPGA_EQUI_LINEAR_IMPL``:
 ``"triton"`` (default; the kernels below) and ``"torch"`` (``torch.addmm`` on the same cached
-folded weight), and ``"blade"`` (`equi_linear_blade`: blade-grouped sparse GEMMs on the
-unfolded coefficients, ≈ 10× fewer multiply-adds) so the GPU benchmark can pick per shape.
+folded weight), and ``"blade"`` (`equi_linear_blade`: 16-blade batched GEMMs on blade-major
+weights, ≈ 8× fewer multiply-adds, opt-in until measured) so the GPU benchmark can pick per shape.
 """
 
 from __future__ import annotations
@@ -512,8 +512,8 @@ def equi_linear_mixed(
     w_s2mv : (out, in_s) or None; w_mv2s : (out_s, in) or None; w_s2s : (out_s, in_s) or None;
     b_s : (out_s,) or None
     impl : "auto" (default; by multiply-adds, see ``_AUTO_TORCH_MACS``), "triton", "torch"
-        (``torch.addmm`` on the cached folded weight) or "blade" (`equi_linear_blade`: sparse
-        blade-grouped GEMMs, no folded weight); default from ``HPGA_EQUI_LINEAR_IMPL``
+        (``torch.addmm`` on the cached folded weight) or "blade" (`equi_linear_blade`:
+        16-blade batched GEMMs, no folded weight); default from ``HPGA_EQUI_LINEAR_IMPL``
     precision : fp32 ``tl.dot`` precision, "ieee" | "tf32" | "tf32x3"; default `default_precision`
 
     Returns

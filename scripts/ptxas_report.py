@@ -134,18 +134,16 @@ def _blade(a) -> list[tuple]:
     bl = importlib.import_module("hpga_kernels.equi_linear_blade")
     ptrs = set("a_ptr as_ptr w_ptr wsm_ptr wms_ptr wss_ptr bias_ptr bs_ptr y_ptr ys_ptr "
                "scale_ptr x_ptr s_ptr gy_ptr gs_ptr part_ptr".split())  # fmt: skip
-    ints = {"tab_ptr": "*i32", "ent_ptr": "*i32"}
+    ints = {"tab_ptr": "*i32", "wmap_ptr": "*i32"}
     cases = []
     for prec in a.prec.split(","):
         for cfg in bl._MM_CONFIGS:
-            c = dict(HAS_SM=True, HAS_MS=True, HAS_SS=True, HAS_S_OUT=True, HAS_BIAS=True,
-                     HAS_BIAS_S=True, TAB_W=bl._TAB_W, W_MAX=bl._W_MAX, PRECISION=prec,
-                     DOT_F32=False, **cfg.kwargs)  # fmt: skip
+            c = dict(HAS_SM=True, HAS_MS=True, HAS_SS=True, HAS_BIAS=True, HAS_BIAS_S=True,
+                     PRECISION=prec, DOT_F32=False, **cfg.kwargs)  # fmt: skip
             cases.append(("blade-mm", bl._blade_mm_kernel, c, ptrs, set(), cfg.num_warps,
                           cfg.num_stages, ints))  # fmt: skip
         for cfg in bl._WG_CONFIGS:
-            c = dict(ENT_W=bl._ENT_W, W_MAX=bl._W_MAX, PRECISION=prec, DOT_F32=False,
-                     **cfg.kwargs)  # fmt: skip
+            c = dict(PRECISION=prec, DOT_F32=False, **cfg.kwargs)
             cases.append(("blade-wgrad", bl._blade_wgrad_kernel, c, ptrs, set(), cfg.num_warps,
                           cfg.num_stages, ints))  # fmt: skip
     return cases

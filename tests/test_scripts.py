@@ -91,4 +91,6 @@ def test_kernels_compile_for_sm90(args):
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-2000:]
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
-    assert len(lines) == (5 if args[0] == "attention" else 11), res.stdout
+    blade = importlib.import_module("hpga_kernels.equi_linear_blade")
+    want = 5 if args[0] == "attention" else len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS)
+    assert len(lines) == want, res.stdout

@@ -185,26 +185,30 @@ def test_blade_no_bias_and_one_output_used(impl):
 
 
 def test_blade_tables_cover_the_basis():
-    """Every output blade sits in exactly one group, each (map, dst, src) entry of the basis is
-    one term slot, and the transposed groups are the adjoint's (the kernel's assumptions)."""
+    """The per-blade terms rebuild the basis exactly (the kernel's assumptions), and the
+    transposed table is its adjoint: input blade j reads output blade e0·j with that blade's
+    e0 weight."""
     import numpy as np
 
     from hpga_fast.pga import tables
 
     B = importlib.import_module("hpga_kernels.equi_linear_blade")
-    scale, fwd, bwd, entries = B._basis_structure()
+    scale, pmap, emap, esrc = B._basis_structure()
     basis = tables.equi_linear_basis()
-    for groups, b in ((fwd, basis), (bwd, basis.transpose(0, 2, 1))):
-        assert groups[0][0] == [0]
-        assert sorted(d for dst, _ in groups for d in dst) == list(range(16))
-        rebuilt = np.zeros_like(b)
-        for dst, terms in groups:
-            for a, src in terms:
-                assert len(src) == len(dst)
-                for d, j in zip(dst, src):
-                    rebuilt[a, d, j] = scale[a]
-        np.testing.assert_allclose(rebuilt, b, atol=1e-12)
-    assert sum(len(d) for d, _ in entries) == 24
+    rebuilt = np.zeros_like(basis)
+    for b in range(16):
+        rebuilt[pmap[b], b, b] = scale[pmap[b]]
+        if emap[b] >= 0:
+            rebuilt[emap[b], b, esrc[b]] = scale[emap[b]]
+    np.testing.assert_allclose(rebuilt, basis, atol=1e-12)
+    assert (emap >= 0).sum() == 8 and len(set(pmap.tolist())) == 5
+    _, wmap, fwd, bwd = (t.cpu().numpy() for t in B._tables(torch.device("cpu")))
+    np.testing.assert_array_equal(wmap[:16], pmap)
+    for b in range(16):
+        if emap[b] >= 0:
+            assert (fwd[0, b], fwd[1, b]) == (esrc[b], b)
+            assert (bwd[0, esrc[b]], bwd[1, esrc[b]]) == (b, b)
+    assert (fwd[0] >= 0).sum() == (bwd[0] >= 0).sum() == 8
 
 
 @pytest.mark.parametrize("impl", ["triton", "blade"])
