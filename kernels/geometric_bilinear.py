@@ -55,7 +55,7 @@ from ._bilinear_generated import (
     split32,
     store16,
 )
-from ._fold import cached_fold_equi_linear_weight, fold_equi_linear_bias
+from ._fold import cached_fold_equi_linear_weight, fold_equi_linear_bias, unfold_partials
 from ._mv_rows import (
     INTERPRET,
     SINGLE_CONFIG,
@@ -433,34 +433,48 @@ class PairsFunction(torch.autograd.Function):
 
 
 class FusedBilinearFunction(torch.autograd.Function):
-    """Fused GEMM + gp/join forward; backward through the saved projections z."""
+    """Fused GEMM + gp/join forward on the folded weight W (no autograd history); backward
+    through the saved projections z, returning the raw weights' gradients itself.
+
+    (x2 (M, 16·in), s2 (M, in_s) | None, coeffs, w_s2mv, bias, r1, W, bvec, h, dims) -> out."""
 
     @staticmethod
-    def forward(ctx, x2, s2, w, bvec, r1, h: int):
+    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, bvec, h: int, dims):
         # forward runs under no_grad: ask autograd whether a backward can follow
-        save_z = any(ctx.needs_input_grad[:5])
+        save_z = any(ctx.needs_input_grad[:6])
         out, z = fused_forward(x2, s2, w, bvec, r1, h, save_z=save_z)
         ctx.save_for_backward(x2, s2, w, z, r1)
-        ctx.h, ctx.tile = h, LOAD_TILE
-        ctx.has_bias = bvec is not None
+        ctx.h, ctx.tile, ctx.dims = h, LOAD_TILE, dims
+        ctx.wdtypes = tuple(None if t is None else t.dtype for t in (coeffs, w_s2mv, bias))
         return out
 
     @staticmethod
     def backward(ctx, g):
+        from .equi_linear import _launch_mm, _launch_wgrad, _triton_precision
+
         x2, s2, w, z, r1 = ctx.saved_tensors
-        need_x, need_s, need_w, need_b, need_r = ctx.needs_input_grad[:5]
+        need_x, need_s, need_c, need_w, need_b, need_r = ctx.needs_input_grad[:6]
+        dims = ctx.dims
         gz, gr = pairs_backward(z, r1, g.to(z.dtype), ctx.h, need_r, ctx.tile)
-        k1 = x2.shape[1]
-        gx = gz @ w[:k1].T if need_x else None
-        gs = gz @ w[k1:].T if (need_s and s2 is not None) else None
-        gw = None
-        if need_w:
-            gw = x2.T @ gz
-            if s2 is not None:
-                gw = torch.cat([gw, s2.T @ gz], dim=0)
-        gb = gz.sum(0) if (need_b and ctx.has_bias) else None
+        prec = _triton_precision(None, x2)
+        k1, k2, n = x2.shape[1], 0 if s2 is None else s2.shape[1], gz.shape[1]
+        gx = gs = None
+        if need_x or (need_s and s2 is not None):
+            # [gx | gs] = gz @ Wᵀ in one launch (W read transposed through its strides)
+            gx, gs = _launch_mm(gz, None, w, k1, k2, n, 0, (w.stride(1), w.stride(0)),
+                                precision=prec)  # fmt: skip
+        grads = [None, None, None]
+        if need_c or need_w or need_b:
+            # [x | s]ᵀ gz and its column sums through per-chunk partials, then the un-fold
+            part = _launch_wgrad(x2, s2, gz, None, k1, k2, n, 0, precision=prec)
+            dc, dw, _, _, db, _ = unfold_partials(part, dims)
+            grads = [
+                t.to(dt) if (dt is not None and nd) else None
+                for t, dt, nd in zip((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
+            ]
         gr1 = gr.sum(0).to(r1.dtype) if need_r else None
-        return gx, gs, gw, gb, gr1, None
+        return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None,
+                None)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -539,7 +553,14 @@ def geometric_bilinear(
         if s.shape[-1] != w_s2mv.shape[1]:
             raise ValueError(f"s must have shape (..., {w_s2mv.shape[1]}), got {tuple(s.shape)}")
         s2 = s.to(x.dtype).expand(*lead, s.shape[-1]).reshape(m, s.shape[-1])
-    folded = cached_fold_equi_linear_weight(coeffs, None, w_s2mv, dtype=x.dtype)
-    bvec = fold_equi_linear_bias(bias, None, 4 * h, 0, x.dtype)
-    out = FusedBilinearFunction.apply(x2, s2, folded.weight, bvec, r1, h)
+    # the weight and bias are folded without autograd history: the backward returns the raw
+    # weights' gradients itself (one wgrad pass + one un-fold launch)
+    folded = cached_fold_equi_linear_weight(
+        coeffs, None, w_s2mv, dtype=x.dtype, differentiable=False
+    )
+    with torch.no_grad():
+        bvec = fold_equi_linear_bias(bias, None, 4 * h, 0, x.dtype)
+    out = FusedBilinearFunction.apply(
+        x2, s2, coeffs, w_s2mv, bias, r1, folded.weight, bvec, h, folded.dims
+    )
     return out.view(*lead, 2 * h, 16)
