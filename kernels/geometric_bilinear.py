@@ -20,8 +20,10 @@ Two forward paths (``fused=`` per call, default `FUSED`, env ``HPGA_BILINEAR_FUS
 
 Backward (both paths): saved z -> ``_pairs_bwd_kernel`` gives grad z (gp / join backward per pair,
 recomputed from z, plus per-row partials of the reference-scale gradient, reduced by a torch
-sum), then ``gx = gz Wᵀ``, ``gW = [x | s]ᵀ gz``, ``gb = Σ gz`` (cuBLAS), and the fold's backward
-maps gW to coeffs / w_s2mv.
+sum). Fused path: then ``[gx | gs] = gz Wᵀ`` in one launch of `equi_linear`'s GEMM kernel and
+``[x | s]ᵀ gz`` with its column sums (the bias gradient) in one split-K weight-gradient pass,
+un-folded straight to coeffs / w_s2mv / bias by `_fold.unfold_partials`. Unfused path: the
+equi-linear layer's own backward.
 
 Why z is saved rather than recomputed: recomputing costs in the backward a GEMM launch, a read of
 x and a write + read of z — the same bytes as saving z (one extra write in the forward, one read
@@ -55,7 +57,7 @@ from ._bilinear_generated import (
     split32,
     store16,
 )
-from ._fold import cached_fold_equi_linear_weight, fold_equi_linear_bias, unfold_partials
+from ._fold import cached_fold_equi_linear_weight, unfold_partials
 from ._mv_rows import (
     INTERPRET,
     SINGLE_CONFIG,
@@ -168,7 +170,9 @@ def _fused_fwd_kernel(
                 b = b.to(tl.float32)
             acc = tl.dot(a, b, acc, input_precision=PRECISION)
     if HAS_BIAS:
-        acc += tl.load(b_ptr + ncol, mask=cmask, other=0.0).to(tl.float32)[None, :]
+        # the raw (4h,) bias, on component 0 of each projection channel (no folded copy)
+        on0 = cmask & ((ncol % 16) == 0)
+        acc += tl.load(b_ptr + ncol // 16, mask=on0, other=0.0).to(tl.float32)[None, :]
     if SAVE_Z:
         tl.store(
             z_ptr + rows[:, None] * (64 * H) + ncol[None, :],
@@ -342,8 +346,9 @@ def _precision(dtype: torch.dtype, device: torch.device) -> str:
     return default_precision(dtype, device)
 
 
-def fused_forward(x2, s2, w, bvec, r1, h: int, save_z: bool, precision: str | None = None):
-    """``out (M, 32h)`` and, if ``save_z``, ``z (M, 64h)`` of the fused GEMM + gp/join."""
+def fused_forward(x2, s2, w, bias, r1, h: int, save_z: bool, precision: str | None = None):
+    """``out (M, 32h)`` and, if ``save_z``, ``z (M, 64h)`` of the fused GEMM + gp/join
+    (``bias (4h,)`` or None: on component 0 of each projection channel)."""
     m, k1 = x2.shape
     k2 = 0 if s2 is None else s2.shape[1]
     out = empty((m, 32 * h), x2.device, x2.dtype)
@@ -359,11 +364,11 @@ def fused_forward(x2, s2, w, bvec, r1, h: int, save_z: bool, precision: str | No
         return (triton.cdiv(m, meta["BLOCK_M"]), triton.cdiv(2 * h, meta["BLOCK_C"]))
 
     _fused_fwd_kernel[grid](
-        x2, x2 if s2 is None else s2, w, w if bvec is None else bvec, r1, out,
+        x2, x2 if s2 is None else s2, w, w if bias is None else bias, r1, out,
         out if z is None else z,
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
         w.stride(0), r1.stride(0),
-        HAS_S=s2 is not None, HAS_BIAS=bvec is not None, SAVE_Z=save_z,
+        HAS_S=s2 is not None, HAS_BIAS=bias is not None, SAVE_Z=save_z,
         PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
     return out, z
@@ -436,13 +441,14 @@ class FusedBilinearFunction(torch.autograd.Function):
     """Fused GEMM + gp/join forward on the folded weight W (no autograd history); backward
     through the saved projections z, returning the raw weights' gradients itself.
 
-    (x2 (M, 16·in), s2 (M, in_s) | None, coeffs, w_s2mv, bias, r1, W, bvec, h, dims) -> out."""
+    (x2 (M, 16·in), s2 (M, in_s) | None, coeffs, w_s2mv, bias, r1, W, h, dims) -> out."""
 
     @staticmethod
-    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, bvec, h: int, dims):
+    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, h: int, dims):
         # forward runs under no_grad: ask autograd whether a backward can follow
         save_z = any(ctx.needs_input_grad[:6])
-        out, z = fused_forward(x2, s2, w, bvec, r1, h, save_z=save_z)
+        b = None if bias is None else bias.to(x2.dtype)
+        out, z = fused_forward(x2, s2, w, b, r1, h, save_z=save_z)
         ctx.save_for_backward(x2, s2, w, z, r1)
         ctx.h, ctx.tile, ctx.dims = h, LOAD_TILE, dims
         ctx.wdtypes = tuple(None if t is None else t.dtype for t in (coeffs, w_s2mv, bias))
@@ -473,8 +479,7 @@ class FusedBilinearFunction(torch.autograd.Function):
                 for t, dt, nd in zip((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
             ]
         gr1 = gr.sum(0).to(r1.dtype) if need_r else None
-        return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None,
-                None)  # fmt: skip
+        return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -553,14 +558,12 @@ def geometric_bilinear(
         if s.shape[-1] != w_s2mv.shape[1]:
             raise ValueError(f"s must have shape (..., {w_s2mv.shape[1]}), got {tuple(s.shape)}")
         s2 = s.to(x.dtype).expand(*lead, s.shape[-1]).reshape(m, s.shape[-1])
-    # the weight and bias are folded without autograd history: the backward returns the raw
-    # weights' gradients itself (one wgrad pass + one un-fold launch)
+    # the weight is folded without autograd history: the backward returns the raw weights'
+    # gradients itself (one wgrad pass + one un-fold launch)
     folded = cached_fold_equi_linear_weight(
         coeffs, None, w_s2mv, dtype=x.dtype, differentiable=False
     )
-    with torch.no_grad():
-        bvec = fold_equi_linear_bias(bias, None, 4 * h, 0, x.dtype)
     out = FusedBilinearFunction.apply(
-        x2, s2, coeffs, w_s2mv, bias, r1, folded.weight, bvec, h, folded.dims
+        x2, s2, coeffs, w_s2mv, bias, r1, folded.weight, h, folded.dims
     )
     return out.view(*lead, 2 * h, 16)
