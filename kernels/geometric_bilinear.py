@@ -57,7 +57,7 @@ from ._bilinear_generated import (
     split32,
     store16,
 )
-from ._fold import cached_fold_equi_linear_weight, unfold_partials
+from ._fold import cached_fold_equi_linear_weight, unfold_equi_linear_grad, unfold_partials
 from ._mv_rows import (
     INTERPRET,
     SINGLE_CONFIG,
@@ -456,28 +456,39 @@ class FusedBilinearFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g):
-        from .equi_linear import _launch_mm, _launch_wgrad, _triton_precision
+        from .equi_linear import _launch_mm, _launch_wgrad, _pick_impl, _triton_precision
 
         x2, s2, w, z, r1 = ctx.saved_tensors
         need_x, need_s, need_c, need_w, need_b, need_r = ctx.needs_input_grad[:6]
         dims = ctx.dims
         gz, gr = pairs_backward(z, r1, g.to(z.dtype), ctx.h, need_r, ctx.tile)
-        prec = _triton_precision(None, x2)
         k1, k2, n = x2.shape[1], 0 if s2 is None else s2.shape[1], gz.shape[1]
-        gx = gs = None
-        if need_x or (need_s and s2 is not None):
-            # [gx | gs] = gz @ Wᵀ in one launch (W read transposed through its strides)
-            gx, gs = _launch_mm(gz, None, w, k1, k2, n, 0, (w.stride(1), w.stride(0)),
-                                precision=prec)  # fmt: skip
-        grads = [None, None, None]
-        if need_c or need_w or need_b:
-            # [x | s]ᵀ gz and its column sums through per-chunk partials, then the un-fold
-            part = _launch_wgrad(x2, s2, gz, None, k1, k2, n, 0, precision=prec)
-            dc, dw, _, _, db, _ = unfold_partials(part, dims)
-            grads = [
-                t.to(dt) if (dt is not None and nd) else None
-                for t, dt, nd in zip((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
-            ]
+        need_gi = need_x or (need_s and s2 is not None)
+        need_wg = need_c or need_w or need_b
+        gx = gs = dc = dw = db = None
+        if _pick_impl(None, x2.shape[0] * (k1 + k2) * n) == "torch":
+            # large GEMMs: cuBLAS (the rule and threshold of equi_linear's "auto")
+            if need_gi:
+                gxs = gz @ w.T
+                gx, gs = gxs[:, :k1], (gxs[:, k1:] if s2 is not None else None)
+            if need_wg:
+                dwf = x2.T @ gz if s2 is None else torch.cat([x2.T @ gz, s2.T @ gz], dim=0)
+                dc, dw, _, _ = unfold_equi_linear_grad(dwf, dims, (need_c, need_w, False, False))
+                db = gz[:, ::16].sum(0) if need_b else None
+        else:
+            prec = _triton_precision(None, x2)
+            if need_gi:
+                # [gx | gs] = gz @ Wᵀ in one launch (W read transposed through its strides)
+                gx, gs = _launch_mm(gz, None, w, k1, k2, n, 0, (w.stride(1), w.stride(0)),
+                                    precision=prec)  # fmt: skip
+            if need_wg:
+                # [x | s]ᵀ gz and its column sums through per-chunk partials, then the un-fold
+                part = _launch_wgrad(x2, s2, gz, None, k1, k2, n, 0, precision=prec)
+                dc, dw, _, _, db, _ = unfold_partials(part, dims)
+        grads = [
+            t.to(dt) if (t is not None and dt is not None and nd) else None
+            for t, dt, nd in zip((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
+        ]
         gr1 = gr.sum(0).to(r1.dtype) if need_r else None
         return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None)
 

@@ -76,6 +76,19 @@ def test_matches_reference(case, fused):
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
 
+@pytest.mark.parametrize("case", CPU_CASES, ids=str)
+def test_fused_backward_cublas_branch(case, monkeypatch):
+    """Above equi_linear's multiply-add threshold the fused backward runs its GEMMs on cuBLAS
+    (torch) and un-folds in torch: same gradients."""
+    monkeypatch.setattr(importlib.import_module("hpga_kernels.equi_linear"), "_AUTO_TORCH_MACS", 0)
+    inputs = _inputs(*case)
+
+    def fn(*a):
+        return K.geometric_bilinear(*a, fused=True)
+
+    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
+
+
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 def test_non_contiguous_and_bf16(fused):
     def fn(*a):
