@@ -305,6 +305,30 @@ def grad_bounds(dims: FoldDims) -> list[int]:
     return np.cumsum([int(np.prod(s)) for s in _grad_shapes(dims)]).tolist()
 
 
+def upstream_grads(gy, gso, like: torch.Tensor, y_shape: tuple[int, ...], out_s: int):
+    """The incoming gradients of an equi-linear GEMM's (y, s_out) in ``like.dtype``: an
+    undefined gy becomes a stride-0 zero view (no memory), an unused gso None."""
+    if gy is None:
+        gy = like.new_zeros(()).expand(*y_shape)
+    gy = gy.to(like.dtype)
+    gso = None if gso is None or out_s == 0 else gso.to(like.dtype)
+    return gy, gso
+
+
+def weight_dtypes(*weights: torch.Tensor | None) -> tuple[torch.dtype | None, ...]:
+    """Each weight's dtype (None for an absent weight), for `cast_weight_grads`."""
+    return tuple(None if w is None else w.dtype for w in weights)
+
+
+def cast_weight_grads(grads, dtypes, needs) -> list[torch.Tensor | None]:
+    """Each weight gradient in its weight's dtype; None where the weight is absent (dtype None),
+    not wanted, or has no gradient."""
+    return [
+        g.to(dt) if (g is not None and dt is not None and nd) else None
+        for g, dt, nd in zip(grads, dtypes, needs)
+    ]
+
+
 def grad_views(flat: torch.Tensor, dims: FoldDims) -> tuple[torch.Tensor, ...]:
     """The six parameter gradients as views of ``flat`` (laid out as in `grad_bounds`)."""
     views, start = [], 0

@@ -33,9 +33,12 @@ import triton.language as tl
 
 from ._fold import (
     cached_fold_equi_linear_weight,
+    cast_weight_grads,
     fold_dims,
     fold_equi_linear_bias,
     unfold_partials,
+    upstream_grads,
+    weight_dtypes,
 )
 from ._mv_rows import bucket, dot_f32, num_sms, tune_bench
 from .equi_linear_blade import equi_linear_blade
@@ -383,9 +386,7 @@ class _FoldedGemm(torch.autograd.Function):
         )
         ctx.save_for_backward(x2, s2, w)
         ctx.dims, ctx.precision = dims, precision
-        ctx.wdtypes = tuple(
-            None if t is None else t.dtype for t in (coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s)
-        )
+        ctx.wdtypes = weight_dtypes(coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s)
         return y2, so
 
     @staticmethod
@@ -395,11 +396,7 @@ class _FoldedGemm(torch.autograd.Function):
         k1, k2 = 16 * dims.in_mv, dims.in_s
         n1, n2 = 16 * dims.out_mv, dims.out_s
         need = ctx.needs_input_grad
-        m = x2.shape[0]
-        if gy is None:
-            gy = x2.new_zeros(()).expand(m, n1)  # stride-0 view: no memory
-        gy = gy.to(x2.dtype)
-        gso = None if gso is None or n2 == 0 else gso.to(x2.dtype)
+        gy, gso = upstream_grads(gy, gso, x2, (x2.shape[0], n1), n2)
         gx = gs = None
         if need[0] or need[1]:
             # [gx | gs] = [gy | gso] @ Wᵀ: W read transposed through its strides.
@@ -413,10 +410,7 @@ class _FoldedGemm(torch.autograd.Function):
         if any(need[2:8]):
             part = _launch_wgrad(x2, s2, gy, gso, k1, k2, n1, n2, precision=prec)
             full = unfold_partials(part, dims)
-            wgrads = [
-                g.to(dt) if (dt is not None and nd) else None
-                for g, dt, nd in zip(full, ctx.wdtypes, need[2:8])
-            ]
+            wgrads = cast_weight_grads(full, ctx.wdtypes, need[2:8])
         return (gx, gs, *wgrads, None, None, None)
 
 

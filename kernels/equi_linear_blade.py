@@ -36,7 +36,14 @@ import triton.language as tl
 
 from hpga_fast.pga import tables
 
-from ._fold import fold_dims, grad_bounds, grad_views
+from ._fold import (
+    cast_weight_grads,
+    fold_dims,
+    grad_bounds,
+    grad_views,
+    upstream_grads,
+    weight_dtypes,
+)
 from ._mv_rows import bucket, dot_f32, num_sms, tune_bench
 
 # ---------------------------------------------------------------------------------------------
@@ -144,6 +151,16 @@ def _prune(configs, named_args, **kwargs):
     return kept or configs[:1]
 
 
+def _tuned(configs, interpret_configs):
+    """The kernels' autotuner: keyed on the row bucket and channel counts, pruned by `_prune`."""
+    return triton.autotune(
+        configs=interpret_configs if _INTERPRET else configs[: 1 if _SINGLE else None],
+        key=["M_BUCKET", "C_IN", "S_IN", "C_OUT", "S_OUT"],
+        prune_configs_by={"early_config_prune": _prune},
+        do_bench=tune_bench,
+    )
+
+
 # ---------------------------------------------------------------------------------------------
 # Weight preparation kernel
 # ---------------------------------------------------------------------------------------------
@@ -173,12 +190,7 @@ def _prep_kernel(c_ptr, wmap_ptr, scale_ptr, w_ptr, N, sc_o, sc_i, sc_a, OUT_IN,
 # ---------------------------------------------------------------------------------------------
 
 
-@triton.autotune(
-    configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS[: 1 if _SINGLE else None],
-    key=["M_BUCKET", "C_IN", "S_IN", "C_OUT", "S_OUT"],
-    prune_configs_by={"early_config_prune": _prune},
-    do_bench=tune_bench,
-)
+@_tuned(_MM_CONFIGS, _MM_CONFIGS_INTERPRET)
 @triton.jit
 def _blade_mm_kernel(
     a_ptr, as_ptr, w_ptr, wsm_ptr, wms_ptr, wss_ptr, bias_ptr, bs_ptr, y_ptr, ys_ptr, tab_ptr,
@@ -293,12 +305,7 @@ def _blade_mm_kernel(
 # ---------------------------------------------------------------------------------------------
 
 
-@triton.autotune(
-    configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS[: 1 if _SINGLE else None],
-    key=["M_BUCKET", "C_IN", "S_IN", "C_OUT", "S_OUT"],
-    prune_configs_by={"early_config_prune": _prune},
-    do_bench=tune_bench,
-)
+@_tuned(_WG_CONFIGS, _WG_CONFIGS_INTERPRET)
 @triton.jit
 def _blade_wgrad_kernel(
     x_ptr, s_ptr, gy_ptr, gs_ptr, part_ptr, tab_ptr, wmap_ptr, scale_ptr,
@@ -544,9 +551,7 @@ class _BladeGemm(torch.autograd.Function):
         )
         ctx.save_for_backward(x3, s2, w, w_s2mv, w_mv2s, w_s2s)
         ctx.dims, ctx.precision = dims, precision
-        ctx.wdtypes = tuple(
-            None if t is None else t.dtype for t in (coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s)
-        )
+        ctx.wdtypes = weight_dtypes(coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s)
         return y, so
 
     @staticmethod
@@ -554,11 +559,7 @@ class _BladeGemm(torch.autograd.Function):
         x3, s2, w, w_s2mv, w_mv2s, w_s2s = ctx.saved_tensors
         dims, prec = ctx.dims, ctx.precision
         need = ctx.needs_input_grad
-        m = x3.shape[0]
-        if gy is None:
-            gy = x3.new_zeros(()).expand(m, dims.out_mv, 16)  # stride-0 view: no memory
-        gy = gy.to(x3.dtype)
-        gso = None if gso is None or dims.out_s == 0 else gso.to(x3.dtype)
+        gy, gso = upstream_grads(gy, gso, x3, (x3.shape[0], dims.out_mv, 16), dims.out_s)
         gx = gs = None
         if need[0] or need[1]:
             # grad-input: the same kernel on the transposed table, every weight read transposed
@@ -573,10 +574,7 @@ class _BladeGemm(torch.autograd.Function):
         wgrads = [None] * 6
         if any(need[2:8]):
             full = _launch_wgrad(x3, s2, gy, gso, dims, prec)
-            wgrads = [
-                g.to(dt) if (dt is not None and nd) else None
-                for g, dt, nd in zip(full, ctx.wdtypes, need[2:8])
-            ]
+            wgrads = cast_weight_grads(full, ctx.wdtypes, need[2:8])
         return (gx, gs, *wgrads, None, None)
 
 

@@ -57,7 +57,13 @@ from ._bilinear_generated import (
     split32,
     store16,
 )
-from ._fold import cached_fold_equi_linear_weight, unfold_equi_linear_grad, unfold_partials
+from ._fold import (
+    cached_fold_equi_linear_weight,
+    cast_weight_grads,
+    unfold_equi_linear_grad,
+    unfold_partials,
+    weight_dtypes,
+)
 from ._mv_rows import (
     INTERPRET,
     SINGLE_CONFIG,
@@ -451,7 +457,7 @@ class FusedBilinearFunction(torch.autograd.Function):
         out, z = fused_forward(x2, s2, w, b, r1, h, save_z=save_z)
         ctx.save_for_backward(x2, s2, w, z, r1)
         ctx.h, ctx.tile, ctx.dims = h, LOAD_TILE, dims
-        ctx.wdtypes = tuple(None if t is None else t.dtype for t in (coeffs, w_s2mv, bias))
+        ctx.wdtypes = weight_dtypes(coeffs, w_s2mv, bias)
         return out
 
     @staticmethod
@@ -485,10 +491,7 @@ class FusedBilinearFunction(torch.autograd.Function):
                 # [x | s]ᵀ gz and its column sums through per-chunk partials, then the un-fold
                 part = _launch_wgrad(x2, s2, gz, None, k1, k2, n, 0, precision=prec)
                 dc, dw, _, _, db, _ = unfold_partials(part, dims)
-        grads = [
-            t.to(dt) if (t is not None and dt is not None and nd) else None
-            for t, dt, nd in zip((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
-        ]
+        grads = cast_weight_grads((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
         gr1 = gr.sum(0).to(r1.dtype) if need_r else None
         return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None)
 

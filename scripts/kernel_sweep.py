@@ -118,7 +118,7 @@ def main() -> int:
     ap.add_argument(
         "--linear-variants", default="triton,triton-cfg0,torch,blade,blade-cfg0",
         help="equi-linear impls: triton (folded GEMM, autotuned), torch (cuBLAS on the folded "
-        "weight), blade (blade-grouped sparse GEMMs); -cfg0 = the autotuner's first config",
+        "weight), blade (16-blade batched GEMMs); -cfg0 = the autotuner's first config",
     )
     a = ap.parse_args()
     t0 = time.time()

@@ -7,7 +7,7 @@ backward at 64-token tiles 23x slower than its forward on an H100 (see profiling
 
     python scripts/ptxas_report.py attention --tile 64 64 --prec ieee,tf32
     python scripts/ptxas_report.py bilinear
-    python scripts/ptxas_report.py blade         # the blade-grouped equi-linear kernels
+    python scripts/ptxas_report.py blade         # the blade-batched equi-linear kernels
 
 Each line: kernel, constexprs, num_warps, regs, spill stores / loads (bytes), stack, shared.
 Run with the interpreter off (``TRITON_INTERPRET`` unset); needs no CUDA device.
