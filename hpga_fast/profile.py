@@ -268,20 +268,46 @@ def run_variants(args) -> dict:
 
 
 def pgatr_case(dtype, device, batch=256, tokens=16):
-    net = hpga_fast.nn.PGATr(16, 16, 16, 4, 32, 32, 32, num_heads=4).to(device=device, dtype=dtype)
+    from hpga_fast.nn import PGATr
+
+    net = PGATr(16, 16, 16, 4, 32, 32, 32, num_heads=4).to(device=device, dtype=dtype)
     mv = torch.randn(batch, tokens, 16, 16, dtype=dtype, device=device)
     s = torch.randn(batch, tokens, 32, dtype=dtype, device=device)
 
     def run():
+        # as in a training step (optimizer.zero_grad(set_to_none=True)): backward writes fresh
+        # weight grads instead of adding into the last ones (one add kernel per parameter)
+        net.zero_grad(set_to_none=True)
         out_mv, out_s = net(mv, s)
         (out_mv.square().mean() + out_s.square().mean()).backward()
 
     return net, run
 
 
-def count_kernel_launches(run) -> int | None:
+KERNEL_TOP = 12
+
+
+def event_time_us(e, device: bool) -> float:
+    """Self time of a profiler average (the attribute names moved between torch versions)."""
+    names = (
+        ("self_device_time_total", "self_cuda_time_total") if device else ("self_cpu_time_total",)
+    )
+    for n in names:
+        v = getattr(e, n, None)
+        if v is not None:
+            return float(v)
+    return 0.0
+
+
+def kernel_trace(run) -> dict | None:
+    """Kernel launches, summed GPU kernel time and the heaviest kernels of one ``run()``.
+
+    The summed kernel time against the captured-graph time tells kernel work from launch gaps;
+    ``None`` on a CPU.
+    """
     if not torch.cuda.is_available():
         return None
+    from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
 
     run()
@@ -289,7 +315,17 @@ def count_kernel_launches(run) -> int | None:
     with profile(activities=[ProfilerActivity.CUDA]) as prof:
         run()
         torch.cuda.synchronize()
-    return sum(e.count for e in prof.key_averages() if e.device_type.name == "CUDA")
+    rows = []
+    for e in prof.key_averages():
+        if getattr(e, "device_type", None) != DeviceType.CUDA:
+            continue
+        rows.append({"name": e.key[:120], "calls": e.count, "ms": event_time_us(e, True) / 1e3})
+    rows.sort(key=lambda r: -r["ms"])
+    return {
+        "kernel_launches": sum(r["calls"] for r in rows),
+        "kernel_ms": sum(r["ms"] for r in rows),
+        "top_kernels": rows[:KERNEL_TOP],
+    }
 
 
 # Backends whose kernel rows are also timed as one captured CUDA graph. Only ours: on an H100
@@ -332,8 +368,6 @@ def graph_replay_ms(run) -> float:
 
 
 def bench_pgatr(backend: str, dtype, device) -> dict:
-    import hpga_fast.nn  # noqa: F401  (module attribute used in pgatr_case)
-
     row = {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": backend}
     with hpga_fast.backend(backend):
         net, run = pgatr_case(dtype, device)
@@ -349,7 +383,9 @@ def bench_pgatr(backend: str, dtype, device) -> dict:
                 log.error("PGATr %s graph capture failed: %s", backend, exc)
                 row["graph_error"] = repr(exc)[:300]
                 torch.cuda.synchronize()
-        row["kernel_launches"] = count_kernel_launches(run)
+        trace = kernel_trace(run)
+        if trace is not None:
+            row.update(trace)
     return row
 
 
@@ -444,7 +480,7 @@ def markdown_table(result: dict) -> str:
             extra.append(
                 f"| {r['op']} | {r['backend']} | {f(r.get('fwd_bwd_ms'))} | "
                 f"{f(r.get('fwd_bwd_graph_ms'))} | {r.get('kernel_launches')} | "
-                f"{f(r.get('peak_mem_mb'), '{:.0f}')} |"
+                f"{f(r.get('kernel_ms'))} | {f(r.get('peak_mem_mb'), '{:.0f}')} |"
             )
         lines.append(
             f"| {r['op']} | {r.get('shape', '')} | {r['backend']} | {f(r.get('fwd_ms'))} | "
@@ -458,7 +494,9 @@ def markdown_table(result: dict) -> str:
     if extra:
         net = (
             "\n| network | backend | fwd+bwd ms (eager) | fwd+bwd ms (CUDA graph) | kernels/step "
-            "| peak MB |\n|---|---|---|---|---|---|\n" + "\n".join(extra) + "\n"
+            "| GPU kernel ms/step | peak MB |\n|---|---|---|---|---|---|---|\n"
+            + "\n".join(extra)
+            + "\n"
         )
     return head + "\n".join(lines) + "\n" + net
 

@@ -78,7 +78,13 @@ from typing import Any
 import torch
 
 from hpga_fast.ops import FP32_PRECISIONS
-from hpga_fast.profile import PROFILING, atomic_write, card_name, update_readme_section
+from hpga_fast.profile import (
+    PROFILING,
+    atomic_write,
+    card_name,
+    event_time_us,
+    update_readme_section,
+)
 
 __all__ = [
     "main",
@@ -423,18 +429,6 @@ TRACE_STEPS = 5
 TRACE_TOP = 25
 
 
-def _event_time_us(e, device: bool) -> float:
-    """Self time of a profiler average (the attribute names moved between torch versions)."""
-    names = (
-        ("self_device_time_total", "self_cuda_time_total") if device else ("self_cpu_time_total",)
-    )
-    for n in names:
-        v = getattr(e, n, None)
-        if v is not None:
-            return float(v)
-    return 0.0
-
-
 def run_trace(tr, opts: ModelOptions, desc: str) -> dict:
     """A few eager training steps under ``torch.profiler``: where the time goes, per kernel.
 
@@ -473,7 +467,7 @@ def run_trace(tr, opts: ModelOptions, desc: str) -> dict:
         on_device = getattr(e, "device_type", None) == DeviceType.CUDA
         if cuda != on_device:
             continue
-        us = _event_time_us(e, cuda)
+        us = event_time_us(e, cuda)
         rows.append({"name": e.key[:160], "calls": e.count / n, "ms": us / 1e3 / n})
     rows.sort(key=lambda r: -r["ms"])
     total = sum(r["ms"] for r in rows)

@@ -85,7 +85,10 @@ extra() {
     kernels_suite)
         # the equivalence suite at GPU shapes; KSUITE_ARGS picks files / -k (the whole suite
         # takes > 4 min on an H100: split it over calls). Full log in $OUT/kernels-suite.log.
-        HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -q \
+        # with pytest-xdist carried in .whl/, KSUITE_N workers compile the kernels in parallel
+        local par=""
+        python3 -c "import xdist" 2>/dev/null && par="-n ${KSUITE_N:-8}"
+        HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -q $par \
             -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite.log" \
             | grep -vE "^\.+ *(\[|$)" | tail -20 ;;
     graph_check)

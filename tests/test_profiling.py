@@ -307,3 +307,19 @@ def test_convergence_bad_run_dir_gives_one_clear_error(tmp_path, caplog):
     no_meta = _write_run(tmp_path / "no_meta", [{"epoch": 1, "success": 0.1}])
     with pytest.raises(profiling.ConvergenceError, match="summary.json and config.yaml"):
         profiling.read_run(no_meta)
+
+
+# ---------------------------------------------------------------------------- kernels: PGATr row
+def test_pgatr_case_grads_are_one_steps_not_accumulated():
+    """The PGATr benchmark's fwd+bwd leaves one step's weight grads, as a training step does
+    (zero_grad(set_to_none=True)): the second call's grads equal the first's."""
+    from hpga_fast.profile import pgatr_case
+
+    torch.manual_seed(0)
+    net, run = pgatr_case(torch.float64, torch.device("cpu"), batch=2, tokens=3)
+    run()
+    first = {n: p.grad.clone() for n, p in net.named_parameters()}
+    assert first and any(g.abs().sum() > 0 for g in first.values())
+    run()
+    for n, p in net.named_parameters():
+        torch.testing.assert_close(p.grad, first[n], rtol=1e-12, atol=0, msg=n)
