@@ -109,6 +109,7 @@ _REFERENCE = {
     "gated_gelu": _L.gated_gelu,
     "geometric_bilinear": _L.geometric_bilinear,
     "geometric_attention": _L.geometric_attention,
+    "packed_geometric_attention": _L.packed_geometric_attention,
 }
 
 
@@ -164,6 +165,7 @@ equi_layer_norm = _make("equi_layer_norm")
 gated_gelu = _make("gated_gelu")
 geometric_bilinear = _make("geometric_bilinear")
 geometric_attention = _make("geometric_attention")
+packed_geometric_attention = _make("packed_geometric_attention")
 
 @contextlib.contextmanager
 def frozen_weights():
@@ -234,6 +236,7 @@ __all__ = [
     "inner_product",
     "join",
     "outer_product",
+    "packed_geometric_attention",
     "reverse",
     "sandwich",
     "set_backend",

@@ -7,7 +7,7 @@ signature of its reference in ``hpga_fast.pga`` (functional/layers) and is check
 """
 
 from ._fold import clear_fold_cache, fold_cache
-from .attention import geometric_attention
+from .attention import geometric_attention, packed_geometric_attention
 from .equi_linear import equi_linear, equi_linear_mixed
 from .gated_gelu import gated_gelu
 from .geometric_bilinear import geometric_bilinear
@@ -30,4 +30,5 @@ __all__: list[str] = [
     "inner_product",
     "join",
     "outer_product",
+    "packed_geometric_attention",
 ]

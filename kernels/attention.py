@@ -61,7 +61,7 @@ from hpga_fast.pga.layers import attention_features
 
 from ._mv_rows import tune_bench
 
-__all__ = ["geometric_attention"]
+__all__ = ["geometric_attention", "packed_geometric_attention"]
 
 # ----------------------------------------------------------------------------------------------
 # constants (all derived from the blade tables)
@@ -398,6 +398,8 @@ def _attn_bwd_kernel(
     sq_b, sq_h, sq_n, sk_b, sk_h, sk_n, sv_b, sv_h, sv_n,
     sqs_b, sqs_h, sqs_n, sks_b, sks_h, sks_n, svs_b, svs_h, svs_n,
     so_b, so_h, so_n, sos_b, sos_h, sos_n, sdo_b, sdo_h, sdo_n, sdos_b, sdos_h, sdos_n,
+    sdq_b, sdq_h, sdq_n, sdk_b, sdk_h, sdk_n, sdv_b, sdv_h, sdv_n,
+    sdqs_b, sdqs_h, sdqs_n, sdks_b, sdks_h, sdks_n, sdvs_b, sdvs_h, sdvs_n,
     HK, G, N, R, M, C, CV, S, SV, qk_scale, scale,
     DA: tl.constexpr, CAUSAL: tl.constexpr, HAS_S: tl.constexpr, HAS_VS: tl.constexpr,
     SINGLE_KV: tl.constexpr, FUSED: tl.constexpr, BLOCK_R: tl.constexpr,
@@ -407,7 +409,8 @@ def _attn_bwd_kernel(
     """Recompute P, form dS. FUSED (one row block, one key block): also dV, dQ, dK in place;
     otherwise write P and dS for `_attn_bwd_dkdv_kernel` / `_attn_bwd_dq_kernel`.
 
-    Gradients DQ/DK/DV/... are contiguous (B, H|Hk, N|M, ·) buffers.
+    Gradients DQ/DK/DV/... are (B, H|Hk, N|M, ·) buffers with the given (b, h, n) strides and
+    contiguous tails.
     """
     pid_g = tl.program_id(0)
     pid_r = tl.program_id(1)
@@ -417,11 +420,12 @@ def _attn_bwd_kernel(
     _u12_0, _u12_1, _u12_2, dos_off = _rows(
         pid_g, pid_r, HK, G, N, R, sdos_b, sdos_h, sdos_n, BLOCK_R
     )
-    H = HK * G
     _u13_0, _u13_1, _u13_2, dq_off = _rows(
-        pid_g, pid_r, HK, G, N, R, H * N * C * 16, N * C * 16, C * 16, BLOCK_R
+        pid_g, pid_r, HK, G, N, R, sdq_b, sdq_h, sdq_n, BLOCK_R
     )
-    _u14_0, _u14_1, _u14_2, dqs_off = _rows(pid_g, pid_r, HK, G, N, R, H * N * S, N * S, S, BLOCK_R)
+    _u14_0, _u14_1, _u14_2, dqs_off = _rows(
+        pid_g, pid_r, HK, G, N, R, sdqs_b, sdqs_h, sdqs_n, BLOCK_R
+    )
     lse = tl.load(LSE + pid_g * R + r, mask=rmask, other=0.0)
 
     if not SINGLE_KV:
@@ -456,15 +460,10 @@ def _attn_bwd_kernel(
         # dP = dO · Vᵀ streamed over value chunks (fused: dV = Pᵀ dO in the same pass).
         dp = tl.zeros((BLOCK_R, BLOCK_M), dtype=tl.float32)
         if FUSED:
-            # Gradient buffers are contiguous: their offsets follow from the shape.
-            _u20_0, _u20_1, dk_off = _keys(
-                pid_g, start, HK, M, HK * M * C * 16, M * C * 16, C * 16, BLOCK_M
-            )
-            _u21_0, _u21_1, dv_off = _keys(
-                pid_g, start, HK, M, HK * M * CV * 16, M * CV * 16, CV * 16, BLOCK_M
-            )
-            _u22_0, _u22_1, dks_off = _keys(pid_g, start, HK, M, HK * M * S, M * S, S, BLOCK_M)
-            _u23_0, _u23_1, dvs_off = _keys(pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M)
+            _u20_0, _u20_1, dk_off = _keys(pid_g, start, HK, M, sdk_b, sdk_h, sdk_n, BLOCK_M)
+            _u21_0, _u21_1, dv_off = _keys(pid_g, start, HK, M, sdv_b, sdv_h, sdv_n, BLOCK_M)
+            _u22_0, _u22_1, dks_off = _keys(pid_g, start, HK, M, sdks_b, sdks_h, sdks_n, BLOCK_M)
+            _u23_0, _u23_1, dvs_off = _keys(pid_g, start, HK, M, sdvs_b, sdvs_h, sdvs_n, BLOCK_M)
         for cv0 in range(0, CV, BLOCK_CV):
             vo, vm = _flat_offsets(v_off, kmask, cv0 * 16, CV * 16, BLOCK_CV * 16)
             v = tl.load(V + vo, mask=vm, other=0.0).to(tl.float32)
@@ -529,6 +528,7 @@ def _attn_bwd_dkdv_kernel(
     Q, K, QS, DO, DOS, P, DS, DK, DV, DKS, DVS,
     sq_b, sq_h, sq_n, sk_b, sk_h, sk_n, sqs_b, sqs_h, sqs_n,
     sdo_b, sdo_h, sdo_n, sdos_b, sdos_h, sdos_n,
+    sdk_b, sdk_h, sdk_n, sdv_b, sdv_h, sdv_n, sdks_b, sdks_h, sdks_n, sdvs_b, sdvs_h, sdvs_n,
     HK, G, N, R, M, C, CV, S, SV,
     DA: tl.constexpr, CAUSAL: tl.constexpr, HAS_S: tl.constexpr, HAS_VS: tl.constexpr,
     BLOCK_R: tl.constexpr, BLOCK_M: tl.constexpr, S_PAD: tl.constexpr, SV_PAD: tl.constexpr,
@@ -554,9 +554,7 @@ def _attn_bwd_dkdv_kernel(
             ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dkf += tl.dot(tl.trans(ds), qf, input_precision=DOT_PREC)
         dk = _features_grad(k3, tl.reshape(dkf, (BLOCK_M, BLOCK_C, 16)), False, DA)
-        _u24_0, _u24_1, dk_off = _keys(
-            pid_g, start, HK, M, HK * M * C * 16, M * C * 16, C * 16, BLOCK_M
-        )
+        _u24_0, _u24_1, dk_off = _keys(pid_g, start, HK, M, sdk_b, sdk_h, sdk_n, BLOCK_M)
         ko, km = _mv_offsets(dk_off, kmask, c0, C, BLOCK_C)
         tl.store(DK + ko, dk.to(DK.dtype.element_ty), mask=km)
     elif j < n_qk + n_v:
@@ -570,9 +568,7 @@ def _attn_bwd_dkdv_kernel(
             po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
             p = tl.load(P + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dv += tl.dot(tl.trans(p), do, input_precision=DOT_PREC)
-        _u25_0, _u25_1, dv_off = _keys(
-            pid_g, start, HK, M, HK * M * CV * 16, M * CV * 16, CV * 16, BLOCK_M
-        )
+        _u25_0, _u25_1, dv_off = _keys(pid_g, start, HK, M, sdv_b, sdv_h, sdv_n, BLOCK_M)
         vo, vm = _flat_offsets(dv_off, kmask, f0, CV * 16, BLOCK_CV * 16)
         tl.store(DV + vo, dv.to(DV.dtype.element_ty), mask=vm)
     else:
@@ -588,7 +584,9 @@ def _attn_bwd_dkdv_kernel(
                     po = pid_g.to(tl.int64) * R * M + r.to(tl.int64)[:, None] * M + m[None, :]
                     ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
                     dks += tl.dot(tl.trans(ds), qs, input_precision=DOT_PREC)
-                _u26_0, _u26_1, dks_off = _keys(pid_g, start, HK, M, HK * M * S, M * S, S, BLOCK_M)
+                _u26_0, _u26_1, dks_off = _keys(
+                    pid_g, start, HK, M, sdks_b, sdks_h, sdks_n, BLOCK_M
+                )
                 o, msk = _flat_offsets(dks_off, kmask, 0, S, S_PAD)
                 tl.store(DKS + o, dks.to(DKS.dtype.element_ty), mask=msk)
         if HAS_VS:
@@ -603,7 +601,7 @@ def _attn_bwd_dkdv_kernel(
                     p = tl.load(P + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
                     dvs += tl.dot(tl.trans(p), dos, input_precision=DOT_PREC)
                 _u27_0, _u27_1, dvs_off = _keys(
-                    pid_g, start, HK, M, HK * M * SV, M * SV, SV, BLOCK_M
+                    pid_g, start, HK, M, sdvs_b, sdvs_h, sdvs_n, BLOCK_M
                 )
                 o_s, msk = _flat_offsets(dvs_off, kmask, 0, SV, SV_PAD)
                 tl.store(DVS + o_s, dvs.to(DVS.dtype.element_ty), mask=msk)
@@ -619,6 +617,7 @@ def _attn_bwd_dkdv_kernel(
 def _attn_bwd_dq_kernel(
     Q, K, KS, DS, DQ, DQS,
     sq_b, sq_h, sq_n, sk_b, sk_h, sk_n, sks_b, sks_h, sks_n,
+    sdq_b, sdq_h, sdq_n, sdqs_b, sdqs_h, sdqs_n,
     HK, G, N, R, M, C, CV, S, SV,
     DA: tl.constexpr, CAUSAL: tl.constexpr, HAS_S: tl.constexpr, HAS_VS: tl.constexpr,
     BLOCK_R: tl.constexpr, BLOCK_M: tl.constexpr, S_PAD: tl.constexpr, SV_PAD: tl.constexpr,
@@ -629,7 +628,6 @@ def _attn_bwd_dq_kernel(
     j = tl.program_id(1)
     pid_r = tl.program_id(2)
     n_qk = tl.cdiv(C, BLOCK_C)
-    H = HK * G
     r, n, rmask, q_off = _rows(pid_g, pid_r, HK, G, N, R, sq_b, sq_h, sq_n, BLOCK_R)
     if j < n_qk:
         c0 = j * BLOCK_C
@@ -643,7 +641,7 @@ def _attn_bwd_dq_kernel(
             dqf += tl.dot(ds, kf, input_precision=DOT_PREC)
         dq = _features_grad(q3, tl.reshape(dqf, (BLOCK_R, BLOCK_C, 16)), True, DA)
         _u28_0, _u28_1, _u28_2, dq_off = _rows(
-            pid_g, pid_r, HK, G, N, R, H * N * C * 16, N * C * 16, C * 16, BLOCK_R
+            pid_g, pid_r, HK, G, N, R, sdq_b, sdq_h, sdq_n, BLOCK_R
         )
         qo, qm = _mv_offsets(dq_off, rmask, c0, C, BLOCK_C)
         tl.store(DQ + qo, dq.to(DQ.dtype.element_ty), mask=qm)
@@ -657,7 +655,7 @@ def _attn_bwd_dq_kernel(
             ds = tl.load(DS + po, mask=rmask[:, None] & kmask[None, :], other=0.0)
             dqs += tl.dot(ds, ks, input_precision=DOT_PREC)
         _u29_0, _u29_1, _u29_2, dqs_off = _rows(
-            pid_g, pid_r, HK, G, N, R, H * N * S, N * S, S, BLOCK_R
+            pid_g, pid_r, HK, G, N, R, sdqs_b, sdqs_h, sdqs_n, BLOCK_R
         )
         o, msk = _flat_offsets(dqs_off, rmask, 0, S, S_PAD)
         tl.store(DQS + o, dqs.to(DQS.dtype.element_ty), mask=msk)
@@ -724,12 +722,17 @@ def _dims(q, k, v, qs, vs):
     return B, H, Hk, N, M, C, Cv, S, Sv
 
 
-def _forward(q, k, v, qs, ks, vs, distance_aware, causal):
+def _forward(q, k, v, qs, ks, vs, distance_aware, causal, out=None):
+    """o (B, H, N, Cv, 16), os (B, H, N, Sv) | None, lse, plan; ``out`` = (o, os) views to write
+    (contiguous tails, any (b, h, n) strides), else new contiguous buffers."""
     B, H, Hk, N, M, C, Cv, S, Sv = _dims(q, k, v, qs, vs)
     pl = _plan(B, H, Hk, N, M, C, Cv, S, Sv, distance_aware, causal, q.dtype, q.device)
     dev = q.device
-    o = _empty((B, H, N, Cv, 16), q.dtype, dev)
-    os_ = None if vs is None else _empty((B, H, N, Sv), q.dtype, dev)
+    if out is None:
+        o = _empty((B, H, N, Cv, 16), q.dtype, dev)
+        os_ = None if vs is None else _empty((B, H, N, Sv), q.dtype, dev)
+    else:
+        o, os_ = out
     lse = _empty((B * Hk, pl["R"]), torch.float32, dev)
     if B == 0 or N == 0 or H == 0:
         return o, os_, lse, pl
@@ -759,16 +762,16 @@ def _forward(q, k, v, qs, ks, vs, distance_aware, causal):
     return o, os_, lse, pl
 
 
-def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal, pl):
+def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal, pl, grads=None):
+    """dq, dk, dv, dqs, dks, dvs: written into ``grads`` (views with the inputs' shapes and
+    contiguous tails, e.g. of one packed buffer) or into new contiguous buffers."""
     B, H, Hk, N, M, C, Cv, S, Sv = _dims(q, k, v, qs, vs)
     dev, dt = q.device, q.dtype
-    dq = _empty(q.shape, dt, dev)
-    dk = _empty(k.shape, dt, dev)
-    dv = _empty(v.shape, dt, dev)
-    dqs = None if qs is None else _empty(qs.shape, dt, dev)
-    dks = None if ks is None else _empty(ks.shape, dt, dev)
-    dvs = None if vs is None else _empty(vs.shape, dt, dev)
-    grads = (dq, dk, dv, dqs, dks, dvs)
+    if grads is None:
+        grads = tuple(
+            None if t is None else _empty(t.shape, dt, dev) for t in (q, k, v, qs, ks, vs)
+        )
+    dq, dk, dv, dqs, dks, dvs = grads
     if B == 0 or H == 0 or M == 0 or N == 0:
         for g in grads:
             if g is not None:
@@ -794,6 +797,8 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
         *q.stride()[:3], *k.stride()[:3], *v.stride()[:3],
         *_strides3(qs, q), *_strides3(ks, k), *_strides3(vs, v),
         *o.stride()[:3], *_strides3(os_, o), *do.stride()[:3], *_strides3(dos, do),
+        *dq.stride()[:3], *dk.stride()[:3], *dv.stride()[:3],
+        *_strides3(dqs, dq), *_strides3(dks, dk), *_strides3(dvs, dv),
         Hk, pl["G"], N, R, M, C, Cv, S, Sv, pl["scale"] * LOG2E, pl["scale"],
         SINGLE_KV=pl["SINGLE_KV"], FUSED=fused, **common,
     )  # fmt: skip
@@ -808,6 +813,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
         q, k, alt(qs, q), do, alt(dos, do), p_buf, ds_buf, dk, dv, alt(dks, dk), alt(dvs, dv),
         *q.stride()[:3], *k.stride()[:3], *_strides3(qs, q),
         *do.stride()[:3], *_strides3(dos, do),
+        *dk.stride()[:3], *dv.stride()[:3], *_strides3(dks, dk), *_strides3(dvs, dv),
         Hk, pl["G"], N, R, M, C, Cv, S, Sv, **common,
     )  # fmt: skip
 
@@ -817,6 +823,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
     _attn_bwd_dq_kernel[grid_q](
         q, k, alt(ks, k), ds_buf, dq, alt(dqs, dq),
         *q.stride()[:3], *k.stride()[:3], *_strides3(ks, k),
+        *dq.stride()[:3], *_strides3(dqs, dq),
         Hk, pl["G"], N, R, M, C, Cv, S, Sv, **common,
     )  # fmt: skip
     return grads
@@ -843,6 +850,62 @@ class _GeometricAttentionFn(torch.autograd.Function):
         dos = _s_rows(dos)
         grads = _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal, pl)
         return (*grads, None, None)
+
+
+def _split_heads(t, heads, kv_heads):
+    """Views q, k, v (B, H|Hk, N, c, ...) of a packed (B, N, (H + 2Hk)·c, ...) tensor, or Nones."""
+    if t is None:
+        return None, None, None
+    c = t.shape[2] // (heads + 2 * kv_heads)
+    parts = t.split([heads * c, kv_heads * c, kv_heads * c], dim=2)
+    return tuple(x.unflatten(2, (n, c)).transpose(1, 2) for x, n in zip(
+        parts, (heads, kv_heads, kv_heads)))  # fmt: skip
+
+
+def _token_major(shape_bhn, tail, dtype, device):
+    """A new (B, N, H, *tail) buffer and its (B, H, N, *tail) view."""
+    B, H, N = shape_bhn
+    t = _empty((B, N, H, *tail), dtype, device)
+    return t, t.transpose(1, 2)
+
+
+class _PackedAttentionFn(torch.autograd.Function):
+    """Attention on packed, token-major q|k|v: the heads are strided views of the input, the
+    output and the gradient are written token-major, so neither direction copies."""
+
+    @staticmethod
+    def forward(ctx, qkv, qkv_s, heads, kv_heads, distance_aware, causal):
+        qkv = qkv if qkv.stride(-1) == 1 and qkv.stride(-2) == 16 else qkv.contiguous()
+        qkv_s = _s_rows(qkv_s)
+        q, k, v = _split_heads(qkv, heads, kv_heads)
+        qs, ks, vs = _split_heads(qkv_s, heads, kv_heads)
+        B, H, N, C, _ = q.shape
+        o_tok, o = _token_major((B, H, N), (C, 16), qkv.dtype, qkv.device)
+        os_tok = os_ = None
+        if qs is not None:
+            os_tok, os_ = _token_major((B, H, N), (qs.shape[-1],), qkv.dtype, qkv.device)
+        _, _, lse, pl = _forward(q, k, v, qs, ks, vs, distance_aware, causal, out=(o, os_))
+        ctx.save_for_backward(qkv, qkv_s, o_tok, os_tok, lse)
+        ctx.flags = (heads, kv_heads, distance_aware, causal, pl)
+        return o_tok.flatten(2, 3), (None if os_tok is None else os_tok.flatten(2, 3))
+
+    @staticmethod
+    def backward(ctx, do, dos):
+        qkv, qkv_s, o_tok, os_tok, lse = ctx.saved_tensors
+        heads, kv_heads, distance_aware, causal, pl = ctx.flags
+        q, k, v = _split_heads(qkv, heads, kv_heads)
+        qs, ks, vs = _split_heads(qkv_s, heads, kv_heads)
+        B, H, N, C, _ = q.shape
+        o = o_tok.transpose(1, 2)
+        os_ = None if os_tok is None else os_tok.transpose(1, 2)
+        do = _mv_rows(do).unflatten(2, (H, C)).transpose(1, 2)
+        if dos is not None and os_ is not None:
+            dos = _s_rows(dos).unflatten(2, (H, os_.shape[-1])).transpose(1, 2)
+        dqkv = _empty(qkv.shape, qkv.dtype, qkv.device)
+        dqkv_s = None if qkv_s is None else _empty(qkv_s.shape, qkv.dtype, qkv.device)
+        grads = (*_split_heads(dqkv, heads, kv_heads), *_split_heads(dqkv_s, heads, kv_heads))
+        _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal, pl, grads)
+        return dqkv, dqkv_s, None, None, None, None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -949,3 +1012,78 @@ def geometric_attention(
     if q_mv.dtype not in (torch.float32, torch.bfloat16, torch.float16):
         raise TypeError(f"triton geometric_attention supports fp32/bf16/fp16, got {q_mv.dtype}")
     return _GeometricAttentionFn.apply(q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware, causal)
+
+
+def _validate_packed(qkv_mv, qkv_s, num_heads, kv_heads):
+    if not isinstance(num_heads, int) or num_heads < 1:
+        raise ValueError(f"num_heads must be a positive int, got {num_heads!r}")
+    if kv_heads not in (1, num_heads):
+        raise ValueError(f"kv_heads must be 1 or num_heads={num_heads}, got {kv_heads!r}")
+    parts = num_heads + 2 * kv_heads
+    if qkv_mv.ndim < 3 or qkv_mv.shape[-1] != 16 or qkv_mv.shape[-2] % parts:
+        raise ValueError(
+            f"qkv_mv must have shape (..., N, (num_heads + 2·kv_heads)·C, 16) with "
+            f"num_heads={num_heads}, kv_heads={kv_heads}, got {tuple(qkv_mv.shape)}"
+        )
+    if qkv_s is not None and (
+        qkv_s.shape[:-1] != qkv_mv.shape[:-2] or qkv_s.shape[-1] % parts or qkv_s.dtype
+        != qkv_mv.dtype or qkv_s.device != qkv_mv.device
+    ):  # fmt: skip
+        raise ValueError(
+            f"qkv_s must have shape {(*qkv_mv.shape[:-2], 'k·' + str(parts))} and qkv_mv's dtype "
+            f"and device, got {tuple(qkv_s.shape)} {qkv_s.dtype} on {qkv_s.device}"
+        )
+
+
+def packed_geometric_attention(
+    qkv_mv: torch.Tensor,
+    qkv_s: torch.Tensor | None,
+    num_heads: int,
+    kv_heads: int,
+    distance_aware: bool = False,
+    causal: bool = False,
+    impl: str = "triton",
+):
+    """:func:`geometric_attention` on packed, token-major projections (no head-transpose copies).
+
+    Same math as ``hpga_fast.pga.layers.packed_geometric_attention``.
+
+    Parameters
+    ----------
+    qkv_mv : (..., N, (H + 2·Hk)·C, 16)
+        Channels ``[q heads | k heads | v heads]``, each head's C channels contiguous.
+    qkv_s : (..., N, (H + 2·Hk)·S) or None
+        Scalars in the same order.
+    num_heads, kv_heads : H and Hk (Hk = 1: multi-query)
+    distance_aware, causal, impl : as in :func:`geometric_attention`
+
+    Returns
+    -------
+    out_mv : (..., N, H·C, 16); out_s : (..., N, H·S) or None
+    """
+    _validate_packed(qkv_mv, qkv_s, num_heads, kv_heads)
+    lead, n = qkv_mv.shape[:-3], qkv_mv.shape[-3]
+    b = math.prod(lead)
+    x = qkv_mv.reshape(b, *qkv_mv.shape[-3:])
+    xs = None if qkv_s is None else qkv_s.reshape(b, *qkv_s.shape[-2:])
+    if impl == "auto":
+        q, k, v = _split_heads(x, num_heads, kv_heads)
+        qs, _, vs = _split_heads(xs, num_heads, kv_heads)
+        B, H, Hk, N, M, C, Cv, S, Sv = _dims(q, k, v, qs, vs)
+        impl = _auto_impl(
+            dict(B=B, H=H, Hk=Hk, N=N, M=M, C=C, Cv=Cv, S=S, Sv=Sv, dtype=x.dtype,
+                 distance_aware=bool(distance_aware), causal=bool(causal))
+        )  # fmt: skip
+    if impl == "sdpa":
+        heads = (*_split_heads(x, num_heads, kv_heads), *_split_heads(xs, num_heads, kv_heads))
+        o, os_ = _sdpa(*heads, distance_aware, causal)
+        o = o.transpose(1, 2).flatten(2, 3)
+        os_ = None if os_ is None else os_.transpose(1, 2).flatten(2, 3)
+    elif impl == "triton":
+        if x.dtype not in (torch.float32, torch.bfloat16, torch.float16):
+            raise TypeError(f"triton geometric_attention supports fp32/bf16/fp16, got {x.dtype}")
+        o, os_ = _PackedAttentionFn.apply(x, xs, num_heads, kv_heads, distance_aware, causal)
+    else:
+        raise ValueError(f"impl must be 'triton', 'sdpa' or 'auto', got {impl!r}")
+    o = o.reshape(*lead, n, *o.shape[-2:])
+    return o, (None if os_ is None else os_.reshape(*lead, n, os_.shape[-1]))

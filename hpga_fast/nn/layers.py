@@ -210,47 +210,33 @@ class GeometricAttention(nn.Module):
         self.hs = (hidden_s_channels or max(1, s_channels // num_heads)) if s_channels else None
         self.distance_aware, self.causal = distance_aware, causal
         hs = self.hs
-        self.q = EquiLinear(
-            mv_channels, num_heads * self.hmv, s_channels, num_heads * hs if hs else None
-        )
-        self.kv = EquiLinear(
-            mv_channels, 2 * self.kv_heads * self.hmv, s_channels,
-            2 * self.kv_heads * hs if hs else None,
-        )  # fmt: skip
+        parts = num_heads + 2 * self.kv_heads
+        # one projection for q | k | v (heads concatenated in that order): one GEMM and one
+        # weight-grad reduction instead of two, and the attention reads it without copies
+        self.qkv = EquiLinear(mv_channels, parts * self.hmv, s_channels, parts * hs if hs else None)
         self.out = EquiLinear(
             num_heads * self.hmv, mv_channels, num_heads * hs if hs else None, s_channels
         )
+        self.register_load_state_dict_pre_hook(_merge_q_kv)
 
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
         """mv (..., N, C, 16), s (..., N, S) or None -> same shapes."""
         if mv.ndim < 3:
             raise ValueError(f"GeometricAttention expects (..., N, C, 16), got {tuple(mv.shape)}")
-        lead, n = mv.shape[:-3], mv.shape[-3]
-        mv = mv.reshape(-1, *mv.shape[-3:])
-        s = None if s is None else s.reshape(-1, *s.shape[-2:])
-        h, hk = self.num_heads, self.kv_heads
-        q_mv, q_s = self.q(mv, s)
-        kv_mv, kv_s = self.kv(mv, s)
-
-        def heads(t, nh, c):  # (B, N, nh*c, ...) -> (B, nh, N, c, ...)
-            return t.unflatten(2, (nh, c)).transpose(1, 2)
-
-        q_mv = heads(q_mv, h, self.hmv)
-        k_mv, v_mv = heads(kv_mv, 2 * hk, self.hmv).chunk(2, dim=1)
-        if self.hs:
-            q_s = heads(q_s, h, self.hs)
-            k_s, v_s = heads(kv_s, 2 * hk, self.hs).chunk(2, dim=1)
-        else:
-            q_s = k_s = v_s = None
-        o_mv, o_s = ops.geometric_attention(
-            q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware=self.distance_aware, causal=self.causal
+        qkv_mv, qkv_s = self.qkv(mv, s)
+        o_mv, o_s = ops.packed_geometric_attention(
+            qkv_mv, qkv_s, self.num_heads, self.kv_heads, self.distance_aware, self.causal
         )
-        o_mv = o_mv.transpose(1, 2).flatten(2, 3)
-        o_s = None if o_s is None else o_s.transpose(1, 2).flatten(2, 3)
-        out_mv, out_s = self.out(o_mv, o_s)
-        out_mv = out_mv.reshape(*lead, n, *out_mv.shape[-2:])
-        out_s = None if out_s is None else out_s.reshape(*lead, n, out_s.shape[-1])
-        return out_mv, out_s
+        return self.out(o_mv, o_s)
+
+
+def _merge_q_kv(module, state_dict, prefix, *args) -> None:
+    """Load checkpoints from before the q|k|v projection was one layer (separate ``q.*`` and
+    ``kv.*`` entries): their rows concatenated, q first, are the ``qkv.*`` entries."""
+    for name in ("coeffs", "bias", "w_s2mv", "w_mv2s", "w_s2s", "b_s"):
+        q, kv = f"{prefix}q.{name}", f"{prefix}kv.{name}"
+        if q in state_dict and kv in state_dict and f"{prefix}qkv.{name}" not in state_dict:
+            state_dict[f"{prefix}qkv.{name}"] = torch.cat([state_dict.pop(q), state_dict.pop(kv)])
 
 
 def reference_multivector(mv: torch.Tensor) -> torch.Tensor:

@@ -203,3 +203,62 @@ def geometric_attention(
     out_mv = out[..., : cv * 16].unflatten(-1, (cv, 16))
     out_s = None if v_s is None else out[..., cv * 16 :]
     return out_mv, out_s
+
+
+def packed_geometric_attention(
+    qkv_mv: torch.Tensor,
+    qkv_s: torch.Tensor | None,
+    num_heads: int,
+    kv_heads: int,
+    distance_aware: bool = False,
+    causal: bool = False,
+):
+    """:func:`geometric_attention` on the packed output of one q|k|v projection.
+
+    Parameters
+    ----------
+    qkv_mv : (..., N, (H + 2·Hk)·C, 16)
+        Channels ``[q heads | k heads | v heads]``, each head's C channels contiguous.
+    qkv_s : (..., N, (H + 2·Hk)·S) or None
+        Scalars in the same order.
+    num_heads, kv_heads : H and Hk in {1, H}
+    distance_aware, causal : as in :func:`geometric_attention`
+
+    Returns
+    -------
+    out_mv : (..., N, H·C, 16); out_s : (..., N, H·S) or None (heads concatenated per token)
+    """
+    if not isinstance(num_heads, int) or num_heads < 1:
+        raise ValueError(f"num_heads must be a positive int, got {num_heads!r}")
+    if kv_heads not in (1, num_heads):
+        raise ValueError(f"kv_heads must be 1 or num_heads={num_heads}, got {kv_heads!r}")
+    parts = num_heads + 2 * kv_heads
+    if qkv_mv.ndim < 3 or qkv_mv.shape[-1] != 16 or qkv_mv.shape[-2] % parts:
+        raise ValueError(
+            f"qkv_mv must have shape (..., N, (num_heads + 2·kv_heads)·C, 16) with "
+            f"num_heads={num_heads}, kv_heads={kv_heads}, got {tuple(qkv_mv.shape)}"
+        )
+    if qkv_s is not None and (qkv_s.shape[:-1] != qkv_mv.shape[:-2] or qkv_s.shape[-1] % parts):
+        raise ValueError(
+            f"qkv_s must have shape (..., N, (num_heads + 2·kv_heads)·S) matching qkv_mv "
+            f"{tuple(qkv_mv.shape)}, got {tuple(qkv_s.shape)}"
+        )
+    lead, n = qkv_mv.shape[:-3], qkv_mv.shape[-3]
+    b = math.prod(lead)
+
+    def heads(t):  # (..., N, (H + 2Hk)·c[, 16]) -> q, k, v (B, H|Hk, N, c[, 16])
+        if t is None:
+            return None, None, None
+        t = t.reshape(b, n, *t.shape[len(lead) + 1 :])
+        c = t.shape[2] // parts
+        qkv = t.split([num_heads * c, kv_heads * c, kv_heads * c], dim=2)
+        sizes = (num_heads, kv_heads, kv_heads)
+        return tuple(x.unflatten(2, (h, c)).transpose(1, 2) for x, h in zip(qkv, sizes))
+
+    o_mv, o_s = geometric_attention(*heads(qkv_mv), *heads(qkv_s), distance_aware, causal)
+    o_mv = o_mv.transpose(1, 2).flatten(2, 3)
+    o_mv = o_mv.reshape(*lead, n, o_mv.shape[-2], 16)
+    if o_s is not None:
+        o_s = o_s.transpose(1, 2).flatten(2, 3)
+        o_s = o_s.reshape(*lead, n, o_s.shape[-1])
+    return o_mv, o_s

@@ -283,3 +283,147 @@ def test_errors():
         A.geometric_attention(q, k, k, impl="flash")
     with pytest.raises(TypeError):
         A.geometric_attention(q.double(), k.double(), k.double())
+
+
+# ---------------------------------------------------------------------------------------------
+# packed, token-major q|k|v (what GeometricAttention calls): the heads are strided views of one
+# projection, output and gradient are written token-major
+# ---------------------------------------------------------------------------------------------
+# (lead, N, H, Hk, C, S)
+PACKED_SHAPES = [
+    ((2,), 5, 2, 2, 3, 5),
+    ((1,), 1, 1, 1, 1, 0),  # one token, one channel, no scalars
+    ((0,), 4, 2, 2, 3, 2),  # empty batch
+    ((2, 3), 7, 3, 1, 5, 3),  # two lead dims, multi-query, primes
+    ((3,), 13, 2, 2, 2, 7),  # 13 tokens x 2 heads: several rows, one key tile
+]
+if CUDA:
+    PACKED_SHAPES += [((256,), 16, 4, 4, 4, 8), ((256,), 16, 4, 1, 8, 8), ((3,), 150, 2, 2, 3, 5)]
+
+
+def _split_ref(qkv, h, hk, mv: bool):
+    n_lead = qkv.ndim - (3 if mv else 2)
+    b = 1
+    for d in qkv.shape[:n_lead]:
+        b *= d
+    parts = h + 2 * hk
+    c = qkv.shape[n_lead + 1] // parts
+    t = qkv.reshape(b, qkv.shape[n_lead], parts, c, *((16,) if mv else ()))
+    t = t.transpose(1, 2)  # (B, heads, N, c[, 16])
+    return t[:, :h], t[:, h : h + hk], t[:, h + hk :]
+
+
+def _merge_ref(o, lead, mv: bool):
+    o = o.transpose(1, 2)  # (B, N, H, c[, 16])
+    return o.reshape(*lead, o.shape[1], o.shape[2] * o.shape[3], *((16,) if mv else ()))
+
+
+def _packed_case(shape, dtype=torch.float32, da=False, causal=False, fn=None, strided=False):
+    lead, n, h, hk, c, s = shape
+    torch.manual_seed(hash((shape, da, causal, strided)) % 2**31)
+    parts = h + 2 * hk
+    if strided:  # channel slice of a wider tensor and a strided scalar view
+        x = torch.randn(*lead, n, parts * c + 3, 16, device=DEVICE).to(dtype)
+        x = x[..., 1 : parts * c + 1, :]
+        xs = torch.randn(*lead, n, 2 * parts * s, device=DEVICE).to(dtype)[..., ::2] if s else None
+    else:
+        x = torch.randn(*lead, n, parts * c, 16, device=DEVICE).to(dtype)
+        xs = torch.randn(*lead, n, parts * s, device=DEVICE).to(dtype) if s else None
+    leaves = [x.detach().requires_grad_()] + ([xs.detach().requires_grad_()] if s else [])
+    fn = fn or A.packed_geometric_attention
+    out_mv, out_s = fn(leaves[0], leaves[1] if s else None, h, hk, da, causal)
+    assert out_mv.shape == (*lead, n, h * c, 16)
+
+    l64 = [t.detach().double().requires_grad_() for t in leaves]
+    q, k, v = _split_ref(l64[0], h, hk, True)
+    qs, ks, vs = _split_ref(l64[1], h, hk, False) if s else (None, None, None)
+    ref_mv, ref_s = L.geometric_attention(q, k, v, qs, ks, vs, distance_aware=da, causal=causal)
+    ref_mv = _merge_ref(ref_mv, lead, True)
+    ref_s = None if ref_s is None else _merge_ref(ref_s, lead, False)
+    tol = TOL[dtype]
+    assert _rel(out_mv, ref_mv) < tol
+    assert (out_s is None) == (ref_s is None)
+    if s:
+        assert out_s.shape == (*lead, n, h * s)
+        assert _rel(out_s, ref_s) < tol
+    g_mv = torch.randn_like(ref_mv)
+    g_s = None if ref_s is None else torch.randn_like(ref_s)
+    loss = (out_mv * g_mv.to(dtype)).sum() + (0 if g_s is None else (out_s * g_s.to(dtype)).sum())
+    ref_loss = (ref_mv * g_mv).sum() + (0 if g_s is None else (ref_s * g_s).sum())
+    grads = torch.autograd.grad(loss, leaves)
+    ref_grads = torch.autograd.grad(ref_loss, l64)
+    scale = max(rg.norm().item() for rg in ref_grads)
+    assert scale > 0 or out_mv.numel() == 0
+    for i, (g, rg) in enumerate(zip(grads, ref_grads)):
+        assert g.shape == rg.shape and torch.isfinite(g).all(), f"grad of input {i}"
+        if rg.norm() == 0:  # see _check: one key leaves q and k a zero gradient
+            assert g.double().norm().item() <= tol * max(scale, 1.0), f"grad of input {i}"
+        else:
+            assert _rel(g, rg) < tol, f"grad of input {i}"
+
+
+@pytest.mark.parametrize("causal", [False, True], ids=["full", "causal"])
+@pytest.mark.parametrize("da", [False, True], ids=["ip", "dist"])
+@pytest.mark.parametrize("shape", PACKED_SHAPES, ids=[str(s) for s in PACKED_SHAPES])
+def test_packed(shape, da, causal):
+    _packed_case(shape, da=da, causal=causal)
+
+
+def test_packed_strided_inputs_and_split_backward(monkeypatch):
+    _packed_case(((2,), 5, 3, 1, 3, 2), da=True, causal=True, strided=True)
+    monkeypatch.setattr(A, "FUSED_BWD_MAX_TILE", 0)
+    if not CUDA:
+        monkeypatch.setattr(A, "SPLIT_BLOCK_R", 16)
+        monkeypatch.setattr(A, "MAX_BLOCK_M", 16)
+        monkeypatch.setattr(A, "MAX_BLOCK_R", 16)
+    _packed_case(((2,), 19, 2, 2, 3, 5), da=True, causal=False, strided=True)  # several key blocks
+
+
+def test_packed_bf16():
+    _packed_case(((2,), 5, 2, 1, 3, 3), dtype=torch.bfloat16, da=True, causal=True)
+
+
+@pytest.mark.parametrize("impl", ["sdpa", "auto"])
+def test_packed_other_impls(impl):
+    def fn(*a):
+        return A.packed_geometric_attention(*a, impl=impl)
+
+    _packed_case(((2,), 5, 3, 1, 3, 2), da=True, causal=True, fn=fn)
+
+
+@pytest.mark.parametrize("backend", ["reference", "triton"])
+def test_packed_through_ops(backend):
+    """ops.packed_geometric_attention on both backends (the reference is the packing in
+    hpga_fast.pga.layers, the triton one the kernel's), against the independent unpacking."""
+
+    def fn(*a):
+        with hpga_fast.backend(backend):
+            return hpga_fast.ops.packed_geometric_attention(*a)
+
+    shape = ((2,), 5, 2, 2, 3, 4)
+    if backend == "reference":
+        torch.manual_seed(1)
+        x = torch.randn(2, 5, 18, 16, dtype=torch.float64, requires_grad=True)
+        xs = torch.randn(2, 5, 24, dtype=torch.float64, requires_grad=True)
+        o, os_ = fn(x, xs, 2, 2, True, True)
+        q, k, v = _split_ref(x, 2, 2, True)
+        qs, ks, vs = _split_ref(xs, 2, 2, False)
+        r, rs = L.geometric_attention(q, k, v, qs, ks, vs, distance_aware=True, causal=True)
+        torch.testing.assert_close(o, _merge_ref(r, (2,), True), rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(os_, _merge_ref(rs, (2,), False), rtol=1e-12, atol=1e-12)
+        return
+    _packed_case(shape, da=True, causal=True, fn=fn)
+
+
+def test_packed_errors():
+    x = torch.randn(2, 5, 12, 16, device=DEVICE)
+    with pytest.raises(ValueError, match="kv_heads"):
+        A.packed_geometric_attention(x, None, 2, 3)
+    with pytest.raises(ValueError, match="qkv_mv"):
+        A.packed_geometric_attention(x, None, 3, 3)  # 12 channels are not 9·c
+    with pytest.raises(ValueError, match="qkv_s"):
+        A.packed_geometric_attention(x, torch.randn(2, 5, 7, device=DEVICE), 2, 1)
+    with pytest.raises(ValueError, match="impl"):
+        A.packed_geometric_attention(x, None, 2, 1, impl="flash")
+    with pytest.raises(ValueError, match="qkv_mv"):
+        L.packed_geometric_attention(x, None, 3, 3)
