@@ -31,6 +31,8 @@ import torch
 import triton
 import triton.language as tl
 
+from hpga_fast.pga.layers import check_residual
+
 from ._fold import (
     cached_fold_equi_linear_weight,
     cast_weight_grads,
@@ -113,13 +115,15 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 )
 @triton.jit
 def _mm_kernel(
-    a1_ptr, a2_ptr, b_ptr, c1_ptr, c2_ptr, bias1_ptr, bias2_ptr,
+    a1_ptr, a2_ptr, b_ptr, c1_ptr, c2_ptr, bias1_ptr, bias2_ptr, r1_ptr, r2_ptr,
     M, N1, N2, K1, K2, M_BUCKET,
     stride_a1m, stride_a1k, stride_a2m, stride_a2k,
     stride_bk, stride_bn,
     stride_c1m, stride_c1n, stride_c2m, stride_c2n,
+    stride_r1m, stride_r1n, stride_r2m, stride_r2n,
     HAS_A2: tl.constexpr, HAS_C2: tl.constexpr,
     HAS_BIAS1: tl.constexpr, BIAS1_EVERY: tl.constexpr, HAS_BIAS2: tl.constexpr,
+    HAS_R1: tl.constexpr, HAS_R2: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_K: tl.constexpr, GROUP_M: tl.constexpr,
 ):
@@ -127,7 +131,8 @@ def _mm_kernel(
 
     B has K1 + K2 rows: rows [0, K1) multiply A1, rows [K1, K1 + K2) multiply A2. Bias1 (if any)
     is added to columns ``j < N1`` with ``j % BIAS1_EVERY == 0`` from ``bias1[j // BIAS1_EVERY]``;
-    bias2 to the C2 columns.
+    bias2 to the C2 columns. R1 / R2 (if any; (M, N1) / (M, N2), any strides) are added to C1 /
+    C2: the skip connection of a pre-norm block, without a separate add kernel.
     """
     N = N1 + N2
     pid = tl.program_id(0)
@@ -176,9 +181,11 @@ def _mm_kernel(
             a_ptrs += BLOCK_K * stride_a2k
             b_ptrs += BLOCK_K * stride_bk
 
-    # Epilogue: biases, then the two masked stores.
+    # Epilogue: biases and residuals, then the two masked stores.
     in1 = rn < N1
     in2 = (rn >= N1) & (rn < N)
+    rm64 = rm.to(tl.int64)
+    row_ok = rm < M
     if HAS_BIAS1:
         is_b = in1 & ((rn % BIAS1_EVERY) == 0)
         bias1 = tl.load(bias1_ptr + rn // BIAS1_EVERY, mask=is_b, other=0.0)
@@ -186,8 +193,18 @@ def _mm_kernel(
     if HAS_BIAS2:
         bias2 = tl.load(bias2_ptr + (rn - N1), mask=in2, other=0.0)
         acc += bias2.to(tl.float32)[None, :]
-    rm64 = rm.to(tl.int64)
-    row_ok = rm < M
+    if HAS_R1:
+        r1 = tl.load(
+            r1_ptr + rm64[:, None] * stride_r1m + rn[None, :] * stride_r1n,
+            mask=row_ok[:, None] & in1[None, :], other=0.0,
+        )
+        acc += r1.to(tl.float32)
+    if HAS_R2:
+        r2 = tl.load(
+            r2_ptr + rm64[:, None] * stride_r2m + (rn - N1)[None, :] * stride_r2n,
+            mask=row_ok[:, None] & in2[None, :], other=0.0,
+        )
+        acc += r2.to(tl.float32)
     c1_ptrs = c1_ptr + rm64[:, None] * stride_c1m + rn[None, :] * stride_c1n
     tl.store(c1_ptrs, acc.to(c1_ptr.dtype.element_ty), mask=row_ok[:, None] & in1[None, :])
     if HAS_C2:
@@ -291,8 +308,9 @@ def _empty(shape, device, dtype):
 
 
 def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=None,
-               bias1_every=16, precision="ieee", out1=None, out2=None):
-    """``[out1 | out2] = [a1 | a2] @ B (+ biases)`` with B given as (ptr tensor, strides)."""
+               bias1_every=16, precision="ieee", out1=None, out2=None, res1=None, res2=None):
+    """``[out1 | out2] = [a1 | a2] @ B (+ biases) (+ [res1 | res2])`` with B given as (ptr
+    tensor, strides); res1 (m, n1) / res2 (m, n2) any 2-D strides."""
     m = a1.shape[0]
     dtype = a1.dtype
     if out1 is None:
@@ -307,6 +325,9 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     has_a2 = a2 is not None and k2 > 0
     a2_ = a2 if has_a2 else a1
     c2_ = out2 if has_c2 else out1
+    has_r2 = res2 is not None and has_c2
+    r1_ = res1 if res1 is not None else out1
+    r2_ = res2 if has_r2 else out1
     s_bk, s_bn = b_row_col_strides
 
     def grid(meta):
@@ -314,13 +335,15 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
 
     _mm_kernel[grid](
         a1, a2_, b, out1, c2_,
-        bias1 if bias1 is not None else out1, bias2 if bias2 is not None else out1,
+        bias1 if bias1 is not None else out1, bias2 if bias2 is not None else out1, r1_, r2_,
         m, n1, n2, k1, k2, bucket(m),
         a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
         s_bk, s_bn,
         out1.stride(0), out1.stride(1), c2_.stride(0), c2_.stride(1),
+        r1_.stride(0), r1_.stride(1), r2_.stride(0), r2_.stride(1),
         HAS_A2=has_a2, HAS_C2=has_c2,
         HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
+        HAS_R1=res1 is not None, HAS_R2=has_r2,
         PRECISION=precision, DOT_F32=dot_f32(dtype),
     )
     return out1, (out2 if has_c2 else None)
@@ -372,17 +395,19 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
 
 
 class _FoldedGemm(torch.autograd.Function):
-    """(x2 (M, K1), s2 (M, K2)|None, the raw weights, their folded W (K, N) without history)
-    -> (y2 (M, N1), s_out (M, N2) | None); backward returns the raw weights' gradients."""
+    """(x2 (M, K1), s2 (M, K2)|None, the raw weights, their folded W (K, N) without history,
+    residuals r2 (M, N1) | None, rs2 (M, N2) | None) -> (y2 (M, N1), s_out (M, N2) | None);
+    backward returns the raw weights' gradients (and the residuals': the upstream ones)."""
 
     @staticmethod
-    def forward(ctx, x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims, precision):
+    def forward(ctx, x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims, precision,
+                r2=None, rs2=None):  # fmt: skip
         ctx.set_materialize_grads(False)
         k1, k2 = 16 * dims.in_mv, dims.in_s
         n1, n2 = 16 * dims.out_mv, dims.out_s
         y2, so = _launch_mm(
             x2, s2, w, n1, n2, k1, k2, (w.stride(0), w.stride(1)),
-            bias1=bias, bias2=b_s if n2 else None, precision=precision,
+            bias1=bias, bias2=b_s if n2 else None, precision=precision, res1=r2, res2=rs2,
         )
         ctx.save_for_backward(x2, s2, w)
         ctx.dims, ctx.precision = dims, precision
@@ -396,6 +421,7 @@ class _FoldedGemm(torch.autograd.Function):
         k1, k2 = 16 * dims.in_mv, dims.in_s
         n1, n2 = 16 * dims.out_mv, dims.out_s
         need = ctx.needs_input_grad
+        g_res = (gy if need[11] else None, gso if need[12] else None)  # d(y + r)/dr = 1
         gy, gso = upstream_grads(gy, gso, x2, (x2.shape[0], n1), n2)
         gx = gs = None
         if need[0] or need[1]:
@@ -411,7 +437,7 @@ class _FoldedGemm(torch.autograd.Function):
             part = _launch_wgrad(x2, s2, gy, gso, k1, k2, n1, n2, precision=prec)
             full = unfold_partials(part, dims)
             wgrads = cast_weight_grads(full, ctx.wdtypes, need[2:8])
-        return (gx, gs, *wgrads, None, None, None)
+        return (gx, gs, *wgrads, None, None, None, *g_res)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -489,6 +515,7 @@ def equi_linear_mixed(
     w_s2s: torch.Tensor | None = None,
     b_s: torch.Tensor | None = None,
     *,
+    residual: tuple[torch.Tensor, torch.Tensor | None] | None = None,
     impl: str | None = None,
     precision: str | None = None,
 ):
@@ -505,6 +532,8 @@ def equi_linear_mixed(
     coeffs : (out, in, 9); bias : (out,) or None
     w_s2mv : (out, in_s) or None; w_mv2s : (out_s, in) or None; w_s2s : (out_s, in_s) or None;
     b_s : (out_s,) or None
+    residual : (r_mv (..., out, 16), r_s (..., out_s) or None) or None, added to the outputs in
+        the GEMM's epilogue (r_s exactly when there are output scalars)
     impl : "auto" (default; by multiply-adds, see ``_AUTO_TORCH_MACS``), "triton", "torch"
         (``torch.addmm`` on the cached folded weight) or "blade" (`equi_linear_blade`:
         16-blade batched GEMMs, no folded weight); default from ``HPGA_EQUI_LINEAR_IMPL``
@@ -515,6 +544,7 @@ def equi_linear_mixed(
     mv : (..., out, 16) in x.dtype; s_out : (..., out_s) or None
     """
     _check_inputs(x, s, coeffs)
+    check_residual(residual, w_mv2s is not None)
     if s is None:
         w_s2mv = w_s2s = None
     if w_mv2s is None:
@@ -533,10 +563,14 @@ def equi_linear_mixed(
     k1, n1 = 16 * dims.in_mv, 16 * dims.out_mv
     impl = _pick_impl(impl, m * (k1 + dims.in_s) * (n1 + dims.out_s))
     if impl == "blade":
-        return equi_linear_blade(
+        mv, s_out = equi_linear_blade(
             x, s, coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s,
             precision=_triton_precision(precision, x),
         )
+        if residual is not None:
+            mv = mv + residual[0]
+            s_out = None if s_out is None else s_out + residual[1]
+        return mv, s_out
     # torch: autograd runs through the fold; triton: the GEMM's backward returns the parameter
     # gradients itself, so the cache holds a plain tensor.
     w = cached_fold_equi_linear_weight(
@@ -549,14 +583,30 @@ def equi_linear_mixed(
             y = torch.addmm(y, s2, w[k1:])
         y2 = y[:, :n1]
         so = y[:, n1:] if dims.out_s else None
+        if residual is not None:
+            y2 = y2 + _residual_rows(residual[0], (*lead, dims.out_mv, 16), m, n1)
+            if so is not None:
+                so = so + _residual_rows(residual[1], (*lead, dims.out_s), m, dims.out_s)
     else:
+        r2 = rs2 = None
+        if residual is not None:
+            r2 = _residual_rows(residual[0], (*lead, dims.out_mv, 16), m, n1)
+            if dims.out_s:
+                rs2 = _residual_rows(residual[1], (*lead, dims.out_s), m, dims.out_s)
         y2, so = _FoldedGemm.apply(
             x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims,
-            _triton_precision(precision, x),
+            _triton_precision(precision, x), r2, rs2,
         )
     mv = y2.reshape(*lead, dims.out_mv, 16)
     s_out = None if so is None else so.reshape(*lead, dims.out_s)
     return mv, s_out
+
+
+def _residual_rows(r: torch.Tensor, shape: tuple, m: int, n: int) -> torch.Tensor:
+    """The residual as the (m, n) row matrix the GEMM epilogue reads (a view where possible)."""
+    if tuple(r.shape) != tuple(shape):
+        raise ValueError(f"residual must have shape {tuple(shape)}, got {tuple(r.shape)}")
+    return r.reshape(m, n)
 
 
 def equi_linear(

@@ -100,14 +100,19 @@ class EquiLinear(nn.Module):
         if self.w_s2s is not None:
             self.w_s2s.normal_(0.0, 1.0 / math.sqrt(fan_in))
 
-    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
-        """mv (..., in_mv, 16), s (..., in_s) or None -> (mv (..., out_mv, 16), s or None)."""
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None, residual=None):
+        """mv (..., in_mv, 16), s (..., in_s) or None -> (mv (..., out_mv, 16), s or None).
+
+        ``residual`` (r_mv, r_s or None), shaped like the outputs, is added to them (fused into
+        the GEMM on the triton backend).
+        """
         _check_mv_channels(mv, self.in_mv_channels, "EquiLinear")
         _check_s_channels(s, self.in_s_channels, "EquiLinear")
-        if self.in_s_channels is None and self.out_s_channels is None:
+        if self.in_s_channels is None and self.out_s_channels is None and residual is None:
             return ops.equi_linear(mv, self.coeffs, self.bias), None
         return ops.equi_linear_mixed(
-            mv, s, self.coeffs, self.bias, self.w_s2mv, self.w_mv2s, self.w_s2s, self.b_s
+            mv, s, self.coeffs, self.bias, self.w_s2mv, self.w_mv2s, self.w_s2s, self.b_s,
+            residual=residual,
         )
 
     def extra_repr(self) -> str:
@@ -219,15 +224,16 @@ class GeometricAttention(nn.Module):
         )
         self.register_load_state_dict_pre_hook(_merge_q_kv)
 
-    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
-        """mv (..., N, C, 16), s (..., N, S) or None -> same shapes."""
+    def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None, residual=None):
+        """mv (..., N, C, 16), s (..., N, S) or None -> same shapes (+ ``residual``, a pair shaped
+        like the outputs, added in the output projection)."""
         if mv.ndim < 3:
             raise ValueError(f"GeometricAttention expects (..., N, C, 16), got {tuple(mv.shape)}")
         qkv_mv, qkv_s = self.qkv(mv, s)
         o_mv, o_s = ops.packed_geometric_attention(
             qkv_mv, qkv_s, self.num_heads, self.kv_heads, self.distance_aware, self.causal
         )
-        return self.out(o_mv, o_s)
+        return self.out(o_mv, o_s, residual=residual)
 
 
 def _merge_q_kv(module, state_dict, prefix, *args) -> None:
@@ -275,15 +281,13 @@ class PGATrBlock(nn.Module):
         """mv (..., N, C, 16), s (..., N, S) or None; reference (..., 1, 16) or None (computed)."""
         if reference is None:
             reference = reference_multivector(mv)
+        # the skip connections are added inside the output projections (one kernel fewer each)
         h_mv, h_s = self.norm1(mv, s)
-        h_mv, h_s = self.attn(h_mv, h_s)
-        mv = mv + h_mv
-        s = None if s is None else s + h_s
+        mv, s = self.attn(h_mv, h_s, residual=(mv, s))
         h_mv, h_s = self.norm2(mv, s)
         h_mv, h_s = self.bilinear(h_mv, h_s, reference)
         h_mv, h_s = self.gelu(h_mv, h_s)
-        h_mv, h_s = self.lin(h_mv, h_s)
-        return mv + h_mv, (None if s is None else s + h_s)
+        return self.lin(h_mv, h_s, residual=(mv, s))
 
 
 class PGATr(nn.Module):

@@ -30,11 +30,12 @@ def equi_linear_mixed(
     w_mv2s: torch.Tensor | None = None,
     w_s2s: torch.Tensor | None = None,
     b_s: torch.Tensor | None = None,
+    residual: tuple[torch.Tensor, torch.Tensor | None] | None = None,
 ):
     """Equivariant linear map with scalar channels.
 
     ``mv_out = equi_linear(x, coeffs, bias)``, plus ``s @ w_s2mv.T`` on component 0;
-    ``s_out = x[..., 0] @ w_mv2s.T + s @ w_s2s.T + b_s``.
+    ``s_out = x[..., 0] @ w_mv2s.T + s @ w_s2s.T + b_s``; plus ``residual`` when given.
 
     Parameters
     ----------
@@ -43,14 +44,20 @@ def equi_linear_mixed(
     coeffs : (out, in, 9); bias : (out,) or None
     w_s2mv : (out, in_s) or None; w_mv2s : (out_s, in) or None; w_s2s : (out_s, in_s) or None;
     b_s : (out_s,) or None
+    residual : (r_mv (..., out, 16), r_s (..., out_s) or None) or None
+        Added to the outputs (a pre-norm block's skip connection); ``r_s`` must be given
+        exactly when there are output scalars.
 
     Returns
     -------
     mv : (..., out, 16); s_out : (..., out_s) or None (None when ``w_mv2s`` is None)
     """
+    check_residual(residual, w_mv2s is not None)
     y = equi_linear(x, coeffs, bias)
     if s is not None and w_s2mv is not None:
         y = torch.cat([y[..., :1] + (s @ w_s2mv.T)[..., None], y[..., 1:]], dim=-1)
+    if residual is not None:
+        y = y + residual[0]
     if w_mv2s is None:
         return y, None
     s_out = x[..., 0] @ w_mv2s.T
@@ -58,7 +65,23 @@ def equi_linear_mixed(
         s_out = s_out + s @ w_s2s.T
     if b_s is not None:
         s_out = s_out + b_s
+    if residual is not None:
+        s_out = s_out + residual[1]
     return y, s_out
+
+
+def check_residual(residual, has_s_out: bool) -> None:
+    """``residual`` is None or (r_mv, r_s) with r_s given iff there are output scalars."""
+    if residual is None:
+        return
+    if not isinstance(residual, tuple | list) or len(residual) != 2:
+        raise ValueError(f"residual must be None or a pair (r_mv, r_s), got {type(residual)}")
+    if (residual[1] is not None) != has_s_out:
+        got = "a tensor" if residual[1] is not None else None
+        raise ValueError(
+            "residual scalars must be given exactly when the layer has output scalars "
+            f"(output scalars: {has_s_out}, got r_s={got})"
+        )
 
 
 def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS):

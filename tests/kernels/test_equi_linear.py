@@ -462,3 +462,73 @@ def test_ops_frozen_weights_scopes_the_fold_cache():
                 ops.equi_linear(x, c)
             assert len(_fold._cache) == 1
         assert not _fold._cache
+
+
+# ---------------------------------------------------------------------------------------------
+# residual (skip connection) added in the GEMM epilogue
+# ---------------------------------------------------------------------------------------------
+RESIDUAL_SHAPES = [
+    ((0,), 3, 5, 2, 2),  # empty batch
+    ((7,), 13, 11, 0, 0),  # primes, no scalars
+    ((3, 5), 3, 7, 5, 3),
+    ((2, 3), 2, 3, 4, 0),  # scalars in, none out
+]
+if CUDA:
+    RESIDUAL_SHAPES += [((256, 16), 32, 16, 64, 32), ((1031,), 67, 61, 13, 11)]
+
+
+@pytest.mark.parametrize("strided", [False, True], ids=["contig", "strided"])
+@pytest.mark.parametrize("impl", ["triton", "torch", "blade"])
+@pytest.mark.parametrize("shape", RESIDUAL_SHAPES, ids=[str(s) for s in RESIDUAL_SHAPES])
+def test_residual(shape, impl, strided):
+    """y = equi_linear_mixed(...) + residual: outputs and the grads of every input, weight and
+    residual against float64 (the residual's grad is the upstream one)."""
+    lead, cin, cout, in_s, out_s = shape
+    torch.manual_seed(hash((shape, impl, strided)) % 2**31)
+    x, s, w = _make(lead, cin, cout, in_s, out_s, torch.float32)
+    if strided:  # a channel slice of a wider tensor / every other scalar
+        r = torch.randn(*lead, cout + 2, 16, device=DEVICE)[..., 1 : cout + 1, :]
+        rs = torch.randn(*lead, 2 * out_s, device=DEVICE)[..., ::2] if out_s else None
+    else:
+        r = torch.randn(*lead, cout, 16, device=DEVICE)
+        rs = torch.randn(*lead, out_s, device=DEVICE) if out_s else None
+    r = r.detach().requires_grad_()
+    rs = None if rs is None else rs.detach().requires_grad_()
+    y, so = K.equi_linear_mixed(x, s, **w, residual=(r, rs), impl=impl)
+    ins = [t for t in (x, s, *w.values(), r, rs) if t is not None]
+    ins64 = [t.detach().double().requires_grad_() for t in ins]
+    it = iter(ins64)
+    x64 = next(it)
+    s64 = next(it) if s is not None else None
+    w64 = {k: (None if v is None else next(it)) for k, v in w.items()}
+    r64 = next(it)
+    rs64 = next(it) if rs is not None else None
+    yr, sor = L.equi_linear_mixed(x64, s64, **w64, residual=(r64, rs64))
+    y0, so0 = L.equi_linear_mixed(x64, s64, **w64)  # the reference adds exactly the residual
+    assert torch.equal(yr, y0 + r64) and (sor is None or torch.equal(sor, so0 + rs64))
+    assert _rel(y, yr) < TOL[torch.float32]
+    assert (so is None) == (sor is None)
+    if so is not None:
+        assert _rel(so, sor) < TOL[torch.float32]
+    if y.numel() == 0:
+        return
+    gy = torch.randn_like(yr)
+    gs = None if sor is None else torch.randn_like(sor)
+    loss = (y * gy.float()).sum() + (0 if so is None else (so * gs.float()).sum())
+    loss64 = (yr * gy).sum() + (0 if sor is None else (sor * gs).sum())
+    grads, grads64 = torch.autograd.grad(loss, ins), torch.autograd.grad(loss64, ins64)
+    for i, (a, b) in enumerate(zip(grads, grads64)):
+        assert a.shape == b.shape and _rel(a, b) < TOL[torch.float32], f"grad of input {i}"
+
+
+def test_residual_errors():
+    x, s, w = _make((2,), 3, 5, 2, 2, torch.float32)
+    r = torch.randn(2, 5, 16, device=DEVICE)
+    with pytest.raises(ValueError, match="residual scalars"):
+        K.equi_linear_mixed(x, s, **w, residual=(r, None))
+    with pytest.raises(ValueError, match="residual scalars"):
+        L.equi_linear_mixed(x, s, **w, residual=(r, None))
+    with pytest.raises(ValueError, match=r"residual must have shape \(2, 5, 16\)"):
+        K.equi_linear_mixed(x, s, **w, residual=(r[:, :4], torch.randn(2, 2, device=DEVICE)))
+    with pytest.raises(ValueError, match="pair"):
+        K.equi_linear_mixed(x, s, **w, residual=r)
