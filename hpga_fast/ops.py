@@ -106,6 +106,7 @@ _REFERENCE = {
     "equi_linear": _F.equi_linear,
     "equi_linear_mixed": _L.equi_linear_mixed,
     "equi_layer_norm": _L.equi_layer_norm,
+    "equi_layer_norm_with_skip": _L.equi_layer_norm_with_skip,
     "gated_gelu": _L.gated_gelu,
     "geometric_bilinear": _L.geometric_bilinear,
     "geometric_attention": _L.geometric_attention,
@@ -162,6 +163,7 @@ inner_product = _make("inner_product")
 equi_linear = _make("equi_linear")
 equi_linear_mixed = _make("equi_linear_mixed")
 equi_layer_norm = _make("equi_layer_norm")
+equi_layer_norm_with_skip = _make("equi_layer_norm_with_skip")
 gated_gelu = _make("gated_gelu")
 geometric_bilinear = _make("geometric_bilinear")
 geometric_attention = _make("geometric_attention")
@@ -223,6 +225,7 @@ __all__ = [
     "FP32_PRECISIONS",
     "dual",
     "equi_layer_norm",
+    "equi_layer_norm_with_skip",
     "equi_linear",
     "equi_linear_mixed",
     "frozen_weights",

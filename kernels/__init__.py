@@ -14,7 +14,7 @@ from .geometric_bilinear import geometric_bilinear
 from .geometric_product import geometric_product
 from .inner_product import inner_product
 from .join import join
-from .layer_norm import equi_layer_norm
+from .layer_norm import equi_layer_norm, equi_layer_norm_with_skip
 from .outer_product import outer_product
 
 __all__: list[str] = [
@@ -23,6 +23,7 @@ __all__: list[str] = [
     "geometric_attention",
     "equi_linear",
     "equi_layer_norm",
+    "equi_layer_norm_with_skip",
     "equi_linear_mixed",
     "gated_gelu",
     "geometric_bilinear",

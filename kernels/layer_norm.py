@@ -100,14 +100,18 @@ def _ln_fwd_kernel(
 
 @triton.jit
 def _ln_bwd_kernel(
-    x_ptr, dy_ptr, dx_ptr, s_ptr, dso_ptr, ds_ptr,
+    x_ptr, dy_ptr, dx_ptr, s_ptr, dso_ptr, ds_ptr, ax_ptr, as_ptr,
     M, CK, S,
     stride_xm, stride_dym, stride_dyk, stride_dxm,
     stride_sm, stride_dsom, stride_dsok, stride_dsm,
+    stride_axm, stride_axk, stride_asm, stride_ask,
     inv_c, eps, s_eps,
     IP_MASK: tl.constexpr, HAS_DY: tl.constexpr, HAS_S: tl.constexpr,
+    ADD_X: tl.constexpr, ADD_S: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_CK: tl.constexpr, BLOCK_S: tl.constexpr,
 ):
+    """dx (and ds) of the layer norm; ADD_X / ADD_S add a second gradient of the same input
+    (the skip branch of a pre-norm block) before the store, instead of a separate add kernel."""
     pid = tl.program_id(0)
     rows = pid * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = rows < M
@@ -126,6 +130,9 @@ def _ln_bwd_kernel(
         # d r / d q = -r³/2 where the clamp is inactive, d q / d x = 2 x w / C
         coef = tl.where(q >= eps, r * r * r * dot * inv_c, 0.0)
         dx = dy * r[:, None] - (coef[:, None] * w[None, :]) * xf
+        if ADD_X:
+            dx += tl.load(ax_ptr + rows64[:, None] * stride_axm + cols[None, :] * stride_axk,
+                          mask=mask, other=0.0).to(tl.float32)
         tl.store(dx_ptr + rows64[:, None] * stride_dxm + cols[None, :],
                  dx.to(dx_ptr.dtype.element_ty), mask=mask)
     if HAS_S:
@@ -143,6 +150,9 @@ def _ln_bwd_kernel(
         mg = tl.sum(g, axis=1) / S
         mgs = tl.sum(g * sh, axis=1) / S
         ds = rstd[:, None] * (g - mg[:, None] - sh * mgs[:, None])
+        if ADD_S:
+            ds += tl.load(as_ptr + rows64[:, None] * stride_asm + sc[None, :] * stride_ask,
+                          mask=smask, other=0.0).to(tl.float32)
         tl.store(ds_ptr + rows64[:, None] * stride_dsm + sc[None, :],
                  ds.to(ds_ptr.dtype.element_ty), mask=smask)
 
@@ -197,13 +207,22 @@ def _launch_fwd(x2, s2, c, eps):
     return y, so
 
 
-def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s):
+def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s, add_x=None, add_s=None):
+    """(dx, ds) of the norm, plus ``add_x`` (m, C·16) / ``add_s`` (m, S) when given: gradients of
+    the same inputs from elsewhere (any 2-D strides)."""
     m, ck = x2.shape
     ns = 0 if s2 is None else s2.shape[1]
     has_dy = need_x and dy is not None
     has_s = need_s and dso is not None and s2 is not None
     dx = _empty((m, ck), x2) if has_dy else None
     ds = _empty((m, ns), s2) if has_s else None
+    # a gradient that arrives on the skip branch only is the whole gradient
+    add_x = add_x if need_x else None
+    add_s = add_s if need_s and s2 is not None else None
+    if not has_dy:
+        dx, add_x = add_x, None
+    if not has_s:
+        ds, add_s = add_s, None
     if m == 0 or not (has_dy or has_s):
         return dx, ds
     bm, bck, bs, nw = _tiles(ck, ns)
@@ -212,12 +231,16 @@ def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s):
     s_ = s2 if has_s else x2
     dso_ = dso if has_s else x2
     ds_ = ds if has_s else x2
+    ax_ = add_x if add_x is not None else x2
+    as_ = add_s if add_s is not None else x2
     _ln_bwd_kernel[(triton.cdiv(m, bm),)](
-        x2, dy_, dx_, s_, dso_, ds_, m, ck, ns,
+        x2, dy_, dx_, s_, dso_, ds_, ax_, as_, m, ck, ns,
         x2.stride(0), dy_.stride(0), dy_.stride(1), dx_.stride(0),
         s_.stride(0), dso_.stride(0), dso_.stride(1), ds_.stride(0),
+        ax_.stride(0), ax_.stride(1), as_.stride(0), as_.stride(1),
         1.0 / c, eps, _SCALAR_LN_EPS,
         IP_MASK=_IP_MASK, HAS_DY=has_dy, HAS_S=has_s,
+        ADD_X=add_x is not None, ADD_S=add_s is not None,
         BLOCK_M=bm, BLOCK_CK=bck, BLOCK_S=bs, num_warps=nw,
     )
     return dx, ds
@@ -245,24 +268,33 @@ class _EquiLayerNorm(torch.autograd.Function):
         return dx, ds, None, None
 
 
+class _EquiLayerNormSkip(torch.autograd.Function):
+    """The norm and its inputs (as views: the skip branch of a pre-norm block). The gradient
+    arriving on the skip branch is added inside the norm's backward kernel."""
+
+    @staticmethod
+    def forward(ctx, x2, s2, c, eps):
+        ctx.set_materialize_grads(False)
+        y, so = _launch_fwd(x2, s2, c, eps)
+        ctx.save_for_backward(x2, s2)
+        ctx.c, ctx.eps = c, eps
+        return y, so, x2.view_as(x2), (None if s2 is None else s2.view_as(s2))
+
+    @staticmethod
+    def backward(ctx, dy, dso, dx_skip, ds_skip):
+        x2, s2 = ctx.saved_tensors
+        need_x, need_s = ctx.needs_input_grad[:2]
+        dx, ds = _launch_bwd(x2, dy, s2, dso, ctx.c, ctx.eps, need_x, need_s, dx_skip, ds_skip)
+        return dx, ds, None, None
+
+
 # ---------------------------------------------------------------------------------------------
 # Public function
 # ---------------------------------------------------------------------------------------------
 
 
-def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS):
-    """E(3)-equivariant layer norm (``hpga_fast.pga.layers.equi_layer_norm``).
-
-    Parameters
-    ----------
-    x : (..., C, 16), fp32 / bf16 / fp16
-    s : (..., S) or None, same leading dims as x (its own dtype)
-    eps : lower clamp of the mean squared norm (GATr: 0.01)
-
-    Returns
-    -------
-    x_normed : (..., C, 16) in x.dtype; s_normed : (..., S) or None (plain layer norm, no affine)
-    """
+def _rows_of(x, s):
+    """Validated (M, C·16) / (M, S) row views of x and s."""
     if not isinstance(x, torch.Tensor) or x.ndim < 2 or x.shape[-1] != 16:
         raise ValueError(f"x must have shape (..., C, 16), got {tuple(getattr(x, 'shape', ()))}")
     lead, c = x.shape[:-2], x.shape[-2]
@@ -281,5 +313,42 @@ def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float =
         s2 = _rows_2d(s, m, s.shape[-1])
     if c == 0:
         raise ValueError("x needs at least one channel")
+    return x2, s2, c
+
+
+def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS):
+    """E(3)-equivariant layer norm (``hpga_fast.pga.layers.equi_layer_norm``).
+
+    Parameters
+    ----------
+    x : (..., C, 16), fp32 / bf16 / fp16
+    s : (..., S) or None, same leading dims as x (its own dtype)
+    eps : lower clamp of the mean squared norm (GATr: 0.01)
+
+    Returns
+    -------
+    x_normed : (..., C, 16) in x.dtype; s_normed : (..., S) or None (plain layer norm, no affine)
+    """
+    x2, s2, c = _rows_of(x, s)
     y, so = _EquiLayerNorm.apply(x2, s2, c, float(eps))
     return y.reshape(x.shape), None if so is None else so.reshape(s.shape)
+
+
+def equi_layer_norm_with_skip(
+    x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS
+):
+    """:func:`equi_layer_norm` plus the inputs themselves, for a pre-norm block's skip branch
+    (``hpga_fast.pga.layers.equi_layer_norm_with_skip``).
+
+    The gradient that reaches the returned ``x`` / ``s`` is added to the norm's gradient inside
+    its backward kernel, instead of by autograd's separate accumulation kernel.
+
+    Returns
+    -------
+    x_normed : (..., C, 16); s_normed : (..., S) or None; x : (..., C, 16); s : (..., S) or None
+    """
+    x2, s2, c = _rows_of(x, s)
+    y, so, xk, sk = _EquiLayerNormSkip.apply(x2, s2, c, float(eps))
+    if s is None:
+        return y.reshape(x.shape), None, xk.reshape(x.shape), None
+    return y.reshape(x.shape), so.reshape(s.shape), xk.reshape(x.shape), sk.reshape(s.shape)

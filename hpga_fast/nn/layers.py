@@ -134,6 +134,11 @@ class EquiLayerNorm(nn.Module):
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
         return ops.equi_layer_norm(mv, s, self.eps)
 
+    def with_skip(self, mv: torch.Tensor, s: torch.Tensor | None = None):
+        """``(*self(mv, s), mv, s)``: the inputs come back for the skip branch, whose gradient
+        the triton backend then adds inside the norm's backward kernel."""
+        return ops.equi_layer_norm_with_skip(mv, s, self.eps)
+
 
 class GatedGELU(nn.Module):
     """Scalar-gated GELU on multivectors (gate = tanh-approx GELU(x₀)/x₀); exact GELU on scalars."""
@@ -282,9 +287,9 @@ class PGATrBlock(nn.Module):
         if reference is None:
             reference = reference_multivector(mv)
         # the skip connections are added inside the output projections (one kernel fewer each)
-        h_mv, h_s = self.norm1(mv, s)
+        h_mv, h_s, mv, s = self.norm1.with_skip(mv, s)
         mv, s = self.attn(h_mv, h_s, residual=(mv, s))
-        h_mv, h_s = self.norm2(mv, s)
+        h_mv, h_s, mv, s = self.norm2.with_skip(mv, s)
         h_mv, h_s = self.bilinear(h_mv, h_s, reference)
         h_mv, h_s = self.gelu(h_mv, h_s)
         return self.lin(h_mv, h_s, residual=(mv, s))

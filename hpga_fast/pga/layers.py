@@ -105,6 +105,20 @@ def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float =
     return y, s_out
 
 
+def equi_layer_norm_with_skip(
+    x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS
+):
+    """``(*equi_layer_norm(x, s, eps), x, s)``: the norm and the inputs for a pre-norm block's
+    skip branch (the triton kernel adds the skip branch's gradient inside the norm's backward).
+
+    Returns
+    -------
+    x_normed : (..., C, 16); s_normed : (..., S) or None; x; s
+    """
+    y, ys = equi_layer_norm(x, s, eps)
+    return y, ys, x, s
+
+
 def gated_gelu(x: torch.Tensor, s: torch.Tensor | None = None):
     """Scalar-gated GELU: ``x · σ(2√(2/π)(g + 0.044715 g³))`` with g = x[..., 0]; exact GELU on s.
 

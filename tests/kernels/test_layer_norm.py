@@ -139,3 +139,70 @@ def test_errors():
         K.equi_layer_norm(torch.randn(3, 4, 15))
     with pytest.raises(ValueError):
         K.equi_layer_norm(torch.randn(3, 4, 16), torch.randn(2, 5))
+
+
+# ---------------------------------------------------------------------------------------------
+# with_skip: the inputs come back as the skip branch; its gradient is added inside the kernel
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("branches", ["both", "skip_only", "norm_only"])
+@pytest.mark.parametrize("shape", SHAPES, ids=[str(s) for s in SHAPES])
+def test_with_skip(shape, branches):
+    lead, c, ns, scale = shape
+    torch.manual_seed(hash((shape, branches)) % 2**31)
+    x = (scale * torch.randn(*lead, c, 16, device=DEVICE)).requires_grad_()
+    s = torch.randn(*lead, ns, device=DEVICE).requires_grad_() if ns else None
+    outs = K.equi_layer_norm_with_skip(x, s)
+    x64 = x.detach().double().requires_grad_()
+    s64 = None if s is None else s.detach().double().requires_grad_()
+    refs = L.equi_layer_norm_with_skip(x64, s64)
+    assert refs[2] is x64 and refs[3] is s64
+    for o, r in zip(outs, refs):
+        assert (o is None) == (r is None)
+        if r is not None:
+            assert o.shape == r.shape and _rel(o, r) < TOL[torch.float32]
+    if x.numel() == 0:
+        return
+    # random upstream gradients on the branches in use (a transposed one on the skip branch)
+    use = {"both": (1, 1), "skip_only": (0, 1), "norm_only": (1, 0)}[branches]
+    loss = loss64 = 0
+    for i, (o, r) in enumerate(zip(outs, refs)):
+        if r is None or not use[i // 2]:
+            continue
+        g = torch.randn(*reversed(r.shape), dtype=torch.float64, device=DEVICE).permute(
+            *reversed(range(r.ndim))
+        )  # fmt: skip
+        loss, loss64 = loss + (o * g.float()).sum(), loss64 + (r * g).sum()
+    ins = [t for t in (x, s) if t is not None]
+    ins64 = [t for t in (x64, s64) if t is not None]
+    for a, b in zip(torch.autograd.grad(loss, ins), torch.autograd.grad(loss64, ins64)):
+        assert a.shape == b.shape and _rel(a, b) < TOL[torch.float32]
+
+
+def test_with_skip_through_block_matches_reference():
+    """A P-GATr block (skips through the norm and the output projections) on the triton
+    backend against the float64 reference: output and every parameter's and input's grad."""
+    from hpga_fast.nn.layers import PGATrBlock
+
+    torch.manual_seed(3)
+    blk = PGATrBlock(5, 7, num_heads=2).to(DEVICE)
+    blk64 = PGATrBlock(5, 7, num_heads=2).to(DEVICE).double()
+    blk64.load_state_dict(blk.state_dict())
+    mv = torch.randn(3, 4, 5, 16, device=DEVICE, requires_grad=True)
+    s = torch.randn(3, 4, 7, device=DEVICE, requires_grad=True)
+    mv64 = mv.detach().double().requires_grad_()
+    s64 = s.detach().double().requires_grad_()
+    with hpga_fast.backend("triton"):
+        out = blk(mv, s)
+    with hpga_fast.backend("reference"):
+        ref = blk64(mv64, s64)
+    g = [torch.randn_like(r) for r in ref]
+    loss = sum((o * gi.float()).sum() for o, gi in zip(out, g))
+    loss64 = sum((r * gi).sum() for r, gi in zip(ref, g))
+    for o, r in zip(out, ref):
+        assert _rel(o, r) < 1e-5
+    p32 = [mv, s, *blk.parameters()]
+    p64 = [mv64, s64, *blk64.parameters()]
+    grads, grads64 = torch.autograd.grad(loss, p32), torch.autograd.grad(loss64, p64)
+    assert len(grads) == 2 + len(list(blk.parameters())) > 10
+    for i, (a, b) in enumerate(zip(grads, grads64)):
+        assert _rel(a, b) < 1e-5, f"grad {i}"
