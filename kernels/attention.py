@@ -57,7 +57,7 @@ import triton
 import triton.language as tl
 
 from hpga_fast.pga import tables
-from hpga_fast.pga.layers import attention_features
+from hpga_fast.pga.layers import attention_features, check_packed_qkv
 
 from ._mv_rows import tune_bench
 
@@ -933,7 +933,11 @@ def _sdpa(q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware, causal):
     return out_mv, out_s
 
 
-def _auto_impl(info: dict) -> str:
+def _auto_impl(q, k, v, qs, vs, distance_aware, causal) -> str:
+    """The first matching rule of ``AUTO_TABLE`` for these inputs, else "triton"."""
+    B, H, Hk, N, M, C, Cv, S, Sv = _dims(q, k, v, qs, vs)
+    info = dict(B=B, H=H, Hk=Hk, N=N, M=M, C=C, Cv=Cv, S=S, Sv=Sv, dtype=q.dtype,
+                distance_aware=bool(distance_aware), causal=bool(causal))  # fmt: skip
     for pred, impl in AUTO_TABLE:
         if pred(info):
             return impl
@@ -1000,11 +1004,7 @@ def geometric_attention(
     """
     _validate(q_mv, k_mv, v_mv, q_s, k_s, v_s)
     if impl == "auto":
-        B, H, Hk, N, M, C, Cv, S, Sv = _dims(q_mv, k_mv, v_mv, q_s, v_s)
-        impl = _auto_impl(
-            dict(B=B, H=H, Hk=Hk, N=N, M=M, C=C, Cv=Cv, S=S, Sv=Sv, dtype=q_mv.dtype,
-                 distance_aware=bool(distance_aware), causal=bool(causal))
-        )  # fmt: skip
+        impl = _auto_impl(q_mv, k_mv, v_mv, q_s, v_s, distance_aware, causal)
     if impl == "sdpa":
         return _sdpa(q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware, causal)
     if impl != "triton":
@@ -1012,27 +1012,6 @@ def geometric_attention(
     if q_mv.dtype not in (torch.float32, torch.bfloat16, torch.float16):
         raise TypeError(f"triton geometric_attention supports fp32/bf16/fp16, got {q_mv.dtype}")
     return _GeometricAttentionFn.apply(q_mv, k_mv, v_mv, q_s, k_s, v_s, distance_aware, causal)
-
-
-def _validate_packed(qkv_mv, qkv_s, num_heads, kv_heads):
-    if not isinstance(num_heads, int) or num_heads < 1:
-        raise ValueError(f"num_heads must be a positive int, got {num_heads!r}")
-    if kv_heads not in (1, num_heads):
-        raise ValueError(f"kv_heads must be 1 or num_heads={num_heads}, got {kv_heads!r}")
-    parts = num_heads + 2 * kv_heads
-    if qkv_mv.ndim < 3 or qkv_mv.shape[-1] != 16 or qkv_mv.shape[-2] % parts:
-        raise ValueError(
-            f"qkv_mv must have shape (..., N, (num_heads + 2·kv_heads)·C, 16) with "
-            f"num_heads={num_heads}, kv_heads={kv_heads}, got {tuple(qkv_mv.shape)}"
-        )
-    if qkv_s is not None and (
-        qkv_s.shape[:-1] != qkv_mv.shape[:-2] or qkv_s.shape[-1] % parts or qkv_s.dtype
-        != qkv_mv.dtype or qkv_s.device != qkv_mv.device
-    ):  # fmt: skip
-        raise ValueError(
-            f"qkv_s must have shape {(*qkv_mv.shape[:-2], 'k·' + str(parts))} and qkv_mv's dtype "
-            f"and device, got {tuple(qkv_s.shape)} {qkv_s.dtype} on {qkv_s.device}"
-        )
 
 
 def packed_geometric_attention(
@@ -1061,7 +1040,7 @@ def packed_geometric_attention(
     -------
     out_mv : (..., N, H·C, 16); out_s : (..., N, H·S) or None
     """
-    _validate_packed(qkv_mv, qkv_s, num_heads, kv_heads)
+    check_packed_qkv(qkv_mv, qkv_s, num_heads, kv_heads)
     lead, n = qkv_mv.shape[:-3], qkv_mv.shape[-3]
     b = math.prod(lead)
     x = qkv_mv.reshape(b, *qkv_mv.shape[-3:])
@@ -1069,11 +1048,7 @@ def packed_geometric_attention(
     if impl == "auto":
         q, k, v = _split_heads(x, num_heads, kv_heads)
         qs, _, vs = _split_heads(xs, num_heads, kv_heads)
-        B, H, Hk, N, M, C, Cv, S, Sv = _dims(q, k, v, qs, vs)
-        impl = _auto_impl(
-            dict(B=B, H=H, Hk=Hk, N=N, M=M, C=C, Cv=Cv, S=S, Sv=Sv, dtype=x.dtype,
-                 distance_aware=bool(distance_aware), causal=bool(causal))
-        )  # fmt: skip
+        impl = _auto_impl(q, k, v, qs, vs, distance_aware, causal)
     if impl == "sdpa":
         heads = (*_split_heads(x, num_heads, kv_heads), *_split_heads(xs, num_heads, kv_heads))
         o, os_ = _sdpa(*heads, distance_aware, causal)

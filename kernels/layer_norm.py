@@ -251,14 +251,17 @@ def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s, add_x=None, add_s=None)
 # ---------------------------------------------------------------------------------------------
 
 
+def _forward(ctx, x2, s2, c, eps):
+    ctx.set_materialize_grads(False)
+    ctx.save_for_backward(x2, s2)
+    ctx.c, ctx.eps = c, eps
+    return _launch_fwd(x2, s2, c, eps)
+
+
 class _EquiLayerNorm(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x2, s2, c, eps):
-        ctx.set_materialize_grads(False)
-        y, so = _launch_fwd(x2, s2, c, eps)
-        ctx.save_for_backward(x2, s2)
-        ctx.c, ctx.eps = c, eps
-        return y, so
+        return _forward(ctx, x2, s2, c, eps)
 
     @staticmethod
     def backward(ctx, dy, dso):
@@ -274,10 +277,7 @@ class _EquiLayerNormSkip(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x2, s2, c, eps):
-        ctx.set_materialize_grads(False)
-        y, so = _launch_fwd(x2, s2, c, eps)
-        ctx.save_for_backward(x2, s2)
-        ctx.c, ctx.eps = c, eps
+        y, so = _forward(ctx, x2, s2, c, eps)
         return y, so, x2.view_as(x2), (None if s2 is None else s2.view_as(s2))
 
     @staticmethod

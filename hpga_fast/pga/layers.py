@@ -242,6 +242,29 @@ def geometric_attention(
     return out_mv, out_s
 
 
+def check_packed_qkv(qkv_mv, qkv_s, num_heads, kv_heads) -> None:
+    """Shapes of a packed q|k|v projection (see :func:`packed_geometric_attention`)."""
+    if not isinstance(num_heads, int) or num_heads < 1:
+        raise ValueError(f"num_heads must be a positive int, got {num_heads!r}")
+    if kv_heads not in (1, num_heads):
+        raise ValueError(f"kv_heads must be 1 or num_heads={num_heads}, got {kv_heads!r}")
+    parts = num_heads + 2 * kv_heads
+    if qkv_mv.ndim < 3 or qkv_mv.shape[-1] != 16 or qkv_mv.shape[-2] % parts:
+        raise ValueError(
+            f"qkv_mv must have shape (..., N, (num_heads + 2·kv_heads)·C, 16) with "
+            f"num_heads={num_heads}, kv_heads={kv_heads}, got {tuple(qkv_mv.shape)}"
+        )
+    if qkv_s is not None and (
+        qkv_s.shape[:-1] != qkv_mv.shape[:-2] or qkv_s.shape[-1] % parts
+        or qkv_s.dtype != qkv_mv.dtype or qkv_s.device != qkv_mv.device
+    ):  # fmt: skip
+        raise ValueError(
+            f"qkv_s must have shape (..., N, (num_heads + 2·kv_heads)·S) matching qkv_mv "
+            f"{tuple(qkv_mv.shape)} and its dtype and device, got {tuple(qkv_s.shape)} "
+            f"{qkv_s.dtype} on {qkv_s.device}"
+        )
+
+
 def packed_geometric_attention(
     qkv_mv: torch.Tensor,
     qkv_s: torch.Tensor | None,
@@ -265,21 +288,8 @@ def packed_geometric_attention(
     -------
     out_mv : (..., N, H·C, 16); out_s : (..., N, H·S) or None (heads concatenated per token)
     """
-    if not isinstance(num_heads, int) or num_heads < 1:
-        raise ValueError(f"num_heads must be a positive int, got {num_heads!r}")
-    if kv_heads not in (1, num_heads):
-        raise ValueError(f"kv_heads must be 1 or num_heads={num_heads}, got {kv_heads!r}")
+    check_packed_qkv(qkv_mv, qkv_s, num_heads, kv_heads)
     parts = num_heads + 2 * kv_heads
-    if qkv_mv.ndim < 3 or qkv_mv.shape[-1] != 16 or qkv_mv.shape[-2] % parts:
-        raise ValueError(
-            f"qkv_mv must have shape (..., N, (num_heads + 2·kv_heads)·C, 16) with "
-            f"num_heads={num_heads}, kv_heads={kv_heads}, got {tuple(qkv_mv.shape)}"
-        )
-    if qkv_s is not None and (qkv_s.shape[:-1] != qkv_mv.shape[:-2] or qkv_s.shape[-1] % parts):
-        raise ValueError(
-            f"qkv_s must have shape (..., N, (num_heads + 2·kv_heads)·S) matching qkv_mv "
-            f"{tuple(qkv_mv.shape)}, got {tuple(qkv_s.shape)}"
-        )
     lead, n = qkv_mv.shape[:-3], qkv_mv.shape[-3]
     b = math.prod(lead)
 
