@@ -25,6 +25,7 @@ weights, ≈ 8× fewer multiply-adds, opt-in until measured) so the GPU benchmar
 
 from __future__ import annotations
 
+import math
 import os
 
 import torch
@@ -106,13 +107,6 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 # ---------------------------------------------------------------------------------------------
 
 
-@triton.autotune(
-    configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS[: 1 if _SINGLE else None],
-    # Bucketed row count: a new batch size (e.g. the masked decoder rows of hPGA-DP, which vary
-    # every step) reuses the tuned config instead of re-running the autotuner.
-    key=["M_BUCKET", "N1", "N2", "K1", "K2"],
-    do_bench=tune_bench,
-)
 @triton.jit
 def _mm_kernel(
     a1_ptr, a2_ptr, b_ptr, c1_ptr, c2_ptr, bias1_ptr, bias2_ptr, r1_ptr, r2_ptr,
@@ -217,11 +211,6 @@ def _mm_kernel(
 # ---------------------------------------------------------------------------------------------
 
 
-@triton.autotune(
-    configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS[: 1 if _SINGLE else None],
-    key=["K1", "K2", "N1", "N2", "M_BUCKET"],
-    do_bench=tune_bench,
-)
 @triton.jit
 def _wgrad_kernel(
     a1_ptr, a2_ptr, g1_ptr, g2_ptr, part_ptr,
@@ -296,6 +285,63 @@ def _wgrad_kernel(
 
 
 # ---------------------------------------------------------------------------------------------
+# Autotuned forms, and the shape rule that replaces the autotuner under HPGA_AUTOTUNE=0
+# ---------------------------------------------------------------------------------------------
+
+_mm_tuned = triton.autotune(
+    configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS,
+    # Bucketed row count: a new batch size (e.g. the masked decoder rows of hPGA-DP, which vary
+    # every step) reuses the tuned config instead of re-running the autotuner.
+    key=["M_BUCKET", "N1", "N2", "K1", "K2"],
+    do_bench=tune_bench,
+)(_mm_kernel)
+_wgrad_tuned = triton.autotune(
+    configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS,
+    key=["K1", "K2", "N1", "N2", "M_BUCKET"],
+    do_bench=tune_bench,
+)(_wgrad_kernel)
+
+# Programs per SM the shape rule asks for: with K of a few hundred a program's work is short,
+# so more than one wave is needed to hide its load latency.
+_RULE_WAVES = 2
+
+
+def rule_config(configs, programs, tile, sms: int):
+    """The config with the largest output tile that still launches ``_RULE_WAVES`` programs per
+    SM (the earlier one in ``configs`` on ties); if none does, the one with the most programs.
+
+    ``programs(cfg)`` gives the grid size of a config, ``tile(cfg)`` its output-tile elements.
+    This is what ``HPGA_AUTOTUNE=0`` runs instead of each kernel's first config: the first
+    (largest) tile left most SMs idle at hPGA-DP sizes (a 4096-row x 288-column GEMM is 96
+    programs of 128 x 128 on 132 SMs).
+    """
+    full = [c for c in configs if programs(c) >= _RULE_WAVES * sms]
+    if full:
+        return max(full, key=lambda c: (tile(c), -configs.index(c)))
+    return max(configs, key=lambda c: (programs(c), -configs.index(c)))
+
+
+def _mm_tile(c):
+    return c.kwargs["BLOCK_M"] * c.kwargs["BLOCK_N"]
+
+
+def _wgrad_tile(c):
+    return c.kwargs["BLOCK_K"] * c.kwargs["BLOCK_N"]
+
+
+def _launch(tuned, raw, configs, tile, grid, device, args, kwargs):
+    """Run ``tuned`` (the autotuner), or under HPGA_AUTOTUNE=0 ``raw`` with `rule_config` (the
+    interpreter keeps its one small config)."""
+    if not _SINGLE or _INTERPRET:
+        tuned[grid](*args, **kwargs)
+        return
+    cfg = rule_config(configs, lambda c: math.prod(grid(c.kwargs)), tile, num_sms(device))
+    raw[grid(cfg.kwargs)](
+        *args, **kwargs, **cfg.kwargs, num_warps=cfg.num_warps, num_stages=cfg.num_stages
+    )
+
+
+# ---------------------------------------------------------------------------------------------
 # Launchers
 # ---------------------------------------------------------------------------------------------
 
@@ -333,7 +379,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     def grid(meta):
         return (triton.cdiv(m, meta["BLOCK_M"]) * triton.cdiv(n1 + n2, meta["BLOCK_N"]),)
 
-    _mm_kernel[grid](
+    args = (
         a1, a2_, b, out1, c2_,
         bias1 if bias1 is not None else out1, bias2 if bias2 is not None else out1, r1_, r2_,
         m, n1, n2, k1, k2, bucket(m),
@@ -341,11 +387,14 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
         s_bk, s_bn,
         out1.stride(0), out1.stride(1), c2_.stride(0), c2_.stride(1),
         r1_.stride(0), r1_.stride(1), r2_.stride(0), r2_.stride(1),
+    )
+    kwargs = dict(
         HAS_A2=has_a2, HAS_C2=has_c2,
         HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
         HAS_R1=res1 is not None, HAS_R2=has_r2,
         PRECISION=precision, DOT_F32=dot_f32(dtype),
     )
+    _launch(_mm_tuned, _mm_kernel, _MM_CONFIGS, _mm_tile, grid, a1.device, args, kwargs)
     return out1, (out2 if has_c2 else None)
 
 
@@ -378,14 +427,14 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     def grid(meta):
         return (triton.cdiv(k, meta["BLOCK_K"]) * triton.cdiv(n, meta["BLOCK_N"]), split)
 
-    _wgrad_kernel[grid](
+    args = (
         a1, a2_, g1, g2_, part,
         m, k1, k2, n1, n2, chunk, bucket(m),
         a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
         g1.stride(0), g1.stride(1), g2_.stride(0), g2_.stride(1),
-        HAS_A2=has_a2, HAS_G2=has_g2, PRECISION=precision,
-        DOT_F32=dot_f32(a1.dtype),
     )
+    kwargs = dict(HAS_A2=has_a2, HAS_G2=has_g2, PRECISION=precision, DOT_F32=dot_f32(a1.dtype))
+    _launch(_wgrad_tuned, _wgrad_kernel, _WG_CONFIGS, _wgrad_tile, grid, dev, args, kwargs)
     return part
 
 

@@ -532,3 +532,42 @@ def test_residual_errors():
         K.equi_linear_mixed(x, s, **w, residual=(r[:, :4], torch.randn(2, 2, device=DEVICE)))
     with pytest.raises(ValueError, match="pair"):
         K.equi_linear_mixed(x, s, **w, residual=r)
+
+
+# ---------------------------------------------------------------------------------------------
+# HPGA_AUTOTUNE=0: one config per launch from a shape rule instead of the autotuner
+# ---------------------------------------------------------------------------------------------
+def _cdiv(a, b):
+    return -(-a // b)
+
+
+def _grid_mm(m, n):
+    return lambda c: _cdiv(m, c.kwargs["BLOCK_M"]) * _cdiv(n, c.kwargs["BLOCK_N"])
+
+
+def test_rule_config_fills_the_gpu_with_the_largest_tile():
+    cfgs = K._MM_CONFIGS
+    tiles = [(x.kwargs["BLOCK_M"], x.kwargs["BLOCK_N"]) for x in cfgs]
+    # hPGA-DP: 4096 rows x 288 columns on 132 SMs. 128x128 gives 96 programs; the largest tile
+    # with at least 2 programs per SM is 64x64 (320 programs), the first such config listed.
+    c = K.rule_config(cfgs, _grid_mm(4096, 288), K._mm_tile, 132)
+    assert c is cfgs[tiles.index((64, 64))]
+    # big GEMM: the largest tile of the list
+    c = K.rule_config(cfgs, _grid_mm(65536, 1056), K._mm_tile, 132)
+    assert K._mm_tile(c) == max(K._mm_tile(x) for x in cfgs)
+    # tiny GEMM: nothing fills the GPU, so the most programs (the smallest tile)
+    c = K.rule_config(cfgs, _grid_mm(40, 16), K._mm_tile, 132)
+    assert K._mm_tile(c) == min(K._mm_tile(x) for x in cfgs)
+
+
+@pytest.mark.parametrize("shape", [((3, 5), 3, 7, 5, 3), ((70,), 16, 16, 32, 32)], ids=str)
+def test_rule_config_launches(shape, monkeypatch):
+    """The HPGA_AUTOTUNE=0 path (raw kernels launched with the rule's config, outside the
+    interpreter's one small config) gives the same outputs and grads as float64."""
+    monkeypatch.setattr(K, "_SINGLE", True)
+    monkeypatch.setattr(K, "_INTERPRET", False)  # fp32 on the CPU: precision stays "ieee"
+    picked = []
+    orig = K.rule_config
+    monkeypatch.setattr(K, "rule_config", lambda *a: picked.append(orig(*a)) or picked[-1])
+    _check(*shape, torch.float32)
+    assert len(picked) >= 3  # forward, grad-input and weight-grad launches
