@@ -480,18 +480,20 @@ if CUDA:
 @pytest.mark.parametrize("strided", [False, True], ids=["contig", "strided"])
 @pytest.mark.parametrize("impl", ["triton", "torch", "blade"])
 @pytest.mark.parametrize("shape", RESIDUAL_SHAPES, ids=[str(s) for s in RESIDUAL_SHAPES])
-def test_residual(shape, impl, strided):
+def test_residual(shape, impl, strided, dtype=torch.float32):
     """y = equi_linear_mixed(...) + residual: outputs and the grads of every input, weight and
     residual against float64 (the residual's grad is the upstream one)."""
     lead, cin, cout, in_s, out_s = shape
     torch.manual_seed(hash((shape, impl, strided)) % 2**31)
-    x, s, w = _make(lead, cin, cout, in_s, out_s, torch.float32)
+    x, s, w = _make(lead, cin, cout, in_s, out_s, dtype)
     if strided:  # a channel slice of a wider tensor / every other scalar
         r = torch.randn(*lead, cout + 2, 16, device=DEVICE)[..., 1 : cout + 1, :]
         rs = torch.randn(*lead, 2 * out_s, device=DEVICE)[..., ::2] if out_s else None
     else:
         r = torch.randn(*lead, cout, 16, device=DEVICE)
         rs = torch.randn(*lead, out_s, device=DEVICE) if out_s else None
+    r = r.to(dtype)
+    rs = None if rs is None else rs.to(dtype)
     r = r.detach().requires_grad_()
     rs = None if rs is None else rs.detach().requires_grad_()
     y, so = K.equi_linear_mixed(x, s, **w, residual=(r, rs), impl=impl)
@@ -506,19 +508,24 @@ def test_residual(shape, impl, strided):
     yr, sor = L.equi_linear_mixed(x64, s64, **w64, residual=(r64, rs64))
     y0, so0 = L.equi_linear_mixed(x64, s64, **w64)  # the reference adds exactly the residual
     assert torch.equal(yr, y0 + r64) and (sor is None or torch.equal(sor, so0 + rs64))
-    assert _rel(y, yr) < TOL[torch.float32]
+    assert y.dtype == dtype and _rel(y, yr) < TOL[dtype]
     assert (so is None) == (sor is None)
     if so is not None:
-        assert _rel(so, sor) < TOL[torch.float32]
+        assert _rel(so, sor) < TOL[dtype]
     if y.numel() == 0:
         return
-    gy = torch.randn_like(yr)
-    gs = None if sor is None else torch.randn_like(sor)
-    loss = (y * gy.float()).sum() + (0 if so is None else (so * gs.float()).sum())
+    gy = torch.randn_like(yr).to(dtype).double()
+    gs = None if sor is None else torch.randn_like(sor).to(dtype).double()
+    loss = (y * gy.to(dtype)).sum() + (0 if so is None else (so * gs.to(dtype)).sum())
     loss64 = (yr * gy).sum() + (0 if sor is None else (sor * gs).sum())
     grads, grads64 = torch.autograd.grad(loss, ins), torch.autograd.grad(loss64, ins64)
     for i, (a, b) in enumerate(zip(grads, grads64)):
-        assert a.shape == b.shape and _rel(a, b) < TOL[torch.float32], f"grad of input {i}"
+        assert a.shape == b.shape and _rel(a, b) < TOL[dtype], f"grad of input {i}"
+
+
+@pytest.mark.parametrize("shape", RESIDUAL_SHAPES[1:3], ids=[str(s) for s in RESIDUAL_SHAPES[1:3]])
+def test_residual_bf16(shape):
+    test_residual(shape, "triton", strided=True, dtype=torch.bfloat16)
 
 
 def test_residual_errors():

@@ -144,13 +144,14 @@ def test_errors():
 # ---------------------------------------------------------------------------------------------
 # with_skip: the inputs come back as the skip branch; its gradient is added inside the kernel
 # ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("branches", ["both", "skip_only", "norm_only"])
 @pytest.mark.parametrize("shape", SHAPES, ids=[str(s) for s in SHAPES])
-def test_with_skip(shape, branches):
+def test_with_skip(shape, branches, dtype):
     lead, c, ns, scale = shape
     torch.manual_seed(hash((shape, branches)) % 2**31)
-    x = (scale * torch.randn(*lead, c, 16, device=DEVICE)).requires_grad_()
-    s = torch.randn(*lead, ns, device=DEVICE).requires_grad_() if ns else None
+    x = (scale * torch.randn(*lead, c, 16, device=DEVICE)).to(dtype).requires_grad_()
+    s = torch.randn(*lead, ns, device=DEVICE).to(dtype).requires_grad_() if ns else None
     outs = K.equi_layer_norm_with_skip(x, s)
     x64 = x.detach().double().requires_grad_()
     s64 = None if s is None else s.detach().double().requires_grad_()
@@ -159,7 +160,7 @@ def test_with_skip(shape, branches):
     for o, r in zip(outs, refs):
         assert (o is None) == (r is None)
         if r is not None:
-            assert o.shape == r.shape and _rel(o, r) < TOL[torch.float32]
+            assert o.shape == r.shape and o.dtype == dtype and _rel(o, r) < TOL[dtype]
     if x.numel() == 0:
         return
     # random upstream gradients on the branches in use (a transposed one on the skip branch)
@@ -171,11 +172,12 @@ def test_with_skip(shape, branches):
         g = torch.randn(*reversed(r.shape), dtype=torch.float64, device=DEVICE).permute(
             *reversed(range(r.ndim))
         )  # fmt: skip
-        loss, loss64 = loss + (o * g.float()).sum(), loss64 + (r * g).sum()
+        g = g.to(dtype).double()  # the reference sees the rounded upstream gradient
+        loss, loss64 = loss + (o * g.to(dtype)).sum(), loss64 + (r * g).sum()
     ins = [t for t in (x, s) if t is not None]
     ins64 = [t for t in (x64, s64) if t is not None]
     for a, b in zip(torch.autograd.grad(loss, ins), torch.autograd.grad(loss64, ins64)):
-        assert a.shape == b.shape and _rel(a, b) < TOL[torch.float32]
+        assert a.shape == b.shape and _rel(a, b) < TOL[dtype]
 
 
 def test_with_skip_through_block_matches_reference():
