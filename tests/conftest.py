@@ -1,6 +1,18 @@
 import os
 import tempfile
+import zlib
+
+import pytest
 
 # robosuite and clifford import numba, which caches compiled code beside the package unless told
 # otherwise; site-packages may be read-only.
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(tempfile.gettempdir(), "hpga-numba-cache"))
+
+
+@pytest.fixture(autouse=True)
+def _seed_per_test(request):
+    """Each test draws its random inputs from its own seed (a hash of its id): what it sees does
+    not depend on which tests ran before it, and a failure reproduces when run alone."""
+    import torch
+
+    torch.manual_seed(zlib.crc32(request.node.nodeid.encode()))

@@ -94,9 +94,15 @@ def test_non_contiguous_and_bf16(fused):
     def fn(*a):
         return K.geometric_bilinear(*a, fused=fused)
 
+    torch.manual_seed(7 + fused)
     inputs = _inputs((4, 3), 5, 3, 6, True, "item", layout="transposed")
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
-    inputs = _inputs((3, 5), 4, 2, 6, True, "item", dtype=torch.bfloat16)
+    # bf16: the reference's gradient is one sum per item over tokens x channels x components of
+    # terms with random signs, each carrying the bf16 rounding of the saved projections; its
+    # error relative to |sum| is heavy-tailed when the sum cancels. With 3 items that failed
+    # 1e-2 in ~10% of random draws (fused path, 30 seeds); with 24 items the norm over them
+    # stays under 8.6e-3 (30 seeds, 5e-3 typical; unfused under 5e-3).
+    inputs = _inputs((24, 5), 4, 2, 6, True, "item", dtype=torch.bfloat16)
     check_against_reference(fn, _ref, inputs, TOL[torch.bfloat16], NAMES)
 
 
