@@ -69,6 +69,8 @@ import triton.language as tl
 
 from hpga_fast.pga import tables
 
+from ._mv_rows import num_sms
+
 
 class FoldDims(NamedTuple):
     """Channel counts of a folded weight: K = 16·in_mv + in_s rows, N = 16·out_mv + out_s cols."""
@@ -179,11 +181,12 @@ def _unfold_kernel(
     part_ptr, out_ptr, tab_m_ptr, tab_n_ptr, tab_v_ptr,
     SPLIT, split_stride, N, K1, N1, KROW, IN_MV, IN_S_D, IN_MV_D,
     E0, E1, E2, E3, E4, E5,
-    L: tl.constexpr, BLOCK: tl.constexpr,
+    L: tl.constexpr, BLOCK: tl.constexpr, SPLIT_BLOCK: tl.constexpr,
 ):
     """Flat output [dcoeffs | dw_s2mv | dw_mv2s | dw_s2s | dbias | db_s] from the per-split
     partials ``part (SPLIT, K+1, N)`` (row K = column sums): each output element is a weighted
-    sum of at most L entries of Σ_split part."""
+    sum of at most L entries of Σ_split part. SPLIT_BLOCK splits are loaded as one 2-D tile, so
+    their gathers are in flight together instead of one after the other."""
     e = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
     live = e < E5
     # region 0: coeffs[o, i, a]
@@ -226,10 +229,15 @@ def _unfold_kernel(
             v = tl.where(in0, v, 1.0)
         ok = live & (v != 0.0)
         ptrs = part_ptr + row.to(tl.int64) * N + col
-        tot = tl.zeros((BLOCK,), dtype=tl.float32)
-        for sp in range(SPLIT):
-            tot += tl.load(ptrs + sp * split_stride, mask=ok, other=0.0)
-        acc += v * tot
+        sp = tl.arange(0, SPLIT_BLOCK)
+        tot = tl.zeros((SPLIT_BLOCK, BLOCK), dtype=tl.float32)
+        for sp0 in range(0, SPLIT, SPLIT_BLOCK):
+            spl = sp0 + sp
+            tot += tl.load(
+                ptrs[None, :] + spl.to(tl.int64)[:, None] * split_stride,
+                mask=(spl < SPLIT)[:, None] & ok[None, :], other=0.0,
+            )
+        acc += v * tl.sum(tot, axis=0)
     tl.store(out_ptr + e, acc, mask=live)
 
 
@@ -284,12 +292,17 @@ def unfold_partials(part: torch.Tensor, dims: FoldDims):
     bounds = grad_bounds(dims)
     out = torch.empty(bounds[-1], device=part.device, dtype=torch.float32)
     if bounds[-1]:
-        block = 256
+        split = part.shape[0]
+        # A few thousand outputs at hPGA-DP sizes: blocks small enough for ~2 programs per SM
+        # (256-wide blocks gave 12 programs, each reducing its splits one load at a time).
+        per_prog = triton.cdiv(bounds[-1], 2 * num_sms(part.device))
+        block = min(256, max(32, triton.next_power_of_2(per_prog)))
+        split_block = min(triton.next_power_of_2(split), max(1, 2048 // block))
         _unfold_kernel[(triton.cdiv(bounds[-1], block),)](
             part, out, tm, tn, tv,
-            part.shape[0], part.stride(0), dims.n, 16 * i, 16 * o, dims.k, i, max(si, 1),
+            split, part.stride(0), dims.n, 16 * i, 16 * o, dims.k, i, max(si, 1),
             max(i, 1), *bounds,
-            L=_UNFOLD_L, BLOCK=block, num_warps=4,
+            L=_UNFOLD_L, BLOCK=block, SPLIT_BLOCK=split_block, num_warps=4,
         )
     return grad_views(out, dims)
 

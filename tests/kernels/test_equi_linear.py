@@ -414,12 +414,14 @@ def test_triton_fold_matches_torch_fold(dims, dtype, monkeypatch):
     assert _rel(got, ref) < TOL[dtype]
 
 
+# 131 splits: more than one tile of splits per program (the last one partial)
+@pytest.mark.parametrize("splits", [1, 3, 131])
 @pytest.mark.parametrize("dims", [(3, 5, 4, 6), (7, 2, 0, 0), (2, 3, 0, 5)], ids=str)
-def test_unfold_partials_matches_adjoint(dims):
+def test_unfold_partials_matches_adjoint(dims, splits):
     cin, cout, in_s, out_s = dims
     _, _, w = _make((1,), cin, cout, in_s, out_s, torch.float32)
     fd = _fold.fold_dims(w["coeffs"], w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
-    part = torch.randn(3, fd.k + 1, fd.n)
+    part = torch.randn(splits, fd.k + 1, fd.n, device=DEVICE)
     got = _fold.unfold_partials(part, fd)
     tot = part.double().sum(0)
     ref = _fold.unfold_equi_linear_grad(tot[: fd.k], fd)
