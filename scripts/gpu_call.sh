@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call under one deadline: train TASK NET (paper preset, triton backend for the geometric
 # networks) and return its EMA export, then run the named extra measurements while time is left.
-#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|graph_check ...]
+#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|pgatr_ab|graph_check ...]
 # ALSO trains more models after the first; only their small files come back (metrics, summary,
 # check_export); `scripts/gpu_call.sh fetch TASK NET final|EPOCH` returns an export afterwards.
 # carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1). Everything in $OUT but
@@ -14,7 +14,8 @@
 # profile's --precision (tf32 | ieee | torch; default tf32, the same for every network), MODEL_COMPILE=0
 # skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends, SWEEP_ARGS the
 # kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default
-# --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments.
+# --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments;
+# pgatr_ab times the PGATr row of the working tree and of the baseline in .old/.
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -91,6 +92,18 @@ extra() {
         HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -q $par \
             -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite.log" \
             | grep -vE "^\.+ *(\[|$)" | tail -20 ;;
+    pgatr_ab)
+        # the PGATr benchmark row (triton, autotuned) of the working tree, then of the baseline in
+        # .old/ (scripts/prepare_baseline.sh COMMIT; carry ".old"), on the same card
+        local d v
+        for v in new old; do
+            d=.; [ $v = old ] && d=.old
+            [ -d "$d/kernels" ] || { echo "no $d/kernels (prepare_baseline.sh, carry .old)"; continue; }
+            (cd "$d" && mkdir -p /tmp/hpga_$v && ln -sfn "$PWD/kernels" /tmp/hpga_$v/hpga_kernels \
+                && PYTHONPATH="$PWD:/tmp/hpga_$v:/tmp/site" HPGA_AUTOTUNE=1 timeout $(( $(left 10) / 2 )) \
+                python3 -m hpga_fast.profile kernels --backends triton --ops PGATr \
+                --out "$OUT/pgatr-$v.json" --no-readme 2>&1 | grep "^|" | tail -3)
+        done ;;
     graph_check)
         # --train.cuda_graph against eager on the same short run: losses alike, export consistent
         # (GCHECK_EAGER=0: the captured run only, gated on its export check)

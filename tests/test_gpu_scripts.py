@@ -117,3 +117,17 @@ def test_sweep_extra_alone_passes_its_flags(tmp_path):
     assert len(sweeps) == 1, calls
     assert "--shapes pgatr-denoiser --variants ieee/fused,auto/default" in sweeps[0]
     assert f"{tmp_path / 'out'}/sweep.json" in sweeps[0]
+
+
+def test_pgatr_ab_times_the_working_tree_and_the_baseline(tmp_path):
+    """PRE=pgatr_ab: the PGATr row of the working tree, then of the baseline in .old/."""
+    for d in ("repo/kernels", "repo/.old/kernels"):
+        (tmp_path / d).mkdir(parents=True)
+    _, trains, log, calls = _run_call(
+        tmp_path, fail_graph=False, PRE="pgatr_ab", RESERVE_S="1000", ALSO=""
+    )
+    assert trains == [], log
+    rows = [c for c in calls if "--ops PGATr" in c]
+    assert len(rows) == 2, calls
+    assert f"{tmp_path / 'out'}/pgatr-new.json" in rows[0]
+    assert f"{tmp_path / 'out'}/pgatr-old.json" in rows[1]
