@@ -57,7 +57,7 @@ import triton
 import triton.language as tl
 
 from hpga_fast.pga import tables
-from hpga_fast.pga.layers import attention_features, check_packed_qkv
+from hpga_fast.pga.layers import attention_features, check_packed_qkv, split_packed_heads
 
 from ._mv_rows import tune_bench
 
@@ -852,16 +852,6 @@ class _GeometricAttentionFn(torch.autograd.Function):
         return (*grads, None, None)
 
 
-def _split_heads(t, heads, kv_heads):
-    """Views q, k, v (B, H|Hk, N, c, ...) of a packed (B, N, (H + 2Hk)·c, ...) tensor, or Nones."""
-    if t is None:
-        return None, None, None
-    c = t.shape[2] // (heads + 2 * kv_heads)
-    parts = t.split([heads * c, kv_heads * c, kv_heads * c], dim=2)
-    return tuple(x.unflatten(2, (n, c)).transpose(1, 2) for x, n in zip(
-        parts, (heads, kv_heads, kv_heads)))  # fmt: skip
-
-
 def _token_major(shape_bhn, tail, dtype, device):
     """A new (B, N, H, *tail) buffer and its (B, H, N, *tail) view."""
     B, H, N = shape_bhn
@@ -875,10 +865,10 @@ class _PackedAttentionFn(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, qkv, qkv_s, heads, kv_heads, distance_aware, causal):
-        qkv = qkv if qkv.stride(-1) == 1 and qkv.stride(-2) == 16 else qkv.contiguous()
+        qkv = _mv_rows(qkv)
         qkv_s = _s_rows(qkv_s)
-        q, k, v = _split_heads(qkv, heads, kv_heads)
-        qs, ks, vs = _split_heads(qkv_s, heads, kv_heads)
+        q, k, v = split_packed_heads(qkv, heads, kv_heads)
+        qs, ks, vs = split_packed_heads(qkv_s, heads, kv_heads)
         B, H, N, C, _ = q.shape
         o_tok, o = _token_major((B, H, N), (C, 16), qkv.dtype, qkv.device)
         os_tok = os_ = None
@@ -893,8 +883,8 @@ class _PackedAttentionFn(torch.autograd.Function):
     def backward(ctx, do, dos):
         qkv, qkv_s, o_tok, os_tok, lse = ctx.saved_tensors
         heads, kv_heads, distance_aware, causal, pl = ctx.flags
-        q, k, v = _split_heads(qkv, heads, kv_heads)
-        qs, ks, vs = _split_heads(qkv_s, heads, kv_heads)
+        q, k, v = split_packed_heads(qkv, heads, kv_heads)
+        qs, ks, vs = split_packed_heads(qkv_s, heads, kv_heads)
         B, H, N, C, _ = q.shape
         o = o_tok.transpose(1, 2)
         os_ = None if os_tok is None else os_tok.transpose(1, 2)
@@ -903,7 +893,10 @@ class _PackedAttentionFn(torch.autograd.Function):
             dos = _s_rows(dos).unflatten(2, (H, os_.shape[-1])).transpose(1, 2)
         dqkv = _empty(qkv.shape, qkv.dtype, qkv.device)
         dqkv_s = None if qkv_s is None else _empty(qkv_s.shape, qkv.dtype, qkv.device)
-        grads = (*_split_heads(dqkv, heads, kv_heads), *_split_heads(dqkv_s, heads, kv_heads))
+        grads = (
+            *split_packed_heads(dqkv, heads, kv_heads),
+            *split_packed_heads(dqkv_s, heads, kv_heads),
+        )
         _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal, pl, grads)
         return dqkv, dqkv_s, None, None, None, None
 
@@ -1045,13 +1038,13 @@ def packed_geometric_attention(
     b = math.prod(lead)
     x = qkv_mv.reshape(b, *qkv_mv.shape[-3:])
     xs = None if qkv_s is None else qkv_s.reshape(b, *qkv_s.shape[-2:])
-    if impl == "auto":
-        q, k, v = _split_heads(x, num_heads, kv_heads)
-        qs, _, vs = _split_heads(xs, num_heads, kv_heads)
-        impl = _auto_impl(q, k, v, qs, vs, distance_aware, causal)
+    if impl in ("auto", "sdpa"):
+        q, k, v = split_packed_heads(x, num_heads, kv_heads)
+        qs, ks, vs = split_packed_heads(xs, num_heads, kv_heads)
+        if impl == "auto":
+            impl = _auto_impl(q, k, v, qs, vs, distance_aware, causal)
     if impl == "sdpa":
-        heads = (*_split_heads(x, num_heads, kv_heads), *_split_heads(xs, num_heads, kv_heads))
-        o, os_ = _sdpa(*heads, distance_aware, causal)
+        o, os_ = _sdpa(q, k, v, qs, ks, vs, distance_aware, causal)
         o = o.transpose(1, 2).flatten(2, 3)
         os_ = None if os_ is None else os_.transpose(1, 2).flatten(2, 3)
     elif impl == "triton":

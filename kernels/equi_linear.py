@@ -329,13 +329,23 @@ def _wgrad_tile(c):
     return c.kwargs["BLOCK_K"] * c.kwargs["BLOCK_N"]
 
 
-def _launch(tuned, raw, configs, tile, grid, device, args, kwargs):
+# (configs id, grid sizes of the launch, SMs) -> rule config: eager launches at hPGA-DP sizes are
+# host-bound, so the rule runs once per shape, not per call
+_RULE_CACHE: dict = {}
+
+
+def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key):
     """Run ``tuned`` (the autotuner), or under HPGA_AUTOTUNE=0 ``raw`` with `rule_config` (the
-    interpreter keeps its one small config)."""
+    interpreter keeps its one small config); ``shape_key`` fixes the grid of every config."""
     if not _SINGLE or _INTERPRET:
         tuned[grid](*args, **kwargs)
         return
-    cfg = rule_config(configs, lambda c: math.prod(grid(c.kwargs)), tile, num_sms(device))
+    sms = num_sms(device)
+    key = (id(configs), shape_key, sms)
+    cfg = _RULE_CACHE.get(key)
+    if cfg is None:
+        cfg = rule_config(configs, lambda c: math.prod(grid(c.kwargs)), tile, sms)
+        _RULE_CACHE[key] = cfg
     raw[grid(cfg.kwargs)](
         *args, **kwargs, **cfg.kwargs, num_warps=cfg.num_warps, num_stages=cfg.num_stages
     )
@@ -394,7 +404,8 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
         HAS_R1=res1 is not None, HAS_R2=has_r2,
         PRECISION=precision, DOT_F32=dot_f32(dtype),
     )
-    _launch(_mm_tuned, _mm_kernel, _MM_CONFIGS, _mm_tile, grid, a1.device, args, kwargs)
+    _launch(_mm_tuned, _mm_kernel, _MM_CONFIGS, _mm_tile, grid, a1.device, args, kwargs,
+            (m, n1 + n2))  # fmt: skip
     return out1, (out2 if has_c2 else None)
 
 
@@ -434,7 +445,8 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
         g1.stride(0), g1.stride(1), g2_.stride(0), g2_.stride(1),
     )
     kwargs = dict(HAS_A2=has_a2, HAS_G2=has_g2, PRECISION=precision, DOT_F32=dot_f32(a1.dtype))
-    _launch(_wgrad_tuned, _wgrad_kernel, _WG_CONFIGS, _wgrad_tile, grid, dev, args, kwargs)
+    _launch(_wgrad_tuned, _wgrad_kernel, _WG_CONFIGS, _wgrad_tile, grid, dev, args, kwargs,
+            (k, n, split))  # fmt: skip
     return part
 
 

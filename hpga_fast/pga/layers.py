@@ -265,6 +265,17 @@ def check_packed_qkv(qkv_mv, qkv_s, num_heads, kv_heads) -> None:
         )
 
 
+def split_packed_heads(t: torch.Tensor | None, num_heads: int, kv_heads: int):
+    """Views q, k, v (B, H|Hk, N, c[, 16]) of a packed (B, N, (H + 2Hk)·c[, 16]) tensor (Nones
+    for None): the channel blocks ``[q heads | k heads | v heads]``, heads transposed forward."""
+    if t is None:
+        return None, None, None
+    c = t.shape[2] // (num_heads + 2 * kv_heads)
+    sizes = (num_heads, kv_heads, kv_heads)
+    parts = t.split([h * c for h in sizes], dim=2)
+    return tuple(x.unflatten(2, (h, c)).transpose(1, 2) for x, h in zip(parts, sizes))
+
+
 def packed_geometric_attention(
     qkv_mv: torch.Tensor,
     qkv_s: torch.Tensor | None,
@@ -289,18 +300,13 @@ def packed_geometric_attention(
     out_mv : (..., N, H·C, 16); out_s : (..., N, H·S) or None (heads concatenated per token)
     """
     check_packed_qkv(qkv_mv, qkv_s, num_heads, kv_heads)
-    parts = num_heads + 2 * kv_heads
     lead, n = qkv_mv.shape[:-3], qkv_mv.shape[-3]
     b = math.prod(lead)
 
     def heads(t):  # (..., N, (H + 2Hk)·c[, 16]) -> q, k, v (B, H|Hk, N, c[, 16])
-        if t is None:
-            return None, None, None
-        t = t.reshape(b, n, *t.shape[len(lead) + 1 :])
-        c = t.shape[2] // parts
-        qkv = t.split([num_heads * c, kv_heads * c, kv_heads * c], dim=2)
-        sizes = (num_heads, kv_heads, kv_heads)
-        return tuple(x.unflatten(2, (h, c)).transpose(1, 2) for x, h in zip(qkv, sizes))
+        if t is not None:
+            t = t.reshape(b, n, *t.shape[len(lead) + 1 :])
+        return split_packed_heads(t, num_heads, kv_heads)
 
     o_mv, o_s = geometric_attention(*heads(qkv_mv), *heads(qkv_s), distance_aware, causal)
     o_mv = o_mv.transpose(1, 2).flatten(2, 3)

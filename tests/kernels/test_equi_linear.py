@@ -575,8 +575,13 @@ def test_rule_config_launches(shape, monkeypatch):
     interpreter's one small config) gives the same outputs and grads as float64."""
     monkeypatch.setattr(K, "_SINGLE", True)
     monkeypatch.setattr(K, "_INTERPRET", False)  # fp32 on the CPU: precision stays "ieee"
-    picked = []
-    orig = K.rule_config
-    monkeypatch.setattr(K, "rule_config", lambda *a: picked.append(orig(*a)) or picked[-1])
+    picked = []  # one lookup per launch that takes the rule's config
+
+    class _Seen(dict):
+        def get(self, key, default=None):
+            picked.append(key)
+            return super().get(key, default)
+
+    monkeypatch.setattr(K, "_RULE_CACHE", _Seen())
     _check(*shape, torch.float32)
     assert len(picked) >= 3  # forward, grad-input and weight-grad launches
