@@ -15,7 +15,8 @@
 # skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends, SWEEP_ARGS the
 # kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default
 # --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments;
-# pgatr_ab times the PGATr row of the working tree and of the baseline in .old/.
+# pgatr_ab times the PGATr row of the working tree and of the baseline in .old/; CAP_<extra>=S
+# caps one extra's seconds.
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -43,8 +44,11 @@ t0=$(date +%s)
 deadline=$((t0 + ${CALL_S:-570}))
 left() { echo $((deadline - $(date +%s) - ${1:-0})); }
 extra() {
-    local x=$1 l
+    local x=$1 l cap
     l=$(left 10)
+    # CAP_<extra>=S caps one extra's time (e.g. CAP_kernels_suite=200), so that later ones run
+    cap="CAP_$x"; cap=${!cap:-}
+    [ -n "$cap" ] && [ "$cap" -lt "$l" ] && l=$cap
     [ "$l" -gt 30 ] || { echo "skip $x: ${l}s left"; return; }
     echo "== $x (${l}s left)"
     case $x in
@@ -100,7 +104,7 @@ extra() {
             d=.; [ $v = old ] && d=.old
             [ -d "$d/kernels" ] || { echo "no $d/kernels (prepare_baseline.sh, carry .old)"; continue; }
             (cd "$d" && mkdir -p /tmp/hpga_$v && ln -sfn "$PWD/kernels" /tmp/hpga_$v/hpga_kernels \
-                && PYTHONPATH="$PWD:/tmp/hpga_$v:/tmp/site" HPGA_AUTOTUNE=1 timeout $(( $(left 10) / 2 )) \
+                && PYTHONPATH="$PWD:/tmp/hpga_$v:/tmp/site" HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout $(( l / 2 )) \
                 python3 -m hpga_fast.profile kernels --backends triton --ops PGATr \
                 --out "$OUT/pgatr-$v.json" --no-readme 2>&1 | grep "^|" | tail -3)
         done ;;
