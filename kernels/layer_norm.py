@@ -100,18 +100,20 @@ def _ln_fwd_kernel(
 
 @triton.jit
 def _ln_bwd_kernel(
-    x_ptr, dy_ptr, dx_ptr, s_ptr, dso_ptr, ds_ptr, ax_ptr, as_ptr,
-    M, CK, S,
+    x_ptr, dy_ptr, dx_ptr, s_ptr, dso_ptr, ds_ptr, ax_ptr, as_ptr, gr_ptr,
+    M, CK, S, N_ITEMS,
     stride_xm, stride_dym, stride_dyk, stride_dxm,
     stride_sm, stride_dsom, stride_dsok, stride_dsm,
     stride_axm, stride_axk, stride_asm, stride_ask,
-    inv_c, eps, s_eps,
+    inv_c, eps, s_eps, inv_nc,
     IP_MASK: tl.constexpr, HAS_DY: tl.constexpr, HAS_S: tl.constexpr,
-    ADD_X: tl.constexpr, ADD_S: tl.constexpr,
+    ADD_X: tl.constexpr, ADD_S: tl.constexpr, ADD_R: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_CK: tl.constexpr, BLOCK_S: tl.constexpr,
 ):
     """dx (and ds) of the layer norm; ADD_X / ADD_S add a second gradient of the same input
-    (the skip branch of a pre-norm block) before the store, instead of a separate add kernel."""
+    (the skip branch of a pre-norm block) before the store, instead of a separate add kernel.
+    ADD_R adds the gradient of the reference multivector (the mean of x over N_ITEMS rows and
+    the C channels): gr (M / N_ITEMS, 16) contiguous, times inv_nc = 1 / (N_ITEMS · C)."""
     pid = tl.program_id(0)
     rows = pid * BLOCK_M + tl.arange(0, BLOCK_M)
     row_ok = rows < M
@@ -133,6 +135,10 @@ def _ln_bwd_kernel(
         if ADD_X:
             dx += tl.load(ax_ptr + rows64[:, None] * stride_axm + cols[None, :] * stride_axk,
                           mask=mask, other=0.0).to(tl.float32)
+        if ADD_R:
+            gref = tl.load(gr_ptr + (rows64 // N_ITEMS)[:, None] * 16 + (cols % 16)[None, :],
+                           mask=mask, other=0.0)
+            dx += gref * inv_nc
         tl.store(dx_ptr + rows64[:, None] * stride_dxm + cols[None, :],
                  dx.to(dx_ptr.dtype.element_ty), mask=mask)
     if HAS_S:
@@ -207,9 +213,11 @@ def _launch_fwd(x2, s2, c, eps):
     return y, so
 
 
-def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s, add_x=None, add_s=None):
+def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s, add_x=None, add_s=None,
+                gref=None, n_items=1):
     """(dx, ds) of the norm, plus ``add_x`` (m, C·16) / ``add_s`` (m, S) when given: gradients of
-    the same inputs from elsewhere (any 2-D strides)."""
+    the same inputs from elsewhere (any 2-D strides); plus ``gref`` (m / n_items, 16), the gradient
+    of the mean of x over each group of n_items rows and the C channels."""
     m, ck = x2.shape
     ns = 0 if s2 is None else s2.shape[1]
     has_dy = need_x and dy is not None
@@ -219,8 +227,14 @@ def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s, add_x=None, add_s=None)
     # a gradient that arrives on the skip branch only is the whole gradient
     add_x = add_x if need_x else None
     add_s = add_s if need_s and s2 is not None else None
+    gref = gref.float().contiguous() if need_x and gref is not None else None
     if not has_dy:
         dx, add_x = add_x, None
+        if gref is not None:
+            # no norm gradient to fuse it into (rare): the mean's backward in torch
+            g = (gref / (n_items * c)).repeat_interleave(n_items, 0).repeat(1, c).to(x2.dtype)
+            dx = g if dx is None else dx + g
+            gref = None
     if not has_s:
         ds, add_s = add_s, None
     if m == 0 or not (has_dy or has_s):
@@ -233,14 +247,15 @@ def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s, add_x=None, add_s=None)
     ds_ = ds if has_s else x2
     ax_ = add_x if add_x is not None else x2
     as_ = add_s if add_s is not None else x2
+    gr_ = gref if gref is not None else x2
     _ln_bwd_kernel[(triton.cdiv(m, bm),)](
-        x2, dy_, dx_, s_, dso_, ds_, ax_, as_, m, ck, ns,
+        x2, dy_, dx_, s_, dso_, ds_, ax_, as_, gr_, m, ck, ns, n_items,
         x2.stride(0), dy_.stride(0), dy_.stride(1), dx_.stride(0),
         s_.stride(0), dso_.stride(0), dso_.stride(1), ds_.stride(0),
         ax_.stride(0), ax_.stride(1), as_.stride(0), as_.stride(1),
-        1.0 / c, eps, _SCALAR_LN_EPS,
+        1.0 / c, eps, _SCALAR_LN_EPS, 1.0 / (n_items * c),
         IP_MASK=_IP_MASK, HAS_DY=has_dy, HAS_S=has_s,
-        ADD_X=add_x is not None, ADD_S=add_s is not None,
+        ADD_X=add_x is not None, ADD_S=add_s is not None, ADD_R=gref is not None,
         BLOCK_M=bm, BLOCK_CK=bck, BLOCK_S=bs, num_warps=nw,
     )
     return dx, ds
@@ -272,20 +287,28 @@ class _EquiLayerNorm(torch.autograd.Function):
 
 
 class _EquiLayerNormSkip(torch.autograd.Function):
-    """The norm and its inputs (as views: the skip branch of a pre-norm block). The gradient
-    arriving on the skip branch is added inside the norm's backward kernel."""
+    """The norm and its inputs (as views: the skip branch of a pre-norm block), and with
+    ``n_items`` > 0 the reference multivector (mean of x over each n_items rows and the C
+    channels). The gradients arriving on the skip branch and on the reference are added inside
+    the norm's backward kernel."""
 
     @staticmethod
-    def forward(ctx, x2, s2, c, eps):
+    def forward(ctx, x2, s2, c, eps, n_items):
         y, so = _forward(ctx, x2, s2, c, eps)
-        return y, so, x2.view_as(x2), (None if s2 is None else s2.view_as(s2))
+        ctx.n_items = n_items
+        xk, sk = x2.view_as(x2), (None if s2 is None else s2.view_as(s2))
+        if not n_items:
+            return y, so, xk, sk, None
+        ref = x2.unflatten(1, (c, 16)).unflatten(0, (-1, n_items)).mean(dim=(1, 2))
+        return y, so, xk, sk, ref
 
     @staticmethod
-    def backward(ctx, dy, dso, dx_skip, ds_skip):
+    def backward(ctx, dy, dso, dx_skip, ds_skip, gref):
         x2, s2 = ctx.saved_tensors
         need_x, need_s = ctx.needs_input_grad[:2]
-        dx, ds = _launch_bwd(x2, dy, s2, dso, ctx.c, ctx.eps, need_x, need_s, dx_skip, ds_skip)
-        return dx, ds, None, None
+        dx, ds = _launch_bwd(x2, dy, s2, dso, ctx.c, ctx.eps, need_x, need_s, dx_skip, ds_skip,
+                             gref, max(ctx.n_items, 1))  # fmt: skip
+        return dx, ds, None, None, None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -335,20 +358,45 @@ def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float =
 
 
 def equi_layer_norm_with_skip(
-    x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS
-):
+    x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS,
+    reference: bool = False,
+):  # fmt: skip
     """:func:`equi_layer_norm` plus the inputs themselves, for a pre-norm block's skip branch
     (``hpga_fast.pga.layers.equi_layer_norm_with_skip``).
 
     The gradient that reaches the returned ``x`` / ``s`` is added to the norm's gradient inside
-    its backward kernel, instead of by autograd's separate accumulation kernel.
+    its backward kernel, instead of by autograd's separate accumulation kernel. With
+    ``reference=True`` the join's reference multivector (mean of x over items and channels) comes
+    back too, and its gradient is added in the same kernel.
+
+    Parameters
+    ----------
+    x : (..., C, 16); with ``reference``: (..., N, C, 16)
+    s : (..., S) or None
+    reference : also return ``x.mean(dim=(-3, -2))[..., None, :]``
 
     Returns
     -------
-    x_normed : (..., C, 16); s_normed : (..., S) or None; x : (..., C, 16); s : (..., S) or None
+    x_normed : (..., C, 16); s_normed : (..., S) or None; x : (..., C, 16); s : (..., S) or None;
+    with ``reference``: reference (..., 1, 16)
     """
     x2, s2, c = _rows_of(x, s)
-    y, so, xk, sk = _EquiLayerNormSkip.apply(x2, s2, c, float(eps))
-    if s is None:
-        return y.reshape(x.shape), None, xk.reshape(x.shape), None
-    return y.reshape(x.shape), so.reshape(s.shape), xk.reshape(x.shape), sk.reshape(s.shape)
+    n_items = 0
+    if reference:
+        if x.ndim < 3:
+            raise ValueError(
+                f"reference=True needs x of shape (..., N, C, 16), got {tuple(x.shape)}"
+            )
+        n_items = x.shape[-3]
+    y, so, xk, sk, ref = _EquiLayerNormSkip.apply(x2, s2, c, float(eps), n_items)
+    if reference and not n_items:
+        ref = x.mean(dim=(-3, -2))  # no items: torch's mean of nothing (NaN), as the reference
+    out = (
+        y.reshape(x.shape),
+        None if s is None else so.reshape(s.shape),
+        xk.reshape(x.shape),
+        None if s is None else sk.reshape(s.shape),
+    )
+    if not reference:
+        return out
+    return (*out, ref.reshape(*x.shape[:-3], 1, 16))

@@ -8,8 +8,8 @@ from hpga_fast.nn.layers import (
     GeometricBilinear,
     PGATr,
     PGATrBlock,
-    reference_multivector,
 )
+from hpga_fast.pga.layers import reference_multivector
 
 __all__ = [
     "EquiLayerNorm",

@@ -134,10 +134,11 @@ class EquiLayerNorm(nn.Module):
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None):
         return ops.equi_layer_norm(mv, s, self.eps)
 
-    def with_skip(self, mv: torch.Tensor, s: torch.Tensor | None = None):
+    def with_skip(self, mv: torch.Tensor, s: torch.Tensor | None = None, reference=False):
         """``(*self(mv, s), mv, s)``: the inputs come back for the skip branch, whose gradient
-        the triton backend then adds inside the norm's backward kernel."""
-        return ops.equi_layer_norm_with_skip(mv, s, self.eps)
+        the triton backend then adds inside the norm's backward kernel; with ``reference=True``
+        also ``pga.layers.reference_multivector`` of mv (its gradient added in the same kernel)."""
+        return ops.equi_layer_norm_with_skip(mv, s, self.eps, reference=reference)
 
 
 class GatedGELU(nn.Module):
@@ -250,11 +251,6 @@ def _merge_q_kv(module, state_dict, prefix, *args) -> None:
             state_dict[f"{prefix}qkv.{name}"] = torch.cat([state_dict.pop(q), state_dict.pop(kv)])
 
 
-def reference_multivector(mv: torch.Tensor) -> torch.Tensor:
-    """The join's reference: mean over items and channels, (..., N, C, 16) -> (..., 1, 16)."""
-    return mv.mean(dim=(-3, -2))[..., None, :]
-
-
 class PGATrBlock(nn.Module):
     """Pre-norm P-GATr block: ``x + Attn(Norm(x))``, then ``x + Lin(GELU(Bilinear(Norm(x))))``."""
 
@@ -284,10 +280,12 @@ class PGATrBlock(nn.Module):
 
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None, reference=None):
         """mv (..., N, C, 16), s (..., N, S) or None; reference (..., 1, 16) or None (computed)."""
+        # the skip connections are added inside the output projections (one kernel fewer each),
+        # the skip branch's and the reference's gradients inside the norm's backward
         if reference is None:
-            reference = reference_multivector(mv)
-        # the skip connections are added inside the output projections (one kernel fewer each)
-        h_mv, h_s, mv, s = self.norm1.with_skip(mv, s)
+            h_mv, h_s, mv, s, reference = self.norm1.with_skip(mv, s, reference=True)
+        else:
+            h_mv, h_s, mv, s = self.norm1.with_skip(mv, s)
         mv, s = self.attn(h_mv, h_s, residual=(mv, s))
         h_mv, h_s, mv, s = self.norm2.with_skip(mv, s)
         h_mv, h_s = self.bilinear(h_mv, h_s, reference)

@@ -105,18 +105,31 @@ def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float =
     return y, s_out
 
 
+def reference_multivector(mv: torch.Tensor) -> torch.Tensor:
+    """The join's reference: mean over items and channels, (..., N, C, 16) -> (..., 1, 16)."""
+    if mv.ndim < 3 or mv.shape[-1] != 16:
+        raise ValueError(f"the reference needs mv of shape (..., N, C, 16), got {tuple(mv.shape)}")
+    return mv.mean(dim=(-3, -2))[..., None, :]
+
+
 def equi_layer_norm_with_skip(
-    x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS
-):
+    x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS,
+    reference: bool = False,
+):  # fmt: skip
     """``(*equi_layer_norm(x, s, eps), x, s)``: the norm and the inputs for a pre-norm block's
     skip branch (the triton kernel adds the skip branch's gradient inside the norm's backward).
+    With ``reference=True`` also the join's reference multivector, the mean of x over items and
+    channels (whose gradient the kernel adds in the same place).
 
     Returns
     -------
-    x_normed : (..., C, 16); s_normed : (..., S) or None; x; s
+    x_normed : (..., C, 16); s_normed : (..., S) or None; x; s; with ``reference``: the
+    reference (..., 1, 16) of x (..., N, C, 16)
     """
     y, ys = equi_layer_norm(x, s, eps)
-    return y, ys, x, s
+    if not reference:
+        return y, ys, x, s
+    return y, ys, x, s, reference_multivector(x)
 
 
 def gated_gelu(x: torch.Tensor, s: torch.Tensor | None = None):

@@ -180,6 +180,54 @@ def test_with_skip(shape, branches, dtype):
         assert a.shape == b.shape and _rel(a, b) < TOL[dtype]
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
+@pytest.mark.parametrize("branches", ["all", "ref_only", "no_ref"])
+@pytest.mark.parametrize("shape", SHAPES, ids=[str(s) for s in SHAPES])
+def test_with_skip_and_reference(shape, branches, dtype):
+    """reference=True: the mean over items and channels comes back as a fifth output, and its
+    gradient is added inside the norm's backward kernel (with or without the other branches)."""
+    lead, c, ns, scale = shape
+    x = (scale * torch.randn(*lead, c, 16, device=DEVICE)).to(dtype).requires_grad_()
+    s = torch.randn(*lead, ns, device=DEVICE).to(dtype).requires_grad_() if ns else None
+    outs = K.equi_layer_norm_with_skip(x, s, reference=True)
+    x64 = x.detach().double().requires_grad_()
+    s64 = None if s is None else s.detach().double().requires_grad_()
+    refs = L.equi_layer_norm_with_skip(x64, s64, reference=True)
+    assert len(outs) == len(refs) == 5
+    assert outs[4].shape == refs[4].shape == (*lead[:-1], 1, 16)
+    if lead[-1] == 0:  # no items: the mean of nothing, NaN in both
+        assert outs[4].isnan().all() and refs[4].isnan().all()
+        return
+    for o, r in zip(outs, refs):
+        assert (o is None) == (r is None)
+        if r is not None:
+            assert o.shape == r.shape and o.dtype == dtype and _rel(o, r) < TOL[dtype]
+    if x.numel() == 0:
+        return
+    use = {"all": (1, 1, 1), "ref_only": (0, 0, 1), "no_ref": (1, 1, 0)}[branches]
+    loss = loss64 = 0
+    for i, (o, r) in enumerate(zip(outs, refs)):
+        if r is None or not use[min(i // 2, 2)]:
+            continue
+        g = torch.randn(r.shape, dtype=torch.float64, device=DEVICE).to(dtype).double()
+        loss, loss64 = loss + (o * g.to(dtype)).sum(), loss64 + (r * g).sum()
+    ins = [t for t in (x, s) if t is not None]
+    ins64 = [t for t in (x64, s64) if t is not None]
+    got = torch.autograd.grad(loss, ins, allow_unused=True)
+    want = torch.autograd.grad(loss64, ins64, allow_unused=True)
+    for a, b in zip(got, want):
+        assert (a is None) == (b is None)
+        if b is not None:
+            assert a.shape == b.shape and not a.isnan().any() and _rel(a, b) < TOL[dtype]
+
+
+def test_reference_needs_items_dim():
+    with pytest.raises(ValueError, match=r"\(5, 16\)"):
+        K.equi_layer_norm_with_skip(torch.randn(5, 16, device=DEVICE), reference=True)
+    with pytest.raises(ValueError, match=r"\(5, 16\)"):
+        L.equi_layer_norm_with_skip(torch.randn(5, 16, device=DEVICE), reference=True)
+
+
 def test_with_skip_through_block_matches_reference():
     """A P-GATr block (skips through the norm and the output projections) on the triton
     backend against the float64 reference: output and every parameter's and input's grad."""
