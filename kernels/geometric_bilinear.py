@@ -74,7 +74,7 @@ from ._mv_rows import (
     row_configs,
     tune_bench,
 )
-from .join import scale_rows
+from .join import REF_COMPONENT, scale_rows
 
 # ---------------------------------------------------------------------------------------------
 # Constants
@@ -120,7 +120,7 @@ _PAIR_CONFIGS = row_configs(blocks=(64, 128, 256, 512))
 @triton.jit
 def _fused_fwd_kernel(
     x_ptr, s_ptr, w_ptr, b_ptr, r_ptr, o_ptr, z_ptr,
-    M, M_BUCKET, K1, K2, H, sxm, ssm, swk, sr,
+    M, M_BUCKET, K1, K2, H, sxm, ssm, swk, sr, RDIV,
     HAS_S: tl.constexpr, HAS_BIAS: tl.constexpr, SAVE_Z: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr, I64: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
@@ -199,7 +199,8 @@ def _fused_fwd_kernel(
         l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
         r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
     )  # fmt: skip
-    sc = tl.load(r_ptr + rows * sr, mask=rmask, other=0.0).to(tl.float32)
+    # one scale per group of RDIV rows (the block's reference is per sequence)
+    sc = tl.load(r_ptr + (rows // RDIV) * sr, mask=rmask, other=0.0).to(tl.float32)
     sc = tl.reshape(tl.broadcast_to(sc[:, None], (BLOCK_M, BLOCK_C)), (BR,))
     ch = pid_c * BLOCK_C + tl.arange(0, BLOCK_C)
     is_gp = tl.reshape(tl.broadcast_to((ch < H)[None, :], (BLOCK_M, BLOCK_C)), (BR,))
@@ -226,7 +227,7 @@ def _fused_fwd_kernel(
 @triton.autotune(configs=_PAIR_CONFIGS, key=["M_BUCKET", "H", "TILE"], do_bench=tune_bench)
 @triton.jit
 def _pairs_fwd_kernel(
-    z_ptr, r_ptr, o_ptr, M, M_BUCKET, H, szm, sr,
+    z_ptr, r_ptr, o_ptr, M, M_BUCKET, H, szm, sr, RDIV,
     TILE: tl.constexpr, I64: tl.constexpr, BLOCK: tl.constexpr,
 ):  # fmt: skip
     """out[rows, c2] from z (rows, 4h, 16): one pair channel c2 = program_id(1) per program."""
@@ -250,7 +251,7 @@ def _pairs_fwd_kernel(
             r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
         )  # fmt: skip
     else:
-        sc = tl.load(r_ptr + rows * sr, mask=mask, other=0.0).to(tl.float32)
+        sc = tl.load(r_ptr + (rows // RDIV) * sr, mask=mask, other=0.0).to(tl.float32)
         (o0, o1, o2, o3, o4, o5, o6, o7, o8, o9, o10, o11, o12, o13, o14, o15) = join_fwd(
             l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
             r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
@@ -273,7 +274,7 @@ def _pairs_fwd_kernel(
 )
 @triton.jit
 def _pairs_bwd_kernel(
-    z_ptr, r_ptr, g_ptr, gz_ptr, gr_ptr, M, M_BUCKET, H, szm, sr, sgm, sgc,
+    z_ptr, r_ptr, g_ptr, gz_ptr, gr_ptr, M, M_BUCKET, H, szm, sr, RDIV, sgm, sgc,
     NEED_R: tl.constexpr, TILE: tl.constexpr, I64: tl.constexpr, BLOCK: tl.constexpr,
 ):  # fmt: skip
     """grad z (rows, 4h, 16) of one pair channel per program, and the scale partials (h, rows)."""
@@ -304,7 +305,7 @@ def _pairs_bwd_kernel(
             g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15,
         )  # fmt: skip
     else:
-        sc = tl.load(r_ptr + rows * sr, mask=mask, other=0.0).to(tl.float32)
+        sc = tl.load(r_ptr + (rows // RDIV) * sr, mask=mask, other=0.0).to(tl.float32)
         (a0, a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, a11, a12, a13, a14, a15) = join_bwd_x(
             r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
             g0, g1, g2, g3, g4, g5, g6, g7, g8, g9, g10, g11, g12, g13, g14, g15,
@@ -352,9 +353,12 @@ def _precision(dtype: torch.dtype, device: torch.device) -> str:
     return default_precision(dtype, device)
 
 
-def fused_forward(x2, s2, w, bias, r1, h: int, save_z: bool, precision: str | None = None):
+def fused_forward(
+    x2, s2, w, bias, r1, h: int, save_z: bool, precision: str | None = None, rdiv: int = 1
+):
     """``out (M, 32h)`` and, if ``save_z``, ``z (M, 64h)`` of the fused GEMM + gp/join
-    (``bias (4h,)`` or None: on component 0 of each projection channel)."""
+    (``bias (4h,)`` or None: on component 0 of each projection channel; ``r1 (M / rdiv,)``:
+    one join scale per group of rdiv rows)."""
     m, k1 = x2.shape
     k2 = 0 if s2 is None else s2.shape[1]
     out = empty((m, 32 * h), x2.device, x2.dtype)
@@ -364,7 +368,7 @@ def fused_forward(x2, s2, w, bias, r1, h: int, save_z: bool, precision: str | No
     if w.stride(1) != 1:
         w = w.contiguous()
     precision = precision or _precision(x2.dtype, x2.device)
-    i64 = needs_i64(m, x2.stride(0), 64 * h)
+    i64 = needs_i64(m, x2.stride(0), 64 * h, r1.stride(0))
 
     def grid(meta):
         return (triton.cdiv(m, meta["BLOCK_M"]), triton.cdiv(2 * h, meta["BLOCK_C"]))
@@ -373,14 +377,14 @@ def fused_forward(x2, s2, w, bias, r1, h: int, save_z: bool, precision: str | No
         x2, x2 if s2 is None else s2, w, w if bias is None else bias, r1, out,
         out if z is None else z,
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
-        w.stride(0), r1.stride(0),
+        w.stride(0), r1.stride(0), rdiv,
         HAS_S=s2 is not None, HAS_BIAS=bias is not None, SAVE_Z=save_z,
         PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
     return out, z
 
 
-def pairs_forward(z2, r1, h: int, tile: bool | None = None):
+def pairs_forward(z2, r1, h: int, tile: bool | None = None, rdiv: int = 1):
     """``out (M, 32h)`` from the projections ``z2 (M, 64h)`` (component stride 1)."""
     m = z2.shape[0]
     out = empty((m, 32 * h), z2.device, z2.dtype)
@@ -392,13 +396,13 @@ def pairs_forward(z2, r1, h: int, tile: bool | None = None):
         return (triton.cdiv(m, meta["BLOCK"]), 2 * h)
 
     _pairs_fwd_kernel[grid](
-        z2, r1, out, m, bucket(m), h, z2.stride(0), r1.stride(0),
-        TILE=tile, I64=needs_i64(m, z2.stride(0), 64 * h),
+        z2, r1, out, m, bucket(m), h, z2.stride(0), r1.stride(0), rdiv,
+        TILE=tile, I64=needs_i64(m, z2.stride(0), 64 * h, r1.stride(0)),
     )  # fmt: skip
     return out
 
 
-def pairs_backward(z2, r1, g2, h: int, need_r: bool, tile: bool | None = None):
+def pairs_backward(z2, r1, g2, h: int, need_r: bool, tile: bool | None = None, rdiv: int = 1):
     """``(gz (M, 64h), gr (h, M) float32 partials or None)`` from ``g2 (M, 32h)``."""
     m = z2.shape[0]
     gz = empty((m, 64 * h), z2.device, z2.dtype)
@@ -412,8 +416,9 @@ def pairs_backward(z2, r1, g2, h: int, need_r: bool, tile: bool | None = None):
 
     _pairs_bwd_kernel[grid](
         z2, r1, g2, gz, gz if gr is None else gr, m, bucket(m), h,
-        z2.stride(0), r1.stride(0), g2.stride(0), g2.stride(1),
-        NEED_R=need_r, TILE=tile, I64=needs_i64(m, z2.stride(0), g2.stride(0), 64 * h),
+        z2.stride(0), r1.stride(0), rdiv, g2.stride(0), g2.stride(1),
+        NEED_R=need_r, TILE=tile,
+        I64=needs_i64(m, z2.stride(0), g2.stride(0), 64 * h, r1.stride(0)),
     )  # fmt: skip
     return gz, gr
 
@@ -423,24 +428,41 @@ def pairs_backward(z2, r1, g2, h: int, need_r: bool, tile: bool | None = None):
 # ---------------------------------------------------------------------------------------------
 
 
+def _sum_scale_partials(gr, rdiv: int, dtype):
+    """The join scales' gradient (M / rdiv,) from the (h, M) per-row partials, in one sum."""
+    if rdiv > 1:
+        return gr.view(gr.shape[0], -1, rdiv).sum((0, 2)).to(dtype)
+    return gr.sum(0).to(dtype)
+
+
+def scale_groups(reference: torch.Tensor, batch: torch.Size):
+    """``(r1, rdiv)``: ``reference[..., 14]`` as one scale per group of ``rdiv`` consecutive rows of
+    ``batch``. A per-sequence reference (..., 1, 16) of a (..., N) batch stays a view with
+    rdiv = N (no broadcast copy, one gradient sum); any other shape goes through ``scale_rows``."""
+    r = reference[..., REF_COMPONENT]
+    if len(batch) >= 1 and batch[-1] > 1 and tuple(r.shape) == (*batch[:-1], 1):
+        return r.reshape(-1), batch[-1]
+    return scale_rows(reference, batch), 1
+
+
 class PairsFunction(torch.autograd.Function):
     """``out = [gp(z_l, z_r) | r·join(z_l, z_r)]`` over pair channels of ``z2 (M, 64h)``."""
 
     @staticmethod
-    def forward(ctx, z2, r1, h: int):
+    def forward(ctx, z2, r1, h: int, rdiv: int = 1):
         if z2.stride(1) != 1:
             z2 = z2.contiguous()
         ctx.save_for_backward(z2, r1)
-        ctx.h, ctx.tile = h, LOAD_TILE
-        return pairs_forward(z2, r1, h, ctx.tile)
+        ctx.h, ctx.tile, ctx.rdiv = h, LOAD_TILE, rdiv
+        return pairs_forward(z2, r1, h, ctx.tile, rdiv)
 
     @staticmethod
     def backward(ctx, g):
         z2, r1 = ctx.saved_tensors
         need_z, need_r = ctx.needs_input_grad[:2]
-        gz, gr = pairs_backward(z2, r1, g.to(z2.dtype), ctx.h, need_r, ctx.tile)
-        gr1 = gr.sum(0).to(r1.dtype) if need_r else None
-        return (gz if need_z else None), gr1, None
+        gz, gr = pairs_backward(z2, r1, g.to(z2.dtype), ctx.h, need_r, ctx.tile, ctx.rdiv)
+        gr1 = _sum_scale_partials(gr, ctx.rdiv, r1.dtype) if need_r else None
+        return (gz if need_z else None), gr1, None, None
 
 
 class FusedBilinearFunction(torch.autograd.Function):
@@ -450,13 +472,13 @@ class FusedBilinearFunction(torch.autograd.Function):
     (x2 (M, 16·in), s2 (M, in_s) | None, coeffs, w_s2mv, bias, r1, W, h, dims) -> out."""
 
     @staticmethod
-    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, h: int, dims):
+    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, h: int, dims, rdiv: int = 1):
         # forward runs under no_grad: ask autograd whether a backward can follow
         save_z = any(ctx.needs_input_grad[:6])
         b = None if bias is None else bias.to(x2.dtype)
-        out, z = fused_forward(x2, s2, w, b, r1, h, save_z=save_z)
+        out, z = fused_forward(x2, s2, w, b, r1, h, save_z=save_z, rdiv=rdiv)
         ctx.save_for_backward(x2, s2, w, z, r1)
-        ctx.h, ctx.tile, ctx.dims = h, LOAD_TILE, dims
+        ctx.h, ctx.tile, ctx.dims, ctx.rdiv = h, LOAD_TILE, dims, rdiv
         ctx.wdtypes = weight_dtypes(coeffs, w_s2mv, bias)
         return out
 
@@ -467,7 +489,7 @@ class FusedBilinearFunction(torch.autograd.Function):
         x2, s2, w, z, r1 = ctx.saved_tensors
         need_x, need_s, need_c, need_w, need_b, need_r = ctx.needs_input_grad[:6]
         dims = ctx.dims
-        gz, gr = pairs_backward(z, r1, g.to(z.dtype), ctx.h, need_r, ctx.tile)
+        gz, gr = pairs_backward(z, r1, g.to(z.dtype), ctx.h, need_r, ctx.tile, ctx.rdiv)
         k1, k2, n = x2.shape[1], 0 if s2 is None else s2.shape[1], gz.shape[1]
         need_gi = need_x or (need_s and s2 is not None)
         need_wg = need_c or need_w or need_b
@@ -492,8 +514,8 @@ class FusedBilinearFunction(torch.autograd.Function):
                 part = _launch_wgrad(x2, s2, gz, None, k1, k2, n, 0, precision=prec)
                 dc, dw, _, _, db, _ = unfold_partials(part, dims)
         grads = cast_weight_grads((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
-        gr1 = gr.sum(0).to(r1.dtype) if need_r else None
-        return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None)
+        gr1 = _sum_scale_partials(gr, ctx.rdiv, r1.dtype) if need_r else None
+        return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None, None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -557,14 +579,14 @@ def geometric_bilinear(
     m = 1
     for d in lead:
         m *= d
-    r1 = scale_rows(reference, lead)
+    r1, rdiv = scale_groups(reference, lead)
     if s is None:
         w_s2mv = None
     if not fused:
         from .equi_linear import equi_linear_mixed
 
         z, _ = equi_linear_mixed(x, s, coeffs, bias, w_s2mv, impl=UNFUSED_GEMM_IMPL)
-        out = PairsFunction.apply(z.reshape(m, 64 * h), r1, h)
+        out = PairsFunction.apply(z.reshape(m, 64 * h), r1, h, rdiv)
         return out.view(*lead, 2 * h, 16)
     x2 = x.reshape(m, 16 * coeffs.shape[1])
     s2 = None
@@ -578,6 +600,6 @@ def geometric_bilinear(
         coeffs, None, w_s2mv, dtype=x.dtype, differentiable=False
     )
     out = FusedBilinearFunction.apply(
-        x2, s2, coeffs, w_s2mv, bias, r1, folded.weight, h, folded.dims
+        x2, s2, coeffs, w_s2mv, bias, r1, folded.weight, h, folded.dims, rdiv
     )
     return out.view(*lead, 2 * h, 16)
