@@ -8,7 +8,8 @@ Pair order. Output channel c2 ∈ [0, 2h) multiplies z channels ``lo(c2) = c2 + 
 ``lo(c2) + h``. The kernels compute this index arithmetically, so W and z stay in the natural
 (fold) column order and no permuted copy of the weight is needed.
 
-Two forward paths (``fused=`` per call, default `FUSED`, env ``HPGA_BILINEAR_FUSED``):
+Two forward paths (``fused=`` per call, default `FUSED`, env ``HPGA_BILINEAR_FUSED``; by default
+fused below ``equi_linear._AUTO_TORCH_MACS`` multiply-adds per call, unfused above):
 
 - fused (``_fused_fwd_kernel``): one Triton GEMM whose tile holds, for BLOCK_M rows, BLOCK_C
   output channels × (2 factors × 16 components) = BLOCK_C·32 columns of z (the B tile gathers
@@ -80,7 +81,18 @@ from .join import REF_COMPONENT, scale_rows
 # Constants
 # ---------------------------------------------------------------------------------------------
 
-FUSED = os.environ.get("HPGA_BILINEAR_FUSED", "1") != "0"
+
+def _fused_mode(value: str) -> bool | None:
+    if value not in ("auto", "0", "1"):
+        raise ValueError(f"HPGA_BILINEAR_FUSED must be auto|0|1, got {value!r}")
+    return None if value == "auto" else value == "1"
+
+
+# None ("auto"): fused below equi_linear's cuBLAS threshold of multiply-adds per call, unfused
+# above it. The fused GEMM is a Triton GEMM like equi_linear's, which cuBLAS beats at large
+# sizes; on an H100 the fused forward of the P-GATr-only denoiser (16384 rows x 1152 -> 4096,
+# 77 GMAC) ran at 52 TFLOP/s in TF32, 2.95 ms per call (profiling/README.md, session 9).
+FUSED = _fused_mode(os.environ.get("HPGA_BILINEAR_FUSED", "auto"))
 UNFUSED_GEMM_IMPL = "torch"  # the unfused path's projection GEMM: cuBLAS on the folded weight
 LOAD_TILE = True  # row load strategy of the pair kernels (see geometric_product.LOAD_TILE)
 
@@ -552,7 +564,9 @@ def geometric_bilinear(
     w_s2mv : (4h, in_s) or None
     fused : bool or None
         True: GEMM with gp/join in its epilogue (one Triton kernel); False: cuBLAS GEMM on the
-        folded weight, then the gp/join pair kernel. Default `FUSED`.
+        folded weight, then the gp/join pair kernel. None: `FUSED` (env
+        ``HPGA_BILINEAR_FUSED``: 1, 0, or auto, the default: fused below ``equi_linear``'s
+        cuBLAS threshold of multiply-adds per call).
 
     Returns
     -------
@@ -573,12 +587,17 @@ def geometric_bilinear(
         raise TypeError(f"the triton geometric_bilinear takes fp32/bf16/fp16 x, got {x.dtype}")
     if reference.ndim < 1 or reference.shape[-1] != 16:
         raise ValueError(f"reference must have shape (..., 16), got {tuple(reference.shape)}")
-    fused = FUSED if fused is None else fused
     h = coeffs.shape[0] // 4
     lead = x.shape[:-2]
     m = 1
     for d in lead:
         m *= d
+    fused = FUSED if fused is None else fused
+    if fused is None:
+        from .equi_linear import _AUTO_TORCH_MACS
+
+        k = 16 * coeffs.shape[1] + (0 if s is None or w_s2mv is None else w_s2mv.shape[1])
+        fused = m * k * 64 * h < _AUTO_TORCH_MACS
     r1, rdiv = scale_groups(reference, lead)
     if s is None:
         w_s2mv = None

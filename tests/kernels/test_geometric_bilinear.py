@@ -154,3 +154,28 @@ def test_rejects_bad_input():
     with pytest.raises(ValueError):
         K.geometric_bilinear(torch.randn(2, 3, 16, device=DEVICE), None,
                              torch.randn(6, 3, 9, device=DEVICE), torch.randn(2, 16, device=DEVICE))
+
+
+@pytest.mark.parametrize("threshold", [1e12, 1.0], ids=["small_fused", "large_unfused"])
+def test_auto_path_by_multiply_adds(threshold, monkeypatch):
+    """fused=None under FUSED=None ("auto"): fused below equi_linear's cuBLAS threshold of
+    multiply-adds, unfused (cuBLAS GEMM + pair kernel) above; both match the reference."""
+    EL = importlib.import_module("hpga_kernels.equi_linear")
+    monkeypatch.setattr(K, "FUSED", None)
+    monkeypatch.setattr(EL, "_AUTO_TORCH_MACS", threshold)
+    taken = []
+    for name in ("FusedBilinearFunction", "PairsFunction"):
+        cls = getattr(K, name)
+        monkeypatch.setattr(cls, "apply", (lambda f, n: lambda *a: taken.append(n) or f(*a))(
+            cls.apply, name))  # fmt: skip
+    inputs = _inputs((3, 4), 3, 2, 5, True, "item")
+    check_against_reference(K.geometric_bilinear, _ref, inputs, TOL[torch.float32], NAMES)
+    want = "FusedBilinearFunction" if threshold > 1 else "PairsFunction"
+    assert taken and set(taken) == {want}
+
+
+def test_fused_mode_env_values():
+    assert K._fused_mode("auto") is None
+    assert K._fused_mode("1") is True and K._fused_mode("0") is False
+    with pytest.raises(ValueError, match="'yes'"):
+        K._fused_mode("yes")

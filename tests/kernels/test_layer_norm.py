@@ -105,16 +105,16 @@ def test_equi_layer_norm_large(dtype):
 
 
 def test_mixed_clamped_rows_and_custom_eps():
-    x = torch.randn(6, 4, 16)
+    x = torch.randn(6, 4, 16, device=DEVICE)
     x[::2] *= 0.01  # every other item under the clamp
     x.requires_grad_()
     _check(x, None, torch.float32)
-    _check(torch.randn(5, 3, 16, requires_grad=True), None, torch.float32, eps=0.7)
+    _check(torch.randn(5, 3, 16, device=DEVICE, requires_grad=True), None, torch.float32, eps=0.7)
 
 
 def test_non_contiguous_and_stride0_upstream():
-    xb = torch.randn(3, 10, 4, 16, requires_grad=True)
-    sb = torch.randn(3, 10, 12, requires_grad=True)
+    xb = torch.randn(3, 10, 4, 16, device=DEVICE, requires_grad=True)
+    sb = torch.randn(3, 10, 12, device=DEVICE, requires_grad=True)
     x, s = xb[:, ::2], sb[:, ::2, ::3]  # strided rows; strided scalar columns
     assert not x.is_contiguous() and not s.is_contiguous()
     _check(x, s, torch.float32)
