@@ -420,6 +420,31 @@ def _split_rows(m: int, k: int, n: int, device: torch.device) -> tuple[int, int]
     return chunk, triton.cdiv(m, chunk)
 
 
+def _wgrad_impl() -> str:
+    impl = os.environ.get("HPGA_WGRAD_IMPL", "triton")
+    if impl not in ("triton", "torch"):
+        raise ValueError(f"HPGA_WGRAD_IMPL must be triton|torch, got {impl!r}")
+    return impl
+
+
+def _wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2):
+    """The same (1, K + 1, N) partial as the Triton kernel, from cuBLAS: one ``mm`` per block of
+    [a1 | a2]ᵀ [g1 | g2] written into its place, and the column sums. For fp32 the wgrad's
+    operands are both row-major along the reduction, which TF32 tensor cores cannot read without
+    a transpose (the Triton kernel does it through shared memory); cuBLAS has its own kernels
+    for that case. Precision follows torch's matmul setting."""
+    k, n = k1 + k2, n1 + n2
+    part = torch.empty((1, k + 1, n), device=a1.device, dtype=torch.float32)
+    rows = [(a1, 0, k1)] + ([(a2, k1, k)] if a2 is not None and k2 > 0 else [])
+    cols = [(g1, 0, n1)] + ([(g2, n1, n)] if g2 is not None and n2 > 0 else [])
+    for a, r0, r1 in rows:
+        for g, c0, c1 in cols:
+            torch.mm(a.T.float(), g.float(), out=part[0, r0:r1, c0:c1])
+    for g, c0, c1 in cols:
+        torch.sum(g.float(), 0, out=part[0, k, c0:c1])
+    return part
+
+
 def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     """Per-split partials ``part (SPLIT, K + 1, N)`` fp32: ``Σ_split part[:, :K] = [a1|a2]ᵀ
     [g1|g2]`` and ``Σ_split part[:, K]`` = column sums of [g1|g2] (see `_fold.unfold_partials`)."""
@@ -428,6 +453,8 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     dev = a1.device
     if m == 0:
         return torch.zeros((1, k + 1, n), device=dev, dtype=torch.float32)
+    if _wgrad_impl() == "torch":
+        return _wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2)
     chunk, split = _split_rows(m, k, n, dev)
     part = _empty((split, k + 1, n), dev, torch.float32)
     has_a2 = a2 is not None and k2 > 0

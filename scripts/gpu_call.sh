@@ -15,7 +15,8 @@
 # skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends, SWEEP_ARGS the
 # kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default
 # --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments;
-# pgatr_ab times the PGATr row of the working tree and of the baseline in .old/; CAP_<extra>=S
+# pgatr_ab times the PGATr row of the working tree and of the baseline in .old/, pgatr_envs the
+# working tree's under each of PGATR_ENVS (e.g. "HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch"); CAP_<extra>=S
 # caps one extra's seconds.
 set -u
 pack_out() {
@@ -107,6 +108,19 @@ extra() {
                 && PYTHONPATH="$PWD:/tmp/hpga_$v:/tmp/site" HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout $(( l / 2 )) \
                 python3 -m hpga_fast.profile kernels --backends triton --ops PGATr \
                 --out "$OUT/pgatr-$v.json" --no-readme 2>&1 | grep "^|" | tail -3)
+        done ;;
+    pgatr_envs)
+        # the PGATr row of the working tree under each of PGATR_ENVS (space-separated VAR=VALUE
+        # settings, e.g. "HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch"), same card, same call
+        local e i=0 n
+        n=$(wc -w <<< "${PGATR_ENVS:-}")
+        [ "$n" -gt 0 ] || { echo "pgatr_envs: set PGATR_ENVS"; return; }
+        for e in ${PGATR_ENVS}; do
+            i=$((i + 1))
+            echo "-- $e"
+            env "$e" HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout $(( l / n )) python3 -m hpga_fast.profile \
+                kernels --backends triton --ops PGATr --out "$OUT/pgatr-env$i.json" --no-readme 2>&1 \
+                | grep "^|" | tail -1
         done ;;
     graph_check)
         # --train.cuda_graph against eager on the same short run: losses alike, export consistent

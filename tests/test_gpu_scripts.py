@@ -34,6 +34,7 @@ if [[ "$*" == *hpga_fast.train* ]]; then
     echo "epoch 1/1 loss 0.1"
 fi
 [[ "$*" == *check_export* ]] && echo "check_export: max rel diff 1e-6 (ok)"
+[[ "$*" == *"--ops PGATr"* ]] && echo "env HPGA_WGRAD_IMPL=${HPGA_WGRAD_IMPL:-unset}" >> "$CALLS"
 exit 0
 """
 
@@ -131,3 +132,18 @@ def test_pgatr_ab_times_the_working_tree_and_the_baseline(tmp_path):
     assert len(rows) == 2, calls
     assert f"{tmp_path / 'out'}/pgatr-new.json" in rows[0]
     assert f"{tmp_path / 'out'}/pgatr-old.json" in rows[1]
+
+
+def test_pgatr_envs_times_the_row_under_each_setting_within_its_cap(tmp_path):
+    """PRE=pgatr_envs: one PGATr row per PGATR_ENVS entry, each under its own setting; the
+    extra's time is capped by CAP_pgatr_envs."""
+    _, trains, log, calls = _run_call(
+        tmp_path, fail_graph=False, PRE="pgatr_envs", RESERVE_S="1000", ALSO="",
+        PGATR_ENVS="HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch", CAP_pgatr_envs="45",
+    )  # fmt: skip
+    assert trains == [] and "== pgatr_envs (45s left)" in log, log
+    rows = [c for c in calls if "--ops PGATr" in c]
+    assert [r.split("--out ")[1].split()[0] for r in rows] == [
+        f"{tmp_path / 'out'}/pgatr-env1.json", f"{tmp_path / 'out'}/pgatr-env2.json"]
+    envs = [c for c in calls if c.startswith("env HPGA_WGRAD_IMPL")]
+    assert envs == ["env HPGA_WGRAD_IMPL=triton", "env HPGA_WGRAD_IMPL=torch"], calls

@@ -126,6 +126,21 @@ def test_equi_linear_mixed_matches_reference(shape, dtype, impl):
     _check(*shape, dtype, impl=impl)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_weight_grad_through_cublas(shape, dtype, monkeypatch):
+    """HPGA_WGRAD_IMPL=torch: the Triton GEMMs with the weight gradient's partial from cuBLAS
+    (into the same buffer the un-fold reads); every grad against the float64 reference."""
+    monkeypatch.setenv("HPGA_WGRAD_IMPL", "torch")
+    _check(*shape, dtype, impl="triton")
+
+
+def test_weight_grad_impl_env_checked(monkeypatch):
+    monkeypatch.setenv("HPGA_WGRAD_IMPL", "cublas")
+    with pytest.raises(ValueError, match="'cublas'"):
+        _check(*SHAPES[-1], torch.float32, impl="triton")
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("impl", ["triton", "blade"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
