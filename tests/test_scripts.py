@@ -94,3 +94,40 @@ def test_kernels_compile_for_sm90(args):
     blade = importlib.import_module("hpga_kernels.equi_linear_blade")
     want = 5 if args[0] == "attention" else len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS)
     assert len(lines) == want, res.stdout
+
+
+def test_gemm_floors_counts_pgatr_gemms_and_the_rest():
+    """scripts/gemm_floors.py: the folded-GEMM multiply-adds of the P-GATr layers by hook, the
+    rest (here one nn.Linear) by FlopCounterMode, with the reference einsums inside P-GATr
+    taken out of the latter."""
+    from hpga_fast.nn.layers import EquiLinear, PGATr
+
+    floors = _load("gemm_floors")
+
+    class Toy(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = PGATr(3, 2, 4, 1, 5, 6, 8, num_heads=2)
+            self.lin = torch.nn.Linear(7, 11)
+            self.head = EquiLinear(2, 1)  # outside any PGATr: counted by its hook only
+
+        def compute_loss(self, batch, generator=None):
+            mv, s = self.net(batch["mv"], batch["s"])
+            out = self.head(mv)[0].sum() + s.sum()
+            return out + self.lin(batch["x"]).sum()
+
+    toy = Toy()
+    b, n = 2, 5
+    batch = {"mv": torch.randn(b, n, 3, 16), "s": torch.randn(b, n, 5), "x": torch.randn(13, 7)}
+    counts = floors.count_step(toy, batch)
+    assert counts["other"] == 13 * 7 * 11
+    rows = b * n
+    # PGATr(3 -> 2, hidden 4, 1 block, s 5 -> 6 hidden 8, 2 heads): linear in; q|k|v (3 parts
+    # x 2 heads x 2 mv + 4 s); attention out; bilinear out (2h = 8 -> 8 mv, 8 -> 16 s); MLP lin
+    # (8 + 16 -> 4 + 8); linear out
+    lin = [(3, 5, 4, 8), (4, 8, 12, 24), (4, 8, 4, 8), (8, 8, 8, 16), (8, 16, 4, 8), (4, 8, 2, 6)]
+    want = sum(rows * (16 * i + si) * (16 * o + so) for i, si, o, so in lin)
+    want += rows * 16 * 2 * 16 * 1  # the head
+    assert counts["equi_linear"] == want
+    assert counts["bilinear_proj"] == rows * (16 * 4 + 8) * 16 * 16  # 4h = 16 channels, h = 4
+    assert counts["attention"] == 2 * b * 2 * n * n * (16 * 2 + 4)  # 2 heads of 2 mv + 4 s
