@@ -146,8 +146,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{net}: batch {idx.numel()}, fwd+bwd GEMM {3 * fwd / 1e9:.1f} GMAC ({parts}); "
               f"floor at {a.tflops:g} TFLOP/s: {floor_ms:.2f} ms")  # fmt: skip
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump(result, f, indent=1)
+        import pathlib
+
+        from hpga_fast.profile import atomic_write
+
+        atomic_write(pathlib.Path(a.out), json.dumps(result, indent=1) + "\n")
     return 0
 
 

@@ -93,7 +93,8 @@ extra() {
         # takes > 4 min on an H100: split it over calls). Full log in $OUT/kernels-suite.log.
         # with pytest-xdist carried in .whl/, KSUITE_N workers compile the kernels in parallel
         local par=""
-        python3 -c "import xdist" 2>/dev/null && par="-n ${KSUITE_N:-8}"
+        # (more than ~4 workers ran an 80 GB card out of memory: the large cases take up to 8 GB)
+        python3 -c "import xdist" 2>/dev/null && par="-n ${KSUITE_N:-4}"
         HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -q $par \
             -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite.log" \
             | grep -vE "^\.+ *(\[|$)" | tail -20 ;;

@@ -70,11 +70,16 @@ def _check(x, s, dtype, eps=None, upstream="random", use_s_out=True):
         if so is not None and use_s_out:
             gs = torch.randn_like(sr).to(dtype).double()
             loss, loss64 = loss + (so * gs.to(dtype)).sum(), loss64 + (sr * gs).sum()
-    ins = [t for t in (x, s) if t is not None]
-    ins64 = [t for t in (x64, s64) if t is not None]
-    g = torch.autograd.grad(loss, ins, allow_unused=True)
-    g64 = torch.autograd.grad(loss64, ins64, allow_unused=True)
-    for a, b in zip(g, g64):
+    _assert_grads_match(loss, loss64, (x, s), (x64, s64), tol)
+
+
+def _assert_grads_match(loss, loss64, ins, ins64, tol):
+    """Grads of every given input (None entries skipped) against the float64 reference's."""
+    ins = [t for t in ins if t is not None]
+    ins64 = [t for t in ins64 if t is not None]
+    got = torch.autograd.grad(loss, ins, allow_unused=True)
+    want = torch.autograd.grad(loss64, ins64, allow_unused=True)
+    for a, b in zip(got, want):
         assert (a is None) == (b is None)
         if b is not None:
             assert a.shape == b.shape and _rel(a, b) < tol
@@ -144,23 +149,31 @@ def test_errors():
 # ---------------------------------------------------------------------------------------------
 # with_skip: the inputs come back as the skip branch; its gradient is added inside the kernel
 # ---------------------------------------------------------------------------------------------
+def _skip_outputs(shape, dtype, **kw):
+    """x, s (and float64 copies) of a SHAPES case through the kernel's and the reference's
+    norm-with-skip; the outputs compared (a reference over no items must be NaN in both)."""
+    lead, c, ns, scale = shape
+    x = (scale * torch.randn(*lead, c, 16, device=DEVICE)).to(dtype).requires_grad_()
+    s = torch.randn(*lead, ns, device=DEVICE).to(dtype).requires_grad_() if ns else None
+    outs = K.equi_layer_norm_with_skip(x, s, **kw)
+    x64 = x.detach().double().requires_grad_()
+    s64 = None if s is None else s.detach().double().requires_grad_()
+    refs = L.equi_layer_norm_with_skip(x64, s64, **kw)
+    for i, (o, r) in enumerate(zip(outs, refs)):
+        assert (o is None) == (r is None)
+        if i == 4 and lead[-1] == 0:  # no items: the mean of nothing
+            assert o.isnan().all() and r.isnan().all()
+        elif r is not None:
+            assert o.shape == r.shape and o.dtype == dtype and _rel(o, r) < TOL[dtype]
+    return x, s, x64, s64, outs, refs
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 @pytest.mark.parametrize("branches", ["both", "skip_only", "norm_only"])
 @pytest.mark.parametrize("shape", SHAPES, ids=[str(s) for s in SHAPES])
 def test_with_skip(shape, branches, dtype):
-    lead, c, ns, scale = shape
-    torch.manual_seed(hash((shape, branches)) % 2**31)
-    x = (scale * torch.randn(*lead, c, 16, device=DEVICE)).to(dtype).requires_grad_()
-    s = torch.randn(*lead, ns, device=DEVICE).to(dtype).requires_grad_() if ns else None
-    outs = K.equi_layer_norm_with_skip(x, s)
-    x64 = x.detach().double().requires_grad_()
-    s64 = None if s is None else s.detach().double().requires_grad_()
-    refs = L.equi_layer_norm_with_skip(x64, s64)
+    x, s, x64, s64, outs, refs = _skip_outputs(shape, dtype)
     assert refs[2] is x64 and refs[3] is s64
-    for o, r in zip(outs, refs):
-        assert (o is None) == (r is None)
-        if r is not None:
-            assert o.shape == r.shape and o.dtype == dtype and _rel(o, r) < TOL[dtype]
     if x.numel() == 0:
         return
     # random upstream gradients on the branches in use (a transposed one on the skip branch)
@@ -174,10 +187,7 @@ def test_with_skip(shape, branches, dtype):
         )  # fmt: skip
         g = g.to(dtype).double()  # the reference sees the rounded upstream gradient
         loss, loss64 = loss + (o * g.to(dtype)).sum(), loss64 + (r * g).sum()
-    ins = [t for t in (x, s) if t is not None]
-    ins64 = [t for t in (x64, s64) if t is not None]
-    for a, b in zip(torch.autograd.grad(loss, ins), torch.autograd.grad(loss64, ins64)):
-        assert a.shape == b.shape and _rel(a, b) < TOL[dtype]
+    _assert_grads_match(loss, loss64, (x, s), (x64, s64), TOL[dtype])
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
@@ -186,22 +196,10 @@ def test_with_skip(shape, branches, dtype):
 def test_with_skip_and_reference(shape, branches, dtype):
     """reference=True: the mean over items and channels comes back as a fifth output, and its
     gradient is added inside the norm's backward kernel (with or without the other branches)."""
-    lead, c, ns, scale = shape
-    x = (scale * torch.randn(*lead, c, 16, device=DEVICE)).to(dtype).requires_grad_()
-    s = torch.randn(*lead, ns, device=DEVICE).to(dtype).requires_grad_() if ns else None
-    outs = K.equi_layer_norm_with_skip(x, s, reference=True)
-    x64 = x.detach().double().requires_grad_()
-    s64 = None if s is None else s.detach().double().requires_grad_()
-    refs = L.equi_layer_norm_with_skip(x64, s64, reference=True)
+    lead = shape[0]
+    x, s, x64, s64, outs, refs = _skip_outputs(shape, dtype, reference=True)
     assert len(outs) == len(refs) == 5
     assert outs[4].shape == refs[4].shape == (*lead[:-1], 1, 16)
-    if lead[-1] == 0:  # no items: the mean of nothing, NaN in both
-        assert outs[4].isnan().all() and refs[4].isnan().all()
-        return
-    for o, r in zip(outs, refs):
-        assert (o is None) == (r is None)
-        if r is not None:
-            assert o.shape == r.shape and o.dtype == dtype and _rel(o, r) < TOL[dtype]
     if x.numel() == 0:
         return
     use = {"all": (1, 1, 1), "ref_only": (0, 0, 1), "no_ref": (1, 1, 0)}[branches]
@@ -211,14 +209,7 @@ def test_with_skip_and_reference(shape, branches, dtype):
             continue
         g = torch.randn(r.shape, dtype=torch.float64, device=DEVICE).to(dtype).double()
         loss, loss64 = loss + (o * g.to(dtype)).sum(), loss64 + (r * g).sum()
-    ins = [t for t in (x, s) if t is not None]
-    ins64 = [t for t in (x64, s64) if t is not None]
-    got = torch.autograd.grad(loss, ins, allow_unused=True)
-    want = torch.autograd.grad(loss64, ins64, allow_unused=True)
-    for a, b in zip(got, want):
-        assert (a is None) == (b is None)
-        if b is not None:
-            assert a.shape == b.shape and not a.isnan().any() and _rel(a, b) < TOL[dtype]
+    _assert_grads_match(loss, loss64, (x, s), (x64, s64), TOL[dtype])
 
 
 def test_reference_needs_items_dim():
