@@ -1,5 +1,7 @@
 """The backend switch: defaults, context manager, env var, clear errors, no silent fallback."""
 
+import importlib
+
 import pytest
 import torch
 
@@ -39,6 +41,9 @@ def test_unknown_backend_names_value():
 def test_triton_without_cuda_or_interpreter_is_an_error(monkeypatch):
     if torch.cuda.is_available():
         pytest.fail("this test checks CPU behaviour; run it on a CPU machine")
+    # triton and the kernels are imported first under the suite's own TRITON_INTERPRET: imported
+    # for the first time with it switched off, they stay in compiled mode for the later tests
+    importlib.import_module("hpga_kernels")
     monkeypatch.setenv("TRITON_INTERPRET", "0")
     with pytest.raises(ops.BackendUnavailable, match="triton"):
         with hpga_fast.backend("triton"):
