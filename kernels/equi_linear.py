@@ -224,24 +224,54 @@ def _wgrad_kernel(
     """part[split, :K] = [A1 | A2][rows]ᵀ @ [G1 | G2][rows] over the split's CHUNK rows, and
     part[split, K] = the column sums of [G1 | G2] over those rows (the bias gradients).
 
-    Program (tile, split): tile indexes a (BLOCK_K, BLOCK_N) block of the (K, N) result; the
-    programs of the first K tile also write the column sums (row K of the (K + 1, N) partial).
+    Program (tile, split): tile indexes a (BLOCK_K, BLOCK_N) block of the (K, N) result. The
+    tiles cover the A1 columns and then the A2 columns (likewise G1, then G2), so that no tile
+    straddles two sources: each operand is one load from one base pointer per program, which
+    the pipeliner copies asynchronously into shared memory where the dot reads it. (Summing two
+    masked loads per operand, as an earlier version did, sent every tile through registers and
+    back into shared memory and serialised the tensor-core work: ~30 TFLOP/s on an H100.)
+    The programs of the first K tile also write the column sums (row K of the partial).
     """
     K = K1 + K2
     N = N1 + N2
     pid = tl.program_id(0)
     split = tl.program_id(1)
-    num_pid_n = tl.cdiv(N, BLOCK_N)
+    tk1 = tl.cdiv(K1, BLOCK_K)
+    tn1 = tl.cdiv(N1, BLOCK_N)
+    num_pid_n = tn1
+    if HAS_G2:
+        num_pid_n += tl.cdiv(N2, BLOCK_N)
     pid_k = pid // num_pid_n
     pid_n = pid % num_pid_n
 
-    rk = pid_k * BLOCK_K + tl.arange(0, BLOCK_K)
-    rn = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
+    # the program's source of each operand, its offset in the result and its valid extent
+    a_ptr, s_am, s_ak, k_off, k_lim, lk0 = a1_ptr, stride_a1m, stride_a1k, 0, K1, pid_k
+    if HAS_A2:
+        sec = pid_k >= tk1
+        # (integers chosen arithmetically, not by tl.where: Triton's alignment analysis drops
+        # the divisibility by 16 of a selected integer, and the loads fall back to 4-byte copies)
+        sec_i = sec.to(tl.int32)
+        a_ptr = tl.where(sec, a2_ptr, a1_ptr)
+        s_am = stride_a1m + sec_i * (stride_a2m - stride_a1m)
+        s_ak = stride_a1k + sec_i * (stride_a2k - stride_a1k)
+        k_off = sec_i * K1
+        k_lim = K1 + sec_i * (K2 - K1)
+        lk0 = pid_k - sec_i * tk1
+    g_ptr, s_gm, s_gn, n_off, n_lim, ln0 = g1_ptr, stride_g1m, stride_g1n, 0, N1, pid_n
+    if HAS_G2:
+        sec_g = pid_n >= tn1
+        sec_gi = sec_g.to(tl.int32)
+        g_ptr = tl.where(sec_g, g2_ptr, g1_ptr)
+        s_gm = stride_g1m + sec_gi * (stride_g2m - stride_g1m)
+        s_gn = stride_g1n + sec_gi * (stride_g2n - stride_g1n)
+        n_off = sec_gi * N1
+        n_lim = N1 + sec_gi * (N2 - N1)
+        ln0 = pid_n - sec_gi * tn1
+    lk = lk0 * BLOCK_K + tl.arange(0, BLOCK_K)
+    ln = ln0 * BLOCK_N + tl.arange(0, BLOCK_N)
     rr = tl.arange(0, BLOCK_M)
-    k1_ok = rk < K1
-    k2_ok = (rk >= K1) & (rk < K)
-    n1_ok = rn < N1
-    n2_ok = (rn >= N1) & (rn < N)
+    k_ok = lk < k_lim
+    n_ok = ln < n_lim
 
     acc = tl.zeros((BLOCK_K, BLOCK_N), dtype=tl.float32)
     csum = tl.zeros((BLOCK_N,), dtype=tl.float32)
@@ -251,25 +281,10 @@ def _wgrad_kernel(
         rows = m + rr
         r_ok = rows < row_end
         rows64 = rows.to(tl.int64)
-        # Aᵀ tile (BLOCK_K, BLOCK_M); a tile straddling the x|s boundary reads both sources.
-        at = tl.load(
-            a1_ptr + rows64[None, :] * stride_a1m + rk[:, None] * stride_a1k,
-            mask=k1_ok[:, None] & r_ok[None, :], other=0.0,
-        )
-        if HAS_A2:
-            at += tl.load(
-                a2_ptr + rows64[None, :] * stride_a2m + (rk - K1)[:, None] * stride_a2k,
-                mask=k2_ok[:, None] & r_ok[None, :], other=0.0,
-            )
-        g = tl.load(
-            g1_ptr + rows64[:, None] * stride_g1m + rn[None, :] * stride_g1n,
-            mask=r_ok[:, None] & n1_ok[None, :], other=0.0,
-        )
-        if HAS_G2:
-            g += tl.load(
-                g2_ptr + rows64[:, None] * stride_g2m + (rn - N1)[None, :] * stride_g2n,
-                mask=r_ok[:, None] & n2_ok[None, :], other=0.0,
-            )
+        at = tl.load(a_ptr + rows64[None, :] * s_am + lk[:, None] * s_ak,
+                     mask=k_ok[:, None] & r_ok[None, :], other=0.0)  # fmt: skip
+        g = tl.load(g_ptr + rows64[:, None] * s_gm + ln[None, :] * s_gn,
+                    mask=r_ok[:, None] & n_ok[None, :], other=0.0)  # fmt: skip
         if DOT_F32:
             at = at.to(tl.float32)
             g = g.to(tl.float32)
@@ -278,10 +293,10 @@ def _wgrad_kernel(
             csum += tl.sum(g.to(tl.float32), axis=0)
 
     base = split.to(tl.int64) * (K + 1) * N
-    p_ptrs = part_ptr + base + rk[:, None] * N + rn[None, :]
-    tl.store(p_ptrs, acc, mask=(rk < K)[:, None] & (rn < N)[None, :])
+    p_ptrs = part_ptr + base + (k_off + lk)[:, None] * N + (n_off + ln)[None, :]
+    tl.store(p_ptrs, acc, mask=k_ok[:, None] & n_ok[None, :])
     if pid_k == 0:
-        tl.store(part_ptr + base + K * N + rn, csum, mask=rn < N)
+        tl.store(part_ptr + base + K * N + n_off + ln, csum, mask=n_ok)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -463,7 +478,11 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     g2_ = g2 if has_g2 else g1
 
     def grid(meta):
-        return (triton.cdiv(k, meta["BLOCK_K"]) * triton.cdiv(n, meta["BLOCK_N"]), split)
+        # tiles over each source separately (see _wgrad_kernel)
+        bk, bn = meta["BLOCK_K"], meta["BLOCK_N"]
+        tk = triton.cdiv(k1, bk) + (triton.cdiv(k2, bk) if has_a2 else 0)
+        tn = triton.cdiv(n1, bn) + (triton.cdiv(n2, bn) if has_g2 else 0)
+        return (tk * tn, split)
 
     args = (
         a1, a2_, g1, g2_, part,
@@ -474,6 +493,11 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     kwargs = dict(HAS_A2=has_a2, HAS_G2=has_g2, PRECISION=precision, DOT_F32=dot_f32(a1.dtype))
     _launch(_wgrad_tuned, _wgrad_kernel, _WG_CONFIGS, _wgrad_tile, grid, dev, args, kwargs,
             (k, n, split))  # fmt: skip
+    # an absent source (an unused s output, no scalar input) has no tiles: its block is zero
+    if n2 > 0 and not has_g2:
+        part[:, :, n1:].zero_()
+    if k2 > 0 and not has_a2:
+        part[:, k1:k].zero_()
     return part
 
 

@@ -17,7 +17,8 @@
 # --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments;
 # pgatr_ab times the PGATr row of the working tree and of the baseline in .old/, pgatr_envs the
 # working tree's under each of PGATR_ENVS (e.g. "HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch"); CAP_<extra>=S
-# caps one extra's seconds.
+# caps one extra's seconds; layout_probe times the PGATr row's GEMMs one by one
+# (scripts/gemm_layout_probe.py).
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -95,9 +96,15 @@ extra() {
         local par=""
         # (more than ~4 workers ran an 80 GB card out of memory: the large cases take up to 8 GB)
         python3 -c "import xdist" 2>/dev/null && par="-n ${KSUITE_N:-4}"
+        # the @pytest.mark.gpu cases (multi-GB float64 references) run one at a time afterwards:
+        # two of them side by side ran the card out of memory
         HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -q $par \
-            -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite.log" \
-            | grep -vE "^\.+ *(\[|$)" | tail -20 ;;
+            -m "not gpu" -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite.log" \
+            | grep -vE "^\.+ *(\[|$)" | tail -20
+        l=$(left 10)
+        [ "$l" -gt 30 ] && HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} \
+            -q -m gpu -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite-gpu.log" \
+            | grep -vE "^\.+ *(\[|$)" | tail -10 ;;
     pgatr_ab)
         # the PGATr benchmark row (triton, autotuned) of the working tree, then of the baseline in
         # .old/ (scripts/prepare_baseline.sh COMMIT; carry ".old"), on the same card
@@ -123,6 +130,12 @@ extra() {
                 kernels --backends triton --ops PGATr --out "$OUT/pgatr-env$i.json" --no-readme 2>&1 \
                 | grep "^|" | tail -1
         done ;;
+    layout_probe)
+        # the folded GEMMs of the PGATr row one by one, per kernel variant (baseline wgrad from
+        # .old/ when there is one; scripts/gemm_layout_probe.py)
+        local oldk=""; [ -f .old/kernels/equi_linear.py ] && oldk="--old .old/kernels/equi_linear.py"
+        HPGA_AUTOTUNE=1 timeout "$l" python3 scripts/gemm_layout_probe.py $oldk \
+            --out "$OUT/gemm-layout.json" 2>&1 | grep -v Warn | tail -40 ;;
     graph_check)
         # --train.cuda_graph against eager on the same short run: losses alike, export consistent
         # (GCHECK_EAGER=0: the captured run only, gated on its export check)

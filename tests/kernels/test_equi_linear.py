@@ -229,8 +229,8 @@ def test_blade_tables_cover_the_basis():
 @pytest.mark.parametrize("impl", ["triton", "blade"])
 def test_non_contiguous_inputs_impl(impl):
     # x with a row stride twice its row length, s strided in its last dim, transposed weights
-    xb = torch.randn(10, 3, 16)
-    sb = torch.randn(5, 8)
+    xb = torch.randn(10, 3, 16, device=DEVICE)
+    sb = torch.randn(5, 8, device=DEVICE)
     _, _, w = _make((5,), 3, 4, 4, 2, torch.float32)
     w = {k: v.detach() for k, v in w.items()}
     w["coeffs"] = w["coeffs"].transpose(0, 1).contiguous().transpose(0, 1).requires_grad_()
@@ -246,10 +246,10 @@ def test_non_contiguous_inputs_impl(impl):
 def test_non_contiguous_inputs():
     # x with a row stride twice its row length (reshape stays a view), s strided in its last dim,
     # and a transposed x (reshape copies).
-    xb = torch.randn(10, 3, 16)
+    xb = torch.randn(10, 3, 16, device=DEVICE)
     xs = xb[::2]
     assert not xs.is_contiguous()
-    sb = torch.randn(5, 8)
+    sb = torch.randn(5, 8, device=DEVICE)
     ss = sb[:, ::2]
     assert not ss.is_contiguous()
     _, _, w = _make((5,), 3, 4, 4, 2, torch.float32)
@@ -265,15 +265,15 @@ def test_non_contiguous_inputs():
     gxr, gsr = torch.autograd.grad((yr * gy).sum() + (sor * gs).sum(), [xs_leaf, sb_leaf])
     assert _rel(gx, gxr) < 1e-5 and _rel(gss, gsr) < 1e-5
     # transposed multivector input
-    xt = torch.randn(3, 6, 16).transpose(0, 1).requires_grad_()
+    xt = torch.randn(3, 6, 16, device=DEVICE).transpose(0, 1).requires_grad_()
     _check((6,), 3, 4, 0, 0, torch.float32, x=xt, s=None,
            w={k: v for k, v in _make((6,), 3, 4, 0, 0, torch.float32)[2].items()})
 
 
 def test_equi_linear_plain_matches_functional():
-    x = torch.randn(4, 5, 6, 16, requires_grad=True)
-    c = torch.randn(7, 6, 9, requires_grad=True)
-    b = torch.randn(7, requires_grad=True)
+    x = torch.randn(4, 5, 6, 16, requires_grad=True, device=DEVICE)
+    c = torch.randn(7, 6, 9, requires_grad=True, device=DEVICE)
+    b = torch.randn(7, requires_grad=True, device=DEVICE)
     y = K.equi_linear(x, c, b)
     yr = F.equi_linear(x.double(), c.double(), b.double())
     assert _rel(y, yr) < 1e-5
@@ -355,8 +355,8 @@ def test_weights_updated_without_version_bump_are_seen(opt_kw):
         assert _rel(y, yr) < 1e-5 and _rel(so, sor) < 1e-5
     # the same holds for the geometric bilinear layer, which folds its projections too
     kb = importlib.import_module("hpga_kernels.geometric_bilinear")
-    xb, ref = torch.randn(5, 4, 16), torch.randn(5, 16)
-    coeffs = torch.nn.Parameter(torch.randn(8, 4, 9))
+    xb, ref = torch.randn(5, 4, 16, device=DEVICE), torch.randn(5, 16, device=DEVICE)
+    coeffs = torch.nn.Parameter(torch.randn(8, 4, 9, device=DEVICE))
     opt = torch.optim.AdamW([coeffs], lr=0.5, **opt_kw)
     first = kb.geometric_bilinear(xb, None, coeffs, ref)
     first.square().sum().backward()
@@ -379,9 +379,9 @@ def test_fold_cache_no_grad_then_grad():
 
 def test_fold_new_tensor_same_address_not_stale():
     # fresh weights each call (possibly reusing freed memory) must never hit a stale entry
-    x = torch.randn(3, 4, 16)
+    x = torch.randn(3, 4, 16, device=DEVICE)
     for _ in range(3):
-        c = torch.randn(5, 4, 9)
+        c = torch.randn(5, 4, 9, device=DEVICE)
         y = K.equi_linear(x, c)
         assert _rel(y, F.equi_linear(x.double(), c.double())) < 1e-5
 

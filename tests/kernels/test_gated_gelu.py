@@ -101,8 +101,8 @@ def test_gated_gelu_large(dtype):
 
 
 def test_non_contiguous_and_stride0_upstream():
-    xb = torch.randn(3, 10, 4, 16, requires_grad=True)
-    sb = torch.randn(3, 10, 12, requires_grad=True)
+    xb = torch.randn(3, 10, 4, 16, requires_grad=True, device=DEVICE)
+    sb = torch.randn(3, 10, 12, requires_grad=True, device=DEVICE)
     x, s = xb[:, ::2], sb[:, ::2, ::3]
     assert not x.is_contiguous() and not s.is_contiguous()
     _check(x, s, torch.float32)
@@ -112,7 +112,7 @@ def test_non_contiguous_and_stride0_upstream():
 def test_only_mv_output_used_and_bare_multivectors():
     x, s = _make((4,), 3, 5, torch.float32)
     _check(x, s, torch.float32, use_s_out=False)
-    _check(torch.randn(9, 16, requires_grad=True), None, torch.float32)
+    _check(torch.randn(9, 16, requires_grad=True, device=DEVICE), None, torch.float32)
 
 
 def test_through_ops_backend_triton():

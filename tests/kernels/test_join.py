@@ -28,8 +28,7 @@ CPU_SHAPES = [
 ]
 GPU_SHAPES = CPU_SHAPES + [
     ((256, 16, 16, 16), (256, 16, 16, 16), (256, 16, 1, 16)),
-    ((4096, 16, 64, 16), (4096, 16, 64, 16), (4096, 16, 1, 16)),
-]
+]  # the PGATr size (4096, 16, 64, 16) is test_large's, marked gpu so that it runs alone
 SHAPES = GPU_SHAPES if CUDA else CPU_SHAPES
 LARGE = ((4096, 16, 64, 16), (4096, 1, 1, 16)) if CUDA else ((16, 37, 16), (16, 1, 16))
 

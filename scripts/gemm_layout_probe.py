@@ -1,0 +1,161 @@
+"""Time the folded equi-linear GEMMs of the P-GATr benchmark one by one, per kernel variant.
+
+The weight gradient ``[a1 | a2]ᵀ [g1 | g2]`` and the forward ``[a1 | a2] @ W`` at the PGATr row's
+shapes (4 blocks, 16 mv + 32 s channels, 256 × 16 items = 4096 rows), each variant checked
+against a float64 reference and timed with ``triton.testing.do_bench`` (median) on one card:
+
+- ``wgrad``: the working tree's ``_wgrad_kernel`` (autotuned); ``wgrad-old``: the same kernel of
+  a baseline file (``--old PATH/TO/equi_linear.py``); ``wgrad-torch``: ``HPGA_WGRAD_IMPL=torch``
+  (cuBLAS); ``wgrad-kmajor``: the working tree's kernel on copies of the operands stored
+  transposed (rows contiguous: what TF32 tensor cores read without a transpose; the copies are
+  not timed, so this is a ceiling, not a variant one can run as is);
+- ``mm``: the forward GEMM with W (K, N) row-major as the fold writes it, ``mm-wt``: with W
+  stored (N, K) (read through swapped strides).
+
+    python scripts/gemm_layout_probe.py --old .old/kernels/equi_linear.py \
+        --out profiling/results/gemm-layout-h100.json
+
+Diagnostic only; needs a CUDA device (``--device cpu``: an interpreter smoke test).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import json
+import os
+import sys
+import tempfile
+import time
+
+import torch
+
+# (k1, k2, n1, n2) of each weight-gradient launch of one PGATr fwd+bwd, and how many there are
+SHAPES = {
+    "linear-288x288": ((256, 32, 256, 32), 6),
+    "qkv-288x864": ((256, 32, 768, 96), 4),
+    "bilinear-288x1024": ((256, 32, 1024, 0), 4),
+    "mlp-out-544x576": ((512, 32, 512, 64), 4),
+    "mlp-in-576x288": ((512, 64, 256, 32), 4),
+}
+
+
+def _load_old(path: str):
+    spec = importlib.util.spec_from_file_location("hpga_kernels._baseline_equi_linear", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rel(a: torch.Tensor, ref: torch.Tensor) -> float:
+    return float((a.double() - ref).norm() / ref.norm().clamp_min(1e-30))
+
+
+def _wgrad_ref(a1, a2, g1, g2, k1, k2, n1, n2) -> torch.Tensor:
+    a = torch.cat([a1, a2], 1).double() if k2 else a1.double()
+    g = torch.cat([g1, g2], 1).double() if n2 else g1.double()
+    return torch.cat([a.T @ g, g.sum(0, keepdim=True)], 0)
+
+
+def _probe_shape(el, old, dims, m, dev, gen, prec, bench):
+    """(variant, µs, rel. error, flop) of every variant at one (k1, k2, n1, n2)."""
+    k1, k2, n1, n2 = dims
+
+    def rnd(*shape):
+        return torch.randn(*shape, device=dev, generator=gen)
+
+    a1, a2 = rnd(m, k1), rnd(m, k2) if k2 else None
+    g1, g2 = rnd(m, n1), rnd(m, n2) if n2 else None
+    ref = _wgrad_ref(a1, a2, g1, g2, k1, k2, n1, n2)
+    flop = 2 * m * (k1 + k2) * (n1 + n2)
+    ka1, ka2, kg1, kg2 = (None if t is None else t.T.contiguous().T for t in (a1, a2, g1, g2))
+    variants = {
+        "wgrad": lambda: el._launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, prec),
+        "wgrad-torch": lambda: el._wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2),
+        "wgrad-kmajor": lambda: el._launch_wgrad(ka1, ka2, kg1, kg2, k1, k2, n1, n2, prec),
+    }
+    if old is not None:
+        variants["wgrad-old"] = lambda: old._launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, prec)
+    for name, fn in variants.items():
+        err = _rel(fn().sum(0), ref)
+        yield name, bench(fn), err, flop
+    # forward GEMM [a1 | a2] @ W: W (K, N) as the fold writes it, and stored transposed
+    w = rnd(k1 + k2, n1 + n2)
+    wt = w.T.contiguous()
+    a = torch.cat([a1, a2], 1) if k2 else a1
+    yref = a.double() @ w.double()
+    layouts = {"mm": (w, (w.stride(0), w.stride(1))), "mm-wt": (wt, (wt.stride(1), wt.stride(0)))}
+    for name, (b, strides) in layouts.items():
+        def fn(b=b, strides=strides):
+            return el._launch_mm(a1, a2, b, n1, n2, k1, k2, strides, precision=prec)
+
+        y1, y2 = fn()
+        err = _rel(torch.cat([y1, y2], 1) if n2 else y1, yref)
+        yield name, bench(fn), err, flop
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rows", type=int, default=4096)
+    ap.add_argument("--old", default="", help="a baseline kernels/equi_linear.py (wgrad-old)")
+    ap.add_argument("--precision", default="tf32", choices=("tf32", "ieee"))
+    ap.add_argument("--rep-ms", type=int, default=100)
+    ap.add_argument("--out", default="")
+    ap.add_argument("--device", default="cuda",
+                    help="cuda; cpu runs the variants under TRITON_INTERPRET=1 (a smoke test, "
+                    "its times mean nothing)")  # fmt: skip
+    a = ap.parse_args(argv)
+    if a.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("gemm_layout_probe needs a CUDA device (or --device cpu)")
+    import triton
+
+    el = importlib.import_module("hpga_kernels.equi_linear")
+    old = _load_old(a.old) if a.old else None
+    dev = torch.device(a.device)
+    torch.backends.cuda.matmul.allow_tf32 = a.precision == "tf32"
+    gen = torch.Generator(device=dev).manual_seed(0)
+    rows = []
+
+    def bench(fn):
+        if dev.type != "cuda":
+            t0 = time.perf_counter()
+            fn()
+            return 1e6 * (time.perf_counter() - t0)
+        fn()
+        torch.cuda.synchronize()
+        return 1e3 * triton.testing.do_bench(fn, warmup=25, rep=a.rep_ms)  # µs
+
+    def kmajor(t):
+        return None if t is None else t.T.contiguous().T
+
+    m = a.rows
+    for tag, (dims, calls) in SHAPES.items():
+        for name, us, err, flop in _probe_shape(el, old, dims, m, dev, gen, a.precision, bench):
+            rows.append({"shape": tag, "variant": name, "us": us, "calls": calls,
+                         "tflops": flop / us / 1e6, "rel_err": err})  # fmt: skip
+            print(f"{tag:20s} {name:13s} {us:8.1f} us {flop / us / 1e6:6.1f} TFLOP/s "
+                  f"err {err:.1e}", flush=True)  # fmt: skip
+    totals = {}
+    for r in rows:
+        totals[r["variant"]] = totals.get(r["variant"], 0.0) + r["us"] * r["calls"] / 1e3
+    print("per PGATr fwd+bwd (ms, calls weighted): "
+          + ", ".join(f"{k} {v:.3f}" for k, v in totals.items()))  # fmt: skip
+    if a.out:
+        card = torch.cuda.get_device_name() if dev.type == "cuda" else "cpu"
+        doc = {"card": card, "torch": torch.__version__,
+               "triton": triton.__version__, "rows": m, "precision": a.precision,
+               "autotune": os.environ.get("HPGA_AUTOTUNE", "1"),
+               "command": "python scripts/gemm_layout_probe.py " + " ".join(argv or sys.argv[1:]),
+               "results": rows, "totals_ms": totals}  # fmt: skip
+        d = os.path.dirname(os.path.abspath(a.out))
+        os.makedirs(d, exist_ok=True)
+        with tempfile.NamedTemporaryFile("w", dir=d, delete=False, suffix=".tmp") as f:
+            json.dump(doc, f, indent=1)
+        os.replace(f.name, a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
