@@ -307,15 +307,18 @@ def unfold_partials(part: torch.Tensor, dims: FoldDims):
     return grad_views(out, dims)
 
 
-def _grad_shapes(dims: FoldDims) -> list[tuple[int, ...]]:
+# (both run in every backward of every layer: cached per shape, the eager step is host-bound)
+@functools.lru_cache(maxsize=256)
+def _grad_shapes(dims: FoldDims) -> tuple[tuple[int, ...], ...]:
     o, i, si, so = dims.out_mv, dims.in_mv, dims.in_s, dims.out_s
-    return [(o, i, 9), (o, si), (so, i), (so, si), (o,), (so,)]
+    return ((o, i, 9), (o, si), (so, i), (so, si), (o,), (so,))
 
 
-def grad_bounds(dims: FoldDims) -> list[int]:
+@functools.lru_cache(maxsize=256)
+def grad_bounds(dims: FoldDims) -> tuple[int, ...]:
     """Ends of the six gradient blocks in the flat layout
     ``[d coeffs | d w_s2mv | d w_mv2s | d w_s2s | d bias | d b_s]``."""
-    return np.cumsum([int(np.prod(s)) for s in _grad_shapes(dims)]).tolist()
+    return tuple(np.cumsum([int(np.prod(s)) for s in _grad_shapes(dims)]).tolist())
 
 
 def upstream_grads(gy, gso, like: torch.Tensor, y_shape: tuple[int, ...], out_s: int):
