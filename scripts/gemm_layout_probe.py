@@ -8,7 +8,8 @@ against a float64 reference and timed with ``triton.testing.do_bench`` (median) 
   a baseline file (``--old PATH/TO/equi_linear.py``); ``wgrad-torch``: ``HPGA_WGRAD_IMPL=torch``
   (cuBLAS); ``wgrad-kmajor``: the working tree's kernel on copies of the operands stored
   transposed (rows contiguous: what TF32 tensor cores read without a transpose; the copies are
-  not timed, so this is a ceiling, not a variant one can run as is);
+  not timed, so this is a ceiling, not a variant one can run as is); ``wgrad-transpose``: the
+  same with the transposing copies timed;
 - ``mm``: the forward GEMM with W (K, N) row-major as the fold writes it, ``mm-wt``: with W
   stored (N, K) (read through swapped strides).
 
@@ -76,6 +77,12 @@ def _probe_shape(el, old, dims, m, dev, gen, prec, bench):
         "wgrad-torch": lambda: el._wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2),
         "wgrad-kmajor": lambda: el._launch_wgrad(ka1, ka2, kg1, kg2, k1, k2, n1, n2, prec),
     }
+
+    def transposed():
+        t = [None if x is None else x.T.contiguous().T for x in (a1, a2, g1, g2)]
+        return el._launch_wgrad(t[0], t[1], t[2], t[3], k1, k2, n1, n2, prec)
+
+    variants["wgrad-transpose"] = transposed
     if old is not None:
         variants["wgrad-old"] = lambda: old._launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, prec)
     for name, fn in variants.items():
@@ -135,7 +142,7 @@ def main(argv=None) -> int:
         for name, us, err, flop in _probe_shape(el, old, dims, m, dev, gen, a.precision, bench):
             rows.append({"shape": tag, "variant": name, "us": us, "calls": calls,
                          "tflops": flop / us / 1e6, "rel_err": err})  # fmt: skip
-            print(f"{tag:20s} {name:13s} {us:8.1f} us {flop / us / 1e6:6.1f} TFLOP/s "
+            print(f"{tag:20s} {name:15s} {us:8.1f} us {flop / us / 1e6:6.1f} TFLOP/s "
                   f"err {err:.1e}", flush=True)  # fmt: skip
     totals = {}
     for r in rows:
