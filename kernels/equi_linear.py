@@ -212,6 +212,19 @@ def _mm_kernel(
 
 
 @triton.jit
+def _tile_source(t, tiles1, p1, p2, s1_row, s1_col, s2_row, s2_col, n1, n2):
+    """(base pointer, row stride, column stride, offset in the result, extent, tile index within
+    the source) of tile ``t`` along a dimension whose first ``tiles1`` tiles cover source 1
+    (``n1`` columns) and the rest source 2 (``n2`` columns). The integers are chosen
+    arithmetically, not by tl.where: Triton's alignment analysis drops the divisibility by 16
+    of a selected integer, and the loads along it fall back to 4-byte copies."""
+    sec = t >= tiles1
+    i = sec.to(tl.int32)
+    return (tl.where(sec, p2, p1), s1_row + i * (s2_row - s1_row), s1_col + i * (s2_col - s1_col),
+            i * n1, n1 + i * (n2 - n1), t - i * tiles1)  # fmt: skip
+
+
+@triton.jit
 def _wgrad_kernel(
     a1_ptr, a2_ptr, g1_ptr, g2_ptr, part_ptr,
     M, K1, K2, N1, N2, CHUNK, M_BUCKET,
@@ -247,26 +260,14 @@ def _wgrad_kernel(
     # the program's source of each operand, its offset in the result and its valid extent
     a_ptr, s_am, s_ak, k_off, k_lim, lk0 = a1_ptr, stride_a1m, stride_a1k, 0, K1, pid_k
     if HAS_A2:
-        sec = pid_k >= tk1
-        # (integers chosen arithmetically, not by tl.where: Triton's alignment analysis drops
-        # the divisibility by 16 of a selected integer, and the loads fall back to 4-byte copies)
-        sec_i = sec.to(tl.int32)
-        a_ptr = tl.where(sec, a2_ptr, a1_ptr)
-        s_am = stride_a1m + sec_i * (stride_a2m - stride_a1m)
-        s_ak = stride_a1k + sec_i * (stride_a2k - stride_a1k)
-        k_off = sec_i * K1
-        k_lim = K1 + sec_i * (K2 - K1)
-        lk0 = pid_k - sec_i * tk1
+        a_ptr, s_am, s_ak, k_off, k_lim, lk0 = _tile_source(
+            pid_k, tk1, a1_ptr, a2_ptr, stride_a1m, stride_a1k, stride_a2m, stride_a2k, K1, K2
+        )
     g_ptr, s_gm, s_gn, n_off, n_lim, ln0 = g1_ptr, stride_g1m, stride_g1n, 0, N1, pid_n
     if HAS_G2:
-        sec_g = pid_n >= tn1
-        sec_gi = sec_g.to(tl.int32)
-        g_ptr = tl.where(sec_g, g2_ptr, g1_ptr)
-        s_gm = stride_g1m + sec_gi * (stride_g2m - stride_g1m)
-        s_gn = stride_g1n + sec_gi * (stride_g2n - stride_g1n)
-        n_off = sec_gi * N1
-        n_lim = N1 + sec_gi * (N2 - N1)
-        ln0 = pid_n - sec_gi * tn1
+        g_ptr, s_gm, s_gn, n_off, n_lim, ln0 = _tile_source(
+            pid_n, tn1, g1_ptr, g2_ptr, stride_g1m, stride_g1n, stride_g2m, stride_g2n, N1, N2
+        )
     lk = lk0 * BLOCK_K + tl.arange(0, BLOCK_K)
     ln = ln0 * BLOCK_N + tl.arange(0, BLOCK_N)
     rr = tl.arange(0, BLOCK_M)
