@@ -8,8 +8,12 @@ backward at 64-token tiles 23x slower than its forward on an H100 (see profiling
     python scripts/ptxas_report.py attention --tile 64 64 --prec ieee,tf32
     python scripts/ptxas_report.py bilinear
     python scripts/ptxas_report.py blade         # the blade-batched equi-linear kernels
+    python scripts/ptxas_report.py equi-linear --prec tf32   # folded GEMM and weight gradient
 
-Each line: kernel, constexprs, num_warps, regs, spill stores / loads (bytes), stack, shared.
+Each line: kernel, constexprs, num_warps, regs, spill stores / loads (bytes), stack, shared, the
+widths of the asynchronous global-to-shared copies (4 B: one element per copy, e.g. a transposing
+copy) and the most ``wgmma`` groups a wait leaves in flight (0: every dot waits for itself).
+Pointers and sizes carry the runtime's divisible-by-16 hints (``--no-divisibility`` drops them).
 Run with the interpreter off (``TRITON_INTERPRET`` unset); needs no CUDA device.
 """
 
@@ -28,6 +32,11 @@ from triton.backends.compiler import GPUTarget
 from triton.compiler import ASTSource
 
 _REGS = re.compile(r"Used (\d+) registers")
+_CP_ASYNC = re.compile(
+    r"cp\.async\.c[ag]\.shared\.global[^\[]*\[[^\]]+\], \[[^\]]+\], (0x[0-9a-f]+)"
+)
+# (the loop's waits keep some groups in flight; the one before the epilogue drains to 0)
+_WGMMA_WAIT = re.compile(r"warp_group_dot_wait .*pendings = (\d+)")
 _FRAME = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads")
 
 
@@ -48,11 +57,16 @@ def _ptxas() -> str:
 
 
 def report(kernel, constexprs: dict, pointers: set[str], floats: set[str], num_warps: int,
-           num_stages: int = 1, arch: int = 90, types: dict | None = None) -> dict:  # fmt: skip
-    """Compile ``kernel`` (JIT or autotuned) for ``sm_<arch>`` and return ptxas' resource use.
+           num_stages: int = 1, arch: int = 90, types: dict | None = None,
+           divisible: bool = False) -> dict:  # fmt: skip
+    """Compile ``kernel`` (JIT or autotuned) for ``sm_<arch>`` and return ptxas' resource use,
+    plus what the pipeliner made of the loads: the byte widths of the asynchronous copies and the
+    most ``wgmma`` groups a wait leaves in flight (0: each dot waits for itself).
 
     Arguments not in ``constexprs`` are fp32 pointers (``pointers``), fp32 scalars (``floats``)
     or int32; ``types`` overrides single arguments (e.g. ``{"tab_ptr": "*i32"}``).
+    ``divisible`` marks every non-constexpr pointer and integer divisible by 16, as the runtime
+    does for aligned tensors and sizes: without it no load is vectorised.
     """
     fn = _jit(kernel)
     unknown = set(constexprs) - set(fn.arg_names)
@@ -70,7 +84,11 @@ def report(kernel, constexprs: dict, pointers: set[str], floats: set[str], num_w
             sig[n] = "i32"
         sig[n] = (types or {}).get(n, sig[n])
     consts = {(fn.arg_names.index(k),): v for k, v in constexprs.items()}
-    src = ASTSource(fn, signature=sig, constexprs=consts)
+    attrs = None
+    if divisible:
+        attrs = {(i,): [["tt.divisibility", 16]] for i, n in enumerate(fn.arg_names)
+                 if sig[n] != "constexpr" and n not in floats}  # fmt: skip
+    src = ASTSource(fn, signature=sig, constexprs=consts, attrs=attrs)
     k = triton.compile(
         src,
         target=GPUTarget("cuda", arch, 32),
@@ -90,8 +108,11 @@ def report(kernel, constexprs: dict, pointers: set[str], floats: set[str], num_w
         raise RuntimeError(f"ptxas gave no resource lines:\n{text[-600:]}")
     regs = int(m.group(1))
     stack, st, ld = map(int, f.groups())
+    copies = sorted({int(w, 16) for w in _CP_ASYNC.findall(k.asm["ptx"])})
+    waits = [int(w) for w in _WGMMA_WAIT.findall(k.asm["ttgir"])]
     return {"regs": regs, "stack": stack, "spill_st": st, "spill_ld": ld,
-            "shared": k.metadata.shared}  # fmt: skip
+            "shared": k.metadata.shared, "async_copy_bytes": copies,
+            "wgmma_pending": max(waits) if waits else None}  # fmt: skip
 
 
 def _attention(a) -> list[tuple]:
@@ -149,9 +170,34 @@ def _blade(a) -> list[tuple]:
     return cases
 
 
+def _equi_linear(a) -> list[tuple]:
+    el = importlib.import_module("hpga_kernels.equi_linear")
+    wg_ptrs = set("a1_ptr a2_ptr g1_ptr g2_ptr part_ptr".split())
+    mm_ptrs = set("a1_ptr a2_ptr b_ptr c1_ptr c2_ptr bias1_ptr bias2_ptr r1_ptr r2_ptr".split())
+    cases = []
+    for prec in a.prec.split(","):
+        for cfg in el._WG_CONFIGS:
+            # row-major activations and output gradients, as the backward passes them (the
+            # runtime specialises the unit strides)
+            c = dict(HAS_A2=True, HAS_G2=True, PRECISION=prec, DOT_F32=False, stride_a1k=1,
+                     stride_a2k=1, stride_g1n=1, stride_g2n=1, **cfg.kwargs)  # fmt: skip
+            cases.append(("wgrad", el._wgrad_kernel, c, wg_ptrs, set(), cfg.num_warps,
+                          cfg.num_stages))  # fmt: skip
+        for cfg in el._MM_CONFIGS:
+            base = dict(HAS_A2=True, HAS_C2=True, HAS_BIAS1=True, BIAS1_EVERY=16, HAS_BIAS2=True,
+                        HAS_R1=False, HAS_R2=False, PRECISION=prec, DOT_F32=False,
+                        stride_a1k=1, stride_a2k=1, stride_c1n=1, stride_c2n=1,
+                        **cfg.kwargs)  # fmt: skip
+            # forward: W (K, N) row-major as folded; input gradient: W read transposed
+            for name, unit in (("mm-fwd", "stride_bn"), ("mm-dgrad", "stride_bk")):
+                cases.append((name, el._mm_kernel, {**base, unit: 1}, mm_ptrs, set(),
+                              cfg.num_warps, cfg.num_stages))  # fmt: skip
+    return cases
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("kernel", choices=("attention", "bilinear", "blade"))
+    ap.add_argument("kernel", choices=("attention", "bilinear", "blade", "equi-linear"))
     ap.add_argument("--tile", type=int, nargs=2, default=(64, 64), metavar=("ROWS", "KEYS"),
                     help="attention BLOCK_R BLOCK_M (64 64: the P-GATr denoiser)")  # fmt: skip
     ap.add_argument("--prec", default="ieee,tf32", help="fp32 dot precisions, comma-separated")
@@ -160,17 +206,24 @@ def main(argv=None) -> int:
     ap.add_argument("--multi-kv", action="store_true",
                     help="attention: the path with several key blocks (SINGLE_KV=False)")
     ap.add_argument("--arch", type=int, default=90)
+    ap.add_argument("--no-divisibility", action="store_true",
+                    help="compile without the runtime's divisible-by-16 hints (no vector loads)")
     a = ap.parse_args(argv)
     if os.environ.get("TRITON_INTERPRET") == "1":
         raise SystemExit("unset TRITON_INTERPRET: this compiles for a GPU target")
-    cases = {"attention": _attention, "bilinear": _bilinear, "blade": _blade}[a.kernel](a)
+    cases = {"attention": _attention, "bilinear": _bilinear, "blade": _blade,
+             "equi-linear": _equi_linear}[a.kernel](a)  # fmt: skip
     for name, k, c, ptrs, floats, warps, stages, *types in cases:
-        r = report(k, c, ptrs, floats, warps, stages, a.arch, *types)
+        r = report(k, c, ptrs, floats, warps, stages, a.arch, *types,
+                   divisible=not a.no_divisibility)  # fmt: skip
         shown = {key: v for key, v in c.items() if key.startswith("BLOCK") or key == "DOT_PREC"}
         shown.update({key: v for key, v in c.items() if key == "PRECISION"})
         print(f"{name:15s} {shown} warps={warps} regs={r['regs']} "
               f"spill={r['spill_st']}/{r['spill_ld']} B stack={r['stack']} B "
-              f"shared={r['shared']} B", flush=True)  # fmt: skip
+              f"shared={r['shared']} B "
+              f"async_copy={','.join(map(str, r['async_copy_bytes'])) or '-'} B "
+              f"wgmma_pending={'-' if r['wgmma_pending'] is None else r['wgmma_pending']}",
+              flush=True)  # fmt: skip
     return 0
 
 

@@ -96,6 +96,31 @@ def test_kernels_compile_for_sm90(args):
     assert len(lines) == want, res.stdout
 
 
+def test_wgrad_kernel_pipelines_for_sm90():
+    """The equi-linear weight gradient compiled for sm_90 keeps a ``wgmma`` in flight and fits
+    in shared memory at every autotune config. Its earlier form (two masked loads summed per
+    operand) waited for every dot (pending 0) and needed up to 295 KB; that made it 44 % of the
+    PGATr step on an H100."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_DEFAULT_FP_FUSION"] = "1"
+    res = subprocess.run(
+        ["python", str(ROOT / "scripts" / "ptxas_report.py"), "equi-linear", "--prec", "tf32"],
+        capture_output=True, text=True, env=env, cwd=ROOT, timeout=900,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    el = importlib.import_module("hpga_kernels.equi_linear")
+    lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
+    wgrad = [ln for ln in lines if ln.startswith("wgrad")]
+    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 2 * len(
+        el._MM_CONFIGS
+    ), res.stdout
+    for ln in wgrad:
+        fields = dict(f.split("=", 1) for f in ln.split() if "=" in f and "{" not in f)
+        assert int(fields["wgmma_pending"]) >= 1, ln
+        assert 0 < int(fields["shared"]) <= 227 * 1024, ln
+        assert fields["async_copy"] != "-", ln
+
+
 def test_gemm_floors_counts_pgatr_gemms_and_the_rest():
     """scripts/gemm_floors.py: the folded-GEMM multiply-adds of the P-GATr layers by hook, the
     rest (here one nn.Linear) by FlopCounterMode, with the reference einsums inside P-GATr
