@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call under one deadline: train TASK NET (paper preset, triton backend for the geometric
 # networks) and return its EMA export, then run the named extra measurements while time is left.
-#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|pgatr_ab|graph_check ...]
+#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|pgatr_ab|pgatr_envs|layout_probe|graph_check ...]
 # ALSO trains more models after the first; only their small files come back (metrics, summary,
 # check_export); `scripts/gpu_call.sh fetch TASK NET final|EPOCH` returns an export afterwards.
 # carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1). Everything in $OUT but
