@@ -39,6 +39,10 @@ SHAPES = {
     "bilinear-288x1024": ((256, 32, 1024, 0), 4),
     "mlp-out-544x576": ((512, 32, 512, 64), 4),
     "mlp-in-576x288": ((512, 64, 256, 32), 4),
+    # hPGA-U's encoder input and decoder output projections (its other P-GATr GEMMs have the
+    # shapes above, at 3504 and 4096 rows); not in the PGATr total
+    "hpga_u-in-35x288": ((16, 19, 256, 32), 0),
+    "hpga_u-out-288x16": ((256, 32, 16, 0), 0),
 }
 
 
@@ -109,6 +113,7 @@ def main(argv=None) -> int:
     ap.add_argument("--old", default="", help="a baseline kernels/equi_linear.py (wgrad-old)")
     ap.add_argument("--precision", default="tf32", choices=("tf32", "ieee"))
     ap.add_argument("--rep-ms", type=int, default=100)
+    ap.add_argument("--shapes", default=",".join(SHAPES), help="comma list of shape tags")
     ap.add_argument("--out", default="")
     ap.add_argument("--device", default="cuda",
                     help="cuda; cpu runs the variants under TRITON_INTERPRET=1 (a smoke test, "
@@ -138,7 +143,12 @@ def main(argv=None) -> int:
         return None if t is None else t.T.contiguous().T
 
     m = a.rows
-    for tag, (dims, calls) in SHAPES.items():
+    tags = [t for t in a.shapes.split(",") if t]
+    unknown = [t for t in tags if t not in SHAPES]
+    if unknown:
+        raise SystemExit(f"unknown shape tags {unknown}; known: {', '.join(SHAPES)}")
+    for tag in tags:
+        dims, calls = SHAPES[tag]
         for name, us, err, flop in _probe_shape(el, old, dims, m, dev, gen, a.precision, bench):
             rows.append({"shape": tag, "variant": name, "us": us, "calls": calls,
                          "tflops": flop / us / 1e6, "rel_err": err})  # fmt: skip

@@ -1,6 +1,7 @@
 """Helpers of the diagnostic scripts under scripts/ that run without a GPU."""
 
 import importlib.util
+import json
 import math
 import os
 import pathlib
@@ -119,6 +120,26 @@ def test_wgrad_kernel_pipelines_for_sm90():
         assert int(fields["wgmma_pending"]) >= 1, ln
         assert 0 < int(fields["shared"]) <= 227 * 1024, ln
         assert fields["async_copy"] != "-", ln
+
+
+def test_gemm_layout_probe_variants_match_float64(tmp_path):
+    """scripts/gemm_layout_probe.py under the interpreter: every weight-gradient variant (among
+    them the kernel reading transposed operands through their strides, and a shape with no
+    scalar output) and both forward layouts agree with the float64 product."""
+    out = tmp_path / "probe.json"
+    res = subprocess.run(
+        ["python", str(ROOT / "scripts" / "gemm_layout_probe.py"), "--device", "cpu", "--rows",
+         "37", "--shapes", "linear-288x288,hpga_u-out-288x16", "--out", str(out)],
+        capture_output=True, text=True, env={**os.environ, "TRITON_INTERPRET": "1"}, cwd=ROOT,
+        timeout=900,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    got = {(r["shape"], r["variant"]) for r in doc["results"]}
+    variants = {"wgrad", "wgrad-torch", "wgrad-kmajor", "wgrad-transpose", "mm", "mm-wt"}
+    assert got == {(s, v) for s in ("linear-288x288", "hpga_u-out-288x16") for v in variants}
+    for r in doc["results"]:
+        assert r["rel_err"] < 1e-5, r  # NaN fails too
 
 
 def test_gemm_floors_counts_pgatr_gemms_and_the_rest():
