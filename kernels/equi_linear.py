@@ -445,10 +445,9 @@ def _wgrad_impl() -> str:
 
 def _wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2):
     """The same (1, K + 1, N) partial as the Triton kernel, from cuBLAS: one ``mm`` per block of
-    [a1 | a2]ᵀ [g1 | g2] written into its place, and the column sums. For fp32 the wgrad's
-    operands are both row-major along the reduction, which TF32 tensor cores cannot read without
-    a transpose (the Triton kernel does it through shared memory); cuBLAS has its own kernels
-    for that case. Precision follows torch's matmul setting."""
+    [a1 | a2]ᵀ [g1 | g2] written into its place, and the column sums (separate reductions:
+    on an H100 they and cuBLAS's split-K reductions cancelled its faster GEMMs, see
+    profiling/README.md, session 10). Precision follows torch's matmul setting."""
     k, n = k1 + k2, n1 + n2
     part = torch.empty((1, k + 1, n), device=a1.device, dtype=torch.float32)
     rows = [(a1, 0, k1)] + ([(a2, k1, k)] if a2 is not None and k2 > 0 else [])

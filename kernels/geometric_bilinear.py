@@ -40,6 +40,7 @@ at the hPGA-DP shape, 142 GFLOP at the large one: compute bound there unless TF3
 
 from __future__ import annotations
 
+import importlib
 import os
 
 import torch
@@ -75,7 +76,18 @@ from ._mv_rows import (
     row_configs,
     tune_bench,
 )
+from .equi_linear import (
+    _launch_mm,
+    _launch_wgrad,
+    _pick_impl,
+    _triton_precision,
+    default_precision,
+    equi_linear_mixed,
+)
 from .join import REF_COMPONENT, scale_rows
+
+# the module itself (the package's ``equi_linear`` attribute is the function of that name)
+_equi_linear = importlib.import_module(f"{__package__}.equi_linear")
 
 # ---------------------------------------------------------------------------------------------
 # Constants
@@ -360,8 +372,6 @@ def _pairs_bwd_kernel(
 
 
 def _precision(dtype: torch.dtype, device: torch.device) -> str:
-    from .equi_linear import default_precision
-
     return default_precision(dtype, device)
 
 
@@ -496,8 +506,6 @@ class FusedBilinearFunction(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g):
-        from .equi_linear import _launch_mm, _launch_wgrad, _pick_impl, _triton_precision
-
         x2, s2, w, z, r1 = ctx.saved_tensors
         need_x, need_s, need_c, need_w, need_b, need_r = ctx.needs_input_grad[:6]
         dims = ctx.dims
@@ -594,16 +602,13 @@ def geometric_bilinear(
         m *= d
     fused = FUSED if fused is None else fused
     if fused is None:
-        from .equi_linear import _AUTO_TORCH_MACS
-
         k = 16 * coeffs.shape[1] + (0 if s is None or w_s2mv is None else w_s2mv.shape[1])
-        fused = m * k * 64 * h < _AUTO_TORCH_MACS
+        # read through the module: one threshold for both ops (tests patch it there)
+        fused = m * k * 64 * h < _equi_linear._AUTO_TORCH_MACS
     r1, rdiv = scale_groups(reference, lead)
     if s is None:
         w_s2mv = None
     if not fused:
-        from .equi_linear import equi_linear_mixed
-
         z, _ = equi_linear_mixed(x, s, coeffs, bias, w_s2mv, impl=UNFUSED_GEMM_IMPL)
         out = PairsFunction.apply(z.reshape(m, 64 * h), r1, h, rdiv)
         return out.view(*lead, 2 * h, 16)
