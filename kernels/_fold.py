@@ -95,6 +95,9 @@ class Folded(NamedTuple):
     weight: torch.Tensor  # (K, N)
     bias: torch.Tensor | None  # (N,) or None
     dims: FoldDims
+    # Wᵀ stored (N, K) row-major, when asked for (``with_t``): a TF32 GEMM reading W as its B
+    # operand wants the reduction dimension contiguous, which W (K, N) gives only to x @ Wᵀ
+    weight_t: torch.Tensor | None = None
 
 
 @functools.lru_cache(maxsize=16)
@@ -141,13 +144,14 @@ def _sparse_tables(device: torch.device):
 
 @triton.jit
 def _fold_kernel(
-    c_ptr, s2mv_ptr, mv2s_ptr, s2s_ptr, aidx_ptr, aval_ptr, w_ptr,
+    c_ptr, s2mv_ptr, mv2s_ptr, s2s_ptr, aidx_ptr, aval_ptr, w_ptr, wt_ptr,
     K1, K, N1, N,
     sc_o, sc_i, sc_a, s1_o, s1_j, s2_t, s2_i, s3_t, s3_j,
     HAS_S2MV: tl.constexpr, HAS_MV2S: tl.constexpr, HAS_S2S: tl.constexpr,
-    BLOCK_K: tl.constexpr, BLOCK_N: tl.constexpr,
+    WITH_T: tl.constexpr, BLOCK_K: tl.constexpr, BLOCK_N: tl.constexpr,
 ):
-    """W tile (BLOCK_K, BLOCK_N) from the weights: each element has at most one source."""
+    """W tile (BLOCK_K, BLOCK_N) from the weights: each element has at most one source. With
+    WITH_T the tile is also stored transposed into Wᵀ (N, K) row-major."""
     rk = tl.program_id(0) * BLOCK_K + tl.arange(0, BLOCK_K)
     rn = tl.program_id(1) * BLOCK_N + tl.arange(0, BLOCK_N)
     kk = rk[:, None]
@@ -172,8 +176,10 @@ def _fold_kernel(
         msk = (kk >= K1) & (kk < K) & (nn >= N1) & (nn < N)
         val += tl.load(s2s_ptr + (nn - N1) * s3_t + (kk - K1) * s3_j, mask=msk,
                        other=0.0).to(tl.float32)
-    tl.store(w_ptr + kk.to(tl.int64) * N + nn, val.to(w_ptr.dtype.element_ty),
-             mask=(kk < K) & (nn < N))
+    inside = (kk < K) & (nn < N)
+    tl.store(w_ptr + kk.to(tl.int64) * N + nn, val.to(w_ptr.dtype.element_ty), mask=inside)
+    if WITH_T:
+        tl.store(wt_ptr + nn.to(tl.int64) * K + kk, val.to(wt_ptr.dtype.element_ty), mask=inside)
 
 
 @triton.jit
@@ -250,12 +256,15 @@ def _use_triton(t: torch.Tensor) -> bool:
     return impl == "triton" or (impl == "auto" and t.is_cuda)
 
 
-def _fold_triton(coeffs, w_s2mv, w_mv2s, w_s2s, dims: FoldDims, dtype: torch.dtype):
+def _fold_triton(coeffs, w_s2mv, w_mv2s, w_s2s, dims: FoldDims, dtype: torch.dtype,
+                 with_t: bool = False):
+    """W (K, N), and with ``with_t`` also Wᵀ stored (N, K) row-major (returned as a pair)."""
     aidx, aval, *_ = _sparse_tables(coeffs.device)
     k, n = dims.k, dims.n
     w = torch.empty((k, n), device=coeffs.device, dtype=dtype)
+    wt = torch.empty((n, k), device=coeffs.device, dtype=dtype) if with_t else None
     if k == 0 or n == 0:
-        return w
+        return (w, wt) if with_t else w
     dummy = coeffs
     s1 = w_s2mv if w_s2mv is not None else dummy
     s2 = w_mv2s if w_mv2s is not None else dummy
@@ -263,13 +272,13 @@ def _fold_triton(coeffs, w_s2mv, w_mv2s, w_s2s, dims: FoldDims, dtype: torch.dty
     st = lambda t: (t.stride(0), t.stride(1))  # noqa: E731
     bk, bn = 32, 64
     _fold_kernel[(triton.cdiv(k, bk), triton.cdiv(n, bn))](
-        coeffs, s1, s2, s3, aidx, aval, w,
+        coeffs, s1, s2, s3, aidx, aval, w, wt if with_t else w,
         16 * dims.in_mv, k, 16 * dims.out_mv, n,
         coeffs.stride(0), coeffs.stride(1), coeffs.stride(2), *st(s1), *st(s2), *st(s3),
         HAS_S2MV=w_s2mv is not None, HAS_MV2S=w_mv2s is not None, HAS_S2S=w_s2s is not None,
-        BLOCK_K=bk, BLOCK_N=bn, num_warps=4,
+        WITH_T=with_t, BLOCK_K=bk, BLOCK_N=bn, num_warps=4,
     )
-    return w
+    return (w, wt) if with_t else w
 
 
 def unfold_partials(part: torch.Tensor, dims: FoldDims):
@@ -387,9 +396,14 @@ def fold_dims(
     return FoldDims(in_mv, in_s, out_mv, out_s)
 
 
-def _fold_dense(coeffs, w_s2mv, w_mv2s, w_s2s, dims: FoldDims, dtype: torch.dtype):
+def _fold_dense(coeffs, w_s2mv, w_mv2s, w_s2s, dims: FoldDims, dtype: torch.dtype,
+                with_t: bool = False):
+    """W (K, N); with ``with_t`` the pair (W, Wᵀ stored (N, K) row-major)."""
     if _use_triton(coeffs):
-        return _fold_triton(coeffs, w_s2mv, w_mv2s, w_s2s, dims, dtype)
+        return _fold_triton(coeffs, w_s2mv, w_mv2s, w_s2s, dims, dtype, with_t)
+    if with_t:
+        w = _fold_dense(coeffs, w_s2mv, w_mv2s, w_s2s, dims, dtype)
+        return w, w.T.contiguous()
     acc = _acc_dtype(coeffs.dtype)
     basis = _basis(coeffs.device, acc)
     k1, n1 = 16 * dims.in_mv, 16 * dims.out_mv
@@ -559,6 +573,7 @@ def cached_fold_equi_linear_weight(
     b_s: torch.Tensor | None = None,
     dtype: torch.dtype | None = None,
     differentiable: bool = True,
+    with_t: bool = False,
 ) -> Folded:
     """`fold_equi_linear_weight` with the folded weight cached until a weight changes.
 
@@ -569,8 +584,11 @@ def cached_fold_equi_linear_weight(
 
     With ``differentiable=False`` the weight is returned without autograd history (and the bias
     is None): for kernels whose backward returns the parameter gradients themselves (through
-    `unfold_partials`), so that the cache keeps no autograd graph alive.
+    `unfold_partials`), so that the cache keeps no autograd graph alive. ``with_t`` (only with
+    ``differentiable=False``) also returns Wᵀ stored (N, K), written by the same fold launch.
     """
+    if with_t and differentiable:
+        raise ValueError("with_t=True needs differentiable=False")
     if w_mv2s is None:
         w_s2s, b_s = None, None
     weights = (coeffs, w_s2mv, w_mv2s, w_s2s)
@@ -581,8 +599,8 @@ def cached_fold_equi_linear_weight(
             return fold_equi_linear_weight(coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s, dtype)
         dims = fold_dims(coeffs, w_s2mv, w_mv2s, w_s2s)
         with torch.no_grad():
-            w = _fold_dense(coeffs, w_s2mv, w_mv2s, w_s2s, dims, dtype)
-        return Folded(w, None, dims)
+            w = _fold_dense(coeffs, w_s2mv, w_mv2s, w_s2s, dims, dtype, with_t)
+        return Folded(w[0], None, dims, w[1]) if with_t else Folded(w, None, dims)
 
     if (
         not _cache_enabled()
@@ -593,18 +611,19 @@ def cached_fold_equi_linear_weight(
     grad = differentiable and torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for t in weights
     )
-    key = (tuple(_tensor_key(t) for t in weights), dtype, coeffs.device, grad, differentiable)
+    key = (tuple(_tensor_key(t) for t in weights), dtype, coeffs.device, grad, differentiable,
+           with_t)
     with _lock:
         hit = _cache.get(key)
         if hit is not None:
-            refs, w, dims = hit
+            refs, w, wt, dims = hit
             if all((r is None and t is None) or (r is not None and r() is t)
                    for r, t in zip(refs, weights)):
                 _cache.move_to_end(key)
                 b = None
                 if differentiable:
                     b = fold_equi_linear_bias(bias, b_s, dims.out_mv, dims.out_s, dtype)
-                return Folded(w, b, dims)
+                return Folded(w, b, dims, wt)
             del _cache[key]
     folded = fresh()
     refs = tuple(None if t is None else weakref.ref(t) for t in weights)
@@ -617,7 +636,7 @@ def cached_fold_equi_linear_weight(
         ]
         for k in stale:
             del _cache[k]
-        _cache[key] = (refs, folded.weight, folded.dims)
+        _cache[key] = (refs, folded.weight, folded.weight_t, folded.dims)
         while len(_cache) > _CACHE_SIZE:
             _cache.popitem(last=False)
     return folded

@@ -443,6 +443,19 @@ def _wgrad_impl() -> str:
     return impl
 
 
+def _fold_transposed() -> bool:
+    """``HPGA_FOLD_TRANSPOSED=1``: the fold also writes Wᵀ (N, K) and the forward GEMM reads it.
+
+    TF32 ``wgmma`` wants its B operand with the reduction dimension contiguous. W (K, N), as the
+    fold writes it, gives that to the input-gradient GEMM (``gy @ Wᵀ``) but not to the forward
+    (``x @ W``), which then loads B through 4-byte transposing copies. Opt-in until measured.
+    """
+    v = os.environ.get("HPGA_FOLD_TRANSPOSED", "0")
+    if v not in ("0", "1"):
+        raise ValueError(f"HPGA_FOLD_TRANSPOSED must be 0|1, got {v!r}")
+    return v == "1"
+
+
 def _wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2):
     """The same (1, K + 1, N) partial as the Triton kernel, from cuBLAS: one ``mm`` per block of
     [a1 | a2]ᵀ [g1 | g2] written into its place, and the column sums (separate reductions:
@@ -513,12 +526,15 @@ class _FoldedGemm(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims, precision,
-                r2=None, rs2=None):  # fmt: skip
+                r2=None, rs2=None, wt=None):  # fmt: skip
         ctx.set_materialize_grads(False)
         k1, k2 = 16 * dims.in_mv, dims.in_s
         n1, n2 = 16 * dims.out_mv, dims.out_s
+        # wt: Wᵀ stored (N, K), read as B (K, N) with the reduction dimension contiguous
+        b, b_strides = (w, (w.stride(0), w.stride(1))) if wt is None else (
+            wt, (wt.stride(1), wt.stride(0)))
         y2, so = _launch_mm(
-            x2, s2, w, n1, n2, k1, k2, (w.stride(0), w.stride(1)),
+            x2, s2, b, n1, n2, k1, k2, b_strides,
             bias1=bias, bias2=b_s if n2 else None, precision=precision, res1=r2, res2=rs2,
         )
         ctx.save_for_backward(x2, s2, w)
@@ -549,7 +565,7 @@ class _FoldedGemm(torch.autograd.Function):
             part = _launch_wgrad(x2, s2, gy, gso, k1, k2, n1, n2, precision=prec)
             full = unfold_partials(part, dims)
             wgrads = cast_weight_grads(full, ctx.wdtypes, need[2:8])
-        return (gx, gs, *wgrads, None, None, None, *g_res)
+        return (gx, gs, *wgrads, None, None, None, *g_res, None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -685,9 +701,11 @@ def equi_linear_mixed(
         return mv, s_out
     # torch: autograd runs through the fold; triton: the GEMM's backward returns the parameter
     # gradients itself, so the cache holds a plain tensor.
-    w = cached_fold_equi_linear_weight(
-        coeffs, None, w_s2mv, w_mv2s, w_s2s, None, dtype=x.dtype, differentiable=impl == "torch"
-    ).weight
+    folded = cached_fold_equi_linear_weight(
+        coeffs, None, w_s2mv, w_mv2s, w_s2s, None, dtype=x.dtype, differentiable=impl == "torch",
+        with_t=impl == "triton" and _fold_transposed(),
+    )
+    w = folded.weight
     if impl == "torch":
         bvec = fold_equi_linear_bias(bias, b_s, dims.out_mv, dims.out_s, x.dtype)
         y = x2 @ w[:k1] if bvec is None else torch.addmm(bvec, x2, w[:k1])
@@ -707,7 +725,7 @@ def equi_linear_mixed(
                 rs2 = _residual_rows(residual[1], (*lead, dims.out_s), m, dims.out_s)
         y2, so = _FoldedGemm.apply(
             x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims,
-            _triton_precision(precision, x), r2, rs2,
+            _triton_precision(precision, x), r2, rs2, folded.weight_t,
         )
     mv = y2.reshape(*lead, dims.out_mv, 16)
     s_out = None if so is None else so.reshape(*lead, dims.out_s)

@@ -429,6 +429,46 @@ def test_triton_fold_matches_torch_fold(dims, dtype, monkeypatch):
     assert _rel(got, ref) < TOL[dtype]
 
 
+@pytest.mark.parametrize("dims", [(3, 5, 4, 6), (7, 2, 0, 0), (2, 3, 0, 5), (4, 1, 3, 0)], ids=str)
+@pytest.mark.parametrize("impl", ["torch", "triton"])
+def test_fold_with_transpose(dims, impl, monkeypatch):
+    """``with_t``: the same launch also writes Wᵀ stored (N, K), equal to W element by element."""
+    cin, cout, in_s, out_s = dims
+    monkeypatch.setenv("HPGA_FOLD_IMPL", impl)
+    _, _, w = _make((1,), cin, cout, in_s, out_s, torch.float32)
+    args = (w["coeffs"], w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
+    fd = _fold.fold_dims(*args)
+    ref = _fold._fold_dense(*args, fd, torch.float32)
+    got, got_t = _fold._fold_dense(*args, fd, torch.float32, with_t=True)
+    assert got_t.shape == (fd.n, fd.k) and got_t.is_contiguous()
+    assert torch.equal(got, ref) and torch.equal(got_t, ref.T)
+    folded = _fold.cached_fold_equi_linear_weight(
+        w["coeffs"], None, *args[1:], differentiable=False, with_t=True
+    )
+    assert torch.equal(folded.weight_t, ref.T)
+    with pytest.raises(ValueError, match="differentiable=False"):
+        _fold.cached_fold_equi_linear_weight(*args[:1], with_t=True)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_forward_reads_transposed_fold(shape, dtype, monkeypatch):
+    """HPGA_FOLD_TRANSPOSED=1: the forward GEMM reads Wᵀ (N, K); every output and grad against
+    the float64 reference, inside a fold-cache scope too (the cached pair is reused)."""
+    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "1")
+    _check(*shape, dtype, impl="triton")
+    with _fold.fold_cache():
+        x, s, w = _make(*shape[:5], dtype)
+        _check(*shape, dtype, impl="triton", x=x, s=s, w=w)
+        _check(*shape, dtype, impl="triton", x=x, s=s, w=w)
+
+
+def test_fold_transposed_env_checked(monkeypatch):
+    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "yes")
+    with pytest.raises(ValueError, match="'yes'"):
+        _check(*SHAPES[-1], torch.float32, impl="triton")
+
+
 # 131 splits: more than one tile of splits per program (the last one partial)
 @pytest.mark.parametrize("splits", [1, 3, 131])
 @pytest.mark.parametrize("dims", [(3, 5, 4, 6), (7, 2, 0, 0), (2, 3, 0, 5)], ids=str)
