@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call under one deadline: train TASK NET (paper preset, triton backend for the geometric
 # networks) and return its EMA export, then run the named extra measurements while time is left.
-#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|pgatr_ab|pgatr_envs|layout_probe|graph_check ...]
+#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|pgatr_ab|pgatr_envs|layout_probe|host_profile|graph_check ...]
 # ALSO trains more models after the first; only their small files come back (metrics, summary,
 # check_export); `scripts/gpu_call.sh fetch TASK NET final|EPOCH` returns an export afterwards.
 # carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1). Everything in $OUT but
@@ -18,7 +18,7 @@
 # pgatr_ab times the PGATr row of the working tree and of the baseline in .old/, pgatr_envs the
 # working tree's under each of PGATR_ENVS (e.g. "HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch"); CAP_<extra>=S
 # caps one extra's seconds; layout_probe times the PGATr row's GEMMs one by one
-# (scripts/gemm_layout_probe.py).
+# (scripts/gemm_layout_probe.py), host_profile where the eager PGATr step's host time goes.
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -136,6 +136,11 @@ extra() {
         local oldk=""; [ -f .old/kernels/equi_linear.py ] && oldk="--old .old/kernels/equi_linear.py"
         HPGA_AUTOTUNE=1 timeout "$l" python3 scripts/gemm_layout_probe.py $oldk \
             --out "$OUT/gemm-layout.json" 2>&1 | grep -v Warn | tail -40 ;;
+    host_profile)
+        # where the eager PGATr row's host time goes (scripts/host_profile.py, cProfile); the
+        # autotuner as in the PGATr benchmark row
+        HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout "$l" python3 scripts/host_profile.py \
+            --out "$OUT/host-profile.txt" 2>&1 | grep -v Warn | head -45 ;;
     graph_check)
         # --train.cuda_graph against eager on the same short run: losses alike, export consistent
         # (GCHECK_EAGER=0: the captured run only, gated on its export check)

@@ -142,6 +142,26 @@ def test_gemm_layout_probe_variants_match_float64(tmp_path):
         assert r["rel_err"] < 1e-5, r  # NaN fails too
 
 
+def test_host_profile_reports_the_eager_step(tmp_path):
+    """scripts/host_profile.py on the CPU with the Triton launches stubbed: it times the steps,
+    profiles them and writes the report atomically; bad flag combinations are refused."""
+    out = tmp_path / "host.txt"
+    cmd = ["python", str(ROOT / "scripts" / "host_profile.py"), "--device", "cpu",
+           "--stub-launches", "--batch", "2", "--tokens", "3", "--steps", "2", "--warmup", "1",
+           "--top", "5", "--out", str(out)]  # fmt: skip
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    text = out.read_text()
+    head = text.splitlines()[0]
+    assert head.startswith("eager PGATr fwd+bwd (2x3, cpu, launches stubbed): ")
+    wall = float(head.split(": ")[1].split(" ms/step wall")[0])
+    assert 0 < wall < 10_000
+    assert "own time per step by area: " in text and "hpga " in text
+    assert not (tmp_path / "host.txt.tmp").exists()
+    bad = subprocess.run(cmd[:3], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert bad.returncode == 2 and "--stub-launches" in bad.stderr
+
+
 def test_gemm_floors_counts_pgatr_gemms_and_the_rest():
     """scripts/gemm_floors.py: the folded-GEMM multiply-adds of the P-GATr layers by hook, the
     rest (here one nn.Linear) by FlopCounterMode, with the reference einsums inside P-GATr
