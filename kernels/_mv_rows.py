@@ -75,9 +75,20 @@ def needs_i64(n_rows: int, *row_strides: int) -> bool:
     return n_rows * max([16, *[abs(s) for s in row_strides]]) >= 2**31 - 1
 
 
+def cdiv(a: int, b: int) -> int:
+    """``ceil(a / b)`` for the launchers' grids. Triton's own ``triton.cdiv`` is a
+    ``ConstexprFunction`` in recent releases, ≈ 2 µs per host call; eager steps make hundreds."""
+    return -(-a // b)
+
+
+def next_pow2(n: int) -> int:
+    """Smallest power of two ≥ n (0 for n ≤ 0), as ``triton.next_power_of_2``, in plain Python."""
+    return 1 << (n - 1).bit_length() if n > 0 else 0
+
+
 def bucket(n: int) -> int:
     """Power-of-two bucket of a row count: the autotune key, so a new batch size reuses configs."""
-    return triton.next_power_of_2(max(int(n), 1))
+    return next_pow2(max(int(n), 1))
 
 
 def row_configs(blocks=(128, 256, 512, 1024), warps=(4, 8)) -> list[triton.Config]:
@@ -105,6 +116,13 @@ def dot_f32(dtype: torch.dtype) -> bool:
 
 def num_sms(device: torch.device) -> int:
     """Streaming multiprocessors of ``device`` (4 off CUDA): sizes the split-K grids."""
-    if device.type == "cuda":
-        return torch.cuda.get_device_properties(device).multi_processor_count
-    return 4
+    if device.type != "cuda":
+        return 4
+    idx = device.index if device.index is not None else torch.cuda.current_device()
+    n = _SMS.get(idx)
+    if n is None:  # (the property lookup costs microseconds; launchers ask on every call)
+        n = _SMS[idx] = torch.cuda.get_device_properties(idx).multi_processor_count
+    return n
+
+
+_SMS: dict[int, int] = {}

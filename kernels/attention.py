@@ -59,7 +59,7 @@ import triton.language as tl
 from hpga_fast.pga import tables
 from hpga_fast.pga.layers import attention_features, check_packed_qkv, split_packed_heads
 
-from ._mv_rows import tune_bench
+from ._mv_rows import cdiv, next_pow2, tune_bench
 
 __all__ = ["geometric_attention", "packed_geometric_attention"]
 
@@ -148,8 +148,8 @@ def _prune(configs, named_args, **kwargs):
     keep = [
         cfg
         for cfg in configs
-        if cfg.kwargs["BLOCK_C"] <= max(2, triton.next_power_of_2(c))
-        and cfg.kwargs["BLOCK_CV"] <= max(2, triton.next_power_of_2(cv))
+        if cfg.kwargs["BLOCK_C"] <= max(2, next_pow2(c))
+        and cfg.kwargs["BLOCK_CV"] <= max(2, next_pow2(cv))
     ]
     return keep or configs[:1]
 
@@ -683,7 +683,7 @@ def _strides3(t, ref):
 
 
 def _pad16(n):
-    return max(16, triton.next_power_of_2(max(n, 1)))
+    return max(16, next_pow2(max(n, 1)))
 
 
 def _dot_precision(dtype, device) -> str:
@@ -745,8 +745,8 @@ def _forward(q, k, v, qs, ks, vs, distance_aware, causal, out=None):
     R, br = pl["R"], pl["BLOCK_R"]
 
     def grid(meta):
-        nv = 1 if pl["SINGLE_KV"] else triton.cdiv(Cv, meta["BLOCK_CV"])
-        return (B * Hk, triton.cdiv(R, br), nv)
+        nv = 1 if pl["SINGLE_KV"] else cdiv(Cv, meta["BLOCK_CV"])
+        return (B * Hk, cdiv(R, br), nv)
 
     _attn_fwd_kernel[grid](
         q, k, v, qs if qs is not None else q, ks if ks is not None else k,
@@ -791,7 +791,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
         BLOCK_R=br, BLOCK_M=bm, S_PAD=pl["S_PAD"], SV_PAD=pl["SV_PAD"], DOT_PREC=pl["DOT_PREC"],
     )  # fmt: skip
     alt = lambda t, ref: t if t is not None else ref  # noqa: E731
-    _attn_bwd_kernel[(B * Hk, triton.cdiv(R, br))](
+    _attn_bwd_kernel[(B * Hk, cdiv(R, br))](
         q, k, v, alt(qs, q), alt(ks, k), alt(vs, v), o, alt(os_, o), do, alt(dos, do), lse,
         p_buf, ds_buf, dq, dk, dv, alt(dqs, dq), alt(dks, dk), alt(dvs, dv),
         *q.stride()[:3], *k.stride()[:3], *v.stride()[:3],
@@ -806,8 +806,8 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
         return grads
 
     def grid_kv(meta):
-        n = triton.cdiv(C, meta["BLOCK_C"]) + triton.cdiv(Cv, meta["BLOCK_CV"])
-        return (B * Hk, n + pl["HAS_S"] + pl["HAS_VS"], triton.cdiv(M, bm))
+        n = cdiv(C, meta["BLOCK_C"]) + cdiv(Cv, meta["BLOCK_CV"])
+        return (B * Hk, n + pl["HAS_S"] + pl["HAS_VS"], cdiv(M, bm))
 
     _attn_bwd_dkdv_kernel[grid_kv](
         q, k, alt(qs, q), do, alt(dos, do), p_buf, ds_buf, dk, dv, alt(dks, dk), alt(dvs, dv),
@@ -818,7 +818,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
     )  # fmt: skip
 
     def grid_q(meta):
-        return (B * Hk, triton.cdiv(C, meta["BLOCK_C"]) + pl["HAS_S"], triton.cdiv(R, br))
+        return (B * Hk, cdiv(C, meta["BLOCK_C"]) + pl["HAS_S"], cdiv(R, br))
 
     _attn_bwd_dq_kernel[grid_q](
         q, k, alt(ks, k), ds_buf, dq, alt(dqs, dq),

@@ -43,7 +43,7 @@ from ._fold import (
     upstream_grads,
     weight_dtypes,
 )
-from ._mv_rows import bucket, dot_f32, num_sms, tune_bench
+from ._mv_rows import bucket, cdiv, dot_f32, num_sms, tune_bench
 from .equi_linear_blade import equi_linear_blade
 
 # ---------------------------------------------------------------------------------------------
@@ -403,7 +403,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     s_bk, s_bn = b_row_col_strides
 
     def grid(meta):
-        return (triton.cdiv(m, meta["BLOCK_M"]) * triton.cdiv(n1 + n2, meta["BLOCK_N"]),)
+        return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
 
     args = (
         a1, a2_, b, out1, c2_,
@@ -428,12 +428,12 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
 def _split_rows(m: int, k: int, n: int, device: torch.device) -> tuple[int, int]:
     """Row chunk and number of splits for the weight gradient: enough programs to fill the GPU
     (≈ 4 waves of 64×64 tiles), chunks of whole 128-row blocks, partial buffer ≤ 256 MiB."""
-    tiles = triton.cdiv(k, 64) * triton.cdiv(n, 64)
-    target = max(1, triton.cdiv(4 * num_sms(device), tiles))
+    tiles = cdiv(k, 64) * cdiv(n, 64)
+    target = max(1, cdiv(4 * num_sms(device), tiles))
     max_split_mem = max(1, (256 << 20) // (4 * k * n))
-    split = max(1, min(target, triton.cdiv(m, _WG_ROW_ALIGN), max_split_mem))
-    chunk = triton.cdiv(triton.cdiv(m, split), _WG_ROW_ALIGN) * _WG_ROW_ALIGN
-    return chunk, triton.cdiv(m, chunk)
+    split = max(1, min(target, cdiv(m, _WG_ROW_ALIGN), max_split_mem))
+    chunk = cdiv(cdiv(m, split), _WG_ROW_ALIGN) * _WG_ROW_ALIGN
+    return chunk, cdiv(m, chunk)
 
 
 def _wgrad_impl() -> str:
@@ -493,8 +493,8 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     def grid(meta):
         # tiles over each source separately (see _wgrad_kernel)
         bk, bn = meta["BLOCK_K"], meta["BLOCK_N"]
-        tk = triton.cdiv(k1, bk) + (triton.cdiv(k2, bk) if has_a2 else 0)
-        tn = triton.cdiv(n1, bn) + (triton.cdiv(n2, bn) if has_g2 else 0)
+        tk = cdiv(k1, bk) + (cdiv(k2, bk) if has_a2 else 0)
+        tn = cdiv(n1, bn) + (cdiv(n2, bn) if has_g2 else 0)
         return (tk * tn, split)
 
     args = (

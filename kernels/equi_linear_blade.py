@@ -44,7 +44,7 @@ from ._fold import (
     upstream_grads,
     weight_dtypes,
 )
-from ._mv_rows import bucket, dot_f32, num_sms, tune_bench
+from ._mv_rows import bucket, cdiv, dot_f32, next_pow2, num_sms, tune_bench
 
 # ---------------------------------------------------------------------------------------------
 # Constants: per-blade tables derived from the basis
@@ -146,7 +146,7 @@ def _prune(configs, named_args, **kwargs):
         "BLOCK_N": max(named_args["C_OUT"], named_args["S_OUT"], 1),
         "BLOCK_K": max(named_args["C_IN"], named_args["S_IN"], 1),
     }
-    lim = {k: max(16, triton.next_power_of_2(v)) for k, v in lim.items()}
+    lim = {k: max(16, next_pow2(v)) for k, v in lim.items()}
     kept = [c for c in configs if all(c.kwargs[k] <= v for k, v in lim.items())]
     return kept or configs[:1]
 
@@ -442,7 +442,7 @@ def _prepare(coeffs: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     n = w.numel()
     if n:
         block = 1024
-        _prep_kernel[(triton.cdiv(n, block),)](
+        _prep_kernel[(cdiv(n, block),)](
             coeffs, wmap, scale, w, n, *coeffs.stride(), out_c * in_c, in_c,
             BLOCK=block, num_warps=4,
         )
@@ -473,7 +473,7 @@ def _launch_mm(a, a_s, w, w_strides, wsm, sm_strides, wms, ms_strides, wss, ss_s
     dummy = a
 
     def grid(meta):
-        return (triton.cdiv(m, meta["BLOCK_M"]), triton.cdiv(max(c_out, s_out), meta["BLOCK_N"]))
+        return (cdiv(m, meta["BLOCK_M"]), cdiv(max(c_out, s_out), meta["BLOCK_N"]))
 
     _blade_mm_kernel[grid](
         a, a_s if a_s is not None else dummy, w, wsm if wsm is not None else dummy,
@@ -498,11 +498,11 @@ def _launch_wgrad(x, s, gy, gs, dims, precision):
     bounds = grad_bounds(dims)
     dev = x.device
     # enough programs to fill the GPU: ≈ 4 waves over the 4 weight kinds' 16 × 16 tiles
-    tiles = 4 * triton.cdiv(max(o, so, 1), 16) * triton.cdiv(max(i, si, 1), 16)
-    split = max(1, min(triton.cdiv(4 * num_sms(dev), tiles), triton.cdiv(m, 256),
+    tiles = 4 * cdiv(max(o, so, 1), 16) * cdiv(max(i, si, 1), 16)
+    split = max(1, min(cdiv(4 * num_sms(dev), tiles), cdiv(m, 256),
                        (256 << 20) // max(4 * bounds[-1], 1)))  # fmt: skip
-    chunk = triton.cdiv(max(m, 1), split)
-    split = triton.cdiv(max(m, 1), chunk)
+    chunk = cdiv(max(m, 1), split)
+    split = cdiv(max(m, 1), chunk)
     part = torch.zeros((split, max(bounds[-1], 1)), device=dev, dtype=torch.float32)
     if m and bounds[-1]:
         scale, wmap, fwd, _ = _tables(dev)
@@ -511,8 +511,8 @@ def _launch_wgrad(x, s, gy, gs, dims, precision):
         s_ = s if s is not None and si > 0 else x[:, :, 0]
 
         def grid(meta):
-            return (triton.cdiv(max(o, so, 1), meta["BLOCK_N"])
-                    * triton.cdiv(max(i, si, 1), meta["BLOCK_K"]), 4, split)  # fmt: skip
+            return (cdiv(max(o, so, 1), meta["BLOCK_N"])
+                    * cdiv(max(i, si, 1), meta["BLOCK_K"]), 4, split)  # fmt: skip
 
         _blade_wgrad_kernel[grid](
             x, s_ if s_ is not None else dummy, gy, gs_, part, fwd, wmap, scale,

@@ -24,6 +24,8 @@ import triton.language as tl
 
 from hpga_fast.pga.layers import _GELU_C
 
+from ._mv_rows import cdiv
+
 # ---------------------------------------------------------------------------------------------
 # Constants
 # ---------------------------------------------------------------------------------------------
@@ -172,8 +174,8 @@ def _launch_fwd(x2, s1):
     ns = 0 if s1 is None else s1.numel()
     y = _empty((r, 16), x2)
     so = None if s1 is None else _empty((ns,), s1)
-    nbx = triton.cdiv(r, _BLOCK_R)
-    nbs = triton.cdiv(ns, _BLOCK_S)
+    nbx = cdiv(r, _BLOCK_R)
+    nbs = cdiv(ns, _BLOCK_S)
     if nbx + nbs == 0:
         return y, so
     _gelu_fwd_kernel[(nbx + nbs,)](
@@ -204,8 +206,8 @@ def _launch_bwd(x2, dy, s1, dso, need_x, need_s):
     ns = s1.numel() if has_s else 0
     dx = _empty((r, 16), x2) if has_dy else None
     ds = _empty((ns,), s1) if has_s else None
-    nbx = triton.cdiv(r, _BLOCK_R) if has_dy else 0
-    nbs = triton.cdiv(ns, _BLOCK_S)
+    nbx = cdiv(r, _BLOCK_R) if has_dy else 0
+    nbs = cdiv(ns, _BLOCK_S)
     if nbx + nbs == 0:
         return dx, ds
     if has_s:

@@ -70,6 +70,7 @@ from ._mv_rows import (
     INTERPRET,
     SINGLE_CONFIG,
     bucket,
+    cdiv,
     dot_f32,
     empty,
     needs_i64,
@@ -393,7 +394,7 @@ def fused_forward(
     i64 = needs_i64(m, x2.stride(0), 64 * h, r1.stride(0))
 
     def grid(meta):
-        return (triton.cdiv(m, meta["BLOCK_M"]), triton.cdiv(2 * h, meta["BLOCK_C"]))
+        return (cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"]))
 
     _fused_fwd_kernel[grid](
         x2, x2 if s2 is None else s2, w, w if bias is None else bias, r1, out,
@@ -415,7 +416,7 @@ def pairs_forward(z2, r1, h: int, tile: bool | None = None, rdiv: int = 1):
     tile = LOAD_TILE if tile is None else tile
 
     def grid(meta):
-        return (triton.cdiv(m, meta["BLOCK"]), 2 * h)
+        return (cdiv(m, meta["BLOCK"]), 2 * h)
 
     _pairs_fwd_kernel[grid](
         z2, r1, out, m, bucket(m), h, z2.stride(0), r1.stride(0), rdiv,
@@ -434,7 +435,7 @@ def pairs_backward(z2, r1, g2, h: int, need_r: bool, tile: bool | None = None, r
     tile = LOAD_TILE if tile is None else tile
 
     def grid(meta):
-        return (triton.cdiv(m, meta["BLOCK"]), 2 * h)
+        return (cdiv(m, meta["BLOCK"]), 2 * h)
 
     _pairs_bwd_kernel[grid](
         z2, r1, g2, gz, gz if gr is None else gr, m, bucket(m), h,

@@ -34,6 +34,7 @@ from ._bilinear_generated import (
 from ._mv_rows import (
     as_rows,
     bucket,
+    cdiv,
     check_mv,
     empty,
     float_dtype,
@@ -171,7 +172,7 @@ def _bilinear_bwd_kernel(
 
 
 def _grid(meta, n_rows):
-    return (triton.cdiv(n_rows, meta["BLOCK"]),)
+    return (cdiv(n_rows, meta["BLOCK"]),)
 
 
 def bilinear_forward(x2: torch.Tensor, y2: torch.Tensor, kind: int, tile: bool | None = None):

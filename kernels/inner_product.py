@@ -18,6 +18,7 @@ from hpga_fast.pga import tables
 from ._mv_rows import (
     as_rows,
     bucket,
+    cdiv,
     check_mv,
     empty,
     float_dtype,
@@ -98,7 +99,7 @@ def _inner_bwd_kernel(
 
 
 def _grid(meta, n_rows):
-    return (triton.cdiv(n_rows, meta["BLOCK"]),)
+    return (cdiv(n_rows, meta["BLOCK"]),)
 
 
 def inner_forward(x2: torch.Tensor, y2: torch.Tensor) -> torch.Tensor:

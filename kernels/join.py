@@ -25,6 +25,7 @@ from ._bilinear_generated import join_bwd_x, join_bwd_y, join_fwd, load16, store
 from ._mv_rows import (
     as_rows,
     bucket,
+    cdiv,
     check_mv,
     empty,
     float_dtype,
@@ -151,7 +152,7 @@ def _join_bwd_kernel(
 
 
 def _grid(meta, n_rows):
-    return (triton.cdiv(n_rows, meta["BLOCK"]),)
+    return (cdiv(n_rows, meta["BLOCK"]),)
 
 
 def scale_rows(reference: torch.Tensor, batch: torch.Size) -> torch.Tensor:

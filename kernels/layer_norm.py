@@ -27,6 +27,8 @@ import triton.language as tl
 from hpga_fast.pga import tables
 from hpga_fast.pga.layers import NORM_EPS
 
+from ._mv_rows import cdiv, next_pow2
+
 # ---------------------------------------------------------------------------------------------
 # Constants
 # ---------------------------------------------------------------------------------------------
@@ -184,8 +186,8 @@ def _rows_2d(t: torch.Tensor, m: int, n: int) -> torch.Tensor:
 
 
 def _tiles(ck: int, s: int):
-    block_ck = triton.next_power_of_2(max(ck, 1))
-    block_s = triton.next_power_of_2(max(s, 1))
+    block_ck = next_pow2(max(ck, 1))
+    block_s = next_pow2(max(s, 1))
     width = max(block_ck, block_s)
     # ~4K fp32 values per program: enough bytes in flight per SM, few registers per thread.
     block_m = max(1, min(64, 4096 // width))
@@ -203,7 +205,7 @@ def _launch_fwd(x2, s2, c, eps):
     bm, bck, bs, nw = _tiles(ck, ns)
     s_ = s2 if s2 is not None else x2
     so_ = so if so is not None else y
-    _ln_fwd_kernel[(triton.cdiv(m, bm),)](
+    _ln_fwd_kernel[(cdiv(m, bm),)](
         x2, y, s_, so_, m, ck, ns,
         x2.stride(0), y.stride(0), s_.stride(0), so_.stride(0),
         1.0 / c, eps, _SCALAR_LN_EPS,
@@ -248,7 +250,7 @@ def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s, add_x=None, add_s=None,
     ax_ = add_x if add_x is not None else x2
     as_ = add_s if add_s is not None else x2
     gr_ = gref if gref is not None else x2
-    _ln_bwd_kernel[(triton.cdiv(m, bm),)](
+    _ln_bwd_kernel[(cdiv(m, bm),)](
         x2, dy_, dx_, s_, dso_, ds_, ax_, as_, gr_, m, ck, ns, n_items,
         x2.stride(0), dy_.stride(0), dy_.stride(1), dx_.stride(0),
         s_.stride(0), dso_.stride(0), dso_.stride(1), ds_.stride(0),

@@ -42,3 +42,17 @@ def test_short_benchmark_and_bucketed_rows(name, tuner):
     # (In attention R and M are one sequence's query and key lengths; the batch is in the grid.)
     forbidden = {"N", "n_rows", "CHUNK"} | (set() if name.startswith("attention.") else {"M"})
     assert not forbidden & set(tuner.keys), (name, tuner.keys)
+
+
+def test_host_grid_helpers_match_triton():
+    """The launchers' plain-Python ``cdiv`` / ``next_pow2`` give triton's results (they replace
+    ``triton.cdiv`` / ``triton.next_power_of_2``, which cost microseconds per host call)."""
+    import triton
+
+    from hpga_kernels._mv_rows import bucket, cdiv, next_pow2
+
+    for a in [0, 1, 2, 3, 15, 16, 17, 127, 128, 129, 4095, 4096, 4097, 65537]:
+        assert next_pow2(a) == triton.next_power_of_2(a), a
+        assert bucket(a) == triton.next_power_of_2(max(a, 1)), a
+        for b in [1, 2, 3, 16, 31, 64, 128, 257]:
+            assert cdiv(a, b) == triton.cdiv(a, b) == -(-a // b), (a, b)
