@@ -78,6 +78,7 @@ from ._mv_rows import (
     tune_bench,
 )
 from .equi_linear import (
+    _fold_transposed,
     _launch_mm,
     _launch_wgrad,
     _pick_impl,
@@ -145,7 +146,7 @@ _PAIR_CONFIGS = row_configs(blocks=(64, 128, 256, 512))
 @triton.jit
 def _fused_fwd_kernel(
     x_ptr, s_ptr, w_ptr, b_ptr, r_ptr, o_ptr, z_ptr,
-    M, M_BUCKET, K1, K2, H, sxm, ssm, swk, sr, RDIV,
+    M, M_BUCKET, K1, K2, H, sxm, ssm, swk, swn, sr, RDIV,
     HAS_S: tl.constexpr, HAS_BIAS: tl.constexpr, SAVE_Z: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr, I64: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
@@ -177,7 +178,7 @@ def _fused_fwd_kernel(
             mask=rmask[:, None] & kmask[None, :], other=0.0,
         )  # fmt: skip
         b = tl.load(
-            w_ptr + kk[:, None] * swk + ncol[None, :],
+            w_ptr + kk[:, None] * swk + ncol[None, :] * swn,
             mask=kmask[:, None] & cmask[None, :], other=0.0,
         )  # fmt: skip
         if DOT_F32:
@@ -193,7 +194,7 @@ def _fused_fwd_kernel(
                 mask=rmask[:, None] & kmask[None, :], other=0.0,
             )  # fmt: skip
             b = tl.load(
-                w_ptr + (K1 + kk)[:, None] * swk + ncol[None, :],
+                w_ptr + (K1 + kk)[:, None] * swk + ncol[None, :] * swn,
                 mask=kmask[:, None] & cmask[None, :], other=0.0,
             )  # fmt: skip
             if DOT_F32:
@@ -388,7 +389,9 @@ def fused_forward(
     z = empty((m, 64 * h), x2.device, x2.dtype) if save_z else None
     if m == 0:
         return out, z
-    if w.stride(1) != 1:
+    # W (K, N) through its strides: row-major as folded, or Wᵀ (N, K) storage read transposed
+    # (the reduction dimension contiguous, which TF32 wgmma wants; HPGA_FOLD_TRANSPOSED=1)
+    if w.stride(0) != 1 and w.stride(1) != 1:
         w = w.contiguous()
     precision = precision or _precision(x2.dtype, x2.device)
     i64 = needs_i64(m, x2.stride(0), 64 * h, r1.stride(0))
@@ -400,7 +403,7 @@ def fused_forward(
         x2, x2 if s2 is None else s2, w, w if bias is None else bias, r1, out,
         out if z is None else z,
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
-        w.stride(0), r1.stride(0), rdiv,
+        w.stride(0), w.stride(1), r1.stride(0), rdiv,
         HAS_S=s2 is not None, HAS_BIAS=bias is not None, SAVE_Z=save_z,
         PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
@@ -495,11 +498,13 @@ class FusedBilinearFunction(torch.autograd.Function):
     (x2 (M, 16·in), s2 (M, in_s) | None, coeffs, w_s2mv, bias, r1, W, h, dims) -> out."""
 
     @staticmethod
-    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, h: int, dims, rdiv: int = 1):
+    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, h: int, dims, rdiv: int = 1, wt=None):
         # forward runs under no_grad: ask autograd whether a backward can follow
         save_z = any(ctx.needs_input_grad[:6])
         b = None if bias is None else bias.to(x2.dtype)
-        out, z = fused_forward(x2, s2, w, b, r1, h, save_z=save_z, rdiv=rdiv)
+        # wt: Wᵀ stored (N, K); its .T is W (K, N) with the reduction dimension contiguous
+        wf = w if wt is None else wt.T
+        out, z = fused_forward(x2, s2, wf, b, r1, h, save_z=save_z, rdiv=rdiv)
         ctx.save_for_backward(x2, s2, w, z, r1)
         ctx.h, ctx.tile, ctx.dims, ctx.rdiv = h, LOAD_TILE, dims, rdiv
         ctx.wdtypes = weight_dtypes(coeffs, w_s2mv, bias)
@@ -536,7 +541,8 @@ class FusedBilinearFunction(torch.autograd.Function):
                 dc, dw, _, _, db, _ = unfold_partials(part, dims)
         grads = cast_weight_grads((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
         gr1 = _sum_scale_partials(gr, ctx.rdiv, r1.dtype) if need_r else None
-        return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None, None)
+        return (gx if need_x else None, gs if need_s else None, *grads, gr1, None, None, None, None,
+                None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -622,9 +628,9 @@ def geometric_bilinear(
     # the weight is folded without autograd history: the backward returns the raw weights'
     # gradients itself (one wgrad pass + one un-fold launch)
     folded = cached_fold_equi_linear_weight(
-        coeffs, None, w_s2mv, dtype=x.dtype, differentiable=False
+        coeffs, None, w_s2mv, dtype=x.dtype, differentiable=False, with_t=_fold_transposed()
     )
     out = FusedBilinearFunction.apply(
-        x2, s2, coeffs, w_s2mv, bias, r1, folded.weight, h, folded.dims, rdiv
+        x2, s2, coeffs, w_s2mv, bias, r1, folded.weight, h, folded.dims, rdiv, folded.weight_t
     )
     return out.view(*lead, 2 * h, 16)

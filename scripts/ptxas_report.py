@@ -146,8 +146,10 @@ def _bilinear(a) -> list[tuple]:
         for cfg in gb._GEMM_CONFIGS:
             c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, PRECISION=prec, DOT_F32=False,
                      I64=False, **cfg.kwargs)  # fmt: skip
-            cases.append(("fused-fwd", gb._fused_fwd_kernel, c, ptrs, set(), cfg.num_warps,
-                          cfg.num_stages))  # fmt: skip
+            # W (K, N) row-major as folded; "-wt": Wᵀ (N, K) storage (HPGA_FOLD_TRANSPOSED=1)
+            for name, unit in (("fused-fwd", "swn"), ("fused-fwd-wt", "swk")):
+                cases.append((name, gb._fused_fwd_kernel, {**c, unit: 1}, ptrs, set(),
+                              cfg.num_warps, cfg.num_stages))  # fmt: skip
     return cases
 
 

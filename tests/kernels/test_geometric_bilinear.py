@@ -90,6 +90,20 @@ def test_fused_backward_cublas_branch(case, monkeypatch):
 
 
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
+@pytest.mark.parametrize("case", CASES, ids=str)
+def test_transposed_fold(case, fused, monkeypatch):
+    """HPGA_FOLD_TRANSPOSED=1: the forward GEMM (fused, or equi-linear's on the unfused path)
+    reads Wᵀ stored (N, K); outputs and every grad against the float64 reference."""
+    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "1")
+    inputs = _inputs(*case)
+
+    def fn(*a):
+        return K.geometric_bilinear(*a, fused=fused)
+
+    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 def test_non_contiguous_and_bf16(fused):
     def fn(*a):
         return K.geometric_bilinear(*a, fused=fused)
