@@ -212,19 +212,6 @@ def _mm_kernel(
 
 
 @triton.jit
-def _tile_source(t, tiles1, p1, p2, s1_row, s1_col, s2_row, s2_col, n1, n2):
-    """(base pointer, row stride, column stride, offset in the result, extent, tile index within
-    the source) of tile ``t`` along a dimension whose first ``tiles1`` tiles cover source 1
-    (``n1`` columns) and the rest source 2 (``n2`` columns). The integers are chosen
-    arithmetically, not by tl.where: Triton's alignment analysis drops the divisibility by 16
-    of a selected integer, and the loads along it fall back to 4-byte copies."""
-    sec = t >= tiles1
-    i = sec.to(tl.int32)
-    return (tl.where(sec, p2, p1), s1_row + i * (s2_row - s1_row), s1_col + i * (s2_col - s1_col),
-            i * n1, n1 + i * (n2 - n1), t - i * tiles1)  # fmt: skip
-
-
-@triton.jit
 def _wgrad_kernel(
     a1_ptr, a2_ptr, g1_ptr, g2_ptr, part_ptr,
     M, K1, K2, N1, N2, CHUNK, M_BUCKET,
@@ -237,42 +224,31 @@ def _wgrad_kernel(
     """part[split, :K] = [A1 | A2][rows]ᵀ @ [G1 | G2][rows] over the split's CHUNK rows, and
     part[split, K] = the column sums of [G1 | G2] over those rows (the bias gradients).
 
-    Program (tile, split): tile indexes a (BLOCK_K, BLOCK_N) block of the (K, N) result. The
-    tiles cover the A1 columns and then the A2 columns (likewise G1, then G2), so that no tile
-    straddles two sources: each operand is one load from one base pointer per program, which
-    the pipeliner copies asynchronously into shared memory where the dot reads it. (Summing two
-    masked loads per operand, as an earlier version did, sent every tile through registers and
-    back into shared memory and serialised the tensor-core work: ~30 TFLOP/s on an H100.)
-    The programs of the first K tile also write the column sums (row K of the partial).
+    Program (tile, split): tile indexes a (BLOCK_K, BLOCK_N) block of the (K, N) result; the
+    programs of the first K tile also write the column sums (row K of the (K + 1, N) partial).
+
+    Both operands are row-major along the reduction (rows), which TF32 ``wgmma`` cannot read
+    from shared memory untransposed. Here the tiles go through registers (vector loads, the
+    x|s boundary summed in), which on an H100 beat a variant whose tiles never straddle and are
+    copied straight into shared memory by 4-byte transposing async copies: 1.37 against 2.32 ms
+    per PGATr step (profiling/README.md, session 11). A pre-transposed (reduction-contiguous)
+    layout measured 0.51 ms: the ceiling for this GEMM.
     """
     K = K1 + K2
     N = N1 + N2
     pid = tl.program_id(0)
     split = tl.program_id(1)
-    tk1 = tl.cdiv(K1, BLOCK_K)
-    tn1 = tl.cdiv(N1, BLOCK_N)
-    num_pid_n = tn1
-    if HAS_G2:
-        num_pid_n += tl.cdiv(N2, BLOCK_N)
+    num_pid_n = tl.cdiv(N, BLOCK_N)
     pid_k = pid // num_pid_n
     pid_n = pid % num_pid_n
 
-    # the program's source of each operand, its offset in the result and its valid extent
-    a_ptr, s_am, s_ak, k_off, k_lim, lk0 = a1_ptr, stride_a1m, stride_a1k, 0, K1, pid_k
-    if HAS_A2:
-        a_ptr, s_am, s_ak, k_off, k_lim, lk0 = _tile_source(
-            pid_k, tk1, a1_ptr, a2_ptr, stride_a1m, stride_a1k, stride_a2m, stride_a2k, K1, K2
-        )
-    g_ptr, s_gm, s_gn, n_off, n_lim, ln0 = g1_ptr, stride_g1m, stride_g1n, 0, N1, pid_n
-    if HAS_G2:
-        g_ptr, s_gm, s_gn, n_off, n_lim, ln0 = _tile_source(
-            pid_n, tn1, g1_ptr, g2_ptr, stride_g1m, stride_g1n, stride_g2m, stride_g2n, N1, N2
-        )
-    lk = lk0 * BLOCK_K + tl.arange(0, BLOCK_K)
-    ln = ln0 * BLOCK_N + tl.arange(0, BLOCK_N)
+    rk = pid_k * BLOCK_K + tl.arange(0, BLOCK_K)
+    rn = pid_n * BLOCK_N + tl.arange(0, BLOCK_N)
     rr = tl.arange(0, BLOCK_M)
-    k_ok = lk < k_lim
-    n_ok = ln < n_lim
+    k1_ok = rk < K1
+    k2_ok = (rk >= K1) & (rk < K)
+    n1_ok = rn < N1
+    n2_ok = (rn >= N1) & (rn < N)
 
     acc = tl.zeros((BLOCK_K, BLOCK_N), dtype=tl.float32)
     csum = tl.zeros((BLOCK_N,), dtype=tl.float32)
@@ -282,10 +258,25 @@ def _wgrad_kernel(
         rows = m + rr
         r_ok = rows < row_end
         rows64 = rows.to(tl.int64)
-        at = tl.load(a_ptr + rows64[None, :] * s_am + lk[:, None] * s_ak,
-                     mask=k_ok[:, None] & r_ok[None, :], other=0.0)  # fmt: skip
-        g = tl.load(g_ptr + rows64[:, None] * s_gm + ln[None, :] * s_gn,
-                    mask=r_ok[:, None] & n_ok[None, :], other=0.0)  # fmt: skip
+        # Aᵀ tile (BLOCK_K, BLOCK_M); a tile straddling the x|s boundary reads both sources.
+        at = tl.load(
+            a1_ptr + rows64[None, :] * stride_a1m + rk[:, None] * stride_a1k,
+            mask=k1_ok[:, None] & r_ok[None, :], other=0.0,
+        )
+        if HAS_A2:
+            at += tl.load(
+                a2_ptr + rows64[None, :] * stride_a2m + (rk - K1)[:, None] * stride_a2k,
+                mask=k2_ok[:, None] & r_ok[None, :], other=0.0,
+            )
+        g = tl.load(
+            g1_ptr + rows64[:, None] * stride_g1m + rn[None, :] * stride_g1n,
+            mask=r_ok[:, None] & n1_ok[None, :], other=0.0,
+        )
+        if HAS_G2:
+            g += tl.load(
+                g2_ptr + rows64[:, None] * stride_g2m + (rn - N1)[None, :] * stride_g2n,
+                mask=r_ok[:, None] & n2_ok[None, :], other=0.0,
+            )
         if DOT_F32:
             at = at.to(tl.float32)
             g = g.to(tl.float32)
@@ -294,10 +285,10 @@ def _wgrad_kernel(
             csum += tl.sum(g.to(tl.float32), axis=0)
 
     base = split.to(tl.int64) * (K + 1) * N
-    p_ptrs = part_ptr + base + (k_off + lk)[:, None] * N + (n_off + ln)[None, :]
-    tl.store(p_ptrs, acc, mask=k_ok[:, None] & n_ok[None, :])
+    p_ptrs = part_ptr + base + rk[:, None] * N + rn[None, :]
+    tl.store(p_ptrs, acc, mask=(rk < K)[:, None] & (rn < N)[None, :])
     if pid_k == 0:
-        tl.store(part_ptr + base + K * N + n_off + ln, csum, mask=n_ok)
+        tl.store(part_ptr + base + K * N + rn, csum, mask=rn < N)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -444,13 +435,15 @@ def _wgrad_impl() -> str:
 
 
 def _fold_transposed() -> bool:
-    """``HPGA_FOLD_TRANSPOSED=1``: the fold also writes Wᵀ (N, K) and the forward GEMM reads it.
+    """``HPGA_FOLD_TRANSPOSED`` (default 1): the fold also writes Wᵀ (N, K), and the forward
+    GEMMs (equi-linear's, the fused bilinear's) read it; 0 reads W (K, N) everywhere.
 
     TF32 ``wgmma`` wants its B operand with the reduction dimension contiguous. W (K, N), as the
     fold writes it, gives that to the input-gradient GEMM (``gy @ Wᵀ``) but not to the forward
-    (``x @ W``), which then loads B through 4-byte transposing copies. Opt-in until measured.
+    (``x @ W``), which then loads B through 4-byte transposing copies. On an H100 the copy took
+    the captured PGATr step from 3.860 to 3.606 ms (profiling/README.md, session 11).
     """
-    v = os.environ.get("HPGA_FOLD_TRANSPOSED", "0")
+    v = os.environ.get("HPGA_FOLD_TRANSPOSED", "1")
     if v not in ("0", "1"):
         raise ValueError(f"HPGA_FOLD_TRANSPOSED must be 0|1, got {v!r}")
     return v == "1"
@@ -491,11 +484,7 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     g2_ = g2 if has_g2 else g1
 
     def grid(meta):
-        # tiles over each source separately (see _wgrad_kernel)
-        bk, bn = meta["BLOCK_K"], meta["BLOCK_N"]
-        tk = cdiv(k1, bk) + (cdiv(k2, bk) if has_a2 else 0)
-        tn = cdiv(n1, bn) + (cdiv(n2, bn) if has_g2 else 0)
-        return (tk * tn, split)
+        return (cdiv(k, meta["BLOCK_K"]) * cdiv(n, meta["BLOCK_N"]), split)
 
     args = (
         a1, a2_, g1, g2_, part,
@@ -506,11 +495,6 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     kwargs = dict(HAS_A2=has_a2, HAS_G2=has_g2, PRECISION=precision, DOT_F32=dot_f32(a1.dtype))
     _launch(_wgrad_tuned, _wgrad_kernel, _WG_CONFIGS, _wgrad_tile, grid, dev, args, kwargs,
             (k, n, split))  # fmt: skip
-    # an absent source (an unused s output, no scalar input) has no tiles: its block is zero
-    if n2 > 0 and not has_g2:
-        part[:, :, n1:].zero_()
-    if k2 > 0 and not has_a2:
-        part[:, k1:k].zero_()
     return part
 
 

@@ -97,11 +97,11 @@ def test_kernels_compile_for_sm90(args):
     assert len(lines) == want, res.stdout
 
 
-def test_wgrad_kernel_pipelines_for_sm90():
-    """The equi-linear weight gradient compiled for sm_90 keeps a ``wgmma`` in flight and fits
-    in shared memory at every autotune config. Its earlier form (two masked loads summed per
-    operand) waited for every dot (pending 0) and needed up to 295 KB; that made it 44 % of the
-    PGATr step on an H100."""
+def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
+    """The equi-linear weight gradient compiled for sm_90 at every autotune config: no spills,
+    and its row-major operands copied into shared memory as 16-byte vectors. A variant whose
+    tiles never straddle the x|s boundary got 4-byte transposing copies instead (and a wgmma in
+    flight, and half the shared memory) and measured 1.7x slower on an H100 (session 11)."""
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
     env["TRITON_DEFAULT_FP_FUSION"] = "1"
     res = subprocess.run(
@@ -117,9 +117,14 @@ def test_wgrad_kernel_pipelines_for_sm90():
     ), res.stdout
     for ln in wgrad:
         fields = dict(f.split("=", 1) for f in ln.split() if "=" in f and "{" not in f)
-        assert int(fields["wgmma_pending"]) >= 1, ln
-        assert 0 < int(fields["shared"]) <= 227 * 1024, ln
-        assert fields["async_copy"] != "-", ln
+        assert fields["spill"] == "0/0", ln
+        assert fields["async_copy"] == "16", ln
+    # the forward reads W (K, N) through 4-byte copies, the input gradient (W read transposed)
+    # through 16-byte ones: why HPGA_FOLD_TRANSPOSED gives the forward a Wᵀ copy
+    fwd = [ln for ln in lines if ln.startswith("mm-fwd") and "BLOCK_M': 64, 'BLOCK_N': 64" in ln]
+    dgrad = [ln for ln in lines if ln.startswith("mm-dgrad")]
+    assert fwd and all("async_copy=4,16" in ln for ln in fwd), fwd
+    assert dgrad and all("async_copy=16 " in ln for ln in dgrad), dgrad
 
 
 def test_gemm_layout_probe_variants_match_float64(tmp_path):

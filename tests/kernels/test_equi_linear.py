@@ -450,12 +450,14 @@ def test_fold_with_transpose(dims, impl, monkeypatch):
         _fold.cached_fold_equi_linear_weight(*args[:1], with_t=True)
 
 
+@pytest.mark.parametrize("transposed", ["0", "1"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("shape", SHAPES, ids=str)
-def test_forward_reads_transposed_fold(shape, dtype, monkeypatch):
-    """HPGA_FOLD_TRANSPOSED=1: the forward GEMM reads Wᵀ (N, K); every output and grad against
-    the float64 reference, inside a fold-cache scope too (the cached pair is reused)."""
-    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "1")
+def test_forward_reads_transposed_fold(shape, dtype, transposed, monkeypatch):
+    """HPGA_FOLD_TRANSPOSED=1 (the default): the forward GEMM reads Wᵀ (N, K); =0: W (K, N).
+    Every output and grad against the float64 reference, inside a fold-cache scope too (the
+    cached pair is reused)."""
+    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", transposed)
     _check(*shape, dtype, impl="triton")
     with _fold.fold_cache():
         x, s, w = _make(*shape[:5], dtype)

@@ -91,10 +91,10 @@ def test_fused_backward_cublas_branch(case, monkeypatch):
 
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 @pytest.mark.parametrize("case", CASES, ids=str)
-def test_transposed_fold(case, fused, monkeypatch):
-    """HPGA_FOLD_TRANSPOSED=1: the forward GEMM (fused, or equi-linear's on the unfused path)
-    reads Wᵀ stored (N, K); outputs and every grad against the float64 reference."""
-    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "1")
+def test_untransposed_fold(case, fused, monkeypatch):
+    """HPGA_FOLD_TRANSPOSED=0: the forward GEMM (fused, or equi-linear's on the unfused path)
+    reads W (K, N) instead of the default Wᵀ copy; outputs and every grad against float64."""
+    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "0")
     inputs = _inputs(*case)
 
     def fn(*a):
