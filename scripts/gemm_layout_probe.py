@@ -2,7 +2,8 @@
 
 The weight gradient ``[a1 | a2]ᵀ [g1 | g2]`` and the forward ``[a1 | a2] @ W`` at the PGATr row's
 shapes (4 blocks, 16 mv + 32 s channels, 256 × 16 items = 4096 rows), each variant checked
-against a float64 reference and timed with ``triton.testing.do_bench`` (median) on one card:
+against a float64 reference and timed with ``triton.testing.do_bench`` (median) on one card, as
+a CUDA graph of 20 calls (``--eager``: each call eagerly, host overhead included):
 
 - ``wgrad``: the working tree's ``_wgrad_kernel`` (autotuned); ``wgrad-old``: the same kernel of
   a baseline file (``--old PATH/TO/equi_linear.py``); ``wgrad-torch``: ``HPGA_WGRAD_IMPL=torch``
@@ -31,6 +32,9 @@ import tempfile
 import time
 
 import torch
+
+# calls per CUDA graph when timing (per-call time = replay time / GRAPH_CALLS)
+GRAPH_CALLS = 20
 
 # (k1, k2, n1, n2) of each weight-gradient launch of one PGATr fwd+bwd, and how many there are
 SHAPES = {
@@ -114,6 +118,9 @@ def main(argv=None) -> int:
     ap.add_argument("--precision", default="tf32", choices=("tf32", "ieee"))
     ap.add_argument("--rep-ms", type=int, default=100)
     ap.add_argument("--shapes", default=",".join(SHAPES), help="comma list of shape tags")
+    ap.add_argument("--eager", action="store_true",
+                    help="time each call eagerly (host overhead included) instead of "
+                    f"{GRAPH_CALLS} calls replayed as one CUDA graph")  # fmt: skip
     ap.add_argument("--out", default="")
     ap.add_argument("--device", default="cuda",
                     help="cuda; cpu runs the variants under TRITON_INTERPRET=1 (a smoke test, "
@@ -137,7 +144,22 @@ def main(argv=None) -> int:
             return 1e6 * (time.perf_counter() - t0)
         fn()
         torch.cuda.synchronize()
-        return 1e3 * triton.testing.do_bench(fn, warmup=25, rep=a.rep_ms)  # µs
+        if a.eager:
+            return 1e3 * triton.testing.do_bench(fn, warmup=25, rep=a.rep_ms)  # µs
+        # GRAPH_CALLS calls in one CUDA graph: a small GEMM's eager launch costs more host time
+        # (≈ 20 µs on an H100 host) than its kernel, which hid the layout gains of session 11
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            for _ in range(3):
+                fn()
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            for _ in range(GRAPH_CALLS):
+                fn()
+        us = 1e3 * triton.testing.do_bench(graph.replay, warmup=25, rep=a.rep_ms)
+        return us / GRAPH_CALLS
 
     def kmajor(t):
         return None if t is None else t.T.contiguous().T
@@ -164,6 +186,7 @@ def main(argv=None) -> int:
         doc = {"card": card, "torch": torch.__version__,
                "triton": triton.__version__, "rows": m, "precision": a.precision,
                "autotune": os.environ.get("HPGA_AUTOTUNE", "1"),
+               "timing": "eager per call" if a.eager else f"CUDA graph of {GRAPH_CALLS} calls",
                "command": "python scripts/gemm_layout_probe.py " + " ".join(argv or sys.argv[1:]),
                "results": rows, "totals_ms": totals}  # fmt: skip
         d = os.path.dirname(os.path.abspath(a.out))

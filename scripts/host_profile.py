@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     areas: dict[str, float] = {}
     for (file, _line, _fn), (_cc, _nc, tt, _ct, _callers) in st.stats.items():
         area = ("triton" if "/triton/" in file else "torch" if "/torch/" in file
-                else "hpga" if ("/kernels/" in file or "/hpga_fast/" in file)
+                else "hpga" if ("/kernels/" in file or "hpga_kernels/" in file
+                                or "/hpga_fast/" in file)
                 else "builtin" if file == "~" else "other")  # fmt: skip
         areas[area] = areas.get(area, 0.0) + tt
     area_line = "own time per step by area: " + ", ".join(
