@@ -367,6 +367,38 @@ def graph_replay_ms(run) -> float:
             os.environ["HPGA_FOLD_CACHE"] = old
 
 
+def tuning_picks() -> dict:
+    """The launch configs our kernels settled on so far in this process, per kernel and key.
+
+    Autotuned kernels: the autotuner's cache (key -> config). Under ``HPGA_AUTOTUNE=0`` the
+    folded GEMMs pick by a shape rule instead; its cache is listed under ``"rule"``. Recorded
+    beside the PGATr row so that the rule can be checked against what the autotuner chose.
+    """
+    import importlib
+    import pkgutil
+
+    from triton.runtime.autotuner import Autotuner
+
+    pkg = importlib.import_module("hpga_kernels")
+    picks: dict = {}
+    for info in pkgutil.iter_modules(pkg.__path__):
+        if info.name.startswith("_bench"):
+            continue
+        mod = importlib.import_module(f"hpga_kernels.{info.name}")
+        for name, obj in vars(mod).items():
+            if isinstance(obj, Autotuner) and obj.cache:
+                picks[f"{info.name}.{name}"] = [
+                    {"key": [str(k) for k in key], "config": str(cfg)}
+                    for key, cfg in obj.cache.items()
+                ]
+    el = importlib.import_module("hpga_kernels.equi_linear")
+    rule = [{"key": [str(k) for k in key[1:]], "config": str(cfg)}
+            for key, cfg in el._RULE_CACHE.items()]  # fmt: skip
+    if rule:
+        picks["rule"] = rule
+    return picks
+
+
 def bench_pgatr(backend: str, dtype, device) -> dict:
     row = {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": backend}
     with hpga_fast.backend(backend):
@@ -386,6 +418,8 @@ def bench_pgatr(backend: str, dtype, device) -> dict:
         trace = kernel_trace(run)
         if trace is not None:
             row.update(trace)
+        if backend == "triton":
+            row["tuning_picks"] = tuning_picks()
     return row
 
 

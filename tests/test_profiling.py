@@ -323,3 +323,25 @@ def test_pgatr_case_grads_are_one_steps_not_accumulated():
     run()
     for n, p in net.named_parameters():
         torch.testing.assert_close(p.grad, first[n], rtol=1e-12, atol=0, msg=n)
+
+
+def test_tuning_picks_lists_autotuner_and_rule_choices(monkeypatch):
+    """The PGATr row records, per kernel, the configs the autotuner (or the HPGA_AUTOTUNE=0 shape
+    rule) chose for each key, so that the rule can be compared with the autotuner offline."""
+    import importlib
+
+    import triton
+
+    from hpga_fast.profile import tuning_picks
+
+    el = importlib.import_module("hpga_kernels.equi_linear")
+    cfg = triton.Config({"BLOCK_M": 64, "BLOCK_N": 64, "BLOCK_K": 32, "GROUP_M": 8}, num_warps=4)
+    monkeypatch.setattr(el._mm_tuned, "cache", {(4096, 288, "torch.float32"): cfg})
+    monkeypatch.setattr(el, "_RULE_CACHE", {(id(el._WG_CONFIGS), (288, 288, 16), 132): cfg})
+    picks = tuning_picks()
+    mm = picks["equi_linear._mm_tuned"]
+    assert mm == [{"key": ["4096", "288", "torch.float32"], "config": str(cfg)}]
+    assert "BLOCK_M: 64" in mm[0]["config"]
+    assert picks["rule"] == [{"key": ["(288, 288, 16)", "132"], "config": str(cfg)}]
+    # kernels that have not run have no entry
+    assert all(v for v in picks.values())
