@@ -109,13 +109,13 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 
 @triton.jit
 def _mm_kernel(
-    a1_ptr, a2_ptr, b_ptr, c1_ptr, c2_ptr, bias1_ptr, bias2_ptr, r1_ptr, r2_ptr,
+    a1_ptr, a2_ptr, b_ptr, c1_ptr, c2_ptr, bias1_ptr, bias2_ptr, r1_ptr, r2_ptr, at_ptr,
     M, N1, N2, K1, K2, M_BUCKET,
     stride_a1m, stride_a1k, stride_a2m, stride_a2k,
     stride_bk, stride_bn,
     stride_c1m, stride_c1n, stride_c2m, stride_c2n,
-    stride_r1m, stride_r1n, stride_r2m, stride_r2n,
-    HAS_A2: tl.constexpr, HAS_C2: tl.constexpr,
+    stride_r1m, stride_r1n, stride_r2m, stride_r2n, stride_atk,
+    HAS_A2: tl.constexpr, HAS_C2: tl.constexpr, WRITE_AT: tl.constexpr,
     HAS_BIAS1: tl.constexpr, BIAS1_EVERY: tl.constexpr, HAS_BIAS2: tl.constexpr,
     HAS_R1: tl.constexpr, HAS_R2: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr,
@@ -127,6 +127,10 @@ def _mm_kernel(
     is added to columns ``j < N1`` with ``j % BIAS1_EVERY == 0`` from ``bias1[j // BIAS1_EVERY]``;
     bias2 to the C2 columns. R1 / R2 (if any; (M, N1) / (M, N2), any strides) are added to C1 /
     C2: the skip connection of a pre-norm block, without a separate add kernel.
+
+    WRITE_AT: the programs of the first column block also store the A tiles they load,
+    transposed, into ``AT (K1 + K2, M)`` (row stride ``stride_atk``): the weight gradient then
+    reads its operands contiguous along its reduction (the rows), as TF32 ``wgmma`` wants.
     """
     N = N1 + N2
     pid = tl.program_id(0)
@@ -151,10 +155,17 @@ def _mm_kernel(
     acc = tl.zeros((BLOCK_M, BLOCK_N), dtype=tl.float32)
     a_ptrs = a1_ptr + rm_ld[:, None] * stride_a1m + rk[None, :] * stride_a1k
     b_ptrs = b_ptr + rk[:, None] * stride_bk + rn_ld[None, :] * stride_bn
+    if WRITE_AT:
+        # (only the first column block stores; the pid test as a vector keeps the mask boolean)
+        at_rows_ok = ((rm < M) & ((rm * 0 + pid_n) == 0))[:, None]
+        at_ptrs = at_ptr + rk[None, :].to(tl.int64) * stride_atk + rm[:, None]
     for k in range(0, K1, BLOCK_K):
         k_ok = (k + rk) < K1
         a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
         b = tl.load(b_ptrs, mask=k_ok[:, None], other=0.0)
+        if WRITE_AT:
+            tl.store(at_ptrs, a, mask=at_rows_ok & k_ok[None, :])
+            at_ptrs += BLOCK_K * stride_atk
         if DOT_F32:
             a = a.to(tl.float32)
             b = b.to(tl.float32)
@@ -164,10 +175,15 @@ def _mm_kernel(
     if HAS_A2:
         a_ptrs = a2_ptr + rm_ld[:, None] * stride_a2m + rk[None, :] * stride_a2k
         b_ptrs = b_ptr + (K1 + rk)[:, None] * stride_bk + rn_ld[None, :] * stride_bn
+        if WRITE_AT:
+            at_ptrs = at_ptr + (K1 + rk)[None, :].to(tl.int64) * stride_atk + rm[:, None]
         for k in range(0, K2, BLOCK_K):
             k_ok = (k + rk) < K2
             a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
             b = tl.load(b_ptrs, mask=k_ok[:, None], other=0.0)
+            if WRITE_AT:
+                tl.store(at_ptrs, a, mask=at_rows_ok & k_ok[None, :])
+                at_ptrs += BLOCK_K * stride_atk
             if DOT_F32:
                 a = a.to(tl.float32)
                 b = b.to(tl.float32)
@@ -371,9 +387,11 @@ def _empty(shape, device, dtype):
 
 
 def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=None,
-               bias1_every=16, precision="ieee", out1=None, out2=None, res1=None, res2=None):
+               bias1_every=16, precision="ieee", out1=None, out2=None, res1=None, res2=None,
+               at_out=None):
     """``[out1 | out2] = [a1 | a2] @ B (+ biases) (+ [res1 | res2])`` with B given as (ptr
-    tensor, strides); res1 (m, n1) / res2 (m, n2) any 2-D strides."""
+    tensor, strides); res1 (m, n1) / res2 (m, n2) any 2-D strides. ``at_out`` ((k1 + k2', m)
+    with unit column stride, k2' = k2 if a2 is given else 0) receives ``[a1 | a2]ᵀ``."""
     m = a1.shape[0]
     dtype = a1.dtype
     if out1 is None:
@@ -396,17 +414,23 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     def grid(meta):
         return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
 
+    if at_out is not None and (at_out.shape[0] < k1 + (k2 if has_a2 else 0)
+                               or at_out.shape[1] < m or at_out.stride(1) != 1):  # fmt: skip
+        raise ValueError(f"at_out must be ({k1} + {k2}, >= {m}) with unit column stride, got "
+                         f"{tuple(at_out.shape)} strides {at_out.stride()}")  # fmt: skip
     args = (
         a1, a2_, b, out1, c2_,
         bias1 if bias1 is not None else out1, bias2 if bias2 is not None else out1, r1_, r2_,
+        at_out if at_out is not None else out1,
         m, n1, n2, k1, k2, bucket(m),
         a1.stride(0), a1.stride(1), a2_.stride(0), a2_.stride(1),
         s_bk, s_bn,
         out1.stride(0), out1.stride(1), c2_.stride(0), c2_.stride(1),
         r1_.stride(0), r1_.stride(1), r2_.stride(0), r2_.stride(1),
+        at_out.stride(0) if at_out is not None else 0,
     )
     kwargs = dict(
-        HAS_A2=has_a2, HAS_C2=has_c2,
+        HAS_A2=has_a2, HAS_C2=has_c2, WRITE_AT=at_out is not None,
         HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
         HAS_R1=res1 is not None, HAS_R2=has_r2,
         PRECISION=precision, DOT_F32=dot_f32(dtype),
@@ -447,6 +471,26 @@ def _fold_transposed() -> bool:
     if v not in ("0", "1"):
         raise ValueError(f"HPGA_FOLD_TRANSPOSED must be 0|1, got {v!r}")
     return v == "1"
+
+
+def _wgrad_kmajor() -> bool:
+    """``HPGA_WGRAD_KMAJOR=1``: the forward and input-gradient GEMMs also write their A operands
+    transposed (``[x | s]ᵀ``, ``[gy | gso]ᵀ``), so that the weight gradient reads both operands
+    contiguous along its reduction. Its row-major operands are what TF32 ``wgmma`` cannot read
+    without a transpose; on operands stored this way the same kernel measured 0.51 against
+    1.37 ms per PGATr step on an H100 (probe ``wgrad-kmajor``, session 11, copies not timed).
+    Opt-in until the whole step is timed. Memory: [x | s]ᵀ is saved instead of x and s.
+    """
+    v = os.environ.get("HPGA_WGRAD_KMAJOR", "0")
+    if v not in ("0", "1"):
+        raise ValueError(f"HPGA_WGRAD_KMAJOR must be 0|1, got {v!r}")
+    return v == "1"
+
+
+def _pad16(m: int) -> int:
+    # row stride of the transposed copies: a multiple of 16 elements keeps every row 16-byte
+    # aligned, so the weight gradient's loads along the rows stay vectorised
+    return cdiv(m, 16) * 16
 
 
 def _wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2):
@@ -517,36 +561,65 @@ class _FoldedGemm(torch.autograd.Function):
         # wt: Wᵀ stored (N, K), read as B (K, N) with the reduction dimension contiguous
         b, b_strides = (w, (w.stride(0), w.stride(1))) if wt is None else (
             wt, (wt.stride(1), wt.stride(0)))
+        # k-major weight gradient: the forward also writes [x | s]ᵀ, saved in place of x and s
+        m = x2.shape[0]
+        kmajor = _wgrad_kmajor() and m > 0 and any(ctx.needs_input_grad[2:8])
+        xt = None
+        if kmajor:
+            kx = k1 + (k2 if s2 is not None else 0)
+            xt = _empty((kx, _pad16(m)), x2.device, x2.dtype)
         y2, so = _launch_mm(
             x2, s2, b, n1, n2, k1, k2, b_strides,
             bias1=bias, bias2=b_s if n2 else None, precision=precision, res1=r2, res2=rs2,
+            at_out=xt,
         )
-        ctx.save_for_backward(x2, s2, w)
+        if kmajor:
+            ctx.save_for_backward(xt, None, w)
+        else:
+            ctx.save_for_backward(x2, s2, w)
+        ctx.kmajor, ctx.m = kmajor, m
         ctx.dims, ctx.precision = dims, precision
         ctx.wdtypes = weight_dtypes(coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s)
         return y2, so
 
     @staticmethod
     def backward(ctx, gy, gso):
-        x2, s2, w = ctx.saved_tensors
-        dims, prec = ctx.dims, ctx.precision
+        x2, s2, w = ctx.saved_tensors  # under ctx.kmajor: ([x | s]ᵀ (Kx, M padded), None, W)
+        dims, prec, m = ctx.dims, ctx.precision, ctx.m
         k1, k2 = 16 * dims.in_mv, dims.in_s
         n1, n2 = 16 * dims.out_mv, dims.out_s
         need = ctx.needs_input_grad
         g_res = (gy if need[11] else None, gso if need[12] else None)  # d(y + r)/dr = 1
-        gy, gso = upstream_grads(gy, gso, x2, (x2.shape[0], n1), n2)
+        gy, gso = upstream_grads(gy, gso, x2, (m, n1), n2)
+        need_w = any(need[2:8])
+        gyt = None
+        if ctx.kmajor and (need[0] or need[1]):
+            # the input-gradient GEMM reads [gy | gso] anyway: it also writes them transposed
+            gyt = _empty((n1 + (n2 if gso is not None else 0), _pad16(m)), gy.device, gy.dtype)
         gx = gs = None
         if need[0] or need[1]:
             # [gx | gs] = [gy | gso] @ Wᵀ: W read transposed through its strides.
             gx, gs = _launch_mm(
                 gy, gso, w, k1, k2, n1, n2 if gso is not None else 0,
-                (w.stride(1), w.stride(0)), precision=prec,
+                (w.stride(1), w.stride(0)), precision=prec, at_out=gyt,
             )
             gx = gx if need[0] else None
             gs = gs if need[1] else None
         wgrads = [None] * 6
-        if any(need[2:8]):
-            part = _launch_wgrad(x2, s2, gy, gso, k1, k2, n1, n2, precision=prec)
+        if need_w:
+            if not ctx.kmajor:
+                part = _launch_wgrad(x2, s2, gy, gso, k1, k2, n1, n2, precision=prec)
+            else:
+                # operands contiguous along the rows: (M, ·) views with unit row stride; rows
+                # of an absent source (no s given, gso unused) count as zeros
+                kx, xtv = x2.shape[0], x2[:, :m].T
+                if gyt is not None:
+                    ny = gyt.shape[0]
+                    part = _launch_wgrad(xtv, None, gyt[:, :m].T, None, kx, k1 + k2 - kx, ny,
+                                         n1 + n2 - ny, precision=prec)  # fmt: skip
+                else:
+                    part = _launch_wgrad(xtv, None, gy, gso, kx, k1 + k2 - kx, n1, n2,
+                                         precision=prec)  # fmt: skip
             full = unfold_partials(part, dims)
             wgrads = cast_weight_grads(full, ctx.wdtypes, need[2:8])
         return (gx, gs, *wgrads, None, None, None, *g_res, None)

@@ -175,7 +175,8 @@ def _blade(a) -> list[tuple]:
 def _equi_linear(a) -> list[tuple]:
     el = importlib.import_module("hpga_kernels.equi_linear")
     wg_ptrs = set("a1_ptr a2_ptr g1_ptr g2_ptr part_ptr".split())
-    mm_ptrs = set("a1_ptr a2_ptr b_ptr c1_ptr c2_ptr bias1_ptr bias2_ptr r1_ptr r2_ptr".split())
+    mm_ptrs = set("a1_ptr a2_ptr b_ptr c1_ptr c2_ptr bias1_ptr bias2_ptr r1_ptr r2_ptr "
+                  "at_ptr".split())
     cases = []
     for prec in a.prec.split(","):
         for cfg in el._WG_CONFIGS:
@@ -187,13 +188,16 @@ def _equi_linear(a) -> list[tuple]:
                           cfg.num_stages))  # fmt: skip
         for cfg in el._MM_CONFIGS:
             base = dict(HAS_A2=True, HAS_C2=True, HAS_BIAS1=True, BIAS1_EVERY=16, HAS_BIAS2=True,
-                        HAS_R1=False, HAS_R2=False, PRECISION=prec, DOT_F32=False,
+                        HAS_R1=False, HAS_R2=False, WRITE_AT=False, PRECISION=prec, DOT_F32=False,
                         stride_a1k=1, stride_a2k=1, stride_c1n=1, stride_c2n=1,
                         **cfg.kwargs)  # fmt: skip
             # forward: W (K, N) row-major as folded; input gradient: W read transposed
             for name, unit in (("mm-fwd", "stride_bn"), ("mm-dgrad", "stride_bk")):
                 cases.append((name, el._mm_kernel, {**base, unit: 1}, mm_ptrs, set(),
                               cfg.num_warps, cfg.num_stages))  # fmt: skip
+            # HPGA_WGRAD_KMAJOR: the same GEMM also storing its A tiles transposed
+            cases.append(("mm-dgrad-at", el._mm_kernel, {**base, "stride_bk": 1, "WRITE_AT": True},
+                          mm_ptrs, set(), cfg.num_warps, cfg.num_stages))  # fmt: skip
     return cases
 
 

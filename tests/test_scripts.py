@@ -112,7 +112,7 @@ def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
     el = importlib.import_module("hpga_kernels.equi_linear")
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
     wgrad = [ln for ln in lines if ln.startswith("wgrad")]
-    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 2 * len(
+    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 3 * len(
         el._MM_CONFIGS
     ), res.stdout
     for ln in wgrad:

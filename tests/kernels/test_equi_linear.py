@@ -465,6 +465,61 @@ def test_forward_reads_transposed_fold(shape, dtype, transposed, monkeypatch):
         _check(*shape, dtype, impl="triton", x=x, s=s, w=w)
 
 
+@pytest.mark.parametrize("upstream", ["random", "sum"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_wgrad_kmajor(shape, dtype, upstream, monkeypatch):
+    """HPGA_WGRAD_KMAJOR=1: the forward and input-gradient GEMMs also write [x | s]ᵀ and
+    [gy | gso]ᵀ, and the weight gradient reads those; every output and grad against float64
+    (random upstream gradients, and stride-0 ones from a plain sum)."""
+    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
+    _check(*shape, dtype, impl="triton", upstream=upstream)
+
+
+@pytest.mark.parametrize("case", ["no_input_grad", "s_out_unused", "s_not_given", "cublas"])
+def test_wgrad_kmajor_partial_paths(case, monkeypatch):
+    """The k-major weight gradient where some operand is absent: no input gradient wanted (no
+    transposed upstream copy: the wgrad reads gy row-major), an unused scalar output (gso
+    None), no scalar input given, and cuBLAS reading the transposed copies."""
+    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
+    if case == "cublas":
+        monkeypatch.setenv("HPGA_WGRAD_IMPL", "torch")
+    torch.manual_seed(3)
+    lead, cin, cout, in_s, out_s = (3, 7), 5, 4, 3, 6
+    x, s, w = _make(lead, cin, cout, in_s, out_s, torch.float32, s_given=case != "s_not_given")
+    if case == "no_input_grad":
+        x.requires_grad_(False)
+        if s is not None:
+            s.requires_grad_(False)
+    y, so = K.equi_linear_mixed(x, s, **w, impl="triton")
+    x64 = x.detach().double()
+    s64 = None if s is None else s.detach().double()
+    w64 = {k: (None if v is None else v.detach().double().requires_grad_()) for k, v in w.items()}
+    yr, sor = L.equi_linear_mixed(x64, s64, **w64)
+    gy = torch.randn_like(yr)
+    loss = (y * gy.float()).sum()
+    loss64 = (yr * gy).sum()
+    if case != "s_out_unused":
+        gs = torch.randn_like(sor)
+        loss = loss + (so * gs.float()).sum()
+        loss64 = loss64 + (sor * gs).sum()
+    names = [k for k, v in w.items() if v is not None]
+    g = torch.autograd.grad(loss, [w[k] for k in names], allow_unused=True)
+    g64 = torch.autograd.grad(loss64, [w64[k] for k in names], allow_unused=True)
+    for k, a, b in zip(names, g, g64):
+        if b is None:
+            assert a is None or a.abs().max() == 0, k
+        else:
+            assert a is not None and a.shape == b.shape, k
+            assert _rel(a, b) < TOL[torch.float32], k
+
+
+def test_wgrad_kmajor_env_checked(monkeypatch):
+    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "on")
+    with pytest.raises(ValueError, match="'on'"):
+        _check(*SHAPES[-1], torch.float32, impl="triton")
+
+
 def test_fold_transposed_env_checked(monkeypatch):
     monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "yes")
     with pytest.raises(ValueError, match="'yes'"):
