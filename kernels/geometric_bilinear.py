@@ -81,8 +81,10 @@ from .equi_linear import (
     _fold_transposed,
     _launch_mm,
     _launch_wgrad,
+    _pad16,
     _pick_impl,
     _triton_precision,
+    _wgrad_kmajor,
     default_precision,
     equi_linear_mixed,
 )
@@ -145,13 +147,17 @@ _PAIR_CONFIGS = row_configs(blocks=(64, 128, 256, 512))
 )
 @triton.jit
 def _fused_fwd_kernel(
-    x_ptr, s_ptr, w_ptr, b_ptr, r_ptr, o_ptr, z_ptr,
-    M, M_BUCKET, K1, K2, H, sxm, ssm, swk, swn, sr, RDIV,
-    HAS_S: tl.constexpr, HAS_BIAS: tl.constexpr, SAVE_Z: tl.constexpr,
+    x_ptr, s_ptr, w_ptr, b_ptr, r_ptr, o_ptr, z_ptr, at_ptr,
+    M, M_BUCKET, K1, K2, H, sxm, ssm, swk, swn, sr, RDIV, sat,
+    HAS_S: tl.constexpr, HAS_BIAS: tl.constexpr, SAVE_Z: tl.constexpr, WRITE_AT: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr, I64: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
 ):  # fmt: skip
-    """out[rows, c2] = gp | r·join of the two pair factors of ``[x | s] @ W + b``, in-register."""
+    """out[rows, c2] = gp | r·join of the two pair factors of ``[x | s] @ W + b``, in-register.
+
+    WRITE_AT: the programs of the first channel block also store the [x | s] tiles they load,
+    transposed, into ``AT (K1 + K2, M)`` (row stride ``sat``) for the k-major weight gradient
+    (``HPGA_WGRAD_KMAJOR``, see `equi_linear`)."""
     BN: tl.constexpr = BLOCK_C * 32
     BR: tl.constexpr = BLOCK_M * BLOCK_C
     pid_m = tl.program_id(0)
@@ -170,6 +176,9 @@ def _fused_fwd_kernel(
     ak = tl.arange(0, BLOCK_K)
 
     acc = tl.zeros((BLOCK_M, BN), dtype=tl.float32)
+    if WRITE_AT:
+        # (the pid test as a vector keeps the mask boolean)
+        at_ok = (rmask & ((rows * 0 + pid_c) == 0))[:, None]
     for k0 in range(0, K1, BLOCK_K):
         kk = k0 + ak
         kmask = kk < K1
@@ -177,6 +186,9 @@ def _fused_fwd_kernel(
             x_ptr + rows[:, None] * sxm + kk[None, :],
             mask=rmask[:, None] & kmask[None, :], other=0.0,
         )  # fmt: skip
+        if WRITE_AT:
+            tl.store(at_ptr + kk[None, :].to(tl.int64) * sat + rows[:, None], a,
+                     mask=at_ok & kmask[None, :])  # fmt: skip
         b = tl.load(
             w_ptr + kk[:, None] * swk + ncol[None, :] * swn,
             mask=kmask[:, None] & cmask[None, :], other=0.0,
@@ -193,6 +205,9 @@ def _fused_fwd_kernel(
                 s_ptr + rows[:, None] * ssm + kk[None, :],
                 mask=rmask[:, None] & kmask[None, :], other=0.0,
             )  # fmt: skip
+            if WRITE_AT:
+                tl.store(at_ptr + (K1 + kk)[None, :].to(tl.int64) * sat + rows[:, None], a,
+                         mask=at_ok & kmask[None, :])  # fmt: skip
             b = tl.load(
                 w_ptr + (K1 + kk)[:, None] * swk + ncol[None, :] * swn,
                 mask=kmask[:, None] & cmask[None, :], other=0.0,
@@ -378,11 +393,13 @@ def _precision(dtype: torch.dtype, device: torch.device) -> str:
 
 
 def fused_forward(
-    x2, s2, w, bias, r1, h: int, save_z: bool, precision: str | None = None, rdiv: int = 1
+    x2, s2, w, bias, r1, h: int, save_z: bool, precision: str | None = None, rdiv: int = 1,
+    at_out=None,
 ):
     """``out (M, 32h)`` and, if ``save_z``, ``z (M, 64h)`` of the fused GEMM + gp/join
     (``bias (4h,)`` or None: on component 0 of each projection channel; ``r1 (M / rdiv,)``:
-    one join scale per group of rdiv rows)."""
+    one join scale per group of rdiv rows). ``at_out`` ((K1 + K2, ≥ M), unit column stride)
+    receives ``[x2 | s2]ᵀ``."""
     m, k1 = x2.shape
     k2 = 0 if s2 is None else s2.shape[1]
     out = empty((m, 32 * h), x2.device, x2.dtype)
@@ -399,12 +416,17 @@ def fused_forward(
     def grid(meta):
         return (cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"]))
 
+    if at_out is not None and (at_out.shape[0] < k1 + k2 or at_out.shape[1] < m
+                               or at_out.stride(1) != 1):  # fmt: skip
+        raise ValueError(f"at_out must be ({k1 + k2}, >= {m}) with unit column stride, got "
+                         f"{tuple(at_out.shape)} strides {at_out.stride()}")  # fmt: skip
     _fused_fwd_kernel[grid](
         x2, x2 if s2 is None else s2, w, w if bias is None else bias, r1, out,
-        out if z is None else z,
+        out if z is None else z, out if at_out is None else at_out,
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
-        w.stride(0), w.stride(1), r1.stride(0), rdiv,
+        w.stride(0), w.stride(1), r1.stride(0), rdiv, 0 if at_out is None else at_out.stride(0),
         HAS_S=s2 is not None, HAS_BIAS=bias is not None, SAVE_Z=save_z,
+        WRITE_AT=at_out is not None,
         PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
     return out, z
@@ -504,23 +526,33 @@ class FusedBilinearFunction(torch.autograd.Function):
         b = None if bias is None else bias.to(x2.dtype)
         # wt: Wᵀ stored (N, K); its .T is W (K, N) with the reduction dimension contiguous
         wf = w if wt is None else wt.T
-        out, z = fused_forward(x2, s2, wf, b, r1, h, save_z=save_z, rdiv=rdiv)
-        ctx.save_for_backward(x2, s2, w, z, r1)
+        m, k1 = x2.shape
+        k2 = 0 if s2 is None else s2.shape[1]
+        # k-major weight gradient (triton backward only): [x | s]ᵀ saved in place of x and s
+        kmajor = (_wgrad_kmajor() and m > 0 and any(ctx.needs_input_grad[2:5])
+                  and _pick_impl(None, m * (k1 + k2) * 64 * h) != "torch")  # fmt: skip
+        xt = empty((k1 + k2, _pad16(m)), x2.device, x2.dtype) if kmajor else None
+        out, z = fused_forward(x2, s2, wf, b, r1, h, save_z=save_z, rdiv=rdiv, at_out=xt)
+        if kmajor:
+            ctx.save_for_backward(xt, None, w, z, r1)
+        else:
+            ctx.save_for_backward(x2, s2, w, z, r1)
+        ctx.kmajor, ctx.m, ctx.k12 = kmajor, m, (k1, k2)
         ctx.h, ctx.tile, ctx.dims, ctx.rdiv = h, LOAD_TILE, dims, rdiv
         ctx.wdtypes = weight_dtypes(coeffs, w_s2mv, bias)
         return out
 
     @staticmethod
     def backward(ctx, g):
-        x2, s2, w, z, r1 = ctx.saved_tensors
+        x2, s2, w, z, r1 = ctx.saved_tensors  # under ctx.kmajor: ([x | s]ᵀ, None, ...)
         need_x, need_s, need_c, need_w, need_b, need_r = ctx.needs_input_grad[:6]
-        dims = ctx.dims
+        dims, m, (k1, k2) = ctx.dims, ctx.m, ctx.k12
         gz, gr = pairs_backward(z, r1, g.to(z.dtype), ctx.h, need_r, ctx.tile, ctx.rdiv)
-        k1, k2, n = x2.shape[1], 0 if s2 is None else s2.shape[1], gz.shape[1]
-        need_gi = need_x or (need_s and s2 is not None)
+        n = gz.shape[1]
+        need_gi = need_x or (need_s and k2 > 0)
         need_wg = need_c or need_w or need_b
         gx = gs = dc = dw = db = None
-        if _pick_impl(None, x2.shape[0] * (k1 + k2) * n) == "torch":
+        if _pick_impl(None, m * (k1 + k2) * n) == "torch":  # (never under ctx.kmajor)
             # large GEMMs: cuBLAS (the rule and threshold of equi_linear's "auto")
             if need_gi:
                 gxs = gz @ w.T
@@ -531,13 +563,20 @@ class FusedBilinearFunction(torch.autograd.Function):
                 db = gz[:, ::16].sum(0) if need_b else None
         else:
             prec = _triton_precision(None, x2)
+            # k-major: the input-gradient GEMM also writes gzᵀ for the weight gradient
+            gzt = empty((n, _pad16(m)), gz.device, gz.dtype) if ctx.kmajor and need_gi else None
             if need_gi:
                 # [gx | gs] = gz @ Wᵀ in one launch (W read transposed through its strides)
                 gx, gs = _launch_mm(gz, None, w, k1, k2, n, 0, (w.stride(1), w.stride(0)),
-                                    precision=prec)  # fmt: skip
+                                    precision=prec, at_out=gzt)  # fmt: skip
             if need_wg:
                 # [x | s]ᵀ gz and its column sums through per-chunk partials, then the un-fold
-                part = _launch_wgrad(x2, s2, gz, None, k1, k2, n, 0, precision=prec)
+                if ctx.kmajor:
+                    g2 = gz if gzt is None else gzt[:, :m].T
+                    part = _launch_wgrad(x2[:, :m].T, None, g2, None, k1 + k2, 0, n, 0,
+                                         precision=prec)  # fmt: skip
+                else:
+                    part = _launch_wgrad(x2, s2, gz, None, k1, k2, n, 0, precision=prec)
                 dc, dw, _, _, db, _ = unfold_partials(part, dims)
         grads = cast_weight_grads((dc, dw, db), ctx.wdtypes, (need_c, need_w, need_b))
         gr1 = _sum_scale_partials(gr, ctx.rdiv, r1.dtype) if need_r else None

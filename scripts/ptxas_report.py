@@ -140,15 +140,17 @@ def _attention(a) -> list[tuple]:
 
 def _bilinear(a) -> list[tuple]:
     gb = importlib.import_module("hpga_kernels.geometric_bilinear")
-    ptrs = set("x_ptr s_ptr w_ptr b_ptr r_ptr o_ptr z_ptr".split())
+    ptrs = set("x_ptr s_ptr w_ptr b_ptr r_ptr o_ptr z_ptr at_ptr".split())
     cases = []
     for prec in a.prec.split(","):
         for cfg in gb._GEMM_CONFIGS:
-            c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, PRECISION=prec, DOT_F32=False,
-                     I64=False, **cfg.kwargs)  # fmt: skip
-            # W (K, N) row-major as folded; "-wt": Wᵀ (N, K) storage (HPGA_FOLD_TRANSPOSED=1)
-            for name, unit in (("fused-fwd", "swn"), ("fused-fwd-wt", "swk")):
-                cases.append((name, gb._fused_fwd_kernel, {**c, unit: 1}, ptrs, set(),
+            c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, WRITE_AT=False, PRECISION=prec,
+                     DOT_F32=False, I64=False, **cfg.kwargs)  # fmt: skip
+            # W (K, N) row-major as folded; "-wt": Wᵀ (N, K) storage (HPGA_FOLD_TRANSPOSED=1);
+            # "-at": also storing [x | s]ᵀ (HPGA_WGRAD_KMAJOR=1)
+            for name, extra in (("fused-fwd", {"swn": 1}), ("fused-fwd-wt", {"swk": 1}),
+                                ("fused-fwd-wt-at", {"swk": 1, "WRITE_AT": True})):
+                cases.append((name, gb._fused_fwd_kernel, {**c, **extra}, ptrs, set(),
                               cfg.num_warps, cfg.num_stages))  # fmt: skip
     return cases
 

@@ -77,8 +77,9 @@ def test_ptxas_report_parses_register_and_spill_counts():
     [
         ["attention", "--tile", "16", "16", "--prec", "tf32", "--multi-kv"],
         ["blade", "--prec", "tf32"],
+        ["bilinear", "--prec", "tf32"],
     ],
-    ids=["attention-multi-kv", "blade"],
+    ids=["attention-multi-kv", "blade", "bilinear"],
 )
 def test_kernels_compile_for_sm90(args):
     """Compiled for the GPU, not only interpreted: on an H100 the several-key-block attention
@@ -93,8 +94,13 @@ def test_kernels_compile_for_sm90(args):
     assert res.returncode == 0, res.stderr[-2000:]
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
     blade = importlib.import_module("hpga_kernels.equi_linear_blade")
-    want = 5 if args[0] == "attention" else len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS)
+    gb = importlib.import_module("hpga_kernels.geometric_bilinear")
+    want = {"attention": 5, "blade": len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS),
+            # W as folded, the Wᵀ copy, the Wᵀ copy while also storing [x | s]ᵀ
+            "bilinear": 3 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
     assert len(lines) == want, res.stdout
+    if args[0] == "bilinear":  # the Wᵀ copy gives the B operand 16-byte copies only
+        assert all("async_copy=16 " in ln for ln in lines if ln.startswith("fused-fwd-wt")), lines
 
 
 def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():

@@ -104,6 +104,36 @@ def test_untransposed_fold(case, fused, monkeypatch):
 
 
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
+@pytest.mark.parametrize("case", CASES, ids=str)
+def test_wgrad_kmajor(case, fused, monkeypatch):
+    """HPGA_WGRAD_KMAJOR=1: the forward GEMM stores [x | s]ᵀ and the input-gradient GEMM gzᵀ for
+    the weight gradient; outputs and every grad against the float64 reference."""
+    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
+    inputs = _inputs(*case)
+
+    def fn(*a):
+        return K.geometric_bilinear(*a, fused=fused)
+
+    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
+
+
+@pytest.mark.parametrize("which", [0, 2, 3])
+def test_wgrad_kmajor_subset_needs_grad(which, monkeypatch):
+    """k-major weight gradient of the fused path when only some inputs need a gradient (without
+    an input gradient no gzᵀ is written: the weight gradient reads gz row-major)."""
+    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
+    inputs = _inputs((3, 4), 3, 2, 5, True, "item")
+    for i, t in enumerate(inputs):
+        if t is not None and i != which:
+            t.requires_grad_(False)
+
+    def fn(*a):
+        return K.geometric_bilinear(*a, fused=True)
+
+    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
+
+
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 def test_non_contiguous_and_bf16(fused):
     def fn(*a):
         return K.geometric_bilinear(*a, fused=fused)
