@@ -341,6 +341,22 @@ def _op_graphs() -> bool:
     return torch.cuda.is_available() and os.environ.get("HPGA_BENCH_OP_GRAPH", "1") != "0"
 
 
+def capture_graph(run, calls: int = 1) -> torch.cuda.CUDAGraph:
+    """``calls`` calls of ``run`` captured as one CUDA graph, after three warm-up calls on a side
+    stream (autotuning and compilation happen there, not inside the capture)."""
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream):
+        for _ in range(3):
+            run()
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        for _ in range(calls):
+            run()
+    return graph
+
+
 def graph_replay_ms(run) -> float:
     """Capture ``run`` (one fwd+bwd) in a CUDA graph and time its replays.
 
@@ -350,16 +366,7 @@ def graph_replay_ms(run) -> float:
     old = os.environ.get("HPGA_FOLD_CACHE")
     os.environ["HPGA_FOLD_CACHE"] = "0"
     try:
-        stream = torch.cuda.Stream()
-        stream.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(stream):
-            for _ in range(3):
-                run()
-        torch.cuda.current_stream().wait_stream(stream)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            run()
-        return _bench(graph.replay)
+        return _bench(capture_graph(run).replay)
     finally:
         if old is None:
             os.environ.pop("HPGA_FOLD_CACHE", None)

@@ -148,16 +148,9 @@ def main(argv=None) -> int:
             return 1e3 * triton.testing.do_bench(fn, warmup=25, rep=a.rep_ms)  # µs
         # GRAPH_CALLS calls in one CUDA graph: a small GEMM's eager launch costs more host time
         # (≈ 20 µs on an H100 host) than its kernel, which hid the layout gains of session 11
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):
-            for _ in range(3):
-                fn()
-        torch.cuda.current_stream().wait_stream(side)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            for _ in range(GRAPH_CALLS):
-                fn()
+        from hpga_fast.profile import capture_graph
+
+        graph = capture_graph(fn, GRAPH_CALLS)
         us = 1e3 * triton.testing.do_bench(graph.replay, warmup=25, rep=a.rep_ms)
         return us / GRAPH_CALLS
 

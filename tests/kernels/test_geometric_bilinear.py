@@ -89,26 +89,15 @@ def test_fused_backward_cublas_branch(case, monkeypatch):
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
 
+# the two layout switches away from their defaults: HPGA_FOLD_TRANSPOSED=0 reads W (K, N) in the
+# forward GEMM instead of the Wᵀ copy; HPGA_WGRAD_KMAJOR=1 stores [x | s]ᵀ in the forward and gzᵀ
+# in the input-gradient GEMM for the weight gradient
+@pytest.mark.parametrize("env", ["HPGA_FOLD_TRANSPOSED=0", "HPGA_WGRAD_KMAJOR=1"])
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 @pytest.mark.parametrize("case", CASES, ids=str)
-def test_untransposed_fold(case, fused, monkeypatch):
-    """HPGA_FOLD_TRANSPOSED=0: the forward GEMM (fused, or equi-linear's on the unfused path)
-    reads W (K, N) instead of the default Wᵀ copy; outputs and every grad against float64."""
-    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "0")
-    inputs = _inputs(*case)
-
-    def fn(*a):
-        return K.geometric_bilinear(*a, fused=fused)
-
-    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
-
-
-@pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
-@pytest.mark.parametrize("case", CASES, ids=str)
-def test_wgrad_kmajor(case, fused, monkeypatch):
-    """HPGA_WGRAD_KMAJOR=1: the forward GEMM stores [x | s]ᵀ and the input-gradient GEMM gzᵀ for
-    the weight gradient; outputs and every grad against the float64 reference."""
-    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
+def test_layout_switches(case, fused, env, monkeypatch):
+    """Outputs and every grad against the float64 reference under each layout switch."""
+    monkeypatch.setenv(*env.split("="))
     inputs = _inputs(*case)
 
     def fn(*a):
