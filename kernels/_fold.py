@@ -44,7 +44,8 @@ Public API
 ----------
 fold_equi_linear_weight(coeffs, bias=None, w_s2mv=None, w_mv2s=None, w_s2s=None, b_s=None,
                         dtype=None) -> Folded(weight (K, N), bias (N,) or None, dims)
-cached_fold_equi_linear_weight(...same..., differentiable=True) -> Folded
+cached_fold_equi_linear_weight(...same..., differentiable=True, with_t=False) -> Folded
+    (with_t: also Wᵀ stored (N, K), ``Folded.weight_t``, from the same launch)
 unfold_partials(part (SPLIT, K+1, N), dims) -> all six parameter gradients in one launch
 fold_equi_linear_bias(bias, b_s, out_mv, out_s) -> (N,) or None
 unfold_equi_linear_grad(dW, dims) -> (d coeffs, d w_s2mv, d w_mv2s, d w_s2s)

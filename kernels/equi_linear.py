@@ -12,6 +12,11 @@ that are then summed (no atomics; the bias gradients are the column sums of the 
 in the same pass), and finally the un-fold of dW back to coeffs / w_s2mv / w_mv2s / w_s2s (the
 fold's autograd backward).
 
+Operand layouts for TF32 tensor cores, which read both GEMM operands contiguous along the
+reduction: the forward reads the fold's Wᵀ copy (``HPGA_FOLD_TRANSPOSED``, default on), the
+input gradient reads W itself; ``HPGA_WGRAD_KMAJOR=1`` (opt-in) has the forward and the
+input-gradient GEMMs store their A operands transposed for the weight gradient.
+
 Bytes-moved floor (fp32, weights negligible): forward reads x, s and writes y, s_out:
 ``4·M·(K + N)`` bytes; hPGA shape 4096 rows × (16·16+32 → 16·16+32) ≈ 9.4 MB; large shape
 65536 rows × (16·64 → 16·64) ≈ 537 MB. Backward reads x, s, gy, gso twice (grad-input and weight
