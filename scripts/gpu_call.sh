@@ -123,10 +123,17 @@ extra() {
         local e i=0 n
         n=$(wc -w <<< "${PGATR_ENVS:-}")
         [ "$n" -gt 0 ] || { echo "pgatr_envs: set PGATR_ENVS"; return; }
+        local end=$(( $(date +%s) + l )) t r
+        # the first run compiles and autotunes every kernel (later ones reuse Triton's cache):
+        # each run gets what is left but r s per run still to come (PGATR_MIN_S, default 45,
+        # at most l / (n + 1))
+        r=$(( l / (n + 1) )); [ "${PGATR_MIN_S:-45}" -lt "$r" ] && r=${PGATR_MIN_S:-45}
         for e in ${PGATR_ENVS}; do
             i=$((i + 1))
             echo "-- $e"
-            env "$e" HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout $(( l / n )) python3 -m hpga_fast.profile \
+            t=$(( end - $(date +%s) - (n - i) * r ))
+            [ "$t" -gt 10 ] || { echo "skip $e: ${t}s left"; continue; }
+            env "$e" HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout "$t" python3 -m hpga_fast.profile \
                 kernels --backends triton --ops PGATr --out "$OUT/pgatr-env$i.json" --no-readme 2>&1 \
                 | grep "^|" | tail -1
         done ;;
