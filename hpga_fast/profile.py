@@ -382,22 +382,14 @@ def tuning_picks() -> dict:
     beside the PGATr row so that the rule can be checked against what the autotuner chose.
     """
     import importlib
-    import pkgutil
 
-    from triton.runtime.autotuner import Autotuner
+    from hpga_kernels._mv_rows import autotuners
 
-    pkg = importlib.import_module("hpga_kernels")
-    picks: dict = {}
-    for info in pkgutil.iter_modules(pkg.__path__):
-        if info.name.startswith("_bench"):
-            continue
-        mod = importlib.import_module(f"hpga_kernels.{info.name}")
-        for name, obj in vars(mod).items():
-            if isinstance(obj, Autotuner) and obj.cache:
-                picks[f"{info.name}.{name}"] = [
-                    {"key": [str(k) for k in key], "config": str(cfg)}
-                    for key, cfg in obj.cache.items()
-                ]
+    picks = {
+        name: [{"key": [str(k) for k in key], "config": str(cfg)}
+               for key, cfg in tuner.cache.items()]
+        for name, tuner in autotuners() if tuner.cache
+    }  # fmt: skip
     el = importlib.import_module("hpga_kernels.equi_linear")
     rule = [{"key": [str(k) for k in key[1:]], "config": str(cfg)}
             for key, cfg in el._RULE_CACHE.items()]  # fmt: skip

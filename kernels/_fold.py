@@ -70,7 +70,7 @@ import triton.language as tl
 
 from hpga_fast.pga import tables
 
-from ._mv_rows import cdiv, next_pow2, num_sms
+from ._mv_rows import cdiv, env_choice, next_pow2, num_sms
 
 
 class FoldDims(NamedTuple):
@@ -249,9 +249,7 @@ def _unfold_kernel(
 
 
 def _use_triton(t: torch.Tensor) -> bool:
-    impl = os.environ.get("HPGA_FOLD_IMPL", "auto")
-    if impl not in ("auto", "torch", "triton"):
-        raise ValueError(f"HPGA_FOLD_IMPL must be auto|torch|triton, got {impl!r}")
+    impl = env_choice("HPGA_FOLD_IMPL", ("auto", "torch", "triton"), "auto")
     if t.dtype == torch.float64:
         return False
     return impl == "triton" or (impl == "auto" and t.is_cuda)

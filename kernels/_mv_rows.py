@@ -75,6 +75,42 @@ def needs_i64(n_rows: int, *row_strides: int) -> bool:
     return n_rows * max([16, *[abs(s) for s in row_strides]]) >= 2**31 - 1
 
 
+def env_choice(name: str, choices: tuple[str, ...], default: str) -> str:
+    """The value of the switch ``name`` (read at each call, so tests can set it), one of
+    ``choices``; anything else raises a ValueError naming the variable and the value."""
+    v = os.environ.get(name, default)
+    if v not in choices:
+        raise ValueError(f"{name} must be {'|'.join(choices)}, got {v!r}")
+    return v
+
+
+def check_transposed_out(at_out: torch.Tensor | None, rows: int, m: int) -> None:
+    """``at_out`` of a GEMM that also stores its A operand transposed: (≥ rows, ≥ m) with unit
+    column stride, or None."""
+    if at_out is not None and (at_out.shape[0] < rows or at_out.shape[1] < m
+                               or at_out.stride(1) != 1):  # fmt: skip
+        raise ValueError(f"at_out must be (>= {rows}, >= {m}) with unit column stride, got "
+                         f"{tuple(at_out.shape)} strides {at_out.stride()}")  # fmt: skip
+
+
+def autotuners() -> list:
+    """``(module.name, Autotuner)`` of every autotuned kernel of the package."""
+    import importlib
+    import pkgutil
+
+    from triton.runtime.autotuner import Autotuner
+
+    pkg = importlib.import_module(__package__)
+    found = []
+    for info in pkgutil.iter_modules(pkg.__path__):
+        if info.name.startswith("_bench"):
+            continue
+        mod = importlib.import_module(f"{__package__}.{info.name}")
+        found += [(f"{info.name}.{name}", obj) for name, obj in vars(mod).items()
+                  if isinstance(obj, Autotuner)]  # fmt: skip
+    return found
+
+
 def cdiv(a: int, b: int) -> int:
     """``ceil(a / b)`` for the launchers' grids. Triton's own ``triton.cdiv`` is a
     ``ConstexprFunction`` in recent releases, ≈ 2 µs per host call; eager steps make hundreds."""

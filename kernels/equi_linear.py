@@ -48,7 +48,7 @@ from ._fold import (
     upstream_grads,
     weight_dtypes,
 )
-from ._mv_rows import bucket, cdiv, dot_f32, num_sms, tune_bench
+from ._mv_rows import bucket, cdiv, check_transposed_out, dot_f32, env_choice, num_sms, tune_bench
 from .equi_linear_blade import equi_linear_blade
 
 # ---------------------------------------------------------------------------------------------
@@ -419,10 +419,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     def grid(meta):
         return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
 
-    if at_out is not None and (at_out.shape[0] < k1 + (k2 if has_a2 else 0)
-                               or at_out.shape[1] < m or at_out.stride(1) != 1):  # fmt: skip
-        raise ValueError(f"at_out must be ({k1} + {k2}, >= {m}) with unit column stride, got "
-                         f"{tuple(at_out.shape)} strides {at_out.stride()}")  # fmt: skip
+    check_transposed_out(at_out, k1 + (k2 if has_a2 else 0), m)
     args = (
         a1, a2_, b, out1, c2_,
         bias1 if bias1 is not None else out1, bias2 if bias2 is not None else out1, r1_, r2_,
@@ -457,10 +454,7 @@ def _split_rows(m: int, k: int, n: int, device: torch.device) -> tuple[int, int]
 
 
 def _wgrad_impl() -> str:
-    impl = os.environ.get("HPGA_WGRAD_IMPL", "triton")
-    if impl not in ("triton", "torch"):
-        raise ValueError(f"HPGA_WGRAD_IMPL must be triton|torch, got {impl!r}")
-    return impl
+    return env_choice("HPGA_WGRAD_IMPL", ("triton", "torch"), "triton")
 
 
 def _fold_transposed() -> bool:
@@ -472,10 +466,7 @@ def _fold_transposed() -> bool:
     (``x @ W``), which then loads B through 4-byte transposing copies. On an H100 the copy took
     the captured PGATr step from 3.860 to 3.606 ms (profiling/README.md, session 11).
     """
-    v = os.environ.get("HPGA_FOLD_TRANSPOSED", "1")
-    if v not in ("0", "1"):
-        raise ValueError(f"HPGA_FOLD_TRANSPOSED must be 0|1, got {v!r}")
-    return v == "1"
+    return env_choice("HPGA_FOLD_TRANSPOSED", ("0", "1"), "1") == "1"
 
 
 def _wgrad_kmajor() -> bool:
@@ -486,10 +477,7 @@ def _wgrad_kmajor() -> bool:
     1.37 ms per PGATr step on an H100 (probe ``wgrad-kmajor``, session 11, copies not timed).
     Opt-in until the whole step is timed. Memory: [x | s]ᵀ is saved instead of x and s.
     """
-    v = os.environ.get("HPGA_WGRAD_KMAJOR", "0")
-    if v not in ("0", "1"):
-        raise ValueError(f"HPGA_WGRAD_KMAJOR must be 0|1, got {v!r}")
-    return v == "1"
+    return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "0") == "1"
 
 
 def _pad16(m: int) -> int:

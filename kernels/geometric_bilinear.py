@@ -71,6 +71,7 @@ from ._mv_rows import (
     SINGLE_CONFIG,
     bucket,
     cdiv,
+    check_transposed_out,
     dot_f32,
     empty,
     needs_i64,
@@ -416,10 +417,7 @@ def fused_forward(
     def grid(meta):
         return (cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"]))
 
-    if at_out is not None and (at_out.shape[0] < k1 + k2 or at_out.shape[1] < m
-                               or at_out.stride(1) != 1):  # fmt: skip
-        raise ValueError(f"at_out must be ({k1 + k2}, >= {m}) with unit column stride, got "
-                         f"{tuple(at_out.shape)} strides {at_out.stride()}")  # fmt: skip
+    check_transposed_out(at_out, k1 + k2, m)
     _fused_fwd_kernel[grid](
         x2, x2 if s2 is None else s2, w, w if bias is None else bias, r1, out,
         out if z is None else z, out if at_out is None else at_out,

@@ -3,28 +3,14 @@
 from __future__ import annotations
 
 import importlib
-import pkgutil
 
 import pytest
-from triton.runtime.autotuner import Autotuner
 
 rows = importlib.import_module("hpga_kernels._mv_rows")
 PKG = importlib.import_module("hpga_kernels")
 
 
-def _autotuners():
-    found = []
-    for info in pkgutil.iter_modules(PKG.__path__):
-        if info.name.startswith("_bench"):
-            continue
-        mod = importlib.import_module(f"hpga_kernels.{info.name}")
-        for name, obj in vars(mod).items():
-            if isinstance(obj, Autotuner):
-                found.append((f"{info.name}.{name}", obj))
-    return found
-
-
-TUNERS = _autotuners()
+TUNERS = rows.autotuners()
 
 
 def test_all_kernels_found():
