@@ -70,6 +70,7 @@ import triton.language as tl
 
 from hpga_fast.pga import tables
 
+from ._launch import launch
 from ._mv_rows import cdiv, env_choice, next_pow2, num_sms
 
 
@@ -270,7 +271,7 @@ def _fold_triton(coeffs, w_s2mv, w_mv2s, w_s2s, dims: FoldDims, dtype: torch.dty
     s3 = w_s2s if w_s2s is not None else dummy
     st = lambda t: (t.stride(0), t.stride(1))  # noqa: E731
     bk, bn = 32, 64
-    _fold_kernel[(cdiv(k, bk), cdiv(n, bn))](
+    launch(_fold_kernel, (cdiv(k, bk), cdiv(n, bn)),
         coeffs, s1, s2, s3, aidx, aval, w, wt if with_t else w,
         16 * dims.in_mv, k, 16 * dims.out_mv, n,
         coeffs.stride(0), coeffs.stride(1), coeffs.stride(2), *st(s1), *st(s2), *st(s3),
@@ -306,7 +307,7 @@ def unfold_partials(part: torch.Tensor, dims: FoldDims):
         per_prog = cdiv(bounds[-1], 2 * num_sms(part.device))
         block = min(256, max(32, next_pow2(per_prog)))
         split_block = min(next_pow2(split), max(1, 2048 // block))
-        _unfold_kernel[(cdiv(bounds[-1], block),)](
+        launch(_unfold_kernel, (cdiv(bounds[-1], block),),
             part, out, tm, tn, tv,
             split, part.stride(0), dims.n, 16 * i, 16 * o, dims.k, i, max(si, 1),
             max(i, 1), *bounds,

@@ -59,6 +59,7 @@ import triton.language as tl
 from hpga_fast.pga import tables
 from hpga_fast.pga.layers import attention_features, check_packed_qkv, split_packed_heads
 
+from ._launch import launch
 from ._mv_rows import cdiv, next_pow2, tune_bench
 
 __all__ = ["geometric_attention", "packed_geometric_attention"]
@@ -748,7 +749,7 @@ def _forward(q, k, v, qs, ks, vs, distance_aware, causal, out=None):
         nv = 1 if pl["SINGLE_KV"] else cdiv(Cv, meta["BLOCK_CV"])
         return (B * Hk, cdiv(R, br), nv)
 
-    _attn_fwd_kernel[grid](
+    launch(_attn_fwd_kernel, grid,
         q, k, v, qs if qs is not None else q, ks if ks is not None else k,
         vs if vs is not None else v, o, os_ if os_ is not None else o, lse,
         *q.stride()[:3], *k.stride()[:3], *v.stride()[:3],
@@ -791,7 +792,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
         BLOCK_R=br, BLOCK_M=bm, S_PAD=pl["S_PAD"], SV_PAD=pl["SV_PAD"], DOT_PREC=pl["DOT_PREC"],
     )  # fmt: skip
     alt = lambda t, ref: t if t is not None else ref  # noqa: E731
-    _attn_bwd_kernel[(B * Hk, cdiv(R, br))](
+    launch(_attn_bwd_kernel, (B * Hk, cdiv(R, br)),
         q, k, v, alt(qs, q), alt(ks, k), alt(vs, v), o, alt(os_, o), do, alt(dos, do), lse,
         p_buf, ds_buf, dq, dk, dv, alt(dqs, dq), alt(dks, dk), alt(dvs, dv),
         *q.stride()[:3], *k.stride()[:3], *v.stride()[:3],
@@ -809,7 +810,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
         n = cdiv(C, meta["BLOCK_C"]) + cdiv(Cv, meta["BLOCK_CV"])
         return (B * Hk, n + pl["HAS_S"] + pl["HAS_VS"], cdiv(M, bm))
 
-    _attn_bwd_dkdv_kernel[grid_kv](
+    launch(_attn_bwd_dkdv_kernel, grid_kv,
         q, k, alt(qs, q), do, alt(dos, do), p_buf, ds_buf, dk, dv, alt(dks, dk), alt(dvs, dv),
         *q.stride()[:3], *k.stride()[:3], *_strides3(qs, q),
         *do.stride()[:3], *_strides3(dos, do),
@@ -820,7 +821,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
     def grid_q(meta):
         return (B * Hk, cdiv(C, meta["BLOCK_C"]) + pl["HAS_S"], cdiv(R, br))
 
-    _attn_bwd_dq_kernel[grid_q](
+    launch(_attn_bwd_dq_kernel, grid_q,
         q, k, alt(ks, k), ds_buf, dq, alt(dqs, dq),
         *q.stride()[:3], *k.stride()[:3], *_strides3(ks, k),
         *dq.stride()[:3], *_strides3(dqs, dq),

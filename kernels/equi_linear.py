@@ -48,6 +48,7 @@ from ._fold import (
     upstream_grads,
     weight_dtypes,
 )
+from ._launch import launch
 from ._mv_rows import bucket, cdiv, check_transposed_out, dot_f32, env_choice, num_sms, tune_bench
 from .equi_linear_blade import equi_linear_blade
 
@@ -366,7 +367,7 @@ def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key):
     """Run ``tuned`` (the autotuner), or under HPGA_AUTOTUNE=0 ``raw`` with `rule_config` (the
     interpreter keeps its one small config); ``shape_key`` fixes the grid of every config."""
     if not _SINGLE or _INTERPRET:
-        tuned[grid](*args, **kwargs)
+        launch(tuned, grid, *args, **kwargs)
         return
     sms = num_sms(device)
     key = (id(configs), shape_key, sms)
@@ -374,7 +375,7 @@ def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key):
     if cfg is None:
         cfg = rule_config(configs, lambda c: math.prod(grid(c.kwargs)), tile, sms)
         _RULE_CACHE[key] = cfg
-    raw[grid(cfg.kwargs)](
+    launch(raw, grid(cfg.kwargs),
         *args, **kwargs, **cfg.kwargs, num_warps=cfg.num_warps, num_stages=cfg.num_stages
     )
 

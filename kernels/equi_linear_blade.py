@@ -44,6 +44,7 @@ from ._fold import (
     upstream_grads,
     weight_dtypes,
 )
+from ._launch import launch
 from ._mv_rows import bucket, cdiv, dot_f32, next_pow2, num_sms, tune_bench
 
 # ---------------------------------------------------------------------------------------------
@@ -442,7 +443,7 @@ def _prepare(coeffs: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     n = w.numel()
     if n:
         block = 1024
-        _prep_kernel[(cdiv(n, block),)](
+        launch(_prep_kernel, (cdiv(n, block),),
             coeffs, wmap, scale, w, n, *coeffs.stride(), out_c * in_c, in_c,
             BLOCK=block, num_warps=4,
         )
@@ -475,7 +476,7 @@ def _launch_mm(a, a_s, w, w_strides, wsm, sm_strides, wms, ms_strides, wss, ss_s
     def grid(meta):
         return (cdiv(m, meta["BLOCK_M"]), cdiv(max(c_out, s_out), meta["BLOCK_N"]))
 
-    _blade_mm_kernel[grid](
+    launch(_blade_mm_kernel, grid,
         a, a_s if a_s is not None else dummy, w, wsm if wsm is not None else dummy,
         wms if wms is not None else dummy, wss if wss is not None else dummy,
         bias if bias is not None else dummy, b_s if b_s is not None else dummy,
@@ -514,7 +515,7 @@ def _launch_wgrad(x, s, gy, gs, dims, precision):
             return (cdiv(max(o, so, 1), meta["BLOCK_N"])
                     * cdiv(max(i, si, 1), meta["BLOCK_K"]), 4, split)  # fmt: skip
 
-        _blade_wgrad_kernel[grid](
+        launch(_blade_wgrad_kernel, grid,
             x, s_ if s_ is not None else dummy, gy, gs_, part, fwd, wmap, scale,
             m, i, si if s is not None else 0, o, so if gs is not None else 0, bucket(m), chunk,
             part.stride(0), *bounds[:5],

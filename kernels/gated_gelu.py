@@ -24,6 +24,7 @@ import triton.language as tl
 
 from hpga_fast.pga.layers import _GELU_C
 
+from ._launch import launch
 from ._mv_rows import cdiv
 
 # ---------------------------------------------------------------------------------------------
@@ -178,7 +179,7 @@ def _launch_fwd(x2, s1):
     nbs = cdiv(ns, _BLOCK_S)
     if nbx + nbs == 0:
         return y, so
-    _gelu_fwd_kernel[(nbx + nbs,)](
+    launch(_gelu_fwd_kernel, (nbx + nbs,),
         x2,
         y,
         s1 if s1 is not None else x2,
@@ -215,7 +216,7 @@ def _launch_bwd(x2, dy, s1, dso, need_x, need_s):
         if dso.stride(0) != 1:
             dso = dso.contiguous()
     dy_ = dy if has_dy else x2
-    _gelu_bwd_kernel[(nbx + nbs,)](
+    launch(_gelu_bwd_kernel, (nbx + nbs,),
         x2,
         dy_,
         dx if has_dy else x2,

@@ -66,6 +66,7 @@ from ._fold import (
     unfold_partials,
     weight_dtypes,
 )
+from ._launch import launch
 from ._mv_rows import (
     INTERPRET,
     SINGLE_CONFIG,
@@ -418,7 +419,7 @@ def fused_forward(
         return (cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"]))
 
     check_transposed_out(at_out, k1 + k2, m)
-    _fused_fwd_kernel[grid](
+    launch(_fused_fwd_kernel, grid,
         x2, x2 if s2 is None else s2, w, w if bias is None else bias, r1, out,
         out if z is None else z, out if at_out is None else at_out,
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
@@ -441,7 +442,7 @@ def pairs_forward(z2, r1, h: int, tile: bool | None = None, rdiv: int = 1):
     def grid(meta):
         return (cdiv(m, meta["BLOCK"]), 2 * h)
 
-    _pairs_fwd_kernel[grid](
+    launch(_pairs_fwd_kernel, grid,
         z2, r1, out, m, bucket(m), h, z2.stride(0), r1.stride(0), rdiv,
         TILE=tile, I64=needs_i64(m, z2.stride(0), 64 * h, r1.stride(0)),
     )  # fmt: skip
@@ -460,7 +461,7 @@ def pairs_backward(z2, r1, g2, h: int, need_r: bool, tile: bool | None = None, r
     def grid(meta):
         return (cdiv(m, meta["BLOCK"]), 2 * h)
 
-    _pairs_bwd_kernel[grid](
+    launch(_pairs_bwd_kernel, grid,
         z2, r1, g2, gz, gz if gr is None else gr, m, bucket(m), h,
         z2.stride(0), r1.stride(0), rdiv, g2.stride(0), g2.stride(1),
         NEED_R=need_r, TILE=tile,

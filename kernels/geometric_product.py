@@ -31,6 +31,7 @@ from ._bilinear_generated import (
     outer_fwd,
     store16,
 )
+from ._launch import launch
 from ._mv_rows import (
     as_rows,
     bucket,
@@ -183,7 +184,7 @@ def bilinear_forward(x2: torch.Tensor, y2: torch.Tensor, kind: int, tile: bool |
         return z
     tile = LOAD_TILE if tile is None else tile
     i64 = needs_i64(n, x2.stride(0), y2.stride(0))
-    _bilinear_fwd_kernel[lambda m: _grid(m, n)](
+    launch(_bilinear_fwd_kernel, lambda m: _grid(m, n),
         x2, y2, z, n, bucket(n),
         x2.stride(0), x2.stride(1), y2.stride(0), y2.stride(1),
         KIND=kind, TILE=tile, I64=i64,
@@ -203,7 +204,7 @@ def bilinear_backward(
         return gx, gy
     tile = LOAD_TILE if tile is None else tile
     i64 = needs_i64(n, x2.stride(0), y2.stride(0), g2.stride(0))
-    _bilinear_bwd_kernel[lambda m: _grid(m, n)](
+    launch(_bilinear_bwd_kernel, lambda m: _grid(m, n),
         x2, y2, g2, gx if need_x else g2, gy if need_y else g2, n, bucket(n),
         x2.stride(0), x2.stride(1), y2.stride(0), y2.stride(1), g2.stride(0), g2.stride(1),
         KIND=kind, NEED_X=need_x, NEED_Y=need_y, TILE=tile, I64=i64,

@@ -15,6 +15,7 @@ import triton.language as tl
 
 from hpga_fast.pga import tables
 
+from ._launch import launch
 from ._mv_rows import (
     as_rows,
     bucket,
@@ -108,7 +109,7 @@ def inner_forward(x2: torch.Tensor, y2: torch.Tensor) -> torch.Tensor:
     out = empty((n,), x2.device, x2.dtype)
     if n == 0:
         return out
-    _inner_fwd_kernel[lambda m: _grid(m, n)](
+    launch(_inner_fwd_kernel, lambda m: _grid(m, n),
         x2, y2, out, n, bucket(n), x2.stride(0), x2.stride(1), y2.stride(0), y2.stride(1),
         MASK=INNER_MASK, I64=needs_i64(n, x2.stride(0), y2.stride(0)),
     )  # fmt: skip
@@ -122,7 +123,7 @@ def inner_backward(x2, y2, g1, need_x=True, need_y=True):
     gy = empty((n, 16), y2.device, y2.dtype) if need_y else None
     if n == 0 or not (need_x or need_y):
         return gx, gy
-    _inner_bwd_kernel[lambda m: _grid(m, n)](
+    launch(_inner_bwd_kernel, lambda m: _grid(m, n),
         x2, y2, g1, gx if need_x else x2, gy if need_y else y2, n, bucket(n),
         x2.stride(0), x2.stride(1), y2.stride(0), y2.stride(1), g1.stride(0),
         MASK=INNER_MASK, NEED_X=need_x, NEED_Y=need_y,

@@ -22,6 +22,7 @@ import triton
 import triton.language as tl
 
 from ._bilinear_generated import join_bwd_x, join_bwd_y, join_fwd, load16, store16
+from ._launch import launch
 from ._mv_rows import (
     as_rows,
     bucket,
@@ -174,7 +175,7 @@ def join_forward(x2, y2, r1, tile: bool | None = None):
         return z
     tile = LOAD_TILE if tile is None else tile
     i64 = needs_i64(n, x2.stride(0), y2.stride(0), r1.stride(0))
-    _join_fwd_kernel[lambda m: _grid(m, n)](
+    launch(_join_fwd_kernel, lambda m: _grid(m, n),
         x2, y2, r1, z, n, bucket(n),
         x2.stride(0), x2.stride(1), y2.stride(0), y2.stride(1), r1.stride(0),
         TILE=tile, I64=i64,
@@ -192,7 +193,7 @@ def join_backward(x2, y2, r1, g2, need_x=True, need_y=True, need_r=True, tile=No
         return gx, gy, gr
     tile = LOAD_TILE if tile is None else tile
     i64 = needs_i64(n, x2.stride(0), y2.stride(0), r1.stride(0), g2.stride(0))
-    _join_bwd_kernel[lambda m: _grid(m, n)](
+    launch(_join_bwd_kernel, lambda m: _grid(m, n),
         x2, y2, r1, g2,
         gx if need_x else g2, gy if need_y else g2, gr if need_r else r1,
         n, bucket(n),

@@ -27,6 +27,7 @@ import triton.language as tl
 from hpga_fast.pga import tables
 from hpga_fast.pga.layers import NORM_EPS
 
+from ._launch import launch
 from ._mv_rows import cdiv, next_pow2
 
 # ---------------------------------------------------------------------------------------------
@@ -205,7 +206,7 @@ def _launch_fwd(x2, s2, c, eps):
     bm, bck, bs, nw = _tiles(ck, ns)
     s_ = s2 if s2 is not None else x2
     so_ = so if so is not None else y
-    _ln_fwd_kernel[(cdiv(m, bm),)](
+    launch(_ln_fwd_kernel, (cdiv(m, bm),),
         x2, y, s_, so_, m, ck, ns,
         x2.stride(0), y.stride(0), s_.stride(0), so_.stride(0),
         1.0 / c, eps, _SCALAR_LN_EPS,
@@ -250,7 +251,7 @@ def _launch_bwd(x2, dy, s2, dso, c, eps, need_x, need_s, add_x=None, add_s=None,
     ax_ = add_x if add_x is not None else x2
     as_ = add_s if add_s is not None else x2
     gr_ = gref if gref is not None else x2
-    _ln_bwd_kernel[(cdiv(m, bm),)](
+    launch(_ln_bwd_kernel, (cdiv(m, bm),),
         x2, dy_, dx_, s_, dso_, ds_, ax_, as_, gr_, m, ck, ns, n_items,
         x2.stride(0), dy_.stride(0), dy_.stride(1), dx_.stride(0),
         s_.stride(0), dso_.stride(0), dso_.stride(1), ds_.stride(0),

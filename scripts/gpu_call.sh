@@ -16,7 +16,8 @@
 # kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default
 # --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments;
 # pgatr_ab times the PGATr row of the working tree and of the baseline in .old/, pgatr_envs the
-# working tree's under each of PGATR_ENVS (e.g. "HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch"); CAP_<extra>=S
+# working tree's under each of PGATR_ENVS (e.g. "HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch";
+# PGATR_BACKENDS=reference,triton adds the reference row for same-call ratios); CAP_<extra>=S
 # caps one extra's seconds; layout_probe times the PGATr row's GEMMs one by one
 # (scripts/gemm_layout_probe.py), host_profile where the eager PGATr step's host time goes.
 set -u
@@ -134,8 +135,8 @@ extra() {
             t=$(( end - $(date +%s) - (n - i) * r ))
             [ "$t" -gt 10 ] || { echo "skip $e: ${t}s left"; continue; }
             env "$e" HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout "$t" python3 -m hpga_fast.profile \
-                kernels --backends triton --ops PGATr --out "$OUT/pgatr-env$i.json" --no-readme 2>&1 \
-                | grep "^|" | tail -1
+                kernels --backends "${PGATR_BACKENDS:-triton}" --ops PGATr \
+                --out "$OUT/pgatr-env$i.json" --no-readme 2>&1 | grep "^|" | tail -2
         done ;;
     layout_probe)
         # the folded GEMMs of the PGATr row one by one, per kernel variant (baseline wgrad from
