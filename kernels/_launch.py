@@ -19,7 +19,8 @@ directly on the current stream (so CUDA-graph capture still sees the launches).
 Not taken, and left to Triton every time: the interpreter (``TRITON_INTERPRET=1``), autotuned
 kernels whose config has a ``pre_hook``, wrappers other than ``Autotuner`` (e.g. heuristics), and
 any launch while Triton's launch hooks (``knobs.runtime.launch_enter_hook``, used by profilers
-such as proton) are set. ``HPGA_FAST_LAUNCH=0`` (read at import) switches the cache off.
+such as proton) are set, and tracing under ``torch.compile`` (Dynamo captures ``kernel[grid]``
+calls itself). ``HPGA_FAST_LAUNCH=0`` (read at import) switches the cache off.
 """
 
 from __future__ import annotations
@@ -39,6 +40,9 @@ _FP = "<float>"
 
 # (kernel, device, argument key...) -> _Entry, or None where the fast path does not apply
 _CACHE: dict[tuple, _Entry | None] = {}
+
+
+_compiling = torch.compiler.is_compiling
 
 
 def _device() -> int:
@@ -145,7 +149,7 @@ def launch(fn, grid, *args, **kwargs) -> None:
         The kernel's arguments, as ``fn[grid](...)`` would take them (options such as
         ``num_warps`` included).
     """
-    if not FAST:
+    if not FAST or _compiling():  # under torch.compile, Dynamo captures the kernel[grid] call
         fn[grid](*args, **kwargs)
         return
     dev = _device()
