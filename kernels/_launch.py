@@ -91,6 +91,8 @@ class _Entry:
         # keyword arguments whose key is not their value (tensors, floats) change per call
         self.kw_slots = tuple((names.index(k), k) for k, v in kwargs.items()
                               if k in defaults and _key_of(v) is not v)  # fmt: skip
+        for slot, _ in self.kw_slots:
+            full[slot] = None  # filled per call; not kept alive here
         self.tail = full[self.n_args:]
         # what a callable grid reads: the constexprs and ints of this key; tensors and floats,
         # which differ per call and which no grid reads, are dropped (not kept alive)
