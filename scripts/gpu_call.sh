@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One GPU call under one deadline: train TASK NET (paper preset, triton backend for the geometric
 # networks) and return its EMA export, then run the named extra measurements while time is left.
-#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|pgatr_ab|pgatr_envs|layout_probe|host_profile|graph_check ...]
+#   [PRE="graph_check ..."] [ALSO="stack:hpga_u stack:unet"] scripts/gpu_call.sh TASK NET [kernels_compile|model_profile|ddp1|variants|sweep|kernels_suite|pgatr_ab|pgatr_envs|model_envs|layout_probe|host_profile|graph_check ...]
 # ALSO trains more models after the first; only their small files come back (metrics, summary,
 # check_export); `scripts/gpu_call.sh fetch TASK NET final|EPOCH` returns an export afterwards.
 # carry: data/TASK.hdf5 (and data/stack.hdf5 for model_profile / ddp1). Everything in $OUT but
@@ -74,6 +74,18 @@ extra() {
             --precision=${MODEL_PRECISION:-tf32} \
             --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-gpu-${MODEL_PRECISION:-tf32}.json" \
             --no-readme 2>&1 | grep -v robosuite | tail -12 ;;
+    model_envs)
+        # MODEL_ENV_NETS (default hpga_u), captured, under each of MODEL_ENVS (VAR=VALUE each), to
+        # set beside model_profile's rows of the same call
+        local e i=0
+        for e in ${MODEL_ENVS:-}; do
+            i=$((i + 1)); l=$(left 10); [ "$l" -gt 30 ] || { echo "skip $e: ${l}s left"; break; }
+            echo "-- $e"
+            env "$e" timeout "$l" python3 -m hpga_fast.profile model --task=stack \
+                --networks=${MODEL_ENV_NETS:-hpga_u} --backends=triton ${MODEL_ARGS:---epochs=1} \
+                --modes=graph --data.path=data/stack.hdf5 --precision=${MODEL_PRECISION:-tf32} \
+                --no-progress --out="$OUT/model-env$i.json" --no-readme 2>&1 | grep -v robosuite | tail -6
+        done ;;
     ddp1)
         # 1-GPU NCCL run through torchrun against the plain trainer (issue 8 without a multi-GPU host)
         timeout "$l" python3 -m hpga_fast.profile ddp --task=stack --network=hpga_u --nprocs=1 \

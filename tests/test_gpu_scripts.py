@@ -35,6 +35,8 @@ if [[ "$*" == *hpga_fast.train* ]]; then
 fi
 [[ "$*" == *check_export* ]] && echo "check_export: max rel diff 1e-6 (ok)"
 [[ "$*" == *"--ops PGATr"* ]] && echo "env HPGA_WGRAD_IMPL=${HPGA_WGRAD_IMPL:-unset}" >> "$CALLS"
+[[ "$*" == *"profile model"* ]] && echo "env HPGA_WGRAD_KMAJOR=${HPGA_WGRAD_KMAJOR:-unset}" \
+    >> "$CALLS"
 exit 0
 """
 
@@ -147,3 +149,19 @@ def test_pgatr_envs_times_the_row_under_each_setting_within_its_cap(tmp_path):
         f"{tmp_path / 'out'}/pgatr-env1.json", f"{tmp_path / 'out'}/pgatr-env2.json"]
     envs = [c for c in calls if c.startswith("env HPGA_WGRAD_IMPL")]
     assert envs == ["env HPGA_WGRAD_IMPL=triton", "env HPGA_WGRAD_IMPL=torch"], calls
+
+
+def test_model_envs_profiles_hpga_u_captured_under_each_setting(tmp_path):
+    """PRE=model_envs: one captured model profile per MODEL_ENVS entry, under its setting."""
+    _, trains, log, calls = _run_call(
+        tmp_path, fail_graph=False, PRE="model_envs", RESERVE_S="1000", ALSO="",
+        MODEL_ENVS="HPGA_WGRAD_KMAJOR=0 HPGA_WGRAD_KMAJOR=1", MODEL_ARGS="--max-steps=3",
+    )  # fmt: skip
+    assert trains == [] and "== model_envs" in log, log
+    rows = [c for c in calls if "profile model" in c and c.startswith("-m")]
+    assert len(rows) == 2, calls
+    for i, r in enumerate(rows, 1):
+        assert "--networks=hpga_u" in r and "--modes=graph" in r and "--max-steps=3" in r, r
+        assert f"--out={tmp_path / 'out'}/model-env{i}.json" in r, r
+    envs = [c for c in calls if c.startswith("env HPGA_WGRAD_KMAJOR")]
+    assert envs == ["env HPGA_WGRAD_KMAJOR=0", "env HPGA_WGRAD_KMAJOR=1"], calls
