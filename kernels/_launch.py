@@ -20,9 +20,11 @@ Not taken, and left to Triton every time: the interpreter (``TRITON_INTERPRET=1`
 kernels whose config has a ``pre_hook``, wrappers other than ``Autotuner`` (e.g. heuristics), and
 any launch while Triton's launch hooks (``knobs.runtime.launch_enter_hook``, used by profilers
 such as proton) are set, and tracing under ``torch.compile`` (Dynamo captures ``kernel[grid]``
-calls itself). ``HPGA_FAST_LAUNCH=1`` (read at import) switches the cache on; it stays opt-in until
-the GPU equivalence run (``tests/kernels/test_launch.py`` on CUDA) has passed on the Triton the
-GPU hosts run.
+calls itself). ``HPGA_FAST_LAUNCH=0`` (read at import) switches the cache off.
+
+Measured (H200, triton 3.6, ``profiling/README.md`` session 12): the eager PGATr fwd+bwd row
+21.5 → 16.9 ms; on CUDA ``tests/kernels/test_launch.py`` checks that the cached path gives
+bit-identical outputs and grads.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from triton.runtime.autotuner import Autotuner
 
 from ._mv_rows import INTERPRET, env_choice
 
-FAST = not INTERPRET and env_choice("HPGA_FAST_LAUNCH", ("1", "0"), "0") == "1"
+FAST = not INTERPRET and env_choice("HPGA_FAST_LAUNCH", ("1", "0"), "1") == "1"
 
 # stands for every float argument in a key: Triton compiles one kernel for any fp32 value
 _FP = "<float>"

@@ -166,13 +166,13 @@ def test_key_separates_what_triton_specialises_on():
 
 def test_default_switch():
     # under TRITON_INTERPRET=1 (CI) Triton's launch runs every time and nothing is cached; on a GPU
-    # the cache is on only with HPGA_FAST_LAUNCH=1
+    # the cache is on unless HPGA_FAST_LAUNCH=0
     _launch.clear_launch_cache()
     x = torch.randn(5, 16, device=DEVICE, requires_grad=True)
     hpga_kernels.geometric_product(x, x).sum().backward()
     if _launch.INTERPRET:
         assert _launch.FAST is False and _launch._CACHE == {}
     else:
-        assert _launch.FAST is (os.environ.get("HPGA_FAST_LAUNCH", "0") == "1")
+        assert _launch.FAST is (os.environ.get("HPGA_FAST_LAUNCH", "1") == "1")
         assert bool(_launch._CACHE) is _launch.FAST
     _launch.clear_launch_cache()
