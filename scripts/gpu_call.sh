@@ -157,9 +157,10 @@ extra() {
         HPGA_AUTOTUNE=1 timeout "$l" python3 scripts/gemm_layout_probe.py $oldk \
             --out "$OUT/gemm-layout.json" 2>&1 | grep -v Warn | tail -40 ;;
     host_profile)
-        # where the eager PGATr row's host time goes (scripts/host_profile.py, cProfile); the
-        # autotuner as in the PGATr benchmark row
-        HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout "$l" python3 scripts/host_profile.py \
+        # where the eager PGATr row's host time goes (scripts/host_profile.py, cProfile). Shape
+        # rule, not the autotuner, by default (HOST_AUTOTUNE=1 for it): the host path is the
+        # same, and re-tuning every kernel in a new process took more than session 12's 40 s cap
+        HPGA_AUTOTUNE=${HOST_AUTOTUNE:-0} timeout "$l" python3 scripts/host_profile.py \
             --out "$OUT/host-profile.txt" 2>&1 | grep -v Warn | head -45 ;;
     graph_check)
         # --train.cuda_graph against eager on the same short run: losses alike, export consistent
