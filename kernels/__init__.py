@@ -7,6 +7,7 @@ signature of its reference in ``hpga_fast.pga`` (functional/layers) and is check
 """
 
 from ._fold import clear_fold_cache, fold_cache
+from ._launch import clear_launch_cache
 from .attention import geometric_attention, packed_geometric_attention
 from .equi_linear import equi_linear, equi_linear_mixed
 from .gated_gelu import gated_gelu
@@ -19,6 +20,7 @@ from .outer_product import outer_product
 
 __all__: list[str] = [
     "clear_fold_cache",
+    "clear_launch_cache",
     "fold_cache",
     "geometric_attention",
     "equi_linear",

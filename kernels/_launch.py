@@ -17,10 +17,13 @@ rebuild the argument list in the kernel's parameter order and call the kernel's 
 directly on the current stream (so CUDA-graph capture still sees the launches).
 
 Not taken, and left to Triton every time: the interpreter (``TRITON_INTERPRET=1``), autotuned
-kernels whose config has a ``pre_hook``, wrappers other than ``Autotuner`` (e.g. heuristics), and
-any launch while Triton's launch hooks (``knobs.runtime.launch_enter_hook``, used by profilers
-such as proton) are set, and tracing under ``torch.compile`` (Dynamo captures ``kernel[grid]``
-calls itself). ``HPGA_FAST_LAUNCH=0`` (read at import) switches the cache off.
+kernels whose config has a ``pre_hook``, wrappers other than ``Autotuner`` (e.g. heuristics),
+keys first called while Triton's launch hooks (``knobs.runtime.launch_enter_hook``, used by
+profilers such as proton) were set, and tracing under ``torch.compile`` (Dynamo captures
+``kernel[grid]`` calls itself). The hooks are looked at on a key's first call only: after setting
+one, call ``hpga_kernels.clear_launch_cache()`` (or run with ``HPGA_FAST_LAUNCH=0``) so that
+every launch sees it.
+``HPGA_FAST_LAUNCH=0`` (read at import) switches the cache off.
 
 Measured (H200, triton 3.6, ``profiling/README.md`` session 12): the eager PGATr fwd+bwd row
 21.5 → 16.9 ms; on CUDA ``tests/kernels/test_launch.py`` checks that the cached path gives
