@@ -36,6 +36,7 @@ import inspect
 from typing import Any
 
 import torch
+from triton import knobs
 from triton.runtime.autotuner import Autotuner
 
 from ._mv_rows import INTERPRET, env_choice
@@ -62,13 +63,7 @@ def _stream(device: int) -> int:
 
 def _hooks_set() -> bool:
     """Whether a launch hook is set (None, or an empty ``HookChain`` in newer Triton, is none)."""
-    try:
-        from triton import knobs
-    except ImportError:  # older Triton: the hooks live on CompiledKernel
-        from triton.compiler import CompiledKernel as rt
-    else:
-        rt = knobs.runtime
-    hooks = (getattr(rt, "launch_enter_hook", None), getattr(rt, "launch_exit_hook", None))
+    hooks = (getattr(knobs.runtime, n, None) for n in ("launch_enter_hook", "launch_exit_hook"))
     return any(h is not None and bool(getattr(h, "calls", True)) for h in hooks)
 
 

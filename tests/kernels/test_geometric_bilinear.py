@@ -106,22 +106,6 @@ def test_layout_switches(case, fused, env, monkeypatch):
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
 
-@pytest.mark.parametrize("which", [0, 2, 3])
-def test_wgrad_kmajor_subset_needs_grad(which, monkeypatch):
-    """k-major weight gradient of the fused path when only some inputs need a gradient (without
-    an input gradient no gzᵀ is written: the weight gradient reads gz row-major)."""
-    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
-    inputs = _inputs((3, 4), 3, 2, 5, True, "item")
-    for i, t in enumerate(inputs):
-        if t is not None and i != which:
-            t.requires_grad_(False)
-
-    def fn(*a):
-        return K.geometric_bilinear(*a, fused=True)
-
-    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
-
-
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 def test_non_contiguous_and_bf16(fused):
     def fn(*a):
@@ -139,9 +123,13 @@ def test_non_contiguous_and_bf16(fused):
     check_against_reference(fn, _ref, inputs, TOL[torch.bfloat16], NAMES)
 
 
-@pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
+@pytest.mark.parametrize("fused,kmajor", [(True, "0"), (False, "0"), (True, "1")],
+                         ids=["fused", "unfused", "fused-kmajor"])  # fmt: skip
 @pytest.mark.parametrize("which", [0, 2, 3])
-def test_subset_needs_grad(fused, which):
+def test_subset_needs_grad(fused, kmajor, which, monkeypatch):
+    """Only some inputs need a gradient. Under HPGA_WGRAD_KMAJOR=1 the fused path then writes no
+    gzᵀ when no input gradient is needed, and the weight gradient reads gz row-major."""
+    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", kmajor)
     inputs = _inputs((3, 4), 3, 2, 5, True, "item")
     for i, t in enumerate(inputs):
         if t is not None and i != which:
