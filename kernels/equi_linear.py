@@ -14,7 +14,7 @@ fold's autograd backward).
 
 Operand layouts for TF32 tensor cores, which read both GEMM operands contiguous along the
 reduction: the forward reads the fold's Wᵀ copy (``HPGA_FOLD_TRANSPOSED``, default on), the
-input gradient reads W itself; ``HPGA_WGRAD_KMAJOR=1`` (opt-in) has the forward and the
+input gradient reads W itself; ``HPGA_WGRAD_KMAJOR`` (default on) has the forward and the
 input-gradient GEMMs store their A operands transposed for the weight gradient.
 
 Bytes-moved floor (fp32, weights negligible): forward reads x, s and writes y, s_out:
@@ -109,6 +109,29 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 
 
 # ---------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _copy_transposed(src_ptr, stride_m, stride_k, K, K_OFF, rows, row_ok, at_ptr, stride_atk,
+                     BLOCK_K: tl.constexpr):  # fmt: skip
+    """``AT[K_OFF + k, rows] = SRC[rows, k]`` for ``k < K``: one row block of a GEMM's A operand
+    stored transposed, in a loop of its own. Storing the tiles from inside the GEMM's main loop
+    kept them in registers beside the dot, and on an H200 that doubled ``_mm_kernel``'s time
+    (0.57 → 1.13 ms per PGATr step, profiling/README.md, session 12)."""
+    rk = tl.arange(0, BLOCK_K)
+    rows64 = rows.to(tl.int64)
+    for k in range(0, K, BLOCK_K):
+        kk = k + rk
+        ok = row_ok[:, None] & (kk < K)[None, :]
+        a = tl.load(src_ptr + rows64[:, None] * stride_m + kk[None, :] * stride_k, mask=ok,
+                    other=0.0)  # fmt: skip
+        tl.store(at_ptr + (K_OFF + kk)[None, :].to(tl.int64) * stride_atk + rows64[:, None], a,
+                 mask=ok)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
 # Forward kernel (also the grad-input kernel of the backward)
 # ---------------------------------------------------------------------------------------------
 
@@ -124,7 +147,7 @@ def _mm_kernel(
     HAS_A2: tl.constexpr, HAS_C2: tl.constexpr, WRITE_AT: tl.constexpr,
     HAS_BIAS1: tl.constexpr, BIAS1_EVERY: tl.constexpr, HAS_BIAS2: tl.constexpr,
     HAS_R1: tl.constexpr, HAS_R2: tl.constexpr,
-    PRECISION: tl.constexpr, DOT_F32: tl.constexpr,
+    PRECISION: tl.constexpr, DOT_F32: tl.constexpr, AT_SPLIT: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_K: tl.constexpr, GROUP_M: tl.constexpr,
 ):
     """C = [A1 | A2] @ B (+ bias), C split column-wise into C1 (N1 cols) and C2 (N2 cols).
@@ -134,9 +157,10 @@ def _mm_kernel(
     bias2 to the C2 columns. R1 / R2 (if any; (M, N1) / (M, N2), any strides) are added to C1 /
     C2: the skip connection of a pre-norm block, without a separate add kernel.
 
-    WRITE_AT: the programs of the first column block also store the A tiles they load,
+    WRITE_AT: the programs of the first column block also store their A row block,
     transposed, into ``AT (K1 + K2, M)`` (row stride ``stride_atk``): the weight gradient then
     reads its operands contiguous along its reduction (the rows), as TF32 ``wgmma`` wants.
+    AT_SPLIT: they do so in a loop before the GEMM's (`_copy_transposed`); else from inside it.
     """
     N = N1 + N2
     pid = tl.program_id(0)
@@ -161,7 +185,15 @@ def _mm_kernel(
     acc = tl.zeros((BLOCK_M, BLOCK_N), dtype=tl.float32)
     a_ptrs = a1_ptr + rm_ld[:, None] * stride_a1m + rk[None, :] * stride_a1k
     b_ptrs = b_ptr + rk[:, None] * stride_bk + rn_ld[None, :] * stride_bn
-    if WRITE_AT:
+    if WRITE_AT and AT_SPLIT:
+        if pid_n == 0:
+            _copy_transposed(a1_ptr, stride_a1m, stride_a1k, K1, 0, rm, rm < M, at_ptr,
+                             stride_atk, BLOCK_K)  # fmt: skip
+            if HAS_A2:
+                _copy_transposed(a2_ptr, stride_a2m, stride_a2k, K2, K1, rm, rm < M, at_ptr,
+                                 stride_atk, BLOCK_K)  # fmt: skip
+    IN_LOOP: tl.constexpr = WRITE_AT and not AT_SPLIT
+    if IN_LOOP:
         # (only the first column block stores; the pid test as a vector keeps the mask boolean)
         at_rows_ok = ((rm < M) & ((rm * 0 + pid_n) == 0))[:, None]
         at_ptrs = at_ptr + rk[None, :].to(tl.int64) * stride_atk + rm[:, None]
@@ -169,7 +201,7 @@ def _mm_kernel(
         k_ok = (k + rk) < K1
         a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
         b = tl.load(b_ptrs, mask=k_ok[:, None], other=0.0)
-        if WRITE_AT:
+        if IN_LOOP:
             tl.store(at_ptrs, a, mask=at_rows_ok & k_ok[None, :])
             at_ptrs += BLOCK_K * stride_atk
         if DOT_F32:
@@ -181,13 +213,13 @@ def _mm_kernel(
     if HAS_A2:
         a_ptrs = a2_ptr + rm_ld[:, None] * stride_a2m + rk[None, :] * stride_a2k
         b_ptrs = b_ptr + (K1 + rk)[:, None] * stride_bk + rn_ld[None, :] * stride_bn
-        if WRITE_AT:
+        if IN_LOOP:
             at_ptrs = at_ptr + (K1 + rk)[None, :].to(tl.int64) * stride_atk + rm[:, None]
         for k in range(0, K2, BLOCK_K):
             k_ok = (k + rk) < K2
             a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
             b = tl.load(b_ptrs, mask=k_ok[:, None], other=0.0)
-            if WRITE_AT:
+            if IN_LOOP:
                 tl.store(at_ptrs, a, mask=at_rows_ok & k_ok[None, :])
                 at_ptrs += BLOCK_K * stride_atk
             if DOT_F32:
@@ -436,7 +468,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
         HAS_A2=has_a2, HAS_C2=has_c2, WRITE_AT=at_out is not None,
         HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
         HAS_R1=res1 is not None, HAS_R2=has_r2,
-        PRECISION=precision, DOT_F32=dot_f32(dtype),
+        PRECISION=precision, DOT_F32=dot_f32(dtype), AT_SPLIT=at_split(),
     )
     _launch(_mm_tuned, _mm_kernel, _MM_CONFIGS, _mm_tile, grid, a1.device, args, kwargs,
             (m, n1 + n2))  # fmt: skip
@@ -471,14 +503,23 @@ def _fold_transposed() -> bool:
 
 
 def _wgrad_kmajor() -> bool:
-    """``HPGA_WGRAD_KMAJOR=1``: the forward and input-gradient GEMMs also write their A operands
-    transposed (``[x | s]ᵀ``, ``[gy | gso]ᵀ``), so that the weight gradient reads both operands
-    contiguous along its reduction. Its row-major operands are what TF32 ``wgmma`` cannot read
-    without a transpose; on operands stored this way the same kernel measured 0.51 against
-    1.37 ms per PGATr step on an H100 (probe ``wgrad-kmajor``, session 11, copies not timed).
-    Opt-in until the whole step is timed. Memory: [x | s]ᵀ is saved instead of x and s.
+    """``HPGA_WGRAD_KMAJOR`` (default 1): the forward and input-gradient GEMMs also write their
+    A operands transposed (``[x | s]ᵀ``, ``[gy | gso]ᵀ``), so that the weight gradient reads
+    both operands contiguous along its reduction. Its row-major operands are what TF32
+    ``wgmma`` cannot read without a transpose; on operands stored this way the same kernel
+    measured 0.51 against 1.37 ms per PGATr step on an H100 (probe ``wgrad-kmajor``, session
+    11, copies not timed). On an H200 the captured PGATr step went 2.523 → 2.267 ms
+    (profiling/README.md, session 12). ``0`` saves x and s and reads them row-major. Memory:
+    [x | s]ᵀ is saved instead of x and s, padded to 16 rows, and the upstream copy is extra.
     """
-    return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "0") == "1"
+    return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "1") == "1"
+
+
+def at_split() -> bool:
+    """``HPGA_AT_SPLIT`` (default 1): a GEMM that also stores its A operand transposed (the
+    k-major weight gradient's copies) does so in a loop of its own before the GEMM's loop; 0
+    stores each tile from inside the GEMM's loop (`_copy_transposed` says why that was slow)."""
+    return env_choice("HPGA_AT_SPLIT", ("0", "1"), "1") == "1"
 
 
 def _pad16(m: int) -> int:

@@ -80,6 +80,7 @@ from ._mv_rows import (
     tune_bench,
 )
 from .equi_linear import (
+    _copy_transposed,
     _fold_transposed,
     _launch_mm,
     _launch_wgrad,
@@ -87,6 +88,7 @@ from .equi_linear import (
     _pick_impl,
     _triton_precision,
     _wgrad_kmajor,
+    at_split,
     default_precision,
     equi_linear_mixed,
 )
@@ -152,14 +154,15 @@ def _fused_fwd_kernel(
     x_ptr, s_ptr, w_ptr, b_ptr, r_ptr, o_ptr, z_ptr, at_ptr,
     M, M_BUCKET, K1, K2, H, sxm, ssm, swk, swn, sr, RDIV, sat,
     HAS_S: tl.constexpr, HAS_BIAS: tl.constexpr, SAVE_Z: tl.constexpr, WRITE_AT: tl.constexpr,
+    AT_SPLIT: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr, I64: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
 ):  # fmt: skip
     """out[rows, c2] = gp | r·join of the two pair factors of ``[x | s] @ W + b``, in-register.
 
-    WRITE_AT: the programs of the first channel block also store the [x | s] tiles they load,
+    WRITE_AT: the programs of the first channel block also store their [x | s] rows,
     transposed, into ``AT (K1 + K2, M)`` (row stride ``sat``) for the k-major weight gradient
-    (``HPGA_WGRAD_KMAJOR``, see `equi_linear`)."""
+    (``HPGA_WGRAD_KMAJOR``, see `equi_linear`); AT_SPLIT as in `equi_linear._mm_kernel`."""
     BN: tl.constexpr = BLOCK_C * 32
     BR: tl.constexpr = BLOCK_M * BLOCK_C
     pid_m = tl.program_id(0)
@@ -178,7 +181,13 @@ def _fused_fwd_kernel(
     ak = tl.arange(0, BLOCK_K)
 
     acc = tl.zeros((BLOCK_M, BN), dtype=tl.float32)
-    if WRITE_AT:
+    if WRITE_AT and AT_SPLIT:
+        if pid_c == 0:
+            _copy_transposed(x_ptr, sxm, 1, K1, 0, rows, rmask, at_ptr, sat, BLOCK_K)
+            if HAS_S:
+                _copy_transposed(s_ptr, ssm, 1, K2, K1, rows, rmask, at_ptr, sat, BLOCK_K)
+    IN_LOOP: tl.constexpr = WRITE_AT and not AT_SPLIT
+    if IN_LOOP:
         # (the pid test as a vector keeps the mask boolean)
         at_ok = (rmask & ((rows * 0 + pid_c) == 0))[:, None]
     for k0 in range(0, K1, BLOCK_K):
@@ -188,7 +197,7 @@ def _fused_fwd_kernel(
             x_ptr + rows[:, None] * sxm + kk[None, :],
             mask=rmask[:, None] & kmask[None, :], other=0.0,
         )  # fmt: skip
-        if WRITE_AT:
+        if IN_LOOP:
             tl.store(at_ptr + kk[None, :].to(tl.int64) * sat + rows[:, None], a,
                      mask=at_ok & kmask[None, :])  # fmt: skip
         b = tl.load(
@@ -207,7 +216,7 @@ def _fused_fwd_kernel(
                 s_ptr + rows[:, None] * ssm + kk[None, :],
                 mask=rmask[:, None] & kmask[None, :], other=0.0,
             )  # fmt: skip
-            if WRITE_AT:
+            if IN_LOOP:
                 tl.store(at_ptr + (K1 + kk)[None, :].to(tl.int64) * sat + rows[:, None], a,
                          mask=at_ok & kmask[None, :])  # fmt: skip
             b = tl.load(
@@ -425,7 +434,7 @@ def fused_forward(
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
         w.stride(0), w.stride(1), r1.stride(0), rdiv, 0 if at_out is None else at_out.stride(0),
         HAS_S=s2 is not None, HAS_BIAS=bias is not None, SAVE_Z=save_z,
-        WRITE_AT=at_out is not None,
+        WRITE_AT=at_out is not None, AT_SPLIT=at_split(),
         PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
     return out, z

@@ -14,6 +14,11 @@ a CUDA graph of 20 calls (``--eager``: each call eagerly, host overhead included
 - ``mm``: the forward GEMM with W (K, N) row-major as the fold writes it, ``mm-wt``: with W
   stored (N, K) (read through swapped strides).
 
+``--configs`` times instead every launch config of the two GEMMs that ``HPGA_AUTOTUNE=0``'s shape
+rule chooses from (``_MM_CONFIGS`` on the forward with Wᵀ, ``_WG_CONFIGS`` on k-major operands:
+the default layouts), each forced through the rule's hook and checked against float64, and marks
+the config the rule picks: the data to check the rule against (rows ``mm/cfgI``, ``wgrad/cfgI``).
+
     python scripts/gemm_layout_probe.py --old .old/kernels/equi_linear.py \
         --out profiling/results/gemm-layout-h100.json
 
@@ -23,6 +28,7 @@ Diagnostic only; needs a CUDA device (``--device cpu``: an interpreter smoke tes
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 import json
@@ -111,6 +117,76 @@ def _probe_shape(el, old, dims, m, dev, gen, prec, bench):
         yield name, bench(fn), err, flop
 
 
+@contextlib.contextmanager
+def _forced(el, cfg):
+    """Equi-linear's launches run ``cfg`` where it is one of a kernel's rule configs: the shape
+    rule's path (``HPGA_AUTOTUNE=0``) with `rule_config` answering ``cfg``. Under the
+    interpreter too, so that the CPU smoke test runs the same tiles."""
+    saved = el._SINGLE, el._INTERPRET, el.rule_config
+    real = el.rule_config
+
+    def rule(configs, programs, tile, sms):
+        return cfg if cfg in configs else real(configs, programs, tile, sms)
+
+    el._SINGLE, el._INTERPRET, el.rule_config = True, False, rule
+    el._RULE_CACHE.clear()
+    try:
+        yield
+    finally:
+        el._SINGLE, el._INTERPRET, el.rule_config = saved
+        el._RULE_CACHE.clear()
+
+
+def _sweep_shape(el, dims, m, dev, gen, prec, bench):
+    """(variant, µs, rel. error, flop, extra) of every rule config of the forward GEMM (Wᵀ
+    layout) and of the weight gradient (k-major operands) at one (k1, k2, n1, n2)."""
+    from hpga_kernels._mv_rows import num_sms
+
+    k1, k2, n1, n2 = dims
+    k, n = k1 + k2, n1 + n2
+
+    def rnd(*shape):
+        return torch.randn(*shape, device=dev, generator=gen)
+
+    def kmajor(t):
+        return None if t is None else t.T.contiguous().T
+
+    a1, a2 = rnd(m, k1), rnd(m, k2) if k2 else None
+    g1, g2 = rnd(m, n1), rnd(m, n2) if n2 else None
+    ka1, ka2, kg1, kg2 = (kmajor(t) for t in (a1, a2, g1, g2))
+    wref = _wgrad_ref(a1, a2, g1, g2, k1, k2, n1, n2)
+    wt = rnd(n, k)
+    a = torch.cat([a1, a2], 1) if k2 else a1
+    yref = a.double() @ wt.T.double()
+    _, split = el._split_rows(m, k, n, dev)
+    sms = num_sms(dev)
+
+    def mm():
+        y1, y2 = el._launch_mm(a1, a2, wt, n1, n2, k1, k2, (wt.stride(1), wt.stride(0)),
+                               precision=prec)  # fmt: skip
+        return torch.cat([y1, y2], 1) if n2 else y1
+
+    def wgrad():
+        return el._launch_wgrad(ka1, ka2, kg1, kg2, k1, k2, n1, n2, prec).sum(0)
+
+    kinds = (
+        ("mm", el._MM_CONFIGS, el._mm_tile, mm, yref,
+         lambda c: -(-m // c.kwargs["BLOCK_M"]) * -(-n // c.kwargs["BLOCK_N"])),
+        ("wgrad", el._WG_CONFIGS, el._wgrad_tile, wgrad, wref,
+         lambda c: -(-k // c.kwargs["BLOCK_K"]) * -(-n // c.kwargs["BLOCK_N"]) * split),
+    )  # fmt: skip
+    flop = 2 * m * k * n
+    for kind, configs, tile, fn, ref, programs in kinds:
+        pick = el.rule_config(configs, programs, tile, sms)
+        for i, cfg in enumerate(configs):
+            with _forced(el, cfg):
+                err = _rel(fn(), ref)
+                us = bench(fn)
+            extra = {"config": str(cfg), "programs": programs(cfg), "tile": tile(cfg),
+                     "rule_pick": cfg is pick, "sms": sms}  # fmt: skip
+            yield f"{kind}/cfg{i}", us, err, flop, extra
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--rows", type=int, default=4096)
@@ -121,6 +197,9 @@ def main(argv=None) -> int:
     ap.add_argument("--eager", action="store_true",
                     help="time each call eagerly (host overhead included) instead of "
                     f"{GRAPH_CALLS} calls replayed as one CUDA graph")  # fmt: skip
+    ap.add_argument("--configs", action="store_true",
+                    help="time every shape-rule config of the forward GEMM and the weight "
+                    "gradient instead of the layout variants")  # fmt: skip
     ap.add_argument("--out", default="")
     ap.add_argument("--device", default="cuda",
                     help="cuda; cpu runs the variants under TRITON_INTERPRET=1 (a smoke test, "
@@ -164,14 +243,29 @@ def main(argv=None) -> int:
         raise SystemExit(f"unknown shape tags {unknown}; known: {', '.join(SHAPES)}")
     for tag in tags:
         dims, calls = SHAPES[tag]
-        for name, us, err, flop in _probe_shape(el, old, dims, m, dev, gen, a.precision, bench):
+        if a.configs:
+            found = _sweep_shape(el, dims, m, dev, gen, a.precision, bench)
+        else:
+            found = ((*r, {}) for r in _probe_shape(el, old, dims, m, dev, gen, a.precision,
+                                                    bench))  # fmt: skip
+        for name, us, err, flop, extra in found:
             rows.append({"shape": tag, "variant": name, "us": us, "calls": calls,
-                         "tflops": flop / us / 1e6, "rel_err": err})  # fmt: skip
+                         "tflops": flop / us / 1e6, "rel_err": err, **extra})  # fmt: skip
+            note = f" {extra['config']}{' (rule)' if extra['rule_pick'] else ''}" if extra else ""
             print(f"{tag:20s} {name:15s} {us:8.1f} us {flop / us / 1e6:6.1f} TFLOP/s "
-                  f"err {err:.1e}", flush=True)  # fmt: skip
+                  f"err {err:.1e}{note}", flush=True)  # fmt: skip
     totals = {}
     for r in rows:
         totals[r["variant"]] = totals.get(r["variant"], 0.0) + r["us"] * r["calls"] / 1e3
+    if a.configs:
+        # per kernel: the rule's picks against the fastest config of each shape, calls weighted
+        for kind in ("mm", "wgrad"):
+            mine = [r for r in rows if r["variant"].startswith(kind + "/")]
+            for label, pick in (("rule", lambda rs: next(x for x in rs if x["rule_pick"])),
+                                ("best", lambda rs: min(rs, key=lambda x: x["us"]))):
+                totals[f"{kind}-{label}"] = sum(
+                    pick([r for r in mine if r["shape"] == t])["us"] * SHAPES[t][1] / 1e3
+                    for t in tags)  # fmt: skip
     print("per PGATr fwd+bwd (ms, calls weighted): "
           + ", ".join(f"{k} {v:.3f}" for k, v in totals.items()))  # fmt: skip
     if a.out:

@@ -154,8 +154,9 @@ extra() {
         # the folded GEMMs of the PGATr row one by one, per kernel variant (baseline wgrad from
         # .old/ when there is one; scripts/gemm_layout_probe.py)
         local oldk=""; [ -f .old/kernels/equi_linear.py ] && oldk="--old .old/kernels/equi_linear.py"
-        HPGA_AUTOTUNE=1 timeout "$l" python3 scripts/gemm_layout_probe.py $oldk \
-            --out "$OUT/gemm-layout.json" 2>&1 | grep -v Warn | tail -40 ;;
+        # (PROBE_ARGS=--configs: every shape-rule config of the two GEMMs instead)
+        HPGA_AUTOTUNE=1 timeout "$l" python3 scripts/gemm_layout_probe.py $oldk ${PROBE_ARGS:-} \
+            --out "$OUT/gemm-layout.json" 2>&1 | grep -v Warn | cut -c1-140 | tail -${PROBE_LINES:-40} ;;
     host_profile)
         # where the eager PGATr row's host time goes (scripts/host_profile.py, cProfile). Shape
         # rule, not the autotuner, by default (HOST_AUTOTUNE=1 for it): the host path is the

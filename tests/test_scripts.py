@@ -153,6 +153,28 @@ def test_gemm_layout_probe_variants_match_float64(tmp_path):
         assert r["rel_err"] < 1e-5, r  # NaN fails too
 
 
+def test_gemm_layout_probe_config_sweep(tmp_path):
+    """``--configs``: every shape-rule config of both GEMMs runs (forced through the rule's
+    hook, under the interpreter too), agrees with float64, and exactly one per GEMM is marked
+    as the rule's pick."""
+    out = tmp_path / "sweep.json"
+    res = subprocess.run(
+        ["python", str(ROOT / "scripts" / "gemm_layout_probe.py"), "--device", "cpu", "--rows",
+         "37", "--configs", "--shapes", "hpga_u-out-288x16", "--out", str(out)],
+        capture_output=True, text=True, env={**os.environ, "TRITON_INTERPRET": "1"}, cwd=ROOT,
+        timeout=900,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    el = importlib.import_module("hpga_kernels.equi_linear")
+    for kind, configs in (("mm", el._MM_CONFIGS), ("wgrad", el._WG_CONFIGS)):
+        rows = [r for r in doc["results"] if r["variant"].startswith(kind + "/")]
+        assert [r["config"] for r in rows] == [str(c) for c in configs]
+        assert sum(r["rule_pick"] for r in rows) == 1
+        assert all(r["rel_err"] < 1e-5 for r in rows), rows  # NaN fails too
+    assert {"mm-rule", "mm-best", "wgrad-rule", "wgrad-best"} <= set(doc["totals_ms"])
+
+
 def test_host_profile_reports_the_eager_step(tmp_path):
     """scripts/host_profile.py on the CPU with the Triton launches stubbed: it times the steps,
     profiles them and writes the report atomically; bad flag combinations are refused."""
