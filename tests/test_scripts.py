@@ -96,11 +96,33 @@ def test_kernels_compile_for_sm90(args):
     blade = importlib.import_module("hpga_kernels.equi_linear_blade")
     gb = importlib.import_module("hpga_kernels.geometric_bilinear")
     want = {"attention": 5, "blade": len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS),
-            # W as folded, the Wᵀ copy, the Wᵀ copy while also storing [x | s]ᵀ
-            "bilinear": 3 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
+            # W as folded, the Wᵀ copy, the Wᵀ copy while also storing [x | s]ᵀ from inside
+            # the GEMM's loop or in a loop of its own
+            "bilinear": 4 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
     assert len(lines) == want, res.stdout
     if args[0] == "bilinear":  # the Wᵀ copy gives the B operand 16-byte copies only
         assert all("async_copy=16 " in ln for ln in lines if ln.startswith("fused-fwd-wt")), lines
+        _assert_split_copy_keeps_pipeline(lines, "fused-fwd-wt")
+
+
+def _shared(line: str) -> int:
+    return int(line.split("shared=")[1].split()[0])
+
+
+def _assert_split_copy_keeps_pipeline(lines: list[str], base: str) -> None:
+    """Per config, in compile order: ``base-at`` (the transposed copy stored from inside the
+    GEMM's loop) has the A tiles leave the pipelined shared-memory buffers, so its shared
+    memory shrinks, wherever the loop is pipelined at all (a ``wgmma`` in flight); ``base-at-
+    split`` (the copy in a loop of its own) keeps exactly the shared memory of ``base``."""
+    rows = {v: [ln for ln in lines if ln.split()[0] == v] for v in (base, base + "-at",
+                                                                   base + "-at-split")}
+    assert len({len(r) for r in rows.values()}) == 1 and rows[base], lines
+    shrunk = 0
+    for plain, inloop, split in zip(*rows.values()):
+        assert _shared(split) == _shared(plain), (plain, split)
+        if "wgmma_pending=1" in plain:
+            shrunk += _shared(inloop) < _shared(plain)
+    assert shrunk > 0, rows
 
 
 def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
@@ -118,9 +140,12 @@ def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
     el = importlib.import_module("hpga_kernels.equi_linear")
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
     wgrad = [ln for ln in lines if ln.startswith("wgrad")]
-    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 3 * len(
+    # per GEMM config: forward, input gradient, and the input gradient storing [gy | gso]ᵀ from
+    # inside its loop and in a loop of its own
+    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 4 * len(
         el._MM_CONFIGS
     ), res.stdout
+    _assert_split_copy_keeps_pipeline(lines, "mm-dgrad")
     for ln in wgrad:
         fields = dict(f.split("=", 1) for f in ln.split() if "=" in f and "{" not in f)
         assert fields["spill"] == "0/0", ln
