@@ -117,9 +117,11 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 def _copy_transposed(src_ptr, stride_m, stride_k, K, K_OFF, rows, row_ok, at_ptr, stride_atk,
                      BLOCK_K: tl.constexpr):  # fmt: skip
     """``AT[K_OFF + k, rows] = SRC[rows, k]`` for ``k < K``: one row block of a GEMM's A operand
-    stored transposed, in a loop of its own. Storing the tiles from inside the GEMM's main loop
-    kept them in registers beside the dot, and on an H200 that doubled ``_mm_kernel``'s time
-    (0.57 → 1.13 ms per PGATr step, profiling/README.md, session 12)."""
+    stored transposed, in a loop of its own. Stored from inside the GEMM's main loop, the A
+    tiles leave the pipelined shared-memory buffers for registers (offline for sm_90: less
+    shared memory, ``scripts/ptxas_report.py equi-linear``), and on an H200 ``_mm_kernel`` took
+    1.13 ms per PGATr step with those stores against 0.57 ms without (profiling/README.md,
+    session 12)."""
     rk = tl.arange(0, BLOCK_K)
     rows64 = rows.to(tl.int64)
     for k in range(0, K, BLOCK_K):
