@@ -14,7 +14,7 @@ fold's autograd backward).
 
 Operand layouts for TF32 tensor cores, which read both GEMM operands contiguous along the
 reduction: the forward reads the fold's Wᵀ copy (``HPGA_FOLD_TRANSPOSED``, default on), the
-input gradient reads W itself; ``HPGA_WGRAD_KMAJOR`` (default on) has the forward and the
+input gradient reads W itself; ``HPGA_WGRAD_KMAJOR=1`` (opt-in) has the forward and the
 input-gradient GEMMs store their A operands transposed for the weight gradient.
 
 Bytes-moved floor (fp32, weights negligible): forward reads x, s and writes y, s_out:
@@ -505,22 +505,24 @@ def _fold_transposed() -> bool:
 
 
 def _wgrad_kmajor() -> bool:
-    """``HPGA_WGRAD_KMAJOR`` (default 1): the forward and input-gradient GEMMs also write their
-    A operands transposed (``[x | s]ᵀ``, ``[gy | gso]ᵀ``), so that the weight gradient reads
-    both operands contiguous along its reduction. Its row-major operands are what TF32
-    ``wgmma`` cannot read without a transpose; on operands stored this way the same kernel
-    measured 0.51 against 1.37 ms per PGATr step on an H100 (probe ``wgrad-kmajor``, session
-    11, copies not timed). On an H200 the captured PGATr step went 2.523 → 2.267 ms
-    (profiling/README.md, session 12). ``0`` saves x and s and reads them row-major. Memory:
-    [x | s]ᵀ is saved instead of x and s, padded to 16 rows, and the upstream copy is extra.
+    """``HPGA_WGRAD_KMAJOR=1`` (opt-in until its kernel tests pass on a GPU): the forward and
+    input-gradient GEMMs also write their A operands transposed (``[x | s]ᵀ``, ``[gy | gso]ᵀ``),
+    so that the weight gradient reads both operands contiguous along its reduction. Its
+    row-major operands are what TF32 ``wgmma`` cannot read without a transpose; on operands
+    stored this way the same kernel measured 0.51 against 1.37 ms per PGATr step on an H100
+    (probe ``wgrad-kmajor``, session 11, copies not timed). On an H200 the captured PGATr step
+    went 2.523 → 2.267 ms with the copies stored from inside the GEMMs' loops (session 12;
+    `at_split` is the later layout, not yet timed). Memory: [x | s]ᵀ is saved instead of x and
+    s, padded to 16 rows, and the upstream copy is extra.
     """
-    return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "1") == "1"
+    return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "0") == "1"
 
 
 def at_split() -> bool:
-    """``HPGA_AT_SPLIT`` (default 1): a GEMM that also stores its A operand transposed (the
-    k-major weight gradient's copies) does so in a loop of its own before the GEMM's loop; 0
-    stores each tile from inside the GEMM's loop (`_copy_transposed` says why that was slow)."""
+    """``HPGA_AT_SPLIT`` (default 1; it matters only under ``HPGA_WGRAD_KMAJOR=1``): a GEMM that
+    also stores its A operand transposed (the k-major weight gradient's copies) does so in a loop of
+    its own before the GEMM's loop; 0 stores each tile from inside the GEMM's loop, the layout
+    timed in session 12 (`_copy_transposed` says why it looked slow). Not yet timed on a GPU."""
     return env_choice("HPGA_AT_SPLIT", ("0", "1"), "1") == "1"
 
 

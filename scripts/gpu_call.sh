@@ -17,9 +17,11 @@
 # --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments;
 # pgatr_ab times the PGATr row of the working tree and of the baseline in .old/, pgatr_envs the
 # working tree's under each of PGATR_ENVS (e.g. "HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch";
+# an entry sets several with commas: "HPGA_WGRAD_KMAJOR=1,HPGA_AT_SPLIT=0"; MODEL_ENVS the same;
 # PGATR_BACKENDS=reference,triton adds the reference row for same-call ratios); CAP_<extra>=S
 # caps one extra's seconds; layout_probe times the PGATr row's GEMMs one by one
-# (scripts/gemm_layout_probe.py), host_profile where the eager PGATr step's host time goes.
+# (scripts/gemm_layout_probe.py; PROBE_ARGS=--configs: every shape-rule config of the two GEMMs
+# instead), host_profile where the eager PGATr step's host time goes.
 set -u
 pack_out() {
     # $OUT returns at most 8 files: everything but the safetensors shards travels as one small.tar
@@ -81,7 +83,7 @@ extra() {
         for e in ${MODEL_ENVS:-}; do
             i=$((i + 1)); l=$(left 10); [ "$l" -gt 30 ] || { echo "skip $e: ${l}s left"; break; }
             echo "-- $e"
-            env "$e" timeout "$l" python3 -m hpga_fast.profile model --task=stack \
+            env ${e//,/ } timeout "$l" python3 -m hpga_fast.profile model --task=stack \
                 --networks=${MODEL_ENV_NETS:-hpga_u} --backends=triton ${MODEL_ARGS:---epochs=1} \
                 --modes=graph --data.path=data/stack.hdf5 --precision=${MODEL_PRECISION:-tf32} \
                 --no-progress --out="$OUT/model-env$i.json" --no-readme 2>&1 | grep -v robosuite | tail -6
@@ -146,7 +148,7 @@ extra() {
             echo "-- $e"
             t=$(( end - $(date +%s) - (n - i) * r ))
             [ "$t" -gt 10 ] || { echo "skip $e: ${t}s left"; continue; }
-            env "$e" HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout "$t" python3 -m hpga_fast.profile \
+            env ${e//,/ } HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout "$t" python3 -m hpga_fast.profile \
                 kernels --backends "${PGATR_BACKENDS:-triton}" --ops PGATr \
                 --out "$OUT/pgatr-env$i.json" --no-readme 2>&1 | grep "^|" | tail -2
         done ;;

@@ -34,7 +34,8 @@ if [[ "$*" == *hpga_fast.train* ]]; then
     echo "epoch 1/1 loss 0.1"
 fi
 [[ "$*" == *check_export* ]] && echo "check_export: max rel diff 1e-6 (ok)"
-[[ "$*" == *"--ops PGATr"* ]] && echo "env HPGA_WGRAD_IMPL=${HPGA_WGRAD_IMPL:-unset}" >> "$CALLS"
+[[ "$*" == *"--ops PGATr"* ]] && echo "env HPGA_WGRAD_IMPL=${HPGA_WGRAD_IMPL:-unset}" \
+    "HPGA_AT_SPLIT=${HPGA_AT_SPLIT:-unset}" >> "$CALLS"
 [[ "$*" == *"profile model"* ]] && echo "env HPGA_WGRAD_KMAJOR=${HPGA_WGRAD_KMAJOR:-unset}" \
     >> "$CALLS"
 exit 0
@@ -137,18 +138,20 @@ def test_pgatr_ab_times_the_working_tree_and_the_baseline(tmp_path):
 
 
 def test_pgatr_envs_times_the_row_under_each_setting_within_its_cap(tmp_path):
-    """PRE=pgatr_envs: one PGATr row per PGATR_ENVS entry, each under its own setting; the
-    extra's time is capped by CAP_pgatr_envs."""
+    """PRE=pgatr_envs: one PGATr row per PGATR_ENVS entry, each under its own settings (an
+    entry may set several, comma-separated); the extra's time is capped by CAP_pgatr_envs."""
     _, trains, log, calls = _run_call(
         tmp_path, fail_graph=False, PRE="pgatr_envs", RESERVE_S="1000", ALSO="",
-        PGATR_ENVS="HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch", CAP_pgatr_envs="45",
+        PGATR_ENVS="HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch,HPGA_AT_SPLIT=0",
+        CAP_pgatr_envs="45",
     )  # fmt: skip
     assert trains == [] and "== pgatr_envs (45s left)" in log, log
     rows = [c for c in calls if "--ops PGATr" in c]
     assert [r.split("--out ")[1].split()[0] for r in rows] == [
         f"{tmp_path / 'out'}/pgatr-env1.json", f"{tmp_path / 'out'}/pgatr-env2.json"]
     envs = [c for c in calls if c.startswith("env HPGA_WGRAD_IMPL")]
-    assert envs == ["env HPGA_WGRAD_IMPL=triton", "env HPGA_WGRAD_IMPL=torch"], calls
+    assert envs == ["env HPGA_WGRAD_IMPL=triton HPGA_AT_SPLIT=unset",
+                    "env HPGA_WGRAD_IMPL=torch HPGA_AT_SPLIT=0"], calls  # fmt: skip
 
 
 def test_model_envs_profiles_hpga_u_captured_under_each_setting(tmp_path):

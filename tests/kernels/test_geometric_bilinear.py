@@ -90,11 +90,9 @@ def test_fused_backward_cublas_branch(case, monkeypatch):
 
 
 # the two layout switches away from their defaults: HPGA_FOLD_TRANSPOSED=0 reads W (K, N) in the
-# forward GEMM instead of the Wᵀ copy; HPGA_WGRAD_KMAJOR=0 saves [x | s] and gz row-major for the
-# weight gradient instead of the transposed copies the forward and input-gradient GEMMs write;
-# HPGA_AT_SPLIT=0 writes those copies from inside the GEMM's loop
-@pytest.mark.parametrize("env", ["HPGA_FOLD_TRANSPOSED=0", "HPGA_WGRAD_KMAJOR=0",
-                                 "HPGA_AT_SPLIT=0"])  # fmt: skip
+# forward GEMM instead of the Wᵀ copy; HPGA_WGRAD_KMAJOR=1 has the forward and input-gradient
+# GEMMs write transposed copies of [x | s] and gz for the weight gradient (in a loop of their own)
+@pytest.mark.parametrize("env", ["HPGA_FOLD_TRANSPOSED=0", "HPGA_WGRAD_KMAJOR=1"])
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 @pytest.mark.parametrize("case", CASES, ids=str)
 def test_layout_switches(case, fused, env, monkeypatch):
@@ -104,6 +102,20 @@ def test_layout_switches(case, fused, env, monkeypatch):
 
     def fn(*a):
         return K.geometric_bilinear(*a, fused=fused)
+
+    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
+
+
+@pytest.mark.parametrize("case", CASES, ids=str)
+def test_fused_copy_from_inside_the_loop(case, monkeypatch):
+    """HPGA_WGRAD_KMAJOR=1 with HPGA_AT_SPLIT=0: the fused forward stores its [x | s]ᵀ tiles from
+    inside its GEMM loop (the unfused path's GEMM is `test_equi_linear.py`'s)."""
+    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
+    monkeypatch.setenv("HPGA_AT_SPLIT", "0")
+    inputs = _inputs(*case)
+
+    def fn(*a):
+        return K.geometric_bilinear(*a, fused=True)
 
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
@@ -125,8 +137,8 @@ def test_non_contiguous_and_bf16(fused):
     check_against_reference(fn, _ref, inputs, TOL[torch.bfloat16], NAMES)
 
 
-@pytest.mark.parametrize("fused,kmajor", [(True, "1"), (False, "1"), (True, "0")],
-                         ids=["fused", "unfused", "fused-rowmajor"])  # fmt: skip
+@pytest.mark.parametrize("fused,kmajor", [(True, "0"), (False, "0"), (True, "1")],
+                         ids=["fused", "unfused", "fused-kmajor"])  # fmt: skip
 @pytest.mark.parametrize("which", [0, 2, 3])
 def test_subset_needs_grad(fused, kmajor, which, monkeypatch):
     """Only some inputs need a gradient. Under HPGA_WGRAD_KMAJOR=1 the fused path then writes no
