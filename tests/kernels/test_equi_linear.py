@@ -472,7 +472,7 @@ def test_forward_reads_transposed_fold(shape, dtype, transposed, monkeypatch):
 # (67 rows: two row blocks of the interpreter's 64-row tile, the second partial)
 @pytest.mark.parametrize("shape", SHAPES + [((67,), 3, 5, 2, 3)], ids=str)
 def test_wgrad_layouts(shape, dtype, upstream, kmajor, split, monkeypatch):
-    """HPGA_WGRAD_KMAJOR=1 (the default): the forward and input-gradient GEMMs also write
+    """HPGA_WGRAD_KMAJOR=1 (opt-in): the forward and input-gradient GEMMs also write
     [x | s]ᵀ and [gy | gso]ᵀ (in a loop of their own, or with HPGA_AT_SPLIT=0 from inside the
     GEMM's loop), and the weight gradient reads those; =0: it reads x, s, gy, gso row-major.
     Every output and grad against float64 (random upstream gradients, and stride-0 ones from a
