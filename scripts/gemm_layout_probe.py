@@ -15,9 +15,10 @@ a CUDA graph of 20 calls (``--eager``: each call eagerly, host overhead included
   stored (N, K) (read through swapped strides).
 
 ``--configs`` times instead every launch config of the two GEMMs that ``HPGA_AUTOTUNE=0``'s shape
-rule chooses from (``_MM_CONFIGS`` on the forward with Wᵀ, ``_WG_CONFIGS`` on k-major operands:
-the default layouts), each forced through the rule's hook and checked against float64, and marks
-the config the rule picks: the data to check the rule against (rows ``mm/cfgI``, ``wgrad/cfgI``).
+rule chooses from (``_MM_CONFIGS`` on the forward with Wᵀ, ``_WG_CONFIGS`` on k-major operands,
+the layouts of ``HPGA_WGRAD_KMAJOR=1``), each forced through the rule's hook and checked against
+float64, and marks the config the rule picks: the data to check the rule against (rows
+``mm/cfgI``, ``wgrad/cfgI``).
 
     python scripts/gemm_layout_probe.py --old .old/kernels/equi_linear.py \
         --out profiling/results/gemm-layout-h100.json
@@ -64,6 +65,11 @@ def _load_old(path: str):
     return mod
 
 
+def _kmajor(t):
+    """The same (M, K) values stored with unit row stride (None stays None)."""
+    return None if t is None else t.T.contiguous().T
+
+
 def _rel(a: torch.Tensor, ref: torch.Tensor) -> float:
     return float((a.double() - ref).norm() / ref.norm().clamp_min(1e-30))
 
@@ -85,7 +91,7 @@ def _probe_shape(el, old, dims, m, dev, gen, prec, bench):
     g1, g2 = rnd(m, n1), rnd(m, n2) if n2 else None
     ref = _wgrad_ref(a1, a2, g1, g2, k1, k2, n1, n2)
     flop = 2 * m * (k1 + k2) * (n1 + n2)
-    ka1, ka2, kg1, kg2 = (None if t is None else t.T.contiguous().T for t in (a1, a2, g1, g2))
+    ka1, ka2, kg1, kg2 = (_kmajor(t) for t in (a1, a2, g1, g2))
     variants = {
         "wgrad": lambda: el._launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, prec),
         "wgrad-torch": lambda: el._wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2),
@@ -93,7 +99,7 @@ def _probe_shape(el, old, dims, m, dev, gen, prec, bench):
     }
 
     def transposed():
-        t = [None if x is None else x.T.contiguous().T for x in (a1, a2, g1, g2)]
+        t = [_kmajor(x) for x in (a1, a2, g1, g2)]  # (the copies timed)
         return el._launch_wgrad(t[0], t[1], t[2], t[3], k1, k2, n1, n2, prec)
 
     variants["wgrad-transpose"] = transposed
@@ -123,7 +129,7 @@ def _forced(el, cfg):
     rule's path (``HPGA_AUTOTUNE=0``) with `rule_config` answering ``cfg``. Under the
     interpreter too, so that the CPU smoke test runs the same tiles."""
     saved = el._SINGLE, el._INTERPRET, el.rule_config
-    real = el.rule_config
+    real = saved[2]
 
     def rule(configs, programs, tile, sms):
         return cfg if cfg in configs else real(configs, programs, tile, sms)
@@ -140,7 +146,7 @@ def _forced(el, cfg):
 def _sweep_shape(el, dims, m, dev, gen, prec, bench):
     """(variant, µs, rel. error, flop, extra) of every rule config of the forward GEMM (Wᵀ
     layout) and of the weight gradient (k-major operands) at one (k1, k2, n1, n2)."""
-    from hpga_kernels._mv_rows import num_sms
+    from hpga_kernels._mv_rows import cdiv, num_sms
 
     k1, k2, n1, n2 = dims
     k, n = k1 + k2, n1 + n2
@@ -148,12 +154,9 @@ def _sweep_shape(el, dims, m, dev, gen, prec, bench):
     def rnd(*shape):
         return torch.randn(*shape, device=dev, generator=gen)
 
-    def kmajor(t):
-        return None if t is None else t.T.contiguous().T
-
     a1, a2 = rnd(m, k1), rnd(m, k2) if k2 else None
     g1, g2 = rnd(m, n1), rnd(m, n2) if n2 else None
-    ka1, ka2, kg1, kg2 = (kmajor(t) for t in (a1, a2, g1, g2))
+    ka1, ka2, kg1, kg2 = (_kmajor(t) for t in (a1, a2, g1, g2))
     wref = _wgrad_ref(a1, a2, g1, g2, k1, k2, n1, n2)
     wt = rnd(n, k)
     a = torch.cat([a1, a2], 1) if k2 else a1
@@ -171,9 +174,9 @@ def _sweep_shape(el, dims, m, dev, gen, prec, bench):
 
     kinds = (
         ("mm", el._MM_CONFIGS, el._mm_tile, mm, yref,
-         lambda c: -(-m // c.kwargs["BLOCK_M"]) * -(-n // c.kwargs["BLOCK_N"])),
+         lambda c: cdiv(m, c.kwargs["BLOCK_M"]) * cdiv(n, c.kwargs["BLOCK_N"])),
         ("wgrad", el._WG_CONFIGS, el._wgrad_tile, wgrad, wref,
-         lambda c: -(-k // c.kwargs["BLOCK_K"]) * -(-n // c.kwargs["BLOCK_N"]) * split),
+         lambda c: cdiv(k, c.kwargs["BLOCK_K"]) * cdiv(n, c.kwargs["BLOCK_N"]) * split),
     )  # fmt: skip
     flop = 2 * m * k * n
     for kind, configs, tile, fn, ref, programs in kinds:
@@ -232,9 +235,6 @@ def main(argv=None) -> int:
         graph = capture_graph(fn, GRAPH_CALLS)
         us = 1e3 * triton.testing.do_bench(graph.replay, warmup=25, rep=a.rep_ms)
         return us / GRAPH_CALLS
-
-    def kmajor(t):
-        return None if t is None else t.T.contiguous().T
 
     m = a.rows
     tags = [t for t in a.shapes.split(",") if t]
