@@ -333,6 +333,10 @@ def kernel_trace(run) -> dict | None:
 # state for the rest of the process ("Offset increment outside graph capture"), so every later
 # row of the run errored.
 GRAPH_BACKENDS = ("triton",)
+# The whole PGATr row is captured under every backend, so that its speedup can also be read
+# captured against captured (the same treatment for both). A failed capture can leave the
+# process unusable (above), so the other backends' rows run after triton's.
+PGATR_GRAPH_ORDER = ("triton", "reference", "compile")
 
 
 def _op_graphs() -> bool:
@@ -405,7 +409,7 @@ def bench_pgatr(backend: str, dtype, device) -> dict:
         run()
         row["fwd_bwd_ms"] = _bench(run)
         row["peak_mem_mb"] = _peak_mb(run)
-        if torch.cuda.is_available() and backend in GRAPH_BACKENDS:
+        if torch.cuda.is_available():
             # Capture before the launch count: the profiler's CUPTI session is not to be active
             # around a capture.
             try:
@@ -457,20 +461,22 @@ def run_kernels(args) -> dict:
             atomic_write(pathlib.Path(args.partial), json.dumps(rows, indent=1))
         torch.cuda.empty_cache() if torch.cuda.is_available() else None
     if not args.small and (ops_filter is None or "PGATr" in ops_filter):
-        for b in backends:
+        done: dict[str, dict] = {}
+        for b in sorted(backends, key=PGATR_GRAPH_ORDER.index):
             try:
-                rows.append(bench_pgatr(b, dtype, device))
-                if args.partial:
-                    atomic_write(pathlib.Path(args.partial), json.dumps(rows, indent=1))
+                done[b] = bench_pgatr(b, dtype, device)
             except Exception as exc:
                 log.error("PGATr %s failed: %s", b, exc)
-                rows.append({"op": "PGATr(4 blocks, 16mv+32s)", "backend": b, "error": repr(exc)})
+                done[b] = {"op": "PGATr(4 blocks, 16mv+32s)", "backend": b, "error": repr(exc)}
+            if args.partial:
+                atomic_write(pathlib.Path(args.partial), json.dumps(rows + list(done.values()), indent=1))
+        rows.extend(done[b] for b in backends)
     # speedups relative to reference of the same op/shape
     ref = {(r["op"], r.get("shape")): r for r in rows if r["backend"] == "reference"}
     for r in rows:
         base = ref.get((r["op"], r.get("shape")))
         if base and "error" not in r and "error" not in base:
-            for k in ("fwd_ms", "fwd_bwd_ms"):
+            for k in ("fwd_ms", "fwd_bwd_ms", "fwd_bwd_graph_ms"):
                 if k in r and k in base:
                     r[f"speedup_{k}"] = base[k] / r[k]
             if "fwd_gbs" in r and bw == bw:
@@ -512,7 +518,9 @@ def markdown_table(result: dict) -> str:
         if "fwd_bwd_graph_ms" in r or "kernel_launches" in r:
             extra.append(
                 f"| {r['op']} | {r['backend']} | {f(r.get('fwd_bwd_ms'))} | "
-                f"{f(r.get('fwd_bwd_graph_ms'))} | {r.get('kernel_launches')} | "
+                f"{f(r.get('fwd_bwd_graph_ms'))} | "
+                f"{f(r.get('speedup_fwd_bwd_ms'), '{:.2f}×')} | "
+                f"{f(r.get('speedup_fwd_bwd_graph_ms'), '{:.2f}×')} | {r.get('kernel_launches')} | "
                 f"{f(r.get('kernel_ms'))} | {f(r.get('peak_mem_mb'), '{:.0f}')} |"
             )
         lines.append(
@@ -526,8 +534,9 @@ def markdown_table(result: dict) -> str:
     net = ""
     if extra:
         net = (
-            "\n| network | backend | fwd+bwd ms (eager) | fwd+bwd ms (CUDA graph) | kernels/step "
-            "| GPU kernel ms/step | peak MB |\n|---|---|---|---|---|---|---|\n"
+            "\n| network | backend | fwd+bwd ms (eager) | fwd+bwd ms (CUDA graph) | speedup (eager) "
+            "| speedup (graph) | kernels/step | GPU kernel ms/step | peak MB |\n"
+            "|---|---|---|---|---|---|---|---|---|\n"
             + "\n".join(extra)
             + "\n"
         )

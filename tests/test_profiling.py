@@ -345,3 +345,35 @@ def test_tuning_picks_lists_autotuner_and_rule_choices(monkeypatch):
     assert picks["rule"] == [{"key": ["(288, 288, 16)", "132"], "config": str(cfg)}]
     # kernels that have not run have no entry
     assert all(v for v in picks.values())
+
+
+def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, monkeypatch):
+    """Every backend's PGATr row is timed (the captured step included), triton's first: a failed
+    capture can leave the process unusable, so the other backends' captures come after it. The
+    rows keep the order of ``--backends``, and the captured speedup is read against the captured
+    reference."""
+    import hpga_fast.profile as prof
+
+    calls = []
+
+    def fake(backend, dtype, device):
+        calls.append(backend)
+        ms = {"reference": (40.0, 12.0), "triton": (16.0, 2.0), "compile": (30.0, 6.0)}[backend]
+        return {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": backend,
+                "fwd_bwd_ms": ms[0], "fwd_bwd_graph_ms": ms[1], "kernel_launches": 5,
+                "kernel_ms": 1.0, "peak_mem_mb": 10.0}  # fmt: skip
+
+    monkeypatch.setattr(prof, "bench_pgatr", fake)
+    out = tmp_path / "k.json"
+    rc = prof.main(["kernels", "--backends", "reference,compile,triton", "--ops", "PGATr",
+                    "--out", str(out), "--no-readme"])  # fmt: skip
+    assert rc == 0
+    assert calls == ["triton", "reference", "compile"]
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["backend"] for r in rows] == ["reference", "compile", "triton"]
+    tri = rows[2]
+    assert tri["speedup_fwd_bwd_ms"] == pytest.approx(2.5)
+    assert tri["speedup_fwd_bwd_graph_ms"] == pytest.approx(6.0)
+    assert rows[1]["speedup_fwd_bwd_graph_ms"] == pytest.approx(2.0)
+    table = prof.markdown_table(json.loads(out.read_text()))
+    assert "| PGATr(4 blocks, 16mv+32s) | triton | 16.000 | 2.000 | 2.50× | 6.00× | 5 |" in table
