@@ -469,7 +469,8 @@ def run_kernels(args) -> dict:
                 log.error("PGATr %s failed: %s", b, exc)
                 done[b] = {"op": "PGATr(4 blocks, 16mv+32s)", "backend": b, "error": repr(exc)}
             if args.partial:
-                atomic_write(pathlib.Path(args.partial), json.dumps(rows + list(done.values()), indent=1))
+                so_far = rows + list(done.values())
+                atomic_write(pathlib.Path(args.partial), json.dumps(so_far, indent=1))
         rows.extend(done[b] for b in backends)
     # speedups relative to reference of the same op/shape
     ref = {(r["op"], r.get("shape")): r for r in rows if r["backend"] == "reference"}
@@ -534,8 +535,8 @@ def markdown_table(result: dict) -> str:
     net = ""
     if extra:
         net = (
-            "\n| network | backend | fwd+bwd ms (eager) | fwd+bwd ms (CUDA graph) | speedup (eager) "
-            "| speedup (graph) | kernels/step | GPU kernel ms/step | peak MB |\n"
+            "\n| network | backend | fwd+bwd ms (eager) | fwd+bwd ms (CUDA graph) "
+            "| speedup (eager) | speedup (graph) | kernels/step | GPU kernel ms/step | peak MB |\n"
             "|---|---|---|---|---|---|---|---|---|\n"
             + "\n".join(extra)
             + "\n"
