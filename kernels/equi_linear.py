@@ -114,23 +114,49 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 
 
 @triton.jit
-def _copy_transposed(src_ptr, stride_m, stride_k, K, K_OFF, rows, row_ok, at_ptr, stride_atk,
-                     BLOCK_K: tl.constexpr):  # fmt: skip
-    """``AT[K_OFF + k, rows] = SRC[rows, k]`` for ``k < K``: one row block of a GEMM's A operand
-    stored transposed, in a loop of its own. Stored from inside the GEMM's main loop, the A
-    tiles leave the pipelined shared-memory buffers for registers (offline for sm_90: less
-    shared memory, ``scripts/ptxas_report.py equi-linear``), and on an H200 ``_mm_kernel`` took
-    1.13 ms per PGATr step with those stores against 0.57 ms without (profiling/README.md,
-    session 12)."""
+def _copy_transposed(src_ptr, stride_m, stride_k, K_LO, K_HI, K_OFF, rows, row_ok, at_ptr,
+                     stride_atk, BLOCK_K: tl.constexpr):  # fmt: skip
+    """``AT[K_OFF + k, rows] = SRC[rows, k]`` for ``K_LO <= k < K_HI``: part of one row block of
+    a GEMM's A operand stored transposed, in a loop of its own. Stored from inside the GEMM's
+    main loop, the A tiles leave the pipelined shared-memory buffers for registers (offline for
+    sm_90: less shared memory, ``scripts/ptxas_report.py equi-linear``), and on an H200
+    ``_mm_kernel`` took 1.13 ms per PGATr step with those stores against 0.57 ms without
+    (profiling/README.md, session 12)."""
     rk = tl.arange(0, BLOCK_K)
     rows64 = rows.to(tl.int64)
-    for k in range(0, K, BLOCK_K):
+    for k in range(K_LO, K_HI, BLOCK_K):
         kk = k + rk
-        ok = row_ok[:, None] & (kk < K)[None, :]
+        ok = row_ok[:, None] & (kk < K_HI)[None, :]
         a = tl.load(src_ptr + rows64[:, None] * stride_m + kk[None, :] * stride_k, mask=ok,
                     other=0.0)  # fmt: skip
         tl.store(at_ptr + (K_OFF + kk)[None, :].to(tl.int64) * stride_atk + rows64[:, None], a,
                  mask=ok)  # fmt: skip
+
+
+@triton.jit
+def _copy_a_transposed(a1_ptr, s_a1m, s_a1k, K1, a2_ptr, s_a2m, s_a2k, K2, HAS_A2: tl.constexpr,
+                       rows, row_ok, pid_n, num_pid_n, at_ptr, stride_atk,
+                       AT_SPLIT: tl.constexpr, BLOCK_K: tl.constexpr):  # fmt: skip
+    """``AT = [A1 | A2]ᵀ`` for one row block, by the programs of that row block (``pid_n`` of
+    ``num_pid_n``). AT_SPLIT 1: the first program copies it all; 2: each copies its share of
+    the ``K1 + K2`` columns, whole ``BLOCK_K`` steps each, so that no program does twice the
+    work of the others."""
+    if AT_SPLIT == 1:
+        if pid_n == 0:
+            _copy_transposed(a1_ptr, s_a1m, s_a1k, 0, K1, 0, rows, row_ok, at_ptr, stride_atk,
+                             BLOCK_K)  # fmt: skip
+            if HAS_A2:
+                _copy_transposed(a2_ptr, s_a2m, s_a2k, 0, K2, K1, rows, row_ok, at_ptr,
+                                 stride_atk, BLOCK_K)  # fmt: skip
+    else:
+        share = tl.cdiv(tl.cdiv(K1 + K2, BLOCK_K), num_pid_n) * BLOCK_K
+        lo = pid_n * share
+        hi = tl.minimum(lo + share, K1 + K2)
+        _copy_transposed(a1_ptr, s_a1m, s_a1k, tl.minimum(lo, K1), tl.minimum(hi, K1), 0, rows,
+                         row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
+        if HAS_A2:
+            _copy_transposed(a2_ptr, s_a2m, s_a2k, tl.maximum(lo - K1, 0), tl.maximum(hi - K1, 0),
+                             K1, rows, row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -162,7 +188,8 @@ def _mm_kernel(
     WRITE_AT: the programs of the first column block also store their A row block,
     transposed, into ``AT (K1 + K2, M)`` (row stride ``stride_atk``): the weight gradient then
     reads its operands contiguous along its reduction (the rows), as TF32 ``wgmma`` wants.
-    AT_SPLIT: they do so in a loop before the GEMM's (`_copy_transposed`); else from inside it.
+    AT_SPLIT 1 / 2: they do so in a loop before the GEMM's (`_copy_a_transposed`: the first
+    column block / every column block its share); 0: from inside the GEMM's loop.
     """
     N = N1 + N2
     pid = tl.program_id(0)
@@ -187,14 +214,11 @@ def _mm_kernel(
     acc = tl.zeros((BLOCK_M, BLOCK_N), dtype=tl.float32)
     a_ptrs = a1_ptr + rm_ld[:, None] * stride_a1m + rk[None, :] * stride_a1k
     b_ptrs = b_ptr + rk[:, None] * stride_bk + rn_ld[None, :] * stride_bn
-    if WRITE_AT and AT_SPLIT:
-        if pid_n == 0:
-            _copy_transposed(a1_ptr, stride_a1m, stride_a1k, K1, 0, rm, rm < M, at_ptr,
-                             stride_atk, BLOCK_K)  # fmt: skip
-            if HAS_A2:
-                _copy_transposed(a2_ptr, stride_a2m, stride_a2k, K2, K1, rm, rm < M, at_ptr,
-                                 stride_atk, BLOCK_K)  # fmt: skip
-    IN_LOOP: tl.constexpr = WRITE_AT and not AT_SPLIT
+    if WRITE_AT and AT_SPLIT > 0:
+        _copy_a_transposed(a1_ptr, stride_a1m, stride_a1k, K1, a2_ptr, stride_a2m, stride_a2k, K2,
+                           HAS_A2, rm, rm < M, pid_n, num_pid_n, at_ptr, stride_atk, AT_SPLIT,
+                           BLOCK_K)  # fmt: skip
+    IN_LOOP: tl.constexpr = WRITE_AT and AT_SPLIT == 0
     if IN_LOOP:
         # (only the first column block stores; the pid test as a vector keeps the mask boolean)
         at_rows_ok = ((rm < M) & ((rm * 0 + pid_n) == 0))[:, None]
@@ -518,12 +542,15 @@ def _wgrad_kmajor() -> bool:
     return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "0") == "1"
 
 
-def at_split() -> bool:
-    """``HPGA_AT_SPLIT`` (default 1; it matters only under ``HPGA_WGRAD_KMAJOR=1``): a GEMM that
-    also stores its A operand transposed (the k-major weight gradient's copies) does so in a loop of
-    its own before the GEMM's loop; 0 stores each tile from inside the GEMM's loop, the layout
-    timed in session 12 (`_copy_transposed` says why it looked slow). Not yet timed on a GPU."""
-    return env_choice("HPGA_AT_SPLIT", ("0", "1"), "1") == "1"
+def at_split() -> int:
+    """``HPGA_AT_SPLIT`` (default 1; it matters only under ``HPGA_WGRAD_KMAJOR=1``): how a GEMM
+    that also stores its A operand transposed (the k-major weight gradient's copies) does so.
+    1: the programs of the first column block copy their row block in a loop of their own
+    before the GEMM's loop; 2: every column block copies its share of the columns, so that the
+    first ones do not do twice the work; 0: each tile is stored from inside the GEMM's loop, the
+    layout timed in session 12 (`_copy_transposed` says why it looked slow). 1 and 2 not yet
+    timed on a GPU."""
+    return int(env_choice("HPGA_AT_SPLIT", ("0", "1", "2"), "1"))
 
 
 def _pad16(m: int) -> int:

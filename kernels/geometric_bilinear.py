@@ -80,7 +80,7 @@ from ._mv_rows import (
     tune_bench,
 )
 from .equi_linear import (
-    _copy_transposed,
+    _copy_a_transposed,
     _fold_transposed,
     _launch_mm,
     _launch_wgrad,
@@ -181,12 +181,10 @@ def _fused_fwd_kernel(
     ak = tl.arange(0, BLOCK_K)
 
     acc = tl.zeros((BLOCK_M, BN), dtype=tl.float32)
-    if WRITE_AT and AT_SPLIT:
-        if pid_c == 0:
-            _copy_transposed(x_ptr, sxm, 1, K1, 0, rows, rmask, at_ptr, sat, BLOCK_K)
-            if HAS_S:
-                _copy_transposed(s_ptr, ssm, 1, K2, K1, rows, rmask, at_ptr, sat, BLOCK_K)
-    IN_LOOP: tl.constexpr = WRITE_AT and not AT_SPLIT
+    if WRITE_AT and AT_SPLIT > 0:
+        _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, pid_c,
+                           tl.num_programs(1), at_ptr, sat, AT_SPLIT, BLOCK_K)  # fmt: skip
+    IN_LOOP: tl.constexpr = WRITE_AT and AT_SPLIT == 0
     if IN_LOOP:
         # (the pid test as a vector keeps the mask boolean)
         at_ok = (rmask & ((rows * 0 + pid_c) == 0))[:, None]

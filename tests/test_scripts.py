@@ -97,8 +97,8 @@ def test_kernels_compile_for_sm90(args):
     gb = importlib.import_module("hpga_kernels.geometric_bilinear")
     want = {"attention": 5, "blade": len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS),
             # W as folded, the Wᵀ copy, the Wᵀ copy while also storing [x | s]ᵀ from inside
-            # the GEMM's loop or in a loop of its own
-            "bilinear": 4 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
+            # the GEMM's loop, in a loop of its own, or in that loop shared out
+            "bilinear": 5 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
     assert len(lines) == want, res.stdout
     if args[0] == "bilinear":  # the Wᵀ copy gives the B operand 16-byte copies only
         assert all("async_copy=16 " in ln for ln in lines if ln.startswith("fused-fwd-wt")), lines
@@ -113,13 +113,15 @@ def _assert_split_copy_keeps_pipeline(lines: list[str], base: str) -> None:
     """Per config, in compile order: ``base-at`` (the transposed copy stored from inside the
     GEMM's loop) has the A tiles leave the pipelined shared-memory buffers, so its shared
     memory shrinks, wherever the loop is pipelined at all (a ``wgmma`` in flight); ``base-at-
-    split`` (the copy in a loop of its own) keeps exactly the shared memory of ``base``."""
-    rows = {v: [ln for ln in lines if ln.split()[0] == v] for v in (base, base + "-at",
-                                                                   base + "-at-split")}
+    split`` and ``base-at-spread`` (the copy in a loop of its own, by the first column block or
+    shared out over all) keep exactly the shared memory of ``base``."""
+    rows = {v: [ln for ln in lines if ln.split()[0] == v]
+            for v in (base, base + "-at", base + "-at-split", base + "-at-spread")}  # fmt: skip
     assert len({len(r) for r in rows.values()}) == 1 and rows[base], lines
     shrunk = 0
-    for plain, inloop, split in zip(*rows.values()):
+    for plain, inloop, split, spread in zip(*rows.values()):
         assert _shared(split) == _shared(plain), (plain, split)
+        assert _shared(spread) == _shared(plain), (plain, spread)
         if "wgmma_pending=1" in plain:
             shrunk += _shared(inloop) < _shared(plain)
     assert shrunk > 0, rows
@@ -141,8 +143,8 @@ def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
     wgrad = [ln for ln in lines if ln.startswith("wgrad")]
     # per GEMM config: forward, input gradient, and the input gradient storing [gy | gso]ᵀ from
-    # inside its loop and in a loop of its own
-    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 4 * len(
+    # inside its loop, in a loop of its own, and in that loop shared out
+    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 5 * len(
         el._MM_CONFIGS
     ), res.stdout
     _assert_split_copy_keeps_pipeline(lines, "mm-dgrad")

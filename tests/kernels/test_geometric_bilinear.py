@@ -106,12 +106,14 @@ def test_layout_switches(case, fused, env, monkeypatch):
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
 
+@pytest.mark.parametrize("split", ["0", "2"], ids=["in-loop", "spread"])
 @pytest.mark.parametrize("case", CASES, ids=str)
-def test_fused_copy_from_inside_the_loop(case, monkeypatch):
+def test_fused_copy_from_inside_the_loop(case, split, monkeypatch):
     """HPGA_WGRAD_KMAJOR=1 with HPGA_AT_SPLIT=0: the fused forward stores its [x | s]ᵀ tiles from
-    inside its GEMM loop (the unfused path's GEMM is `test_equi_linear.py`'s)."""
+    inside its GEMM loop; =2: every column block copies its share in a loop of its own (the
+    unfused path's GEMM is `test_equi_linear.py`'s)."""
     monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
-    monkeypatch.setenv("HPGA_AT_SPLIT", "0")
+    monkeypatch.setenv("HPGA_AT_SPLIT", split)
     inputs = _inputs(*case)
 
     def fn(*a):
