@@ -146,6 +146,8 @@ def _forced(el, cfg):
 def _sweep_shape(el, dims, m, dev, gen, prec, bench):
     """(variant, µs, rel. error, flop, extra) of every rule config of the forward GEMM (Wᵀ
     layout) and of the weight gradient (k-major operands) at one (k1, k2, n1, n2)."""
+    from triton.runtime.errors import OutOfResources
+
     from hpga_kernels._mv_rows import cdiv, num_sms
 
     k1, k2, n1, n2 = dims
@@ -182,11 +184,17 @@ def _sweep_shape(el, dims, m, dev, gen, prec, bench):
     for kind, configs, tile, fn, ref, programs in kinds:
         pick = el.rule_config(configs, programs, tile, sms)
         for i, cfg in enumerate(configs):
-            with _forced(el, cfg):
-                err = _rel(fn(), ref)
-                us = bench(fn)
             extra = {"config": str(cfg), "programs": programs(cfg), "tile": tile(cfg),
                      "rule_pick": cfg is pick, "sms": sms}  # fmt: skip
+            try:
+                with _forced(el, cfg):
+                    err = _rel(fn(), ref)
+                    us = bench(fn)
+            except OutOfResources as exc:
+                # (the autotuner drops such a config; on an H200 the k-major weight gradient's
+                # 128 x 128 x 64 tile asked for 294,912 bytes of shared memory)
+                err = us = float("nan")
+                extra["skipped"] = str(exc)[:200]
             yield f"{kind}/cfg{i}", us, err, flop, extra
 
 
@@ -252,6 +260,8 @@ def main(argv=None) -> int:
             rows.append({"shape": tag, "variant": name, "us": us, "calls": calls,
                          "tflops": flop / us / 1e6, "rel_err": err, **extra})  # fmt: skip
             note = f" {extra['config']}{' (rule)' if extra['rule_pick'] else ''}" if extra else ""
+            if "skipped" in extra:
+                note += f" skipped: {extra['skipped']}"
             print(f"{tag:20s} {name:15s} {us:8.1f} us {flop / us / 1e6:6.1f} TFLOP/s "
                   f"err {err:.1e}{note}", flush=True)  # fmt: skip
     totals = {}
@@ -262,7 +272,8 @@ def main(argv=None) -> int:
         for kind in ("mm", "wgrad"):
             mine = [r for r in rows if r["variant"].startswith(kind + "/")]
             for label, pick in (("rule", lambda rs: next(x for x in rs if x["rule_pick"])),
-                                ("best", lambda rs: min(rs, key=lambda x: x["us"]))):
+                                ("best", lambda rs: min((x for x in rs if x["us"] == x["us"]),
+                                        key=lambda x: x["us"]))):
                 totals[f"{kind}-{label}"] = sum(
                     pick([r for r in mine if r["shape"] == t])["us"] * SHAPES[t][1] / 1e3
                     for t in tags)  # fmt: skip
