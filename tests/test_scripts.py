@@ -202,6 +202,40 @@ def test_gemm_layout_probe_config_sweep(tmp_path):
     assert {"mm-rule", "mm-best", "wgrad-rule", "wgrad-best"} <= set(doc["totals_ms"])
 
 
+def test_gemm_layout_probe_sweep_skips_a_config_out_of_shared_memory(tmp_path):
+    """A config the card cannot hold (``OutOfResources``, as the k-major weight gradient's
+    128 x 128 x 64 tile on an H200) is recorded as skipped, with NaN time and error, and the
+    sweep goes on to the next config. (A subprocess: the kernels must be imported with the
+    interpreter on.)"""
+    script = str(ROOT / "scripts" / "gemm_layout_probe.py")
+    code = f"""
+import importlib, importlib.util, json, sys, torch
+from triton.runtime.errors import OutOfResources
+spec = importlib.util.spec_from_file_location("probe", {script!r})
+probe = importlib.util.module_from_spec(spec); spec.loader.exec_module(probe)
+el = importlib.import_module("hpga_kernels.equi_linear")
+seen = []
+def bench(fn):
+    seen.append(1)
+    if len(seen) == 2:
+        raise OutOfResources(294912, 232448, "shared memory")
+    return 1.0
+rows = probe._sweep_shape(el, (32, 4, 16, 0), 37, torch.device("cpu"),
+                          torch.Generator().manual_seed(0), "ieee", bench)
+json.dump([[r[0], r[1], r[2], r[4]] for r in rows], sys.stdout)
+"""
+    res = subprocess.run(["python", "-c", code], capture_output=True, text=True, cwd=ROOT,
+                         env={**os.environ, "TRITON_INTERPRET": "1"}, timeout=600)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    rows = json.loads(res.stdout)
+    el = importlib.import_module("hpga_kernels.equi_linear")
+    assert len(rows) == len(el._MM_CONFIGS) + len(el._WG_CONFIGS)
+    skipped = [r for r in rows if "skipped" in r[3]]
+    assert [r[0] for r in skipped] == ["mm/cfg1"]
+    assert math.isnan(skipped[0][1]) and "shared memory" in skipped[0][3]["skipped"]
+    assert all(r[1] == 1.0 and r[2] < 1e-5 for r in rows if "skipped" not in r[3]), rows
+
+
 def test_host_profile_reports_the_eager_step(tmp_path):
     """scripts/host_profile.py on the CPU with the Triton launches stubbed: it times the steps,
     profiles them and writes the report atomically; bad flag combinations are refused."""
