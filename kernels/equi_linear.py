@@ -14,7 +14,7 @@ fold's autograd backward).
 
 Operand layouts for TF32 tensor cores, which read both GEMM operands contiguous along the
 reduction: the forward reads the fold's Wᵀ copy (``HPGA_FOLD_TRANSPOSED``, default on), the
-input gradient reads W itself; ``HPGA_WGRAD_KMAJOR=1`` (opt-in) has the forward and the
+input gradient reads W itself; ``HPGA_WGRAD_KMAJOR`` (default on) has the forward and the
 input-gradient GEMMs store their A operands transposed for the weight gradient.
 
 Bytes-moved floor (fp32, weights negligible): forward reads x, s and writes y, s_out:
@@ -118,10 +118,10 @@ def _copy_transposed(src_ptr, stride_m, stride_k, K_LO, K_HI, K_OFF, rows, row_o
                      stride_atk, BLOCK_K: tl.constexpr):  # fmt: skip
     """``AT[K_OFF + k, rows] = SRC[rows, k]`` for ``K_LO <= k < K_HI``: part of one row block of
     a GEMM's A operand stored transposed, in a loop of its own. Stored from inside the GEMM's
-    main loop, the A tiles leave the pipelined shared-memory buffers for registers (offline for
-    sm_90: less shared memory, ``scripts/ptxas_report.py equi-linear``), and on an H200
+    main loop instead, the A tiles left the pipelined shared-memory buffers for registers
+    (offline for sm_90: less shared memory at every pipelined config), and on an H200
     ``_mm_kernel`` took 1.13 ms per PGATr step with those stores against 0.57 ms without
-    (profiling/README.md, session 12)."""
+    (profiling/README.md, sessions 12-14)."""
     rk = tl.arange(0, BLOCK_K)
     rows64 = rows.to(tl.int64)
     for k in range(K_LO, K_HI, BLOCK_K):
@@ -185,11 +185,11 @@ def _mm_kernel(
     bias2 to the C2 columns. R1 / R2 (if any; (M, N1) / (M, N2), any strides) are added to C1 /
     C2: the skip connection of a pre-norm block, without a separate add kernel.
 
-    WRITE_AT: the programs of the first column block also store their A row block,
-    transposed, into ``AT (K1 + K2, M)`` (row stride ``stride_atk``): the weight gradient then
-    reads its operands contiguous along its reduction (the rows), as TF32 ``wgmma`` wants.
-    AT_SPLIT 1 / 2: they do so in a loop before the GEMM's (`_copy_a_transposed`: the first
-    column block / every column block its share); 0: from inside the GEMM's loop.
+    WRITE_AT: the programs also store their A row block, transposed, into ``AT (K1 + K2, M)``
+    (row stride ``stride_atk``): the weight gradient then reads its operands contiguous along
+    its reduction (the rows), as TF32 ``wgmma`` wants. They do so in a loop before the GEMM's
+    (`_copy_a_transposed`; AT_SPLIT 1: the programs of the first column block, 2: every column
+    block its share).
     """
     N = N1 + N2
     pid = tl.program_id(0)
@@ -214,22 +214,14 @@ def _mm_kernel(
     acc = tl.zeros((BLOCK_M, BLOCK_N), dtype=tl.float32)
     a_ptrs = a1_ptr + rm_ld[:, None] * stride_a1m + rk[None, :] * stride_a1k
     b_ptrs = b_ptr + rk[:, None] * stride_bk + rn_ld[None, :] * stride_bn
-    if WRITE_AT and AT_SPLIT > 0:
+    if WRITE_AT:
         _copy_a_transposed(a1_ptr, stride_a1m, stride_a1k, K1, a2_ptr, stride_a2m, stride_a2k, K2,
                            HAS_A2, rm, rm < M, pid_n, num_pid_n, at_ptr, stride_atk, AT_SPLIT,
                            BLOCK_K)  # fmt: skip
-    IN_LOOP: tl.constexpr = WRITE_AT and AT_SPLIT == 0
-    if IN_LOOP:
-        # (only the first column block stores; the pid test as a vector keeps the mask boolean)
-        at_rows_ok = ((rm < M) & ((rm * 0 + pid_n) == 0))[:, None]
-        at_ptrs = at_ptr + rk[None, :].to(tl.int64) * stride_atk + rm[:, None]
     for k in range(0, K1, BLOCK_K):
         k_ok = (k + rk) < K1
         a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
         b = tl.load(b_ptrs, mask=k_ok[:, None], other=0.0)
-        if IN_LOOP:
-            tl.store(at_ptrs, a, mask=at_rows_ok & k_ok[None, :])
-            at_ptrs += BLOCK_K * stride_atk
         if DOT_F32:
             a = a.to(tl.float32)
             b = b.to(tl.float32)
@@ -239,15 +231,10 @@ def _mm_kernel(
     if HAS_A2:
         a_ptrs = a2_ptr + rm_ld[:, None] * stride_a2m + rk[None, :] * stride_a2k
         b_ptrs = b_ptr + (K1 + rk)[:, None] * stride_bk + rn_ld[None, :] * stride_bn
-        if IN_LOOP:
-            at_ptrs = at_ptr + (K1 + rk)[None, :].to(tl.int64) * stride_atk + rm[:, None]
         for k in range(0, K2, BLOCK_K):
             k_ok = (k + rk) < K2
             a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
             b = tl.load(b_ptrs, mask=k_ok[:, None], other=0.0)
-            if IN_LOOP:
-                tl.store(at_ptrs, a, mask=at_rows_ok & k_ok[None, :])
-                at_ptrs += BLOCK_K * stride_atk
             if DOT_F32:
                 a = a.to(tl.float32)
                 b = b.to(tl.float32)
@@ -529,28 +516,29 @@ def _fold_transposed() -> bool:
 
 
 def _wgrad_kmajor() -> bool:
-    """``HPGA_WGRAD_KMAJOR=1`` (opt-in until its kernel tests pass on a GPU): the forward and
-    input-gradient GEMMs also write their A operands transposed (``[x | s]ᵀ``, ``[gy | gso]ᵀ``),
-    so that the weight gradient reads both operands contiguous along its reduction. Its
-    row-major operands are what TF32 ``wgmma`` cannot read without a transpose; on operands
-    stored this way the same kernel measured 0.51 against 1.37 ms per PGATr step on an H100
-    (probe ``wgrad-kmajor``, session 11, copies not timed). On an H200 the captured PGATr step
-    went 2.523 → 2.267 ms with the copies stored from inside the GEMMs' loops (session 12;
-    `at_split` is the later layout, not yet timed). Memory: [x | s]ᵀ is saved instead of x and
-    s, padded to 16 rows, and the upstream copy is extra.
+    """``HPGA_WGRAD_KMAJOR`` (default 1): the forward and input-gradient GEMMs also write their A
+    operands transposed (``[x | s]ᵀ``, ``[gy | gso]ᵀ``), so that the weight gradient reads both
+    operands contiguous along its reduction. Its row-major operands are what TF32 ``wgmma``
+    cannot read without a transpose. Same call on an H200 (profiling/README.md, session 14):
+    captured PGATr fwd+bwd 2.525 ms with 0, 2.044 ms with 1 (`at_split` 1); captured hPGA-U
+    training step 11.32 → 9.65 ms (`at_split` 2). Memory: [x | s]ᵀ is saved instead of x and s,
+    padded to 16 rows, and the upstream copy is extra (PGATr peak 355 → 389 MB). 0 keeps the
+    row-major operands.
     """
-    return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "0") == "1"
+    return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "1") == "1"
 
 
 def at_split() -> int:
-    """``HPGA_AT_SPLIT`` (default 1; it matters only under ``HPGA_WGRAD_KMAJOR=1``): how a GEMM
-    that also stores its A operand transposed (the k-major weight gradient's copies) does so.
-    1: the programs of the first column block copy their row block in a loop of their own
-    before the GEMM's loop; 2: every column block copies its share of the columns, so that the
-    first ones do not do twice the work; 0: each tile is stored from inside the GEMM's loop, the
-    layout timed in session 12 (`_copy_transposed` says why it looked slow). 1 and 2 not yet
-    timed on a GPU."""
-    return int(env_choice("HPGA_AT_SPLIT", ("0", "1", "2"), "1"))
+    """``HPGA_AT_SPLIT`` (default 2; it matters only under ``HPGA_WGRAD_KMAJOR=1``): which
+    programs of a GEMM that also stores its A operand transposed (the k-major weight gradient's
+    copies) do the copying, in a loop of their own before the GEMM's loop. 2: every column block
+    its share of the columns; 1: the programs of the first column block all of it, so that they
+    do about twice the work of the others. Same call on an H200 (session 14): captured hPGA-U
+    step 9.88 ms with 1, 9.65 ms with 2; the captured PGATr step was timed with 1 only (2.044
+    ms). Storing each tile from inside the GEMM's loop instead (session 12's layout, since
+    removed) took the A tiles out of the pipelined shared-memory buffers: 2.261 ms for that
+    PGATr step."""
+    return int(env_choice("HPGA_AT_SPLIT", ("1", "2"), "2"))
 
 
 def _pad16(m: int) -> int:

@@ -160,9 +160,9 @@ def _fused_fwd_kernel(
 ):  # fmt: skip
     """out[rows, c2] = gp | r·join of the two pair factors of ``[x | s] @ W + b``, in-register.
 
-    WRITE_AT: the programs of the first channel block also store their [x | s] rows,
-    transposed, into ``AT (K1 + K2, M)`` (row stride ``sat``) for the k-major weight gradient
-    (``HPGA_WGRAD_KMAJOR``, see `equi_linear`); AT_SPLIT as in `equi_linear._mm_kernel`."""
+    WRITE_AT: the programs also store their [x | s] rows, transposed, into ``AT (K1 + K2, M)``
+    (row stride ``sat``) for the k-major weight gradient (``HPGA_WGRAD_KMAJOR``, see
+    `equi_linear`); AT_SPLIT (which programs copy) as in `equi_linear._mm_kernel`."""
     BN: tl.constexpr = BLOCK_C * 32
     BR: tl.constexpr = BLOCK_M * BLOCK_C
     pid_m = tl.program_id(0)
@@ -181,13 +181,9 @@ def _fused_fwd_kernel(
     ak = tl.arange(0, BLOCK_K)
 
     acc = tl.zeros((BLOCK_M, BN), dtype=tl.float32)
-    if WRITE_AT and AT_SPLIT > 0:
+    if WRITE_AT:
         _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, pid_c,
                            tl.num_programs(1), at_ptr, sat, AT_SPLIT, BLOCK_K)  # fmt: skip
-    IN_LOOP: tl.constexpr = WRITE_AT and AT_SPLIT == 0
-    if IN_LOOP:
-        # (the pid test as a vector keeps the mask boolean)
-        at_ok = (rmask & ((rows * 0 + pid_c) == 0))[:, None]
     for k0 in range(0, K1, BLOCK_K):
         kk = k0 + ak
         kmask = kk < K1
@@ -195,9 +191,6 @@ def _fused_fwd_kernel(
             x_ptr + rows[:, None] * sxm + kk[None, :],
             mask=rmask[:, None] & kmask[None, :], other=0.0,
         )  # fmt: skip
-        if IN_LOOP:
-            tl.store(at_ptr + kk[None, :].to(tl.int64) * sat + rows[:, None], a,
-                     mask=at_ok & kmask[None, :])  # fmt: skip
         b = tl.load(
             w_ptr + kk[:, None] * swk + ncol[None, :] * swn,
             mask=kmask[:, None] & cmask[None, :], other=0.0,
@@ -214,9 +207,6 @@ def _fused_fwd_kernel(
                 s_ptr + rows[:, None] * ssm + kk[None, :],
                 mask=rmask[:, None] & kmask[None, :], other=0.0,
             )  # fmt: skip
-            if IN_LOOP:
-                tl.store(at_ptr + (K1 + kk)[None, :].to(tl.int64) * sat + rows[:, None], a,
-                         mask=at_ok & kmask[None, :])  # fmt: skip
             b = tl.load(
                 w_ptr + (K1 + kk)[:, None] * swk + ncol[None, :] * swn,
                 mask=kmask[:, None] & cmask[None, :], other=0.0,

@@ -146,9 +146,8 @@ def _forced(el, cfg):
 def _sweep_shape(el, dims, m, dev, gen, prec, bench):
     """(variant, µs, rel. error, flop, extra) of every rule config of the forward GEMM (Wᵀ
     layout) and of the weight gradient (k-major operands) at one (k1, k2, n1, n2)."""
-    from triton.runtime.errors import OutOfResources
-
     from hpga_kernels._mv_rows import cdiv, num_sms
+    from triton.runtime.errors import OutOfResources
 
     k1, k2, n1, n2 = dims
     k, n = k1 + k2, n1 + n2

@@ -17,7 +17,7 @@
 # --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments;
 # pgatr_ab times the PGATr row of the working tree and of the baseline in .old/, pgatr_envs the
 # working tree's under each of PGATR_ENVS (e.g. "HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch";
-# an entry sets several with commas: "HPGA_WGRAD_KMAJOR=1,HPGA_AT_SPLIT=0"; MODEL_ENVS the same;
+# an entry sets several with commas: "HPGA_WGRAD_KMAJOR=0,HPGA_AT_SPLIT=1"; MODEL_ENVS the same;
 # PGATR_BACKENDS=reference,triton adds the reference row for same-call ratios); CAP_<extra>=S
 # caps one extra's seconds; layout_probe times the PGATr row's GEMMs one by one
 # (scripts/gemm_layout_probe.py; PROBE_ARGS=--configs: every shape-rule config of the two GEMMs

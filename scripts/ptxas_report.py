@@ -144,14 +144,13 @@ def _bilinear(a) -> list[tuple]:
     cases = []
     for prec in a.prec.split(","):
         for cfg in gb._GEMM_CONFIGS:
-            c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, WRITE_AT=False, AT_SPLIT=0,
+            c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, WRITE_AT=False, AT_SPLIT=1,
                      PRECISION=prec, DOT_F32=False, I64=False, **cfg.kwargs)  # fmt: skip
             # W (K, N) row-major as folded; "-wt": Wᵀ (N, K) storage (HPGA_FOLD_TRANSPOSED=1);
-            # "-at": also storing [x | s]ᵀ (HPGA_WGRAD_KMAJOR=1) from inside the GEMM's loop,
-            # "-at-split" in a loop of its own (HPGA_AT_SPLIT=1), "-at-spread" shared out (=2)
+            # also storing [x | s]ᵀ (HPGA_WGRAD_KMAJOR=1) in a loop of its own, by the first
+            # channel block ("-at-split", HPGA_AT_SPLIT=1) or shared out ("-at-spread", =2)
             at = {"swk": 1, "WRITE_AT": True}
             for name, extra in (("fused-fwd", {"swn": 1}), ("fused-fwd-wt", {"swk": 1}),
-                                ("fused-fwd-wt-at", at),
                                 ("fused-fwd-wt-at-split", {**at, "AT_SPLIT": 1}),
                                 ("fused-fwd-wt-at-spread", {**at, "AT_SPLIT": 2})):
                 cases.append((name, gb._fused_fwd_kernel, {**c, **extra}, ptrs, set(),
@@ -194,7 +193,7 @@ def _equi_linear(a) -> list[tuple]:
                           cfg.num_stages))  # fmt: skip
         for cfg in el._MM_CONFIGS:
             base = dict(HAS_A2=True, HAS_C2=True, HAS_BIAS1=True, BIAS1_EVERY=16, HAS_BIAS2=True,
-                        HAS_R1=False, HAS_R2=False, WRITE_AT=False, AT_SPLIT=0,
+                        HAS_R1=False, HAS_R2=False, WRITE_AT=False, AT_SPLIT=1,
                         PRECISION=prec, DOT_F32=False,
                         stride_a1k=1, stride_a2k=1, stride_c1n=1, stride_c2n=1,
                         **cfg.kwargs)  # fmt: skip
@@ -202,11 +201,11 @@ def _equi_linear(a) -> list[tuple]:
             for name, unit in (("mm-fwd", "stride_bn"), ("mm-dgrad", "stride_bk")):
                 cases.append((name, el._mm_kernel, {**base, unit: 1}, mm_ptrs, set(),
                               cfg.num_warps, cfg.num_stages))  # fmt: skip
-            # HPGA_WGRAD_KMAJOR: the same GEMM also storing its A tiles transposed, from inside
-            # its loop ("-at"), in a loop of its own ("-at-split", HPGA_AT_SPLIT=1) or that loop
-            # shared out over the column blocks ("-at-spread", =2)
+            # HPGA_WGRAD_KMAJOR: the same GEMM also storing its A operand transposed in a loop
+            # of its own, by the first column block ("-at-split", HPGA_AT_SPLIT=1) or shared
+            # out over the column blocks ("-at-spread", =2)
             at = {**base, "stride_bk": 1, "WRITE_AT": True}
-            for name, c in (("mm-dgrad-at", at), ("mm-dgrad-at-split", {**at, "AT_SPLIT": 1}),
+            for name, c in (("mm-dgrad-at-split", {**at, "AT_SPLIT": 1}),
                             ("mm-dgrad-at-spread", {**at, "AT_SPLIT": 2})):
                 cases.append((name, el._mm_kernel, c, mm_ptrs, set(), cfg.num_warps,
                               cfg.num_stages))  # fmt: skip

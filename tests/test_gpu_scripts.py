@@ -142,7 +142,7 @@ def test_pgatr_envs_times_the_row_under_each_setting_within_its_cap(tmp_path):
     entry may set several, comma-separated); the extra's time is capped by CAP_pgatr_envs."""
     _, trains, log, calls = _run_call(
         tmp_path, fail_graph=False, PRE="pgatr_envs", RESERVE_S="1000", ALSO="",
-        PGATR_ENVS="HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch,HPGA_AT_SPLIT=0",
+        PGATR_ENVS="HPGA_WGRAD_IMPL=triton HPGA_WGRAD_IMPL=torch,HPGA_AT_SPLIT=1",
         CAP_pgatr_envs="45",
     )  # fmt: skip
     assert trains == [] and "== pgatr_envs (45s left)" in log, log
@@ -151,7 +151,7 @@ def test_pgatr_envs_times_the_row_under_each_setting_within_its_cap(tmp_path):
         f"{tmp_path / 'out'}/pgatr-env1.json", f"{tmp_path / 'out'}/pgatr-env2.json"]
     envs = [c for c in calls if c.startswith("env HPGA_WGRAD_IMPL")]
     assert envs == ["env HPGA_WGRAD_IMPL=triton HPGA_AT_SPLIT=unset",
-                    "env HPGA_WGRAD_IMPL=torch HPGA_AT_SPLIT=0"], calls  # fmt: skip
+                    "env HPGA_WGRAD_IMPL=torch HPGA_AT_SPLIT=1"], calls  # fmt: skip
 
 
 def test_model_envs_profiles_hpga_u_captured_under_each_setting(tmp_path):

@@ -465,17 +465,17 @@ def test_forward_reads_transposed_fold(shape, dtype, transposed, monkeypatch):
         _check(*shape, dtype, impl="triton", x=x, s=s, w=w)
 
 
-@pytest.mark.parametrize("kmajor,split", [("1", "1"), ("1", "0"), ("0", "1"), ("1", "2")],
-                         ids=["kmajor", "kmajor-in-loop", "rowmajor", "kmajor-spread"])  # fmt: skip
+@pytest.mark.parametrize("kmajor,split", [("1", "1"), ("0", "1"), ("1", "2")],
+                         ids=["kmajor", "rowmajor", "kmajor-spread"])  # fmt: skip
 @pytest.mark.parametrize("upstream", ["random", "sum"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 # (67 rows: two row blocks of the interpreter's 64-row tile, the second partial)
 @pytest.mark.parametrize("shape", SHAPES + [((67,), 3, 5, 2, 3)], ids=str)
 def test_wgrad_layouts(shape, dtype, upstream, kmajor, split, monkeypatch):
-    """HPGA_WGRAD_KMAJOR=1 (opt-in): the forward and input-gradient GEMMs also write
+    """HPGA_WGRAD_KMAJOR=1 (the default): the forward and input-gradient GEMMs also write
     [x | s]ᵀ and [gy | gso]ᵀ (in a loop of their own: HPGA_AT_SPLIT=1 by the first column
-    block, =2 shared out over the column blocks; =0 from inside the GEMM's loop), and the weight
-    gradient reads those; =0: it reads x, s, gy, gso row-major.
+    block, =2 shared out over the column blocks), and the weight gradient reads those; =0: it
+    reads x, s, gy, gso row-major.
     Every output and grad against float64 (random upstream gradients, and stride-0 ones from a
     plain sum)."""
     monkeypatch.setenv("HPGA_WGRAD_KMAJOR", kmajor)
@@ -527,9 +527,10 @@ def test_wgrad_kmajor_env_checked(monkeypatch):
         _check(*SHAPES[-1], torch.float32, impl="triton")
 
 
-def test_at_split_env_checked(monkeypatch):
-    monkeypatch.setenv("HPGA_AT_SPLIT", "true")
-    with pytest.raises(ValueError, match="'true'"):
+@pytest.mark.parametrize("value", ["true", "0"])  # (0, the in-loop copy, is gone)
+def test_at_split_env_checked(value, monkeypatch):
+    monkeypatch.setenv("HPGA_AT_SPLIT", value)
+    with pytest.raises(ValueError, match=f"'{value}'"):
         _check(*SHAPES[-1], torch.float32, impl="triton")
 
 

@@ -92,7 +92,7 @@ def test_fused_backward_cublas_branch(case, monkeypatch):
 # the two layout switches away from their defaults: HPGA_FOLD_TRANSPOSED=0 reads W (K, N) in the
 # forward GEMM instead of the Wᵀ copy; HPGA_WGRAD_KMAJOR=1 has the forward and input-gradient
 # GEMMs write transposed copies of [x | s] and gz for the weight gradient (in a loop of their own)
-@pytest.mark.parametrize("env", ["HPGA_FOLD_TRANSPOSED=0", "HPGA_WGRAD_KMAJOR=1"])
+@pytest.mark.parametrize("env", ["HPGA_FOLD_TRANSPOSED=0", "HPGA_WGRAD_KMAJOR=0"])
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 @pytest.mark.parametrize("case", CASES, ids=str)
 def test_layout_switches(case, fused, env, monkeypatch):
@@ -106,12 +106,12 @@ def test_layout_switches(case, fused, env, monkeypatch):
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
 
-@pytest.mark.parametrize("split", ["0", "2"], ids=["in-loop", "spread"])
+@pytest.mark.parametrize("split", ["1", "2"], ids=["first-block", "spread"])
 @pytest.mark.parametrize("case", CASES, ids=str)
-def test_fused_copy_from_inside_the_loop(case, split, monkeypatch):
-    """HPGA_WGRAD_KMAJOR=1 with HPGA_AT_SPLIT=0: the fused forward stores its [x | s]ᵀ tiles from
-    inside its GEMM loop; =2: every column block copies its share in a loop of its own (the
-    unfused path's GEMM is `test_equi_linear.py`'s)."""
+def test_fused_transposed_copy(case, split, monkeypatch):
+    """HPGA_WGRAD_KMAJOR=1: the fused forward also stores [x | s]ᵀ, in a loop of its own; with
+    HPGA_AT_SPLIT=1 the first channel block's programs copy it all, with =2 every channel block
+    copies its share (the unfused path's GEMM is `test_equi_linear.py`'s)."""
     monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
     monkeypatch.setenv("HPGA_AT_SPLIT", split)
     inputs = _inputs(*case)
