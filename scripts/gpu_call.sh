@@ -112,10 +112,14 @@ extra() {
         # (more than ~4 workers ran an 80 GB card out of memory: the large cases take up to 8 GB)
         python3 -c "import xdist" 2>/dev/null && par="-n ${KSUITE_N:-4}"
         # the @pytest.mark.gpu cases (multi-GB float64 references) run one at a time afterwards:
-        # two of them side by side ran the card out of memory
-        HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -q $par \
+        # two of them side by side ran the card out of memory. The log names every case that
+        # passed (-v): when the cap stops the run, it still says which ones did (session 14's
+        # cut-off log had only dots)
+        HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -v $par \
             -m "not gpu" -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite.log" \
-            | grep -vE "^\.+ *(\[|$)" | tail -20
+            | grep -vE " PASSED|^\.+ *(\[|$)" | tail -20
+        echo "kernels_suite: $(grep -c " PASSED" "$OUT/kernels-suite.log") passed," \
+            "$(grep -cE " (FAILED|ERROR)" "$OUT/kernels-suite.log") failed or errored (log)"
         l=$(left 10)
         [ "$l" -gt 30 ] && HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} \
             -q -m gpu -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite-gpu.log" \

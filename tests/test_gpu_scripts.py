@@ -34,6 +34,12 @@ if [[ "$*" == *hpga_fast.train* ]]; then
     echo "epoch 1/1 loss 0.1"
 fi
 [[ "$*" == *check_export* ]] && echo "check_export: max rel diff 1e-6 (ok)"
+if [[ "$*" == *"-m pytest"* && "$*" == *"not gpu"* ]]; then
+    echo "[gw0] [ 33%] PASSED tests/kernels/test_a.py::test_x[1]"
+    echo "[gw1] [ 66%] PASSED tests/kernels/test_a.py::test_x[2]"
+    echo "[gw0] [100%] FAILED tests/kernels/test_b.py::test_y"
+    echo "FAILED tests/kernels/test_b.py::test_y - AssertionError"
+fi
 [[ "$*" == *"--ops PGATr"* ]] && echo "env HPGA_WGRAD_IMPL=${HPGA_WGRAD_IMPL:-unset}" \
     "HPGA_AT_SPLIT=${HPGA_AT_SPLIT:-unset}" >> "$CALLS"
 [[ "$*" == *"profile model"* ]] && echo "env HPGA_WGRAD_KMAJOR=${HPGA_WGRAD_KMAJOR:-unset}" \
@@ -168,3 +174,20 @@ def test_model_envs_profiles_hpga_u_captured_under_each_setting(tmp_path):
         assert f"--out={tmp_path / 'out'}/model-env{i}.json" in r, r
     envs = [c for c in calls if c.startswith("env HPGA_WGRAD_KMAJOR")]
     assert envs == ["env HPGA_WGRAD_KMAJOR=0", "env HPGA_WGRAD_KMAJOR=1"], calls
+
+
+def test_kernels_suite_log_names_each_passed_case(tmp_path):
+    """PRE=kernels_suite: pytest runs verbose into $OUT/kernels-suite.log, so that a run the cap
+    stops still says which cases passed; the console shows the failures and a count line."""
+    out, trains, log, calls = _run_call(
+        tmp_path, fail_graph=False, PRE="kernels_suite", RESERVE_S="1000", ALSO="",
+        KSUITE_ARGS="tests/kernels/test_a.py",
+    )  # fmt: skip
+    assert trains == [], log
+    runs = [c for c in calls if "-m pytest" in c and "not gpu" in c]
+    assert len(runs) == 1 and " -v " in runs[0] and "tests/kernels/test_a.py" in runs[0], calls
+    assert "kernels_suite: 2 passed, 1 failed or errored (log)" in log, log
+    assert "PASSED tests/kernels/test_a.py" not in log and "FAILED tests/kernels/test_b" in log
+    with tarfile.open(out / "small.tar") as tar:
+        text = tar.extractfile("kernels-suite.log").read().decode()
+    assert text.count(" PASSED tests/kernels/test_a.py::test_x") == 2, text
