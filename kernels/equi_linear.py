@@ -138,25 +138,21 @@ def _copy_a_transposed(a1_ptr, s_a1m, s_a1k, K1, a2_ptr, s_a2m, s_a2k, K2, HAS_A
                        rows, row_ok, pid_n, num_pid_n, at_ptr, stride_atk,
                        AT_SPLIT: tl.constexpr, BLOCK_K: tl.constexpr):  # fmt: skip
     """``AT = [A1 | A2]ᵀ`` for one row block, by the programs of that row block (``pid_n`` of
-    ``num_pid_n``). AT_SPLIT 1: the first program copies it all; 2: each copies its share of
-    the ``K1 + K2`` columns, whole ``BLOCK_K`` steps each, so that no program does twice the
-    work of the others."""
-    if AT_SPLIT == 1:
-        if pid_n == 0:
-            _copy_transposed(a1_ptr, s_a1m, s_a1k, 0, K1, 0, rows, row_ok, at_ptr, stride_atk,
-                             BLOCK_K)  # fmt: skip
-            if HAS_A2:
-                _copy_transposed(a2_ptr, s_a2m, s_a2k, 0, K2, K1, rows, row_ok, at_ptr,
-                                 stride_atk, BLOCK_K)  # fmt: skip
+    ``num_pid_n``), each copying its share of the ``K1 + K2`` columns in whole ``BLOCK_K`` steps.
+    AT_SPLIT 2: the row block's programs share the copy out, so that no program does twice the
+    work of the others; 1: the first program's share is all of it (the others' are empty)."""
+    if AT_SPLIT == 2:
+        parts = num_pid_n
     else:
-        share = tl.cdiv(tl.cdiv(K1 + K2, BLOCK_K), num_pid_n) * BLOCK_K
-        lo = pid_n * share
-        hi = tl.minimum(lo + share, K1 + K2)
-        _copy_transposed(a1_ptr, s_a1m, s_a1k, tl.minimum(lo, K1), tl.minimum(hi, K1), 0, rows,
-                         row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
-        if HAS_A2:
-            _copy_transposed(a2_ptr, s_a2m, s_a2k, tl.maximum(lo - K1, 0), tl.maximum(hi - K1, 0),
-                             K1, rows, row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
+        parts = 1
+    share = tl.cdiv(tl.cdiv(K1 + K2, BLOCK_K), parts) * BLOCK_K
+    lo = pid_n * share
+    hi = tl.minimum(lo + share, K1 + K2)
+    _copy_transposed(a1_ptr, s_a1m, s_a1k, tl.minimum(lo, K1), tl.minimum(hi, K1), 0, rows,
+                     row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
+    if HAS_A2:
+        _copy_transposed(a2_ptr, s_a2m, s_a2k, tl.maximum(lo - K1, 0), tl.maximum(hi - K1, 0), K1,
+                         rows, row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------

@@ -90,8 +90,8 @@ def test_fused_backward_cublas_branch(case, monkeypatch):
 
 
 # the two layout switches away from their defaults: HPGA_FOLD_TRANSPOSED=0 reads W (K, N) in the
-# forward GEMM instead of the Wᵀ copy; HPGA_WGRAD_KMAJOR=1 has the forward and input-gradient
-# GEMMs write transposed copies of [x | s] and gz for the weight gradient (in a loop of their own)
+# forward GEMM instead of the Wᵀ copy; HPGA_WGRAD_KMAJOR=0 saves [x | s] and gz row-major for the
+# weight gradient instead of the transposed copies the forward and input-gradient GEMMs write
 @pytest.mark.parametrize("env", ["HPGA_FOLD_TRANSPOSED=0", "HPGA_WGRAD_KMAJOR=0"])
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 @pytest.mark.parametrize("case", CASES, ids=str)
