@@ -12,7 +12,7 @@
 # ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length,
 # TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true), MODEL_PRECISION the model
 # profile's --precision (tf32 | ieee | torch; default tf32, the same for every network), MODEL_COMPILE=0
-# skips its compile-backend pass, KERNEL_BACKENDS the kernels_compile backends, SWEEP_ARGS the
+# skips its compile-backend pass, KERNEL_BACKENDS / KERNEL_OPS the kernels_compile backends / ops, SWEEP_ARGS the
 # kernel_sweep flags (e.g. --shapes pgatr-denoiser --variants ieee/fused,auto/default
 # --linear-shapes hpga_u-encoder-proj --graph), KSUITE_ARGS the kernels_suite pytest arguments;
 # pgatr_ab times the PGATr row of the working tree and of the baseline in .old/, pgatr_envs the
@@ -60,7 +60,7 @@ extra() {
     kernels_compile)
         # kernel benchmarks autotune unless KERNEL_AUTOTUNE=0 (HPGA_AUTOTUNE=0 is for the trainings)
         HPGA_AUTOTUNE=${KERNEL_AUTOTUNE:-1} timeout "$l" python3 -m hpga_fast.profile kernels --backends ${KERNEL_BACKENDS:-reference,triton,compile} \
-            --ops PGATr,geometric_product --partial "$OUT/partial.json" \
+            --ops ${KERNEL_OPS:-PGATr,geometric_product} --partial "$OUT/partial.json" \
             --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|" ;;
     model_profile)
         # every network with the triton and reference backends first (~2 min with
