@@ -135,24 +135,33 @@ def _copy_transposed(src_ptr, stride_m, stride_k, K_LO, K_HI, K_OFF, rows, row_o
 
 @triton.jit
 def _copy_a_transposed(a1_ptr, s_a1m, s_a1k, K1, a2_ptr, s_a2m, s_a2k, K2, HAS_A2: tl.constexpr,
-                       rows, row_ok, pid_n, num_pid_n, at_ptr, stride_atk,
-                       AT_SPLIT: tl.constexpr, BLOCK_K: tl.constexpr):  # fmt: skip
-    """``AT = [A1 | A2]ᵀ`` for one row block, by the programs of that row block (``pid_n`` of
-    ``num_pid_n``), each copying its share of the ``K1 + K2`` columns in whole ``BLOCK_K`` steps.
-    AT_SPLIT 2: the row block's programs share the copy out, so that no program does twice the
-    work of the others; 1: the first program's share is all of it (the others' are empty)."""
-    if AT_SPLIT == 2:
-        parts = num_pid_n
-    else:
-        parts = 1
+                       rows, row_ok, part, parts, at_ptr, stride_atk,
+                       BLOCK_K: tl.constexpr):  # fmt: skip
+    """``AT = [A1 | A2]ᵀ`` for one row block: share ``part`` of ``parts`` of the ``K1 + K2``
+    columns, in whole ``BLOCK_K`` steps (a ``part`` past the last share copies nothing)."""
     share = tl.cdiv(tl.cdiv(K1 + K2, BLOCK_K), parts) * BLOCK_K
-    lo = pid_n * share
+    lo = part * share
     hi = tl.minimum(lo + share, K1 + K2)
     _copy_transposed(a1_ptr, s_a1m, s_a1k, tl.minimum(lo, K1), tl.minimum(hi, K1), 0, rows,
                      row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
     if HAS_A2:
         _copy_transposed(a2_ptr, s_a2m, s_a2k, tl.maximum(lo - K1, 0), tl.maximum(hi - K1, 0), K1,
                          rows, row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
+
+
+@triton.jit
+def _copy_share(pid_n, num_pid_n, has_side, AT_SPLIT: tl.constexpr):
+    """(part, parts) of the transposed copy for a GEMM program of column block ``pid_n`` of
+    ``num_pid_n`` (see `at_split`): 1, the first column block copies it all; 2, every column
+    block its share; 3, nothing where side programs (``has_side``) do it, else as 2."""
+    part = pid_n
+    parts = num_pid_n
+    if AT_SPLIT == 1:
+        parts = 1
+    if AT_SPLIT == 3:
+        if has_side:
+            part = num_pid_n
+    return part, parts
 
 
 # ---------------------------------------------------------------------------------------------
@@ -184,13 +193,22 @@ def _mm_kernel(
     WRITE_AT: the programs also store their A row block, transposed, into ``AT (K1 + K2, M)``
     (row stride ``stride_atk``): the weight gradient then reads its operands contiguous along
     its reduction (the rows), as TF32 ``wgmma`` wants. They do so in a loop before the GEMM's
-    (`_copy_a_transposed`; AT_SPLIT 1: the programs of the first column block, 2: every column
-    block its share).
+    (`_copy_a_transposed`; which programs copy: `_copy_share`, `at_split`). With AT_SPLIT 3 the
+    grid may end in side programs, one per row block, that copy and do no GEMM work.
     """
     N = N1 + N2
     pid = tl.program_id(0)
     num_pid_m = tl.cdiv(M, BLOCK_M)
     num_pid_n = tl.cdiv(N, BLOCK_N)
+    n_gemm = num_pid_m * num_pid_n
+    if WRITE_AT and AT_SPLIT == 3:
+        # a side program (launched past the GEMM's, see side_programs): one row block's copy
+        if pid >= n_gemm:
+            rs = (pid - n_gemm) * BLOCK_M + tl.arange(0, BLOCK_M)
+            _copy_a_transposed(a1_ptr, stride_a1m, stride_a1k, K1, a2_ptr, stride_a2m,
+                               stride_a2k, K2, HAS_A2, rs, rs < M, 0, 1, at_ptr, stride_atk,
+                               BLOCK_K)  # fmt: skip
+            return
     # Grouped program order: GROUP_M row blocks share the same B column panels in L2.
     num_pid_in_group = GROUP_M * num_pid_n
     group_id = pid // num_pid_in_group
@@ -211,8 +229,9 @@ def _mm_kernel(
     a_ptrs = a1_ptr + rm_ld[:, None] * stride_a1m + rk[None, :] * stride_a1k
     b_ptrs = b_ptr + rk[:, None] * stride_bk + rn_ld[None, :] * stride_bn
     if WRITE_AT:
+        part, parts = _copy_share(pid_n, num_pid_n, tl.num_programs(0) > n_gemm, AT_SPLIT)
         _copy_a_transposed(a1_ptr, stride_a1m, stride_a1k, K1, a2_ptr, stride_a2m, stride_a2k, K2,
-                           HAS_A2, rm, rm < M, pid_n, num_pid_n, at_ptr, stride_atk, AT_SPLIT,
+                           HAS_A2, rm, rm < M, part, parts, at_ptr, stride_atk,
                            BLOCK_K)  # fmt: skip
     for k in range(0, K1, BLOCK_K):
         k_ok = (k + rk) < K1
@@ -458,8 +477,14 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     r2_ = res2 if has_r2 else out1
     s_bk, s_bn = b_row_col_strides
 
+    split = at_split()
+    side = split == 3 and at_out is not None
+    sms = num_sms(a1.device) if side else 0
+
     def grid(meta):
-        return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
+        pm = cdiv(m, meta["BLOCK_M"])
+        n_gemm = pm * cdiv(n1 + n2, meta["BLOCK_N"])
+        return (n_gemm + (side_programs(n_gemm, pm, sms) if side else 0),)
 
     check_transposed_out(at_out, k1 + (k2 if has_a2 else 0), m)
     args = (
@@ -477,7 +502,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
         HAS_A2=has_a2, HAS_C2=has_c2, WRITE_AT=at_out is not None,
         HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
         HAS_R1=res1 is not None, HAS_R2=has_r2,
-        PRECISION=precision, DOT_F32=dot_f32(dtype), AT_SPLIT=at_split(),
+        PRECISION=precision, DOT_F32=dot_f32(dtype), AT_SPLIT=split,
     )
     _launch(_mm_tuned, _mm_kernel, _MM_CONFIGS, _mm_tile, grid, a1.device, args, kwargs,
             (m, n1 + n2))  # fmt: skip
@@ -529,12 +554,22 @@ def at_split() -> int:
     programs of a GEMM that also stores its A operand transposed (the k-major weight gradient's
     copies) do the copying, in a loop of their own before the GEMM's loop. 2: every column block
     its share of the columns; 1: the programs of the first column block all of it, so that they
-    do about twice the work of the others. Same call on an H200 (session 14): captured hPGA-U
+    do about twice the work of the others; 3: side programs launched past the GEMM's, on SMs
+    it leaves idle, copy whole row blocks while the GEMM runs (`side_programs`; where the GEMM's
+    grid leaves too few idle, as 2). Same call on an H200 (session 14): captured hPGA-U
     step 9.88 ms with 1, 9.65 ms with 2; the captured PGATr step was timed with 1 only (2.044
     ms). Storing each tile from inside the GEMM's loop instead (session 12's layout, since
     removed) took the A tiles out of the pipelined shared-memory buffers: 2.261 ms for that
     PGATr step."""
-    return int(env_choice("HPGA_AT_SPLIT", ("1", "2"), "2"))
+    return int(env_choice("HPGA_AT_SPLIT", ("1", "2", "3"), "2"))
+
+
+def side_programs(n_gemm: int, row_blocks: int, sms: int) -> int:
+    """Side programs for ``HPGA_AT_SPLIT=3``: one per row block when a GEMM's ``n_gemm``
+    programs leave that many of the card's ``sms`` SMs idle (a 4096-row × 288-column GEMM is 96
+    programs of 128 × 128 on 132 SMs), so that the copies run beside the GEMM instead of before
+    it; else 0, and the GEMM's programs share the copy out as with 2."""
+    return row_blocks if n_gemm + row_blocks <= sms else 0
 
 
 def _pad16(m: int) -> int:

@@ -76,11 +76,13 @@ from ._mv_rows import (
     dot_f32,
     empty,
     needs_i64,
+    num_sms,
     row_configs,
     tune_bench,
 )
 from .equi_linear import (
     _copy_a_transposed,
+    _copy_share,
     _fold_transposed,
     _launch_mm,
     _launch_wgrad,
@@ -91,6 +93,7 @@ from .equi_linear import (
     at_split,
     default_precision,
     equi_linear_mixed,
+    side_programs,
 )
 from .join import REF_COMPONENT, scale_rows
 
@@ -182,8 +185,17 @@ def _fused_fwd_kernel(
 
     acc = tl.zeros((BLOCK_M, BN), dtype=tl.float32)
     if WRITE_AT:
-        _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, pid_c,
-                           tl.num_programs(1), at_ptr, sat, AT_SPLIT, BLOCK_K)  # fmt: skip
+        n_c = tl.cdiv(2 * H, BLOCK_C)
+        if AT_SPLIT == 3:
+            # a side program (a channel block past the last, see side_programs): the row
+            # block's copy, no GEMM work
+            if pid_c >= n_c:
+                _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, 0,
+                                   1, at_ptr, sat, BLOCK_K)  # fmt: skip
+                return
+        part, parts = _copy_share(pid_c, n_c, tl.num_programs(1) > n_c, AT_SPLIT)
+        _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, part,
+                           parts, at_ptr, sat, BLOCK_K)  # fmt: skip
     for k0 in range(0, K1, BLOCK_K):
         kk = k0 + ak
         kmask = kk < K1
@@ -412,8 +424,14 @@ def fused_forward(
     precision = precision or _precision(x2.dtype, x2.device)
     i64 = needs_i64(m, x2.stride(0), 64 * h, r1.stride(0))
 
+    split = at_split()
+    side = split == 3 and at_out is not None
+    sms = num_sms(x2.device) if side else 0
+
     def grid(meta):
-        return (cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"]))
+        pm, pc = cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"])
+        # side programs (HPGA_AT_SPLIT=3): one more channel block, whose programs only copy
+        return (pm, pc + (1 if side and side_programs(pm * pc, pm, sms) else 0))
 
     check_transposed_out(at_out, k1 + k2, m)
     launch(_fused_fwd_kernel, grid,
@@ -422,7 +440,7 @@ def fused_forward(
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
         w.stride(0), w.stride(1), r1.stride(0), rdiv, 0 if at_out is None else at_out.stride(0),
         HAS_S=s2 is not None, HAS_BIAS=bias is not None, SAVE_Z=save_z,
-        WRITE_AT=at_out is not None, AT_SPLIT=at_split(),
+        WRITE_AT=at_out is not None, AT_SPLIT=split,
         PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
     return out, z

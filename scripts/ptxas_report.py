@@ -148,11 +148,13 @@ def _bilinear(a) -> list[tuple]:
                      PRECISION=prec, DOT_F32=False, I64=False, **cfg.kwargs)  # fmt: skip
             # W (K, N) row-major as folded; "-wt": Wᵀ (N, K) storage (HPGA_FOLD_TRANSPOSED=1);
             # also storing [x | s]ᵀ (HPGA_WGRAD_KMAJOR=1) in a loop of its own, by the first
-            # channel block ("-at-split", HPGA_AT_SPLIT=1) or shared out ("-at-spread", =2)
+            # channel block ("-at-split", HPGA_AT_SPLIT=1), shared out ("-at-spread", =2) or
+            # by side programs ("-at-side", =3)
             at = {"swk": 1, "WRITE_AT": True}
             for name, extra in (("fused-fwd", {"swn": 1}), ("fused-fwd-wt", {"swk": 1}),
                                 ("fused-fwd-wt-at-split", {**at, "AT_SPLIT": 1}),
-                                ("fused-fwd-wt-at-spread", {**at, "AT_SPLIT": 2})):
+                                ("fused-fwd-wt-at-spread", {**at, "AT_SPLIT": 2}),
+                                ("fused-fwd-wt-at-side", {**at, "AT_SPLIT": 3})):
                 cases.append((name, gb._fused_fwd_kernel, {**c, **extra}, ptrs, set(),
                               cfg.num_warps, cfg.num_stages))  # fmt: skip
     return cases
@@ -202,11 +204,12 @@ def _equi_linear(a) -> list[tuple]:
                 cases.append((name, el._mm_kernel, {**base, unit: 1}, mm_ptrs, set(),
                               cfg.num_warps, cfg.num_stages))  # fmt: skip
             # HPGA_WGRAD_KMAJOR: the same GEMM also storing its A operand transposed in a loop
-            # of its own, by the first column block ("-at-split", HPGA_AT_SPLIT=1) or shared
-            # out over the column blocks ("-at-spread", =2)
+            # of its own, by the first column block ("-at-split", HPGA_AT_SPLIT=1), shared out
+            # over the column blocks ("-at-spread", =2) or by side programs ("-at-side", =3)
             at = {**base, "stride_bk": 1, "WRITE_AT": True}
             for name, c in (("mm-dgrad-at-split", {**at, "AT_SPLIT": 1}),
-                            ("mm-dgrad-at-spread", {**at, "AT_SPLIT": 2})):
+                            ("mm-dgrad-at-spread", {**at, "AT_SPLIT": 2}),
+                            ("mm-dgrad-at-side", {**at, "AT_SPLIT": 3})):
                 cases.append((name, el._mm_kernel, c, mm_ptrs, set(), cfg.num_warps,
                               cfg.num_stages))  # fmt: skip
     return cases

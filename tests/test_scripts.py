@@ -97,8 +97,8 @@ def test_kernels_compile_for_sm90(args):
     gb = importlib.import_module("hpga_kernels.geometric_bilinear")
     want = {"attention": 5, "blade": len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS),
             # W as folded, the Wᵀ copy, the Wᵀ copy while also storing [x | s]ᵀ in a loop of
-            # its own, by the first channel block or shared out
-            "bilinear": 4 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
+            # its own, by the first channel block, shared out, or by side programs
+            "bilinear": 5 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
     assert len(lines) == want, res.stdout
     if args[0] == "bilinear":  # the Wᵀ copy gives the B operand 16-byte copies only
         assert all("async_copy=16 " in ln for ln in lines if ln.startswith("fused-fwd-wt")), lines
@@ -110,17 +110,18 @@ def _shared(line: str) -> int:
 
 
 def _assert_split_copy_keeps_pipeline(lines: list[str], base: str) -> None:
-    """Per config, in compile order: ``base-at-split`` and ``base-at-spread`` (the transposed
-    copy in a loop of its own, by the first column block or shared out over all) keep exactly
-    the shared memory of ``base``, the GEMM without the copy. (Stored from inside the GEMM's
-    loop instead, the A tiles left the pipelined buffers and the shared memory shrank at every
-    pipelined config; on an H200 that GEMM was the slower one, profiling/README.md.)"""
-    rows = {v: [ln for ln in lines if ln.split()[0] == v]
-            for v in (base, base + "-at-split", base + "-at-spread")}  # fmt: skip
-    assert len({len(r) for r in rows.values()}) == 1 and rows[base], lines
-    for plain, split, spread in zip(*rows.values()):
-        assert _shared(split) == _shared(plain), (plain, split)
-        assert _shared(spread) == _shared(plain), (plain, spread)
+    """Per config, in compile order: ``base-at-split``, ``base-at-spread`` and ``base-at-side``
+    (the transposed copy in a loop of its own, by the first column block, shared out over all,
+    or by side programs) keep exactly the shared memory of ``base``, the GEMM without the copy.
+    (Stored from inside the GEMM's loop instead, the A tiles left the pipelined buffers and the
+    shared memory shrank at every pipelined config; on an H200 that GEMM was the slower one,
+    profiling/README.md.)"""
+    variants = ("-at-split", "-at-spread", "-at-side")
+    rows = {v: [ln for ln in lines if ln.split()[0] == base + v] for v in ("", *variants)}
+    assert len({len(r) for r in rows.values()}) == 1 and rows[""], lines
+    for plain, *copying in zip(*rows.values()):
+        for line in copying:
+            assert _shared(line) == _shared(plain), (plain, line)
 
 
 def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
@@ -139,8 +140,8 @@ def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
     wgrad = [ln for ln in lines if ln.startswith("wgrad")]
     # per GEMM config: forward, input gradient, and the input gradient storing [gy | gso]ᵀ in
-    # a loop of its own, by the first column block and shared out
-    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 4 * len(
+    # a loop of its own, by the first column block, shared out, and by side programs
+    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 5 * len(
         el._MM_CONFIGS
     ), res.stdout
     _assert_split_copy_keeps_pipeline(lines, "mm-dgrad")

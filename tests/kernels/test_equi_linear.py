@@ -465,22 +465,37 @@ def test_forward_reads_transposed_fold(shape, dtype, transposed, monkeypatch):
         _check(*shape, dtype, impl="triton", x=x, s=s, w=w)
 
 
-@pytest.mark.parametrize("kmajor,split", [("1", "1"), ("0", "1"), ("1", "2")],
-                         ids=["kmajor", "rowmajor", "kmajor-spread"])  # fmt: skip
+@pytest.mark.parametrize("kmajor,split,sms", [
+    ("1", "1", None), ("0", "1", None), ("1", "2", None), ("1", "3", 10**6), ("1", "3", 0),
+], ids=["kmajor", "rowmajor", "kmajor-spread", "kmajor-side", "kmajor-side-none"])  # fmt: skip
 @pytest.mark.parametrize("upstream", ["random", "sum"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 # (67 rows: two row blocks of the interpreter's 64-row tile, the second partial)
 @pytest.mark.parametrize("shape", SHAPES + [((67,), 3, 5, 2, 3)], ids=str)
-def test_wgrad_layouts(shape, dtype, upstream, kmajor, split, monkeypatch):
+def test_wgrad_layouts(shape, dtype, upstream, kmajor, split, sms, monkeypatch):
     """HPGA_WGRAD_KMAJOR=1 (the default): the forward and input-gradient GEMMs also write
     [x | s]ᵀ and [gy | gso]ᵀ (in a loop of their own: HPGA_AT_SPLIT=1 by the first column
-    block, =2 shared out over the column blocks), and the weight gradient reads those; =0: it
-    reads x, s, gy, gso row-major.
+    block, =2 shared out over the column blocks, =3 by side programs past the GEMM's, here
+    forced on by a huge SM count, or off by none, when =3 falls back to =2), and the weight
+    gradient reads those; =0: it reads x, s, gy, gso row-major.
     Every output and grad against float64 (random upstream gradients, and stride-0 ones from a
     plain sum)."""
     monkeypatch.setenv("HPGA_WGRAD_KMAJOR", kmajor)
     monkeypatch.setenv("HPGA_AT_SPLIT", split)
+    if sms is not None:
+        monkeypatch.setattr(K, "num_sms", lambda device: sms)
     _check(*shape, dtype, impl="triton", upstream=upstream)
+
+
+@pytest.mark.parametrize("n_gemm,row_blocks,sms,side", [
+    (96, 32, 132, 32),  # 4096 x 288 in 128 x 128 tiles on an H100: 36 SMs idle
+    (100, 32, 132, 32),  # exactly full
+    (101, 32, 132, 0),  # one SM short: the GEMM's programs copy (as HPGA_AT_SPLIT=2)
+    (224, 32, 132, 0),  # more than a wave
+    (1, 1, 4, 1),
+])  # fmt: skip
+def test_side_programs_rule(n_gemm, row_blocks, sms, side):
+    assert K.side_programs(n_gemm, row_blocks, sms) == side
 
 
 @pytest.mark.parametrize("case", ["no_input_grad", "s_out_unused", "s_not_given", "cublas"])
@@ -527,7 +542,7 @@ def test_wgrad_kmajor_env_checked(monkeypatch):
         _check(*SHAPES[-1], torch.float32, impl="triton")
 
 
-@pytest.mark.parametrize("value", ["true", "0"])  # (0, the in-loop copy, is gone)
+@pytest.mark.parametrize("value", ["true", "0", "4"])  # (0, the in-loop copy, is gone)
 def test_at_split_env_checked(value, monkeypatch):
     monkeypatch.setenv("HPGA_AT_SPLIT", value)
     with pytest.raises(ValueError, match=f"'{value}'"):

@@ -106,14 +106,19 @@ def test_layout_switches(case, fused, env, monkeypatch):
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
 
-@pytest.mark.parametrize("split", ["1", "2"], ids=["first-block", "spread"])
+@pytest.mark.parametrize("split,sms", [("1", None), ("2", None), ("3", 10**6), ("3", 0)],
+                         ids=["first-block", "spread", "side", "side-none"])  # fmt: skip
 @pytest.mark.parametrize("case", CASES, ids=str)
-def test_fused_transposed_copy(case, split, monkeypatch):
+def test_fused_transposed_copy(case, split, sms, monkeypatch):
     """HPGA_WGRAD_KMAJOR=1: the fused forward also stores [x | s]ᵀ, in a loop of its own; with
     HPGA_AT_SPLIT=1 the first channel block's programs copy it all, with =2 every channel block
-    copies its share (the unfused path's GEMM is `test_equi_linear.py`'s)."""
+    copies its share, with =3 the programs of one more channel block do (forced on here by a
+    huge SM count, or off by none: then as =2). The unfused path's GEMM is
+    `test_equi_linear.py`'s."""
     monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
     monkeypatch.setenv("HPGA_AT_SPLIT", split)
+    if sms is not None:
+        monkeypatch.setattr(K, "num_sms", lambda device: sms)
     inputs = _inputs(*case)
 
     def fn(*a):
