@@ -423,9 +423,11 @@ def _wgrad_tile(c):
 _RULE_CACHE: dict = {}
 
 
-def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key):
+def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key, work_grid=None):
     """Run ``tuned`` (the autotuner), or under HPGA_AUTOTUNE=0 ``raw`` with `rule_config` (the
-    interpreter keeps its one small config); ``shape_key`` fixes the grid of every config."""
+    interpreter keeps its one small config); ``shape_key`` fixes the grid of every config.
+    ``work_grid`` (default ``grid``) is what the rule counts: the GEMM's programs, without the
+    side programs of ``HPGA_AT_SPLIT=3``."""
     if not _SINGLE or _INTERPRET:
         launch(tuned, grid, *args, **kwargs)
         return
@@ -433,7 +435,7 @@ def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key):
     key = (id(configs), shape_key, sms)
     cfg = _RULE_CACHE.get(key)
     if cfg is None:
-        cfg = rule_config(configs, lambda c: math.prod(grid(c.kwargs)), tile, sms)
+        cfg = rule_config(configs, lambda c: math.prod((work_grid or grid)(c.kwargs)), tile, sms)
         _RULE_CACHE[key] = cfg
     launch(raw, grid(cfg.kwargs),
         *args, **kwargs, **cfg.kwargs, num_warps=cfg.num_warps, num_stages=cfg.num_stages
@@ -481,10 +483,12 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     side = split == 3 and at_out is not None
     sms = num_sms(a1.device) if side else 0
 
+    def gemm_grid(meta):
+        return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
+
     def grid(meta):
-        pm = cdiv(m, meta["BLOCK_M"])
-        n_gemm = pm * cdiv(n1 + n2, meta["BLOCK_N"])
-        return (n_gemm + (side_programs(n_gemm, pm, sms) if side else 0),)
+        (n_gemm,) = gemm_grid(meta)
+        return (n_gemm + (side_programs(n_gemm, cdiv(m, meta["BLOCK_M"]), sms) if side else 0),)
 
     check_transposed_out(at_out, k1 + (k2 if has_a2 else 0), m)
     args = (
@@ -505,7 +509,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
         PRECISION=precision, DOT_F32=dot_f32(dtype), AT_SPLIT=split,
     )
     _launch(_mm_tuned, _mm_kernel, _MM_CONFIGS, _mm_tile, grid, a1.device, args, kwargs,
-            (m, n1 + n2))  # fmt: skip
+            (m, n1 + n2), work_grid=gemm_grid)  # fmt: skip
     return out1, (out2 if has_c2 else None)
 
 

@@ -710,6 +710,42 @@ def test_rule_config_fills_the_gpu_with_the_largest_tile():
     assert K._mm_tile(c) == min(K._mm_tile(x) for x in cfgs)
 
 
+def test_rule_counts_gemm_programs_only(monkeypatch):
+    """Under HPGA_AUTOTUNE=0 with HPGA_AT_SPLIT=3 the shape rule sizes the GEMM by its own
+    programs: the side programs added to the launch grid (here: every config's, on a
+    card with a huge SM count) are not counted."""
+    monkeypatch.setattr(K, "_SINGLE", True)
+    monkeypatch.setattr(K, "_INTERPRET", False)
+    monkeypatch.setattr(K, "_RULE_CACHE", {})
+    monkeypatch.setattr(K, "num_sms", lambda device: 10**6)
+    monkeypatch.setenv("HPGA_AT_SPLIT", "3")
+    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
+    counted, launched = {}, []
+    real_rule = K.rule_config
+
+    def rule(configs, programs, tile, sms):
+        if configs is K._MM_CONFIGS:
+            counted.update({id(c): programs(c) for c in configs})
+        return real_rule(configs, programs, tile, sms)
+
+    def fake_launch(fn, grid, *args, **kwargs):
+        launched.append((fn, grid, kwargs))
+
+    monkeypatch.setattr(K, "rule_config", rule)
+    monkeypatch.setattr(K, "launch", fake_launch)
+    m, n, k = 70, 288, 288
+    a = torch.randn(m, k)
+    at = torch.empty(k, K._pad16(m))
+    K._launch_mm(a, None, torch.randn(k, n), n, 0, k, 0, (n, 1), at_out=at)
+    for c in K._MM_CONFIGS:
+        pm, pn = _cdiv(m, c.kwargs["BLOCK_M"]), _cdiv(n, c.kwargs["BLOCK_N"])
+        assert counted[id(c)] == pm * pn, c
+    ((fn, grid, kwargs),) = launched
+    pm = _cdiv(m, kwargs["BLOCK_M"])
+    assert fn is K._mm_kernel and kwargs["AT_SPLIT"] == 3
+    assert grid == (pm * _cdiv(n, kwargs["BLOCK_N"]) + pm,)  # the launch has the side programs
+
+
 @pytest.mark.parametrize("shape", [((3, 5), 3, 7, 5, 3), ((70,), 16, 16, 32, 32)], ids=str)
 def test_rule_config_launches(shape, monkeypatch):
     """The HPGA_AUTOTUNE=0 path (raw kernels launched with the rule's config, outside the
