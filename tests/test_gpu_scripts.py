@@ -191,3 +191,19 @@ def test_kernels_suite_log_names_each_passed_case(tmp_path):
     with tarfile.open(out / "small.tar") as tar:
         text = tar.extractfile("kernels-suite.log").read().decode()
     assert text.count(" PASSED tests/kernels/test_a.py::test_x") == 2, text
+
+
+@pytest.mark.parametrize("ops,want", [(None, "PGATr,geometric_product"), ("PGATr", "PGATr")])
+def test_kernels_compile_takes_its_ops_and_backends(tmp_path, ops, want):
+    """PRE=kernels_compile: the kernel benchmark on KERNEL_OPS (default the PGATr row and the
+    geometric product) and KERNEL_BACKENDS, writing to $OUT."""
+    over = {"KERNEL_OPS": ops} if ops else {}
+    _, trains, log, calls = _run_call(
+        tmp_path, fail_graph=False, PRE="kernels_compile", RESERVE_S="1000", ALSO="",
+        KERNEL_BACKENDS="triton,reference,compile", **over,
+    )  # fmt: skip
+    assert trains == [], log
+    rows = [c for c in calls if "profile kernels" in c]
+    assert len(rows) == 1, calls
+    assert f"--ops {want} " in rows[0] and "--backends triton,reference,compile" in rows[0]
+    assert f"--out {tmp_path / 'out'}/kernels-gp-pgatr.json" in rows[0], rows
