@@ -479,16 +479,14 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     r2_ = res2 if has_r2 else out1
     s_bk, s_bn = b_row_col_strides
 
-    split = at_split()
-    side = split == 3 and at_out is not None
-    sms = num_sms(a1.device) if side else 0
+    split, side_sms = copy_split(at_out, a1.device)
 
     def gemm_grid(meta):
         return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
 
     def grid(meta):
         (n_gemm,) = gemm_grid(meta)
-        return (n_gemm + (side_programs(n_gemm, cdiv(m, meta["BLOCK_M"]), sms) if side else 0),)
+        return (n_gemm + side_programs(n_gemm, cdiv(m, meta["BLOCK_M"]), side_sms),)
 
     check_transposed_out(at_out, k1 + (k2 if has_a2 else 0), m)
     args = (
@@ -574,6 +572,14 @@ def side_programs(n_gemm: int, row_blocks: int, sms: int) -> int:
     programs of 128 × 128 on 132 SMs), so that the copies run beside the GEMM instead of before
     it; else 0, and the GEMM's programs share the copy out as with 2."""
     return row_blocks if n_gemm + row_blocks <= sms else 0
+
+
+def copy_split(at_out: torch.Tensor | None, device: torch.device) -> tuple[int, int]:
+    """(`at_split`, the SMs `side_programs` may fill) for a GEMM launch that writes ``at_out``
+    (None: no transposed copy). The SM count is 0, so no side programs, unless the split is 3
+    and there is a copy to make."""
+    split = at_split()
+    return split, (num_sms(device) if split == 3 and at_out is not None else 0)
 
 
 def _pad16(m: int) -> int:

@@ -76,7 +76,6 @@ from ._mv_rows import (
     dot_f32,
     empty,
     needs_i64,
-    num_sms,
     row_configs,
     tune_bench,
 )
@@ -90,7 +89,7 @@ from .equi_linear import (
     _pick_impl,
     _triton_precision,
     _wgrad_kmajor,
-    at_split,
+    copy_split,
     default_precision,
     equi_linear_mixed,
     side_programs,
@@ -424,14 +423,12 @@ def fused_forward(
     precision = precision or _precision(x2.dtype, x2.device)
     i64 = needs_i64(m, x2.stride(0), 64 * h, r1.stride(0))
 
-    split = at_split()
-    side = split == 3 and at_out is not None
-    sms = num_sms(x2.device) if side else 0
+    split, side_sms = copy_split(at_out, x2.device)
 
     def grid(meta):
         pm, pc = cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"])
         # side programs (HPGA_AT_SPLIT=3): one more channel block, whose programs only copy
-        return (pm, pc + (1 if side and side_programs(pm * pc, pm, sms) else 0))
+        return (pm, pc + (1 if side_programs(pm * pc, pm, side_sms) else 0))
 
     check_transposed_out(at_out, k1 + k2, m)
     launch(_fused_fwd_kernel, grid,

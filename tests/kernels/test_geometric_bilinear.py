@@ -118,7 +118,7 @@ def test_fused_transposed_copy(case, split, sms, monkeypatch):
     monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
     monkeypatch.setenv("HPGA_AT_SPLIT", split)
     if sms is not None:
-        monkeypatch.setattr(K, "num_sms", lambda device: sms)
+        monkeypatch.setattr(K._equi_linear, "num_sms", lambda device: sms)
     inputs = _inputs(*case)
 
     def fn(*a):
