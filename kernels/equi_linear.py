@@ -115,38 +115,55 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 
 @triton.jit
 def _copy_transposed(src_ptr, stride_m, stride_k, K_LO, K_HI, K_OFF, rows, row_ok, at_ptr,
-                     stride_atk, BLOCK_K: tl.constexpr):  # fmt: skip
+                     stride_atk, BLOCK_K: tl.constexpr, PREFETCH: tl.constexpr):  # fmt: skip
     """``AT[K_OFF + k, rows] = SRC[rows, k]`` for ``K_LO <= k < K_HI``: part of one row block of
     a GEMM's A operand stored transposed, in a loop of its own. Stored from inside the GEMM's
     main loop instead, the A tiles left the pipelined shared-memory buffers for registers
     (offline for sm_90: less shared memory at every pipelined config), and on an H200
     ``_mm_kernel`` took 1.13 ms per PGATr step with those stores against 0.57 ms without
-    (profiling/README.md, sessions 12-14)."""
+    (profiling/README.md, sessions 12-14).
+
+    PREFETCH (`at_prefetch`): each step loads the next tile before it transposes and stores
+    its own. Without it a step's plain global loads (no ``cp.async`` here) must land before its
+    shared-memory transpose starts, one load latency per step; with it one tile is always in
+    flight, for more registers (sm_90: +9 at 64 × 64 × 32, +56 at 64 × 64 × 64)."""
     rk = tl.arange(0, BLOCK_K)
     rows64 = rows.to(tl.int64)
-    for k in range(K_LO, K_HI, BLOCK_K):
-        kk = k + rk
-        ok = row_ok[:, None] & (kk < K_HI)[None, :]
-        a = tl.load(src_ptr + rows64[:, None] * stride_m + kk[None, :] * stride_k, mask=ok,
-                    other=0.0)  # fmt: skip
+    src = src_ptr + rows64[:, None] * stride_m
+    kk = K_LO + rk
+    ok = row_ok[:, None] & (kk < K_HI)[None, :]
+    if PREFETCH:
+        a = tl.load(src + kk[None, :] * stride_k, mask=ok, other=0.0)
+    for _ in range(K_LO, K_HI, BLOCK_K):
+        kn = kk + BLOCK_K
+        okn = row_ok[:, None] & (kn < K_HI)[None, :]
+        if PREFETCH:
+            # (past K_HI every lane is masked: no traffic)
+            an = tl.load(src + kn[None, :] * stride_k, mask=okn, other=0.0)
+        else:
+            a = tl.load(src + kk[None, :] * stride_k, mask=ok, other=0.0)
         tl.store(at_ptr + (K_OFF + kk)[None, :].to(tl.int64) * stride_atk + rows64[:, None], a,
                  mask=ok)  # fmt: skip
+        if PREFETCH:
+            a = an
+        kk = kn
+        ok = okn
 
 
 @triton.jit
 def _copy_a_transposed(a1_ptr, s_a1m, s_a1k, K1, a2_ptr, s_a2m, s_a2k, K2, HAS_A2: tl.constexpr,
-                       rows, row_ok, part, parts, at_ptr, stride_atk,
-                       BLOCK_K: tl.constexpr):  # fmt: skip
+                       rows, row_ok, part, parts, at_ptr, stride_atk, BLOCK_K: tl.constexpr,
+                       PREFETCH: tl.constexpr):  # fmt: skip
     """``AT = [A1 | A2]ᵀ`` for one row block: share ``part`` of ``parts`` of the ``K1 + K2``
     columns, in whole ``BLOCK_K`` steps (a ``part`` past the last share copies nothing)."""
     share = tl.cdiv(tl.cdiv(K1 + K2, BLOCK_K), parts) * BLOCK_K
     lo = part * share
     hi = tl.minimum(lo + share, K1 + K2)
     _copy_transposed(a1_ptr, s_a1m, s_a1k, tl.minimum(lo, K1), tl.minimum(hi, K1), 0, rows,
-                     row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
+                     row_ok, at_ptr, stride_atk, BLOCK_K, PREFETCH)  # fmt: skip
     if HAS_A2:
         _copy_transposed(a2_ptr, s_a2m, s_a2k, tl.maximum(lo - K1, 0), tl.maximum(hi - K1, 0), K1,
-                         rows, row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
+                         rows, row_ok, at_ptr, stride_atk, BLOCK_K, PREFETCH)  # fmt: skip
 
 
 @triton.jit
@@ -181,6 +198,7 @@ def _mm_kernel(
     HAS_BIAS1: tl.constexpr, BIAS1_EVERY: tl.constexpr, HAS_BIAS2: tl.constexpr,
     HAS_R1: tl.constexpr, HAS_R2: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr, AT_SPLIT: tl.constexpr,
+    AT_PREFETCH: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_K: tl.constexpr, GROUP_M: tl.constexpr,
 ):
     """C = [A1 | A2] @ B (+ bias), C split column-wise into C1 (N1 cols) and C2 (N2 cols).
@@ -195,6 +213,7 @@ def _mm_kernel(
     its reduction (the rows), as TF32 ``wgmma`` wants. They do so in a loop before the GEMM's
     (`_copy_a_transposed`; which programs copy: `_copy_share`, `at_split`). With AT_SPLIT 3 the
     grid may end in side programs, one per row block, that copy and do no GEMM work.
+    AT_PREFETCH: the copy keeps the next tile's loads in flight (`at_prefetch`).
     """
     N = N1 + N2
     pid = tl.program_id(0)
@@ -207,7 +226,7 @@ def _mm_kernel(
             rs = (pid - n_gemm) * BLOCK_M + tl.arange(0, BLOCK_M)
             _copy_a_transposed(a1_ptr, stride_a1m, stride_a1k, K1, a2_ptr, stride_a2m,
                                stride_a2k, K2, HAS_A2, rs, rs < M, 0, 1, at_ptr, stride_atk,
-                               BLOCK_K)  # fmt: skip
+                               BLOCK_K, AT_PREFETCH)  # fmt: skip
             return
     # Grouped program order: GROUP_M row blocks share the same B column panels in L2.
     num_pid_in_group = GROUP_M * num_pid_n
@@ -232,7 +251,7 @@ def _mm_kernel(
         part, parts = _copy_share(pid_n, num_pid_n, tl.num_programs(0) > n_gemm, AT_SPLIT)
         _copy_a_transposed(a1_ptr, stride_a1m, stride_a1k, K1, a2_ptr, stride_a2m, stride_a2k, K2,
                            HAS_A2, rm, rm < M, part, parts, at_ptr, stride_atk,
-                           BLOCK_K)  # fmt: skip
+                           BLOCK_K, AT_PREFETCH)  # fmt: skip
     for k in range(0, K1, BLOCK_K):
         k_ok = (k + rk) < K1
         a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
@@ -479,7 +498,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     r2_ = res2 if has_r2 else out1
     s_bk, s_bn = b_row_col_strides
 
-    split, side_sms = copy_split(at_out, a1.device)
+    split, side_sms, prefetch = copy_split(at_out, a1.device)
 
     def gemm_grid(meta):
         return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
@@ -504,7 +523,7 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
         HAS_A2=has_a2, HAS_C2=has_c2, WRITE_AT=at_out is not None,
         HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
         HAS_R1=res1 is not None, HAS_R2=has_r2,
-        PRECISION=precision, DOT_F32=dot_f32(dtype), AT_SPLIT=split,
+        PRECISION=precision, DOT_F32=dot_f32(dtype), AT_SPLIT=split, AT_PREFETCH=prefetch,
     )
     _launch(_mm_tuned, _mm_kernel, _MM_CONFIGS, _mm_tile, grid, a1.device, args, kwargs,
             (m, n1 + n2), work_grid=gemm_grid)  # fmt: skip
@@ -574,12 +593,24 @@ def side_programs(n_gemm: int, row_blocks: int, sms: int) -> int:
     return row_blocks if n_gemm + row_blocks <= sms else 0
 
 
-def copy_split(at_out: torch.Tensor | None, device: torch.device) -> tuple[int, int]:
-    """(`at_split`, the SMs `side_programs` may fill) for a GEMM launch that writes ``at_out``
-    (None: no transposed copy). The SM count is 0, so no side programs, unless the split is 3
-    and there is a copy to make."""
-    split = at_split()
-    return split, (num_sms(device) if split == 3 and at_out is not None else 0)
+def at_prefetch() -> bool:
+    """``HPGA_AT_PREFETCH`` (default 0; it matters only under ``HPGA_WGRAD_KMAJOR=1``): 1 makes
+    the transposed copies load each next tile before storing the current one, so that a load
+    is in flight while the tile goes through shared memory (`_copy_transposed`). Compiled for
+    sm_90 the copy's loads are plain synchronous ones, so without it each step waits one
+    global-load latency (profiling/README.md, session 15). Costs registers; not yet timed."""
+    return env_choice("HPGA_AT_PREFETCH", ("0", "1"), "0") == "1"
+
+
+def copy_split(at_out: torch.Tensor | None, device: torch.device) -> tuple[int, int, bool]:
+    """(`at_split`, the SMs `side_programs` may fill, `at_prefetch`) for a GEMM launch that
+    writes ``at_out`` (None: no transposed copy). The SM count is 0, so no side programs, unless
+    the split is 3 and there is a copy to make; without a copy the prefetch is off, so that the
+    GEMM compiles once whatever the setting."""
+    split, prefetch = at_split(), at_prefetch()  # (both checked, copy or not)
+    if at_out is None:
+        return split, 0, False
+    return split, (num_sms(device) if split == 3 else 0), prefetch
 
 
 def _pad16(m: int) -> int:

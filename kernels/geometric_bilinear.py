@@ -156,7 +156,7 @@ def _fused_fwd_kernel(
     x_ptr, s_ptr, w_ptr, b_ptr, r_ptr, o_ptr, z_ptr, at_ptr,
     M, M_BUCKET, K1, K2, H, sxm, ssm, swk, swn, sr, RDIV, sat,
     HAS_S: tl.constexpr, HAS_BIAS: tl.constexpr, SAVE_Z: tl.constexpr, WRITE_AT: tl.constexpr,
-    AT_SPLIT: tl.constexpr,
+    AT_SPLIT: tl.constexpr, AT_PREFETCH: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr, I64: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
 ):  # fmt: skip
@@ -164,7 +164,8 @@ def _fused_fwd_kernel(
 
     WRITE_AT: the programs also store their [x | s] rows, transposed, into ``AT (K1 + K2, M)``
     (row stride ``sat``) for the k-major weight gradient (``HPGA_WGRAD_KMAJOR``, see
-    `equi_linear`); AT_SPLIT (which programs copy) as in `equi_linear._mm_kernel`."""
+    `equi_linear`); AT_SPLIT (which programs copy) and AT_PREFETCH as in
+    `equi_linear._mm_kernel`."""
     BN: tl.constexpr = BLOCK_C * 32
     BR: tl.constexpr = BLOCK_M * BLOCK_C
     pid_m = tl.program_id(0)
@@ -190,11 +191,11 @@ def _fused_fwd_kernel(
             # block's copy, no GEMM work
             if pid_c >= n_c:
                 _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, 0,
-                                   1, at_ptr, sat, BLOCK_K)  # fmt: skip
+                                   1, at_ptr, sat, BLOCK_K, AT_PREFETCH)  # fmt: skip
                 return
         part, parts = _copy_share(pid_c, n_c, tl.num_programs(1) > n_c, AT_SPLIT)
         _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, part,
-                           parts, at_ptr, sat, BLOCK_K)  # fmt: skip
+                           parts, at_ptr, sat, BLOCK_K, AT_PREFETCH)  # fmt: skip
     for k0 in range(0, K1, BLOCK_K):
         kk = k0 + ak
         kmask = kk < K1
@@ -423,7 +424,7 @@ def fused_forward(
     precision = precision or _precision(x2.dtype, x2.device)
     i64 = needs_i64(m, x2.stride(0), 64 * h, r1.stride(0))
 
-    split, side_sms = copy_split(at_out, x2.device)
+    split, side_sms, prefetch = copy_split(at_out, x2.device)
 
     def grid(meta):
         pm, pc = cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"])
@@ -437,7 +438,7 @@ def fused_forward(
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
         w.stride(0), w.stride(1), r1.stride(0), rdiv, 0 if at_out is None else at_out.stride(0),
         HAS_S=s2 is not None, HAS_BIAS=bias is not None, SAVE_Z=save_z,
-        WRITE_AT=at_out is not None, AT_SPLIT=split,
+        WRITE_AT=at_out is not None, AT_SPLIT=split, AT_PREFETCH=prefetch,
         PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
     return out, z

@@ -145,16 +145,19 @@ def _bilinear(a) -> list[tuple]:
     for prec in a.prec.split(","):
         for cfg in gb._GEMM_CONFIGS:
             c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, WRITE_AT=False, AT_SPLIT=1,
-                     PRECISION=prec, DOT_F32=False, I64=False, **cfg.kwargs)  # fmt: skip
+                     AT_PREFETCH=False, PRECISION=prec, DOT_F32=False, I64=False,
+                     **cfg.kwargs)  # fmt: skip
             # W (K, N) row-major as folded; "-wt": Wᵀ (N, K) storage (HPGA_FOLD_TRANSPOSED=1);
             # also storing [x | s]ᵀ (HPGA_WGRAD_KMAJOR=1) in a loop of its own, by the first
             # channel block ("-at-split", HPGA_AT_SPLIT=1), shared out ("-at-spread", =2) or
-            # by side programs ("-at-side", =3)
+            # by side programs ("-at-side", =3); "-pf": with HPGA_AT_PREFETCH=1
             at = {"swk": 1, "WRITE_AT": True}
             for name, extra in (("fused-fwd", {"swn": 1}), ("fused-fwd-wt", {"swk": 1}),
                                 ("fused-fwd-wt-at-split", {**at, "AT_SPLIT": 1}),
                                 ("fused-fwd-wt-at-spread", {**at, "AT_SPLIT": 2}),
-                                ("fused-fwd-wt-at-side", {**at, "AT_SPLIT": 3})):
+                                ("fused-fwd-wt-at-side", {**at, "AT_SPLIT": 3}),
+                                ("fused-fwd-wt-at-spread-pf",
+                                 {**at, "AT_SPLIT": 2, "AT_PREFETCH": True})):
                 cases.append((name, gb._fused_fwd_kernel, {**c, **extra}, ptrs, set(),
                               cfg.num_warps, cfg.num_stages))  # fmt: skip
     return cases
@@ -196,6 +199,7 @@ def _equi_linear(a) -> list[tuple]:
         for cfg in el._MM_CONFIGS:
             base = dict(HAS_A2=True, HAS_C2=True, HAS_BIAS1=True, BIAS1_EVERY=16, HAS_BIAS2=True,
                         HAS_R1=False, HAS_R2=False, WRITE_AT=False, AT_SPLIT=1,
+                        AT_PREFETCH=False,
                         PRECISION=prec, DOT_F32=False,
                         stride_a1k=1, stride_a2k=1, stride_c1n=1, stride_c2n=1,
                         **cfg.kwargs)  # fmt: skip
@@ -205,11 +209,13 @@ def _equi_linear(a) -> list[tuple]:
                               cfg.num_warps, cfg.num_stages))  # fmt: skip
             # HPGA_WGRAD_KMAJOR: the same GEMM also storing its A operand transposed in a loop
             # of its own, by the first column block ("-at-split", HPGA_AT_SPLIT=1), shared out
-            # over the column blocks ("-at-spread", =2) or by side programs ("-at-side", =3)
+            # over the column blocks ("-at-spread", =2) or by side programs ("-at-side", =3);
+            # "-pf": with HPGA_AT_PREFETCH=1
             at = {**base, "stride_bk": 1, "WRITE_AT": True}
             for name, c in (("mm-dgrad-at-split", {**at, "AT_SPLIT": 1}),
                             ("mm-dgrad-at-spread", {**at, "AT_SPLIT": 2}),
-                            ("mm-dgrad-at-side", {**at, "AT_SPLIT": 3})):
+                            ("mm-dgrad-at-side", {**at, "AT_SPLIT": 3}),
+                            ("mm-dgrad-at-spread-pf", {**at, "AT_SPLIT": 2, "AT_PREFETCH": True})):
                 cases.append((name, el._mm_kernel, c, mm_ptrs, set(), cfg.num_warps,
                               cfg.num_stages))  # fmt: skip
     return cases

@@ -97,8 +97,9 @@ def test_kernels_compile_for_sm90(args):
     gb = importlib.import_module("hpga_kernels.geometric_bilinear")
     want = {"attention": 5, "blade": len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS),
             # W as folded, the Wᵀ copy, the Wᵀ copy while also storing [x | s]ᵀ in a loop of
-            # its own, by the first channel block, shared out, or by side programs
-            "bilinear": 5 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
+            # its own, by the first channel block, shared out (without and with the prefetch),
+            # or by side programs
+            "bilinear": 6 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
     assert len(lines) == want, res.stdout
     if args[0] == "bilinear":  # the Wᵀ copy gives the B operand 16-byte copies only
         assert all("async_copy=16 " in ln for ln in lines if ln.startswith("fused-fwd-wt")), lines
@@ -109,19 +110,28 @@ def _shared(line: str) -> int:
     return int(line.split("shared=")[1].split()[0])
 
 
+def _spill(line: str) -> int:
+    st, ld = line.split(" spill=")[1].split()[0].split("/")
+    return int(st) + int(ld)
+
+
 def _assert_split_copy_keeps_pipeline(lines: list[str], base: str) -> None:
-    """Per config, in compile order: ``base-at-split``, ``base-at-spread`` and ``base-at-side``
-    (the transposed copy in a loop of its own, by the first column block, shared out over all,
-    or by side programs) keep exactly the shared memory of ``base``, the GEMM without the copy.
+    """Per config, in compile order: ``base-at-split``, ``base-at-spread``, ``base-at-side`` and
+    ``base-at-spread-pf`` (the transposed copy in a loop of its own, by the first column block,
+    shared out over all, by side programs, or shared out with the next tile's loads in flight)
+    keep exactly the shared memory of ``base``, the GEMM without the copy; the prefetch spills
+    no more than the copy without it (the 128 × 256 GEMM spills, copy or not).
     (Stored from inside the GEMM's loop instead, the A tiles left the pipelined buffers and the
     shared memory shrank at every pipelined config; on an H200 that GEMM was the slower one,
     profiling/README.md.)"""
-    variants = ("-at-split", "-at-spread", "-at-side")
+    variants = ("-at-split", "-at-spread", "-at-side", "-at-spread-pf")
     rows = {v: [ln for ln in lines if ln.split()[0] == base + v] for v in ("", *variants)}
     assert len({len(r) for r in rows.values()}) == 1 and rows[""], lines
     for plain, *copying in zip(*rows.values()):
         for line in copying:
             assert _shared(line) == _shared(plain), (plain, line)
+        spread, prefetch = copying[1], copying[3]
+        assert _spill(prefetch) <= _spill(spread), (spread, prefetch)
 
 
 def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
@@ -140,8 +150,9 @@ def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
     wgrad = [ln for ln in lines if ln.startswith("wgrad")]
     # per GEMM config: forward, input gradient, and the input gradient storing [gy | gso]ᵀ in
-    # a loop of its own, by the first column block, shared out, and by side programs
-    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 5 * len(
+    # a loop of its own, by the first column block, shared out, by side programs, and shared
+    # out with the prefetch
+    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 6 * len(
         el._MM_CONFIGS
     ), res.stdout
     _assert_split_copy_keeps_pipeline(lines, "mm-dgrad")

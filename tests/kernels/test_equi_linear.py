@@ -465,23 +465,27 @@ def test_forward_reads_transposed_fold(shape, dtype, transposed, monkeypatch):
         _check(*shape, dtype, impl="triton", x=x, s=s, w=w)
 
 
-@pytest.mark.parametrize("kmajor,split,sms", [
-    ("1", "1", None), ("0", "1", None), ("1", "2", None), ("1", "3", 10**6), ("1", "3", 0),
-], ids=["kmajor", "rowmajor", "kmajor-spread", "kmajor-side", "kmajor-side-none"])  # fmt: skip
+@pytest.mark.parametrize("kmajor,split,sms,prefetch", [
+    ("1", "1", None, "0"), ("0", "1", None, "0"), ("1", "2", None, "0"), ("1", "3", 10**6, "0"),
+    ("1", "3", 0, "0"), ("1", "1", None, "1"), ("1", "2", None, "1"), ("1", "3", 10**6, "1"),
+], ids=["kmajor", "rowmajor", "kmajor-spread", "kmajor-side", "kmajor-side-none",
+        "kmajor-prefetch", "kmajor-spread-prefetch", "kmajor-side-prefetch"])  # fmt: skip
 @pytest.mark.parametrize("upstream", ["random", "sum"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 # (67 rows: two row blocks of the interpreter's 64-row tile, the second partial)
 @pytest.mark.parametrize("shape", SHAPES + [((67,), 3, 5, 2, 3)], ids=str)
-def test_wgrad_layouts(shape, dtype, upstream, kmajor, split, sms, monkeypatch):
+def test_wgrad_layouts(shape, dtype, upstream, kmajor, split, sms, prefetch, monkeypatch):
     """HPGA_WGRAD_KMAJOR=1 (the default): the forward and input-gradient GEMMs also write
     [x | s]ᵀ and [gy | gso]ᵀ (in a loop of their own: HPGA_AT_SPLIT=1 by the first column
     block, =2 shared out over the column blocks, =3 by side programs past the GEMM's, here
-    forced on by a huge SM count, or off by none, when =3 falls back to =2), and the weight
-    gradient reads those; =0: it reads x, s, gy, gso row-major.
+    forced on by a huge SM count, or off by none, when =3 falls back to =2; HPGA_AT_PREFETCH=1
+    with the next tile's loads in flight), and the weight gradient reads those; =0: it reads
+    x, s, gy, gso row-major.
     Every output and grad against float64 (random upstream gradients, and stride-0 ones from a
     plain sum)."""
     monkeypatch.setenv("HPGA_WGRAD_KMAJOR", kmajor)
     monkeypatch.setenv("HPGA_AT_SPLIT", split)
+    monkeypatch.setenv("HPGA_AT_PREFETCH", prefetch)
     if sms is not None:
         monkeypatch.setattr(K, "num_sms", lambda device: sms)
     _check(*shape, dtype, impl="triton", upstream=upstream)
@@ -545,6 +549,13 @@ def test_wgrad_kmajor_env_checked(monkeypatch):
 @pytest.mark.parametrize("value", ["true", "0", "4"])  # (0, the in-loop copy, is gone)
 def test_at_split_env_checked(value, monkeypatch):
     monkeypatch.setenv("HPGA_AT_SPLIT", value)
+    with pytest.raises(ValueError, match=f"'{value}'"):
+        _check(*SHAPES[-1], torch.float32, impl="triton")
+
+
+@pytest.mark.parametrize("value", ["yes", "2"])
+def test_at_prefetch_env_checked(value, monkeypatch):
+    monkeypatch.setenv("HPGA_AT_PREFETCH", value)
     with pytest.raises(ValueError, match=f"'{value}'"):
         _check(*SHAPES[-1], torch.float32, impl="triton")
 

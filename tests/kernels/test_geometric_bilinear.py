@@ -106,17 +106,21 @@ def test_layout_switches(case, fused, env, monkeypatch):
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
 
-@pytest.mark.parametrize("split,sms", [("1", None), ("2", None), ("3", 10**6), ("3", 0)],
-                         ids=["first-block", "spread", "side", "side-none"])  # fmt: skip
+@pytest.mark.parametrize("split,sms,prefetch", [
+    ("1", None, "0"), ("2", None, "0"), ("3", 10**6, "0"), ("3", 0, "0"), ("2", None, "1"),
+    ("3", 10**6, "1"),
+], ids=["first-block", "spread", "side", "side-none", "spread-prefetch",
+        "side-prefetch"])  # fmt: skip
 @pytest.mark.parametrize("case", CASES, ids=str)
-def test_fused_transposed_copy(case, split, sms, monkeypatch):
+def test_fused_transposed_copy(case, split, sms, prefetch, monkeypatch):
     """HPGA_WGRAD_KMAJOR=1: the fused forward also stores [x | s]ᵀ, in a loop of its own; with
     HPGA_AT_SPLIT=1 the first channel block's programs copy it all, with =2 every channel block
     copies its share, with =3 the programs of one more channel block do (forced on here by a
-    huge SM count, or off by none: then as =2). The unfused path's GEMM is
-    `test_equi_linear.py`'s."""
+    huge SM count, or off by none: then as =2); HPGA_AT_PREFETCH=1 with the next tile's loads
+    in flight. The unfused path's GEMM is `test_equi_linear.py`'s."""
     monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
     monkeypatch.setenv("HPGA_AT_SPLIT", split)
+    monkeypatch.setenv("HPGA_AT_PREFETCH", prefetch)
     if sms is not None:
         monkeypatch.setattr(K._equi_linear, "num_sms", lambda device: sms)
     inputs = _inputs(*case)
