@@ -126,7 +126,7 @@ def _copy_transposed(src_ptr, stride_m, stride_k, K_LO, K_HI, K_OFF, rows, row_o
     PREFETCH (`at_prefetch`): each step loads the next tile before it transposes and stores
     its own. Without it a step's plain global loads (no ``cp.async`` here) must land before its
     shared-memory transpose starts, one load latency per step; with it one tile is always in
-    flight, for more registers (sm_90: +9 at 64 × 64 × 32, +56 at 64 × 64 × 64)."""
+    flight, for more registers (sm_90: about +8 at 64 × 64 × 32, +60 at 64 × 64 × 64)."""
     rk = tl.arange(0, BLOCK_K)
     rows64 = rows.to(tl.int64)
     src = src_ptr + rows64[:, None] * stride_m
