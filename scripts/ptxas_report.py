@@ -9,6 +9,13 @@ backward at 64-token tiles 23x slower than its forward on an H100 (see profiling
     python scripts/ptxas_report.py bilinear
     python scripts/ptxas_report.py blade         # the blade-batched equi-linear kernels
     python scripts/ptxas_report.py equi-linear --prec tf32   # folded GEMM and weight gradient
+    python scripts/ptxas_report.py equi-linear --prec tf32 --ops --kernels-from /tmp/old/kernels
+
+``--kernels-from`` compiles another checkout's kernels (e.g. ``git worktree add /tmp/old REV``)
+with this script's cases, so that two trees can be compared line by line; constexprs that tree's
+kernels do not take are dropped and named (an older tree may predate a flag). ``--ops`` adds the
+PTX's counts of memory, barrier and tensor-core instructions: two builds with the same counts
+differ at most in arithmetic and control flow.
 
 Each line: kernel, constexprs, num_warps, regs, spill stores / loads (bytes), stack, shared, the
 widths of the asynchronous global-to-shared copies (4 B: one element per copy, e.g. a transposing
@@ -21,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import os
 import re
 import subprocess
@@ -38,6 +46,10 @@ _CP_ASYNC = re.compile(
 # (the loop's waits keep some groups in flight; the one before the epilogue drains to 0)
 _WGMMA_WAIT = re.compile(r"warp_group_dot_wait .*pendings = (\d+)")
 _FRAME = re.compile(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads")
+# the instructions --ops counts, by PTX opcode prefix (ld.global.v4.b32 counts as ld.global)
+_OPS = ("ld.global", "st.global", "ld.shared", "st.shared", "cp.async", "bar.sync",
+        "wgmma.mma_async", "mma.sync", "atom", "red")
+_OPCODE = re.compile(r"^\s*(?:@!?%p\d+\s+)?([a-z][a-z0-9_]*(?:\.[a-z0-9_:]+)*)", re.M)
 
 
 def _jit(fn):
@@ -112,7 +124,33 @@ def report(kernel, constexprs: dict, pointers: set[str], floats: set[str], num_w
     waits = [int(w) for w in _WGMMA_WAIT.findall(k.asm["ttgir"])]
     return {"regs": regs, "stack": stack, "spill_st": st, "spill_ld": ld,
             "shared": k.metadata.shared, "async_copy_bytes": copies,
-            "wgmma_pending": max(waits) if waits else None}  # fmt: skip
+            "wgmma_pending": max(waits) if waits else None,
+            "ops": op_counts(k.asm["ptx"])}  # fmt: skip
+
+
+def op_counts(ptx: str) -> dict[str, int]:
+    """How many of each `_OPS` instruction the PTX holds (predicated ones included)."""
+    counts = dict.fromkeys(_OPS, 0)
+    for opcode in _OPCODE.findall(ptx):
+        for op in _OPS:
+            if opcode == op or opcode.startswith(op + "."):
+                counts[op] += 1
+                break
+    return counts
+
+
+def use_kernels_from(path: str) -> None:
+    """Make ``import hpga_kernels`` load the package in ``path`` (another checkout's
+    ``kernels/`` folder) instead of the installed one."""
+    init = os.path.join(path, "__init__.py")
+    if not os.path.isfile(init):
+        raise SystemExit(f"--kernels-from {path!r}: no __init__.py there (want a kernels/ folder)")
+    spec = importlib.util.spec_from_file_location("hpga_kernels", init,
+                                                  submodule_search_locations=[path])  # fmt: skip
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["hpga_kernels"] = mod
+    spec.loader.exec_module(mod)
+    print(f"kernels from {os.path.dirname(os.path.abspath(mod.__file__))}", file=sys.stderr)
 
 
 def _attention(a) -> list[tuple]:
@@ -234,12 +272,23 @@ def main(argv=None) -> int:
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--no-divisibility", action="store_true",
                     help="compile without the runtime's divisible-by-16 hints (no vector loads)")
+    ap.add_argument("--ops", action="store_true",
+                    help="also count the PTX's memory, barrier and tensor-core instructions")
+    ap.add_argument("--kernels-from", metavar="DIR",
+                    help="compile the kernels/ folder of another checkout (to compare trees)")
     a = ap.parse_args(argv)
     if os.environ.get("TRITON_INTERPRET") == "1":
         raise SystemExit("unset TRITON_INTERPRET: this compiles for a GPU target")
+    if a.kernels_from:
+        use_kernels_from(a.kernels_from)
     cases = {"attention": _attention, "bilinear": _bilinear, "blade": _blade,
              "equi-linear": _equi_linear}[a.kernel](a)  # fmt: skip
     for name, k, c, ptrs, floats, warps, stages, *types in cases:
+        dropped = ""
+        if a.kernels_from:
+            takes = set(_jit(k).arg_names)
+            dropped = ",".join(sorted(key for key in c if key not in takes))
+            c = {key: v for key, v in c.items() if key in takes}
         r = report(k, c, ptrs, floats, warps, stages, a.arch, *types,
                    divisible=not a.no_divisibility)  # fmt: skip
         shown = {key: v for key, v in c.items() if key.startswith("BLOCK") or key == "DOT_PREC"}
@@ -248,7 +297,10 @@ def main(argv=None) -> int:
               f"spill={r['spill_st']}/{r['spill_ld']} B stack={r['stack']} B "
               f"shared={r['shared']} B "
               f"async_copy={','.join(map(str, r['async_copy_bytes'])) or '-'} B "
-              f"wgmma_pending={'-' if r['wgmma_pending'] is None else r['wgmma_pending']}",
+              f"wgmma_pending={'-' if r['wgmma_pending'] is None else r['wgmma_pending']}"
+              + (" ops=" + ",".join(f"{op}:{n}" for op, n in r["ops"].items() if n) if a.ops
+                 else "")
+              + (f" dropped={dropped}" if dropped else ""),
               flush=True)  # fmt: skip
     return 0
 

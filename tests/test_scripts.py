@@ -72,6 +72,58 @@ def test_ptxas_report_parses_register_and_spill_counts():
         assert int(st) >= 0 and int(ld) >= 0 and int(fields["shared"]) > 0, ln
 
 
+def test_ptx_op_counts_count_predicated_instructions_and_skip_the_rest():
+    """`op_counts` (``--ops``) counts by opcode prefix; params, labels, comments and other
+    opcodes (ld.param, ldmatrix, mov) do not count."""
+    ptx = """
+    .param .u64 .ptr .global .align 1 k_param_0,
+    ld.param.u64 %rd1, [k_param_0];
+$L__BB0_1:
+    @%p1 ld.global.v4.b32 { %r1, %r2, %r3, %r4 }, [ %rd2 + 0 ];
+    @!%p2 ld.global.b32 { %r5 }, [ %rd3 + 0 ];
+    ld.shared.v2.f32 {%f1, %f2}, [%r6];
+    ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%r7, %r8, %r9, %r10}, [%r11];
+    st.shared.b32 [%r12], %r13;   // st.global in a comment
+    st.global.v4.b32 [%rd4], {%r1, %r2, %r3, %r4};
+    cp.async.cg.shared.global [ %r14 + 0 ], [ %rd5 + 0 ], 0x10, %r15;
+    bar.sync 0;
+    wgmma.mma_async.sync.aligned.m64n64k8.f32.tf32.tf32 {%f3}, %rd6, %rd7, p, 1, 1;
+    mov.u32 %r16, %r17;
+    red.global.add.f32 [%rd8], %f4;
+"""
+    counts = _load("ptxas_report").op_counts(ptx)
+    assert counts == {"ld.global": 2, "st.global": 1, "ld.shared": 1, "st.shared": 1,
+                      "cp.async": 1, "bar.sync": 1, "wgmma.mma_async": 1, "mma.sync": 0,
+                      "atom": 0, "red": 1}, counts  # fmt: skip
+
+
+def test_ptxas_report_kernels_from_another_tree(tmp_path):
+    """``--kernels-from`` compiles the kernels/ folder it is given (here a copy of ours: the same
+    lines must come out, ``ops=`` included), and a folder without a package is refused."""
+    import shutil
+
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_DEFAULT_FP_FUSION"] = "1"
+    copy = tmp_path / "other" / "kernels"
+    shutil.copytree(ROOT / "kernels", copy, ignore=shutil.ignore_patterns("__pycache__"))
+    cmd = ["python", str(ROOT / "scripts" / "ptxas_report.py"), "attention", "--tile", "16", "16",
+           "--prec", "tf32", "--ops"]  # fmt: skip
+    runs = [
+        subprocess.run(cmd + extra, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+        for extra in ([], ["--kernels-from", str(copy)])
+    ]
+    for res in runs:
+        assert res.returncode == 0, res.stderr[-2000:]
+    assert f"kernels from {copy}" in runs[1].stderr, runs[1].stderr[-2000:]
+    assert "kernels from" not in runs[0].stderr
+    ours, theirs = (sorted(ln for ln in r.stdout.splitlines() if "regs=" in ln) for r in runs)
+    assert len(ours) == 5 and ours == theirs, (ours, theirs)
+    assert all(" ops=" in ln and "ld.global:" in ln for ln in ours), ours
+    bad = subprocess.run(cmd + ["--kernels-from", str(tmp_path)], capture_output=True, text=True,
+                         env=env, cwd=ROOT, timeout=600)  # fmt: skip
+    assert bad.returncode != 0 and "no __init__.py" in bad.stderr and str(tmp_path) in bad.stderr
+
+
 @pytest.mark.parametrize(
     "args",
     [
