@@ -14,8 +14,9 @@ backward at 64-token tiles 23x slower than its forward on an H100 (see profiling
 ``--kernels-from`` compiles another checkout's kernels (e.g. ``git worktree add /tmp/old REV``)
 with this script's cases, so that two trees can be compared line by line; constexprs that tree's
 kernels do not take are dropped and named (an older tree may predate a flag). ``--ops`` adds the
-PTX's counts of memory, barrier and tensor-core instructions: two builds with the same counts
-differ at most in arithmetic and control flow.
+PTX's counts of memory, barrier and tensor-core instructions by family, and ``sig``, a hash of
+those instructions' full opcodes (access widths, cache and shape qualifiers) with their counts:
+two builds with the same ``sig`` differ at most in arithmetic, addressing and control flow.
 
 Each line: kernel, constexprs, num_warps, regs, spill stores / loads (bytes), stack, shared, the
 widths of the asynchronous global-to-shared copies (4 B: one element per copy, e.g. a transposing
@@ -27,6 +28,8 @@ Run with the interpreter off (``TRITON_INTERPRET`` unset); needs no CUDA device.
 from __future__ import annotations
 
 import argparse
+import collections
+import hashlib
 import importlib
 import importlib.util
 import os
@@ -125,18 +128,32 @@ def report(kernel, constexprs: dict, pointers: set[str], floats: set[str], num_w
     return {"regs": regs, "stack": stack, "spill_st": st, "spill_ld": ld,
             "shared": k.metadata.shared, "async_copy_bytes": copies,
             "wgmma_pending": max(waits) if waits else None,
-            "ops": op_counts(k.asm["ptx"])}  # fmt: skip
+            "ops": op_counts(k.asm["ptx"]), "ops_sig": op_signature(k.asm["ptx"])}  # fmt: skip
 
 
-def op_counts(ptx: str) -> dict[str, int]:
-    """How many of each `_OPS` instruction the PTX holds (predicated ones included)."""
-    counts = dict.fromkeys(_OPS, 0)
+def _counted(ptx: str) -> list[tuple[str, str]]:
+    """(family, full opcode) of every `_OPS` instruction in the PTX, predicated ones included."""
+    found = []
     for opcode in _OPCODE.findall(ptx):
         for op in _OPS:
             if opcode == op or opcode.startswith(op + "."):
-                counts[op] += 1
+                found.append((op, opcode))
                 break
+    return found
+
+
+def op_counts(ptx: str) -> dict[str, int]:
+    """How many instructions of each `_OPS` family the PTX holds."""
+    counts = dict.fromkeys(_OPS, 0)
+    for op, _ in _counted(ptx):
+        counts[op] += 1
     return counts
+
+
+def op_signature(ptx: str) -> str:
+    """A short hash of the `_OPS` instructions' full opcodes and how often each occurs."""
+    full = sorted(collections.Counter(opcode for _, opcode in _counted(ptx)).items())
+    return hashlib.sha1(repr(full).encode()).hexdigest()[:10]
 
 
 def use_kernels_from(path: str) -> None:
@@ -298,8 +315,8 @@ def main(argv=None) -> int:
               f"shared={r['shared']} B "
               f"async_copy={','.join(map(str, r['async_copy_bytes'])) or '-'} B "
               f"wgmma_pending={'-' if r['wgmma_pending'] is None else r['wgmma_pending']}"
-              + (" ops=" + ",".join(f"{op}:{n}" for op, n in r["ops"].items() if n) if a.ops
-                 else "")
+              + (" ops=" + ",".join(f"{op}:{n}" for op, n in r["ops"].items() if n)
+                 + f" sig={r['ops_sig']}" if a.ops else "")
               + (f" dropped={dropped}" if dropped else ""),
               flush=True)  # fmt: skip
     return 0

@@ -91,10 +91,17 @@ $L__BB0_1:
     mov.u32 %r16, %r17;
     red.global.add.f32 [%rd8], %f4;
 """
-    counts = _load("ptxas_report").op_counts(ptx)
+    pr = _load("ptxas_report")
+    counts = pr.op_counts(ptx)
     assert counts == {"ld.global": 2, "st.global": 1, "ld.shared": 1, "st.shared": 1,
                       "cp.async": 1, "bar.sync": 1, "wgmma.mma_async": 1, "mma.sync": 0,
                       "atom": 0, "red": 1}, counts  # fmt: skip
+    # the signature sees an access width the family counts do not, and nothing uncounted
+    sig = pr.op_signature(ptx)
+    narrower = ptx.replace("st.global.v4.b32", "st.global.v2.b32")
+    assert pr.op_counts(narrower) == counts and pr.op_signature(narrower) != sig
+    assert pr.op_signature(ptx.replace("mov.u32", "add.s32")) == sig
+    assert pr.op_signature(ptx.replace("bar.sync 0;", "")) != sig
 
 
 def test_ptxas_report_kernels_from_another_tree(tmp_path):
