@@ -5,6 +5,7 @@ import json
 import math
 import os
 import pathlib
+import shutil
 import subprocess
 
 import pytest
@@ -18,6 +19,16 @@ def _load(name):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _ptxas_report(*args: str, timeout: int = 900) -> subprocess.CompletedProcess:
+    """Run scripts/ptxas_report.py with the interpreter off (it compiles for sm_90 offline)."""
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    env["TRITON_DEFAULT_FP_FUSION"] = "1"
+    return subprocess.run(
+        ["python", str(ROOT / "scripts" / "ptxas_report.py"), *args],
+        capture_output=True, text=True, env=env, cwd=ROOT, timeout=timeout,
+    )  # fmt: skip
 
 
 def test_open_loop_chunk_errors_count_only_the_executed_steps():
@@ -54,13 +65,7 @@ def test_open_loop_chunk_errors_count_only_the_executed_steps():
 
 def test_ptxas_report_parses_register_and_spill_counts():
     """scripts/ptxas_report.py compiles for sm_90 with Triton's own ptxas (no GPU needed)."""
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_DEFAULT_FP_FUSION"] = "1"
-    res = subprocess.run(
-        ["python", str(ROOT / "scripts" / "ptxas_report.py"), "attention", "--tile", "16", "16",
-         "--prec", "tf32"],
-        capture_output=True, text=True, env=env, cwd=ROOT, timeout=600,
-    )  # fmt: skip
+    res = _ptxas_report("attention", "--tile", "16", "16", "--prec", "tf32", timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
     names = [ln.split()[0] for ln in lines]
@@ -107,18 +112,10 @@ $L__BB0_1:
 def test_ptxas_report_kernels_from_another_tree(tmp_path):
     """``--kernels-from`` compiles the kernels/ folder it is given (here a copy of ours: the same
     lines must come out, ``ops=`` included), and a folder without a package is refused."""
-    import shutil
-
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_DEFAULT_FP_FUSION"] = "1"
     copy = tmp_path / "other" / "kernels"
     shutil.copytree(ROOT / "kernels", copy, ignore=shutil.ignore_patterns("__pycache__"))
-    cmd = ["python", str(ROOT / "scripts" / "ptxas_report.py"), "attention", "--tile", "16", "16",
-           "--prec", "tf32", "--ops"]  # fmt: skip
-    runs = [
-        subprocess.run(cmd + extra, capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
-        for extra in ([], ["--kernels-from", str(copy)])
-    ]
+    cmd = ("attention", "--tile", "16", "16", "--prec", "tf32", "--ops")
+    runs = [_ptxas_report(*cmd, *extra) for extra in ((), ("--kernels-from", str(copy)))]
     for res in runs:
         assert res.returncode == 0, res.stderr[-2000:]
     assert f"kernels from {copy}" in runs[1].stderr, runs[1].stderr[-2000:]
@@ -126,8 +123,7 @@ def test_ptxas_report_kernels_from_another_tree(tmp_path):
     ours, theirs = (sorted(ln for ln in r.stdout.splitlines() if "regs=" in ln) for r in runs)
     assert len(ours) == 5 and ours == theirs, (ours, theirs)
     assert all(" ops=" in ln and "ld.global:" in ln for ln in ours), ours
-    bad = subprocess.run(cmd + ["--kernels-from", str(tmp_path)], capture_output=True, text=True,
-                         env=env, cwd=ROOT, timeout=600)  # fmt: skip
+    bad = _ptxas_report(*cmd, "--kernels-from", str(tmp_path))
     assert bad.returncode != 0 and "no __init__.py" in bad.stderr and str(tmp_path) in bad.stderr
 
 
@@ -144,12 +140,7 @@ def test_kernels_compile_for_sm90(args):
     """Compiled for the GPU, not only interpreted: on an H100 the several-key-block attention
     backward failed to compile (a loop-carried offset changed shape), which the interpreter
     cannot see; every kernel here must compile for sm_90 without that."""
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_DEFAULT_FP_FUSION"] = "1"
-    res = subprocess.run(
-        ["python", str(ROOT / "scripts" / "ptxas_report.py"), *args],
-        capture_output=True, text=True, env=env, cwd=ROOT, timeout=900,
-    )  # fmt: skip
+    res = _ptxas_report(*args)
     assert res.returncode == 0, res.stderr[-2000:]
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
     blade = importlib.import_module("hpga_kernels.equi_linear_blade")
@@ -198,12 +189,7 @@ def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
     and its row-major operands copied into shared memory as 16-byte vectors. A variant whose
     tiles never straddle the x|s boundary got 4-byte transposing copies instead (and a wgmma in
     flight, and half the shared memory) and measured 1.7x slower on an H100 (session 11)."""
-    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    env["TRITON_DEFAULT_FP_FUSION"] = "1"
-    res = subprocess.run(
-        ["python", str(ROOT / "scripts" / "ptxas_report.py"), "equi-linear", "--prec", "tf32"],
-        capture_output=True, text=True, env=env, cwd=ROOT, timeout=900,
-    )  # fmt: skip
+    res = _ptxas_report("equi-linear", "--prec", "tf32")
     assert res.returncode == 0, res.stderr[-2000:]
     el = importlib.import_module("hpga_kernels.equi_linear")
     lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
