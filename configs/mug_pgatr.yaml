@@ -12,7 +12,7 @@ model:
     num_blocks: 8
     num_heads: 8
     multi_query: false
-    distance_aware: false
+    distance_aware: true
 diffusion:
   num_train_steps: 100
   beta_schedule: squaredcos_cap_v2

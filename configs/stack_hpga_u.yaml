@@ -21,14 +21,14 @@ model:
     num_blocks: 2
     num_heads: 4
     multi_query: false
-    distance_aware: false
+    distance_aware: true
   decoder:
     hidden_mv_channels: 16
     hidden_s_channels: 32
     num_blocks: 2
     num_heads: 4
     multi_query: false
-    distance_aware: false
+    distance_aware: true
 diffusion:
   num_train_steps: 100
   beta_schedule: squaredcos_cap_v2

@@ -174,7 +174,9 @@ class PGATrConfig:
     num_blocks: int = 1
     num_heads: int = 2
     multi_query: bool = False
-    distance_aware: bool = False
+    # GATr's attention always adds the distance features; without them the inner product of
+    # two embedded points is a constant and attention cannot tell positions apart.
+    distance_aware: bool = True
 
     def validate(self, p: str) -> None:
         for k in ("hidden_mv_channels", "num_blocks", "num_heads"):
@@ -221,6 +223,10 @@ class ModelConfig:
     # The decoder refines the denoised latent: x̂_a = ẑ_a,0 + D(ẑ_a,0). The latent is the
     # embedded action, so identity is the right starting point.
     decoder_residual: bool = True
+    # Start the residual decoder as the identity (its output layer zeroed), and re-pin the
+    # decoded action tokens' constant blades (e123 = 1, zeros) at inference as the denoised
+    # input already is. False: a randomly initialised output layer, no re-pinning.
+    decoder_identity_init: bool = True
     # Flat baselines: per-dimension "minmax" (to [-1, 1], Chi et al.) or "gaussian".
     flat_normalizer: str = "minmax"
 
@@ -274,6 +280,14 @@ class DiffusionConfig:
     # 3 batches in 10⁹ (B = 256, η = 0.25: 106 of 256 rows). Masked rows left out are counted as
     # the loss term dec_overflow and warned about. null: decode every row with a 0/1 weight.
     decode_cap_sigma: float | None = 6.0
+    # hPGA-U/T: diffuse the action latent scaled per component (token slot × blade) to [−1, 1]
+    # (policy.normalizer.LatentScaler), as Chi et al. scale every action dimension; the encoder
+    # and decoder keep geometric units. False: diffuse the embedded actions as they are.
+    latent_norm: bool = True
+    # Components the decoder MSE averages over: "diffused", the same ones as the ε-MSE (the
+    # paper's two terms with equal weights); "all", every value of the (H_p, K_a, 16) grid,
+    # constant blades included (which weighs the decoder term ~1/6 of the ε term).
+    decoder_loss_over: str = "diffused"
 
     def validate(self, p: str) -> None:
         _check(self.num_train_steps >= 2, f"{p}.num_train_steps", self.num_train_steps, ">= 2")
@@ -310,6 +324,12 @@ class DiffusionConfig:
             "'denoised' or 'timestep'",
         )
         _check(self.clip_sample_range > 0, f"{p}.clip_sample_range", self.clip_sample_range, "> 0")
+        _check(
+            self.decoder_loss_over in ("diffused", "all"),
+            f"{p}.decoder_loss_over",
+            self.decoder_loss_over,
+            "'diffused' or 'all'",
+        )
 
 
 @dataclass
@@ -678,7 +698,7 @@ _PAPER_PGATR = {
     "num_blocks": 2,
     "num_heads": 4,
     "multi_query": False,
-    "distance_aware": False,
+    "distance_aware": True,
 }
 _PAPER_PGATR_DENOISER = {
     "hidden_mv_channels": 64,
@@ -686,7 +706,7 @@ _PAPER_PGATR_DENOISER = {
     "num_blocks": 8,
     "num_heads": 8,
     "multi_query": False,
-    "distance_aware": False,
+    "distance_aware": True,
 }
 _PAPER_CODEC = {
     "mlp": {"hidden_dim": 256, "num_layers": 2, "num_heads": 4},

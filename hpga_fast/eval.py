@@ -8,7 +8,7 @@ rollout seed offset; rollout seeds are disjoint from demo seeds), ``--max_steps=
 task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps),
 ``--spacing=leading|trailing`` (timesteps of a short chain), ``--batch=K`` (episodes a worker
 runs side by side with one batched policy call; default ``eval.batch``), ``--task=NAME``
-(override).
+(override), ``--device=cpu|cuda`` (where each worker runs the policy; default cpu).
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
@@ -145,8 +145,13 @@ def run_rollouts(
     task: str | None = None,
     spacing: str | None = None,
     batch: int | None = None,
+    device: str = "cpu",
 ) -> dict:
-    """Roll the exported policy out; returns the evaluate() result plus provenance and timing."""
+    """Roll the exported policy out; returns the evaluate() result plus provenance and timing.
+
+    ``device="cuda"`` runs each worker's policy on the GPU (workers are spawned, each with its
+    own CUDA context), which on a GPU host takes the denoising loop off the CPU cores that step
+    the simulators."""
     import yaml
 
     from hpga_fast.config import from_dict
@@ -160,7 +165,9 @@ def run_rollouts(
     n = rollouts or ev.rollouts
     if spacing is not None:
         check_spacing(spacing)  # before the workers start, not inside each of them
-    factory = PolicyFactory(str(export_dir), "cpu", sampler, steps, spacing=spacing)
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    factory = PolicyFactory(str(export_dir), device, sampler, steps, spacing=spacing)
     t0 = time.perf_counter()
     log.info("evaluating %s: %d rollouts on %s", export_dir, n, task or cfg.task)
     res = evaluate(
@@ -183,6 +190,7 @@ def run_rollouts(
         "sampler": sampler or cfg.diffusion.sampler,
         "inference_steps": steps or cfg.diffusion.num_inference_steps,
         "timestep_spacing": spacing or cfg.diffusion.timestep_spacing,
+        "device": device,
     }
     log.info("success rate %.3f over %d rollouts (%.1f s)", res["success_rate"], n, res["wall_s"])
     return _jsonable(res)
@@ -222,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         "task",
         "spacing",
         "batch",
+        "device",
     }
     args: dict[str, Any] = {}
     for a in argv:
@@ -232,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         if key not in known:
             log.error("unknown flag %r (valid: %s)", key, sorted(known))
             return 2
-        args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out") else val
+        args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out", "device") else val
     if "checkpoint" not in args:
         log.error("--checkpoint=DIR is required")
         return 2
@@ -247,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
         task=args.get("task"),
         spacing=args.get("spacing"),
         batch=args.get("batch"),
+        device=args.get("device", "cpu"),
     )
     text = json.dumps(res, indent=2)
     if "out" in args:

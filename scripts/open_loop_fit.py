@@ -7,14 +7,19 @@ separates "the model predicts the demonstrated actions less precisely" from clos
 when two networks score differently in rollouts. ``--no-decoder`` also reads an hPGA-DP
 denoiser's final latent directly as action tokens (skipping the P-GATr action decoder).
 
-    python scripts/open_loop_fit.py --data data/stack.hdf5 EXPORT_DIR... [--frames 96]
+    python scripts/open_loop_fit.py --data data/stack.hdf5 EXPORT_DIR... [--frames 96] [--out F]
+
+``--out F`` also writes the errors as JSON (one entry per export and variant).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
 import sys
+from pathlib import Path
 
 import torch
 
@@ -48,19 +53,22 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=20, help="DDPM steps (strided)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-decoder", action="store_true")
+    ap.add_argument("--out", help="also write the errors here as JSON")
+    ap.add_argument("--device", default="cpu", help="where the policy samples (cpu, cuda)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     if a.frames < 1:
         raise SystemExit(f"--frames must be >= 1, got {a.frames}")
     batch = None
+    rows = []
     for ex in a.exports:
-        policy = load_policy(ex)
+        policy = load_policy(ex, a.device)
         if batch is None:  # the frames come from the first export's task and horizons
             cfg = load_config([f"--config={ex}/config.yaml", f"--data.path={a.data}"])
             data, _ = load_training_tensors(cfg)
             g = torch.Generator().manual_seed(a.seed)
             idx = torch.randperm(data["eef_pos"].shape[0], generator=g)[: a.frames]
-            batch = {k: v[idx] for k, v in data.items()}
+            batch = {k: v[idx].to(a.device) for k, v in data.items()}
         variants = [("", policy.decoder)]
         if a.no_decoder and policy.decoder is not None:
             variants.append((" (no decoder)", None))
@@ -72,10 +80,16 @@ def main(argv=None) -> int:
                     num_inference_steps=a.steps,
                 )  # fmt: skip
             err = chunk_errors(out, batch)
+            rows.append({"export": ex, "decoder": dec is not None, "frames": len(idx),
+                         "ddpm_steps": a.steps, **err})  # fmt: skip
             log.info(
                 "%s%s: position %.4f m, gripper %.4f, rotation %.2f deg (%d frames, DDPM-%d)",
                 ex, tag, err["action_pos"], err["action_grip"], err["rot_deg"], len(idx), a.steps,
             )  # fmt: skip
+    if a.out:
+        tmp = Path(f"{a.out}.tmp{os.getpid()}")
+        tmp.write_text(json.dumps(rows, indent=1))
+        os.replace(tmp, a.out)
     return 0
 
 

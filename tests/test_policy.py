@@ -133,8 +133,11 @@ def test_decoder_loss_uses_only_masked_rows(masked_only, sigma):
         assert seen == [50] == [policy.decoder_rows(64)]
         assert int(mask.sum()) <= 50 and float(terms["dec_overflow"]) == 0.0
     # the decoder loss equals the masked per-sample MSE recomputed by hand
+    # (diffused in the latent scale, decoded in geometric units, averaged over the 8 diffused
+    # components of each step like the ε-MSE)
     nb = policy.normalizer.normalize_dict(data)
-    x0 = action_to_tokens(nb["action_pos"], nb["action_quat"], nb["action_grip"])
+    x_a = action_to_tokens(nb["action_pos"], nb["action_quat"], nb["action_grip"])
+    x0 = policy.latent.normalize(x_a)
     noise = torch.randn(x0.shape, generator=g2)
     policy.decoder = dec
     with torch.no_grad():
@@ -145,9 +148,13 @@ def test_decoder_loss_uses_only_masked_rows(masked_only, sigma):
         eps = policy._denoise(x_t.reshape(64, 16, -1), t, cond).reshape(x0.shape)
         z0 = policy.schedule.predict_x0(x_t, eps, t)
         z0 = torch.where(pin_mask, z0, x0).clamp(-1, 1)
-        per = (dec(z0) - x0).pow(2).flatten(1).mean(1)
+        sq = (dec(policy.latent.unnormalize(z0)) - x_a).pow(2)  # (64, 16, 3, 16)
+        per = sq[:, :, pin_mask].mean((1, 2))
         expect = (per * mask.float()).sum() / 64
+        eps_mse = (eps - noise).pow(2)[:, :, pin_mask].mean()
+    assert int(pin_mask.sum()) == 8
     assert torch.allclose(terms["loss_dec"], expect, rtol=1e-4, atol=1e-7)
+    assert torch.allclose(terms["loss_eps"], eps_mse, rtol=1e-5, atol=1e-8)
 
 
 @pytest.mark.parametrize(

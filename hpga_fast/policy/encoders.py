@@ -7,13 +7,16 @@ latent the size of the multivector stack). Variants:
   Attention is permutation-equivariant over tokens, so each token also carries invariant scalar
   channels: a one-hot of its slot ``k`` (which link / object / scalar it is) and of its time
   step ``h``.
-- :class:`MLPCodec` — the flattened grid through an MLP (ablations ``mlp_u`` / ``mlp_t``).
-- :class:`TransformerCodec` — a plain Transformer encoder over the 16-d tokens with learned slot
-  and step embeddings (ablations ``trans_u`` / ``trans_t``).
+- :class:`MLPCodec` — the flattened ``(B, H, D)`` sequence of flat state or action vectors
+  through an MLP (ablations ``mlp_u`` / ``mlp_t``; the paper's MLP codecs "do not operate on
+  multivectors").
+- :class:`TransformerCodec` — a plain Transformer encoder over the H per-step flat vectors with
+  learned step embeddings (ablations ``trans_u`` / ``trans_t``).
 - :class:`PGATrDenoiser` — P-GATr as the ε network itself (baseline ``pgatr``).
 
 ``residual=True`` returns ``x + f(x)`` (used for decoders, whose input is already an estimate of
-the embedded action).
+the action). :meth:`zero_output` zeroes the last layer, so that a residual decoder starts as the
+identity on its input.
 """
 
 from __future__ import annotations
@@ -76,15 +79,22 @@ class PGATrCodec(nn.Module):
         out = out.reshape(B, H, K, 16)
         return x + out if self.residual else out
 
+    @torch.no_grad()
+    def zero_output(self) -> None:
+        """Zero the output projection (multivector and scalar paths): ``f(x) = 0`` at start."""
+        for p in self.net.linear_out.parameters():
+            p.zero_()
+
 
 class MLPCodec(nn.Module):
-    """Flattened grid -> MLP -> grid. ``num_layers`` hidden layers of width ``hidden_dim``."""
+    """``(B, H, D)`` flattened -> MLP -> ``(B, H, D)``; ``num_layers`` hidden layers of width
+    ``hidden_dim``."""
 
     def __init__(
-        self, horizon: int, k: int, hidden_dim: int, num_layers: int, residual: bool = False
+        self, horizon: int, dim: int, hidden_dim: int, num_layers: int, residual: bool = False
     ) -> None:
         super().__init__()
-        d = horizon * k * 16
+        d = horizon * dim
         layers: list[nn.Module] = []
         c = d
         for _ in range(num_layers):
@@ -98,23 +108,28 @@ class MLPCodec(nn.Module):
         out = self.net(x.flatten(1)).reshape(x.shape)
         return x + out if self.residual else out
 
+    @torch.no_grad()
+    def zero_output(self) -> None:
+        self.net[-1].weight.zero_()
+        self.net[-1].bias.zero_()
+
 
 class TransformerCodec(nn.Module):
-    """Transformer encoder over the ``H·K`` tokens (16-d in and out)."""
+    """Transformer encoder over the H per-step vectors: ``(B, H, D) -> (B, H, D)``."""
 
     def __init__(
         self,
         horizon: int,
-        k: int,
+        dim: int,
         hidden_dim: int,
         num_layers: int,
         num_heads: int,
         residual: bool = False,
     ) -> None:
         super().__init__()
-        self.inp = nn.Linear(16, hidden_dim)
-        self.slot_step = nn.Parameter(torch.zeros(1, horizon * k, hidden_dim))
-        nn.init.normal_(self.slot_step, std=0.02)
+        self.inp = nn.Linear(dim, hidden_dim)
+        self.step = nn.Parameter(torch.zeros(1, horizon, hidden_dim))
+        nn.init.normal_(self.step, std=0.02)
         layer = nn.TransformerEncoderLayer(
             hidden_dim,
             num_heads,
@@ -126,14 +141,17 @@ class TransformerCodec(nn.Module):
         )
         self.enc = nn.TransformerEncoder(layer, num_layers, enable_nested_tensor=False)
         self.ln = nn.LayerNorm(hidden_dim)
-        self.out = nn.Linear(hidden_dim, 16)
+        self.out = nn.Linear(hidden_dim, dim)
         self.residual = residual
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        B, H, K, _ = x.shape
-        h = self.inp(x.reshape(B, H * K, 16)) + self.slot_step
-        out = self.out(self.ln(self.enc(h))).reshape(x.shape)
+        out = self.out(self.ln(self.enc(self.inp(x) + self.step)))
         return x + out if self.residual else out
+
+    @torch.no_grad()
+    def zero_output(self) -> None:
+        self.out.weight.zero_()
+        self.out.bias.zero_()
 
 
 class PGATrDenoiser(nn.Module):

@@ -171,6 +171,12 @@ def load_policy(export_dir: str | os.PathLike, device: str | torch.device = "cpu
     cfg = from_dict(yaml.safe_load((d / "config.yaml").read_text()))
     meta = json.loads((d / "policy.json").read_text())
     layout = TokenLayout(**meta["layout"])
+    state = load_ema_safetensors(d)
+    if cfg.diffusion.latent_norm and cfg.network in ("hpga_u", "hpga_t"):
+        if "latent.offset" not in state:
+            # exported before the diffused latent had its own scale: it was diffused unscaled
+            log.info("%s has no latent scale (an older export): diffusing unscaled", d)
+            cfg.diffusion.latent_norm = False
     policy = DiffusionPolicy(cfg, layout)
-    policy.load_state_dict(load_ema_safetensors(d))
+    policy.load_state_dict(state)
     return policy.to(device).eval()

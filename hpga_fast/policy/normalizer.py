@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["Normalizer", "POS_KEYS", "QUAT_KEYS", "OBS_KEYS", "ACTION_KEYS"]
+__all__ = ["Normalizer", "LatentScaler", "POS_KEYS", "QUAT_KEYS", "OBS_KEYS", "ACTION_KEYS"]
 
 OBS_KEYS = ("eef_pos", "eef_quat", "gripper", "obj_pos", "obj_quat", "scalars")
 ACTION_KEYS = ("action_pos", "action_quat", "action_grip")
@@ -122,3 +122,44 @@ class Normalizer(nn.Module):
     def position_scale(self) -> float:
         """Multivector mode: the isotropic length unit (metres per normalised unit)."""
         return float(1.0 / self._buf("action_pos")[1].flatten()[0])
+
+
+class LatentScaler(nn.Module):
+    """Per-component min-max map of the diffused action latent to [−1, 1].
+
+    The clean latent of hPGA-DP is the embedded action grid ``(B, H_p, K_a, 16)`` in geometric
+    units; its rotor blades span ~0.3 for yaw within ±50°, its trivector blades the workspace
+    share of the isotropic position scale. Chi et al. scale every diffused action dimension to
+    [−1, 1] so that each carries signal against the same unit noise; this does the same per
+    token slot and blade, fitted over the dataset (shared across the H_p steps). It is used for
+    the diffusion process only: the encoder and the decoder see geometric units. Components
+    that never vary (range below ``_MIN_RANGE``) map to 0.
+
+    Parameters
+    ----------
+    shape : (K_a, 16)
+    """
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        super().__init__()
+        self.register_buffer("offset", torch.zeros(shape))
+        self.register_buffer("inv_scale", torch.ones(shape))
+
+    @torch.no_grad()
+    def fit(self, x: torch.Tensor) -> None:
+        """Fit on latents ``(..., K_a, 16)`` (every leading dim pooled)."""
+        flat = x.detach().double().reshape(-1, *self.offset.shape)
+        if flat.shape[0] == 0:
+            raise ValueError("LatentScaler.fit needs at least one sample, got an empty tensor")
+        lo, hi = flat.amin(0), flat.amax(0)
+        half = (hi - lo) / 2
+        self.offset.copy_((hi + lo) / 2)
+        self.inv_scale.copy_(torch.where(half < _MIN_RANGE, torch.ones_like(half), 1.0 / half))
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        """Geometric units -> diffusion space; ``x (..., K_a, 16)``."""
+        return (x - self.offset.to(x.dtype)) * self.inv_scale.to(x.dtype)
+
+    def unnormalize(self, z: torch.Tensor) -> torch.Tensor:
+        """Diffusion space -> geometric units; ``z (..., K_a, 16)``."""
+        return z / self.inv_scale.to(z.dtype) + self.offset.to(z.dtype)

@@ -11,12 +11,16 @@ Networks (``cfg.network``):
     as extra tokens. Loss: ε-MSE.
 ``hpga_u`` / ``hpga_t``
     hPGA-DP (paper §IV): P-GATr state encoder ``z_o = E(x_o)``; the clean latent ``z_a,0`` is
-    the embedded action ``x_a``; U-Net (over time, 16·K_a channels) or Transformer (H_p tokens)
-    predicts ε from ``(z_a,k, z_o, k)``; the P-GATr decoder maps
-    ``ẑ_a,0 = (z_a,k − √(1−ᾱ_k) ε̂)/√ᾱ_k`` to ``x̂_a``. Loss: ε-MSE + decoder MSE masked to
-    ``k ≥ K_thresh = K_max − ⌊η·K_max⌋``.
+    the embedded action ``x_a``, scaled per component to [−1, 1] for the diffusion process
+    (``diffusion.latent_norm``); U-Net (over time, 16·K_a channels) or Transformer (H_p tokens)
+    predicts ε from ``(z_a,k, z_o, k)``; the P-GATr decoder (starting as the identity) maps
+    ``ẑ_a,0 = (z_a,k − √(1−ᾱ_k) ε̂)/√ᾱ_k``, back in geometric units, to ``x̂_a``. Loss: ε-MSE +
+    decoder MSE masked to ``k ≥ K_thresh = K_max − ⌊η·K_max⌋``, both averaged over the
+    diffused components.
 ``mlp_u`` / ``mlp_t`` / ``trans_u`` / ``trans_t``
-    The same layout with MLP or Transformer encoder/decoder and an unmasked decoder MSE.
+    The same layout with MLP or Transformer encoder/decoder on the flat, per-dimension scaled
+    state and action vectors (the paper's codecs "do not operate on multivectors and thus do not
+    require loss masking or η"): plain ε-MSE + decoder MSE at every step.
 
 Batches are dicts of float tensors in the SequenceDataset format (un-normalised, env units):
 ``eef_pos (B, H_o, 3), eef_quat (B, H_o, 4), gripper (B, H_o, g), obj_pos (B, H_o, n, 3),
@@ -39,7 +43,7 @@ from hpga_fast.config import Config
 from hpga_fast.policy import tokens as tk
 from hpga_fast.policy.denoisers import ConditionalUnet1D, TransformerForDiffusion
 from hpga_fast.policy.encoders import MLPCodec, PGATrCodec, PGATrDenoiser, TransformerCodec
-from hpga_fast.policy.normalizer import OBS_KEYS, Normalizer
+from hpga_fast.policy.normalizer import ACTION_KEYS, OBS_KEYS, LatentScaler, Normalizer
 from hpga_fast.policy.schedule import NoiseSchedule
 
 __all__ = ["DiffusionPolicy", "eta_mask", "count_parameters"]
@@ -47,6 +51,8 @@ __all__ = ["DiffusionPolicy", "eta_mask", "count_parameters"]
 log = logging.getLogger(__name__)
 
 FLAT = ("unet", "transformer")
+FLAT_CODEC = ("mlp_u", "mlp_t", "trans_u", "trans_t")  # codecs on flat vectors (ablations)
+FLAT_SPACE = FLAT + FLAT_CODEC  # networks whose diffusion runs on the flat 8-D action
 LATENT = ("hpga_u", "hpga_t", "mlp_u", "mlp_t", "trans_u", "trans_t")
 UNET_DENOISER = ("unet", "hpga_u", "mlp_u", "trans_u")
 STAGED = ("hpga_u", "hpga_t")  # P-GATr codecs, decoder loss under the η mask
@@ -134,10 +140,14 @@ class DiffusionPolicy(nn.Module):
         self._mask_share = float(
             eta_mask(k_all, self.schedule.num_train_steps, dc.eta, dc.eta_mask).float().mean()
         )
-        mode = m.flat_normalizer if self.network in FLAT else "multivector"
+        mode = m.flat_normalizer if self.network in FLAT_SPACE else "multivector"
         self.normalizer = Normalizer(mode, layout.feature_shapes())
+        # the diffused latent's own per-component scale (hPGA-U/T); None: diffuse x_a as it is
+        self.latent: LatentScaler | None = None
+        if self.network in STAGED and cfg.diffusion.latent_norm:
+            self.latent = LatentScaler((k_a, 16))
 
-        if self.network in FLAT:
+        if self.network in FLAT_SPACE:
             sample_dim, cond_step_dim = tk.ACTION_DIM, layout.flat_obs_dim
         else:
             sample_dim, cond_step_dim = 16 * k_a, 16 * k_o
@@ -150,14 +160,18 @@ class DiffusionPolicy(nn.Module):
             self.decoder = PGATrCodec(self.h_p, k_a, m.decoder, residual=res)
         elif self.network in ("mlp_u", "mlp_t"):
             c = m.codec
-            self.encoder = MLPCodec(self.h_o, k_o, c.hidden_dim, c.num_layers)
-            self.decoder = MLPCodec(self.h_p, k_a, c.hidden_dim, c.num_layers, residual=res)
+            self.encoder = MLPCodec(self.h_o, cond_step_dim, c.hidden_dim, c.num_layers)
+            self.decoder = MLPCodec(self.h_p, sample_dim, c.hidden_dim, c.num_layers, residual=res)
         elif self.network in ("trans_u", "trans_t"):
             c = m.codec
-            self.encoder = TransformerCodec(self.h_o, k_o, c.hidden_dim, c.num_layers, c.num_heads)
-            self.decoder = TransformerCodec(
-                self.h_p, k_a, c.hidden_dim, c.num_layers, c.num_heads, residual=res
+            self.encoder = TransformerCodec(
+                self.h_o, cond_step_dim, c.hidden_dim, c.num_layers, c.num_heads
             )
+            self.decoder = TransformerCodec(
+                self.h_p, sample_dim, c.hidden_dim, c.num_layers, c.num_heads, residual=res
+            )
+        if self.decoder is not None and res and m.decoder_identity_init:
+            self.decoder.zero_output()
 
         if self.network == "pgatr":
             self.denoiser: nn.Module = PGATrDenoiser(self.h_p, k_a, self.h_o, k_o, m.pgatr_denoiser)
@@ -199,8 +213,12 @@ class DiffusionPolicy(nn.Module):
         return out
 
     def fit_normalizer(self, data: dict[str, torch.Tensor]) -> None:
-        """Fit the normalizer on the whole training set (tensors ``(N, horizon, ...)``)."""
+        """Fit the normalizer (and the latent scale) on the whole training set (tensors
+        ``(N, horizon, ...)``)."""
         self.normalizer.fit(data)
+        if self.latent is not None:
+            nb = self.normalizer.normalize_dict({k: data[k] for k in ACTION_KEYS})
+            self.latent.fit(self._action_tokens(nb))
 
     # -------------------------------------------------------------- internals
     def _denoise(self, sample: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -211,24 +229,54 @@ class DiffusionPolicy(nn.Module):
 
     def _encode_obs(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Normalised obs -> condition: flat (B, H_o, D_o) or latent tokens (B, H_o, K_o, 16)."""
-        if self.network in FLAT:
-            return tk.flat_obs(nobs)
-        x_o = tk.obs_to_tokens(nobs, self.layout)
+        if self.network in FLAT_SPACE:
+            x_o = tk.flat_obs(nobs)
+        else:
+            x_o = tk.obs_to_tokens(nobs, self.layout)
         if self.encoder is not None:
             return self.encoder(x_o)
         return x_o
 
     def _pinned(self) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """(mask (K_a, 16), constants (K_a, 16)) when only active blades are diffused."""
-        if self.network in FLAT or not self.cfg.diffusion.active_blades_only:
+        """(mask (K_a, 16), constants (K_a, 16) in the diffusion space) when only the active
+        blades are diffused."""
+        if self.network in FLAT_SPACE or not self.cfg.diffusion.active_blades_only:
             return None
         dev = self.normalizer.fitted.device
-        return tk.action_blade_mask(dev), tk.action_constants(dev)
+        const = tk.action_constants(dev)
+        if self.latent is not None:
+            const = self.latent.normalize(const)
+        return tk.action_blade_mask(dev), const
 
-    def _clean_sample(self, nb: dict[str, torch.Tensor]) -> torch.Tensor:
-        if self.network in FLAT:
-            return tk.flat_action(nb["action_pos"], nb["action_quat"], nb["action_grip"])
+    @staticmethod
+    def _action_tokens(nb: dict[str, torch.Tensor]) -> torch.Tensor:
         return tk.action_to_tokens(nb["action_pos"], nb["action_quat"], nb["action_grip"])
+
+    def _target(self, nb: dict[str, torch.Tensor]) -> torch.Tensor:
+        """What the decoder reconstructs: flat (B, H_p, 8) or tokens (B, H_p, K_a, 16) in
+        geometric units."""
+        if self.network in FLAT_SPACE:
+            return tk.flat_action(nb["action_pos"], nb["action_quat"], nb["action_grip"])
+        return self._action_tokens(nb)
+
+    def _to_latent(self, x_a: torch.Tensor) -> torch.Tensor:
+        return x_a if self.latent is None else self.latent.normalize(x_a)
+
+    def _from_latent(self, z: torch.Tensor) -> torch.Tensor:
+        return z if self.latent is None else self.latent.unnormalize(z)
+
+    def _repin(self, x_a: torch.Tensor) -> torch.Tensor:
+        """Decoded action tokens with their constant blades set exactly (geometric units)."""
+        if self.network not in STAGED or not self.cfg.model.decoder_identity_init:
+            return x_a
+        dev = x_a.device
+        mask = tk.action_blade_mask(dev)
+        return torch.where(mask, x_a, tk.action_constants(dev, x_a.dtype))
+
+    def _loss_components(self) -> torch.Tensor | None:
+        """(K_a, 16) bool of the diffused components when only some are (else None: all)."""
+        pin = self._pinned()
+        return None if pin is None else pin[0]
 
     # ------------------------------------------------------------------ train
     def compute_loss(
@@ -263,7 +311,8 @@ class DiffusionPolicy(nn.Module):
         """
         nb = self.normalizer.normalize_dict(batch)
         cond = self._encode_obs(nb)
-        x0 = self._clean_sample(nb)
+        x_a = self._target(nb)
+        x0 = self._to_latent(x_a)
         B = x0.shape[0]
         dev = x0.device
         n_draw = B if draw_batch is None else int(draw_batch)
@@ -313,12 +362,12 @@ class DiffusionPolicy(nn.Module):
             z0_hat = self.schedule.predict_x0(x_t, eps, t)
             if pin is not None:
                 z0_hat = torch.where(pin[0], z0_hat, x0)
-            target = x0
+            target = x_a
             if self.cfg.diffusion.decode_masked_only:
                 # Rows outside the mask add exactly zero to the loss: skip decoding them.
                 # (index_select keeps the graph; an empty selection yields a zero loss.)
                 rows = mask.nonzero().squeeze(-1)
-                z0_hat, target = z0_hat.index_select(0, rows), x0.index_select(0, rows)
+                z0_hat, target = z0_hat.index_select(0, rows), x_a.index_select(0, rows)
                 weight = torch.ones(rows.shape[0], device=dev, dtype=torch.float32)
             else:
                 weight = mask.float()
@@ -327,7 +376,7 @@ class DiffusionPolicy(nn.Module):
                     # fixed shapes (CUDA graphs): the masked rows first, then unmasked ones at
                     # weight 0; masked rows beyond `cap` are dropped and counted
                     rows = _masked_first(mask)[:cap]
-                    z0_hat, target = z0_hat.index_select(0, rows), x0.index_select(0, rows)
+                    z0_hat, target = z0_hat.index_select(0, rows), x_a.index_select(0, rows)
                     weight = weight.index_select(0, rows)
                     terms["dec_overflow"] = (mask.sum() - weight.sum()).detach()
             if self.cfg.diffusion.detach_decoder_input:
@@ -336,8 +385,16 @@ class DiffusionPolicy(nn.Module):
                 r = self.schedule.clip_sample_range
                 z0_hat = z0_hat.clamp(-r, r)
             if z0_hat.shape[0] > 0:
-                x_hat = self.decoder(z0_hat)
-                per_sample = (x_hat.float() - target.float()).pow(2).flatten(1).mean(1)
+                # the clip above acts in the diffusion space; the decoder sees geometric units
+                x_hat = self.decoder(self._from_latent(z0_hat))
+                sq = (x_hat.float() - target.float()).pow(2)
+                comp = self._loss_components()
+                if comp is not None and self.cfg.diffusion.decoder_loss_over == "diffused":
+                    # the ε-MSE's components, so that the two terms carry equal weight
+                    comp = comp.expand(sq.shape[1:])
+                    per_sample = (sq * comp).flatten(1).sum(1) / comp.sum()
+                else:
+                    per_sample = sq.flatten(1).mean(1)
                 # E_k[1{k ≥ K_thresh}·‖D(ẑ) − x‖²]: averaged over the whole batch, zeros included.
                 loss_dec = (weight * per_sample).sum() / B
             else:
@@ -393,7 +450,7 @@ class DiffusionPolicy(nn.Module):
         cond = self._encode_obs(nobs)
         B = cond.shape[0]
         dev, dt = cond.device, cond.dtype
-        if self.network in FLAT:
+        if self.network in FLAT_SPACE:
             shape: tuple[int, ...] = (B, self.h_p, tk.ACTION_DIM)
         else:
             shape = (B, self.h_p, self.layout.k_act, 16)
@@ -415,13 +472,15 @@ class DiffusionPolicy(nn.Module):
             x0 = self.schedule.sample(
                 eps_fn, shape, dev, dt, method, steps, generator, project, spacing
             )
-        if self.network in FLAT:
-            out = tk.unflat_action(x0)
+        x_a = self._from_latent(x0)
+        if self.decoder is not None:
+            x_a = self.decoder(x_a)
+        if self.network in FLAT_SPACE:
+            out = tk.unflat_action(x_a)
             out = {k: self.normalizer.unnormalize(k, v) for k, v in out.items()}
             out["action_quat"] = F.normalize(out["action_quat"], dim=-1, eps=1e-8)
         else:
-            x_a = self.decoder(x0) if self.decoder is not None else x0
-            out = tk.tokens_to_action(x_a)
+            out = tk.tokens_to_action(self._repin(x_a))
             # positions / gripper back to env units (quaternions are not rescaled)
             out["action_pos"] = self.normalizer.unnormalize("action_pos", out["action_pos"])
             out["action_grip"] = self.normalizer.unnormalize("action_grip", out["action_grip"])

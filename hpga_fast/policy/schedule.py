@@ -180,9 +180,10 @@ class NoiseSchedule:
         ab_prev = ab[t_prev] if t_prev >= 0 else torch.ones((), device=dev, dtype=dt)
         x0 = self._clip((x_t - (1 - ab_t).sqrt() * eps) / ab_t.sqrt())
         if method == "ddim":
-            # Re-derive ε from the (possibly clipped) x0 so that the update is consistent.
-            eps_c = (x_t - ab_t.sqrt() * x0) / (1 - ab_t).sqrt()
-            return ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps_c
+            # The direction term uses the network's own ε̂, not one re-derived from the clipped
+            # x̂0 (diffusers' DDIMScheduler default, which Chi et al. sample with). Re-deriving
+            # it pulls every step towards the clip box, more so the more steps the chain has.
+            return ab_prev.sqrt() * x0 + (1 - ab_prev).sqrt() * eps
         if method != "ddpm":
             raise ValueError(f"unknown sampling method {method!r}")
         # Posterior q(x_{t_prev} | x_t, x0) for a (possibly strided) step with

@@ -1,0 +1,43 @@
+# Issue 28's departures, measured on Stack at the paper's 30 epochs (scripts/gpu_cells.py).
+# "landed" is hPGA-U as it was before the fixes; each single-change cell turns one fix on
+# from there; "fixed" is the current defaults (all of 1-4). Seeds 1 and 2 of the landed,
+# fixed and U-Net cells and of the two best single changes come after the seed-0 screen.
+data: data/stack.hdf5
+flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
+        --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
+        --train.checkpoint_every=30]
+landed: &landed [--diffusion.latent_norm=false, --model.encoder.distance_aware=false,
+                 --model.decoder.distance_aware=false, --model.decoder_identity_init=false,
+                 --diffusion.decoder_loss_over=all]
+cells:
+  - {name: stack-hpga_u-landed-s0, preset: stack_hpga_u, seed: 0, flags: *landed}
+  - {name: stack-hpga_u-fixed-s0, preset: stack_hpga_u, seed: 0}
+  - {name: stack-unet-s0, preset: stack_unet, seed: 0}
+  - name: stack-hpga_u-latent-s0
+    preset: stack_hpga_u
+    seed: 0
+    flags: [--model.encoder.distance_aware=false, --model.decoder.distance_aware=false,
+            --model.decoder_identity_init=false, --diffusion.decoder_loss_over=all]
+  - name: stack-hpga_u-distance-s0
+    preset: stack_hpga_u
+    seed: 0
+    flags: [--diffusion.latent_norm=false, --model.decoder_identity_init=false,
+            --diffusion.decoder_loss_over=all]
+  - name: stack-hpga_u-decinit-s0
+    preset: stack_hpga_u
+    seed: 0
+    flags: [--diffusion.latent_norm=false, --model.encoder.distance_aware=false,
+            --model.decoder.distance_aware=false, --diffusion.decoder_loss_over=all]
+  - name: stack-hpga_u-lossw-s0
+    preset: stack_hpga_u
+    seed: 0
+    flags: [--diffusion.latent_norm=false, --model.encoder.distance_aware=false,
+            --model.decoder.distance_aware=false, --model.decoder_identity_init=false]
+  - name: stack-hpga_u-all48-s0
+    preset: stack_hpga_u
+    seed: 0
+    flags: [--diffusion.latent_norm=false, --model.encoder.distance_aware=false,
+            --model.decoder.distance_aware=false, --model.decoder_identity_init=false,
+            --diffusion.decoder_loss_over=all, --diffusion.active_blades_only=false]
+  - {name: stack-mlp_u-s0, preset: stack_mlp_u, seed: 0}
+  - {name: stack-hpga_u-fixed-all48-s0, preset: stack_hpga_u, seed: 0, flags: [--diffusion.active_blades_only=false]}
