@@ -31,6 +31,7 @@ import shutil
 import subprocess
 import sys
 import tarfile
+import tempfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -70,7 +71,8 @@ class Runner:
     def __init__(self, spec: dict, out: Path, a: argparse.Namespace) -> None:
         self.spec, self.out, self.a = spec, out, a
         self.t_end = time.monotonic() + a.deadline_s
-        self.stage = out / "cells"
+        # cells' files are staged outside OUT: a GPU host returns only a few files from it
+        self.stage = Path(tempfile.mkdtemp(prefix="gpu_cells_")) / "cells"
         self.lock = threading.Lock()
 
     def left(self) -> float:
@@ -161,8 +163,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="do not start a cell with fewer seconds left")  # fmt: skip
     ap.add_argument("--rollouts", type=int, default=50)
     ap.add_argument("--eval-workers", type=int, default=5)
-    ap.add_argument("--device", default="cuda", choices=("cuda", "cpu"),
-                    help="where the open-loop fit and the rollout workers run the policy")  # fmt: skip
+    ap.add_argument(
+        "--device", default="cuda", choices=("cuda", "cpu"),
+        help="where the open-loop fit and the rollout workers run the policy",
+    )  # fmt: skip
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     for k in ("parallel", "rollouts", "eval_workers"):
