@@ -2,7 +2,9 @@
 # "landed" is hPGA-U as it was before the fixes; each single-change cell turns one fix on
 # from there; "fixed" is the current defaults (all of 1-4). Seeds 1 and 2 of the landed,
 # fixed and U-Net cells and of the two best single changes come after the seed-0 screen.
-data: data/stack.hdf5
+# data: `generate --task=stack --episodes=200 --seed=0` (scripted expert), trimmed to the keys
+# the trainer reads (no states, joint or object-state vectors) so that it travels to a GPU host.
+data: data/stack-min.hdf5
 flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
         --train.checkpoint_every=30]
@@ -41,3 +43,6 @@ cells:
             --diffusion.decoder_loss_over=all, --diffusion.active_blades_only=false]
   - {name: stack-mlp_u-s0, preset: stack_mlp_u, seed: 0}
   - {name: stack-hpga_u-fixed-all48-s0, preset: stack_hpga_u, seed: 0, flags: [--diffusion.active_blades_only=false]}
+  # documented decisions re-checked (issue 28 item 7) and the paper's "staged supervision"
+  - {name: stack-hpga_u-fixed-noclip-s0, preset: stack_hpga_u, seed: 0, flags: [--diffusion.clip_decoder_input=false]}
+  - {name: stack-hpga_u-fixed-detach-s0, preset: stack_hpga_u, seed: 0, flags: [--diffusion.detach_decoder_input=true]}

@@ -1,0 +1,12 @@
+# Issue 28: Lift at the paper's 80 epochs, hPGA-U with the fixed defaults against the U-Net
+# (scripts/gpu_cells.py). data: `generate --task=lift --episodes=200 --seed=0` (scripted
+# expert), trimmed to the keys the trainer reads so that it travels to a GPU host.
+data: data/lift-min.hdf5
+flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
+        --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
+        --train.checkpoint_every=80]
+cells:
+  - {name: lift-hpga_u-fixed-s0, preset: lift_hpga_u, seed: 0}
+  - {name: lift-unet-s0, preset: lift_unet, seed: 0}
+  - {name: lift-hpga_u-fixed-s1, preset: lift_hpga_u, seed: 1}
+  - {name: lift-unet-s1, preset: lift_unet, seed: 1}
