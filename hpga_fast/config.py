@@ -25,6 +25,7 @@ import yaml
 from hpga_fast.ops import FP32_PRECISIONS
 
 __all__ = [
+    "CONDITIONS",
     "NETWORKS",
     "TASKS",
     "Config",
@@ -53,6 +54,8 @@ NETWORKS = (
     "trans_t",
 )
 TASKS = ("lift", "can", "stack", "square", "mug")
+# Object-pose conditions (paper §V): exact state, or estimated 6D poses.
+CONDITIONS = ("state", "6d")
 # Paper §V: epochs per task.
 PAPER_EPOCHS = {"lift": 80, "can": 90, "stack": 30, "square": 120, "mug": 100}
 PRESET_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -80,8 +83,15 @@ class DataConfig:
     split: str | None = None
     synthetic: bool = False  # random in-memory demos (smoke tests, profiling without robosuite)
     synthetic_episodes: int = 8
+    # Object poses the policy sees, in the training demos and in the rollouts: "state" (exact)
+    # or "6d" (as a pose estimator would give them: hpga_fast.envs.noise, the paper's 6D
+    # condition; docs/experiments.md). Synthetic data ignores it.
+    condition: str = "state"
 
     def validate(self, p: str) -> None:
+        _check(
+            self.condition in CONDITIONS, f"{p}.condition", self.condition, f"one of {CONDITIONS}"
+        )
         _check(self.obs_horizon >= 1, f"{p}.obs_horizon", self.obs_horizon, ">= 1")
         _check(
             self.pred_horizon >= self.obs_horizon - 1 + self.action_horizon,

@@ -8,7 +8,7 @@ rollout seed offset; rollout seeds are disjoint from demo seeds), ``--max_steps=
 task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps),
 ``--spacing=leading|trailing`` (timesteps of a short chain), ``--batch=K`` (episodes a worker
 runs side by side with one batched policy call; default ``eval.batch``), ``--task=NAME``
-(override).
+(override), ``--device=cpu|cuda`` (where the workers run the policy; default cpu).
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
@@ -145,11 +145,18 @@ def run_rollouts(
     task: str | None = None,
     spacing: str | None = None,
     batch: int | None = None,
+    device: str = "cpu",
 ) -> dict:
-    """Roll the exported policy out; returns the evaluate() result plus provenance and timing."""
+    """Roll the exported policy out; returns the evaluate() result plus provenance and timing.
+
+    ``device`` runs the policy of every rollout worker there. Under ``data.condition=6d`` the
+    rollouts see estimated object poses (:class:`hpga_fast.envs.noise.PoseNoise`, seeded per
+    episode), as the policy did in training.
+    """
     import yaml
 
     from hpga_fast.config import from_dict
+    from hpga_fast.envs.noise import PoseNoiseConfig
     from hpga_fast.envs.rollout import evaluate
     from hpga_fast.policy.schedule import check_spacing
 
@@ -160,7 +167,9 @@ def run_rollouts(
     n = rollouts or ev.rollouts
     if spacing is not None:
         check_spacing(spacing)  # before the workers start, not inside each of them
-    factory = PolicyFactory(str(export_dir), "cpu", sampler, steps, spacing=spacing)
+    factory = PolicyFactory(str(export_dir), device, sampler, steps, spacing=spacing)
+    condition = cfg.data.condition
+    obs_wrapper = PoseNoiseConfig() if condition == "6d" else None
     t0 = time.perf_counter()
     log.info("evaluating %s: %d rollouts on %s", export_dir, n, task or cfg.task)
     res = evaluate(
@@ -171,6 +180,7 @@ def run_rollouts(
         workers=workers or ev.workers,
         max_steps=max_steps if max_steps is not None else ev.max_steps,
         batch=batch or ev.batch,
+        obs_wrapper=obs_wrapper,
     )
     res = dict(res)
     res.setdefault("wall_s", time.perf_counter() - t0)
@@ -183,6 +193,8 @@ def run_rollouts(
         "sampler": sampler or cfg.diffusion.sampler,
         "inference_steps": steps or cfg.diffusion.num_inference_steps,
         "timestep_spacing": spacing or cfg.diffusion.timestep_spacing,
+        "condition": condition,
+        "device": device,
     }
     log.info("success rate %.3f over %d rollouts (%.1f s)", res["success_rate"], n, res["wall_s"])
     return _jsonable(res)
@@ -222,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         "task",
         "spacing",
         "batch",
+        "device",
     }
     args: dict[str, Any] = {}
     for a in argv:
@@ -232,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         if key not in known:
             log.error("unknown flag %r (valid: %s)", key, sorted(known))
             return 2
-        args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out") else val
+        args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out", "device") else val
     if "checkpoint" not in args:
         log.error("--checkpoint=DIR is required")
         return 2
@@ -247,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
         task=args.get("task"),
         spacing=args.get("spacing"),
         batch=args.get("batch"),
+        device=args.get("device", "cpu"),
     )
     text = json.dumps(res, indent=2)
     if "out" in args:

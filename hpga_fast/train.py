@@ -178,6 +178,8 @@ def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLa
             )
         _generate_demos(cfg, path)
     demos = read_demos(path)
+    if cfg.data.condition == "6d":
+        demos = _estimated_pose_demos(demos)
     ds = SequenceDataset(
         demos,
         obs_horizon=cfg.data.obs_horizon,
@@ -193,6 +195,19 @@ def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLa
     )
     log.info("loaded %d demos from %s: %d training samples", len(demos), path, len(ds))
     return data, layout
+
+
+def _estimated_pose_demos(demos: list) -> list:
+    """The "6d" condition: each demo's object poses as the pose-noise model estimates them
+    (demo ``i`` seeded ``DEMO_NOISE_SEED_OFFSET + i``: the same errors in every run)."""
+    from hpga_fast.envs.noise import DEMO_NOISE_SEED_OFFSET, estimate_demo_poses
+
+    out = [
+        dataclasses.replace(d, obs=estimate_demo_poses(d.obs, DEMO_NOISE_SEED_OFFSET + i))
+        for i, d in enumerate(demos)
+    ]
+    log.info("data.condition=6d: object poses of %d demos replaced by estimates", len(out))
+    return out
 
 
 def _stack_dataset(ds) -> dict[str, torch.Tensor]:

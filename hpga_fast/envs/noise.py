@@ -16,6 +16,11 @@ stands in for one by corrupting the true object poses of an :func:`extract_obs` 
 
 Only ``obj_pos`` and ``obj_quat`` change; the robot's proprioception stays exact. Seeded: the
 same seed and observation sequence give the same estimates.
+
+The "6d" condition (``data.condition=6d``) applies it with the default parameters to the training
+demos (:func:`estimate_demo_poses`, demo ``i`` seeded ``DEMO_NOISE_SEED_OFFSET + i``) and to the
+rollouts (episode seeded with its rollout seed). :func:`error_statistics` measures the errors it
+gives (docs/experiments.md).
 """
 
 from __future__ import annotations
@@ -29,9 +34,14 @@ from hpga_fast.envs.geometry import (
     OBJ_QUAT_REF,
     axisangle_to_quat,
     canonical_quat,
+    quat_angle,
     quat_multiply,
     quat_normalize,
 )
+
+# Noise seeds of the training demos: disjoint from the rollout seeds (envs.rollout
+# EVAL_SEED_OFFSET = 10_000_000 plus small offsets), so no rollout sees a demo's error stream.
+DEMO_NOISE_SEED_OFFSET = 20_000_000
 
 
 @dataclass(frozen=True)
@@ -144,3 +154,67 @@ class PoseNoise:
         # World-frame error, applied on the left of the true orientation.
         out["obj_quat"] = canonical_quat(quat_normalize(quat_multiply(q_err, quat)), OBJ_QUAT_REF)
         return out
+
+
+def estimate_demo_poses(
+    obs: dict[str, np.ndarray], seed: int, cfg: PoseNoiseConfig | None = None
+) -> dict[str, np.ndarray]:
+    """One demo's object poses as the estimator would have tracked them, step by step.
+
+    Parameters
+    ----------
+    obs : the demo's observations over time: ``obj_pos (T, n, 3)``, ``obj_quat (T, n, 4)`` and
+        any other keys (returned unchanged).
+    seed : noise seed (one stream per demo, drift carried across its steps).
+    cfg : noise parameters (default :class:`PoseNoiseConfig`).
+
+    Returns
+    -------
+    dict with the same keys and shapes; ``obj_pos`` and ``obj_quat`` estimated (float64).
+    """
+    pn = PoseNoise(cfg, seed=seed)
+    pos = np.asarray(obs["obj_pos"], dtype=np.float64)
+    quat = np.asarray(obs["obj_quat"], dtype=np.float64)
+    steps = [pn({"obj_pos": pos[t], "obj_quat": quat[t]}) for t in range(pos.shape[0])]
+    out = dict(obs)
+    if steps:
+        out["obj_pos"] = np.stack([x["obj_pos"] for x in steps])
+        out["obj_quat"] = np.stack([x["obj_quat"] for x in steps])
+    return out
+
+
+def error_statistics(
+    cfg: PoseNoiseConfig | None = None, episodes: int = 200, steps: int = 150, seed: int = 0
+) -> dict[str, float]:
+    """Position (mm) and rotation (deg) error of the estimates over simulated episodes.
+
+    One object held still for ``steps`` steps per episode (the errors do not depend on the
+    pose), ``episodes`` independent streams. Returns mean, median, 95th and 99th percentile of
+    the per-step error, the fraction of steps over 2 cm / 10 deg, and the lag-1 autocorrelation
+    of one position axis (how slowly the error moves).
+    """
+    rng = np.random.default_rng(seed)
+    pos0 = np.zeros((1, 3))
+    quat0 = quat_normalize(rng.standard_normal((1, 4)))
+    dp, dr, x = [], [], []
+    for e in range(episodes):
+        pn = PoseNoise(cfg, seed=seed * 1_000_003 + e)
+        for _ in range(steps):
+            o = pn({"obj_pos": pos0, "obj_quat": quat0})
+            d = o["obj_pos"][0] - pos0[0]
+            dp.append(1000.0 * float(np.linalg.norm(d)))
+            dr.append(float(np.rad2deg(quat_angle(o["obj_quat"][0], quat0[0]))))
+            x.append(float(d[0]))
+    dp_a, dr_a, x_a = np.array(dp), np.array(dr), np.array(x).reshape(episodes, steps)
+    with np.errstate(invalid="ignore", divide="ignore"):  # no noise: undefined (nan)
+        lag1 = float(np.corrcoef(x_a[:, :-1].ravel(), x_a[:, 1:].ravel())[0, 1])
+    out = {}
+    for name, a in (("pos_mm", dp_a), ("rot_deg", dr_a)):
+        out[f"{name}_mean"] = float(a.mean())
+        out[f"{name}_median"] = float(np.median(a))
+        out[f"{name}_p95"] = float(np.percentile(a, 95))
+        out[f"{name}_p99"] = float(np.percentile(a, 99))
+    out["frac_pos_over_20mm"] = float(np.mean(dp_a > 20.0))
+    out["frac_rot_over_10deg"] = float(np.mean(dr_a > 10.0))
+    out["pos_axis_lag1_autocorr"] = lag1
+    return out
