@@ -1,0 +1,5 @@
+import sys
+
+from hpga_fast.experiment.cli import main
+
+sys.exit(main())

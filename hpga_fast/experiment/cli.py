@@ -1,0 +1,199 @@
+"""``python -m hpga_fast.experiment``: run a grid, list it, or report it.
+
+::
+
+    python -m hpga_fast.experiment GRID [--cells=PAT[,PAT...]] [--dry-run] [--runs-dir=DIR]
+        [--out-dir=DIR] [--workers=N] [--device=cuda] [--eval-device=cpu] [--commit=SHA]
+    python -m hpga_fast.experiment report GRID [--readme=FILE] [--plots=DIR] [--out-dir=DIR]
+
+``GRID`` is a grid name in ``configs/experiments/`` (``paper-table``) or a YAML path.
+``--cells`` picks cells by fnmatch patterns on their ids (``'*-hpga_u-state-*,*-unet-state-*'``),
+run in the grid's order. ``--dry-run`` lists the selected cells with their state and an estimate
+of the GPU and CPU time still to spend (see :mod:`hpga_fast.experiment.estimate`).
+``--runs-dir`` (default ``runs/experiments/<grid>``) holds one run folder per cell;
+``--out-dir`` (default ``profiling/results/experiments``) the records, ``<grid>/<cell>.json``.
+``--workers`` sets the rollout processes, ``--device`` the training device, ``--eval-device``
+where rollout workers run the policy, ``--commit`` the tree's commit for the records where the
+tree has no ``.git`` (a GPU host's copy).
+
+``report`` prints the markdown to stdout; ``--readme`` instead replaces the text between
+``<!-- experiment:GRID:start -->`` and ``<!-- experiment:GRID:end -->`` in that file (appending
+the block if absent); ``--plots`` writes the PNGs there.
+
+Exit codes: 0 done, 1 some cell failed, 2 bad input (one line naming it, before any work).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+from pathlib import Path
+
+from hpga_fast.experiment.grid import GridError, load_grid, select_cells
+from hpga_fast.experiment.records import DEFAULT_OUT, load_records
+from hpga_fast.experiment.runner import RunOptions, cell_status, run_grid
+
+__all__ = ["main"]
+
+log = logging.getLogger("hpga_fast.experiment")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse's default prints the usage)
+        log.error("%s: %s", self.prog, message)
+        raise SystemExit(2)
+
+
+def _run_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m hpga_fast.experiment", add_help=False)
+    p.add_argument("grid")
+    p.add_argument("--cells", default=None)
+    p.add_argument("--dry-run", action="store_true")
+    p.add_argument("--runs-dir", type=Path, default=None)
+    p.add_argument("--out-dir", type=Path, default=DEFAULT_OUT)
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--device", default=None)
+    p.add_argument("--eval-device", default="cpu")
+    p.add_argument("--commit", default=None)
+    return p
+
+
+def _report_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m hpga_fast.experiment report", add_help=False)
+    p.add_argument("grid")
+    p.add_argument("--readme", type=Path, default=None)
+    p.add_argument("--plots", type=Path, default=None)
+    p.add_argument("--out-dir", type=Path, default=DEFAULT_OUT)
+    return p
+
+
+def _check_device(flag: str, value: str | None) -> None:
+    if value is None or value in ("auto", "cpu") or value.startswith("cuda"):
+        return
+    raise GridError(f"invalid {flag} {value!r}: expected 'auto', 'cpu' or 'cuda[:N]'")
+
+
+def _dry_run(grid, cells, opts: RunOptions) -> None:
+    from hpga_fast.experiment.estimate import ESTIMATE_BASIS, estimate_cell
+    from hpga_fast.experiment.runner import _eval_points
+
+    paper = grid.preset == "{task}_{network}"
+    rows, gpu_tot, cpu_tot = [], 0.0, 0.0
+    for c in cells:
+        st = cell_status(grid, c, opts)
+        cfg = grid.config(c, st.run_dir, opts.device)
+        epochs = cfg.train.epochs
+        evals = []
+        if st.state != "recorded":
+            cache = st.run_dir / "experiment-eval"
+            for pt in _eval_points(grid, epochs, st.run_dir):
+                if not (cache / f"{pt['name']}.json").is_file():
+                    evals.append(
+                        (grid.eval.rollouts, pt["steps"] or cfg.diffusion.num_inference_steps)
+                    )
+        done = epochs if st.state in ("recorded", "trained") else st.epochs_done
+        est = estimate_cell(c.task, c.network, epochs, done, evals, paper)
+        if est is None:
+            gpu = cpu = "n/a"
+        else:
+            gpu_tot += est[0]
+            cpu_tot += est[1]
+            gpu, cpu = f"{est[0]:.0f}", f"{est[1]:.0f}"
+        data = (
+            "synthetic"
+            if cfg.data.synthetic
+            else ("present" if cfg.resolved_data_path().exists() else "to generate")
+        )
+        state = st.state + (f" (epoch {st.epochs_done})" if st.state == "checkpoint" else "")
+        rows.append(f"| {c.id} | {state} | {epochs} | {len(evals)} | {gpu} | {cpu} | {data} |")
+    out = sys.stdout
+    out.write(f"grid {grid.name}: {len(cells)} of {len(grid.cells)} cells selected\n\n")
+    out.write(
+        "| cell | state | epochs | evaluations left | GPU s (est.) | CPU core-s (est.) | "
+        "demos |\n|---|---|---|---|---|---|---|\n"
+    )
+    out.write("\n".join(rows) + "\n\n")
+    if paper:
+        w = opts.workers or (grid.config(cells[0], "runs/_check").eval.workers if cells else 1)
+        out.write(
+            f"Total still to spend: GPU ≈ {gpu_tot / 60:.1f} min, CPU ≈ {cpu_tot / 3600:.1f} "
+            f"core-h (≈ {cpu_tot / 3600 / w:.1f} h wall on {w} rollout worker(s)).\n"
+            f"These are {ESTIMATE_BASIS}.\n"
+        )
+    else:
+        out.write(f"No estimate: preset {grid.preset!r} is not the paper presets.\n")
+
+
+def _main_run(argv: list[str]) -> int:
+    a = _run_parser().parse_args(argv)
+    try:
+        _check_device("--device", a.device)
+        _check_device("--eval-device", a.eval_device)
+        if a.workers is not None and a.workers < 1:
+            raise GridError(f"invalid --workers {a.workers!r}: expected an int >= 1")
+        grid = load_grid(a.grid)
+        cells = select_cells(grid, a.cells)
+    except GridError as e:
+        log.error("%s", e)
+        return 2
+    opts = RunOptions(
+        runs_dir=a.runs_dir,
+        out_dir=a.out_dir,
+        workers=a.workers,
+        device=a.device,
+        eval_device=a.eval_device,
+        commit=a.commit,
+        command=shlex.join(["python", "-m", "hpga_fast.experiment", *argv]),
+    )
+    if a.dry_run:
+        _dry_run(grid, cells, opts)
+        return 0
+    done = run_grid(grid, cells, opts)
+    return 1 if done["failed"] else 0
+
+
+def _main_report(argv: list[str]) -> int:
+    from hpga_fast.experiment.report import render
+    from hpga_fast.profile import update_readme_section
+
+    a = _report_parser().parse_args(argv)
+    try:
+        grid = load_grid(a.grid)
+        if a.readme is not None and a.readme.exists() and not a.readme.is_file():
+            raise GridError(f"--readme {str(a.readme)!r} is not a file")
+    except GridError as e:
+        log.error("%s", e)
+        return 2
+    records = load_records(a.out_dir, grid.name)
+    link_dir = a.readme.resolve().parent if a.readme is not None else None
+    md = render(
+        grid,
+        records,
+        plots=a.plots.resolve() if a.plots is not None and link_dir else a.plots,
+        link_dir=link_dir,
+        records_dir=str(a.out_dir),
+    )
+    if a.readme is None:
+        sys.stdout.write(md)
+    else:
+        update_readme_section(f"experiment:{grid.name}", md, a.readme)
+        log.info("wrote section experiment:%s of %s", grid.name, a.readme)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        sys.stdout.write(__doc__)
+        return 0 if argv else 2
+    try:
+        if argv[0] == "report":
+            return _main_report(argv[1:])
+        return _main_run(argv)
+    except SystemExit as e:  # the parsers' one-line errors
+        return int(e.code or 0)
