@@ -172,7 +172,16 @@ def test_cell_ids_variants_sweeps_and_trainer_flags(tmp_path):
     assert g2.config(g2.cells[0], "r").diffusion.eta_mask == "denoised"
 
 
-def test_shipped_grids():
+SHIPPED = ("paper-table", "stack-curve", "eta-sweep", "layout-ablation", "fidelity")
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return {name: load_grid(name) for name in SHIPPED}
+
+
+def test_shipped_grids(shipped):
+    grids = shipped
     sizes = {
         "paper-table": 5 * 5 * 2,
         "stack-curve": 4,
@@ -182,18 +191,17 @@ def test_shipped_grids():
     }
     assert {p.stem for p in GRID_DIR.glob("*.yaml")} == set(sizes)
     for name, n in sizes.items():
-        g = load_grid(name)
-        assert len(g.cells) == n, name
-        assert g.eval.rollouts == 50
-    g = load_grid("paper-table")
+        assert len(grids[name].cells) == n, name
+        assert grids[name].eval.rollouts == 50
+    g = grids["paper-table"]
     for c in g.cells:
         cfg = g.config(c, "r")
         assert cfg.train.epochs == PAPER_EPOCHS[c.task] and cfg.eval.after_training is False
         assert cfg.diffusion.num_inference_steps == 100 and cfg.data.condition == c.condition
-    curve = load_grid("stack-curve")
+    curve = grids["stack-curve"]
     cfg = curve.config(curve.cells[0], "r")
     assert cfg.train.epochs == 100 and cfg.train.export_every == 10
-    eta = load_grid("eta-sweep")
+    eta = grids["eta-sweep"]
     assert sorted({g_.variant.as_dict()["diffusion.eta"] for g_ in eta.cells}) == [
         0,
         0.05,
@@ -204,7 +212,7 @@ def test_shipped_grids():
         0.9,
         1.0,
     ]
-    assert {c.network for c in load_grid("layout-ablation").cells} == {
+    assert {c.network for c in grids["layout-ablation"].cells} == {
         "mlp_u",
         "mlp_t",
         "trans_u",
@@ -277,7 +285,12 @@ def test_run_kill_resume_skip_report(tmp_path, monkeypatch):
         return train_main(argv)
 
     done = run_grid(grid, grid.cells, opts, train_fn=recording_train)
-    assert done == {"recorded": [second.id], "skipped": [first.id], "failed": []}
+    assert done == {
+        "recorded": [second.id],
+        "skipped": [first.id],
+        "failed": [],
+        "not_started": [],
+    }
     assert rec1.stat().st_mtime_ns == mtime  # the finished cell was not touched
     assert len(calls) == 1 and calls[0][-1] == "--resume"
     metrics = [json.loads(x) for x in (st.run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -392,6 +405,21 @@ def test_partial_foreign_and_changed_run_dirs(tmp_path):
         run_cell(grid, other, opts, _fake_train(tcalls), _fake_eval(ecalls))
 
 
+def test_stop_after_starts_no_new_cell(tmp_path):
+    grid = load_grid(_tiny_grid(tmp_path))
+    opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec")
+    first, second = grid.cells
+    tcalls, ecalls = [], []
+    done = run_grid(grid, grid.cells, opts, _fake_train(tcalls), _fake_eval(ecalls), 0.0)
+    assert done["not_started"] == [first.id, second.id] and not tcalls
+    assert run_cell(grid, first, opts, _fake_train(tcalls), _fake_eval(ecalls)) == "recorded"
+    done = run_grid(grid, grid.cells, opts, _fake_train(tcalls), _fake_eval(ecalls), 0.0)
+    assert done["skipped"] == [first.id] and done["not_started"] == [second.id]
+    assert len(tcalls) == 1
+    done = run_grid(grid, grid.cells, opts, _fake_train(tcalls), _fake_eval(ecalls), 600.0)
+    assert done["recorded"] == [second.id] and len(tcalls) == 2
+
+
 def test_curve_and_evaluation_resume(tmp_path):
     path = _tiny_grid(
         tmp_path,
@@ -442,8 +470,8 @@ def _records_for(grid, success_of) -> dict:
     }
 
 
-def test_report_eta_sweep_and_ablation(tmp_path):
-    eta = load_grid("eta-sweep")
+def test_report_eta_sweep_and_ablation(tmp_path, shipped):
+    eta = shipped["eta-sweep"]
 
     def eta_success(c):
         e = c.variant.as_dict()["diffusion.eta"]
@@ -462,7 +490,7 @@ def test_report_eta_sweep_and_ablation(tmp_path):
     # the paper table of a grid with variants labels them and gives no paper value there
     assert "| hPGA-U (State), eta0.05 | 0.70 ± 0.16 (5/5) |" in md
 
-    abl = load_grid("layout-ablation")
+    abl = shipped["layout-ablation"]
     md = render(
         abl, _records_for(abl, lambda c: None if c.network == "trans_t" else 0.2 + c.seed / 10)
     )

@@ -4,6 +4,7 @@
 
     python -m hpga_fast.experiment GRID [--cells=PAT[,PAT...]] [--dry-run] [--runs-dir=DIR]
         [--out-dir=DIR] [--workers=N] [--device=cuda] [--eval-device=cpu] [--commit=SHA]
+        [--stop-after=SECONDS]
     python -m hpga_fast.experiment report GRID [--readme=FILE] [--plots=DIR] [--out-dir=DIR]
 
 ``GRID`` is a grid name in ``configs/experiments/`` (``paper-table``) or a YAML path.
@@ -14,7 +15,8 @@ of the GPU and CPU time still to spend (see :mod:`hpga_fast.experiment.estimate`
 ``--out-dir`` (default ``profiling/results/experiments``) the records, ``<grid>/<cell>.json``.
 ``--workers`` sets the rollout processes, ``--device`` the training device, ``--eval-device``
 where rollout workers run the policy, ``--commit`` the tree's commit for the records where the
-tree has no ``.git`` (a GPU host's copy).
+tree has no ``.git`` (a GPU host's copy). ``--stop-after`` starts no new cell after that many
+seconds (a time-limited GPU call then ends between cells).
 
 ``report`` prints the markdown to stdout; ``--readme`` instead replaces the text between
 ``<!-- experiment:GRID:start -->`` and ``<!-- experiment:GRID:end -->`` in that file (appending
@@ -57,6 +59,7 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default=None)
     p.add_argument("--eval-device", default="cpu")
     p.add_argument("--commit", default=None)
+    p.add_argument("--stop-after", type=float, default=None)
     return p
 
 
@@ -133,6 +136,8 @@ def _main_run(argv: list[str]) -> int:
         _check_device("--eval-device", a.eval_device)
         if a.workers is not None and a.workers < 1:
             raise GridError(f"invalid --workers {a.workers!r}: expected an int >= 1")
+        if a.stop_after is not None and not a.stop_after >= 0:
+            raise GridError(f"invalid --stop-after {a.stop_after!r}: expected seconds >= 0")
         grid = load_grid(a.grid)
         cells = select_cells(grid, a.cells)
     except GridError as e:
@@ -150,7 +155,7 @@ def _main_run(argv: list[str]) -> int:
     if a.dry_run:
         _dry_run(grid, cells, opts)
         return 0
-    done = run_grid(grid, cells, opts)
+    done = run_grid(grid, cells, opts, stop_after_s=a.stop_after)
     return 1 if done["failed"] else 0
 
 

@@ -150,6 +150,17 @@ def _write_marker(
     atomic_write(_marker(run_dir), json.dumps(m, indent=1) + "\n")
 
 
+def _release_memory() -> None:
+    """Free the last cell's GPU memory (graphs, caches) before the next cell trains."""
+    import gc
+    import sys
+
+    gc.collect()
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.cuda.is_available():
+        torch.cuda.empty_cache()
+
+
 def _default_train(argv: list[str]) -> int:
     from hpga_fast.train import main
 
@@ -382,20 +393,38 @@ def run_grid(
     opts: RunOptions,
     train_fn: TrainFn | None = None,
     eval_fn: EvalFn | None = None,
+    stop_after_s: float | None = None,
 ) -> dict[str, list[str]]:
     """Run ``cells`` in order; a failing cell is logged and the next one runs.
 
-    Returns ``{"recorded": [...], "skipped": [...], "failed": [...]}`` (cell ids). An interrupt
-    (KeyboardInterrupt, a kill) stops the grid at once; finished cells are already recorded.
+    ``stop_after_s``: start no cell (other than recorded ones, skipped at no cost) once that
+    many seconds have passed, so that a time-limited call ends between cells, not inside one.
+
+    Returns ``{"recorded": [...], "skipped": [...], "failed": [...], "not_started": [...]}``
+    (cell ids). An interrupt (KeyboardInterrupt, a kill) stops the grid at once; finished cells
+    are already recorded.
     """
-    done: dict[str, list[str]] = {"recorded": [], "skipped": [], "failed": []}
+    done: dict[str, list[str]] = {"recorded": [], "skipped": [], "failed": [], "not_started": []}
+    t0 = time.perf_counter()
     for i, cell in enumerate(cells):
+        late = stop_after_s is not None and time.perf_counter() - t0 > stop_after_s
+        if late and not record_path(opts.out_dir, grid.name, cell.id).is_file():
+            done["not_started"].append(cell.id)
+            continue
         log.info("=== cell %d/%d: %s", i + 1, len(cells), cell.id)
         try:
             done[run_cell(grid, cell, opts, train_fn, eval_fn)].append(cell.id)
         except Exception as e:  # one bad cell must not cost the rest of a GPU call
             log.exception("cell %s failed: %s", cell.id, e)
             done["failed"].append(cell.id)
+        finally:
+            _release_memory()
+    if done["not_started"]:
+        log.info(
+            "--stop-after reached: %d cell(s) not started (%s)",
+            len(done["not_started"]),
+            ", ".join(done["not_started"]),
+        )
     log.info(
         "grid %s: %d recorded, %d skipped, %d failed%s",
         grid.name,
