@@ -312,14 +312,33 @@ def test_run_kill_resume_skip_report(tmp_path, monkeypatch):
 
     md = render(grid, recs)
     r1 = recs[first.id]
-    assert f"| U-Net (State) | {r1['success']:.2f} [0.54] | {r1['met_s']:.2f} (cpu) [3.12] |" in md
-    assert f"| hPGA-U (6D) | {r2['success']:.2f} [0.96] | {r2['met_s']:.2f} (cpu) [4.42] |" in md
+    met1, met2 = f"{r1['met_s']:.2f} (cpu) [3.12]", f"{r2['met_s']:.2f} (cpu) [4.42]"
+    assert f"| U-Net (State) | {r1['success']:.2f} @2ep [0.54] | {met1} |" in md
+    assert f"| hPGA-U (6D) | {r2['success']:.2f} @2ep [0.96] | {met2} |" in md
     assert "Every cell of the grid is recorded." in md
 
     # a third run finds everything recorded and trains nothing
     calls.clear()
     done = run_grid(grid, grid.cells, opts, train_fn=recording_train)
     assert done["skipped"] == [first.id, second.id] and not calls
+
+
+def test_skipped_record_with_other_flags_is_warned(tmp_path, caplog):
+    grid = load_grid(_tiny_grid(tmp_path))
+    opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec")
+    cell = grid.cells[0]
+    assert run_cell(grid, cell, opts, _fake_train([]), _fake_eval([])) == "recorded"
+    with caplog.at_level(logging.WARNING):
+        assert run_cell(grid, cell, opts, _fake_train([]), _fake_eval([])) == "skipped"
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    changed = load_grid(_tiny_grid(tmp_path, set=dict(TINY_SET, **{"train.lr": 0.01})))
+    moved = RunOptions(runs_dir=tmp_path / "elsewhere", out_dir=opts.out_dir, device="cpu")
+    with caplog.at_level(logging.WARNING):
+        assert run_cell(grid, cell, moved, _fake_train([]), _fake_eval([])) == "skipped"
+        assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+        assert run_cell(changed, cell, opts, _fake_train([]), _fake_eval([])) == "skipped"
+    warns = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert len(warns) == 1 and "other trainer flags" in warns[0]
 
 
 # ------------------------------------------------------------------------------ seams
@@ -449,7 +468,8 @@ def test_curve_and_evaluation_resume(tmp_path):
     assert rec["met_s"] == pytest.approx(2.0) and rec["met_median_s"] == pytest.approx(2.0)
     assert rec["met_first_epoch_s"] == pytest.approx(1.5)
     md = render(grid, load_records(opts.out_dir, grid.name), plots=tmp_path / "plots")
-    assert "| U-Net (State) | 0.25 | 0.50 |" in md
+    assert "| U-Net (State) | 0.25 | 0.50 |" in md  # the curve
+    assert "| U-Net (State) | 0.50 @2ep [0.54] | 2.00 (cpu) [3.12] |" in md
     assert (tmp_path / "plots" / "tiny2-lift-curve.png").stat().st_size > 1000
 
 

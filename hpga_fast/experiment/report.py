@@ -9,7 +9,8 @@ closing note lists every cell still unrun. Sections, as the grid has them:
 * the layout ablation, codec × denoiser (grids with MLP / Transformer codec networks).
 
 Success is ``mean ± std`` over the seeds recorded (sample std, n ≥ 2), with ``(recorded/planned)``
-where several seeds are planned or some are missing; the paper's value follows in brackets.
+where several seeds are planned or some are missing, and ``@Nep`` where our epochs differ from
+the paper's budget for the task; the paper's value follows in brackets.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import os
 import statistics
 from pathlib import Path
 
+from hpga_fast.config import PAPER_EPOCHS
 from hpga_fast.experiment.grid import BASE, Cell, Grid
 from hpga_fast.experiment.paper import (
     CODEC_NETWORKS,
@@ -107,6 +109,10 @@ def _success_table(grid: Grid, records: dict) -> str:
                 cols.append("–")
                 continue
             txt = _fmt([r["success"] for r in recs], len(cells))
+            # the paper's number is for its epoch budget: say so where ours differs
+            ours = sorted({r["epochs"] for r in recs if r.get("epochs") is not None})
+            if ours and ours != [PAPER_EPOCHS[t]]:
+                txt += " @" + "/".join(str(e) for e in ours) + "ep"
             p = paper_success(net, cond, t) if var == BASE else None
             cols.append(txt + (f" [{p:.2f}]" if p is not None else ""))
         _, recs = _group(grid, records, network=net, condition=cond, variant=var)
@@ -265,8 +271,9 @@ def render(
         f"({len(have)} of {len(ids)} cells).",
         "",
         "Ours: mean ± std (sample std) over the recorded seeds, (recorded/planned) where several "
-        "are planned; [paper]. MET: mean s/epoch of forward + backward + optimizer over the "
-        "row's recorded cells (first epoch included), with the card; [paper, RTX 4090].",
+        "are planned, @Nep where our epochs differ from the paper's; [paper]. MET: mean s/epoch "
+        "of forward + backward + optimizer over the row's recorded cells (first epoch included), "
+        "with the card; [paper, RTX 4090].",
         "",
         _success_table(grid, records),
     ]

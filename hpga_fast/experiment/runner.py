@@ -161,6 +161,26 @@ def _release_memory() -> None:
         torch.cuda.empty_cache()
 
 
+def _run_flags(argv: list[str]) -> list[str]:
+    # What defines the run: not where it trains, nor where its folder is.
+    return [a for a in _without_device(argv) if not a.startswith("--out_dir=")]
+
+
+def _warn_if_flags_changed(cell: Cell, st: CellStatus) -> None:
+    try:
+        old = json.loads(st.record.read_text()).get("train_argv")
+    except (OSError, json.JSONDecodeError):
+        return
+    if old is not None and _run_flags(old) != _run_flags(st.argv):
+        log.warning(
+            "cell %s: recorded with other trainer flags than the grid now gives (%s); remove "
+            "%s to rerun it",
+            cell.id,
+            train_command(old),
+            st.record,
+        )
+
+
 def _default_train(argv: list[str]) -> int:
     from hpga_fast.train import main
 
@@ -287,6 +307,7 @@ def run_cell(
     st = cell_status(grid, cell, opts)
     if st.state == "recorded":
         log.info("cell %s: recorded already (%s), skipped", cell.id, st.record)
+        _warn_if_flags_changed(cell, st)
         return "skipped"
     if st.state == "foreign":
         raise CellError(
@@ -353,6 +374,7 @@ def run_cell(
         "card": summary.get("cuda_device") or "cpu",
         "train_device": summary.get("device"),
         "train_wall_s_last_call": summary.get("train_wall_s"),
+        "train_argv": argv,
         "command": {
             "train": train_command(argv),
             "experiment": opts.command,
