@@ -105,6 +105,7 @@ def test_bad_files_and_flags_exit_2(tmp_path, caplog):
         ([str(good), "--workers=0"], "--workers 0"),
         ([str(good), "--frobnicate"], "--frobnicate"),
         (["report", str(tmp_path / "missing.yaml")], "missing.yaml"),
+        ([], "a grid is required"),
     ]
     for argv, needle in cases:
         caplog.clear()

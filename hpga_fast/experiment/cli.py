@@ -35,7 +35,7 @@ from pathlib import Path
 
 from hpga_fast.experiment.grid import GridError, load_grid, select_cells
 from hpga_fast.experiment.records import DEFAULT_OUT, load_records
-from hpga_fast.experiment.runner import RunOptions, cell_status, run_grid
+from hpga_fast.experiment.runner import RunOptions, cell_status, eval_points, run_grid
 
 __all__ = ["main"]
 
@@ -80,7 +80,6 @@ def _check_device(flag: str, value: str | None) -> None:
 
 def _dry_run(grid, cells, opts: RunOptions) -> None:
     from hpga_fast.experiment.estimate import ESTIMATE_BASIS, estimate_cell
-    from hpga_fast.experiment.runner import _eval_points
 
     paper = grid.preset == "{task}_{network}"
     rows, gpu_tot, cpu_tot = [], 0.0, 0.0
@@ -91,7 +90,7 @@ def _dry_run(grid, cells, opts: RunOptions) -> None:
         evals = []
         if st.state != "recorded":
             cache = st.run_dir / "experiment-eval"
-            for pt in _eval_points(grid, epochs, st.run_dir):
+            for pt in eval_points(grid, epochs, st.run_dir):
                 if not (cache / f"{pt['name']}.json").is_file():
                     evals.append(
                         (grid.eval.rollouts, pt["steps"] or cfg.diffusion.num_inference_steps)
@@ -193,9 +192,12 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
+    if argv and argv[0] in ("-h", "--help"):
         sys.stdout.write(__doc__)
-        return 0 if argv else 2
+        return 0
+    if not argv:
+        log.error("a grid is required: python -m hpga_fast.experiment GRID (see --help)")
+        return 2
     try:
         if argv[0] == "report":
             return _main_report(argv[1:])

@@ -47,7 +47,15 @@ from hpga_fast.experiment.records import (
 )
 from hpga_fast.profile import atomic_write
 
-__all__ = ["CellError", "CellStatus", "RunOptions", "cell_status", "run_cell", "run_grid"]
+__all__ = [
+    "CellError",
+    "CellStatus",
+    "RunOptions",
+    "cell_status",
+    "eval_points",
+    "run_cell",
+    "run_grid",
+]
 
 log = logging.getLogger("hpga_fast.experiment")
 
@@ -216,7 +224,7 @@ def _ensure_data(cfg) -> dict[str, Any]:
     return {"path": str(path), "sha256": h.hexdigest(), "generated_here": generated}
 
 
-def _eval_points(grid: Grid, epochs: int, run_dir: Path) -> list[dict]:
+def eval_points(grid: Grid, epochs: int, run_dir: Path) -> list[dict]:
     """The evaluations of one cell: the final export, plus every export of a curve."""
     ev = grid.eval
     pts = [
@@ -257,7 +265,7 @@ def _evaluate(
 ) -> dict[str, dict]:
     out = {}
     cache = run_dir / "experiment-eval"
-    for pt in _eval_points(grid, epochs, run_dir):
+    for pt in eval_points(grid, epochs, run_dir):
         kw = {
             "rollouts": grid.eval.rollouts,
             "workers": opts.workers,
