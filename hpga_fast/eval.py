@@ -8,7 +8,7 @@ rollout seed offset; rollout seeds are disjoint from demo seeds), ``--max_steps=
 task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps),
 ``--spacing=leading|trailing`` (timesteps of a short chain), ``--batch=K`` (episodes a worker
 runs side by side with one batched policy call; default ``eval.batch``), ``--task=NAME``
-(override), ``--device=cpu|cuda`` (where the workers run the policy; default cpu).
+(override).
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
@@ -234,7 +234,6 @@ def main(argv: list[str] | None = None) -> int:
         "task",
         "spacing",
         "batch",
-        "device",
     }
     args: dict[str, Any] = {}
     for a in argv:
@@ -245,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         if key not in known:
             log.error("unknown flag %r (valid: %s)", key, sorted(known))
             return 2
-        args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out", "device") else val
+        args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out") else val
     if "checkpoint" not in args:
         log.error("--checkpoint=DIR is required")
         return 2
@@ -260,7 +259,6 @@ def main(argv: list[str] | None = None) -> int:
         task=args.get("task"),
         spacing=args.get("spacing"),
         batch=args.get("batch"),
-        device=args.get("device", "cpu"),
     )
     text = json.dumps(res, indent=2)
     if "out" in args:

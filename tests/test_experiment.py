@@ -7,6 +7,7 @@ seams (``train_fn`` / ``eval_fn``) with stand-ins that write what the trainer wr
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
 import logging
@@ -423,6 +424,37 @@ def test_partial_foreign_and_changed_run_dirs(tmp_path):
     )
     with pytest.raises(CellError, match="other trainer flags"):
         run_cell(grid, other, opts, _fake_train(tcalls), _fake_eval(ecalls))
+
+
+def test_missing_demos_generated_with_seed_0_by_the_trainers_loader(tmp_path, monkeypatch):
+    import hpga_fast.train
+
+    data = tmp_path / "lift.hdf5"
+    body = {
+        "preset": "tiny",
+        "cells": [{"task": "lift", "network": "unet", "condition": "6d", "seed": 2}],
+        "set": {"data.path": str(data), "train.epochs": 1},
+        "eval": {"rollouts": 1},
+    }
+    grid = load_grid(_grid_file(tmp_path, body))
+    seen = []
+
+    def fake_loader(cfg):
+        seen.append((cfg.seed, cfg.data.condition, cfg.resolved_data_path()))
+        data.write_bytes(b"demos")
+        return None, None
+
+    monkeypatch.setattr(hpga_fast.train, "load_training_tensors", fake_loader)
+    opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec")
+    tcalls = []
+    assert run_cell(grid, grid.cells[0], opts, _fake_train(tcalls), _fake_eval([])) == "recorded"
+    assert seen == [(0, "state", data)] and "--seed=2" in tcalls[0]
+    rec = json.loads(record_path(opts.out_dir, grid.name, grid.cells[0].id).read_text())
+    assert rec["data"] == {
+        "path": str(data),
+        "sha256": hashlib.sha256(b"demos").hexdigest(),
+        "generated_here": True,
+    }
 
 
 def test_stop_after_starts_no_new_cell(tmp_path):

@@ -79,7 +79,16 @@ _GRID_KEYS = {
 }
 _CELL_KEYS = {"task", "network", "condition", "seed", "variant"}
 # Set by the runner or by the cell itself: an override set may not change them.
-_RESERVED = {"task", "network", "seed", "out_dir", "resume", "device", "data.condition"}
+_RESERVED = {
+    "task",
+    "network",
+    "seed",
+    "out_dir",
+    "resume",
+    "overwrite",
+    "device",
+    "data.condition",
+}
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.]+$")
 
 

@@ -202,20 +202,19 @@ def _default_eval(export_dir: Path, **kw) -> dict:
 
 
 def _ensure_data(cfg) -> dict[str, Any]:
-    """Generate the task's demos if missing (seed 0), as the trainer would; describe the file."""
+    """Generate the task's demos if missing, through the trainer's own loader (seed 0 for every
+    cell, so that which cell runs first does not change the data); describe the file."""
     if cfg.data.synthetic:
         return {"synthetic": True, "synthetic_episodes": cfg.data.synthetic_episodes}
     path = cfg.resolved_data_path()
     generated = False
     if not path.exists():
-        if not cfg.data.generate_if_missing:
-            raise CellError(
-                f"dataset {str(path)!r} not found and data.generate_if_missing is false"
-            )
-        # The trainer's own generator, seeded 0 whichever cell asks first.
-        from hpga_fast.train import _generate_demos
+        from hpga_fast.train import load_training_tensors
 
-        _generate_demos(dataclasses.replace(cfg, seed=0), path)
+        # the trainer's rules for where demos may be generated apply; exact poses: no noise
+        # to compute for data that is thrown away
+        data0 = dataclasses.replace(cfg.data, condition="state")
+        load_training_tensors(dataclasses.replace(cfg, seed=0, data=data0))
         generated = True
     h = hashlib.sha256()
     with open(path, "rb") as f:
