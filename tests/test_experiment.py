@@ -182,6 +182,15 @@ def shipped():
     return {name: load_grid(name) for name in SHIPPED}
 
 
+def test_override_values_reach_the_trainer_unchanged():
+    from hpga_fast.config import parse_cli
+    from hpga_fast.experiment.grid import _flag
+
+    for v in ["6d", "[x", "true", "a b", 0.05, 3, None, [64, 128], True]:
+        tree, _, _ = parse_cli([_flag("k", v)])
+        assert tree["k"] == v and type(tree["k"]) is type(v), (v, tree["k"])
+
+
 def test_shipped_grids(shipped):
     grids = shipped
     sizes = {

@@ -190,8 +190,12 @@ def train_command(argv: list[str]) -> str:
 
 def _flag(key: str, value: Any) -> str:
     """``--key=value`` that :func:`hpga_fast.config.parse_cli` reads back as ``value``."""
-    if isinstance(value, str) and yaml.safe_load(value) == value:
-        return f"--{key}={value}"
+    if isinstance(value, str):
+        try:
+            if yaml.safe_load(value) == value:
+                return f"--{key}={value}"
+        except yaml.YAMLError:  # e.g. "[x": quoted below
+            pass
     return f"--{key}={json.dumps(value)}"
 
 
