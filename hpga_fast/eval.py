@@ -151,10 +151,13 @@ def run_rollouts(
 
     ``device="cuda"`` runs each worker's policy on the GPU (workers are spawned, each with its
     own CUDA context), which on a GPU host takes the denoising loop off the CPU cores that step
-    the simulators."""
+    the simulators. Under ``data.condition=6d`` the rollouts see estimated object poses
+    (:class:`hpga_fast.envs.noise.PoseNoise`, seeded per episode), as the policy did in training.
+    """
     import yaml
 
     from hpga_fast.config import from_dict
+    from hpga_fast.envs.noise import PoseNoiseConfig
     from hpga_fast.envs.rollout import evaluate
     from hpga_fast.policy.schedule import check_spacing
 
@@ -168,6 +171,8 @@ def run_rollouts(
     if device not in ("cpu", "cuda"):
         raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
     factory = PolicyFactory(str(export_dir), device, sampler, steps, spacing=spacing)
+    condition = cfg.data.condition
+    obs_wrapper = PoseNoiseConfig() if condition == "6d" else None
     t0 = time.perf_counter()
     log.info("evaluating %s: %d rollouts on %s", export_dir, n, task or cfg.task)
     res = evaluate(
@@ -178,6 +183,7 @@ def run_rollouts(
         workers=workers or ev.workers,
         max_steps=max_steps if max_steps is not None else ev.max_steps,
         batch=batch or ev.batch,
+        obs_wrapper=obs_wrapper,
     )
     res = dict(res)
     res.setdefault("wall_s", time.perf_counter() - t0)
@@ -190,6 +196,7 @@ def run_rollouts(
         "sampler": sampler or cfg.diffusion.sampler,
         "inference_steps": steps or cfg.diffusion.num_inference_steps,
         "timestep_spacing": spacing or cfg.diffusion.timestep_spacing,
+        "condition": condition,
         "device": device,
     }
     log.info("success rate %.3f over %d rollouts (%.1f s)", res["success_rate"], n, res["wall_s"])
