@@ -34,6 +34,7 @@ __all__ = [
     "ModelConfig",
     "TrainConfig",
     "from_dict",
+    "given_keys",
     "load_config",
     "parse_cli",
     "paper_preset",
@@ -70,7 +71,10 @@ class DataConfig:
 
     path: str | None = None  # None: data/{task}.hdf5
     episodes: int | None = None  # demos to generate when missing; None: the task's default
-    generate_if_missing: bool = True
+    # Generate missing demos? None: only at the task's default path data/{task}.hdf5 (a
+    # mistyped --data.path is an error, not a 30-minute generation at the typo); true: at any
+    # missing path; false: never.
+    generate: bool | None = None
     generate_workers: int = 2
     obs_horizon: int = 2
     pred_horizon: int = 16
@@ -80,6 +84,19 @@ class DataConfig:
     split: str | None = None
     synthetic: bool = False  # random in-memory demos (smoke tests, profiling without robosuite)
     synthetic_episodes: int = 8
+
+    @staticmethod
+    def upgrade_legacy(data: dict) -> dict:
+        """Configs saved before 2026-12-18 have ``generate_if_missing`` (default true, which
+        every saved config holds, so true carries no choice and maps to the default; false
+        maps to ``generate: false``)."""
+        if "generate_if_missing" not in data:
+            return data
+        data = dict(data)
+        old = data.pop("generate_if_missing")
+        if old is False and "generate" not in data:
+            data["generate"] = False
+        return data
 
     def validate(self, p: str) -> None:
         _check(self.obs_horizon >= 1, f"{p}.obs_horizon", self.obs_horizon, ">= 1")
@@ -440,7 +457,8 @@ class Config:
     # torch intra-op threads on CPU; 0: torch's default. 1 by default: on small 2-core hosts
     # two threads contend with the demo/rollout processes and each other (measured much slower).
     cpu_threads: int = 1
-    resume: bool = False
+    resume: bool = False  # continue the run in out_dir from its checkpoint.pt
+    overwrite: bool = False  # start a new run in a non-empty out_dir, replacing the old run
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
@@ -467,6 +485,12 @@ class Config:
         )
         _check(self.cpu_threads >= 0, "cpu_threads", self.cpu_threads, ">= 0")
         _check(
+            not (self.resume and self.overwrite),
+            "overwrite",
+            self.overwrite,
+            "false with resume=true (continue the run or replace it, not both)",
+        )
+        _check(
             not (self.train.cuda_graph and self.device == "cpu"),
             "train.cuda_graph",
             self.train.cuda_graph,
@@ -487,8 +511,11 @@ class Config:
             return Path(self.out_dir)
         return Path("runs") / f"{self.task}_{self.network}_s{self.seed}"
 
+    def default_data_path(self) -> Path:
+        return Path("data") / f"{self.task}.hdf5"
+
     def resolved_data_path(self) -> Path:
-        return Path(self.data.path) if self.data.path else Path("data") / f"{self.task}.hdf5"
+        return Path(self.data.path) if self.data.path else self.default_data_path()
 
 
 # --------------------------------------------------------------------------- (de)serialisation
@@ -547,6 +574,8 @@ def _build(cls: type, data: Any, prefix: str = "", base: Any = None) -> Any:
         raise ValueError(
             f"invalid value {data!r} for '{prefix or cls.__name__}': expected a mapping"
         )
+    if hasattr(cls, "upgrade_legacy"):
+        data = cls.upgrade_legacy(data)
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     for k in data:
@@ -634,6 +663,27 @@ def parse_cli(argv: list[str]) -> tuple[dict, str | None, str | None]:
             raise ValueError(f"empty flag name in {arg!r}")
         _set_dotted(tree, key, value)
     return tree, preset, config_file
+
+
+def _leaf_keys(tree: dict, prefix: str = "") -> set[str]:
+    out: set[str] = set()
+    for k, v in tree.items():
+        key = f"{prefix}{k}"
+        out |= _leaf_keys(v, key + ".") if isinstance(v, dict) else {key}
+    return out
+
+
+def given_keys(argv: list[str]) -> set[str]:
+    """Dotted keys that ``argv`` sets through flags, ``--preset`` or ``--config`` (what a
+    resumed run compares with its checkpoint; the dataclass defaults are not given)."""
+    tree, preset, config_file = parse_cli(list(argv))
+    keys = _leaf_keys(tree)
+    if preset:
+        keys |= _leaf_keys(_read_yaml(preset_path(preset)))
+    if config_file:
+        keys |= _leaf_keys(_read_yaml(Path(config_file)))
+    # saved under their new name
+    return {k.replace("data.generate_if_missing", "data.generate") for k in keys}
 
 
 def load_config(argv: list[str] | None = None, overrides: dict | None = None) -> Config:

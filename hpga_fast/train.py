@@ -7,8 +7,15 @@ Flags are LeRobot-style dotted keys into :class:`hpga_fast.config.Config`::
     python -m hpga_fast.train --preset=stack_hpga_u          # configs/stack_hpga_u.yaml
     python -m hpga_fast.train --config=my.yaml --seed=1
     python -m hpga_fast.train --out_dir=runs/x --resume      # continue a killed run
+    python -m hpga_fast.train --out_dir=runs/x --overwrite   # replace the run in runs/x
 
 With no arguments: Lift, a small hPGA-U, demos generated if missing, train, evaluate (CPU).
+
+A non-empty ``out_dir`` is refused unless ``--resume`` (continue it: the checkpoint's config
+wins; ``train.epochs``, ``eval.*``, logging, checkpoint and export cadence may change, anything
+else that differs is refused) or ``--overwrite``. ``train.lock`` marks a run directory in use.
+Mistakes in the request (flags, files, run directory) print one line and exit 2; a non-finite
+loss or gradient norm stops training (exit 1) and keeps the last good checkpoint and exports.
 
 Outputs in ``out_dir``: ``config.yaml``, ``checkpoint.pt`` (atomic, every
 ``train.checkpoint_every`` epochs), ``metrics.jsonl`` (one line per epoch: loss terms, MET,
@@ -30,7 +37,6 @@ import logging
 import math
 import os
 import random
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,7 +46,8 @@ import numpy as np
 import torch
 
 from hpga_fast import distributed as ddp
-from hpga_fast.config import Config, from_dict, load_config
+from hpga_fast.cli import UserError, exit_on_sigterm, run_child, run_cli
+from hpga_fast.config import Config, from_dict, given_keys, load_config
 from hpga_fast.graphstep import CapturedStep, capturable_adamw
 from hpga_fast.ops import set_fp32_precision
 from hpga_fast.policy.ema import EMA
@@ -48,6 +55,7 @@ from hpga_fast.policy.export import load_ema_safetensors, save_ema_safetensors
 from hpga_fast.policy.normalizer import ACTION_KEYS, OBS_KEYS
 from hpga_fast.policy.policy import DiffusionPolicy
 from hpga_fast.policy.tokens import TokenLayout
+from hpga_fast.rundir import open_run_dir, resume_config
 
 __all__ = [
     "main",
@@ -59,6 +67,8 @@ __all__ = [
     "load_training_tensors",
     "resolve_device",
     "export_checkpoint",
+    "load_checkpoint_file",
+    "NonFiniteLoss",
 ]
 
 log = logging.getLogger("hpga_fast.train")
@@ -70,7 +80,7 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} requested but CUDA is not available")
+        raise UserError(f"device {name!r} requested but CUDA is not available")
     return torch.device(name)
 
 
@@ -90,8 +100,41 @@ def _epoch_seed(seed: int, epoch: int) -> int:
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:  # interrupted mid-write: no half file left beside the checkpoint
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+CHECKPOINT_KEYS = ("config", "layout", "epoch", "step", "model", "optimizer", "scheduler")
+
+
+def load_checkpoint_file(path: str | Path, map_location: Any = "cpu") -> dict:
+    """``torch.load`` of a trainer checkpoint; a missing, truncated or foreign file is a
+    :class:`~hpga_fast.cli.UserError` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"no checkpoint at {str(path)!r}")
+    try:
+        st = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - whatever torch.load hits, the file is unreadable
+        first = (str(e).strip().splitlines() or [""])[0][:200]
+        raise UserError(
+            f"checkpoint {str(path)!r} cannot be read ({type(e).__name__}: {first}); it is "
+            "truncated or not a checkpoint.pt of hpga_fast.train"
+        ) from None
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(st, dict) or k not in st]
+    if missing:
+        raise UserError(
+            f"checkpoint {str(path)!r} lacks {missing}: not a checkpoint.pt of hpga_fast.train"
+        )
+    return st
+
+
+class NonFiniteLoss(RuntimeError):
+    """Training met a NaN/Inf loss or gradient norm; nothing was saved after it."""
 
 
 def synthetic_tensors(
@@ -129,11 +172,20 @@ def synthetic_tensors(
 
 
 def _generate_demos(cfg: Config, path: Path) -> None:
-    """Run the demo generator (``python -m hpga_fast.data.generate``) as a child process."""
+    """Run the demo generator (``python -m hpga_fast.data.generate``) as a child process.
+
+    It writes to a temp name and renames when done, so an interrupted generation leaves no file
+    at ``path``; Ctrl-C or SIGTERM to this process terminates the generator, which terminates
+    its workers.
+    """
     from hpga_fast.envs import TASKS
 
+    if not robosuite_available():
+        raise UserError(
+            f"dataset {str(path)!r} not found, and generating it needs robosuite (pip install "
+            "-e '.[sim]'); or train on --data.synthetic=true"
+        )
     episodes = cfg.data.episodes or TASKS[cfg.task].default_demos
-    path.parent.mkdir(parents=True, exist_ok=True)
     cmd = [
         sys.executable,
         "-m",
@@ -146,14 +198,37 @@ def _generate_demos(cfg: Config, path: Path) -> None:
     ]
     log.info("demos not found at %s: generating %d with %s", path, episodes, " ".join(cmd[1:]))
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True)
+    rc = run_child(cmd)
+    if rc == 2:  # the generator refused its arguments (logged above)
+        raise UserError(f"demo generation for {str(path)!r} refused its arguments (see above)")
+    if rc != 0:
+        raise RuntimeError(f"demo generation for {str(path)!r} failed with exit code {rc}")
     log.info("generated demos in %.1f s", time.perf_counter() - t0)
+
+
+def _data_path(cfg: Config) -> Path:
+    """The demo file to train on, generated first where that is allowed (``data.generate``)."""
+    path = cfg.resolved_data_path()
+    if path.exists():
+        return path
+    gen = cfg.data.generate
+    at_default = path == cfg.default_data_path()
+    if gen or (gen is None and at_default):
+        _generate_demos(cfg, path)
+        return path
+    if gen is False:
+        raise UserError(f"dataset {str(path)!r} not found and data.generate is false")
+    raise UserError(
+        f"dataset {str(path)!r} (--data.path) not found; demos are generated only at the "
+        f"task's default path {str(cfg.default_data_path())!r} or with --data.generate=true"
+    )
 
 
 def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLayout]:
     """The whole training set as stacked CPU tensors, plus the task's token layout.
 
-    Real data: read the hdf5 (generated first if missing and allowed), build the SequenceDataset
+    Real data: read the hdf5 (generated first if missing and allowed: only at the task's default
+    path unless ``data.generate=true``), check it against the task, build the SequenceDataset
     and stack every sample once — 200 demos × ~150 steps fit in memory many times over, and
     indexing preloaded device tensors is much faster than a multi-worker DataLoader.
     """
@@ -167,17 +242,16 @@ def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLa
             layout, n, cfg.data.obs_horizon, cfg.data.pred_horizon, seed=cfg.seed
         )
         return data, layout
+    from hpga_fast.data.checks import check_demo_file
     from hpga_fast.data.dataset import SequenceDataset
     from hpga_fast.data.hdf5 import read_demos
 
-    path = cfg.resolved_data_path()
-    if not path.exists():
-        if not cfg.data.generate_if_missing:
-            raise FileNotFoundError(
-                f"dataset {str(path)!r} not found and data.generate_if_missing is false"
-            )
-        _generate_demos(cfg, path)
-    demos = read_demos(path)
+    path = _data_path(cfg)
+    try:
+        check_demo_file(path, cfg.task)  # task, keys, object vector, action convention
+        demos = read_demos(path, task=cfg.task)
+    except ValueError as e:  # each names the file (and demo and key)
+        raise UserError(str(e)) from None
     ds = SequenceDataset(
         demos,
         obs_horizon=cfg.data.obs_horizon,
@@ -351,11 +425,11 @@ class Trainer:
         self.cuda_graph = t.cuda_graph
         if self.cuda_graph:
             if self.device.type != "cuda":
-                raise ValueError(
+                raise UserError(
                     f"train.cuda_graph=true needs a CUDA device, got device {str(self.device)!r}"
                 )
             if ddp.is_distributed():
-                raise ValueError("train.cuda_graph=true is not supported under torchrun yet")
+                raise UserError("train.cuda_graph=true is not supported under torchrun yet")
             if cfg.diffusion.decode_masked_only:
                 # Decoding only the masked rows has a data-dependent shape (and a host sync); a
                 # fixed number of rows, masked first, weighted 0/1, gives the same loss with
@@ -390,6 +464,7 @@ class Trainer:
         self.gen = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)
         self.epoch = 0  # epochs completed
         self.step = 0
+        self.saved_at: tuple[int, int] | None = None  # (epoch, step) of the last checkpoint
         self.train_time_s = 0.0  # cumulative MET-style compute time
         self.amp = t.amp == "bf16"
         self._loss_fn = self.policy.compute_loss
@@ -443,12 +518,13 @@ class Trainer:
             st["rng_ranks"] = rng_ranks
             st["distributed"] = {"world_size": self.world_size, "rank": self.rank}
             _atomic_torch_save(st, self.ckpt_path)
+        self.saved_at = (self.epoch, self.step)
         ddp.barrier()
 
     def load_checkpoint(self, path: Path | None = None, state: dict | None = None) -> None:
         st = state
         if st is None:
-            st = torch.load(path or self.ckpt_path, map_location=self.device, weights_only=False)
+            st = load_checkpoint_file(path or self.ckpt_path, map_location=self.device)
         self.policy.load_state_dict(st["model"])
         if self.ema and st["ema"]:
             self.ema.load_state_dict(st["ema"])
@@ -467,6 +543,7 @@ class Trainer:
             else:
                 torch.manual_seed(ddp.rank_seed(self.cfg.seed + int(st["step"]), self.rank))
         self.epoch, self.step = int(st["epoch"]), int(st["step"])
+        self.saved_at = (self.epoch, self.step)
         self.train_time_s = float(st["train_time_s"])
         log.info(
             "resumed from %s at epoch %d (step %d)", path or self.ckpt_path, self.epoch, self.step
@@ -517,6 +594,13 @@ class Trainer:
                 self.batch_size,
                 lambda: self.optimizer.zero_grad(set_to_none=True),
             )
+        # First step of the epoch (1-based) whose loss or grad norm was not finite, kept on the
+        # device (no per-step sync) and checked with the interval's logging, which syncs anyway:
+        # always before the epoch's checkpoint or export.
+        never = self.steps_per_epoch + 1
+        first_bad = torch.full((), never, dtype=torch.long, device=self.device)
+        step_no = torch.arange(1, never, device=self.device)
+        epoch_step0 = self.step
         for i in range(self.steps_per_epoch):
             idx = next(batches)
             if self._captured is not None:
@@ -537,6 +621,8 @@ class Trainer:
             self.step += 1
             interval_steps += 1
             terms = dict(terms, grad_norm=gnorm.detach())
+            finite = torch.isfinite(terms["loss"].detach()) & torch.isfinite(terms["grad_norm"])
+            first_bad = torch.minimum(first_bad, torch.where(finite, never, step_no[i]))
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + v.float()
             if bar is not None:
@@ -546,7 +632,12 @@ class Trainer:
                 ms = 1000.0 * dt / max(interval_steps, 1)
                 sps = self.batch_size * interval_steps / max(dt, 1e-9)
                 # Global-batch means over ranks; syncs once per interval only.
-                vals = {k: float(v) for k, v in ddp.all_reduce_mean(terms).items()}
+                bad = (first_bad < never).float()
+                vals = {k: float(v) for k, v in ddp.all_reduce_mean(dict(terms, _bad=bad)).items()}
+                if vals.pop("_bad") > 0:  # on any rank: every rank stops here
+                    if bar is not None:
+                        bar.close()
+                    raise NonFiniteLoss(self._non_finite_message(int(first_bad), epoch_step0))
                 lr = float(self.scheduler.get_last_lr()[0])
                 log.info(
                     "epoch %d step %d loss %.5f (%s) lr %.2e gnorm %.3f | %.1f ms/step "
@@ -633,6 +724,25 @@ class Trainer:
         gnorm = torch.nn.utils.clip_grad_norm_(params, max_norm)
         self.optimizer.step()
         return terms, gnorm.detach()
+
+    def _non_finite_message(self, first_bad: int, epoch_step0: int) -> str:
+        t = self.cfg.train
+        if first_bad <= self.steps_per_epoch:
+            where = f"step {epoch_step0 + first_bad}"
+        else:  # another rank's
+            where = f"a step between {epoch_step0 + 1} and {self.step} (on another rank)"
+        if self.saved_at is None:
+            kept = "no checkpoint had been written yet"
+        else:
+            kept = (
+                f"kept the last good checkpoint {str(self.ckpt_path)!r} (epoch {self.saved_at[0]}"
+                f", step {self.saved_at[1]}) and the exports of the epochs before"
+            )
+        return (
+            f"training stopped: non-finite loss or gradient norm at {where} (epoch "
+            f"{self.epoch + 1}); {kept}; nothing after it was saved; try a lower train.lr (now "
+            f"{t.lr:g})" + ("" if t.grad_clip_norm > 0 else " or set train.grad_clip_norm")
+        )
 
     def _check_graph_lrs(self) -> None:
         """Once, after the first scheduler step of a captured run: the replayed graph reads the
@@ -723,10 +833,13 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path | None = None) 
     No data is needed: the checkpoint holds the config, the token layout and the normalizer.
     """
     ckpt_path = Path(ckpt_path)
-    if not ckpt_path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {str(ckpt_path)!r}")
-    st = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-    cfg = from_dict(st["config"])
+    st = load_checkpoint_file(ckpt_path)
+    try:
+        cfg = from_dict(st["config"])
+    except ValueError as e:
+        raise UserError(
+            f"checkpoint {str(ckpt_path)!r} holds a config this version rejects: {e}"
+        ) from None
     layout = TokenLayout(**st["layout"])
     policy = DiffusionPolicy(cfg, layout)
     has_ema = bool(st.get("ema"))
@@ -751,20 +864,48 @@ def train(
     data: dict[str, torch.Tensor] | None = None,
     layout: TokenLayout | None = None,
     stop_after_epochs: int | None = None,
+    given: set[str] | None = None,
 ) -> dict:
     """Run (or resume) training as configured; returns a summary dict.
 
     ``data``/``layout`` may be given directly (tests); otherwise they are loaded per ``cfg``.
     ``stop_after_epochs`` ends this call after that many epochs *of this call* without the
     final export/evaluation, as if the process had been killed right after a checkpoint
-    (tests use it to check that ``--resume`` reproduces an unbroken run).
+    (tests use it to check that ``--resume`` reproduces an unbroken run). ``given``: the dotted
+    keys the command line set (:func:`hpga_fast.config.given_keys`), which a resumed run
+    compares with its checkpoint's config; None: all of ``cfg``'s.
+
+    Raises
+    ------
+    UserError
+        The run directory, the checkpoint, the data or the resume flags do not fit
+        (:mod:`hpga_fast.rundir`); nothing is trained then.
+    NonFiniteLoss
+        A loss or gradient norm was NaN/Inf; the last good checkpoint is kept.
 
     Under ``torchrun`` (``WORLD_SIZE`` set) this joins the process group and trains with
     DistributedDataParallel (:mod:`hpga_fast.distributed`); only rank 0 writes files.
     """
     with ddp.process_group(ddp.device_for_rank(resolve_device(cfg.device))):
         ddp.quiet_other_ranks()
-        return _train(cfg, data, layout, stop_after_epochs)
+        out_dir = cfg.resolved_out_dir()
+        ckpt = out_dir / "checkpoint.pt"
+        state = None
+        if cfg.resume:
+            # rank 0 reads, all get it; the checkpoint's config wins (hpga_fast.rundir)
+            state = load_checkpoint_file(ckpt) if ddp.is_main() and ckpt.exists() else None
+            state = ddp.broadcast_object(state)
+        if state is not None:
+            cfg = resume_config(state["config"], cfg, given, ckpt, int(state["epoch"]))
+        elif cfg.resume:
+            log.warning("--resume given but %s does not exist: starting a new run", ckpt)
+        # Refuses a non-empty out_dir (unless resume/overwrite) and locks it while training.
+        run = open_run_dir(out_dir, cfg.resume, cfg.overwrite) if ddp.is_main() else None
+        try:
+            return _train(cfg, data, layout, stop_after_epochs, state)
+        finally:
+            if run is not None:
+                run.close()
 
 
 def _train(
@@ -772,21 +913,17 @@ def _train(
     data: dict[str, torch.Tensor] | None,
     layout: TokenLayout | None,
     stop_after_epochs: int | None,
+    state: dict | None,
 ) -> dict:
-    out_dir = cfg.resolved_out_dir()
-    ckpt = out_dir / "checkpoint.pt"
-    state = ddp.load_checkpoint_shared(ckpt) if cfg.resume else None  # rank 0 reads, broadcasts
-    if state is not None:
-        saved = state["config"]
-        # The saved run defines the training; only where/how it runs may change on resume.
-        keep = {k: getattr(cfg, k) for k in ("device", "backend", "out_dir")}
-        cfg = from_dict(dict(saved, **keep, resume=True, eval=dataclasses.asdict(cfg.eval)))
-    elif cfg.resume:
-        log.warning("--resume given but %s does not exist: starting a new run", ckpt)
     with _backend_ctx(cfg.backend):
         if data is None or layout is None:
             with ddp.main_first():  # rank 0 generates missing demos before the others read
                 data, layout = load_training_tensors(cfg)
+        if state is not None and state.get("layout") and TokenLayout(**state["layout"]) != layout:
+            raise UserError(
+                f"--resume: the data's token layout {layout} differs from the checkpoint's "
+                f"{TokenLayout(**state['layout'])} ({str(cfg.resolved_out_dir())!r})"
+            )
         trainer = Trainer(cfg, data, layout)
         main_rank = ddp.is_main()
         if main_rank:
@@ -902,13 +1039,30 @@ def main(argv: list[str] | None = None) -> int:
         sys.stdout.write(__doc__ + "\nKeys (defaults of the no-argument run):\n")
         sys.stdout.write(Config().to_yaml())
         return 0
+    exit_on_sigterm()  # finally blocks run: the lock, temp files, a demo generator child
+    return run_cli(lambda: _main(argv), log)
+
+
+def _main(argv: list[str]) -> int:
+    import yaml
+
     try:
         cfg = load_config(argv)
-    except ValueError as e:
-        log.error("%s", e)
-        return 2
+        given = given_keys(argv)
+    except (ValueError, OSError, yaml.YAMLError) as e:  # bad flag, preset or config file
+        raise UserError(str(e)) from None
+    resolve_device(cfg.device)  # before anything is written or loaded
+    if cfg.backend == "triton":
+        from hpga_fast.ops import triton_status
+
+        if (why := triton_status()) is not None:
+            raise UserError(f"--backend=triton cannot run here: {why}")
     t0 = time.perf_counter()
-    summary = train(cfg)
+    try:
+        summary = train(cfg, given=given)
+    except NonFiniteLoss as e:  # expected failure mode: one line, not a traceback
+        log.error("%s", e)
+        return 1
     log.info("total wall time %.1f s", time.perf_counter() - t0)
     if "success_rate" in summary:
         log.info("success rate %.3f", summary["success_rate"])

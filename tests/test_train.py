@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from hpga_fast.cli import UserError
 from hpga_fast.config import load_config
 from hpga_fast.policy.export import load_ema_safetensors
 from hpga_fast.policy.tokens import TokenLayout
@@ -139,7 +140,7 @@ def test_export_checkpoint_matches_trainer_export(tmp_path: Path):
     assert ref.keys() == got.keys()
     for k, v in ref.items():
         assert torch.equal(v, got[k]), k
-    with pytest.raises(FileNotFoundError, match="nope"):
+    with pytest.raises(UserError, match="no checkpoint at .*nope"):  # a one-line CLI error
         export_checkpoint(tmp_path / "nope" / "checkpoint.pt")
 
 

@@ -3,7 +3,8 @@
 Layout (robomimic's, plus per-object pose keys of our own)::
 
     data                     attrs: env_args (JSON: env_name, type, env_kwargs [, task]),
-                                    total (sum of num_samples)
+                                    total (sum of num_samples),
+                                    action_convention ("absolute"; see data/checks.py)
     data/demo_<i>            attrs: num_samples (T) [, seed]
         actions      (T, 7)  absolute OSC_POSE targets (pos 3, axis-angle 3, gripper 1)
         rewards      (T,)
@@ -385,6 +386,7 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
                 total += T
             data.attrs["total"] = total
             data.attrs["env_args"] = json.dumps(dict(env_args))
+            data.attrs["action_convention"] = "absolute"  # OSC_POSE targets, not offsets
             split = split_names(names, split_seed, valid_frac)
             mask = f.create_group("mask")
             for k, v in split.items():
