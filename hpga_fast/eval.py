@@ -12,12 +12,17 @@ runs side by side with one batched policy call; default ``eval.batch``), ``--tas
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
+
+Every flag, the export (loaded once) and that ``--out`` can be written are checked before the
+simulator starts; a mistake is one line and exit code 2. A run without an export (killed
+before it) can be exported with ``python -m hpga_fast.export --checkpoint=RUN/checkpoint.pt``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -26,6 +31,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from hpga_fast.cli import UserError, check_writable_file, exit_on_sigterm, run_cli
 
 __all__ = ["PolicyFactory", "RolloutPolicy", "run_rollouts", "resolve_export_dir", "main"]
 
@@ -39,7 +46,11 @@ def resolve_export_dir(path: str | Path) -> Path:
         return p
     if (p / "export" / "policy.json").exists():
         return p / "export"
-    raise FileNotFoundError(f"no exported policy (policy.json) in {str(p)!r} or its export/")
+    ckpt = p if p.suffix == ".pt" else p / "checkpoint.pt"
+    hint = ""
+    if ckpt.is_file():
+        hint = f"; export its checkpoint with: python -m hpga_fast.export --checkpoint={ckpt}"
+    raise FileNotFoundError(f"no exported policy (policy.json) in {str(p)!r} or its export/{hint}")
 
 
 class RolloutPolicy:
@@ -200,44 +211,116 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
+_FLAGS = (
+    "checkpoint",
+    "rollouts",
+    "out",
+    "workers",
+    "seed0",
+    "max_steps",
+    "sampler",
+    "steps",
+    "task",
+    "spacing",
+    "batch",
+)
+
+
+def _parse(argv: list[str]) -> dict[str, Any]:
+    import yaml
+
+    args: dict[str, Any] = {}
+    for a in argv:
+        key, sep, val = a[2:].partition("=")
+        if not a.startswith("--") or not sep:
+            raise UserError(f"arguments look like --key=value, got {a!r}")
+        if key not in _FLAGS:
+            raise UserError(f"unknown flag {key!r} (valid: {sorted(_FLAGS)})")
+        try:
+            args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out") else val
+        except yaml.YAMLError:
+            raise UserError(f"invalid value {val!r} for --{key}") from None
+    if "checkpoint" not in args:
+        raise UserError("--checkpoint=DIR is required (an export folder or a run folder)")
+    return args
+
+
+def _int_arg(args: dict, key: str, lo: int, hi: int | None = None, why: str = "") -> None:
+    v = args.get(key)
+    if v is None:
+        return
+    ok = isinstance(v, int) and not isinstance(v, bool) and v >= lo and (hi is None or v <= hi)
+    if not ok:
+        want = f"an int >= {lo}" if hi is None else f"an int in [{lo}, {hi}]{why}"
+        raise UserError(f"invalid value {v!r} for --{key}: expected {want}")
+
+
+def _check_args(args: dict[str, Any]):
+    """Refuse what would fail later, before any simulator starts; returns (export dir, cfg)."""
+    import importlib.util
+
+    from hpga_fast.config import TASKS
+    from hpga_fast.policy.export import load_policy
+    from hpga_fast.policy.schedule import SPACINGS
+    from hpga_fast.policy.tokens import TokenLayout
+
+    try:
+        export_dir = resolve_export_dir(args["checkpoint"])
+        policy = load_policy(export_dir)  # small; names a truncated or missing file
+    except (FileNotFoundError, ValueError) as e:
+        raise UserError(str(e)) from None
+    cfg = policy.cfg
+    for key in ("rollouts", "workers", "batch", "max_steps"):
+        _int_arg(args, key, 1)
+    _int_arg(args, "seed0", 0)
+    k_max = cfg.diffusion.num_train_steps
+    _int_arg(args, "steps", 1, k_max, f" (the policy's num_train_steps is {k_max})")
+    if args.get("sampler") not in (None, "ddpm", "ddim"):
+        raise UserError(f"invalid value {args['sampler']!r} for --sampler: expected ddpm or ddim")
+    if args.get("spacing") not in (None, *SPACINGS):
+        raise UserError(
+            f"invalid value {args['spacing']!r} for --spacing: expected one of {list(SPACINGS)}"
+        )
+    task = args.get("task")
+    if task is not None:
+        from hpga_fast.envs.registry import get_task
+
+        if task not in TASKS:
+            raise UserError(f"invalid value {task!r} for --task: expected one of {list(TASKS)}")
+        spec = get_task(task)
+        want = TokenLayout(n_obj=len(spec.objects), n_scalars=len(spec.extra_scalars))
+        have = policy.layout
+        if (want.n_obj, want.n_scalars) != (have.n_obj, have.n_scalars):
+            raise UserError(
+                f"--task={task} observes {want.n_obj} object(s) and {want.n_scalars} extra "
+                f"scalar(s), but the policy in {str(export_dir)!r} (trained on {cfg.task!r}) "
+                f"takes {have.n_obj} and {have.n_scalars}"
+            )
+    if "out" in args:
+        check_writable_file(args["out"], "--out")
+    if importlib.util.find_spec("robosuite") is None:
+        raise UserError("rollouts need robosuite (pip install -e '.[sim]')")
+    return export_dir, cfg
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    import yaml
-
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
         sys.stdout.write(__doc__)
         return 0
-    known = {
-        "checkpoint",
-        "rollouts",
-        "out",
-        "workers",
-        "seed0",
-        "max_steps",
-        "sampler",
-        "steps",
-        "task",
-        "spacing",
-        "batch",
-    }
-    args: dict[str, Any] = {}
-    for a in argv:
-        key, sep, val = a.lstrip("-").partition("=")
-        if not a.startswith("--") or not sep:
-            log.error("arguments look like --key=value, got %r", a)
-            return 2
-        if key not in known:
-            log.error("unknown flag %r (valid: %s)", key, sorted(known))
-            return 2
-        args[key] = yaml.safe_load(val) if key not in ("checkpoint", "out") else val
-    if "checkpoint" not in args:
-        log.error("--checkpoint=DIR is required")
-        return 2
+    exit_on_sigterm()  # rollout workers are ended, as for Ctrl-C
+    return run_cli(lambda: _main(argv), log)
+
+
+def _main(argv: list[str]) -> int:
+    args = _parse(argv)
+    export_dir, cfg = _check_args(args)
     res = run_rollouts(
-        args["checkpoint"],
+        export_dir,
+        cfg,
         rollouts=args.get("rollouts"),
         workers=args.get("workers"),
         seed0=args.get("seed0"),
@@ -252,7 +335,9 @@ def main(argv: list[str] | None = None) -> int:
     if "out" in args:
         out = Path(args["out"])
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text)
+        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+        tmp.write_text(text)
+        os.replace(tmp, out)
         log.info("wrote %s", out)
     else:
         sys.stdout.write(text + "\n")

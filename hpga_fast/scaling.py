@@ -521,6 +521,7 @@ def train_command(
         f"--backend={opts.backend}",
         f"--seed={opts.seed}",
         f"--out_dir={out_dir}",
+        "--overwrite",  # train.log is already there, and a rerun replaces the run
         f"--train.batch_size={global_batch}",
         f"--train.epochs={opts.steps // spe}",
         f"--train.max_steps_per_epoch={spe}",

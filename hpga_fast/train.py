@@ -732,15 +732,15 @@ class Trainer:
         else:  # another rank's
             where = f"a step between {epoch_step0 + 1} and {self.step} (on another rank)"
         if self.saved_at is None:
-            kept = "no checkpoint had been written yet"
+            kept = "nothing was saved (no checkpoint had been written yet)"
         else:
             kept = (
                 f"kept the last good checkpoint {str(self.ckpt_path)!r} (epoch {self.saved_at[0]}"
-                f", step {self.saved_at[1]}) and the exports of the epochs before"
+                f", step {self.saved_at[1]}) and earlier exports; nothing later was saved"
             )
         return (
             f"training stopped: non-finite loss or gradient norm at {where} (epoch "
-            f"{self.epoch + 1}); {kept}; nothing after it was saved; try a lower train.lr (now "
+            f"{self.epoch + 1}); {kept}; try a lower train.lr (now "
             f"{t.lr:g})" + ("" if t.grad_clip_norm > 0 else " or set train.grad_clip_norm")
         )
 

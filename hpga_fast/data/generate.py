@@ -9,23 +9,37 @@ episodes, seed) whatever the number of workers. Attempts run in rounds over a pr
 (spawn); generation stops with an error when ``max_attempts`` attempts did not give enough
 successes. The file is written to a temporary name in the destination folder and moved into
 place with ``os.replace``.
+
+The CLI checks its arguments and that ``--out`` can be written before any worker starts (one
+line, exit 2), refuses an existing ``--out`` unless ``--overwrite``, and on Ctrl-C or SIGTERM
+ends its workers and leaves no file behind.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import logging
 import math
 import os
+import signal
 import time
 from pathlib import Path
+
+from hpga_fast.cli import UserError, check_writable_file, die_with_parent, exit_on_sigterm, run_cli
 
 log = logging.getLogger(__name__)
 
 _W: dict = {}
 
 
-def _init_worker(task: str, env_seed: int, max_steps: int | None, tail: int) -> None:
+def _init_worker(task: str, env_seed: int, max_steps: int | None, tail: int,
+                 pool_worker: bool = False) -> None:
+    if pool_worker:
+        # Ctrl-C reaches the whole process group: the parent ends the pool, workers must not
+        # die mid-task on their own; a parent killed outright takes them with it.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        die_with_parent()
     from hpga_fast.envs.registry import make_env
 
     _W.update(task=task, env=make_env(task, env_seed), max_steps=max_steps, tail=tail)
@@ -104,7 +118,8 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     try:
         if workers > 1:
             pool = mp.get_context("spawn").Pool(
-                workers, initializer=_init_worker, initargs=(spec.name, seed, max_steps, tail))
+                workers, initializer=_init_worker,
+                initargs=(spec.name, seed, max_steps, tail, True))
         else:
             _init_worker(spec.name, seed, max_steps, tail)
         next_i = 0
@@ -183,8 +198,43 @@ def replay_check(path, demos: list[str] | None = None, env=None) -> dict[str, bo
     return out
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line (exit 2 via run_cli), not usage + message
+        raise UserError(f"{message} (see --help)")
+
+
+def _check_args(args) -> None:
+    """Everything that can be refused before the first worker starts."""
+    from hpga_fast.envs.registry import get_task
+
+    try:
+        spec = get_task(args.task)
+    except ValueError as e:
+        raise UserError(f"--task: {e}") from None
+    for name, v, lo in (("episodes", args.episodes, 1), ("workers", args.workers, 1),
+                        ("max-attempts", args.max_attempts, 1), ("tail", args.tail, 0),
+                        ("seed", args.seed, 0)):
+        if v is not None and v < lo:
+            raise UserError(f"invalid value {v!r} for --{name}: expected >= {lo}")
+    episodes = args.episodes or spec.default_demos
+    if args.max_attempts is not None and args.max_attempts < episodes:
+        raise UserError(f"invalid value {args.max_attempts!r} for --max-attempts: expected >= "
+                        f"--episodes ({episodes})")
+    out = check_writable_file(args.out, "--out")
+    if out.exists() and not args.overwrite:
+        raise UserError(f"--out {str(out)!r} exists; pass --overwrite to replace it")
+    if importlib.util.find_spec("robosuite") is None:
+        raise UserError("generating demos needs robosuite (pip install -e '.[sim]')")
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    exit_on_sigterm()  # the pool is terminated and the temp file removed, as for Ctrl-C
+    return run_cli(lambda: _main(argv), log)
+
+
+def _main(argv) -> int:
+    p = _Parser(description=__doc__.split("\n")[0])
     p.add_argument("--task", required=True)
     p.add_argument("--episodes", type=int, default=None,
                    help="successful demos to keep (default: the task's default_demos)")
@@ -194,8 +244,9 @@ def main(argv=None) -> int:
     p.add_argument("--max-attempts", type=int, default=None)
     p.add_argument("--tail", type=int, default=0, help="steps kept after first success")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    _check_args(args)
     res = generate(args.task, args.episodes, args.seed, Path(args.out), args.workers,
                    args.max_attempts, tail=args.tail, progress=not args.no_progress)
     log.info("result: %s", {k: (round(v, 3) if isinstance(v, float) else v)

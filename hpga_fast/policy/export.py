@@ -10,6 +10,8 @@ Tensors larger than a shard are split along dim 0 into ``name@@part{i}`` pieces 
 load (weights travel back from the GPU host in files of at most 16 MiB). Parameters may be stored
 in bfloat16; buffers (normalizer statistics) always stay float32 because workspace offsets need
 the precision.
+
+A missing, truncated or malformed file of an export is one ``ValueError`` naming it.
 """
 
 from __future__ import annotations
@@ -126,20 +128,42 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def _read_meta(d: Path) -> dict:
+    path = d / "policy.json"
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"export {str(d)!r}: no policy.json") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"export file {str(path)!r} is unreadable or truncated ({e})") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("shards"), list):
+        raise ValueError(f"export file {str(path)!r} lacks its list of 'shards'")
+    return meta
+
+
 def load_ema_safetensors(
     export_dir: str | os.PathLike, dtype: torch.dtype | None = torch.float32
 ) -> dict[str, torch.Tensor]:
     """Read the shards of an export folder back into one state dict (split tensors joined).
 
-    ``dtype`` casts floating tensors (None keeps the stored dtype).
+    ``dtype`` casts floating tensors (None keeps the stored dtype). A missing or truncated
+    file raises ``ValueError`` naming it.
     """
     from safetensors.torch import load_file
 
     d = Path(export_dir)
-    meta = json.loads((d / "policy.json").read_text())
+    meta = _read_meta(d)
     raw: dict[str, torch.Tensor] = {}
     for f in meta["shards"]:
-        raw.update(load_file(str(d / f)))
+        path = d / f
+        if not path.is_file():
+            raise ValueError(f"export {str(d)!r}: shard {f!r} listed in policy.json is missing")
+        try:
+            raw.update(load_file(str(path)))
+        except Exception as e:  # noqa: BLE001 - safetensors' own error types vary by version
+            raise ValueError(
+                f"export shard {str(path)!r} is unreadable or truncated ({type(e).__name__}: {e})"
+            ) from None
     parts: dict[str, dict[int, torch.Tensor]] = {}
     out: dict[str, torch.Tensor] = {}
     for k, v in raw.items():
@@ -168,9 +192,22 @@ def load_policy(export_dir: str | os.PathLike, device: str | torch.device = "cpu
     from hpga_fast.policy.tokens import TokenLayout
 
     d = Path(export_dir)
-    cfg = from_dict(yaml.safe_load((d / "config.yaml").read_text()))
-    meta = json.loads((d / "policy.json").read_text())
+    cfg_path = d / "config.yaml"
+    try:
+        cfg = from_dict(yaml.safe_load(cfg_path.read_text()))
+    except FileNotFoundError:
+        raise ValueError(f"export {str(d)!r}: no config.yaml") from None
+    except (OSError, yaml.YAMLError, ValueError) as e:
+        raise ValueError(f"export file {str(cfg_path)!r} is unreadable or invalid ({e})") from None
+    meta = _read_meta(d)
+    if not isinstance(meta.get("layout"), dict):
+        raise ValueError(f"export file {str(d / 'policy.json')!r} lacks the token 'layout'")
     layout = TokenLayout(**meta["layout"])
     policy = DiffusionPolicy(cfg, layout)
-    policy.load_state_dict(load_ema_safetensors(d))
+    state = load_ema_safetensors(d)
+    try:
+        policy.load_state_dict(state)
+    except RuntimeError as e:  # missing/unexpected keys or shapes: not this config's weights
+        why = " ".join(str(e).split())[:300]
+        raise ValueError(f"export {str(d)!r}: weights do not fit its config.yaml ({why})") from None
     return policy.to(device).eval()

@@ -1,0 +1,70 @@
+"""Export a checkpoint's EMA weights: ``python -m hpga_fast.export --checkpoint=PATH [--out=DIR]``.
+
+For a run killed before its final export: ``PATH`` is a run folder or its ``checkpoint.pt``;
+``DIR`` (default ``<run>/export``) gets the folder the trainer would have written at the
+checkpoint's epoch (:func:`hpga_fast.train.export_checkpoint`, sharded safetensors through
+:mod:`hpga_fast.policy.export`), ready for ``python -m hpga_fast.eval --checkpoint=DIR``. An
+existing export there is replaced only with ``--overwrite``. Mistakes (flags, a missing or
+truncated checkpoint, an unwritable ``--out``) are one line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+from hpga_fast.cli import UserError, check_writable_dir, run_cli
+
+__all__ = ["main"]
+
+log = logging.getLogger("hpga_fast.export")
+
+
+def _parse(argv: list[str]) -> dict[str, str | bool]:
+    args: dict[str, str | bool] = {}
+    for a in argv:
+        key, sep, val = a[2:].partition("=")
+        if not a.startswith("--") or (key == "overwrite") == bool(sep):
+            raise UserError(
+                f"arguments look like --checkpoint=PATH, --out=DIR, --overwrite; got {a!r}"
+            )
+        if key not in ("checkpoint", "out", "overwrite"):
+            raise UserError(f"unknown flag {key!r} (valid: checkpoint, out, overwrite)")
+        args[key] = val if sep else True
+    if not args.get("checkpoint"):
+        raise UserError("--checkpoint=PATH is required (a run folder or its checkpoint.pt)")
+    return args
+
+
+def _main(argv: list[str]) -> int:
+    from hpga_fast.train import export_checkpoint
+
+    args = _parse(argv)
+    ckpt = Path(str(args["checkpoint"]))
+    if ckpt.is_dir():
+        ckpt = ckpt / "checkpoint.pt"
+    if not ckpt.is_file():
+        raise UserError(f"--checkpoint: no checkpoint at {str(ckpt)!r}")
+    out = Path(str(args["out"])) if "out" in args else ckpt.parent / "export"
+    check_writable_dir(out, "--out")
+    if out.is_dir() and any(out.iterdir()) and not args.get("overwrite"):
+        raise UserError(f"--out {str(out)!r} is not empty; pass --overwrite to replace its export")
+    d = export_checkpoint(ckpt, out)
+    log.info("exported %s to %s", ckpt, d)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        sys.stdout.write(__doc__)
+        return 0
+    return run_cli(lambda: _main(argv), log)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
