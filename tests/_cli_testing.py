@@ -1,0 +1,139 @@
+"""Helpers of the CLI guard tests: tiny runs, one-line error checks, file snapshots."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def tiny_argv(out: Path, *extra: str) -> list[str]:
+    """A training run of seconds: tiny preset, synthetic demos, 3 steps per epoch."""
+    return [
+        "--preset=tiny",
+        "--data.synthetic=true",
+        "--data.synthetic_episodes=1",
+        "--device=cpu",
+        f"--out_dir={out}",
+        "--train.epochs=1",
+        "--train.batch_size=16",
+        "--train.max_steps_per_epoch=3",
+        "--train.progress=false",
+        "--train.tensorboard=false",
+        *extra,
+    ]
+
+
+def errors(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+
+
+def one_error(caplog, *needles: str) -> str:
+    """The single ERROR record of a refused command: one line holding every needle."""
+    errs = errors(caplog)
+    assert len(errs) == 1, errs
+    msg = errs[0]
+    assert "\n" not in msg and "Traceback" not in msg, msg
+    for n in needles:
+        assert n in msg, (n, msg)
+    return msg
+
+
+def snapshot(d: Path) -> dict[str, str]:
+    """Relative path -> sha256 of every file under ``d`` (to show nothing was touched)."""
+    if not d.exists():
+        return {}
+    return {
+        str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(d.rglob("*"))
+        if p.is_file()
+    }
+
+
+def stderr_lines(text: str) -> list[str]:
+    """Non-empty stderr lines of a child, without robosuite's import-time warnings."""
+    return [x for x in text.splitlines() if x.strip() and "robosuite" not in x.lower()]
+
+
+def child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *sys.path[1:]])
+    env.setdefault("NUMBA_CACHE_DIR", "/tmp/hpga-numba-cache")
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def _fake_episode(task: str, T: int, seed: int):
+    from hpga_fast.envs import TASKS
+    from hpga_fast.envs import geometry as G
+    from hpga_fast.envs.registry import ROBOMIMIC_OBJECT_LAYOUT
+
+    rng = np.random.default_rng(seed)
+    obs = {
+        "robot0_eef_pos": rng.standard_normal((T, 3)),
+        "robot0_eef_quat": G.quat_normalize(rng.standard_normal((T, 4))),
+        "robot0_gripper_qpos": rng.standard_normal((T, 2)),
+    }
+    for o in TASKS[task].objects:
+        obs[f"{o}_pos"] = rng.standard_normal((T, 3))
+        obs[f"{o}_quat"] = G.quat_normalize(rng.standard_normal((T, 4)))
+    layout = ROBOMIMIC_OBJECT_LAYOUT.get(task)
+    if layout is not None:  # robomimic's flat object vector, as the experts store it
+        cols = [obs[k] if k in obs else rng.standard_normal((T, n)) for k, n in layout]
+        obs["object"] = np.concatenate(cols, axis=-1)
+    q = G.quat_normalize(rng.standard_normal((T, 4)))
+    actions = G.pose_to_action(rng.standard_normal((T, 3)), q, rng.uniform(-1, 1, (T, 1)))
+    return SimpleNamespace(
+        seed=seed, actions=actions, rewards=np.zeros(T), states=np.zeros((T, 5)), obs=obs
+    )
+
+
+def write_fake_demos(path: Path, task: str = "lift", n: int = 3, T: int = 30) -> Path:
+    """A small robomimic-layout file as the generator writes it (random poses)."""
+    from hpga_fast.data.hdf5 import write_demos
+
+    env_args = {"env_name": task.capitalize(), "type": 1, "env_kwargs": {}, "task": task}
+    write_demos(path, task, [_fake_episode(task, T, i) for i in range(n)], env_args)
+    return path
+
+
+def _state(pid: int) -> str | None:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return stat[stat.rindex(")") + 2 :].split()[0]
+
+
+def alive(pids: list[int]) -> list[int]:
+    """The pids that still run (not gone, not zombies)."""
+    return [p for p in pids if _state(p) not in (None, "Z")]
+
+
+def descendants(pid: int) -> list[int]:
+    """Living descendant pids of ``pid`` (from /proc; zombies excluded)."""
+    children: dict[int, list[int]] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()
+        if fields[0] == "Z":
+            continue
+        children.setdefault(int(fields[1]), []).append(int(d.name))
+    out, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
