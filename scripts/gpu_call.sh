@@ -177,7 +177,7 @@ extra() {
             timeout "$(left 10)" python3 -m hpga_fast.train --preset=lift_hpga_u --backend=triton \
                 --device=cuda --train.epochs=4 --train.log_every=34 --train.progress=false \
                 --train.tensorboard=false --eval.after_training=false --train.cuda_graph=$g \
-                --out_dir=runs/gpu/gcheck_$g --data.path=data/lift.hdf5 2>&1 \
+                --out_dir=runs/gpu/gcheck_$g --overwrite --data.path=data/lift.hdf5 2>&1 \
                 | grep -E "epoch [0-9]+/|Error|error" | tail -5
             python3 scripts/check_export.py runs/gpu/gcheck_$g/export data/lift.hdf5 2>&1 \
                 | grep check_export | tee runs/gpu/gcheck_$g.txt
@@ -201,7 +201,7 @@ train_one() {
     local args=$TRAIN_ARGS
     for try in 1 2; do
         timeout "$l" python3 -m hpga_fast.train --preset="${task}_${net}" \
-            --backend=$backend --out_dir="$run" --device=cuda --eval.after_training=false \
+            --backend=$backend --out_dir="$run" --overwrite --device=cuda --eval.after_training=false \
             --train.progress=false --train.log_every=500 --train.export_dtype=bfloat16 \
             --train.checkpoint_every=10 --train.export_every=$every --data.path="data/${task}.hdf5" \
             $args 2>&1 | grep -v robosuite | grep -E "epoch [0-9]+/|summary|Error|error|wall" \
