@@ -25,6 +25,7 @@ def _parse(argv: list[str]) -> dict[str, str | bool]:
     args: dict[str, str | bool] = {}
     for a in argv:
         key, sep, val = a[2:].partition("=")
+        # --overwrite is a bare switch; the other two need a value
         if not a.startswith("--") or (key == "overwrite") == bool(sep):
             raise UserError(
                 f"arguments look like --checkpoint=PATH, --out=DIR, --overwrite; got {a!r}"
