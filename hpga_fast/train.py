@@ -901,6 +901,8 @@ def train(
             log.warning("--resume given but %s does not exist: starting a new run", ckpt)
         # Refuses a non-empty out_dir (unless resume/overwrite) and locks it while training.
         run = open_run_dir(out_dir, cfg.resume, cfg.overwrite) if ddp.is_main() else None
+        # Done with: a config.yaml reused with --config must not overwrite another run unasked.
+        cfg = dataclasses.replace(cfg, overwrite=False)
         try:
             return _train(cfg, data, layout, stop_after_epochs, state)
         finally:
