@@ -891,16 +891,14 @@ def train(
         out_dir = cfg.resolved_out_dir()
         ckpt = out_dir / "checkpoint.pt"
         state = None
-        if cfg.resume:
-            # rank 0 reads, all get it; the checkpoint's config wins (hpga_fast.rundir)
-            state = load_checkpoint_file(ckpt) if ddp.is_main() and ckpt.exists() else None
-            state = ddp.broadcast_object(state)
+        if cfg.resume:  # the checkpoint's config wins (hpga_fast.rundir)
+            state = _on_main(lambda: load_checkpoint_file(ckpt) if ckpt.exists() else None)
         if state is not None:
             cfg = resume_config(state["config"], cfg, given, ckpt, int(state["epoch"]))
         elif cfg.resume:
             log.warning("--resume given but %s does not exist: starting a new run", ckpt)
         # Refuses a non-empty out_dir (unless resume/overwrite) and locks it while training.
-        run = open_run_dir(out_dir, cfg.resume, cfg.overwrite) if ddp.is_main() else None
+        run = _on_main(lambda: open_run_dir(out_dir, cfg.resume, cfg.overwrite), share=False)
         # Done with: a config.yaml reused with --config must not overwrite another run unasked.
         cfg = dataclasses.replace(cfg, overwrite=False)
         try:
@@ -908,6 +906,21 @@ def train(
         finally:
             if run is not None:
                 run.close()
+
+
+def _on_main(fn, share: bool = True):
+    """``fn()`` on rank 0 only; its result on every rank (``share``) or on rank 0 alone. A
+    UserError there is raised on every rank, which would otherwise wait for rank 0 forever."""
+    out, err = None, None
+    if ddp.is_main():
+        try:
+            out = fn()
+        except UserError as e:
+            err = str(e)
+    shared, err = ddp.broadcast_object((out if share else None, err))
+    if err is not None:
+        raise UserError(err)
+    return shared if share else out
 
 
 def _train(
