@@ -265,7 +265,10 @@ def resume_config(
     merged.update({k: new for k, (_, new) in changed.items()})
     merged.update({k: want[k] for k in RUNTIME})
     merged["resume"] = True
-    cfg = from_dict(_nest(merged))
+    try:
+        cfg = from_dict(_nest(merged))
+    except ValueError as e:  # e.g. a CUDA-graph run resumed with --device=cpu
+        raise UserError(f"--resume: the checkpoint's config with this command line: {e}") from None
     if cfg.train.epochs < epochs_done:
         raise UserError(
             f"--resume: train.epochs={cfg.train.epochs} is below the {epochs_done} epochs "

@@ -20,8 +20,9 @@ import torch
 from _cli_testing import REPO, child_env, one_error, snapshot, tiny_argv
 
 from hpga_fast import train as tr
+from hpga_fast.cli import UserError
 from hpga_fast.config import from_dict
-from hpga_fast.rundir import LOCK_NAME
+from hpga_fast.rundir import LOCK_NAME, resume_config
 
 
 def _metrics(d: Path) -> list[dict]:
@@ -184,3 +185,14 @@ def test_kill9_three_times_then_resume_matches_unbroken_run(tmp_path: Path):
 def test_old_configs_with_generate_if_missing_still_load(legacy, new):
     cfg = from_dict({"data": {"generate_if_missing": legacy}})
     assert cfg.data.generate is new
+
+
+def test_resume_of_a_cuda_graph_run_on_the_cpu_needs_the_flag_off():
+    saved = from_dict({"device": "cuda", "train": {"cuda_graph": True}}).to_dict()
+    ckpt = Path("runs/x/checkpoint.pt")
+    cli = from_dict({"device": "cpu", "resume": True})
+    with pytest.raises(UserError, match="train.cuda_graph.*expected false with device 'cpu'"):
+        resume_config(saved, cli, {"device", "resume"}, ckpt, 0)
+    cli = from_dict({"device": "cpu", "resume": True, "train": {"cuda_graph": False}})
+    cfg = resume_config(saved, cli, {"device", "resume", "train.cuda_graph"}, ckpt, 0)
+    assert (cfg.device, cfg.train.cuda_graph, cfg.resume) == ("cpu", False, True)
