@@ -3,8 +3,9 @@
 ``kernels``: every PGA op, forward and forward+backward, at hPGA-DP and large shapes, for each
 backend: median ms (CUDA events through ``triton.testing.do_bench``), speedup over ``reference``,
 achieved GB/s against the card's measured copy bandwidth, peak memory. Also the whole ``PGATr``
-(4 blocks, 16 multivector + 32 scalar channels). Results: ``profiling/kernels-<card>.json`` and a
-markdown table in ``profiling/README.md``.
+(4 blocks, 16 multivector + 32 scalar channels). Results go where ``--out`` says (JSON), and the
+markdown table into ``--readme FILE`` only when that is given (it replaces the file's
+``<!-- kernels-<card>:start/end -->`` block); no command writes anywhere else.
 
 ``model`` and ``convergence`` live in ``hpga_fast.profiling`` (policy-level profiling), ``ddp``
 (data-parallel scaling under torchrun) in ``hpga_fast.scaling``.
@@ -544,9 +545,9 @@ def markdown_table(result: dict) -> str:
     return head + "\n".join(lines) + "\n" + net
 
 
-def update_readme_section(section: str, body: str, readme: pathlib.Path | None = None) -> None:
-    """Replace the block between ``<!-- section:start -->`` and ``<!-- section:end -->``."""
-    readme = readme or PROFILING / "README.md"
+def update_readme_section(section: str, body: str, readme: pathlib.Path) -> None:
+    """Replace the block between ``<!-- section:start -->`` and ``<!-- section:end -->`` of
+    ``readme`` (appended when absent; the file is created when missing)."""
     text = readme.read_text() if readme.exists() else "# Profiling results\n"
     start, end = f"<!-- {section}:start -->", f"<!-- {section}:end -->"
     block = f"{start}\n{body}{end}"
@@ -572,8 +573,13 @@ def main(argv: list[str] | None = None) -> int:
         help="exact fp32 matrix products (default: TF32 on, for every backend)",
     )
     k.add_argument("--small", action="store_true", help="hPGA-DP shapes only, no PGATr")
-    k.add_argument("--out", default=None, help="json path (default profiling/kernels-<card>.json)")
-    k.add_argument("--no-readme", action="store_true", help="do not update profiling/README.md")
+    k.add_argument("--out", required=True, help="json path of the results")
+    k.add_argument(
+        "--readme",
+        default=None,
+        metavar="FILE",
+        help="also write the table into FILE's <!-- kernels-<card>:start/end --> block",
+    )
     k.add_argument("--partial", default=None, help="rows so far, rewritten after each case")
     sub.add_parser("model", help="policy-level profiling (see hpga_fast.profiling)", add_help=False)
     sub.add_parser("convergence", help="plots from run dirs (see hpga_fast.profiling)",
@@ -603,14 +609,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     result = run_kernels(args)
     suffix = "" if args.dtype == "fp32" else f"-{args.dtype}"
-    out = (
-        pathlib.Path(args.out) if args.out else PROFILING / f"kernels-{result['card']}{suffix}.json"
-    )
+    out = pathlib.Path(args.out)
     atomic_write(out, json.dumps(result, indent=1))
     table = markdown_table(result)
     log.info("wrote %s\n%s", out, table)
-    if not args.no_readme:
-        update_readme_section(f"kernels-{result['card']}{suffix}", table)
+    if args.readme:
+        update_readme_section(f"kernels-{result['card']}{suffix}", table, pathlib.Path(args.readme))
     return 0
 
 

@@ -45,17 +45,19 @@
     Backends change only the P-GATr parts (``pgatr``, ``hpga_u``, ``hpga_t``); every other network
     runs once per mode with ``backend: "none"``. Result keys: ``"<network>@<backend>"`` for eager
     and ``"<network>@<backend>+<mode>"`` otherwise (``"unet@none"``, ``"hpga_u@triton+graph"``),
-    all in one file ``profiling/results/model-<card>.json`` (``--merge`` adds to an existing
-    file). The markdown table goes into ``profiling/README.md`` (section ``model-<card>``).
+    all in the one JSON file ``--out`` names (required; ``--merge`` adds to an existing file).
+    The markdown table is logged, and written into ``--readme FILE`` (block ``model-<card>``)
+    only when that is given.
 
 ``convergence``
-    ``python -m hpga_fast.profile convergence RUN_DIR... [--out-dir=profiling/plots]`` reads each
+    ``python -m hpga_fast.profile convergence RUN_DIR... --out=JSON [--out-dir=DIR]`` reads each
     run's ``metrics.jsonl`` (per-epoch ``met_s``, cumulative ``train_time_s``, ``success`` where
     evaluated), ``summary.json`` / ``config.yaml`` (task, network) and ``eval*.json`` files
     (``python -m hpga_fast.eval`` output; a run with only a final eval JSON gets it as its last
     point), draws success-vs-epoch and success-vs-training-time PNGs per task, and writes the
-    paper-layout table (rows networks, columns tasks, plus MET) to ``profiling/README.md``
-    (section ``convergence``) and ``profiling/results/convergence.json``.
+    paper-layout table (rows networks, columns tasks, plus MET) to ``--out`` (JSON; the PNGs go
+    to ``--out-dir``, default the JSON's folder) and, only when ``--readme FILE`` is given, into
+    that file's ``convergence`` block.
 """
 
 from __future__ import annotations
@@ -79,7 +81,6 @@ import torch
 
 from hpga_fast.ops import FP32_PRECISIONS
 from hpga_fast.profile import (
-    PROFILING,
     atomic_write,
     card_name,
     event_time_us,
@@ -101,7 +102,6 @@ __all__ = [
 
 log = logging.getLogger("hpga_fast.profiling")
 
-RESULTS = PROFILING / "results"
 PGA_NETWORKS = ("pgatr", "hpga_u", "hpga_t")
 MODES = ("eager", "graph", "compile_step", "trace")
 MODULES = ("encoder", "denoiser", "decoder")
@@ -1208,13 +1208,14 @@ def plot_runs(runs: list[RunRecord], out_dir: pathlib.Path) -> dict[str, list[pa
 
 def run_convergence(args) -> dict:
     runs = [read_run(d, args.evals) for d in args.run_dirs]
-    out_dir = pathlib.Path(args.out_dir)
+    out = pathlib.Path(args.out)
+    out_dir = pathlib.Path(args.out_dir) if args.out_dir else out.parent
     plots = plot_runs(runs, out_dir)
     table = convergence_table(runs)
-    readme = pathlib.Path(args.readme)
-    rel = {}
-    for task, paths in plots.items():
-        rel[task] = [os.path.relpath(p, readme.parent) for p in paths]
+    readme = pathlib.Path(args.readme) if args.readme else None
+    # image links relative to the markdown file that will hold them (or to the working folder)
+    base = readme.parent if readme else pathlib.Path.cwd()
+    rel = {task: [os.path.relpath(p, base) for p in paths] for task, paths in plots.items()}
     result = {
         "command": args.command,
         "table": table,
@@ -1222,9 +1223,9 @@ def run_convergence(args) -> dict:
         "plots": {t: [str(p) for p in ps] for t, ps in plots.items()},
     }
     md = convergence_markdown(table, rel, args.command)
-    atomic_write(pathlib.Path(args.out), json.dumps(result, indent=1))
-    log.info("wrote %s and %d plots\n%s", args.out, sum(len(v) for v in plots.values()), md)
-    if not args.no_readme:
+    atomic_write(out, json.dumps(result, indent=1))
+    log.info("wrote %s and %d plots\n%s", out, sum(len(v) for v in plots.values()), md)
+    if readme is not None:
         update_readme_section("convergence", md, readme)
     return result
 
@@ -1281,17 +1282,23 @@ def _model_parser() -> argparse.ArgumentParser:
         default=None,
         help="preset instead of <task>_<network> (e.g. tiny), same for every network",
     )
-    p.add_argument("--out", default=None, help="json (default profiling/results/model-<card>.json)")
+    p.add_argument(
+        "--out", default=None, metavar="JSON", help="result file (required unless --render)"
+    )
     p.add_argument("--merge", action="store_true", help="add entries to an existing --out file")
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no tqdm bars")
     p.add_argument(
         "--render",
         default=None,
         metavar="JSON",
-        help="only write the README table of an existing result file",
+        help="only print the table of an existing result file (and write it to --readme FILE)",
     )
-    p.add_argument("--readme", default=str(PROFILING / "README.md"))
-    p.add_argument("--no-readme", action="store_true")
+    p.add_argument(
+        "--readme",
+        default=None,
+        metavar="FILE",
+        help="also write the table into FILE's <!-- model-<card>:start/end --> block",
+    )
     return p
 
 
@@ -1306,10 +1313,14 @@ def _convergence_parser() -> argparse.ArgumentParser:
         default="eval*.json",
         help="which evaluation JSONs of each run to read (glob), e.g. 'ddim16-*.json'",
     )
-    p.add_argument("--out-dir", default=str(PROFILING / "plots"), help="PNG folder")
-    p.add_argument("--out", default=str(RESULTS / "convergence.json"))
-    p.add_argument("--readme", default=str(PROFILING / "README.md"))
-    p.add_argument("--no-readme", action="store_true")
+    p.add_argument("--out", required=True, metavar="JSON", help="result file")
+    p.add_argument("--out-dir", default=None, help="PNG folder (default: the folder of --out)")
+    p.add_argument(
+        "--readme",
+        default=None,
+        metavar="FILE",
+        help="also write the table into FILE's <!-- convergence:start/end --> block",
+    )
     return p
 
 
@@ -1337,8 +1348,12 @@ def main(argv: list[str]) -> int:
         result = json.loads(pathlib.Path(args.render).read_text())
         md = model_markdown(result)
         log.info("%s", md)
-        update_readme_section(f"model-{result['card']}", md, pathlib.Path(args.readme))
+        if args.readme:
+            update_readme_section(f"model-{result['card']}", md, pathlib.Path(args.readme))
         return 0
+    if not args.out:
+        log.error("--out=JSON is required (where to write the results); got none")
+        return 2
     modes = _csv(args.modes) or (
         ("eager",)
         + (("graph",) if args.graph else ())
@@ -1358,7 +1373,7 @@ def main(argv: list[str]) -> int:
         split=args.split,
     )
     _PROGRESS["on"] = args.progress
-    out = pathlib.Path(args.out) if args.out else RESULTS / f"model-{card_name()}.json"
+    out = pathlib.Path(args.out)
     previous = json.loads(out.read_text()) if args.merge and out.exists() else None
     if previous is not None:
         was = _result_precision(previous)
@@ -1389,6 +1404,6 @@ def main(argv: list[str]) -> int:
     atomic_write(out, json.dumps(result, indent=1))
     md = model_markdown(result)
     log.info("wrote %s\n%s", out, md)
-    if not args.no_readme:
+    if args.readme:
         update_readme_section(f"model-{result['card']}", md, pathlib.Path(args.readme))
     return 0

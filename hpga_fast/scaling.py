@@ -8,7 +8,7 @@ samples/s of each, the scaling efficiency and how far each loss curve strays fro
     python -m hpga_fast.profile ddp [--task=stack] [--network=hpga_u] [--preset=NAME]
         [--nprocs=1,2] [--batch-per-proc=256] [--steps=500] [--log-every=10]
         [--scaling=weak|strong] [--device=auto|cpu|cuda] [--backend=auto]
-        [--data.path=...] [--work-dir=runs/ddp] [--out=...] [--readme=... | --no-readme]
+        [--data.path=...] [--work-dir=runs/ddp] --out=JSON [--readme=FILE]
         [--extra='--train.lr=1e-4 ...']
 
 Every run is a child process (``python -m torch.distributed.run --standalone
@@ -73,7 +73,7 @@ from collections.abc import Iterable, Sequence
 
 import torch
 
-from hpga_fast.profile import PROFILING, atomic_write, card_name, update_readme_section
+from hpga_fast.profile import atomic_write, card_name, update_readme_section
 
 __all__ = [
     "RunFailed",
@@ -94,7 +94,6 @@ __all__ = [
 
 log = logging.getLogger("hpga_fast.scaling")
 
-RESULTS = PROFILING / "results"
 TARGET_EFFICIENCY_2 = 0.9  # issue 8: at least 90 % at 2 GPUs
 MAX_STEPS_PER_EPOCH = 50
 # Environment torchrun sets for its children; a parent that runs under torchrun itself must not
@@ -729,9 +728,13 @@ def _parser() -> argparse.ArgumentParser:
         default=[],
         help="trainer flags passed through to every run, e.g. --extra='--train.lr=1e-4'",
     )
-    p.add_argument("--out", default=None, help="json (default results/ddp-<card>-x<maxN>.json)")
-    p.add_argument("--readme", default=str(PROFILING / "README.md"))
-    p.add_argument("--no-readme", action="store_true")
+    p.add_argument("--out", required=True, metavar="JSON", help="result file")
+    p.add_argument(
+        "--readme",
+        default=None,
+        metavar="FILE",
+        help="also write the table into FILE's <!-- ddp-<card>-x<maxN>:start/end --> block",
+    )
     return p
 
 
@@ -766,12 +769,11 @@ def main(argv: list[str]) -> int:
     except (ValueError, RunFailed) as exc:
         log.error("%s", exc)
         return 2
-    default = RESULTS / f"ddp-{result['card']}-x{max(opts.nprocs)}.json"
-    out = pathlib.Path(args.out) if args.out else default
+    out = pathlib.Path(args.out)
     atomic_write(out, json.dumps(result, indent=1))
     md = markdown(result)
     log.info("wrote %s\n%s", out, md)
-    if not args.no_readme:
+    if args.readme:
         update_readme_section(
             f"ddp-{result['card']}-x{max(opts.nprocs)}", md, pathlib.Path(args.readme)
         )

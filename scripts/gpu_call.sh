@@ -61,7 +61,7 @@ extra() {
         # kernel benchmarks autotune unless KERNEL_AUTOTUNE=0 (HPGA_AUTOTUNE=0 is for the trainings)
         HPGA_AUTOTUNE=${KERNEL_AUTOTUNE:-1} timeout "$l" python3 -m hpga_fast.profile kernels --backends ${KERNEL_BACKENDS:-reference,triton,compile} \
             --ops ${KERNEL_OPS:-PGATr,geometric_product} --partial "$OUT/partial.json" \
-            --out "$OUT/kernels-gp-pgatr.json" --no-readme 2>&1 | grep "^|" ;;
+            --out "$OUT/kernels-gp-pgatr.json" 2>&1 | grep "^|" ;;
     model_profile)
         # every network with the triton and reference backends first (~2 min with
         # HPGA_AUTOTUNE=0), then the compile backend merged into the same file (slow to compile)
@@ -69,13 +69,13 @@ extra() {
             --networks=${MODEL_NETS:-unet,hpga_u,transformer,hpga_t,pgatr} --backends=${MODEL_BACKENDS:-triton,reference} \
             ${MODEL_ARGS:---epochs=1} --modes=${MODEL_MODES:-eager,graph,trace} --data.path=data/stack.hdf5 \
             --precision=${MODEL_PRECISION:-tf32} \
-            --no-progress --out="$OUT/model-gpu-${MODEL_PRECISION:-tf32}.json" --no-readme 2>&1 | grep -v robosuite | tail -40
+            --no-progress --out="$OUT/model-gpu-${MODEL_PRECISION:-tf32}.json" 2>&1 | grep -v robosuite | tail -40
         l=$(left 10)
         [ "$l" -gt 60 ] && [ "${MODEL_COMPILE:-1}" = 1 ] && timeout "$l" python3 -m hpga_fast.profile model --task=stack \
             --networks=hpga_u,hpga_t,pgatr --backends=compile ${MODEL_ARGS:---epochs=1} \
             --precision=${MODEL_PRECISION:-tf32} \
             --data.path=data/stack.hdf5 --no-progress --merge --out="$OUT/model-gpu-${MODEL_PRECISION:-tf32}.json" \
-            --no-readme 2>&1 | grep -v robosuite | tail -12 ;;
+            2>&1 | grep -v robosuite | tail -12 ;;
     model_envs)
         # MODEL_ENV_NETS (default hpga_u), captured, under each of MODEL_ENVS (VAR=VALUE each), to
         # set beside model_profile's rows of the same call
@@ -86,13 +86,13 @@ extra() {
             env ${e//,/ } timeout "$l" python3 -m hpga_fast.profile model --task=stack \
                 --networks=${MODEL_ENV_NETS:-hpga_u} --backends=triton ${MODEL_ARGS:---epochs=1} \
                 --modes=graph --data.path=data/stack.hdf5 --precision=${MODEL_PRECISION:-tf32} \
-                --no-progress --out="$OUT/model-env$i.json" --no-readme 2>&1 | grep -v robosuite | tail -6
+                --no-progress --out="$OUT/model-env$i.json" 2>&1 | grep -v robosuite | tail -6
         done ;;
     ddp1)
         # 1-GPU NCCL run through torchrun against the plain trainer (issue 8 without a multi-GPU host)
         timeout "$l" python3 -m hpga_fast.profile ddp --task=stack --network=hpga_u --nprocs=1 \
             --steps=${DDP_STEPS:-300} --device=cuda --backend=triton --data.path=data/stack.hdf5 \
-            --work-dir=runs/gpu/ddp --out="$OUT/ddp-gpu-x1.json" --no-readme 2>&1 \
+            --work-dir=runs/gpu/ddp --out="$OUT/ddp-gpu-x1.json" 2>&1 \
             | grep -v robosuite | tail -8 ;;
     variants)
         HPGA_AUTOTUNE=1 timeout "$l" python3 -m hpga_fast.profile variants \
@@ -134,7 +134,7 @@ extra() {
             (cd "$d" && mkdir -p /tmp/hpga_$v && ln -sfn "$PWD/kernels" /tmp/hpga_$v/hpga_kernels \
                 && PYTHONPATH="$PWD:/tmp/hpga_$v:/tmp/site" HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout $(( l / 2 )) \
                 python3 -m hpga_fast.profile kernels --backends triton --ops PGATr \
-                --out "$OUT/pgatr-$v.json" --no-readme 2>&1 | grep "^|" | tail -3)
+                --out "$OUT/pgatr-$v.json" 2>&1 | grep "^|" | tail -3)
         done ;;
     pgatr_envs)
         # the PGATr row of the working tree under each of PGATR_ENVS (space-separated VAR=VALUE
@@ -154,7 +154,7 @@ extra() {
             [ "$t" -gt 10 ] || { echo "skip $e: ${t}s left"; continue; }
             env ${e//,/ } HPGA_AUTOTUNE=${PGATR_AUTOTUNE:-1} timeout "$t" python3 -m hpga_fast.profile \
                 kernels --backends "${PGATR_BACKENDS:-triton}" --ops PGATr \
-                --out "$OUT/pgatr-env$i.json" --no-readme 2>&1 | grep "^|" | tail -2
+                --out "$OUT/pgatr-env$i.json" 2>&1 | grep "^|" | tail -2
         done ;;
     layout_probe)
         # the folded GEMMs of the PGATr row one by one, per kernel variant (baseline wgrad from

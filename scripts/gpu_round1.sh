@@ -12,4 +12,4 @@ for x in r["rows"]:
           f"{x.get('fwd_ms', float('nan')):8.3f} {x.get('fwd_bwd_ms', float('nan')):8.3f} "
           f"{x.get('fwd_gbs', 0):7.0f} {x.get('error', '')[:60]}")
 PY
-timeout "${KERNELS_S:-200}" python3 -m hpga_fast.profile kernels --backends "${BACKENDS:-reference,triton}" --out "$OUT/kernels.json" --no-readme 2>&1 | tail -45
+timeout "${KERNELS_S:-200}" python3 -m hpga_fast.profile kernels --backends "${BACKENDS:-reference,triton}" --out "$OUT/kernels.json" 2>&1 | tail -45

@@ -154,7 +154,7 @@ def test_model_records_unrunnable_combinations_and_continues(tmp_path, monkeypat
     out = tmp_path / "m.json"
     rc = profile_main(
         ["model", *TINY, "--networks=transformer,hpga_t", "--backends=reference,triton",
-         "--modes=eager,graph", f"--out={out}", "--no-readme"]
+         "--modes=eager,graph", f"--out={out}"]
     )  # fmt: skip
     assert rc == 0
     nets = json.loads(out.read_text())["networks"]
@@ -189,8 +189,29 @@ def test_model_trace_mode(tmp_path):
     assert "Where the step's time goes" in text and "hpga_u@reference+trace" in text
 
 
-def test_model_rejects_unknown_network():
-    assert profile_main(["model", *TINY, "--networks=unet,nope", "--no-readme"]) == 2
+def test_model_rejects_unknown_network(tmp_path):
+    out = tmp_path / "m.json"
+    assert profile_main(["model", *TINY, "--networks=unet,nope", f"--out={out}"]) == 2
+    assert not out.exists()
+
+
+def test_model_needs_out_and_writes_nothing_else(tmp_path, monkeypatch, caplog):
+    monkeypatch.chdir(tmp_path)
+    with caplog.at_level(logging.ERROR, logger="hpga_fast.profiling"):
+        assert profile_main(["model", *TINY, "--networks=unet", "--backends=reference"]) == 2
+    errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errs) == 1 and "--out" in errs[0]
+    # without --readme the table is only logged: the run writes its --out file and nothing else
+    (tmp_path / "res").mkdir()
+    rc = profile_main(["model", *TINY, "--networks=unet", "--backends=reference",
+                       "--out=res/m.json"])  # fmt: skip
+    assert rc == 0
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == [
+        "res", "res/m.json"
+    ]
+    # --render without --readme prints the table and writes nothing
+    assert profile_main(["model", "--render=res/m.json"]) == 0
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["m.json", "res"]
 
 
 def test_model_merge_refuses_another_precision(tmp_path):
@@ -198,7 +219,7 @@ def test_model_merge_refuses_another_precision(tmp_path):
     before = json.dumps({"precision": "ieee", "networks": {}})
     out.write_text(before)
     rc = profile_main(["model", *TINY, "--networks=unet", "--backends=reference", "--merge",
-                       "--precision=tf32", f"--out={out}", "--no-readme"])
+                       "--precision=tf32", f"--out={out}"])
     assert rc == 2 and out.read_text() == before
 
 
@@ -268,6 +289,26 @@ def test_convergence_table_plots_and_json(tmp_path):
             assert f"plots/convergence-stack-{kind}.png" in md
 
 
+def test_convergence_without_readme_writes_only_out_and_its_plots(tmp_path):
+    a, b = _two_runs(tmp_path)
+    res_dir = tmp_path / "res"
+    rc = profile_main(["convergence", str(a), str(b), f"--out={res_dir / 'conv.json'}"])
+    assert rc == 0
+    written = sorted(p.name for p in res_dir.iterdir())
+    expected = ["conv.json"] + (
+        ["convergence-stack-epoch.png", "convergence-stack-time.png"] if HAS_MPL else []
+    )
+    assert written == expected
+    assert not list(tmp_path.glob("*.md")) and not list(tmp_path.rglob("*.md"))
+
+
+def test_convergence_requires_out(tmp_path):
+    a, b = _two_runs(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        profile_main(["convergence", str(a), str(b)])
+    assert exc.value.code == 2
+
+
 def test_convergence_eval_glob_selects_the_sampler(tmp_path):
     d = _write_run(
         tmp_path / "lift_unet",
@@ -290,7 +331,7 @@ def test_convergence_bad_run_dir_gives_one_clear_error(tmp_path, caplog):
     with caplog.at_level(logging.ERROR, logger="hpga_fast.profiling"):
         rc = profile_main(
             ["convergence", str(a), str(bad), f"--out-dir={tmp_path / 'p'}",
-             f"--out={tmp_path / 'c.json'}", "--no-readme"]
+             f"--out={tmp_path / 'c.json'}"]
         )  # fmt: skip
     assert rc == 2
     errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
@@ -366,7 +407,7 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
     monkeypatch.setattr(prof, "bench_pgatr", fake)
     out = tmp_path / "k.json"
     rc = prof.main(["kernels", "--backends", "reference,compile,triton", "--ops", "PGATr",
-                    "--out", str(out), "--no-readme"])  # fmt: skip
+                    "--out", str(out)])  # fmt: skip
     assert rc == 0
     assert calls == ["triton", "reference", "compile"]
     rows = json.loads(out.read_text())["rows"]
@@ -377,3 +418,19 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
     assert rows[1]["speedup_fwd_bwd_graph_ms"] == pytest.approx(2.0)
     table = prof.markdown_table(json.loads(out.read_text()))
     assert "| PGATr(4 blocks, 16mv+32s) | triton | 16.000 | 2.000 | 2.50× | 6.00× | 5 |" in table
+    # no --readme: the run wrote its --out file and nothing else
+    assert [p.name for p in tmp_path.iterdir()] == ["k.json"]
+    # --readme FILE: the table goes into FILE's kernels-<card> block, text around it kept
+    readme = tmp_path / "R.md"
+    readme.write_text("# mine\n\nbefore\n")
+    rc = prof.main(["kernels", "--backends", "reference,triton", "--ops", "PGATr",
+                    "--out", str(out), f"--readme={readme}"])  # fmt: skip
+    assert rc == 0
+    text = readme.read_text()
+    assert text.startswith("# mine\n\nbefore\n") and "<!-- kernels-cpu:start -->" in text
+    assert "| PGATr(4 blocks, 16mv+32s) | triton | 16.000 |" in text
+    # --out is required, and the old --no-readme flag is gone
+    for argv in (["kernels", "--ops", "PGATr"], ["kernels", "--out", str(out), "--no-readme"]):
+        with pytest.raises(SystemExit) as exc:
+            prof.main(argv)
+        assert exc.value.code == 2

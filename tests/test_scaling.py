@@ -198,10 +198,18 @@ def test_more_processes_than_gpus_is_a_value_error(monkeypatch):
     assert scaling.check_devices((1, 2, 8), "cpu") == "cpu"  # CPU: no device limit
 
 
-def test_cli_bad_input_exits_2_with_the_value(caplog):
+def test_cli_bad_input_exits_2_with_the_value(tmp_path, caplog):
+    out = tmp_path / "ddp.json"
     with caplog.at_level(logging.ERROR, logger="hpga_fast.scaling"):
-        assert profile_main(["ddp", "--nprocs=0,2", "--no-readme"]) == 2
+        assert profile_main(["ddp", "--nprocs=0,2", f"--out={out}"]) == 2
     assert "'0,2'" in caplog.text
+    assert not out.exists()
+
+
+def test_cli_requires_out():
+    with pytest.raises(SystemExit) as exc:
+        profile_main(["ddp", "--nprocs=1,2"])
+    assert exc.value.code == 2
 
 
 def test_threads_split_the_cores_on_cpu_only():
