@@ -51,8 +51,8 @@ Threads on CPU
     (torchrun sets ``OMP_NUM_THREADS=1`` itself when unset) and N may not exceed the number of
     visible GPUs.
 
-Results: ``profiling/results/ddp-<card>-x<maxN>.json`` (atomic write) and a table in
-``profiling/README.md`` between ``<!-- ddp-<card>-x<maxN>:start/end -->`` markers.
+Results: the ``--out`` JSON (atomic write) and, only with ``--readme FILE``, a table in FILE
+between ``<!-- ddp-<card>-x<maxN>:start/end -->`` markers.
 """
 
 from __future__ import annotations

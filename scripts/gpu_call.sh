@@ -113,8 +113,8 @@ extra() {
         python3 -c "import xdist" 2>/dev/null && par="-n ${KSUITE_N:-4}"
         # the @pytest.mark.gpu cases (multi-GB float64 references) run one at a time afterwards:
         # two of them side by side ran the card out of memory. The log names every case that
-        # passed (-v): when the cap stops the run, it still says which ones did (session 14's
-        # cut-off log had only dots)
+        # passed (-v): when the cap stops the run, it still says which ones did (the cut-off
+        # log of 2026-12-17 had only dots)
         HPGA_AUTOTUNE=0 timeout "$l" python3 -m pytest ${KSUITE_ARGS:-tests/kernels} -v $par \
             -m "not gpu" -p no:cacheprovider -rf --tb=line 2>&1 | tee "$OUT/kernels-suite.log" \
             | grep -vE " PASSED|^\.+ *(\[|$)" | tail -20
@@ -166,7 +166,7 @@ extra() {
     host_profile)
         # where the eager PGATr row's host time goes (scripts/host_profile.py, cProfile). Shape
         # rule, not the autotuner, by default (HOST_AUTOTUNE=1 for it): the host path is the
-        # same, and re-tuning every kernel in a new process took more than session 12's 40 s cap
+        # same, and re-tuning every kernel in a new process took more than a 40 s cap (H200, 2026-12-15)
         HPGA_AUTOTUNE=${HOST_AUTOTUNE:-0} timeout "$l" python3 scripts/host_profile.py \
             --out "$OUT/host-profile.txt" 2>&1 | grep -v Warn | head -45 ;;
     graph_check)

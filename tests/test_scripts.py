@@ -188,7 +188,7 @@ def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
     """The equi-linear weight gradient compiled for sm_90 at every autotune config: no spills,
     and its row-major operands copied into shared memory as 16-byte vectors. A variant whose
     tiles never straddle the x|s boundary got 4-byte transposing copies instead (and a wgmma in
-    flight, and half the shared memory) and measured 1.7x slower on an H100 (session 11)."""
+    flight, and half the shared memory) and measured 1.7x slower on an H100 (2026-12-15)."""
     res = _ptxas_report("equi-linear", "--prec", "tf32")
     assert res.returncode == 0, res.stderr[-2000:]
     el = importlib.import_module("hpga_kernels.equi_linear")

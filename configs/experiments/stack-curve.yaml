@@ -1,6 +1,6 @@
 # The paper's Fig. 3 plot: success every 10 epochs up to 100 on Stack (state). Every 10th
 # epoch's export is evaluated with strided DDPM-20 (about 5x cheaper than DDPM-100 on CPU,
-# profiling/README.md "Convergence of the session-6 runs"); the final export also with DDPM-100.
+# profiling/README.md "Samplers: DDPM-100, DDPM-20, DDIM"); the final export also with DDPM-100.
 description: >-
   Fig. 3 plot: Stack success every 10 epochs to 100, U-Net / Transformer / hPGA-U / hPGA-T.
 tasks: [stack]

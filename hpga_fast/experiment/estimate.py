@@ -4,7 +4,8 @@ GPU: epochs × s/epoch. Where ``profiling/README.md`` ("Paper-size training runs
 HBM3, 2026-12-15: captured step ``train.cuda_graph=true``, TF32, paper presets, 200 demos) has
 the measured MET of a (task, network), that is used (mean over the run's epochs, first epoch's
 JIT and capture included). Otherwise: steps per epoch of the task × the network's captured step
-on Stack (same README, "Session 11 ... every network in one call", H100, call 1), with tasks
+on Stack (same README, "Training step and MET per network": H100, 2026-12-15, tree 6d1571e,
+``profiling/results/model-h100.json``), with tasks
 whose steps per epoch were never measured assumed at Stack's 80 (Mug's 300 demos: 120) and the
 ablation codecs assumed at their denoiser's step.
 
@@ -29,7 +30,7 @@ MEASURED_MET_S = {
 # Measured optimizer steps per epoch (batch 256): results/runs/h100-*-unet-graph/summary.json.
 STEPS_PER_EPOCH = {"lift": 34, "stack": 80}
 ASSUMED_STEPS_PER_EPOCH = {"can": 80, "square": 80, "mug": 120}
-# Captured training step on Stack, ms (H100, session 11 call 1).
+# Captured training step on Stack, ms (H100, 2026-12-15, profiling/results/model-h100.json).
 STEP_MS = {"unet": 7.51, "hpga_u": 13.46, "transformer": 15.53, "hpga_t": 21.80, "pgatr": 92.30}
 _DENOISER = {"mlp_u": "unet", "trans_u": "unet", "mlp_t": "transformer", "trans_t": "transformer"}
 # CPU core-seconds per rollout at DDPM-100: (policy, simulation), from the eval.json files.
