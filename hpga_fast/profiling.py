@@ -8,7 +8,7 @@
 
         python -m hpga_fast.profile model --task=stack \\
             --networks=unet,transformer,pgatr,hpga_u,hpga_t --backends=reference,compile,triton \\
-            [--epochs=1] [--graph] [--compile-step] [--data.path=...] [--out=...]
+            [--epochs=1] [--graph] [--compile-step] [--data.path=...] --out=JSON [--readme=FILE]
 
     Timing: CUDA events on GPU, ``perf_counter`` on CPU. Forward regions come from module
     forward pre/post hooks, backward regions from ``register_full_backward_pre_hook`` /
