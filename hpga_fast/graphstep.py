@@ -2,9 +2,9 @@
 
 hPGA-DP's P-GATr parts are launch-bound: hundreds of small kernels per step, each moving a few MB.
 Captured once and replayed, the step costs the GPU time of its kernels without the Python and
-launch overhead (on an H100, hPGA-U on Stack: 76 ms eager vs 27 ms captured, see
-``profiling/README.md``). Used by the trainer (``--train.cuda_graph=true``) and by
-``python -m hpga_fast.profile model --graph``.
+launch overhead (on an H200, hPGA-U on Stack: 35.4 ms eager, 2026-12-15, vs 9.65 ms captured,
+2026-12-17; ``profiling/README.md``, "Training step and MET per network"). Used by the trainer
+(``--train.cuda_graph=true``) and by ``python -m hpga_fast.profile model --graph``.
 
 What capture needs, and how the callers provide it:
 
