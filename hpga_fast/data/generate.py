@@ -1,7 +1,14 @@
-"""Generate demonstrations with the scripted experts into a robomimic-layout hdf5 file.
+"""Generate demonstrations into a robomimic-layout hdf5 file.
 
 ``python -m hpga_fast.data.generate --task=stack --episodes=200 --seed=0 --out=data/stack.hdf5
-[--workers=N]``
+[--workers=N] [--style=scripted|teleop] [--source=expert|mimicgen [--source-demos=FILE]
+[--source-count=10]]``
+
+Without ``--episodes``, ``--style`` and ``--source`` the paper's recipe applies
+(:func:`default_recipe`): Lift and Can 200 teleop-style demos; Stack and Square 200, Mug 300
+MimicGen-style demos re-targeted from 10 teleop-style source demos. ``--source=expert`` runs the
+``--style`` expert on every episode; ``--source=mimicgen`` re-targets source demos
+(:mod:`hpga_fast.data.mimicgen`) read from ``--source-demos`` or made on the fly.
 
 Attempt ``i`` uses episode seed ``seed + i``; only successful episodes are kept, and the file
 holds the successes of the lowest attempt indices, so the output is a function of (task,
@@ -18,28 +25,97 @@ import logging
 import math
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 log = logging.getLogger(__name__)
 
+STYLES = ("scripted", "teleop")
+SOURCES = ("expert", "mimicgen")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """How a task's demos are made: count, expert style, and source (the expert on every
+    episode, or MimicGen-style re-targeting of ``source_count`` source demos of that style)."""
+
+    episodes: int
+    style: str
+    source: str
+    source_count: int = 10
+
+
+# The paper's data: Lift and Can from robomimic's proficient-human sets, Stack, Square and Mug
+# generated with MimicGen (Mug 300 demos, the others 200).
+PAPER_SOURCES = {"lift": "expert", "can": "expert", "stack": "mimicgen", "square": "mimicgen",
+                 "mug": "mimicgen"}
+
+
+def default_recipe(task: str) -> Recipe:
+    """The default demos of ``task`` (count from ``TaskSpec.default_demos``); tasks outside the
+    paper get their scripted expert."""
+    from hpga_fast.envs.registry import get_task
+    from hpga_fast.envs.teleop import TELEOP_EXPERTS
+
+    spec = get_task(task)
+    if spec.name in PAPER_SOURCES:
+        return Recipe(spec.default_demos, "teleop", PAPER_SOURCES[spec.name])
+    style = "teleop" if spec.name in TELEOP_EXPERTS else "scripted"
+    return Recipe(spec.default_demos, style, "expert")
+
+
 _W: dict = {}
 
 
-def _init_worker(task: str, env_seed: int, max_steps: int | None, tail: int) -> None:
+def _init_worker(task: str, env_seed: int, max_steps: int | None, tail: int,
+                 expert_cls=None) -> None:
     from hpga_fast.envs.registry import make_env
 
-    _W.update(task=task, env=make_env(task, env_seed), max_steps=max_steps, tail=tail)
+    _W.update(task=task, env=make_env(task, env_seed), max_steps=max_steps, tail=tail,
+              expert_cls=expert_cls)
 
 
 def _attempt(seed: int):
     from hpga_fast.envs.experts import run_expert_episode
 
     ep = run_expert_episode(_W["env"], _W["task"], seed, max_steps=_W["max_steps"],
-                            tail=_W["tail"])
+                            tail=_W["tail"], expert_cls=_W.get("expert_cls"))
     if not ep.success:  # failures need not travel back through the pipe
         ep.actions = ep.states = ep.rewards = None
         ep.obs = {}
+        ep.final_obs = {}
     return ep
+
+
+def _episode_maker(task: str, style: str, source: str, source_demos, source_count: int,
+                   seed: int):
+    """The ``expert_cls`` of every attempt, and what the file records about it."""
+    import functools
+
+    from hpga_fast.envs.teleop import expert_class
+
+    if source == "expert":
+        return expert_class(task, style), {}
+    from hpga_fast.data import mimicgen
+
+    if source_demos is not None:
+        sources = mimicgen.load_sources(source_demos, task)
+        info = {"source_demos": str(source_demos)}
+    else:
+        sources = mimicgen.make_sources(task, source_count, seed, style=style)
+        info = {"source_demos": f"{len(sources)} {style} episodes, seeds from "
+                                f"{mimicgen.SOURCE_SEED_OFFSET + seed}"}
+    info["source_count"] = len(sources)
+    return functools.partial(mimicgen.MimicGenExpert, sources=sources), info
+
+
+def _controller_type(env_args: dict) -> str:
+    try:
+        arm = env_args["env_kwargs"]["controller_configs"]["body_parts"]
+        arm = arm["right"] if "right" in arm else arm["arms"]["right"]
+        return str(arm["type"])
+    except (KeyError, TypeError):
+        return "unknown"
 
 
 def env_args_for(task: str, seed: int) -> dict:
@@ -60,7 +136,9 @@ def env_args_for(task: str, seed: int) -> dict:
 
 def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | os.PathLike = "",
              workers: int | None = None, max_attempts: int | None = None,
-             max_steps: int | None = None, tail: int = 0, progress: bool = True) -> dict:
+             max_steps: int | None = None, tail: int = 0, progress: bool = True,
+             style: str | None = None, source: str | None = None, source_demos=None,
+             source_count: int | None = None) -> dict:
     """Generate ``episodes`` successful demos of ``task`` and write them to ``out``.
 
     Parameters
@@ -74,6 +152,8 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     max_steps : episode limit (default TaskSpec.max_steps).
     tail : steps kept after the first success.
     progress : show a tqdm bar.
+    style, source, source_count : see :class:`Recipe` (None: :func:`default_recipe`).
+    source_demos : hdf5 file of source demos for ``source="mimicgen"`` (None: made on the fly).
 
     Returns
     -------
@@ -88,7 +168,17 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     from hpga_fast.envs.registry import get_task
 
     spec = get_task(task)
-    episodes = spec.default_demos if episodes is None else int(episodes)
+    recipe = default_recipe(spec.name)
+    style = recipe.style if style is None else style
+    source = recipe.source if source is None else source
+    source_count = recipe.source_count if source_count is None else int(source_count)
+    if style not in STYLES:
+        raise ValueError(f"style must be one of {list(STYLES)}, got {style!r}")
+    if source not in SOURCES:
+        raise ValueError(f"source must be one of {list(SOURCES)}, got {source!r}")
+    if source_demos is not None and source != "mimicgen":
+        raise ValueError(f"source_demos={str(source_demos)!r} needs source='mimicgen'")
+    episodes = recipe.episodes if episodes is None else int(episodes)
     if episodes <= 0:
         raise ValueError(f"episodes must be positive, got {episodes}")
     if not out:
@@ -98,15 +188,18 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
         raise ValueError(f"workers must be positive, got {workers}")
     max_attempts = max(2 * episodes, episodes + 20) if max_attempts is None else int(max_attempts)
     t0 = time.perf_counter()
+    expert_cls, made_from = _episode_maker(spec.name, style, source, source_demos, source_count,
+                                           seed)
     results: dict[int, object] = {}
     bar = tqdm(total=episodes, desc=f"demos {spec.name}", disable=not progress)
     pool = None
     try:
         if workers > 1:
             pool = mp.get_context("spawn").Pool(
-                workers, initializer=_init_worker, initargs=(spec.name, seed, max_steps, tail))
+                workers, initializer=_init_worker,
+                initargs=(spec.name, seed, max_steps, tail, expert_cls))
         else:
-            _init_worker(spec.name, seed, max_steps, tail)
+            _init_worker(spec.name, seed, max_steps, tail, expert_cls)
         next_i = 0
         while True:
             n_ok = sum(1 for r in results.values() if r.success)
@@ -142,7 +235,10 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     last = kept[-1].seed - seed + 1
     attempts = last
     n_succ = sum(1 for r in ordered[:last] if r.success)
-    write_demos(out, spec.name, kept, env_args_for(spec.name, seed), split_seed=seed)
+    env_args = env_args_for(spec.name, seed)
+    attrs = {"action_convention": "absolute", "controller_type": _controller_type(env_args),
+             "demo_style": style, "demo_source": source, **made_from}
+    write_demos(out, spec.name, kept, env_args, split_seed=seed, attrs=attrs)
     wall = time.perf_counter() - t0
     steps = sum(r.length for r in ordered)
     res = {
@@ -153,6 +249,8 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
         "steps": int(sum(len(r.actions) for r in kept)),
         "wall_s": wall,
         "steps_per_s": steps / max(wall, 1e-9),
+        "style": style,
+        "source": source,
     }
     log.info("%s: %d demos from %d attempts (expert success %.3f), %d steps, %.1f s, "
              "%.0f env steps/s -> %s", spec.name, res["episodes"], attempts,
@@ -194,10 +292,28 @@ def main(argv=None) -> int:
     p.add_argument("--max-attempts", type=int, default=None)
     p.add_argument("--tail", type=int, default=0, help="steps kept after first success")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--style", choices=STYLES, default=None,
+                   help="expert style (default: the task's recipe, see default_recipe)")
+    p.add_argument("--source", choices=SOURCES, default=None,
+                   help="expert on every episode, or MimicGen-style re-targeting")
+    p.add_argument("--source-demos", default=None,
+                   help="hdf5 of source demos for --source=mimicgen (default: made on the fly)")
+    p.add_argument("--source-count", type=int, default=None,
+                   help="source demos made on the fly for --source=mimicgen (default 10)")
     args = p.parse_args(argv)
+    if args.source_demos is not None and args.source == "expert":
+        p.error(f"--source-demos={args.source_demos} needs --source=mimicgen")
+    if args.source_demos is not None:
+        args.source = "mimicgen"
+    if args.source_demos is not None and not Path(args.source_demos).is_file():
+        p.error(f"--source-demos={args.source_demos}: no such file")
+    if args.source_count is not None and args.source_count <= 0:
+        p.error(f"--source-count must be positive, got {args.source_count}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     res = generate(args.task, args.episodes, args.seed, Path(args.out), args.workers,
-                   args.max_attempts, tail=args.tail, progress=not args.no_progress)
+                   args.max_attempts, tail=args.tail, progress=not args.no_progress,
+                   style=args.style, source=args.source, source_demos=args.source_demos,
+                   source_count=args.source_count)
     log.info("result: %s", {k: (round(v, 3) if isinstance(v, float) else v)
                             for k, v in res.items()})
     return 0

@@ -3,7 +3,8 @@
 Layout (robomimic's, plus per-object pose keys of our own)::
 
     data                     attrs: env_args (JSON: env_name, type, env_kwargs [, task]),
-                                    total (sum of num_samples)
+                                    total (sum of num_samples), action_convention,
+                                    controller_type, demo_style, demo_source
     data/demo_<i>            attrs: num_samples (T) [, seed]
         actions      (T, 7)  absolute OSC_POSE targets (pos 3, axis-angle 3, gripper 1)
         rewards      (T,)
@@ -16,6 +17,7 @@ Layout (robomimic's, plus per-object pose keys of our own)::
         obs/obj_<name>_quat      (T, 4)  xyzw
         obs/object               (T, D)  robomimic's flat object vector
         obs/<scalar key>         (T, k)  per TaskSpec.extra_scalars
+        next_obs/<key>           every obs key, one step later (robomimic's next_obs)
         (obs/robot0_joint_pos, ..._vel, ..._eef_quat_site, ..._gripper_qvel: stored, unused)
     mask/train, mask/valid   byte strings of demo names
 
@@ -28,7 +30,10 @@ first, as in robomimic's released datasets -- not available for mug). ``rewards`
 ``states`` are read when present; ``num_samples`` and every per-step array must agree in length.
 ``data.attrs["env_args"]`` names the task (our ``task`` field, or ``env_name`` matched against
 the registry) unless ``task=`` is given. ``mask/*`` is optional: without it every demo counts as
-``train``. ``next_obs`` (robomimic) is neither written nor needed.
+``train``. ``next_obs/<key>`` (robomimic's, same keys as ``obs``) is written, not needed.
+``data.attrs`` also record ``action_convention`` ("absolute": actions are OSC_POSE targets;
+"delta": robosuite delta commands) and ``controller_type``, and how the demos were made
+(``demo_style``, ``demo_source``).
 
 Every problem with a file raises one ``ValueError`` naming the file, the demo and the key.
 """
@@ -338,8 +343,20 @@ def split_names(names: Sequence[str], seed: int, valid_frac: float = 0.1) -> dic
     return {"train": train, "valid": valid}
 
 
+def next_obs_of(obs: Mapping[str, np.ndarray], final: Mapping[str, np.ndarray] | None
+                ) -> dict[str, np.ndarray]:
+    """robomimic's ``next_obs``: ``obs[k][t + 1]``, and for the last step the observation after
+    the last action (``final[k]``; the last observation repeated where ``final`` lacks k)."""
+    out = {}
+    for k, v in obs.items():
+        v = np.asarray(v)
+        last = np.asarray(final[k]).reshape(v.shape[1:]) if final and k in final else v[-1]
+        out[k] = np.concatenate([v[1:], last[None]], axis=0)
+    return out
+
+
 def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_seed: int = 0,
-                valid_frac: float = 0.1) -> None:
+                valid_frac: float = 0.1, attrs: Mapping | None = None) -> None:
     """Write episodes in the robomimic layout, atomically (temp file + ``os.replace``).
 
     Parameters
@@ -351,6 +368,11 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
     env_args : robomimic env metadata (env_name, type, env_kwargs, ...), stored as JSON.
     split_seed : seed of the train/valid split.
     valid_frac : share of demos in ``mask/valid``.
+    attrs : extra attributes of the ``data`` group (e.g. ``action_convention``,
+        ``controller_type``, ``demo_style``); values must be str, int or float.
+
+    Each demo also gets ``next_obs/<key>`` (robomimic's layout) from the episode's ``obs`` and,
+    for the last step, its ``final_obs`` where the episode has one.
     """
     import h5py
 
@@ -381,10 +403,15 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
                 og = g.create_group("obs")
                 for k, v in ep.obs.items():
                     og.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
+                ng = g.create_group("next_obs")
+                for k, v in next_obs_of(ep.obs, getattr(ep, "final_obs", None)).items():
+                    ng.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
                 names.append(name)
                 total += T
             data.attrs["total"] = total
             data.attrs["env_args"] = json.dumps(dict(env_args))
+            for k, v in dict(attrs or {}).items():
+                data.attrs[k] = v
             split = split_names(names, split_seed, valid_frac)
             mask = f.create_group("mask")
             for k, v in split.items():

@@ -429,10 +429,12 @@ class Episode:
     states: np.ndarray  # (T, n_state) robosuite flattened sim states
     obs: dict[str, np.ndarray] = field(default_factory=dict)  # raw key -> (T, ...)
     steps_per_s: float = 0.0
+    # The same keys after the last action (robomimic's next_obs of the last step), (...).
+    final_obs: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def run_expert_episode(env, task: str, seed: int, max_steps: int | None = None,
-                       record: bool = True, tail: int = 0) -> Episode:
+                       record: bool = True, tail: int = 0, expert_cls=None) -> Episode:
     """Reset ``env`` to episode ``seed`` and run the task's expert until success or the limit.
 
     Parameters
@@ -442,12 +444,15 @@ def run_expert_episode(env, task: str, seed: int, max_steps: int | None = None,
     max_steps : step limit (default: TaskSpec.max_steps).
     record : keep observations, states and actions (False: only outcome and length).
     tail : extra steps recorded after the first success (0: stop at success).
+    expert_cls : ``expert_cls(env, rng)`` with ``reset``/``act`` (default: the task's scripted
+        expert; see :func:`hpga_fast.envs.teleop.expert_class`).
     """
     spec = get_task(task)
     max_steps = spec.max_steps if max_steps is None else int(max_steps)
     raw = reset_env(env, seed)
     # A separate stream for the expert so that its draws do not shift the env's placements.
-    expert = get_expert(spec.name)(env, np.random.default_rng([int(seed), 7]))
+    cls = get_expert(spec.name) if expert_cls is None else expert_cls
+    expert = cls(env, np.random.default_rng([int(seed), 7]))
     expert.reset(raw)
     keys = [k for k in ROBOT_KEYS if k in raw]
     keys += [f"{o}_{s}" for o in spec.objects for s in ("pos", "quat")]
@@ -494,6 +499,9 @@ def run_expert_episode(env, task: str, seed: int, max_steps: int | None = None,
                  states=np.asarray(states), steps_per_s=steps / max(dt, 1e-9))
     if record:
         ep.obs = {k: np.stack(v) for k, v in obs.items()}
+        ep.final_obs = {k: np.array(raw[k], dtype=np.float64).reshape(-1) for k in keys}
+        if has_object:
+            ep.final_obs["object"] = object_vec(raw)
     return ep
 
 
