@@ -130,9 +130,10 @@ def synthetic_tensors(
 
 def _generate_demos(cfg: Config, path: Path) -> None:
     """Run the demo generator (``python -m hpga_fast.data.generate``) as a child process."""
-    from hpga_fast.envs import TASKS
+    from hpga_fast.data.generate import default_recipe
 
-    episodes = cfg.data.episodes or TASKS[cfg.task].default_demos
+    # the generator's own default (count, style, source); only the count is passed on
+    episodes = cfg.data.episodes or default_recipe(cfg.task).episodes
     path.parent.mkdir(parents=True, exist_ok=True)
     cmd = [
         sys.executable,

@@ -83,8 +83,8 @@ class OperatorStyle:
     def sample(cls, rng: np.random.Generator) -> OperatorStyle:
         u = rng.uniform
         return cls(
-            speed=u(0.16, 0.32), turn_speed=u(0.9, 1.6), gain=u(2.5, 4.0), alpha=u(0.4, 0.65),
-            delay=int(rng.integers(1, 4)), tremor=u(0.002, 0.008), pause_prob=u(0.1, 0.3),
+            speed=u(0.25, 0.45), turn_speed=u(1.2, 2.0), gain=u(3.5, 5.5), alpha=u(0.3, 0.5),
+            delay=int(rng.integers(1, 3)), tremor=u(0.002, 0.008), pause_prob=u(0.05, 0.2),
             overshoot_prob=u(0.2, 0.5), fail_prob=0.15, grip_lag=int(rng.integers(2, 7)),
             approach=str(rng.choice(APPROACHES)), order=str(rng.choice(ORDERS)),
         )
@@ -125,7 +125,7 @@ class Operator:
         e_p = np.asarray(goal_pos) - old_p
         e_r = G.quat_to_axisangle(G.quat_multiply(goal_quat, G.quat_conjugate(old_q)))
         u_p = s.gain * e_p
-        u_r = 2.0 * s.gain * e_r
+        u_r = s.gain * e_r
         # Translate / rotate ordering: the other motion waits until this one is nearly done.
         if s.order == "rotate_first" and np.linalg.norm(e_r) > np.deg2rad(8.0):
             u_p *= 0.15
@@ -201,7 +201,7 @@ class TeleopMixin:
         if not precise and np.linalg.norm(d) > 0.05 and rng.random() < self.style.overshoot_prob:
             over = goal_pos + d / np.linalg.norm(d) * rng.uniform(0.01, 0.03)
             yield from self._drive(over, goal_quat, vmax, 0.01, False)
-        yield from self._drive(goal_pos, goal_quat, vmax, 0.003 if precise else 0.008, precise)
+        yield from self._drive(goal_pos, goal_quat, vmax, 0.004 if precise else 0.015, precise)
 
     def hold(self, n: int, grip=None):
         if grip is not None and grip != self.grip:
