@@ -209,7 +209,8 @@ def demo_files(tmp_path_factory):
     out = {}
     for task in ("lift", "can", "stack", "square"):
         out[task] = root / f"{task}.hdf5"
-        generate(task, episodes=3, seed=0, out=out[task], workers=1, progress=False)
+        generate(task, episodes=3, seed=0, out=out[task], workers=1, progress=False,
+                 style="scripted", source="expert")
     return out
 
 

@@ -10,10 +10,12 @@ Per file (robomimic-layout hdf5, see :mod:`hpga_fast.data.hdf5`), over its demos
   first to its last position (mean over demos);
 * ``jerk``: mean norm of the end-effector jerk (third difference of positions at 20 Hz, m/s^3);
 * ``strategies``: distinct (grasp-yaw bin, approach side) pairs held by at least 5 % of the
-  demos. The grasp yaw is the commanded wrist yaw at the first gripper close, relative to the
-  first object's yaw, modulo that object's symmetry (and the gripper's 180 deg), in 4 bins; the
-  approach side is the direction the hand came from over the 1.5 s before the close (``top``
-  when it moved less than 3 cm sideways).
+  demos. The grasp yaw is the commanded wrist yaw at the first gripper close relative to the
+  episode's first commanded yaw, modulo the gripper's 180 deg symmetry, in 4 bins of 45 deg
+  centred on 0 (which face pair of a symmetric object was taken shows here: the yaw relative
+  to the object is fixed by the faces); the approach side is where the hand was, seen from
+  the grasp point, when it was last 5 cm away sideways within the 3 s before the close
+  (``top`` when it came straight down).
 
 Prints a markdown table; ``--out`` writes the numbers (and the strategy histograms) as JSON,
 ``--plot DIR`` one PNG per file with overlaid end-effector paths and speed profiles. Nothing
@@ -38,10 +40,9 @@ log = logging.getLogger(__name__)
 
 FREQ = 20.0
 STILL_SPEED = 0.01  # m/s
-# Grasp-yaw period (rad) per first task object: its symmetry about z, at most the gripper's pi.
-YAW_PERIOD = {"cube": np.pi / 2, "cubeA": np.pi / 2, "Can": 0.0}
 YAW_BINS = 4
-APPROACH_WINDOW = 30  # steps before the close
+APPROACH_WINDOW = 60  # steps before the close
+APPROACH_DIST = 0.05  # m sideways from the grasp point
 COLUMNS = ("demos", "length_mean", "length_std", "still_frac", "path_ratio", "jerk",
            "strategies")
 
@@ -51,26 +52,25 @@ def _first_close(grip: np.ndarray) -> int | None:
     return int(closed[0]) if len(closed) else None
 
 
-def demo_strategy(demo, obj_name: str | None) -> tuple[str, str] | None:
+def demo_strategy(demo) -> tuple[str, str] | None:
     """(grasp-yaw bin, approach side) of one demo (None without a gripper close)."""
     t = _first_close(demo.actions[:, 6])
     if t is None:
         return None
-    _, q, _ = G.action_to_pose(demo.actions[t])
-    period = min(YAW_PERIOD.get(obj_name, np.pi), np.pi) if obj_name else np.pi
-    if period > 0 and demo.obs["obj_quat"].shape[1] > 0:
-        rel = float(G.quat_yaw(q[0]) - G.quat_yaw(demo.obs["obj_quat"][t, 0]))
-        yaw_bin = f"yaw{int(np.floor((rel % period) / period * YAW_BINS)) % YAW_BINS}"
-    else:
-        yaw_bin = "yaw-any"
+    _, q, _ = G.action_to_pose(demo.actions[[0, t]])
+    rel = float(G.quat_yaw(q[1]) - G.quat_yaw(q[0]))
+    width = np.pi / YAW_BINS
+    yaw_bin = int(np.floor(((rel + 0.5 * width) % np.pi) / width)) % YAW_BINS
     p = demo.obs["eef_pos"]
-    d = p[t, :2] - p[max(0, t - APPROACH_WINDOW), :2]
-    if np.linalg.norm(d) < 0.03:
+    back = p[max(0, t - APPROACH_WINDOW):t + 1, :2][::-1] - p[t, :2]
+    far = np.nonzero(np.linalg.norm(back, axis=1) > APPROACH_DIST)[0]
+    if len(far) == 0:
         side = "top"
-    else:  # the side the hand came from, in the world frame (the robot stands at -x)
-        ang = np.degrees(np.arctan2(-d[1], -d[0]))
+    else:  # where the hand came from, in the world frame (the robot stands at -x)
+        d = back[far[0]]
+        ang = np.degrees(np.arctan2(d[1], d[0]))
         side = ("from+x", "from+y", "from-x", "from-y")[int(((ang + 45) % 360) // 90)]
-    return yaw_bin, side
+    return f"yaw{int(round((yaw_bin * width) * 180 / np.pi))}", side
 
 
 def demo_motion(eef_pos: np.ndarray) -> dict[str, float]:
@@ -99,8 +99,7 @@ def file_stats(path) -> dict:
     spec = get_task(demos[0].task)
     lengths = np.array([len(d) for d in demos], dtype=np.float64)
     motion = [demo_motion(d.obs["eef_pos"]) for d in demos]
-    obj = spec.objects[0] if spec.objects else None
-    strat = Counter(s for d in demos if (s := demo_strategy(d, obj)) is not None)
+    strat = Counter(s for d in demos if (s := demo_strategy(d)) is not None)
     need = max(1, int(np.ceil(0.05 * len(demos))))
     with h5py.File(path, "r") as f:
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f["data"].attrs.items()
@@ -142,7 +141,7 @@ def plot_file(path, out_dir: Path, max_demos: int = 20) -> Path:
     from hpga_fast.data.hdf5 import read_demos
 
     demos = read_demos(path)[:max_demos]
-    fig, ax = plt.subplots(1, 3, figsize=(12, 3.6))
+    fig, ax = plt.subplots(1, 3, figsize=(10, 3))
     for d in demos:
         p = d.obs["eef_pos"]
         ax[0].plot(p[:, 0], p[:, 1], lw=0.8, alpha=0.7)
@@ -157,7 +156,7 @@ def plot_file(path, out_dir: Path, max_demos: int = 20) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     dest = out_dir / f"{Path(path).stem}.png"
     tmp = dest.with_name(f".{dest.name}.tmp-{os.getpid()}.png")
-    fig.savefig(tmp, dpi=70)
+    fig.savefig(tmp, dpi=50)
     plt.close(fig)
     os.replace(tmp, dest)
     return dest

@@ -83,8 +83,8 @@ class OperatorStyle:
     def sample(cls, rng: np.random.Generator) -> OperatorStyle:
         u = rng.uniform
         return cls(
-            speed=u(0.25, 0.45), turn_speed=u(1.2, 2.0), gain=u(3.5, 5.5), alpha=u(0.3, 0.5),
-            delay=int(rng.integers(1, 3)), tremor=u(0.002, 0.008), pause_prob=u(0.05, 0.2),
+            speed=u(0.25, 0.45), turn_speed=u(1.2, 2.0), gain=u(4.5, 6.0), alpha=u(0.2, 0.4),
+            delay=int(rng.integers(1, 3)), tremor=u(0.002, 0.008), pause_prob=u(0.05, 0.15),
             overshoot_prob=u(0.2, 0.5), fail_prob=0.15, grip_lag=int(rng.integers(2, 7)),
             approach=str(rng.choice(APPROACHES)), order=str(rng.choice(ORDERS)),
         )
