@@ -186,8 +186,12 @@ def test_robomimic_sequence_dataset_loads(lift_file):
     path, eps = lift_file
     keys = ["robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "obj_cube_pos"]
     ObsUtils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": keys}})
-    ds = SequenceDataset(str(path), obs_keys=keys, dataset_keys=("actions", "rewards", "dones"),
-                         seq_length=4)
+    dkeys = ("actions", "rewards", "dones")
+    plain = SequenceDataset(str(path), obs_keys=keys, dataset_keys=dkeys)  # every default
+    assert len(plain) == sum(len(e.actions) for e in eps)
+    np.testing.assert_allclose(plain[1]["next_obs"]["robot0_eef_pos"][0],
+                               eps[0].obs["robot0_eef_pos"][2])
+    ds = SequenceDataset(str(path), obs_keys=keys, dataset_keys=dkeys, seq_length=4)
     assert len(ds) == sum(len(e.actions) for e in eps)
     item = ds[0]
     assert item["actions"].shape == (4, 7)

@@ -1,2 +1,3 @@
 """Demonstration data: robomimic-layout hdf5 files (``hdf5``), the sequence dataset
-(``dataset``) and demo generation with the scripted experts (``generate``)."""
+(``dataset``), demo generation (``generate``: scripted or teleoperator-style experts, or
+MimicGen-style re-targeting from ``mimicgen``) and file statistics (``stats``)."""

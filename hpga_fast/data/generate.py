@@ -148,7 +148,8 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     seed : first episode seed; also the env construction seed and the split seed.
     out : destination hdf5 path.
     workers : processes (default min(2, cpu count)); 1 runs in this process.
-    max_attempts : cap on attempts (default max(2 * episodes, episodes + 20)).
+    max_attempts : cap on attempts (default max(2 * episodes, episodes + 20), with 3 * episodes
+        for MimicGen-style sources).
     max_steps : episode limit (default TaskSpec.max_steps).
     tail : steps kept after the first success.
     progress : show a tqdm bar.
@@ -186,7 +187,10 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     workers = min(2, os.cpu_count() or 1) if workers is None else int(workers)
     if workers <= 0:
         raise ValueError(f"workers must be positive, got {workers}")
-    max_attempts = max(2 * episodes, episodes + 20) if max_attempts is None else int(max_attempts)
+    # MimicGen-style re-targeting fails more often than an expert (Square: ~0.6 here)
+    factor = 3 if source == "mimicgen" else 2
+    max_attempts = (max(factor * episodes, episodes + 20) if max_attempts is None
+                    else int(max_attempts))
     t0 = time.perf_counter()
     expert_cls, made_from = _episode_maker(spec.name, style, source, source_demos, source_count,
                                            seed)
