@@ -55,11 +55,12 @@ def default_recipe(task: str) -> Recipe:
     """The default demos of ``task`` (count from ``TaskSpec.default_demos``); tasks outside the
     paper get their scripted expert."""
     from hpga_fast.envs.registry import get_task
-    from hpga_fast.envs.teleop import TELEOP_EXPERTS
 
     spec = get_task(task)
     if spec.name in PAPER_SOURCES:
         return Recipe(spec.default_demos, "teleop", PAPER_SOURCES[spec.name])
+    from hpga_fast.envs.teleop import TELEOP_EXPERTS  # needs scipy; the paper's tasks do not
+
     style = "teleop" if spec.name in TELEOP_EXPERTS else "scripted"
     return Recipe(spec.default_demos, style, "expert")
 

@@ -3,7 +3,8 @@ extraction, scripted experts, the pose-noise wrapper and the rollout runner.
 
 robosuite is imported only when an environment is built, so ``import hpga_fast.envs`` works
 without it. Submodules: ``registry`` (tasks), ``geometry`` (quaternions, action <-> pose),
-``experts``, ``rollout``, ``noise``; ``mug`` registers the Mug task.
+``experts`` (scripted), ``teleop`` (teleoperator-style), ``rollout``, ``noise``; ``mug``
+registers the Mug task.
 """
 
 from hpga_fast.envs.registry import (
