@@ -178,14 +178,15 @@ def _generate_demos(cfg: Config, path: Path) -> None:
     at ``path``; Ctrl-C or SIGTERM to this process terminates the generator, which terminates
     its workers.
     """
-    from hpga_fast.envs import TASKS
+    from hpga_fast.data.generate import default_recipe
 
     if not robosuite_available():
         raise UserError(
             f"dataset {str(path)!r} not found, and generating it needs robosuite (pip install "
             "-e '.[sim]'); or train on --data.synthetic=true"
         )
-    episodes = cfg.data.episodes or TASKS[cfg.task].default_demos
+    # the generator's own default (count, style, source); only the count is passed on
+    episodes = cfg.data.episodes or default_recipe(cfg.task).episodes
     cmd = [
         sys.executable,
         "-m",
