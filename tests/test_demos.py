@@ -7,6 +7,7 @@ from __future__ import annotations
 import functools
 import importlib.util
 import json
+import logging
 from types import SimpleNamespace
 
 import h5py
@@ -179,7 +180,8 @@ def test_robomimic_documented_layout(lift_file):
 
 
 def test_robomimic_sequence_dataset_loads(lift_file):
-    pytest.importorskip("robomimic", reason="robomimic not installed")
+    # robomimic 0.3.0 is installed without its dependencies (the README's test command): its
+    # dataset module needs only h5py, numpy and torch
     import robomimic.utils.obs_utils as ObsUtils
     from robomimic.utils.dataset import SequenceDataset
 
@@ -247,19 +249,22 @@ def test_default_recipe_follows_the_paper():
         assert (r.episodes, r.style, r.source) == (300, "teleop", "mimicgen")
 
 
-def test_generate_cli_rejects_bad_source_flags(tmp_path, capsys):
+def test_generate_cli_rejects_bad_source_flags(tmp_path, caplog):
     from hpga_fast.data.generate import main
 
     for argv, msg in (
         (["--source=expert", f"--source-demos={tmp_path / 'x.hdf5'}"], "needs --source=mimicgen"),
         ([f"--source-demos={tmp_path / 'x.hdf5'}"], "x.hdf5: no such file"),
-        (["--source-count=0"], "--source-count must be positive, got 0"),
-        (["--style=human"], "invalid choice: 'human'"),
+        (["--source-count=0"], "invalid value 0 for --source-count: expected >= 1"),
     ):
-        with pytest.raises(SystemExit) as e:
-            main(["--task=lift", f"--out={tmp_path / 'o.hdf5'}", *argv])
-        assert e.value.code == 2
-        assert msg in capsys.readouterr().err
+        caplog.clear()
+        assert main(["--task=lift", f"--out={tmp_path / 'o.hdf5'}", *argv]) == 2
+        errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+        assert len(errs) == 1 and msg in errs[0] and "\n" not in errs[0]
+    caplog.clear()  # argparse's own choice check, as one logged line too
+    assert main(["--task=lift", f"--out={tmp_path / 'o.hdf5'}", "--style=human"]) == 2
+    errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errs) == 1 and "invalid choice: 'human'" in errs[0]
     assert not (tmp_path / "o.hdf5").exists()
 
 
