@@ -2,10 +2,11 @@
 
 ``python -m hpga_fast.eval --checkpoint=DIR --rollouts=50 --out=FILE.json``
 
-``DIR`` is an export folder (``config.yaml``, ``policy.json``, safetensors shards) or a run folder
-holding ``export/``. Other flags: ``--workers=N`` (rollout processes), ``--seed0=S`` (first
-rollout seed offset; rollout seeds are disjoint from demo seeds), ``--max_steps=T`` (default: the
-task's), ``--sampler=ddim|ddpm``, ``--steps=K`` (inference steps),
+``DIR`` is an export folder (``config.json`` + ``model.safetensors``, or the older
+``config.yaml`` + ``policy.json`` + shards) or a run folder holding ``export/``. Other flags:
+``--workers=N`` (rollout processes), ``--seed0=S`` (first rollout seed offset; rollout seeds
+are disjoint from demo seeds), ``--max_steps=T`` (default: the task's), ``--sampler=ddim|ddpm``,
+``--steps=K`` (inference steps),
 ``--spacing=leading|trailing`` (timesteps of a short chain), ``--batch=K`` (episodes a worker
 runs side by side with one batched policy call; default ``eval.batch``), ``--task=NAME``
 (override), ``--device=cpu|cuda`` (where each worker runs the policy; default cpu).
@@ -41,16 +42,19 @@ _OBS_KEYS = ("eef_pos", "eef_quat", "gripper", "obj_pos", "obj_quat", "scalars")
 
 
 def resolve_export_dir(path: str | Path) -> Path:
+    """``path`` itself when it is an export folder (either layout), else its ``export/``."""
+    from hpga_fast.policy.export import is_export_dir
+
     p = Path(path)
-    if (p / "policy.json").exists():
+    if is_export_dir(p):
         return p
-    if (p / "export" / "policy.json").exists():
+    if is_export_dir(p / "export"):
         return p / "export"
     ckpt = p if p.suffix == ".pt" else p / "checkpoint.pt"
     hint = ""
     if ckpt.is_file():
         hint = f"; export its checkpoint with: python -m hpga_fast.export --checkpoint={ckpt}"
-    raise FileNotFoundError(f"no exported policy (policy.json) in {str(p)!r} or its export/{hint}")
+    raise FileNotFoundError(f"no exported policy (config.json) in {str(p)!r} or its export/{hint}")
 
 
 class RolloutPolicy:
@@ -72,7 +76,7 @@ class RolloutPolicy:
         seed: int = 0,
         spacing: str | None = None,
     ) -> None:
-        from hpga_fast.policy.export import load_policy
+        from hpga_fast.policy.policy import load_policy
 
         if threads:
             # rollout workers share the machine's cores: one thread each avoids oversubscription
@@ -165,16 +169,15 @@ def run_rollouts(
     the simulators. Under ``data.condition=6d`` the rollouts see estimated object poses
     (:class:`hpga_fast.envs.noise.PoseNoise`, seeded per episode), as the policy did in training.
     """
-    import yaml
-
-    from hpga_fast.config import from_dict
     from hpga_fast.envs.noise import PoseNoiseConfig
     from hpga_fast.envs.rollout import evaluate
+    from hpga_fast.policy.export import read_config, read_meta
     from hpga_fast.policy.schedule import check_spacing
 
     export_dir = resolve_export_dir(export_dir)
+    meta = read_meta(export_dir)
     if cfg is None:
-        cfg = from_dict(yaml.safe_load((export_dir / "config.yaml").read_text()))
+        cfg = read_config(export_dir, meta)
     ev = cfg.eval
     n = rollouts or ev.rollouts
     if spacing is not None:
@@ -198,7 +201,6 @@ def run_rollouts(
     )
     res = dict(res)
     res.setdefault("wall_s", time.perf_counter() - t0)
-    meta = json.loads((export_dir / "policy.json").read_text())
     res["policy"] = {
         "export_dir": str(export_dir),
         "network": cfg.network,
@@ -277,7 +279,7 @@ def _check_args(args: dict[str, Any]):
     import importlib.util
 
     from hpga_fast.config import TASKS
-    from hpga_fast.policy.export import load_policy
+    from hpga_fast.policy.policy import load_policy
     from hpga_fast.policy.schedule import SPACINGS
     from hpga_fast.policy.tokens import TokenLayout
 

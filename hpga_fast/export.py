@@ -2,10 +2,11 @@
 
 For a run killed before its final export: ``PATH`` is a run folder or its ``checkpoint.pt``;
 ``DIR`` (default ``<run>/export``) gets the folder the trainer would have written at the
-checkpoint's epoch (:func:`hpga_fast.train.export_checkpoint`, sharded safetensors through
-:mod:`hpga_fast.policy.export`), ready for ``python -m hpga_fast.eval --checkpoint=DIR``. An
-existing export there is replaced only with ``--overwrite``. Mistakes (flags, a missing or
-truncated checkpoint, an unwritable ``--out``) are one line and exit code 2.
+checkpoint's epoch (:func:`hpga_fast.train.export_checkpoint`: ``config.json`` and
+``model.safetensors``, see :mod:`hpga_fast.policy.export`), ready for
+``python -m hpga_fast.eval --checkpoint=DIR``. An existing export there is replaced only with
+``--overwrite``. Mistakes (flags, a missing or truncated checkpoint, an unwritable ``--out``)
+are one line and exit code 2.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def _main(argv: list[str]) -> int:
     check_writable_dir(out, "--out")
     if out.is_dir() and any(out.iterdir()) and not args.get("overwrite"):
         raise UserError(f"--out {str(out)!r} is not empty; pass --overwrite to replace its export")
-    d = export_checkpoint(ckpt, out)
+    d = export_checkpoint(ckpt, out, overwrite=bool(args.get("overwrite")))
     log.info("exported %s to %s", ckpt, d)
     return 0
 

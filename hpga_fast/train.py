@@ -20,7 +20,8 @@ loss or gradient norm stops training (exit 1) and keeps the last good checkpoint
 Outputs in ``out_dir``: ``config.yaml``, ``checkpoint.pt`` (atomic, every
 ``train.checkpoint_every`` epochs), ``metrics.jsonl`` (one line per epoch: loss terms, MET,
 wall times, success when evaluated), ``intervals.jsonl`` (one line per log interval: loss
-terms, lr, ms/step, samples/s), ``export/`` (EMA weights, sharded safetensors),
+terms, lr, ms/step, samples/s), ``export/`` (EMA weights: ``config.json`` + ``model.safetensors``,
+:meth:`DiffusionPolicy.save_pretrained`),
 ``eval.json`` (final rollouts), ``tb/`` (tensorboard, when installed).
 
 MET (paper): mean per-epoch time of forward + backward + optimizer step only — batch indexing,
@@ -51,7 +52,6 @@ from hpga_fast.config import Config, from_dict, given_keys, load_config
 from hpga_fast.graphstep import CapturedStep, capturable_adamw
 from hpga_fast.ops import set_fp32_precision
 from hpga_fast.policy.ema import EMA
-from hpga_fast.policy.export import load_ema_safetensors, save_ema_safetensors
 from hpga_fast.policy.normalizer import ACTION_KEYS, OBS_KEYS
 from hpga_fast.policy.policy import DiffusionPolicy
 from hpga_fast.policy.tokens import TokenLayout
@@ -61,8 +61,6 @@ __all__ = [
     "main",
     "train",
     "Trainer",
-    "save_ema_safetensors",
-    "load_ema_safetensors",
     "synthetic_tensors",
     "load_training_tensors",
     "resolve_device",
@@ -569,9 +567,7 @@ class Trainer:
 
     def export(self, sub: str = "export") -> Path:
         d = self.out_dir / sub
-        _write_export(
-            self.eval_model(), self.cfg, self.layout, d, self.epoch, self.step, self.ema is not None
-        )
+        _write_export(self.eval_model(), d, self.epoch, self.step, self.ema is not None)
         return d
 
     # ------------------------------------------------------------------- loop
@@ -814,38 +810,34 @@ def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None) 
 
 def _write_export(
     model: DiffusionPolicy,
-    cfg: Config,
-    layout: TokenLayout,
     d: Path,
     epoch: int,
     step: int,
     ema: bool,
+    overwrite: bool = True,
     **extra: Any,
 ) -> None:
-    t = cfg.train
-    save_ema_safetensors(
-        model,
+    # The trainer's exports live in its own run directory (guarded by open_run_dir): a folder
+    # left by an earlier attempt of the same run is replaced.
+    t = model.cfg.train
+    model.save_pretrained(
         d,
         shard_mib=t.export_shard_mib,
         dtype=t.export_dtype,
-        config_yaml=cfg.to_yaml(),
-        extra={
-            "layout": dataclasses.asdict(layout),
-            "parameter_counts": model.parameter_counts(),
-            "epoch": epoch,
-            "step": step,
-            "ema": ema,
-            **extra,
-        },
+        extra={"epoch": epoch, "step": step, "ema": ema, **extra},
+        overwrite=overwrite,
     )
 
 
-def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path | None = None) -> Path:
+def export_checkpoint(
+    ckpt_path: str | Path, out_dir: str | Path | None = None, overwrite: bool = False
+) -> Path:
     """Export the EMA weights of a saved ``checkpoint.pt`` (e.g. of a run killed mid-way).
 
     Writes the same folder :meth:`Trainer.export` would have written at the checkpoint's epoch
     (shard size and dtype from the run's config) to ``out_dir``, default ``<run>/export``.
     No data is needed: the checkpoint holds the config, the token layout and the normalizer.
+    A non-empty ``out_dir`` is replaced only with ``overwrite`` (else ``FileExistsError``).
     """
     ckpt_path = Path(ckpt_path)
     st = load_checkpoint_file(ckpt_path)
@@ -862,12 +854,11 @@ def export_checkpoint(ckpt_path: str | Path, out_dir: str | Path | None = None) 
     d = Path(out_dir) if out_dir is not None else ckpt_path.parent / "export"
     _write_export(
         policy,
-        cfg,
-        layout,
         d,
         int(st["epoch"]),
         int(st["step"]),
         has_ema,
+        overwrite=overwrite,
         from_checkpoint=str(ckpt_path),
     )
     return d

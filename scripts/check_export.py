@@ -10,14 +10,14 @@ more than --rtol (default 2 %, loose enough for TF32/bf16 weights).
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 
 import torch
-import yaml
 
 import hpga_fast
 from hpga_fast.config import from_dict
-from hpga_fast.policy.export import load_policy
+from hpga_fast.policy.policy import load_policy
 from hpga_fast.train import load_training_tensors
 
 
@@ -31,9 +31,7 @@ def main() -> int:
     a = p.parse_args()
     dev = "cuda" if torch.cuda.is_available() else "cpu"
     pol = load_policy(a.export, dev)
-    with open(f"{a.export}/config.yaml") as f:
-        cfg = from_dict(yaml.safe_load(f))
-    cfg.data.path = a.data
+    cfg = from_dict({"data": {"path": a.data}}, base=copy.deepcopy(pol.cfg))
     data, _ = load_training_tensors(cfg)
     idx = torch.randint(
         0, data["eef_pos"].shape[0], (a.n,), generator=torch.Generator().manual_seed(0)

@@ -8,7 +8,7 @@
 # the safetensors shards comes back packed in small.tar ($OUT returns at most 8 files).
 # A paper-size export in bf16 is ~45 MB and a call returns at most 64 MiB: one model per call.
 # If the training timeout hits, the last checkpoint (every 10 epochs) is exported instead and
-# policy.json says which epoch it is. HPGA_AUTOTUNE=0 skips the autotuner (on an H100 it took
+# config.json says which epoch it is. HPGA_AUTOTUNE=0 skips the autotuner (on an H100 it took
 # ~300 s of the first hPGA-U epoch); CALL_S sets the deadline, MODEL_ARGS the model-profile length,
 # TRAIN_ARGS extra training flags (e.g. --train.cuda_graph=true), MODEL_PRECISION the model
 # profile's --precision (tf32 | ieee | torch; default tf32, the same for every network), MODEL_COMPILE=0
@@ -221,8 +221,8 @@ train_one() {
     local dst="$OUT/${task}_${net}"
     mkdir -p "$dst"
     cp "$run"/metrics.jsonl "$run"/intervals.jsonl "$run"/summary.json "$run"/config.yaml "$dst/" 2>/dev/null
-    if [ "$main" = 1 ]; then cp "$run"/export/* "$dst/"; else cp "$run"/export/policy.json "$dst/" 2>/dev/null; fi
-    if [ "$backend" = triton ] && [ -f "$run/export/policy.json" ]; then
+    if [ "$main" = 1 ]; then cp "$run"/export/* "$dst/"; else cp "$run"/export/config.json "$dst/" 2>/dev/null; fi
+    if [ "$backend" = triton ] && [ -f "$run/export/config.json" ]; then
         # the trained weights must score the same under the reference ops (catches kernel/cache bugs)
         timeout 120 python3 scripts/check_export.py "$run/export" "data/${task}.hdf5" 2>&1 \
             | grep check_export | tee "$dst/check_export.txt"

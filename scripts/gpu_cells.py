@@ -41,7 +41,8 @@ import yaml
 
 log = logging.getLogger("gpu_cells")
 ROOT = Path(__file__).resolve().parents[1]
-_SMALL = ("summary.json", "metrics.jsonl", "config.yaml", "policy.json")
+# config.json: the export's config and provenance (policy.json in exports before 2026-12-18)
+_SMALL = ("summary.json", "metrics.jsonl", "config.yaml", "config.json", "policy.json")
 
 
 def _fail(msg: str) -> None:
@@ -122,7 +123,7 @@ class Runner:
             for src in (run / f, run / "export" / f):
                 if src.exists():
                     shutil.copy(src, d / (f if src.parent == run else f"export-{f}"))
-        if rc != 0 or not (run / "export" / "policy.json").exists():
+        if rc != 0 or not (run / "export" / "config.json").exists():
             res["status"] = f"train failed (rc {rc})"
             return self._record(d, res)
         self.pack()

@@ -15,6 +15,7 @@ denoiser's final latent directly as action tokens (skipping the P-GATr action de
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import os
@@ -23,8 +24,8 @@ from pathlib import Path
 
 import torch
 
-from hpga_fast.config import load_config
-from hpga_fast.policy.export import load_policy
+from hpga_fast.config import from_dict
+from hpga_fast.policy.policy import load_policy
 from hpga_fast.train import load_training_tensors
 
 log = logging.getLogger("open_loop_fit")
@@ -64,7 +65,7 @@ def main(argv=None) -> int:
     for ex in a.exports:
         policy = load_policy(ex, a.device)
         if batch is None:  # the frames come from the first export's task and horizons
-            cfg = load_config([f"--config={ex}/config.yaml", f"--data.path={a.data}"])
+            cfg = from_dict({"data": {"path": a.data}}, base=copy.deepcopy(policy.cfg))
             data, _ = load_training_tensors(cfg)
             g = torch.Generator().manual_seed(a.seed)
             idx = torch.randperm(data["eef_pos"].shape[0], generator=g)[: a.frames]

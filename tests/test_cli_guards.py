@@ -133,7 +133,7 @@ def test_nan_keeps_the_last_good_checkpoint_and_export(tmp_path: Path, caplog, m
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert (ck["epoch"], ck["step"]) == (1, 3)
     assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
-    assert json.loads((run / "export_epoch1" / "policy.json").read_text())["epoch"] == 1
+    assert json.loads((run / "export_epoch1" / "config.json").read_text())["epoch"] == 1
     assert not (run / "export").exists() and not (run / "export_epoch2").exists()
     assert [r["epoch"] for r in _metrics(run)] == [1]
     assert not list(run.glob("*.tmp")) and not (run / LOCK_NAME).exists()

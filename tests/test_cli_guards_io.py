@@ -36,7 +36,7 @@ from hpga_fast.cli import UserError
 from hpga_fast.data import generate as gen
 from hpga_fast.data.checks import check_demo_file
 from hpga_fast.envs import rollout
-from hpga_fast.policy.export import load_ema_safetensors
+from hpga_fast.policy.export import load_weights
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +94,7 @@ def test_old_data_file_without_a_convention_trains_with_a_warning(tmp_path: Path
     assert tr.main(tiny_argv(run, "--data.synthetic=false", f"--data.path={f}")) == 0
     assert "does not record its action convention" in caplog.text
     assert "reading its actions as absolute" in caplog.text
-    assert (run / "export" / "policy.json").exists()
+    assert (run / "export" / "config.json").exists()
 
 
 # ---------------------------- a typo in --data.path generated demos; SIGTERM left the generator
@@ -210,7 +210,7 @@ def test_export_cli_then_eval_and_errors_name_truncated_files(
     killed.mkdir()
     shutil.copy(trained / "checkpoint.pt", killed / "checkpoint.pt")
     assert ex.main([f"--checkpoint={killed}"]) == 0
-    ref, got = load_ema_safetensors(trained / "export"), load_ema_safetensors(killed / "export")
+    ref, got = load_weights(trained / "export"), load_weights(killed / "export")
     assert ref.keys() == got.keys() and all(np.array_equal(ref[k], got[k]) for k in ref)
     before = snapshot(killed)
     caplog.clear()
@@ -262,7 +262,7 @@ def test_eval_user_error_is_one_stderr_line(tmp_path: Path):
     )  # fmt: skip
     assert res.returncode == 2
     lines = stderr_lines(res.stderr)
-    assert len(lines) == 1 and "no exported policy (policy.json) in" in lines[0], res.stderr
+    assert len(lines) == 1 and "no exported policy (config.json) in" in lines[0], res.stderr
 
 
 @pytest.mark.parametrize(

@@ -100,7 +100,7 @@ def test_rollouts_see_estimated_poses_under_6d(tmp_path, monkeypatch, condition,
         return {"success_rate": 0.0, "outcomes": [], "wall_s": 0.0}
 
     monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
-    (tmp_path / "policy.json").write_text(json.dumps({"epoch": 1}))
+    (tmp_path / "config.json").write_text(json.dumps({"epoch": 1}))
     cfg = load_config(["--preset=tiny", f"--data.condition={condition}"])
     res = run_rollouts(tmp_path, cfg, rollouts=1, device="cpu")
     assert isinstance(seen["obs_wrapper"], PoseNoiseConfig) is wrapped

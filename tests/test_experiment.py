@@ -372,9 +372,9 @@ def _fake_train(calls: list):
         for e in range(1, n):
             if cfg.train.export_every and e % cfg.train.export_every == 0:
                 (d / f"export_epoch{e}").mkdir(exist_ok=True)
-                (d / f"export_epoch{e}" / "policy.json").write_text(json.dumps({"epoch": e}))
+                (d / f"export_epoch{e}" / "config.json").write_text(json.dumps({"epoch": e}))
         (d / "export").mkdir(exist_ok=True)
-        (d / "export" / "policy.json").write_text(json.dumps({"epoch": n}))
+        (d / "export" / "config.json").write_text(json.dumps({"epoch": n}))
         (d / "summary.json").write_text(json.dumps({"epochs": n, "device": "cpu"}))
         return 0
 
@@ -386,7 +386,7 @@ def _fake_eval(calls: list, fail_on: str | None = None):
         calls.append((Path(export_dir).name, kw))
         if fail_on and Path(export_dir).name == fail_on:
             raise _Killed
-        epoch = json.loads((Path(export_dir) / "policy.json").read_text())["epoch"]
+        epoch = json.loads((Path(export_dir) / "config.json").read_text())["epoch"]
         n = kw["rollouts"]
         outs = [{"seed": 10_000_000 + i, "success": i < epoch, "length": 5} for i in range(n)]
         return {

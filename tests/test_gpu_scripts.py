@@ -29,7 +29,7 @@ if [[ "$*" == *hpga_fast.train* ]]; then
     mkdir -p "$out/export"
     echo '{}' > "$out/summary.json"; echo '{}' > "$out/metrics.jsonl"
     echo '{}' > "$out/intervals.jsonl"; echo 'task: x' > "$out/config.yaml"
-    echo '{}' > "$out/export/policy.json"; echo 'task: x' > "$out/export/config.yaml"
+    echo '{}' > "$out/export/config.json"; echo '{}' > "$out/export/model.safetensors.index.json"
     for i in 1 2 3; do echo w > "$out/export/model-0000$i-of-00003.safetensors"; done
     echo "epoch 1/1 loss 0.1"
 fi
@@ -110,10 +110,10 @@ def test_out_holds_only_shards_and_one_tar(tmp_path):
     assert len(files) <= 8
     with tarfile.open(out / "small.tar") as tar:
         names = set(tar.getnames())
-    for f in ("summary.json", "metrics.jsonl", "intervals.jsonl", "policy.json", "config.yaml",
-              "check_export.txt"):
+    for f in ("summary.json", "metrics.jsonl", "intervals.jsonl", "config.json", "config.yaml",
+              "model.safetensors.index.json", "check_export.txt"):
         assert f"lift_hpga_u/{f}" in names, (f, names)
-    assert {"stack_unet/summary.json", "stack_unet/policy.json"} <= names
+    assert {"stack_unet/summary.json", "stack_unet/config.json"} <= names
 
 
 def test_sweep_extra_alone_passes_its_flags(tmp_path):

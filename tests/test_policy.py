@@ -20,7 +20,6 @@ from hpga_fast.config import (
     tiny_preset,
 )
 from hpga_fast.policy.ema import EMA
-from hpga_fast.policy.export import load_ema_safetensors, load_policy, save_ema_safetensors
 from hpga_fast.policy.normalizer import Normalizer
 from hpga_fast.policy.policy import DiffusionPolicy, _masked_first, eta_mask, fixed_decode_rows
 from hpga_fast.policy.schedule import NoiseSchedule
@@ -471,39 +470,6 @@ def test_paper_parameter_counts_matched(task):
     assert abs(ht / trans - 1) < 0.05, (ht, trans)
 
 
-# ------------------------------------------------------------------------- export
-@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_safetensors_round_trip(tmp_path: Path, dtype):
-    cfg = _tiny("hpga_t")
-    policy = DiffusionPolicy(cfg, LAYOUT)
-    policy.fit_normalizer(_batch(20))
-    shard_mib = 0.05  # ~52 kB: forces several shards and split tensors
-    files = save_ema_safetensors(
-        policy,
-        tmp_path,
-        shard_mib=shard_mib,
-        dtype=dtype,
-        config_yaml=cfg.to_yaml(),
-        extra={"layout": {"n_obj": 2, "n_grip": 2, "n_scalars": 1}},
-    )
-    assert len(files) > 1
-    assert all(f.stat().st_size <= shard_mib * 2**20 for f in files)
-    sd = load_ema_safetensors(tmp_path)
-    ref = policy.state_dict()
-    assert set(sd) == set(ref)
-    for k, v in ref.items():
-        assert sd[k].shape == v.shape, k
-        if dtype == "float32" or k.startswith("normalizer"):
-            assert torch.equal(sd[k].to(v.dtype), v), k
-        else:
-            assert torch.allclose(sd[k], v.float(), rtol=1e-2, atol=1e-2), k
-    loaded = load_policy(tmp_path)
-    assert loaded.network == "hpga_t"
-    obs = {k: v[:2] for k, v in _batch(2).items() if not k.startswith("action")}
-    out = loaded.predict_action(obs, generator=torch.Generator().manual_seed(0))
-    assert out["action_pos"].shape == (2, 16, 3)
-
-
 # ------------------------------------------------------------------------- rollout policy
 @pytest.mark.parametrize("network", ["hpga_u", "unet"])
 def test_rollout_policy_act_batch_rows_are_independent(tmp_path: Path, network):
@@ -513,12 +479,7 @@ def test_rollout_policy_act_batch_rows_are_independent(tmp_path: Path, network):
     policy = DiffusionPolicy(cfg, LAYOUT)
     data = _batch(20)
     policy.fit_normalizer(data)
-    save_ema_safetensors(
-        policy,
-        tmp_path,
-        config_yaml=cfg.to_yaml(),
-        extra={"layout": {"n_obj": 2, "n_grip": 2, "n_scalars": 1}},
-    )
+    policy.save_pretrained(tmp_path)
     rp = RolloutPolicy(tmp_path, threads=None, sampler="ddpm", steps=3)
 
     def history(i: int, length: int) -> list[dict]:

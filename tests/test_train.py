@@ -10,7 +10,7 @@ import torch
 
 from hpga_fast.cli import UserError
 from hpga_fast.config import load_config
-from hpga_fast.policy.export import load_ema_safetensors
+from hpga_fast.policy.export import load_weights
 from hpga_fast.policy.tokens import TokenLayout
 from hpga_fast.train import export_checkpoint, main, synthetic_tensors, train
 
@@ -93,9 +93,9 @@ def test_metrics_and_export(tmp_path: Path):
         assert rec["samples_per_s"] > 0 and rec["ms_per_step"] > 0 and rec["lr"] >= 0
         assert torch.isfinite(torch.tensor(rec["loss"]))
     exp = tmp_path / "r" / "export"
-    shards = sorted(exp.glob("*.safetensors"))
-    assert shards and all(f.stat().st_size <= 16 * 2**20 for f in shards)
-    sd = load_ema_safetensors(exp)
+    assert sorted(p.name for p in exp.iterdir()) == ["config.json", "model.safetensors"]
+    assert (exp / "model.safetensors").stat().st_size <= 16 * 2**20
+    sd = load_weights(exp)
     ck = torch.load(tmp_path / "r" / "checkpoint.pt", weights_only=False)
     for k, v in ck["ema"]["model"].items():
         assert torch.equal(sd[k].to(v.dtype), v), k
@@ -123,9 +123,9 @@ def test_capped_decode_overflow_is_logged_and_warned(tmp_path: Path, caplog):
 
 def test_export_every(tmp_path: Path):
     train(_cfg(tmp_path / "r", "--train.epochs=3", "--train.export_every=2"), _data(), LAYOUT)
-    meta = json.loads((tmp_path / "r" / "export_epoch2" / "policy.json").read_text())
+    meta = json.loads((tmp_path / "r" / "export_epoch2" / "config.json").read_text())
     assert (meta["epoch"], meta["step"]) == (2, 6)
-    assert json.loads((tmp_path / "r" / "export" / "policy.json").read_text())["epoch"] == 3
+    assert json.loads((tmp_path / "r" / "export" / "config.json").read_text())["epoch"] == 3
     assert sorted(p.name for p in (tmp_path / "r").glob("export*")) == ["export", "export_epoch2"]
 
 
@@ -133,10 +133,10 @@ def test_export_checkpoint_matches_trainer_export(tmp_path: Path):
     part = train(_cfg(tmp_path / "r"), _data(), LAYOUT, stop_after_epochs=2)
     assert part["stopped_at_epoch"] == 2
     d = export_checkpoint(tmp_path / "r" / "checkpoint.pt", tmp_path / "x")
-    meta = json.loads((d / "policy.json").read_text())
+    meta = json.loads((d / "config.json").read_text())
     assert (meta["epoch"], meta["step"], meta["ema"]) == (2, 6, True)
     ref_dir = part["trainer"].export("export_ref")
-    ref, got = load_ema_safetensors(ref_dir), load_ema_safetensors(d)
+    ref, got = load_weights(ref_dir), load_weights(d)
     assert ref.keys() == got.keys()
     for k, v in ref.items():
         assert torch.equal(v, got[k]), k

@@ -45,6 +45,7 @@ from hpga_fast.experiment.records import (
     record_path,
     write_record,
 )
+from hpga_fast.policy.export import is_export_dir
 from hpga_fast.profile import atomic_write
 
 __all__ = [
@@ -118,9 +119,7 @@ def cell_status(grid: Grid, cell: Cell, opts: RunOptions) -> CellStatus:
     elif run_dir.exists():
         if not _marker(run_dir).is_file():
             st.state = "foreign"
-        elif (run_dir / "summary.json").is_file() and (
-            run_dir / "export" / "policy.json"
-        ).is_file():
+        elif (run_dir / "summary.json").is_file() and is_export_dir(run_dir / "export"):
             st.state = "trained"
         elif (run_dir / "checkpoint.pt").is_file():
             st.state = "checkpoint"
@@ -280,7 +279,7 @@ def _evaluate(
             if cached.get("settings") == {k: kw[k] for k in kw if k != "workers"}:
                 out[pt["name"]] = dict(cached["result"], epoch=pt["epoch"])
                 continue
-        if not (pt["export"] / "policy.json").is_file():
+        if not is_export_dir(pt["export"]):
             raise CellError(f"cell {cell.id}: no export at {str(pt['export'])!r} to evaluate")
         log.info("cell %s: evaluating %s (%d rollouts)", cell.id, pt["name"], kw["rollouts"])
         res = eval_fn(pt["export"], **kw)

@@ -4,8 +4,8 @@ Main entry: :class:`DiffusionPolicy` (``compute_loss(batch)``, ``predict_action(
 networks ``unet, transformer, pgatr, hpga_u, hpga_t, mlp_u, mlp_t, trans_u, trans_t``.
 """
 
-from hpga_fast.policy.export import load_ema_safetensors, load_policy, save_ema_safetensors
-from hpga_fast.policy.policy import DiffusionPolicy, count_parameters, eta_mask
+from hpga_fast.policy.export import load_weights
+from hpga_fast.policy.policy import DiffusionPolicy, count_parameters, eta_mask, load_policy
 from hpga_fast.policy.schedule import NoiseSchedule
 
 __all__ = [
@@ -13,7 +13,6 @@ __all__ = [
     "NoiseSchedule",
     "count_parameters",
     "eta_mask",
-    "load_ema_safetensors",
     "load_policy",
-    "save_ema_safetensors",
+    "load_weights",
 ]

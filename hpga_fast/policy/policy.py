@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -43,10 +45,11 @@ from hpga_fast.config import Config
 from hpga_fast.policy import tokens as tk
 from hpga_fast.policy.denoisers import ConditionalUnet1D, TransformerForDiffusion
 from hpga_fast.policy.encoders import MLPCodec, PGATrCodec, PGATrDenoiser, TransformerCodec
+from hpga_fast.policy.export import load_pretrained, save_pretrained
 from hpga_fast.policy.normalizer import ACTION_KEYS, OBS_KEYS, LatentScaler, Normalizer
 from hpga_fast.policy.schedule import NoiseSchedule
 
-__all__ = ["DiffusionPolicy", "eta_mask", "count_parameters"]
+__all__ = ["DiffusionPolicy", "load_policy", "eta_mask", "count_parameters"]
 
 log = logging.getLogger(__name__)
 
@@ -201,6 +204,20 @@ class DiffusionPolicy(nn.Module):
                 t.causal_attn,
                 t.n_cond_layers,
             )
+
+    # ------------------------------------------------------------------ export
+    def save_pretrained(self, save_directory: str | os.PathLike, **kw: Any) -> Path:
+        """Write ``config.json`` + ``model.safetensors`` (or standard shards and their index);
+        keywords ``shard_mib``, ``dtype``, ``extra``, ``overwrite`` as in
+        :func:`hpga_fast.policy.export.save_pretrained`."""
+        return save_pretrained(self, save_directory, **kw)
+
+    @classmethod
+    def from_pretrained(
+        cls, export_dir: str | os.PathLike, device: str | torch.device = "cpu"
+    ) -> DiffusionPolicy:
+        """The policy of an export folder (this layout or the older one), in eval mode."""
+        return load_pretrained(cls, export_dir, device)
 
     # ------------------------------------------------------------------ info
     def parameter_counts(self) -> dict[str, int]:
@@ -488,3 +505,10 @@ class DiffusionPolicy(nn.Module):
         out_any: dict[str, Any] = dict(out)
         out_any["start"], out_any["end"] = start, start + self.h_a
         return out_any
+
+
+def load_policy(
+    export_dir: str | os.PathLike, device: str | torch.device = "cpu"
+) -> DiffusionPolicy:
+    """``DiffusionPolicy.from_pretrained(export_dir, device)``."""
+    return DiffusionPolicy.from_pretrained(export_dir, device)
