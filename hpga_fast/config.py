@@ -59,7 +59,16 @@ TASKS = ("lift", "can", "stack", "square", "mug")
 CONDITIONS = ("state", "6d")
 # Paper §V: epochs per task.
 PAPER_EPOCHS = {"lift": 80, "can": 90, "stack": 30, "square": 120, "mug": 100}
-PRESET_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def _preset_dir() -> Path:
+    # A plain `pip install .` ships configs/ as the package data hpga_fast/presets; a source
+    # checkout (or an editable install) reads configs/ beside the package.
+    here = Path(__file__).resolve().parent
+    return here / "presets" if (here / "presets").is_dir() else here.parent / "configs"
+
+
+PRESET_DIR = _preset_dir()
 
 
 def _check(cond: bool, key: str, value: Any, expect: str) -> None:
