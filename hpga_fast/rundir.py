@@ -130,7 +130,9 @@ def _remove_previous_run(d: Path) -> None:
             p.unlink()
             gone.append(name)
     for p in sorted(d.iterdir()):
-        if p.is_dir() and (p.name in RUN_DIRS or p.name.startswith("export_epoch")):
+        # .export*.tmp-*/.old-*: an export killed while save_pretrained wrote or swapped it
+        partial = p.name.startswith(".export") and (".tmp-" in p.name or ".old-" in p.name)
+        if p.is_dir() and (p.name in RUN_DIRS or p.name.startswith("export_epoch") or partial):
             shutil.rmtree(p)
             gone.append(p.name + "/")
     if gone:

@@ -43,10 +43,12 @@ def test_rerun_into_a_run_dir_is_refused_unless_overwrite(tmp_path: Path, caplog
     assert tr.main(tiny_argv(run, "--resume", "--overwrite")) == 2
     one_error(caplog, "overwrite", "resume=true")
     (run / "notes.txt").write_text("mine")
+    (run / ".export_epoch1.tmp-0123456789ab").mkdir()  # an export killed while being written
     caplog.clear()
     assert tr.main(tiny_argv(run, "--overwrite", "--train.lr=1e-3")) == 0
     assert "removed the previous run's checkpoint.pt" in caplog.text
     assert (run / "notes.txt").read_text() == "mine"  # not the trainer's: kept
+    assert not (run / ".export_epoch1.tmp-0123456789ab").exists()
     saved = torch.load(run / "checkpoint.pt", weights_only=False)["config"]
     assert saved["train"]["lr"] == 1e-3
     assert saved["overwrite"] is False  # a reused config.yaml does not overwrite unasked
