@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -128,7 +129,9 @@ def test_bfloat16_parameters_float32_buffers(tmp_path: Path):
             assert torch.equal(v, params[k].detach().to(torch.bfloat16).float()), k
 
 
-def test_no_overwrite_unasked_and_a_replaced_export_keeps_no_stale_file(tmp_path: Path):
+def test_no_overwrite_unasked_and_a_replaced_export_keeps_no_stale_file(
+    tmp_path: Path, monkeypatch
+):
     policy, _ = _policy("unet")
     d = policy.save_pretrained(tmp_path / "ex", shard_mib=0.3, extra={"epoch": 1})
     before = {p.name: p.read_bytes() for p in d.iterdir()}
@@ -140,10 +143,30 @@ def test_no_overwrite_unasked_and_a_replaced_export_keeps_no_stale_file(tmp_path
     assert read_meta(d)["epoch"] == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ex"]  # no temp or old folder left
     (tmp_path / "empty").mkdir()
-    policy.save_pretrained(tmp_path / "empty")  # an empty folder is no export to protect
+    monkeypatch.chdir(tmp_path / "empty")
+    policy.save_pretrained(".")  # an empty folder is no export to protect; "." is a folder too
+    assert read_meta(tmp_path / "empty") and load_weights(tmp_path / "empty")
     with pytest.raises(ValueError, match="written by save_pretrained itself"):
         policy.save_pretrained(tmp_path / "x", extra={"layout": {}})
     assert not (tmp_path / "x").exists()
+
+
+def test_a_failed_swap_keeps_the_previous_export(tmp_path: Path, monkeypatch):
+    import hpga_fast.policy.export as ex
+
+    policy, _ = _policy("unet")
+    d = policy.save_pretrained(tmp_path / "ex", extra={"epoch": 1})
+    real = os.replace
+
+    def replace(src, dst):  # the new folder cannot be renamed into place
+        if ".tmp-" in Path(src).name:
+            raise OSError("disk trouble")
+        real(src, dst)
+
+    monkeypatch.setattr(ex.os, "replace", replace)
+    with pytest.raises(OSError, match="disk trouble"):
+        policy.save_pretrained(d, extra={"epoch": 2}, overwrite=True)
+    assert read_meta(d)["epoch"] == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["ex"]
 
 
 def test_damaged_files_are_named(tmp_path: Path):

@@ -134,8 +134,9 @@ def save_pretrained(
         "param_dtype": str(dt).replace("torch.", ""),
         **(extra or {}),
     }
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:12]}")
+    target = Path(os.path.abspath(out))  # a name for the siblings also when out is "."
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.tmp-{uuid.uuid4().hex[:12]}")
     tmp.mkdir()
     try:
         for fname, names in split.filename_to_tensors.items():
@@ -144,7 +145,7 @@ def save_pretrained(
             index = {"metadata": split.metadata, "weight_map": split.tensor_to_filename}
             (tmp / INDEX_NAME).write_text(json.dumps(index, indent=2) + "\n")
         (tmp / CONFIG_NAME).write_text(json.dumps(meta, indent=2) + "\n")
-        _move_into_place(tmp, out)
+        _move_into_place(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -169,13 +170,17 @@ def _storage_state(policy: torch.nn.Module, dtype: torch.dtype) -> dict[str, tor
 def _move_into_place(tmp: Path, out: Path) -> None:
     """Rename the finished ``tmp`` folder to ``out``; a non-empty ``out`` is moved aside first
     (a directory cannot be renamed onto a non-empty one) and deleted afterwards."""
-    old = None
-    if out.is_dir() and any(out.iterdir()):
-        old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:12]}")
-        os.replace(out, old)
-    os.replace(tmp, out)  # onto a missing or empty folder
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    if not (out.is_dir() and any(out.iterdir())):
+        os.replace(tmp, out)  # onto a missing or empty folder
+        return
+    old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:12]}")
+    os.replace(out, old)
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        os.replace(old, out)  # the previous export stays where it was
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 # ------------------------------------------------------------------------------ reading
