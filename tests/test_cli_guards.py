@@ -43,10 +43,12 @@ def test_rerun_into_a_run_dir_is_refused_unless_overwrite(tmp_path: Path, caplog
     assert tr.main(tiny_argv(run, "--resume", "--overwrite")) == 2
     one_error(caplog, "overwrite", "resume=true")
     (run / "notes.txt").write_text("mine")
+    (run / ".export_epoch1.tmp-0123456789ab").mkdir()  # an export killed while being written
     caplog.clear()
     assert tr.main(tiny_argv(run, "--overwrite", "--train.lr=1e-3")) == 0
     assert "removed the previous run's checkpoint.pt" in caplog.text
     assert (run / "notes.txt").read_text() == "mine"  # not the trainer's: kept
+    assert not (run / ".export_epoch1.tmp-0123456789ab").exists()
     saved = torch.load(run / "checkpoint.pt", weights_only=False)["config"]
     assert saved["train"]["lr"] == 1e-3
     assert saved["overwrite"] is False  # a reused config.yaml does not overwrite unasked
@@ -133,7 +135,7 @@ def test_nan_keeps_the_last_good_checkpoint_and_export(tmp_path: Path, caplog, m
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert (ck["epoch"], ck["step"]) == (1, 3)
     assert all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
-    assert json.loads((run / "export_epoch1" / "policy.json").read_text())["epoch"] == 1
+    assert json.loads((run / "export_epoch1" / "config.json").read_text())["epoch"] == 1
     assert not (run / "export").exists() and not (run / "export_epoch2").exists()
     assert [r["epoch"] for r in _metrics(run)] == [1]
     assert not list(run.glob("*.tmp")) and not (run / LOCK_NAME).exists()
