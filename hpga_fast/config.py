@@ -379,7 +379,7 @@ class TrainConfig:
     amp: str = "none"  # "bf16": autocast forward/backward in bfloat16 (CUDA)
     compile: bool = False  # torch.compile the loss function
     # Replay the whole step (fwd, bwd, clip, AdamW) as one CUDA graph after 3 eager steps
-    # (hpga_fast.graphstep): ~2.8x faster hPGA-U steps on an H100. Needs CUDA, no compile, one
+    # (hpga_fast.train.captured): ~2.8x faster hPGA-U steps on an H100. Needs CUDA, no compile, one
     # process; sets diffusion.decode_masked_only=false (same loss, fixed shapes).
     cuda_graph: bool = False
     # fp32 math of matmuls, convolutions and the Triton GEMMs (hpga_fast.ops.set_fp32_precision):

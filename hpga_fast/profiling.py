@@ -27,7 +27,7 @@
 
     ``eager`` (always, unless ``--modes`` says otherwise): the trainer's own step, with the split.
     ``graph`` (``--graph``): the whole step (forward, backward, clip, AdamW) captured as one CUDA
-        graph with :class:`hpga_fast.graphstep.CapturedStep` (the trainer's
+        graph with :class:`hpga_fast.train.captured.CapturedStep` (the trainer's
         ``--train.cuda_graph`` path) and replayed on static batch buffers; the tensor lr of each
         group is refilled from the trainer's schedule before every replay.
         ``diffusion.decode_masked_only`` is switched off (its ``nonzero()`` syncs with the host;
@@ -484,14 +484,14 @@ def run_trace(tr, opts: ModelOptions, desc: str) -> dict:
 
 
 def run_graph(tr, opts: ModelOptions, desc: str) -> dict:
-    """Whole training step as one CUDA graph (:class:`hpga_fast.graphstep.CapturedStep`).
+    """Whole training step as one CUDA graph (:class:`hpga_fast.train.captured.CapturedStep`).
 
     Raises
     ------
     RuntimeError
         When the step is not capturable (it names the host sync), or the capture itself fails.
     """
-    from hpga_fast.graphstep import CapturedStep, capturable_adamw
+    from hpga_fast.train.captured import CapturedStep, capturable_adamw
 
     dev = tr.device
     if dev.type != "cuda":

@@ -1,7 +1,7 @@
 """Data-parallel scaling: ``python -m hpga_fast.profile ddp ...`` (issue 8).
 
 Trains the same preset with 1, 2, ... processes under ``torchrun`` (DistributedDataParallel,
-:mod:`hpga_fast.distributed`) plus one plain single-process run, and reports the steady
+:mod:`hpga_fast.train.distributed`) plus one plain single-process run, and reports the steady
 samples/s of each, the scaling efficiency and how far each loss curve strays from the
 1-process one::
 
@@ -22,8 +22,8 @@ Scaling modes
     so N processes use the global batch ``N * batch_per_proc``. The loss curves then belong to
     different global batches: close in trend, not equal point by point.
     ``strong``: the global batch stays ``batch_per_proc * max(nprocs)`` for every N (it must
-    divide by every N). By the design of :mod:`hpga_fast.distributed` the curves are then equal
-    to float rounding (dropout aside), so the comparison doubles as a correctness check.
+    divide by every N). By the design of :mod:`hpga_fast.train.distributed` the curves are then
+    equal to float rounding (dropout aside), so the comparison doubles as a correctness check.
 
 Steps
     Every run makes exactly ``--steps`` optimisation steps, as ``E`` epochs of ``S`` steps:

@@ -22,7 +22,7 @@ from _cli_testing import REPO, child_env, one_error, snapshot, tiny_argv
 from hpga_fast import train as tr
 from hpga_fast.cli import UserError
 from hpga_fast.config import from_dict
-from hpga_fast.rundir import LOCK_NAME, resume_config
+from hpga_fast.train.rundir import LOCK_NAME, resume_config
 
 
 def _metrics(d: Path) -> list[dict]:
@@ -58,7 +58,7 @@ def test_second_trainer_is_refused_and_a_dead_ones_lock_taken_over(tmp_path: Pat
     run.mkdir()
     holder = subprocess.Popen(
         [sys.executable, "-c",
-         "import sys, time; from pathlib import Path; from hpga_fast.rundir import RunLock; "
+         "import sys, time; from pathlib import Path; from hpga_fast.train.rundir import RunLock; "
          "RunLock(Path(sys.argv[1])).acquire(); print('locked', flush=True); time.sleep(120)",
          str(run)],
         stdout=subprocess.PIPE, text=True, env=child_env(), cwd=REPO,

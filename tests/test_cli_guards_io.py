@@ -37,6 +37,7 @@ from hpga_fast.data import generate as gen
 from hpga_fast.data.checks import check_demo_file
 from hpga_fast.envs import rollout
 from hpga_fast.policy.export import load_ema_safetensors
+from hpga_fast.train import data as train_data
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +108,7 @@ def test_missing_explicit_data_path_is_an_error_not_a_generation(
         calls.append(path)
         raise UserError("generation stubbed")
 
-    monkeypatch.setattr(tr, "_generate_demos", generate)
+    monkeypatch.setattr(train_data, "_generate_demos", generate)
     monkeypatch.chdir(tmp_path)
     typo = tmp_path / "data" / "lfit.hdf5"
     run = tmp_path / "run"

@@ -37,10 +37,10 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
-from hpga_fast import distributed as ddp
 from hpga_fast.config import load_config
 from hpga_fast.policy.policy import DiffusionPolicy
 from hpga_fast.policy.tokens import TokenLayout
+from hpga_fast.train import distributed as ddp
 from hpga_fast.train import synthetic_tensors, train
 
 LAYOUT = TokenLayout(n_obj=1)
@@ -111,7 +111,7 @@ def _worker(rank: int, world: int, port: int, out: str) -> None:
         world_size=world,
         timeout=datetime.timedelta(seconds=120),
     )
-    import hpga_fast.train as tr
+    import hpga_fast.train.trainer as tr  # where Trainer.save_checkpoint finds it
 
     root = Path(out)
     saves = root / f"saves_rank{rank}.txt"
@@ -194,7 +194,7 @@ def test_sampler_covers_each_index_once_per_epoch(world: int):
 
 def test_sampler_single_process_batches_unchanged():
     """World size 1 reproduces the pre-DDP trainer's batches (randperm of the epoch seed)."""
-    from hpga_fast.train import _epoch_seed
+    from hpga_fast.train.trainer import _epoch_seed
 
     n, bs, seed, epoch = 50, 8, 3, 4
     s = ddp.DistributedBatchSampler(n, bs, seed)

@@ -165,7 +165,7 @@ def test_cuda_graph_option_errors(tmp_path: Path):
 
 @pytest.mark.filterwarnings("ignore:Detected call of `lr_scheduler.step")
 def test_captured_step_and_capturable_adamw_on_cpu():
-    from hpga_fast.graphstep import CapturedStep, capturable_adamw
+    from hpga_fast.train.captured import CapturedStep, capturable_adamw
 
     with pytest.raises(ValueError, match="needs CUDA tensors, got device cpu"):
         CapturedStep(lambda b: None, {"x": torch.zeros(4, 2)}, 2, lambda: None)

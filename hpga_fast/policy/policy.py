@@ -300,7 +300,7 @@ class DiffusionPolicy(nn.Module):
             ``dec_frac`` = fraction of the batch inside the η mask; with a capped fixed-shape
             decode (`decoder_rows`), ``dec_overflow`` = masked rows left out of the decoder loss).
         draw_batch, draw_offset : int, optional
-            Data-parallel training (:mod:`hpga_fast.distributed`): draw the timesteps and
+            Data-parallel training (:mod:`hpga_fast.train.distributed`): draw the timesteps and
             noise for a global batch of ``draw_batch`` rows, exactly as a single process would,
             and use rows ``[draw_offset, draw_offset + B)``. Every rank then trains on its slice
             of the very same draw, whatever the world size. Default: the batch's own size.

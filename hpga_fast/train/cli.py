@@ -1,0 +1,85 @@
+"""Train a diffusion policy: ``python -m hpga_fast.train [--key=value ...]``.
+
+Flags are LeRobot-style dotted keys into :class:`hpga_fast.config.Config`::
+
+    python -m hpga_fast.train --task=stack --network=hpga_u --train.epochs=30 \\
+        --data.path=data/stack.hdf5 --out_dir=runs/stack_hpga_u --device=cuda --backend=triton
+    python -m hpga_fast.train --preset=stack_hpga_u          # configs/stack_hpga_u.yaml
+    python -m hpga_fast.train --config=my.yaml --seed=1
+    python -m hpga_fast.train --out_dir=runs/x --resume      # continue a killed run
+    python -m hpga_fast.train --out_dir=runs/x --overwrite   # replace the run in runs/x
+
+With no arguments: Lift, a small hPGA-U, demos generated if missing, train, evaluate (CPU).
+
+A non-empty ``out_dir`` is refused unless ``--resume`` (continue it: the checkpoint's config
+wins; ``train.epochs``, ``eval.*``, logging, checkpoint and export cadence may change, anything
+else that differs is refused) or ``--overwrite``. ``train.lock`` marks a run directory in use.
+Mistakes in the request (flags, files, run directory) print one line and exit 2; a non-finite
+loss or gradient norm stops training (exit 1) and keeps the last good checkpoint and exports.
+
+Outputs in ``out_dir``: ``config.yaml``, ``checkpoint.pt`` (atomic, every
+``train.checkpoint_every`` epochs), ``metrics.jsonl`` (one line per epoch: loss terms, MET,
+wall times, success when evaluated), ``intervals.jsonl`` (one line per log interval: loss
+terms, lr, ms/step, samples/s), ``export/`` (EMA weights, sharded safetensors),
+``eval.json`` (final rollouts), ``tb/`` (tensorboard, when installed).
+
+MET (paper): mean per-epoch time of forward + backward + optimizer step only — batch indexing,
+EMA, logging and evaluation excluded — timed with CUDA events on GPU and ``perf_counter`` on CPU.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+
+from hpga_fast.cli import UserError, exit_on_sigterm, run_cli
+from hpga_fast.config import Config, given_keys, load_config
+from hpga_fast.train import distributed as ddp
+from hpga_fast.train.run import train
+from hpga_fast.train.trainer import NonFiniteLoss, resolve_device
+
+__all__ = ["main"]
+
+log = logging.getLogger("hpga_fast.train")
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    ddp.quiet_other_ranks()  # under torchrun: INFO logs from rank 0 only
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        # Usage plus every settable key with its default, so users need not read config.py.
+        sys.stdout.write(__doc__ + "\nKeys (defaults of the no-argument run):\n")
+        sys.stdout.write(Config().to_yaml())
+        return 0
+    exit_on_sigterm()  # finally blocks run: the lock, temp files, a demo generator child
+    return run_cli(lambda: _main(argv), log)
+
+
+def _main(argv: list[str]) -> int:
+    import yaml
+
+    try:
+        cfg = load_config(argv)
+        given = given_keys(argv)
+    except (ValueError, OSError, yaml.YAMLError) as e:  # bad flag, preset or config file
+        raise UserError(str(e)) from None
+    resolve_device(cfg.device)  # before anything is written or loaded
+    if cfg.backend == "triton":
+        from hpga_fast.ops import triton_status
+
+        if (why := triton_status()) is not None:
+            raise UserError(f"--backend=triton cannot run here: {why}")
+    t0 = time.perf_counter()
+    try:
+        summary = train(cfg, given=given)
+    except NonFiniteLoss as e:  # expected failure mode: one line, not a traceback
+        log.error("%s", e)
+        return 1
+    log.info("total wall time %.1f s", time.perf_counter() - t0)
+    if "success_rate" in summary:
+        log.info("success rate %.3f", summary["success_rate"])
+    return 0
