@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -32,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hpga_fast.atomic import atomic_write
 from hpga_fast.cli import UserError, check_writable_file, exit_on_sigterm, run_cli
 
 __all__ = ["PolicyFactory", "RolloutPolicy", "run_rollouts", "resolve_export_dir", "main"]
@@ -354,10 +354,7 @@ def _main(argv: list[str]) -> int:
     text = json.dumps(res, indent=2)
     if "out" in args:
         out = Path(args["out"])
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-        tmp.write_text(text)
-        os.replace(tmp, out)
+        atomic_write(out, text)
         log.info("wrote %s", out)
     else:
         sys.stdout.write(text + "\n")

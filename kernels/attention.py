@@ -44,7 +44,7 @@ it (G = 1 without multi-query), so a multi-query group is one tall tile.
 
 Bytes-moved floor: forward reads q, k, v (+ scalars) once and writes out (+ 4 B of LSE per row);
 the fused backward reads q, k, v, dO and writes dq, dk, dv (it re-reads q/k chunks, which are
-L2-resident by then; O is not needed). ``_bench_attention`` gives the numbers per benchmark case.
+L2-resident by then; O is not needed). ``hpga_fast.profile.cases.attention`` times each case.
 """
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ from ._mv_rows import (
 #   False: 16 strided loads (stride 64 B); each warp access touches 32 lines that the following 15
 #          loads hit in L1, so DRAM traffic is the same but L1 transactions are 16×.
 # Both are correct; which one is faster is a property of the compiler's layouts: compare them on
-# the GPU (`kernels/_bench_geometric_product.py` times both).
+# the GPU (`hpga_fast/profile/cases/geometric_product.py` times both).
 LOAD_TILE = True
 
 KIND_GP = 0

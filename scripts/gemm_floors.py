@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="tensor-core rate for the floor (H100 SXM dense TF32: 495)")
     p.add_argument("--out", default=None, help="also write the counts as JSON here")
     a = p.parse_args(argv)
-    from hpga_fast.profiling import ModelOptions, _gather, _make_trainer, build_config
+    from hpga_fast.profile.model import _make_trainer, build_config
+    from hpga_fast.profile.steps import ModelOptions, _gather
     from hpga_fast.train import load_training_tensors
 
     over = (f"--data.path={a.data_path}",) if a.data_path else ()
@@ -148,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.out:
         import pathlib
 
-        from hpga_fast.profile import atomic_write
+        from hpga_fast.atomic import atomic_write
 
         atomic_write(pathlib.Path(a.out), json.dumps(result, indent=1) + "\n")
     return 0

@@ -237,7 +237,7 @@ def main(argv=None) -> int:
             return 1e3 * triton.testing.do_bench(fn, warmup=25, rep=a.rep_ms)  # µs
         # GRAPH_CALLS calls in one CUDA graph: a small GEMM's eager launch costs more host time
         # (≈ 20 µs on an H100 host) than its kernel, which hid the layout gains of session 11
-        from hpga_fast.profile import capture_graph
+        from hpga_fast.profile.common import capture_graph
 
         graph = capture_graph(fn, GRAPH_CALLS)
         us = 1e3 * triton.testing.do_bench(graph.replay, warmup=25, rep=a.rep_ms)

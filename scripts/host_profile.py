@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     import hpga_fast
-    from hpga_fast.profile import pgatr_case
+    from hpga_fast.profile.kernels import pgatr_case
 
     if a.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda, but torch sees no CUDA device")
@@ -95,10 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     report = "\n".join([head, area_line, buf.getvalue()])
     print(report)
     if a.out:
-        tmp = a.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(report)
-        os.replace(tmp, a.out)
+        from hpga_fast.atomic import atomic_write
+
+        atomic_write(a.out, report)
     return 0
 
 

@@ -28,14 +28,14 @@ import pathlib  # noqa: E402
 import torch  # noqa: E402
 import triton  # noqa: E402
 
-from hpga_fast.profile import atomic_write  # noqa: E402
+from hpga_fast.atomic import atomic_write  # noqa: E402
 
 # (the package exports functions under the modules' names: import the modules themselves)
 A = importlib.import_module("hpga_kernels.attention")
 GB = importlib.import_module("hpga_kernels.geometric_bilinear")
 EL = importlib.import_module("hpga_kernels.equi_linear")
 ELB = importlib.import_module("hpga_kernels.equi_linear_blade")
-make_inputs = importlib.import_module("hpga_kernels._bench_attention").make_inputs
+make_inputs = importlib.import_module("hpga_fast.profile.cases.attention").make_inputs
 
 # tag -> ((B, H, Hk, N, M, C, Cv, S, Sv), distance_aware): the three networks' attention calls
 ATTN = {
@@ -83,7 +83,7 @@ def _time(fn, grad: bool, inputs):
 def _graph_time(fn, inputs) -> float:
     """fwd+bwd replayed as one captured CUDA graph: GPU time without the host's launch cost
     (the eager numbers at hPGA-DP sizes are host-bound)."""
-    from hpga_fast.profile import graph_replay_ms
+    from hpga_fast.profile.common import graph_replay_ms
 
     leaves = [x for x in inputs if x is not None and x.requires_grad]
 

@@ -17,12 +17,11 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
-from pathlib import Path
 
 import torch
 
+from hpga_fast.atomic import atomic_write
 from hpga_fast.config import load_config
 from hpga_fast.policy.export import load_policy
 from hpga_fast.train import load_training_tensors
@@ -87,9 +86,7 @@ def main(argv=None) -> int:
                 ex, tag, err["action_pos"], err["action_grip"], err["rot_deg"], len(idx), a.steps,
             )  # fmt: skip
     if a.out:
-        tmp = Path(f"{a.out}.tmp{os.getpid()}")
-        tmp.write_text(json.dumps(rows, indent=1))
-        os.replace(tmp, a.out)
+        atomic_write(a.out, json.dumps(rows, indent=1))
     return 0
 
 

@@ -13,7 +13,8 @@ grep -qx "/.old/" "$exclude" 2>/dev/null || echo "/.old/" >> "$exclude"
 tmp=$(mktemp -d)
 git archive "$commit" hpga_fast kernels scripts | tar x -C "$tmp"
 # the profiler of the working tree (its PGATr row is what is compared), over the old kernels
-cp hpga_fast/profile.py hpga_fast/profiling.py "$tmp/hpga_fast/"
+rm -rf "$tmp/hpga_fast/profile" "$tmp/hpga_fast/profile.py" "$tmp/hpga_fast/profiling.py" "$tmp/hpga_fast/scaling.py"
+cp -r hpga_fast/profile hpga_fast/atomic.py "$tmp/hpga_fast/"
 echo "$commit" > "$tmp/BASELINE"
 rm -rf .old && mv "$tmp" .old
 echo "baseline $commit in .old/ ($(du -sh .old | cut -f1))"

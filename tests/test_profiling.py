@@ -1,4 +1,4 @@
-"""Tests of ``python -m hpga_fast.profile model|convergence`` (hpga_fast.profiling), CPU only."""
+"""Tests of ``python -m hpga_fast.profile kernels|model|convergence``, CPU only."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 import torch
 from torch import nn
 
-from hpga_fast import profiling
-from hpga_fast.profile import main as profile_main
+from hpga_fast.profile import convergence, kernels, split
+from hpga_fast.profile.cli import main as profile_main
 
 HAS_MPL = importlib.util.find_spec("matplotlib") is not None
 
@@ -55,9 +55,9 @@ class _Toy(nn.Module):
 
 def test_split_hooks_charge_forward_and_backward_to_the_right_module():
     toy = _Toy()
-    rec = profiling.SplitRecorder(cuda=False)
+    rec = split.SplitRecorder(cuda=False)
     x = torch.randn(8, 4)
-    with profiling.split_hooks(toy, rec) as names:
+    with split.split_hooks(toy, rec) as names:
         assert names == ["encoder", "denoiser", "decoder"]
         for _ in range(2):
             rec.begin("other_fwd")
@@ -197,7 +197,7 @@ def test_model_rejects_unknown_network(tmp_path):
 
 def test_model_needs_out_and_writes_nothing_else(tmp_path, monkeypatch, caplog):
     monkeypatch.chdir(tmp_path)
-    with caplog.at_level(logging.ERROR, logger="hpga_fast.profiling"):
+    with caplog.at_level(logging.ERROR, logger="hpga_fast.profile"):
         assert profile_main(["model", *TINY, "--networks=unet", "--backends=reference"]) == 2
     errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert len(errs) == 1 and "--out" in errs[0]
@@ -320,15 +320,15 @@ def test_convergence_eval_glob_selects_the_sampler(tmp_path):
             "ddim16-e2.json": {"success_rate": 0.9, "policy": {"epoch": 2}},
         },
     )
-    assert profiling.read_run(d).points == [(2, 2.0, 0.8)]
-    assert profiling.read_run(d, "ddim16-*.json").points == [(1, 1.0, 0.4), (2, 2.0, 0.9)]
+    assert convergence.read_run(d).points == [(2, 2.0, 0.8)]
+    assert convergence.read_run(d, "ddim16-*.json").points == [(1, 1.0, 0.4), (2, 2.0, 0.9)]
 
 
 def test_convergence_bad_run_dir_gives_one_clear_error(tmp_path, caplog):
     a, _ = _two_runs(tmp_path)
     bad = tmp_path / "empty_run"
     bad.mkdir()
-    with caplog.at_level(logging.ERROR, logger="hpga_fast.profiling"):
+    with caplog.at_level(logging.ERROR, logger="hpga_fast.profile"):
         rc = profile_main(
             ["convergence", str(a), str(bad), f"--out-dir={tmp_path / 'p'}",
              f"--out={tmp_path / 'c.json'}"]
@@ -337,27 +337,26 @@ def test_convergence_bad_run_dir_gives_one_clear_error(tmp_path, caplog):
     errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert len(errs) == 1 and str(bad) in errs[0] and "metrics.jsonl" in errs[0]
     assert not (tmp_path / "c.json").exists()
-    with pytest.raises(profiling.ConvergenceError, match="not a directory"):
-        profiling.read_run(tmp_path / "missing")
+    with pytest.raises(convergence.ConvergenceError, match="not a directory"):
+        convergence.read_run(tmp_path / "missing")
     no_eval = _write_run(
         tmp_path / "no_eval", [{"epoch": 1, "met_s": 1.0, "train_time_s": 1.0}],
         summary={"task": "lift", "network": "unet"},
     )  # fmt: skip
-    with pytest.raises(profiling.ConvergenceError, match="no success measurements"):
-        profiling.read_run(no_eval)
+    with pytest.raises(convergence.ConvergenceError, match="no success measurements"):
+        convergence.read_run(no_eval)
     no_meta = _write_run(tmp_path / "no_meta", [{"epoch": 1, "success": 0.1}])
-    with pytest.raises(profiling.ConvergenceError, match="summary.json and config.yaml"):
-        profiling.read_run(no_meta)
+    with pytest.raises(convergence.ConvergenceError, match="summary.json and config.yaml"):
+        convergence.read_run(no_meta)
 
 
 # ---------------------------------------------------------------------------- kernels: PGATr row
 def test_pgatr_case_grads_are_one_steps_not_accumulated():
     """The PGATr benchmark's fwd+bwd leaves one step's weight grads, as a training step does
     (zero_grad(set_to_none=True)): the second call's grads equal the first's."""
-    from hpga_fast.profile import pgatr_case
 
     torch.manual_seed(0)
-    net, run = pgatr_case(torch.float64, torch.device("cpu"), batch=2, tokens=3)
+    net, run = kernels.pgatr_case(torch.float64, torch.device("cpu"), batch=2, tokens=3)
     run()
     first = {n: p.grad.clone() for n, p in net.named_parameters()}
     assert first and any(g.abs().sum() > 0 for g in first.values())
@@ -373,13 +372,12 @@ def test_tuning_picks_lists_autotuner_and_rule_choices(monkeypatch):
 
     import triton
 
-    from hpga_fast.profile import tuning_picks
 
     el = importlib.import_module("hpga_kernels.equi_linear")
     cfg = triton.Config({"BLOCK_M": 64, "BLOCK_N": 64, "BLOCK_K": 32, "GROUP_M": 8}, num_warps=4)
     monkeypatch.setattr(el._mm_tuned, "cache", {(4096, 288, "torch.float32"): cfg})
     monkeypatch.setattr(el, "_RULE_CACHE", {(id(el._WG_CONFIGS), (288, 288, 16), 132): cfg})
-    picks = tuning_picks()
+    picks = kernels.tuning_picks()
     mm = picks["equi_linear._mm_tuned"]
     assert mm == [{"key": ["4096", "288", "torch.float32"], "config": str(cfg)}]
     assert "BLOCK_M: 64" in mm[0]["config"]
@@ -393,8 +391,6 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
     capture can leave the process unusable, so the other backends' captures come after it. The
     rows keep the order of ``--backends``, and the captured speedup is read against the captured
     reference."""
-    import hpga_fast.profile as prof
-
     calls = []
 
     def fake(backend, dtype, device):
@@ -404,9 +400,9 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
                 "fwd_bwd_ms": ms[0], "fwd_bwd_graph_ms": ms[1], "kernel_launches": 5,
                 "kernel_ms": 1.0, "peak_mem_mb": 10.0}  # fmt: skip
 
-    monkeypatch.setattr(prof, "bench_pgatr", fake)
+    monkeypatch.setattr(kernels, "bench_pgatr", fake)
     out = tmp_path / "k.json"
-    rc = prof.main(["kernels", "--backends", "reference,compile,triton", "--ops", "PGATr",
+    rc = profile_main(["kernels", "--backends", "reference,compile,triton", "--ops", "PGATr",
                     "--out", str(out)])  # fmt: skip
     assert rc == 0
     assert calls == ["triton", "reference", "compile"]
@@ -416,14 +412,14 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
     assert tri["speedup_fwd_bwd_ms"] == pytest.approx(2.5)
     assert tri["speedup_fwd_bwd_graph_ms"] == pytest.approx(6.0)
     assert rows[1]["speedup_fwd_bwd_graph_ms"] == pytest.approx(2.0)
-    table = prof.markdown_table(json.loads(out.read_text()))
+    table = kernels.markdown_table(json.loads(out.read_text()))
     assert "| PGATr(4 blocks, 16mv+32s) | triton | 16.000 | 2.000 | 2.50× | 6.00× | 5 |" in table
     # no --readme: the run wrote its --out file and nothing else
     assert [p.name for p in tmp_path.iterdir()] == ["k.json"]
     # --readme FILE: the table goes into FILE's kernels-<card> block, text around it kept
     readme = tmp_path / "R.md"
     readme.write_text("# mine\n\nbefore\n")
-    rc = prof.main(["kernels", "--backends", "reference,triton", "--ops", "PGATr",
+    rc = profile_main(["kernels", "--backends", "reference,triton", "--ops", "PGATr",
                     "--out", str(out), f"--readme={readme}"])  # fmt: skip
     assert rc == 0
     text = readme.read_text()
@@ -432,5 +428,5 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
     # --out is required, and the old --no-readme flag is gone
     for argv in (["kernels", "--ops", "PGATr"], ["kernels", "--out", str(out), "--no-readme"]):
         with pytest.raises(SystemExit) as exc:
-            prof.main(argv)
+            profile_main(argv)
         assert exc.value.code == 2

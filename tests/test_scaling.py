@@ -1,4 +1,4 @@
-"""Tests of ``python -m hpga_fast.profile ddp`` (hpga_fast.scaling), CPU only.
+"""Tests of ``python -m hpga_fast.profile ddp`` (hpga_fast.profile.ddp), CPU only.
 
 The pure parts (steady rate, efficiency, curve gaps, the result document and its table) run on
 synthetic interval records; option validation runs without launching anything; one end-to-end
@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from hpga_fast import scaling
-from hpga_fast.profile import PROFILING
-from hpga_fast.profile import main as profile_main
+from hpga_fast.profile import ddp, ddp_report
+from hpga_fast.profile.cli import main as profile_main
+from hpga_fast.profile.common import PROFILING
 
 
 def _records(epochs: dict[int, list[float]], per: int = 10, loss0: float = 1.0) -> list[dict]:
@@ -42,7 +42,7 @@ def _records(epochs: dict[int, list[float]], per: int = 10, loss0: float = 1.0) 
 def test_steady_rate_drops_the_first_epoch():
     # First-epoch intervals are absurdly fast/slow: any of them in the median would show.
     recs = _records({1: [1e6, 1e6, 1.0], 2: [100.0, 120.0], 3: [110.0, 90.0, 130.0]})
-    r = scaling.steady_rate(recs)
+    r = ddp_report.steady_rate(recs)
     assert r["samples_per_s"] == 110.0  # median of 100, 120, 110, 90, 130
     assert r["ms_per_step"] == pytest.approx(1000.0 * 32 / 110.0)
     assert r["intervals"] == 5 and r["discarded"] == 3
@@ -51,38 +51,38 @@ def test_steady_rate_drops_the_first_epoch():
 def test_steady_rate_first_epoch_is_the_lowest_epoch_present():
     # e.g. intervals of a resumed run starting at epoch 3: epoch 3 is its warm-up
     recs = [dict(r, epoch=r["epoch"] + 2) for r in _records({1: [1e6], 2: [50.0, 70.0]})]
-    r = scaling.steady_rate(recs)
+    r = ddp_report.steady_rate(recs)
     assert r["samples_per_s"] == 60.0 and r["discarded"] == 1
 
 
 def test_steady_rate_needs_a_second_epoch():
     with pytest.raises(ValueError, match="first epoch"):
-        scaling.steady_rate(_records({1: [10.0, 20.0]}))
+        ddp_report.steady_rate(_records({1: [10.0, 20.0]}))
     with pytest.raises(ValueError, match="no interval"):
-        scaling.steady_rate([])
+        ddp_report.steady_rate([])
 
 
 def test_loss_curve_is_sorted_and_keeps_the_last_record_of_a_step():
     recs = [{"step": 20, "loss": 2.0}, {"step": 10, "loss": 1.0}, {"step": 20, "loss": 3.0}]
-    assert scaling.loss_curve(recs) == [[10, 1.0], [20, 3.0]]
+    assert ddp_report.loss_curve(recs) == [[10, 1.0], [20, 3.0]]
 
 
 # ------------------------------------------------------------------------------ curves
 def test_compare_curves_uses_shared_steps_only():
     run = [[10, 1.1], [20, 0.9], [30, 0.5]]
     ref = [[10, 1.0], [20, 1.0], [25, 7.0]]
-    c = scaling.compare_curves(run, ref)
+    c = ddp_report.compare_curves(run, ref)
     assert c["matched"] == 2 and c["only_in_run"] == 1 and c["only_in_ref"] == 1
     assert c["mean_abs"] == pytest.approx(0.1) and c["max_abs"] == pytest.approx(0.1)
     assert c["max_rel"] == pytest.approx(0.1) and c["mean_rel"] == pytest.approx(0.1)
 
-    c = scaling.compare_curves([[10, 2.0], [20, 1.0]], [[10, 1.0], [20, 1.0]])
+    c = ddp_report.compare_curves([[10, 2.0], [20, 1.0]], [[10, 1.0], [20, 1.0]])
     assert c["max_abs"] == pytest.approx(1.0) and c["max_abs_step"] == 10
     assert c["mean_abs"] == pytest.approx(0.5) and c["max_rel"] == pytest.approx(1.0)
 
 
 def test_compare_curves_without_shared_steps_reports_none():
-    c = scaling.compare_curves([[5, 1.0]], [[10, 1.0]])
+    c = ddp_report.compare_curves([[5, 1.0]], [[10, 1.0]])
     assert c["matched"] == 0 and c["max_abs"] is None and c["mean_rel"] is None
 
 
@@ -125,7 +125,7 @@ def test_efficiency_is_against_torchrun_n1_not_the_plain_run():
         "1": _run(1, 100.0, 8, ref_curve),
         "2": _run(2, 180.0, 16, [[10, 1.2], [20, 0.8]]),
     }
-    res = scaling.build_result(META, runs)
+    res = ddp_report.build_result(META, runs)
     assert res["runs"]["2"]["efficiency"] == pytest.approx(0.9)  # 180 / (2 * 100), not / 200
     assert res["runs"]["1"]["efficiency"] == pytest.approx(1.0)
     assert res["runs"]["plain"]["efficiency"] is None
@@ -138,7 +138,7 @@ def test_efficiency_is_against_torchrun_n1_not_the_plain_run():
     assert res["scaling"] == "weak" and res["card"] == "cpu"
     json.dumps(res)  # serialisable as is
 
-    md = scaling.markdown(res)
+    md = ddp_report.markdown(res)
     rows = [ln for ln in md.splitlines() if ln.startswith("| torchrun") or ln.startswith("| plain")]
     assert len(rows) == 3
     assert "| 2 | 16 | 180 |" in rows[2] and "90.0%" in rows[2] and "0.1000 / 0.2000" in rows[2]
@@ -147,45 +147,45 @@ def test_efficiency_is_against_torchrun_n1_not_the_plain_run():
 
 def test_build_result_needs_the_n1_run_and_reports_a_missed_target():
     with pytest.raises(ValueError, match="N=1"):
-        scaling.build_result(META, {"2": _run(2, 1.0, 16, [])})
-    res = scaling.build_result(
+        ddp_report.build_result(META, {"2": _run(2, 1.0, 16, [])})
+    res = ddp_report.build_result(
         META, {"1": _run(1, 100.0, 8, [[10, 1.0]]), "2": _run(2, 150.0, 16, [[10, 1.0]])}
     )
     assert res["meets_target_2"] is False and res["ddp_overhead_1"] is None
-    assert "not met" in scaling.markdown(res)
+    assert "not met" in ddp_report.markdown(res)
 
 
 # ------------------------------------------------------------------------------ validation
 @pytest.mark.parametrize("bad", ["0", "1,x", "", " , ", "1.5", "1,2,2", "-1"])
 def test_bad_nprocs_is_a_value_error_quoting_the_value(bad):
     with pytest.raises(ValueError) as err:
-        scaling.parse_nprocs(bad)
+        ddp.parse_nprocs(bad)
     assert repr(bad) in str(err.value)
 
 
 def test_nprocs_sorted_with_one_added():
-    assert scaling.parse_nprocs("2") == (1, 2)
-    assert scaling.parse_nprocs("4, 1,2") == (1, 2, 4)
+    assert ddp.parse_nprocs("2") == (1, 2)
+    assert ddp.parse_nprocs("4, 1,2") == (1, 2, 4)
 
 
 def test_global_batches_weak_and_strong():
-    assert scaling.global_batches((1, 2, 4), 8) == {1: 8, 2: 16, 4: 32}
-    assert scaling.global_batches((1, 2, 4), 8, "strong") == {1: 32, 2: 32, 4: 32}
+    assert ddp.global_batches((1, 2, 4), 8) == {1: 8, 2: 16, 4: 32}
+    assert ddp.global_batches((1, 2, 4), 8, "strong") == {1: 32, 2: 32, 4: 32}
     with pytest.raises(ValueError, match=r"not divisible by N=\[3\]"):
-        scaling.global_batches((1, 3, 4), 5, "strong")  # 20 rows over 3 processes
+        ddp.global_batches((1, 3, 4), 5, "strong")  # 20 rows over 3 processes
     with pytest.raises(ValueError, match="batch-per-proc"):
-        scaling.global_batches((1, 2), 0)
+        ddp.global_batches((1, 2), 0)
     with pytest.raises(ValueError, match="scaling"):
-        scaling.global_batches((1, 2), 8, "medium")
+        ddp.global_batches((1, 2), 8, "medium")
 
 
 def test_steps_per_epoch_divides_and_leaves_two_epochs():
-    assert scaling.steps_per_epoch(500) == 50
-    assert scaling.steps_per_epoch(20) == 10
-    assert scaling.steps_per_epoch(90) == 45
-    assert scaling.steps_per_epoch(37) == 1
+    assert ddp.steps_per_epoch(500) == 50
+    assert ddp.steps_per_epoch(20) == 10
+    assert ddp.steps_per_epoch(90) == 45
+    assert ddp.steps_per_epoch(37) == 1
     with pytest.raises(ValueError, match="steps"):
-        scaling.steps_per_epoch(1)
+        ddp.steps_per_epoch(1)
 
 
 def test_more_processes_than_gpus_is_a_value_error(monkeypatch):
@@ -193,14 +193,14 @@ def test_more_processes_than_gpus_is_a_value_error(monkeypatch):
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     for device in ("auto", "cuda"):
         with pytest.raises(ValueError, match=r"asks for 2 processes but only 1 CUDA"):
-            scaling.check_devices((1, 2), device)
-    assert scaling.check_devices((1,), "auto") == "cuda"
-    assert scaling.check_devices((1, 2, 8), "cpu") == "cpu"  # CPU: no device limit
+            ddp.check_devices((1, 2), device)
+    assert ddp.check_devices((1,), "auto") == "cuda"
+    assert ddp.check_devices((1, 2, 8), "cpu") == "cpu"  # CPU: no device limit
 
 
 def test_cli_bad_input_exits_2_with_the_value(tmp_path, caplog):
     out = tmp_path / "ddp.json"
-    with caplog.at_level(logging.ERROR, logger="hpga_fast.scaling"):
+    with caplog.at_level(logging.ERROR, logger="hpga_fast.profile"):
         assert profile_main(["ddp", "--nprocs=0,2", f"--out={out}"]) == 2
     assert "'0,2'" in caplog.text
     assert not out.exists()
@@ -213,10 +213,10 @@ def test_cli_requires_out():
 
 
 def test_threads_split_the_cores_on_cpu_only():
-    assert scaling.threads_for(1, "cpu", 8) == 8
-    assert scaling.threads_for(2, "cpu", 8) == 4
-    assert scaling.threads_for(16, "cpu", 8) == 1
-    assert scaling.threads_for(2, "cuda", 8) is None
+    assert ddp.threads_for(1, "cpu", 8) == 8
+    assert ddp.threads_for(2, "cpu", 8) == 4
+    assert ddp.threads_for(16, "cpu", 8) == 1
+    assert ddp.threads_for(2, "cuda", 8) is None
 
 
 # ------------------------------------------------------------------------------ end to end
@@ -268,7 +268,7 @@ def test_end_to_end_one_and_two_processes_on_cpu(tmp_path: Path):
 
 def test_failed_run_names_n_and_shows_its_log(tmp_path: Path, caplog):
     argv = _cli(tmp_path, "--no-plain", "--extra=--train.no_such_key=1")
-    with caplog.at_level(logging.ERROR, logger="hpga_fast.scaling"):
+    with caplog.at_level(logging.ERROR, logger="hpga_fast.profile"):
         assert profile_main(argv) == 2
     assert "torchrun N=1 failed with exit code" in caplog.text
     assert "no_such_key" in caplog.text  # the trainer's own message, from the log's tail

@@ -160,7 +160,7 @@ def _main_run(argv: list[str]) -> int:
 
 def _main_report(argv: list[str]) -> int:
     from hpga_fast.experiment.report import render
-    from hpga_fast.profile import update_readme_section
+    from hpga_fast.profile.common import update_readme_section
 
     a = _report_parser().parse_args(argv)
     try:

@@ -18,7 +18,8 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
-from hpga_fast.profile import PROFILING, ROOT, atomic_write
+from hpga_fast.atomic import atomic_write
+from hpga_fast.profile.common import PROFILING, ROOT
 
 __all__ = [
     "DEFAULT_OUT",

@@ -19,9 +19,11 @@ import os
 import statistics
 from pathlib import Path
 
+from hpga_fast.atomic import atomic_path
 from hpga_fast.config import PAPER_EPOCHS
 from hpga_fast.experiment.grid import BASE, Cell, Grid
-from hpga_fast.experiment.paper import (
+from hpga_fast.profile.common import ROOT
+from hpga_fast.profile.paper import (
     CODEC_NETWORKS,
     CONDITION_LABEL,
     NETWORK_LABEL,
@@ -30,10 +32,10 @@ from hpga_fast.experiment.paper import (
     PAPER_CURVE_TEXT,
     PAPER_ETA_TEXT,
     TASK_ORDER,
+    ordered,
     paper_met,
     paper_success,
 )
-from hpga_fast.profile import ROOT
 
 __all__ = ["render", "short_card"]
 
@@ -73,15 +75,10 @@ def _row_label(network: str, condition: str, variant: str) -> str:
     return lab if variant == BASE else f"{lab}, {variant}"
 
 
-def _ordered(values, order) -> list:
-    vals = list(dict.fromkeys(values))
-    return sorted(vals, key=lambda v: (order.index(v) if v in order else len(order), str(v)))
-
-
 def _rows(grid: Grid) -> list[tuple[str, str, str]]:
     keys = {(c.network, c.condition, c.variant.name) for c in grid.cells}
-    nets = _ordered([k[0] for k in keys], NETWORK_ORDER)
-    conds = _ordered([k[1] for k in keys], ("state", "6d"))
+    nets = ordered([k[0] for k in keys], NETWORK_ORDER)
+    conds = ordered([k[1] for k in keys], ("state", "6d"))
     variants = list(dict.fromkeys(c.variant.name for c in grid.cells))
     return [(n, c, v) for n in nets for c in conds for v in variants if (n, c, v) in keys]
 
@@ -98,7 +95,7 @@ def _group(grid: Grid, records: dict, **match) -> tuple[list[Cell], list[dict]]:
 
 
 def _success_table(grid: Grid, records: dict) -> str:
-    tasks = _ordered({c.task for c in grid.cells}, TASK_ORDER)
+    tasks = ordered({c.task for c in grid.cells}, TASK_ORDER)
     head = "| network | " + " | ".join(tasks) + " | MET s/epoch |"
     lines = [head, "|---" * (len(tasks) + 2) + "|"]
     for net, cond, var in _rows(grid):
@@ -145,11 +142,9 @@ def _series_plot(path: Path, title: str, xlabel: str, series: dict[str, dict[flo
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _link(path: Path, link_dir: Path | None) -> str:
@@ -158,7 +153,7 @@ def _link(path: Path, link_dir: Path | None) -> str:
 
 def _curve_section(grid: Grid, records: dict, plots: Path | None, link_dir: Path | None) -> str:
     out = ["**Success vs epoch**", ""]
-    for task in _ordered({c.task for c in grid.cells}, TASK_ORDER):
+    for task in ordered({c.task for c in grid.cells}, TASK_ORDER):
         series: dict[str, dict[float, list]] = {}
         for net, cond, var in _rows(grid):
             _, recs = _group(grid, records, network=net, condition=cond, variant=var, task=task)

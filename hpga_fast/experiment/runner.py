@@ -36,6 +36,7 @@ from typing import Any
 
 import yaml
 
+from hpga_fast.atomic import atomic_write
 from hpga_fast.experiment.grid import Cell, Grid, train_command
 from hpga_fast.experiment.records import (
     DEFAULT_OUT,
@@ -45,7 +46,6 @@ from hpga_fast.experiment.records import (
     record_path,
     write_record,
 )
-from hpga_fast.profile import atomic_write
 
 __all__ = [
     "CellError",

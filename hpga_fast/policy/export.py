@@ -24,6 +24,8 @@ from pathlib import Path
 
 import torch
 
+from hpga_fast.atomic import atomic_path, atomic_write
+
 __all__ = ["save_ema_safetensors", "load_ema_safetensors", "load_policy"]
 
 log = logging.getLogger(__name__)
@@ -101,9 +103,8 @@ def save_ema_safetensors(
     n = len(shards)
     for i, sd in enumerate(shards):
         path = out / f"model-{i + 1:05d}-of-{n:05d}.safetensors"
-        tmp = path.with_suffix(".tmp")
-        save_file(sd, str(tmp), metadata={"format": "pt"})
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            save_file(sd, str(tmp), metadata={"format": "pt"})
         files.append(path)
     # Remove shards of an older export with a different shard count.
     for old in out.glob("model-*-of-*.safetensors"):
@@ -115,17 +116,11 @@ def save_ema_safetensors(
         "shapes": shapes,
     }
     meta.update(extra or {})
-    _atomic_write(out / "policy.json", json.dumps(meta, indent=2))
+    atomic_write(out / "policy.json", json.dumps(meta, indent=2))
     if config_yaml is not None:
-        _atomic_write(out / "config.yaml", config_yaml)
+        atomic_write(out / "config.yaml", config_yaml)
     log.info("exported %d shard(s) to %s (max %.1f MiB each)", n, out, max(sizes) / 2**20)
     return files
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _read_meta(d: Path) -> dict:

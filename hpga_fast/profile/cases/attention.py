@@ -1,4 +1,4 @@
-"""Benchmark cases for ``geometric_attention`` (used by ``python -m hpga_fast.profile kernels``).
+"""Benchmark cases for ``geometric_attention`` (``python -m hpga_fast.profile variants``).
 
 Shapes follow the profile's attention case: the C model channels are split over H = 4 heads of
 C/4 channels each, 8 scalar channels per head, 16 tokens, distance-aware logits. Tags:
@@ -28,10 +28,9 @@ forward / ≈0.74 ms forward+backward of bytes.
 from __future__ import annotations
 
 import torch
+from hpga_kernels.attention import geometric_attention
 
 from hpga_fast.pga.layers import geometric_attention as reference
-
-from .attention import geometric_attention
 
 # tag -> (B, H, Hk, N, M, C, Cv, S, Sv)
 SHAPES = {

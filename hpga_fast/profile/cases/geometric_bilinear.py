@@ -22,7 +22,7 @@ import torch
 from hpga_fast.pga import layers as L
 
 # the package re-exports the function under the module's name: fetch the module itself
-K = importlib.import_module(".geometric_bilinear", __package__)
+K = importlib.import_module("hpga_kernels.geometric_bilinear")
 
 SHAPES = [(256, 16, 16), (256, 16, 32), (4096, 16, 64)]
 S_CHANNELS = 32

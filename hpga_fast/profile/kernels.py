@@ -1,4 +1,4 @@
-"""Profiling entry point: ``python -m hpga_fast.profile {kernels,model,convergence,ddp} ...``.
+"""``python -m hpga_fast.profile kernels`` and ``variants``: per-op kernel benchmarks.
 
 ``kernels``: every PGA op, forward and forward+backward, at hPGA-DP and large shapes, for each
 backend: median ms (CUDA events through ``triton.testing.do_bench``), speedup over ``reference``,
@@ -7,86 +7,39 @@ achieved GB/s against the card's measured copy bandwidth, peak memory. Also the 
 markdown table into ``--readme FILE`` only when that is given (it replaces the file's
 ``<!-- kernels-<card>:start/end -->`` block); no command writes anywhere else.
 
-``model`` and ``convergence`` live in ``hpga_fast.profiling`` (policy-level profiling), ``ddp``
-(data-parallel scaling under torchrun) in ``hpga_fast.scaling``.
+``variants``: every candidate of every :mod:`hpga_fast.profile.cases` module against its
+reference.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+import importlib
 import json
 import logging
 import os
 import pathlib
-import re
+import pkgutil
 import sys
-import tempfile
 from collections.abc import Callable
 
 import torch
 
 import hpga_fast
 from hpga_fast import ops
+from hpga_fast.atomic import atomic_write
+from hpga_fast.profile import cases as case_modules
+from hpga_fast.profile.common import (
+    bench_ms,
+    card_name,
+    copy_bandwidth_gbs,
+    event_time_us,
+    graph_replay_ms,
+    peak_mb,
+    tensors,
+)
 
 log = logging.getLogger("hpga_fast.profile")
-
-ROOT = pathlib.Path(__file__).resolve().parents[1]
-PROFILING = ROOT / "profiling"
-
-
-def card_name() -> str:
-    if not torch.cuda.is_available():
-        return "cpu"
-    name = torch.cuda.get_device_name().lower()
-    for key in ("h200", "h100", "a100", "l40s", "4090"):
-        if key in name:
-            return key
-    return re.sub(r"[^a-z0-9]+", "-", name).strip("-")
-
-
-def atomic_write(path: pathlib.Path, text: str) -> None:
-    """Write via a temp file in the same folder and rename, so readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _bench(fn: Callable[[], object], warmup_ms: int = 25, rep_ms: int = 100) -> float:
-    """Median milliseconds of ``fn`` (CUDA events on GPU; perf_counter with sync on CPU)."""
-    if torch.cuda.is_available():
-        import triton.testing
-
-        return float(
-            triton.testing.do_bench(fn, warmup=warmup_ms, rep=rep_ms, return_mode="median")
-        )
-    import statistics
-    import time
-
-    fn()
-    times = []
-    for _ in range(5):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
-
-
-def copy_bandwidth_gbs(nbytes: int = 1 << 30) -> float:
-    """Device-to-device copy bandwidth (bytes read + bytes written per second), in GB/s."""
-    if not torch.cuda.is_available():
-        return float("nan")
-    src = torch.empty(nbytes // 4, dtype=torch.float32, device="cuda").uniform_()
-    dst = torch.empty_like(src)
-    ms = _bench(lambda: dst.copy_(src))
-    return 2 * nbytes / ms / 1e6
 
 
 @dataclasses.dataclass
@@ -156,44 +109,25 @@ def kernel_cases(dtype: torch.dtype, device: str, large: bool = True) -> list[Ca
     return cases
 
 
-def _tensors(obj) -> list[torch.Tensor]:
-    if isinstance(obj, torch.Tensor):
-        return [obj]
-    if isinstance(obj, (list, tuple)):
-        return [t for o in obj for t in _tensors(o)]
-    return []
-
-
 def _fwd_bwd(fn, args, kwargs, grads):
     def run():
-        out = [o for o in _tensors(fn(*args, **kwargs))]
-        leaves = [a for a in _tensors(args) if a.requires_grad]
+        out = [o for o in tensors(fn(*args, **kwargs))]
+        leaves = [a for a in tensors(args) if a.requires_grad]
         torch.autograd.grad(out, leaves, grads, allow_unused=True)
 
     return run
 
 
-def _peak_mb(run) -> float:
-    if not torch.cuda.is_available():
-        return float("nan")
-    torch.cuda.synchronize()
-    base = torch.cuda.memory_allocated()
-    torch.cuda.reset_peak_memory_stats()
-    run()
-    torch.cuda.synchronize()
-    return (torch.cuda.max_memory_allocated() - base) / 2**20
-
-
 def time_call(fn, args, kwargs) -> dict:
     """Forward and forward+backward medians, bytes floors and peak memory of one call."""
-    nbytes_in = sum(t.numel() * t.element_size() for t in _tensors(args))
-    outs = _tensors(fn(*args, **kwargs))
+    nbytes_in = sum(t.numel() * t.element_size() for t in tensors(args))
+    outs = tensors(fn(*args, **kwargs))
     grads = [torch.randn_like(o) for o in outs]
     nbytes_out = sum(o.numel() * o.element_size() for o in outs)
     fb = _fwd_bwd(fn, args, kwargs, grads)
-    ms_f = _bench(lambda: fn(*args, **kwargs))
-    ms_fb = _bench(fb)
-    peak = _peak_mb(fb)
+    ms_f = bench_ms(lambda: fn(*args, **kwargs))
+    ms_fb = bench_ms(fb)
+    peak = peak_mb(fb)
     # Bytes floors: forward reads inputs and writes outputs once; forward+backward additionally
     # reads the output grads and writes one grad per input.
     floor_f = nbytes_in + nbytes_out
@@ -216,7 +150,7 @@ def bench_case(case: Case, backend: str) -> dict:
         if _op_graphs() and getattr(case, "graph", True) and backend in GRAPH_BACKENDS:
             # Per-op capture: launch overhead drops out, and an op that cannot be captured is
             # named here rather than only failing the whole network's capture.
-            outs = _tensors(case.fn(*args, **kwargs))
+            outs = tensors(case.fn(*args, **kwargs))
             fb = _fwd_bwd(case.fn, args, kwargs, [torch.randn_like(o) for o in outs])
             try:
                 row["fwd_bwd_graph_ms"] = graph_replay_ms(fb)
@@ -227,24 +161,18 @@ def bench_case(case: Case, backend: str) -> dict:
 
 
 def run_variants(args) -> dict:
-    """Time every candidate of every ``hpga_kernels._bench_*`` module against its reference."""
-    import importlib
-    import pkgutil
-
-    import hpga_kernels
-
+    """Time every candidate of every :mod:`hpga_fast.profile.cases` module against its
+    reference (``args.modules``: a comma list of module names, empty for all)."""
     device = "cuda" if torch.cuda.is_available() else "cpu"
     dtype = {"fp32": torch.float32, "bf16": torch.bfloat16}[args.dtype]
     rows = []
-    mods = [
-        m.name for m in pkgutil.iter_modules(hpga_kernels.__path__) if m.name.startswith("_bench_")
-    ]
+    mods = [m.name for m in pkgutil.iter_modules(case_modules.__path__)]
     wanted = set(args.modules.split(",")) if getattr(args, "modules", "") else None
     torch.backends.cuda.matmul.allow_tf32 = getattr(args, "tf32", True)
     for name in sorted(mods):
-        if wanted is not None and name.removeprefix("_bench_") not in wanted:
+        if wanted is not None and name not in wanted:
             continue
-        mod = importlib.import_module(f"hpga_kernels.{name}")
+        mod = importlib.import_module(f"{case_modules.__name__}.{name}")
         shapes = list(mod.SHAPES)
         for cname, ref_fn, cand_fn, make in mod.bench_cases():
             for shape in shapes:
@@ -286,18 +214,6 @@ def pgatr_case(dtype, device, batch=256, tokens=16):
 
 
 KERNEL_TOP = 12
-
-
-def event_time_us(e, device: bool) -> float:
-    """Self time of a profiler average (the attribute names moved between torch versions)."""
-    names = (
-        ("self_device_time_total", "self_cuda_time_total") if device else ("self_cpu_time_total",)
-    )
-    for n in names:
-        v = getattr(e, n, None)
-        if v is not None:
-            return float(v)
-    return 0.0
 
 
 def kernel_trace(run) -> dict | None:
@@ -346,39 +262,6 @@ def _op_graphs() -> bool:
     return torch.cuda.is_available() and os.environ.get("HPGA_BENCH_OP_GRAPH", "1") != "0"
 
 
-def capture_graph(run, calls: int = 1) -> torch.cuda.CUDAGraph:
-    """``calls`` calls of ``run`` captured as one CUDA graph, after three warm-up calls on a side
-    stream (autotuning and compilation happen there, not inside the capture)."""
-    stream = torch.cuda.Stream()
-    stream.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(stream):
-        for _ in range(3):
-            run()
-    torch.cuda.current_stream().wait_stream(stream)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        for _ in range(calls):
-            run()
-    return graph
-
-
-def graph_replay_ms(run) -> float:
-    """Capture ``run`` (one fwd+bwd) in a CUDA graph and time its replays.
-
-    The equi-linear fold cache is switched off while capturing, so the weight folds are part of
-    the graph (as they would be in a training step whose optimizer changes the weights).
-    """
-    old = os.environ.get("HPGA_FOLD_CACHE")
-    os.environ["HPGA_FOLD_CACHE"] = "0"
-    try:
-        return _bench(capture_graph(run).replay)
-    finally:
-        if old is None:
-            os.environ.pop("HPGA_FOLD_CACHE", None)
-        else:
-            os.environ["HPGA_FOLD_CACHE"] = old
-
-
 def tuning_picks() -> dict:
     """The launch configs our kernels settled on so far in this process, per kernel and key.
 
@@ -386,8 +269,6 @@ def tuning_picks() -> dict:
     folded GEMMs pick by a shape rule instead; its cache is listed under ``"rule"``. Recorded
     beside the PGATr row so that the rule can be checked against what the autotuner chose.
     """
-    import importlib
-
     from hpga_kernels._mv_rows import autotuners
 
     picks = {
@@ -408,8 +289,8 @@ def bench_pgatr(backend: str, dtype, device) -> dict:
     with hpga_fast.backend(backend):
         net, run = pgatr_case(dtype, device)
         run()
-        row["fwd_bwd_ms"] = _bench(run)
-        row["peak_mem_mb"] = _peak_mb(run)
+        row["fwd_bwd_ms"] = bench_ms(run)
+        row["peak_mem_mb"] = peak_mb(run)
         if torch.cuda.is_available():
             # Capture before the launch count: the profiler's CUPTI session is not to be active
             # around a capture.
@@ -543,80 +424,3 @@ def markdown_table(result: dict) -> str:
             + "\n"
         )
     return head + "\n".join(lines) + "\n" + net
-
-
-def update_readme_section(section: str, body: str, readme: pathlib.Path) -> None:
-    """Replace the block between ``<!-- section:start -->`` and ``<!-- section:end -->`` of
-    ``readme`` (appended when absent; the file is created when missing)."""
-    text = readme.read_text() if readme.exists() else "# Profiling results\n"
-    start, end = f"<!-- {section}:start -->", f"<!-- {section}:end -->"
-    block = f"{start}\n{body}{end}"
-    if start in text and end in text:
-        text = text[: text.index(start)] + block + text[text.index(end) + len(end) :]
-    else:
-        text = text.rstrip() + "\n\n" + block + "\n"
-    atomic_write(readme, text)
-
-
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    p = argparse.ArgumentParser(prog="python -m hpga_fast.profile", description=__doc__)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    k = sub.add_parser("kernels", help="benchmark every PGA op per backend")
-    k.add_argument("--backends", default="reference,compile,triton")
-    k.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
-    k.add_argument("--ops", default="", help="comma list of ops (default all, 'PGATr' included)")
-    k.add_argument(
-        "--no-tf32",
-        dest="tf32",
-        action="store_false",
-        help="exact fp32 matrix products (default: TF32 on, for every backend)",
-    )
-    k.add_argument("--small", action="store_true", help="hPGA-DP shapes only, no PGATr")
-    k.add_argument("--out", required=True, help="json path of the results")
-    k.add_argument(
-        "--readme",
-        default=None,
-        metavar="FILE",
-        help="also write the table into FILE's <!-- kernels-<card>:start/end --> block",
-    )
-    k.add_argument("--partial", default=None, help="rows so far, rewritten after each case")
-    sub.add_parser("model", help="policy-level profiling (see hpga_fast.profiling)", add_help=False)
-    sub.add_parser("convergence", help="plots from run dirs (see hpga_fast.profiling)",
-                   add_help=False)  # fmt: skip
-    sub.add_parser("ddp", help="data-parallel scaling under torchrun (see hpga_fast.scaling)",
-                   add_help=False)  # fmt: skip
-    v = sub.add_parser("variants", help="time every kernel variant of hpga_kernels._bench_*")
-    v.add_argument("--dtype", default="fp32", choices=["fp32", "bf16"])
-    v.add_argument("--out", required=True)
-    v.add_argument("--no-tf32", dest="tf32", action="store_false")
-    v.add_argument("--modules", default="", help="e.g. geometric_product,attention (default all)")
-    args, rest = p.parse_known_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    if args.cmd in ("model", "convergence"):
-        from hpga_fast import profiling
-
-        return profiling.main([args.cmd, *rest])
-    if args.cmd == "ddp":
-        from hpga_fast import scaling
-
-        return scaling.main(rest)
-    if rest:
-        p.error(f"unrecognized arguments: {' '.join(rest)}")
-    args.argv = argv
-    if args.cmd == "variants":
-        atomic_write(pathlib.Path(args.out), json.dumps(run_variants(args), indent=1))
-        return 0
-    result = run_kernels(args)
-    suffix = "" if args.dtype == "fp32" else f"-{args.dtype}"
-    out = pathlib.Path(args.out)
-    atomic_write(out, json.dumps(result, indent=1))
-    table = markdown_table(result)
-    log.info("wrote %s\n%s", out, table)
-    if args.readme:
-        update_readme_section(f"kernels-{result['card']}{suffix}", table, pathlib.Path(args.readme))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

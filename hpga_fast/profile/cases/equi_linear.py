@@ -1,4 +1,4 @@
-"""Benchmark cases for equi_linear / equi_linear_mixed (used by ``python -m hpga_fast.profile``).
+"""Benchmark cases for equi_linear and equi_linear_mixed (``profile variants``).
 
 `bench_cases()` returns ``(name, reference, candidate, make_inputs)`` tuples; ``make_inputs(shape,
 dtype, device)`` returns ``(args, kwargs)`` for both callables, ``shape = (batch, tokens, C)``
@@ -19,12 +19,11 @@ C=32: K = N = 544 → 17.8 MB; large 4096×16, C=64 (+32): K = N = 1056, M = 655
 from __future__ import annotations
 
 import torch
+from hpga_kernels import _fold
+from hpga_kernels.equi_linear import equi_linear, equi_linear_mixed
 
 from hpga_fast.pga import functional as F
 from hpga_fast.pga import layers as L
-
-from . import _fold
-from .equi_linear import equi_linear, equi_linear_mixed
 
 SHAPES = [(256, 16, 16), (256, 16, 32), (4096, 16, 64)]
 S_CHANNELS = 32

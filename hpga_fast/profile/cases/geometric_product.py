@@ -18,15 +18,14 @@ from __future__ import annotations
 import importlib
 
 import torch
+from hpga_kernels.inner_product import inner_product
+from hpga_kernels.outer_product import outer_product
 
 from hpga_fast.pga import functional as F
 
-from .inner_product import inner_product
-from .outer_product import outer_product
-
 # The package re-exports the functions under the module names, so fetch the modules themselves.
-GP = importlib.import_module(".geometric_product", __package__)
-J = importlib.import_module(".join", __package__)
+GP = importlib.import_module("hpga_kernels.geometric_product")
+J = importlib.import_module("hpga_kernels.join")
 
 SHAPES = [(256, 16, 16), (256, 16, 32), (4096, 16, 64)]
 

@@ -1,19 +1,19 @@
-"""Benchmark cases for gated_gelu (used by ``python -m hpga_fast.profile``).
+"""Benchmark cases for equi_layer_norm (used by ``python -m hpga_fast.profile variants``).
 
 `bench_cases()` returns ``(name, reference, candidate, make_inputs)``; ``make_inputs(shape, dtype,
 device)`` returns ``(args, kwargs)``, ``shape = (batch, tokens, C)`` from `SHAPES`, 32 scalars.
 
-Bytes-moved floor (`bytes_floor`), fp32: forward ``8·M·(16C + S)``; fwd+bwd ``20·M·(16C + S)``.
+Bytes-moved floor (`bytes_floor`), fp32: forward reads x, s and writes y, s_out:
+``8·M·(16C + S)``; fwd+bwd adds reading x, dy and writing dx: ``20·M·(16C + S)``.
 hPGA 4096 rows, C=16: 9.4 MB fwd; C=32: 17.8 MB; large 65536 rows, C=64: 554 MB.
 """
 
 from __future__ import annotations
 
 import torch
+from hpga_kernels import layer_norm as K
 
 from hpga_fast.pga import layers as L
-
-from .gated_gelu import gated_gelu
 
 SHAPES = [(256, 16, 16), (256, 16, 32), (4096, 16, 64)]
 S_CHANNELS = 32
@@ -34,4 +34,4 @@ def bytes_floor(shape, dtype):
 
 
 def bench_cases():
-    return [("gated_gelu[triton]", L.gated_gelu, gated_gelu, make_inputs)]
+    return [("equi_layer_norm[triton]", L.equi_layer_norm, K.equi_layer_norm, make_inputs)]

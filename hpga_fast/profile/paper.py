@@ -1,13 +1,11 @@
-"""The paper's numbers that the report prints beside ours (paper §V, Figs. 3 and 4).
+"""The paper's numbers (hPGA-DP, paper §V, Figs. 3 and 4): the one place that holds them.
 
-The state-based success table and MET live in :mod:`hpga_fast.profiling` (used by the
-convergence report too); this module adds the 6D rows and the layout ablation. The η sweep and
-the success-vs-epoch curve are plots in the paper, without numbers: only its text is quoted.
+Used by ``python -m hpga_fast.profile model`` (MET ratios), ``... convergence`` (success table)
+and the experiment report (6D rows, layout ablation). The η sweep and the success-vs-epoch curve
+are plots in the paper, without numbers: only its text is quoted.
 """
 
 from __future__ import annotations
-
-from hpga_fast.profiling import NETWORK_ORDER, PAPER_MET, PAPER_SUCCESS, TASK_ORDER
 
 __all__ = [
     "CODEC_NETWORKS",
@@ -17,11 +15,51 @@ __all__ = [
     "PAPER_ABLATION",
     "PAPER_CURVE_TEXT",
     "PAPER_ETA_TEXT",
+    "PAPER_LABEL",
+    "PAPER_MET",
+    "PAPER_SUCCESS",
+    "RATIOS",
     "TASK_ORDER",
+    "VS_EAGER_UNET_TARGET",
+    "ordered",
     "paper_met",
     "paper_success",
 ]
 
+# (numerator, denominator): paper ratio of MET (RTX 4090) and this project's target (issue 6).
+RATIOS = {
+    ("hpga_u", "unet"): (4.35 / 3.12, 1.10),
+    ("hpga_t", "transformer"): (4.61 / 3.46, 1.10),
+    ("pgatr", "unet"): (23.49 / 3.12, 2.0),
+}
+PAPER_LABEL = {
+    ("hpga_u", "unet"): "1.39",
+    ("hpga_t", "transformer"): "1.33",
+    ("pgatr", "unet"): "7.5",
+}
+# Issue 6: our hPGA-U step should take at most half of Chi et al.'s eager U-Net step.
+VS_EAGER_UNET_TARGET = 0.5
+# Paper (state-based) success rates and MET in s/epoch (RTX 4090).
+PAPER_SUCCESS = {
+    "unet": {"lift": 0.54, "can": 0.48, "stack": 0.22, "square": 0.50, "mug": 0.48},
+    "transformer": {"lift": 0.18, "can": 0.42, "stack": 0.62, "square": 0.56, "mug": 0.32},
+    "pgatr": {"lift": 0.0, "can": 0.0, "stack": 0.0, "square": 0.0, "mug": 0.0},
+    "hpga_u": {"lift": 0.98, "can": 0.96, "stack": 0.98, "square": 0.84, "mug": 0.72},
+    "hpga_t": {"lift": 1.00, "can": 0.98, "stack": 0.82, "square": 0.70, "mug": 0.62},
+}
+PAPER_MET = {"unet": 3.12, "transformer": 3.46, "pgatr": 23.49, "hpga_u": 4.35, "hpga_t": 4.61}
+NETWORK_ORDER = (
+    "unet",
+    "transformer",
+    "pgatr",
+    "hpga_u",
+    "hpga_t",
+    "mlp_u",
+    "mlp_t",
+    "trans_u",
+    "trans_t",
+)
+TASK_ORDER = ("lift", "can", "stack", "square", "mug")
 # Fig. 3 table, 6D rows (poses from PRISM-DP with FoundationPose).
 PAPER_SUCCESS_6D = {
     "unet": {"lift": 0.48, "can": 0.42, "stack": 0.20, "square": 0.46, "mug": 0.42},
@@ -78,3 +116,10 @@ def paper_success(network: str, condition: str, task: str) -> float | None:
 
 def paper_met(network: str, condition: str) -> float | None:
     return (PAPER_MET if condition == "state" else PAPER_MET_6D).get(network)
+
+
+def ordered(items, order) -> list:
+    """``items`` without repeats, sorted by their place in ``order`` (``NETWORK_ORDER``,
+    ``TASK_ORDER``, ...); items not in it come last, by name."""
+    vals = list(dict.fromkeys(items))
+    return sorted(vals, key=lambda v: (order.index(v) if v in order else len(order), str(v)))
