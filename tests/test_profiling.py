@@ -430,3 +430,57 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
         with pytest.raises(SystemExit) as exc:
             profile_main(argv)
         assert exc.value.code == 2
+
+
+# ---------------------------------------------------------------------------- package layout
+def test_profile_modules_import_each_other_without_cycles():
+    """``hpga_fast.profile``'s modules (function-level imports included) form no import cycle,
+    and only the CLI and ``__main__`` import the CLI."""
+    import ast
+    import pathlib
+
+    pkg = pathlib.Path(kernels.__file__).parent
+    names = {
+        ".".join(p.relative_to(pkg.parent).with_suffix("").parts).removesuffix(".__init__"): p
+        for p in pkg.rglob("*.py")
+    }
+    names = {f"hpga_fast.{k}": v for k, v in names.items()}
+    deps = {}
+    for name, path in names.items():
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module:
+                found |= {node.module, *(f"{node.module}.{a.name}" for a in node.names)}
+            elif isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+        deps[name] = {d for d in found if d in names and d != name}
+    assert "hpga_fast.profile.kernels" in deps and deps["hpga_fast.profile.cli"]
+    importers_of_cli = {n for n, d in deps.items() if "hpga_fast.profile.cli" in d}
+    assert importers_of_cli == {"hpga_fast.profile.__main__"}
+    done: set[str] = set()
+
+    def visit(n: str, path: tuple[str, ...]) -> None:
+        assert n not in path, " -> ".join((*path, n))
+        if n not in done:
+            for d in deps[n]:
+                visit(d, (*path, n))
+            done.add(n)
+
+    for n in deps:
+        visit(n, ())
+
+
+def test_variants_finds_the_case_modules_and_times_reference_and_candidate(tmp_path, monkeypatch):
+    """``profile variants --modules=layer_norm`` reads :mod:`hpga_fast.profile.cases.layer_norm`
+    (shapes shrunk to one tiny one here) and writes one row per reference and candidate."""
+    from hpga_fast.profile.cases import layer_norm
+
+    monkeypatch.setattr(layer_norm, "SHAPES", [(1, 2, 2)])
+    out = tmp_path / "v.json"
+    assert profile_main(["variants", "--modules=layer_norm", f"--out={out}"]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["module"], r["variant"], r["shape"]) for r in rows] == [
+        ("layer_norm", "reference[equi_layer_norm]", "(1, 2, 2)"),
+        ("layer_norm", "equi_layer_norm[triton]", "(1, 2, 2)"),
+    ]
+    assert rows[0]["fwd_ms"] > 0 and rows[0]["fwd_bwd_ms"] > 0 and "error" not in rows[0]

@@ -127,7 +127,13 @@ def _clip_args(tr) -> tuple[list[torch.Tensor], float]:
 
 
 def run_eager(tr, opts: ModelOptions, desc: str) -> dict:
-    """The trainer's step (fwd, zero_grad, bwd, clip, AdamW, schedule), timed and split."""
+    """The trainer's step (fwd, zero_grad, bwd, clip, AdamW, schedule), timed and split.
+
+    The same operations as :meth:`hpga_fast.train.Trainer.train_step`, spelled out rather than
+    called: the split needs a mark where the backward starts and one where the optimizer starts
+    (with ``train_step`` the loss glue of the backward would be charged to the forward, and clip
+    plus AdamW to the encoder's backward). ``run_trace`` and ``run_graph`` call ``train_step``.
+    """
     dev = tr.device
     params, max_norm = _clip_args(tr)
     rec = SplitRecorder(dev.type == "cuda")
