@@ -35,7 +35,6 @@ import importlib.util
 import json
 import os
 import sys
-import tempfile
 import time
 
 import torch
@@ -286,11 +285,9 @@ def main(argv=None) -> int:
                "timing": "eager per call" if a.eager else f"CUDA graph of {GRAPH_CALLS} calls",
                "command": "python scripts/gemm_layout_probe.py " + " ".join(argv or sys.argv[1:]),
                "results": rows, "totals_ms": totals}  # fmt: skip
-        d = os.path.dirname(os.path.abspath(a.out))
-        os.makedirs(d, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=d, delete=False, suffix=".tmp") as f:
-            json.dump(doc, f, indent=1)
-        os.replace(f.name, a.out)
+        from hpga_fast.atomic import atomic_write
+
+        atomic_write(a.out, json.dumps(doc, indent=1))
     return 0
 
 

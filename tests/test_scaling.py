@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from hpga_fast.profile import ddp, ddp_report
+from hpga_fast.profile import ddp_plan, ddp_report
 from hpga_fast.profile.cli import main as profile_main
 from hpga_fast.profile.common import PROFILING
 
@@ -159,33 +159,33 @@ def test_build_result_needs_the_n1_run_and_reports_a_missed_target():
 @pytest.mark.parametrize("bad", ["0", "1,x", "", " , ", "1.5", "1,2,2", "-1"])
 def test_bad_nprocs_is_a_value_error_quoting_the_value(bad):
     with pytest.raises(ValueError) as err:
-        ddp.parse_nprocs(bad)
+        ddp_plan.parse_nprocs(bad)
     assert repr(bad) in str(err.value)
 
 
 def test_nprocs_sorted_with_one_added():
-    assert ddp.parse_nprocs("2") == (1, 2)
-    assert ddp.parse_nprocs("4, 1,2") == (1, 2, 4)
+    assert ddp_plan.parse_nprocs("2") == (1, 2)
+    assert ddp_plan.parse_nprocs("4, 1,2") == (1, 2, 4)
 
 
 def test_global_batches_weak_and_strong():
-    assert ddp.global_batches((1, 2, 4), 8) == {1: 8, 2: 16, 4: 32}
-    assert ddp.global_batches((1, 2, 4), 8, "strong") == {1: 32, 2: 32, 4: 32}
+    assert ddp_plan.global_batches((1, 2, 4), 8) == {1: 8, 2: 16, 4: 32}
+    assert ddp_plan.global_batches((1, 2, 4), 8, "strong") == {1: 32, 2: 32, 4: 32}
     with pytest.raises(ValueError, match=r"not divisible by N=\[3\]"):
-        ddp.global_batches((1, 3, 4), 5, "strong")  # 20 rows over 3 processes
+        ddp_plan.global_batches((1, 3, 4), 5, "strong")  # 20 rows over 3 processes
     with pytest.raises(ValueError, match="batch-per-proc"):
-        ddp.global_batches((1, 2), 0)
+        ddp_plan.global_batches((1, 2), 0)
     with pytest.raises(ValueError, match="scaling"):
-        ddp.global_batches((1, 2), 8, "medium")
+        ddp_plan.global_batches((1, 2), 8, "medium")
 
 
 def test_steps_per_epoch_divides_and_leaves_two_epochs():
-    assert ddp.steps_per_epoch(500) == 50
-    assert ddp.steps_per_epoch(20) == 10
-    assert ddp.steps_per_epoch(90) == 45
-    assert ddp.steps_per_epoch(37) == 1
+    assert ddp_plan.steps_per_epoch(500) == 50
+    assert ddp_plan.steps_per_epoch(20) == 10
+    assert ddp_plan.steps_per_epoch(90) == 45
+    assert ddp_plan.steps_per_epoch(37) == 1
     with pytest.raises(ValueError, match="steps"):
-        ddp.steps_per_epoch(1)
+        ddp_plan.steps_per_epoch(1)
 
 
 def test_more_processes_than_gpus_is_a_value_error(monkeypatch):
@@ -193,9 +193,9 @@ def test_more_processes_than_gpus_is_a_value_error(monkeypatch):
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     for device in ("auto", "cuda"):
         with pytest.raises(ValueError, match=r"asks for 2 processes but only 1 CUDA"):
-            ddp.check_devices((1, 2), device)
-    assert ddp.check_devices((1,), "auto") == "cuda"
-    assert ddp.check_devices((1, 2, 8), "cpu") == "cpu"  # CPU: no device limit
+            ddp_plan.check_devices((1, 2), device)
+    assert ddp_plan.check_devices((1,), "auto") == "cuda"
+    assert ddp_plan.check_devices((1, 2, 8), "cpu") == "cpu"  # CPU: no device limit
 
 
 def test_cli_bad_input_exits_2_with_the_value(tmp_path, caplog):
@@ -213,10 +213,10 @@ def test_cli_requires_out():
 
 
 def test_threads_split_the_cores_on_cpu_only():
-    assert ddp.threads_for(1, "cpu", 8) == 8
-    assert ddp.threads_for(2, "cpu", 8) == 4
-    assert ddp.threads_for(16, "cpu", 8) == 1
-    assert ddp.threads_for(2, "cuda", 8) is None
+    assert ddp_plan.threads_for(1, "cpu", 8) == 8
+    assert ddp_plan.threads_for(2, "cpu", 8) == 4
+    assert ddp_plan.threads_for(16, "cpu", 8) == 1
+    assert ddp_plan.threads_for(2, "cuda", 8) is None
 
 
 # ------------------------------------------------------------------------------ end to end

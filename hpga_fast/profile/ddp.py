@@ -1,6 +1,8 @@
 """Data-parallel scaling: ``python -m hpga_fast.profile ddp ...`` (issue 8).
 
-The runs and the CLI; the numbers are computed in :mod:`hpga_fast.profile.ddp_report`.
+The runs and the CLI; the plan (process counts, batches, steps, devices, threads) is checked
+in :mod:`hpga_fast.profile.ddp_plan`, the numbers are computed in
+:mod:`hpga_fast.profile.ddp_report`.
 
 Trains the same preset with 1, 2, ... processes under ``torchrun`` (DistributedDataParallel,
 :mod:`hpga_fast.distributed`) plus one plain single-process run, and reports the steady
@@ -75,6 +77,13 @@ import torch
 
 from hpga_fast.atomic import atomic_write
 from hpga_fast.profile.common import card_name, update_readme_section
+from hpga_fast.profile.ddp_plan import (
+    check_devices,
+    global_batches,
+    parse_nprocs,
+    steps_per_epoch,
+    threads_for,
+)
 from hpga_fast.profile.ddp_report import (
     build_result,
     loss_curve,
@@ -83,21 +92,10 @@ from hpga_fast.profile.ddp_report import (
     steady_rate,
 )
 
-__all__ = [
-    "RunFailed",
-    "ScalingOptions",
-    "check_devices",
-    "global_batches",
-    "main",
-    "parse_nprocs",
-    "run_scaling",
-    "steps_per_epoch",
-    "threads_for",
-]
+__all__ = ["RunFailed", "ScalingOptions", "main", "run_scaling", "train_command"]
 
 log = logging.getLogger(__name__)
 
-MAX_STEPS_PER_EPOCH = 50
 # Environment torchrun sets for its children; a parent that runs under torchrun itself must not
 # hand them on, or the plain baseline would believe it is one rank of the parent's job.
 _DIST_ENV = (
@@ -116,124 +114,6 @@ _DIST_ENV = (
 
 class RunFailed(RuntimeError):
     """A training run exited non-zero or did not produce what was asked of it."""
-
-
-# ------------------------------------------------------------------------------ validation
-def parse_nprocs(text: str) -> tuple[int, ...]:
-    """Process counts from ``"1,2,4"``, sorted; N=1 is added when missing (the reference).
-
-    Raises
-    ------
-    ValueError
-        On an empty list, a non-integer, a value below 1 or a repeated value; the message
-        quotes ``text``.
-    """
-    items = [s.strip() for s in str(text).split(",")]
-    if not any(items):
-        raise ValueError(f"--nprocs={text!r}: give a comma list of process counts, e.g. 1,2")
-    out = []
-    for s in items:
-        try:
-            n = int(s)
-        except ValueError:
-            raise ValueError(f"--nprocs={text!r}: {s!r} is not an integer") from None
-        if n < 1:
-            raise ValueError(f"--nprocs={text!r}: process counts must be >= 1, got {n}")
-        if n in out:
-            raise ValueError(f"--nprocs={text!r}: {n} is given twice")
-        out.append(n)
-    if 1 not in out:
-        # Efficiency is defined against the torchrun N=1 run, so it is always measured.
-        log.info("--nprocs=%s has no 1: adding the N=1 run the efficiencies refer to", text)
-        out.append(1)
-    return tuple(sorted(out))
-
-
-def global_batches(
-    nprocs: Sequence[int], batch_per_proc: int, scaling: str = "weak"
-) -> dict[int, int]:
-    """Global batch of each process count.
-
-    Parameters
-    ----------
-    nprocs : process counts
-    batch_per_proc : rows per process (weak) or the per-process rows at ``max(nprocs)``
-        (strong)
-    scaling : ``"weak"`` (``N * batch_per_proc``) or ``"strong"``
-        (``batch_per_proc * max(nprocs)`` for every N)
-
-    Raises
-    ------
-    ValueError
-        On a non-positive batch, an unknown mode, or a strong-scaling batch that does not
-        divide by some N.
-    """
-    if batch_per_proc < 1:
-        raise ValueError(f"--batch-per-proc must be >= 1, got {batch_per_proc}")
-    if scaling == "weak":
-        return {n: n * batch_per_proc for n in nprocs}
-    if scaling != "strong":
-        raise ValueError(f"--scaling={scaling!r}: choose 'weak' or 'strong'")
-    gb = batch_per_proc * max(nprocs)
-    bad = [n for n in nprocs if gb % n]
-    if bad:
-        raise ValueError(
-            f"strong scaling: global batch {gb} (= batch_per_proc {batch_per_proc} x "
-            f"{max(nprocs)}) is not divisible by N={bad}; choose process counts that divide "
-            f"{max(nprocs)}"
-        )
-    return {n: gb for n in nprocs}
-
-
-def steps_per_epoch(steps: int, cap: int = MAX_STEPS_PER_EPOCH) -> int:
-    """Largest divisor of ``steps`` that is ``<= min(cap, steps // 2)`` (hence >= 2 epochs).
-
-    Raises
-    ------
-    ValueError
-        When ``steps < 2`` (one epoch would be all warm-up).
-    """
-    if steps < 2:
-        raise ValueError(f"--steps must be >= 2 (the first epoch is warm-up), got {steps}")
-    top = max(1, min(cap, steps // 2))
-    return next(d for d in range(top, 0, -1) if steps % d == 0)
-
-
-def resolve_device(device: str) -> str:
-    """``auto`` → ``cuda`` when available, else ``cpu``; ``cuda`` without CUDA is an error."""
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device not in ("cpu", "cuda"):
-        raise ValueError(f"--device={device!r}: choose auto, cpu or cuda (ranks pick cuda:RANK)")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device=cuda but CUDA is not available")
-    return device
-
-
-def check_devices(nprocs: Sequence[int], device: str) -> str:
-    """The resolved device; on CUDA every N must fit the visible GPUs (one per process).
-
-    Raises
-    ------
-    ValueError
-        When ``max(nprocs)`` exceeds ``torch.cuda.device_count()`` on a CUDA device.
-    """
-    dev = resolve_device(device)
-    if dev == "cuda":
-        have = torch.cuda.device_count()
-        if max(nprocs) > have:
-            raise ValueError(
-                f"--nprocs asks for {max(nprocs)} processes but only {have} CUDA device(s) are "
-                f"visible (one GPU per process); use --nprocs up to {have}"
-            )
-    return dev
-
-
-def threads_for(n: int, device: str, cpu_count: int | None = None) -> int | None:
-    """OMP threads per child on CPU (the cores split evenly); None on CUDA (env untouched)."""
-    if device != "cpu":
-        return None
-    return max(1, (cpu_count or os.cpu_count() or 1) // n)
 
 
 # ------------------------------------------------------------------------------ running
