@@ -18,12 +18,11 @@ import argparse
 import copy
 import json
 import logging
-import os
 import sys
-from pathlib import Path
 
 import torch
 
+from hpga_fast.atomic import atomic_write
 from hpga_fast.config import from_dict
 from hpga_fast.policy.policy import load_policy
 from hpga_fast.train import load_training_tensors
@@ -88,9 +87,7 @@ def main(argv=None) -> int:
                 ex, tag, err["action_pos"], err["action_grip"], err["rot_deg"], len(idx), a.steps,
             )  # fmt: skip
     if a.out:
-        tmp = Path(f"{a.out}.tmp{os.getpid()}")
-        tmp.write_text(json.dumps(rows, indent=1))
-        os.replace(tmp, a.out)
+        atomic_write(a.out, json.dumps(rows, indent=1))
     return 0
 
 

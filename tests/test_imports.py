@@ -13,14 +13,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 TREES = {"hpga_fast": ROOT / "hpga_fast", "hpga_kernels": ROOT / "kernels"}
-# Known on 2026-12-18 (3340c0f): hpga_fast.profile -> hpga_fast.profiling -> hpga_fast.scaling
-# -> hpga_fast.profile. Being restructured into a hpga_fast/profile/ package (issue 29); remove
-# this group and the xfail below once that lands.
-KNOWN_PROFILE_LOOP = ("hpga_fast.profile", "hpga_fast.profiling", "hpga_fast.scaling")
 
 
 def _modules() -> dict[str, Path]:
@@ -112,10 +106,6 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return sorted(out)
 
 
-def _in_profile_loop(mod: str) -> bool:
-    return any(mod == k or mod.startswith(k + ".") for k in KNOWN_PROFILE_LOOP)
-
-
 def test_graph_reader_sees_imports_of_every_form():
     graph = import_graph()
     # module level, absolute: the trainer uses the captured step and the run directory rules
@@ -136,16 +126,6 @@ def test_cycle_finder_finds_a_loop():
     assert cycles({"a": {"b"}, "b": set()}) == []
 
 
-def test_no_import_cycles_outside_the_known_profile_loop():
-    bad = [c for c in cycles(import_graph()) if not all(_in_profile_loop(m) for m in c)]
-    assert bad == [], f"import cycles: {bad}"
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="known loop hpga_fast.profile <-> profiling <-> scaling (being restructured into "
-    "hpga_fast/profile/, issue 29); remove this mark once it is gone",
-)
 def test_no_import_cycles():
     found = cycles(import_graph())
     assert found == [], f"import cycles: {found}"
@@ -154,7 +134,7 @@ def test_no_import_cycles():
 # The README's layering, lowest first; the CLIs and their packages sit on top of all of it.
 LAYERS = ("hpga_fast.pga", "hpga_kernels", "hpga_fast.ops", "hpga_fast.nn", "hpga_fast.policy")
 TOP = ("hpga_fast.train", "hpga_fast.eval", "hpga_fast.export", "hpga_fast.experiment",
-       "hpga_fast.profile", "hpga_fast.profiling", "hpga_fast.scaling")
+       "hpga_fast.profile")
 
 
 def _layer(mod: str) -> int | None:

@@ -42,13 +42,14 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from hpga_fast.atomic import atomic_path
 
 log = logging.getLogger(__name__)
 

@@ -36,6 +36,7 @@ from typing import Any
 
 import yaml
 
+from hpga_fast.atomic import atomic_write
 from hpga_fast.experiment.grid import Cell, Grid, train_command
 from hpga_fast.experiment.records import (
     DEFAULT_OUT,
@@ -46,7 +47,6 @@ from hpga_fast.experiment.records import (
     write_record,
 )
 from hpga_fast.policy.export import is_export_dir
-from hpga_fast.profile import atomic_write
 
 __all__ = [
     "CellError",
