@@ -7,6 +7,8 @@ are plots in the paper, without numbers: only its text is quoted.
 
 from __future__ import annotations
 
+from hpga_fast.config import NETWORKS, TASKS
+
 __all__ = [
     "CODEC_NETWORKS",
     "CONDITION_LABEL",
@@ -48,18 +50,9 @@ PAPER_SUCCESS = {
     "hpga_t": {"lift": 1.00, "can": 0.98, "stack": 0.82, "square": 0.70, "mug": 0.62},
 }
 PAPER_MET = {"unet": 3.12, "transformer": 3.46, "pgatr": 23.49, "hpga_u": 4.35, "hpga_t": 4.61}
-NETWORK_ORDER = (
-    "unet",
-    "transformer",
-    "pgatr",
-    "hpga_u",
-    "hpga_t",
-    "mlp_u",
-    "mlp_t",
-    "trans_u",
-    "trans_t",
-)
-TASK_ORDER = ("lift", "can", "stack", "square", "mug")
+# Table order: the config's (the paper's) order of networks and tasks.
+NETWORK_ORDER = NETWORKS
+TASK_ORDER = TASKS
 # Fig. 3 table, 6D rows (poses from PRISM-DP with FoundationPose).
 PAPER_SUCCESS_6D = {
     "unet": {"lift": 0.48, "can": 0.42, "stack": 0.20, "square": 0.46, "mug": 0.42},
