@@ -180,7 +180,14 @@ def device_for_rank(device: torch.device, info: DistInfo | None = None) -> torch
 
 
 def _timeout() -> datetime.timedelta:
-    return datetime.timedelta(minutes=float(os.environ.get("HPGA_DIST_TIMEOUT_MIN", "60")))
+    text = os.environ.get("HPGA_DIST_TIMEOUT_MIN", "60")
+    try:
+        minutes = float(text)
+    except ValueError:
+        minutes = float("nan")
+    if not 0 < minutes < 1e6:
+        raise ValueError(f"HPGA_DIST_TIMEOUT_MIN must be minutes in (0, 1e6), got {text!r}")
+    return datetime.timedelta(minutes=minutes)
 
 
 @contextlib.contextmanager

@@ -23,7 +23,6 @@ from hpga_fast.pga import functional as _F
 from hpga_fast.pga import layers as _L
 
 BACKENDS = ("reference", "compile", "triton")
-_ENV = "HPGA_BACKEND"
 _active: contextvars.ContextVar[str | None] = contextvars.ContextVar("hpga_backend", default=None)
 
 
@@ -87,7 +86,7 @@ def get_backend(x: torch.Tensor | None = None) -> str:
     """The backend that an op on tensor ``x`` would use now."""
     name = _active.get()
     if name is None:
-        name = _validate(os.environ.get(_ENV) or None)
+        name = _validate(os.environ.get("HPGA_BACKEND") or None)
         if name == "triton":
             triton_status(raise_error=True)
     if name is not None:

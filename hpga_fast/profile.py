@@ -212,7 +212,7 @@ def bench_case(case: Case, backend: str) -> dict:
     args, kwargs = case.make()
     with hpga_fast.backend(backend):
         row = time_call(case.fn, args, kwargs)
-        if _op_graphs() and getattr(case, "graph", True) and backend in GRAPH_BACKENDS:
+        if torch.cuda.is_available() and getattr(case, "graph", True) and backend in GRAPH_BACKENDS:
             # Per-op capture: launch overhead drops out, and an op that cannot be captured is
             # named here rather than only failing the whole network's capture.
             outs = _tensors(case.fn(*args, **kwargs))
@@ -339,12 +339,6 @@ GRAPH_BACKENDS = ("triton",)
 PGATR_GRAPH_ORDER = ("triton", "reference", "compile")
 
 
-def _op_graphs() -> bool:
-    # HPGA_BENCH_OP_GRAPH=0 skips the per-op captures (the whole-PGATr capture stays): on an H100
-    # the per-op capture of the geometric product failed and left the process unusable.
-    return torch.cuda.is_available() and os.environ.get("HPGA_BENCH_OP_GRAPH", "1") != "0"
-
-
 def capture_graph(run, calls: int = 1) -> torch.cuda.CUDAGraph:
     """``calls`` calls of ``run`` captured as one CUDA graph, after three warm-up calls on a side
     stream (autotuning and compilation happen there, not inside the capture)."""
@@ -364,18 +358,10 @@ def capture_graph(run, calls: int = 1) -> torch.cuda.CUDAGraph:
 def graph_replay_ms(run) -> float:
     """Capture ``run`` (one fwd+bwd) in a CUDA graph and time its replays.
 
-    The equi-linear fold cache is switched off while capturing, so the weight folds are part of
-    the graph (as they would be in a training step whose optimizer changes the weights).
+    Outside a ``fold_cache`` scope (none is open here) every equi-linear call folds its weight,
+    so the folds are part of the graph, as in a training step whose optimizer changes the weights.
     """
-    old = os.environ.get("HPGA_FOLD_CACHE")
-    os.environ["HPGA_FOLD_CACHE"] = "0"
-    try:
-        return _bench(capture_graph(run).replay)
-    finally:
-        if old is None:
-            os.environ.pop("HPGA_FOLD_CACHE", None)
-        else:
-            os.environ["HPGA_FOLD_CACHE"] = old
+    return _bench(capture_graph(run).replay)
 
 
 def tuning_picks() -> dict:
@@ -387,7 +373,7 @@ def tuning_picks() -> dict:
     """
     import importlib
 
-    from hpga_kernels._mv_rows import autotuners
+    from hpga_kernels._common import autotuners
 
     picks = {
         name: [{"key": [str(k) for k in key], "config": str(cfg)}

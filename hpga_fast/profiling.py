@@ -823,7 +823,7 @@ def run_model(
     return _model_doc(opts, command, n_samples, networks, partial=False)
 
 
-_ENV_KEYS = ("HPGA_AUTOTUNE", "HPGA_FOLD_CACHE", "HPGA_BACKEND", "HPGA_TUNE_REP_MS")
+_ENV_KEYS = ("HPGA_AUTOTUNE", "HPGA_BACKEND")
 
 
 def _model_doc(
@@ -846,7 +846,7 @@ def _model_doc(
         "precision": opts.precision,
         "tf32": torch.backends.cuda.matmul.allow_tf32 and torch.backends.cudnn.allow_tf32,
         "key_format": "<network>@<backend>[+<mode>]; backend 'none' = no P-GATr parts",
-        # settings that change what the numbers mean (autotuning, the fold cache, the backend)
+        # settings that change what the numbers mean (autotuning, the backend)
         "env": {k: os.environ[k] for k in _ENV_KEYS if k in os.environ},
         "networks": dict(networks),
         "ratios": _ratio_rows(networks, eager_unet),

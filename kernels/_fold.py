@@ -33,12 +33,12 @@ every entry. The cache is scoped, not global, because weights can change without
 fused optimizers (``torch.optim.AdamW(fused=True)``, the trainer's CUDA default) and
 ``p.data.copy_()`` write in place without bumping ``_version`` — a global cache served the
 initial weights to every training step of a GPU run that way. Inside a scope, do not update the
-weights (or call `clear_fold_cache` after doing so). ``HPGA_FOLD_CACHE=0`` disables the cache even
-inside scopes.
+weights (or call `clear_fold_cache` after doing so).
 
 On CUDA tensors the fold is one Triton launch (`_fold_kernel`: every W element has at most one
 source, found through the (16, 16) map-index table derived from the basis); on CPU it is the torch
-einsum. ``HPGA_FOLD_IMPL=torch|triton`` overrides (``triton`` also runs under the interpreter).
+einsum. `FOLD_IMPL` overrides that (``"triton"`` also runs under the interpreter: the tests and
+``scripts/launch_census.py`` take the CUDA code path that way).
 
 Public API
 ----------
@@ -58,7 +58,6 @@ from __future__ import annotations
 import collections
 import contextlib
 import functools
-import os
 import threading
 import weakref
 from typing import NamedTuple
@@ -70,8 +69,11 @@ import triton.language as tl
 
 from hpga_fast.pga import tables
 
+from ._common import cdiv, next_pow2, num_sms
 from ._launch import launch
-from ._mv_rows import cdiv, env_choice, next_pow2, num_sms
+
+# "auto": the Triton fold on CUDA tensors, torch on the CPU; "torch" / "triton" force one
+FOLD_IMPL = "auto"
 
 
 class FoldDims(NamedTuple):
@@ -250,7 +252,9 @@ def _unfold_kernel(
 
 
 def _use_triton(t: torch.Tensor) -> bool:
-    impl = env_choice("HPGA_FOLD_IMPL", ("auto", "torch", "triton"), "auto")
+    impl = FOLD_IMPL
+    if impl not in ("auto", "torch", "triton"):
+        raise ValueError(f"FOLD_IMPL must be auto|torch|triton, got {impl!r}")
     if t.dtype == torch.float64:
         return False
     return impl == "triton" or (impl == "auto" and t.is_cuda)
@@ -555,7 +559,7 @@ def fold_cache():
 
 
 def _cache_enabled() -> bool:
-    return getattr(_scope, "depth", 0) > 0 and os.environ.get("HPGA_FOLD_CACHE", "1") != "0"
+    return getattr(_scope, "depth", 0) > 0
 
 
 def _tensor_key(t: torch.Tensor | None):

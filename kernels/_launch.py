@@ -21,9 +21,7 @@ kernels whose config has a ``pre_hook``, wrappers other than ``Autotuner`` (e.g.
 keys first called while Triton's launch hooks (``knobs.runtime.launch_enter_hook``, used by
 profilers such as proton) were set, and tracing under ``torch.compile`` (Dynamo captures
 ``kernel[grid]`` calls itself). The hooks are looked at on a key's first call only: after setting
-one, call ``hpga_kernels.clear_launch_cache()`` (or run with ``HPGA_FAST_LAUNCH=0``) so that
-every launch sees it.
-``HPGA_FAST_LAUNCH=0`` (read at import) switches the cache off.
+one, call ``hpga_kernels.clear_launch_cache()`` so that every launch sees it.
 
 Measured (H200, triton 3.6, ``profiling/README.md`` session 12): the eager PGATr fwd+bwd row
 21.5 → 16.9 ms; on CUDA ``tests/kernels/test_launch.py`` checks that the cached path gives
@@ -39,9 +37,10 @@ import torch
 from triton import knobs
 from triton.runtime.autotuner import Autotuner
 
-from ._mv_rows import INTERPRET, env_choice
+from ._config import INTERPRET
 
-FAST = not INTERPRET and env_choice("HPGA_FAST_LAUNCH", ("1", "0"), "1") == "1"
+# the cached path (off under the interpreter, which has no compiled kernels to cache)
+FAST = not INTERPRET
 
 # stands for every float argument in a key: Triton compiles one kernel for any fp32 value
 _FP = "<float>"

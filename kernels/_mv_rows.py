@@ -8,42 +8,10 @@ broadcast that cannot be expressed with one row stride (e.g. ``(B, 1, 16)`` agai
 
 from __future__ import annotations
 
-import os
-
 import torch
 import triton
 
-INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
-# One autotune config per kernel: always under the interpreter (fast CPU tests), and on a GPU when
-# HPGA_AUTOTUNE=0 (quick start-up, e.g. the equivalence suite at real shapes, which otherwise
-# compiles every config for every new shape). Read at import.
-SINGLE_CONFIG = INTERPRET or os.environ.get("HPGA_AUTOTUNE", "1") == "0"
-
-# Per-config benchmark of the autotuner, in ms. Triton's default (25 ms warm-up + 100 ms timed per
-# config) made the first hPGA-U training epoch on an H100 take ~300 s (dozens of kernels x shape
-# buckets x 8 configs); these kernels run for microseconds, so short runs rank configs as well.
-TUNE_WARMUP_MS = float(os.environ.get("HPGA_TUNE_WARMUP_MS", "5"))
-TUNE_REP_MS = float(os.environ.get("HPGA_TUNE_REP_MS", "20"))
-
-
-def tune_bench(kernel_call, quantiles=None, **kwargs):
-    """The ``do_bench`` every ``triton.autotune`` here uses (short runs, see `TUNE_REP_MS`)."""
-    return triton.testing.do_bench(
-        kernel_call, warmup=TUNE_WARMUP_MS, rep=TUNE_REP_MS, quantiles=quantiles, **kwargs
-    )
-
-
-# Test hook: when True every output/gradient buffer the launchers allocate starts as NaN, so an
-# element a kernel forgets to write fails the equivalence tests instead of passing by luck.
-POISON = False
-
-
-def empty(shape, device, dtype) -> torch.Tensor:
-    """``torch.empty``, NaN-filled when `POISON` is set (tests only)."""
-    t = torch.empty(shape, device=device, dtype=dtype)
-    if POISON and t.is_floating_point():
-        t.fill_(float("nan"))
-    return t
+from ._config import SINGLE_CONFIG
 
 
 def check_mv(t: torch.Tensor, name: str) -> None:
@@ -75,58 +43,6 @@ def needs_i64(n_rows: int, *row_strides: int) -> bool:
     return n_rows * max([16, *[abs(s) for s in row_strides]]) >= 2**31 - 1
 
 
-def env_choice(name: str, choices: tuple[str, ...], default: str) -> str:
-    """The value of the switch ``name`` (read at each call, so tests can set it), one of
-    ``choices``; anything else raises a ValueError naming the variable and the value."""
-    v = os.environ.get(name, default)
-    if v not in choices:
-        raise ValueError(f"{name} must be {'|'.join(choices)}, got {v!r}")
-    return v
-
-
-def check_transposed_out(at_out: torch.Tensor | None, rows: int, m: int) -> None:
-    """``at_out`` of a GEMM that also stores its A operand transposed: (≥ rows, ≥ m) with unit
-    column stride, or None."""
-    if at_out is not None and (at_out.shape[0] < rows or at_out.shape[1] < m
-                               or at_out.stride(1) != 1):  # fmt: skip
-        raise ValueError(f"at_out must be (>= {rows}, >= {m}) with unit column stride, got "
-                         f"{tuple(at_out.shape)} strides {at_out.stride()}")  # fmt: skip
-
-
-def autotuners() -> list:
-    """``(module.name, Autotuner)`` of every autotuned kernel of the package."""
-    import importlib
-    import pkgutil
-
-    from triton.runtime.autotuner import Autotuner
-
-    pkg = importlib.import_module(__package__)
-    found = []
-    for info in pkgutil.iter_modules(pkg.__path__):
-        if info.name.startswith("_bench"):
-            continue
-        mod = importlib.import_module(f"{__package__}.{info.name}")
-        found += [(f"{info.name}.{name}", obj) for name, obj in vars(mod).items()
-                  if isinstance(obj, Autotuner)]  # fmt: skip
-    return found
-
-
-def cdiv(a: int, b: int) -> int:
-    """``ceil(a / b)`` for the launchers' grids. Triton's own ``triton.cdiv`` is a
-    ``ConstexprFunction`` in recent releases, ≈ 2 µs per host call; eager steps make hundreds."""
-    return -(-a // b)
-
-
-def next_pow2(n: int) -> int:
-    """Smallest power of two ≥ n (0 for n ≤ 0), as ``triton.next_power_of_2``, in plain Python."""
-    return 1 << (n - 1).bit_length() if n > 0 else 0
-
-
-def bucket(n: int) -> int:
-    """Power-of-two bucket of a row count: the autotune key, so a new batch size reuses configs."""
-    return next_pow2(max(int(n), 1))
-
-
 def row_configs(blocks=(128, 256, 512, 1024), warps=(4, 8)) -> list[triton.Config]:
     """Autotune configs of the row kernels (one config under the interpreter: fast CPU tests)."""
     configs = [triton.Config({"BLOCK": b}, num_warps=w) for b in blocks for w in warps]
@@ -140,25 +56,3 @@ def float_dtype(*tensors: torch.Tensor) -> torch.dtype:
     if dt not in (torch.float32, torch.bfloat16, torch.float16):
         raise TypeError(f"the Triton kernels take float32/bfloat16/float16 inputs, got {dt}")
     return dt
-
-
-def dot_f32(dtype: torch.dtype) -> bool:
-    """Whether a GEMM kernel must upcast its operands for ``tl.dot``: Triton 3.9's interpreter
-    computes tl.dot on bf16 operands wrongly (garbage magnitudes), so under the interpreter they
-    run upcast (bf16 products are exact in fp32: the result equals a bf16 tensor-core dot with
-    fp32 accumulation). Never on a GPU."""
-    return INTERPRET and dtype in (torch.bfloat16, torch.float16)
-
-
-def num_sms(device: torch.device) -> int:
-    """Streaming multiprocessors of ``device`` (4 off CUDA): sizes the split-K grids."""
-    if device.type != "cuda":
-        return 4
-    idx = device.index if device.index is not None else torch.cuda.current_device()
-    n = _SMS.get(idx)
-    if n is None:  # (the property lookup costs microseconds; launchers ask on every call)
-        n = _SMS[idx] = torch.cuda.get_device_properties(idx).multi_processor_count
-    return n
-
-
-_SMS: dict[int, int] = {}

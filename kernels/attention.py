@@ -50,7 +50,6 @@ L2-resident by then; O is not needed). ``_bench_attention`` gives the numbers pe
 from __future__ import annotations
 
 import math
-import os
 
 import torch
 import triton
@@ -59,16 +58,15 @@ import triton.language as tl
 from hpga_fast.pga import tables
 from hpga_fast.pga.layers import attention_features, check_packed_qkv, split_packed_heads
 
+from ._common import cdiv, empty, next_pow2, tune_bench
+from ._config import SINGLE_CONFIG
 from ._launch import launch
-from ._mv_rows import cdiv, next_pow2, tune_bench
 
 __all__ = ["geometric_attention", "packed_geometric_attention"]
 
 # ----------------------------------------------------------------------------------------------
 # constants (all derived from the blade tables)
 # ----------------------------------------------------------------------------------------------
-_INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
-_SINGLE = os.environ.get("HPGA_AUTOTUNE", "1") == "0"  # see _mv_rows.SINGLE_CONFIG
 LOG2E = 1.4426950408889634
 
 # Bit i set = component i is one of the 8 inner-product (e0-free) components.
@@ -87,11 +85,11 @@ SLOT_A = tl.constexpr(_FREE[0])
 SLOT_B = tl.constexpr(_FREE[1])
 
 # fp32 dots: None follows the other Triton GEMMs (``equi_linear.default_precision``: TF32 on a
-# CUDA device when ``torch.backends.cuda.matmul.allow_tf32`` is on, else exact "ieee";
-# ``HPGA_FP32_PRECISION`` overrides), so `hpga_fast.ops.set_fp32_precision` sets the attention's
-# math too. Exact-fp32 dots are FMA loops with blocked register layouts: at 64-token tiles they
-# spilled tens of KB per thread in the backward (ptxas, sm_90), where the TF32 MMA layouts did
-# not. "ieee" / "tf32" force one. Half-precision inputs are upcast in registers and dotted as tf32.
+# CUDA device when ``torch.backends.cuda.matmul.allow_tf32`` is on, else exact "ieee"), so
+# `hpga_fast.ops.set_fp32_precision` sets the attention's math too. Exact-fp32 dots are FMA loops
+# with blocked register layouts: at 64-token tiles they spilled tens of KB per thread in the
+# backward (ptxas, sm_90), where the TF32 MMA layouts did not. "ieee" / "tf32" force one.
+# Half-precision inputs are upcast in registers and dotted as tf32.
 FP32_DOT_PRECISION: str | None = None
 HALF_DOT_PRECISION = "tf32"
 
@@ -116,16 +114,6 @@ MAX_BLOCK_M = 128
 # causal, dtype. Until then everything goes to the Triton kernel.
 AUTO_TABLE: list = []
 
-# Test hook: when True every buffer a launcher allocates starts as NaN (unwritten elements fail).
-_POISON = False
-
-
-def _empty(shape, dtype, device):
-    t = torch.empty(shape, dtype=dtype, device=device)
-    if _POISON:
-        t.fill_(float("nan"))
-    return t
-
 
 def _configs():
     cfgs = [
@@ -140,7 +128,7 @@ def _configs():
             (16, 16, 8, 1),
         )
     ]
-    return cfgs[:1] if (_INTERPRET or _SINGLE) else cfgs
+    return cfgs[:1] if SINGLE_CONFIG else cfgs
 
 
 def _prune(configs, named_args, **kwargs):
@@ -730,11 +718,11 @@ def _forward(q, k, v, qs, ks, vs, distance_aware, causal, out=None):
     pl = _plan(B, H, Hk, N, M, C, Cv, S, Sv, distance_aware, causal, q.dtype, q.device)
     dev = q.device
     if out is None:
-        o = _empty((B, H, N, Cv, 16), q.dtype, dev)
-        os_ = None if vs is None else _empty((B, H, N, Sv), q.dtype, dev)
+        o = empty((B, H, N, Cv, 16), dev, q.dtype)
+        os_ = None if vs is None else empty((B, H, N, Sv), dev, q.dtype)
     else:
         o, os_ = out
-    lse = _empty((B * Hk, pl["R"]), torch.float32, dev)
+    lse = empty((B * Hk, pl["R"]), dev, torch.float32)
     if B == 0 or N == 0 or H == 0:
         return o, os_, lse, pl
     if M == 0:  # softmax over no keys: the reference's einsum gives zeros
@@ -770,7 +758,7 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
     dev, dt = q.device, q.dtype
     if grads is None:
         grads = tuple(
-            None if t is None else _empty(t.shape, dt, dev) for t in (q, k, v, qs, ks, vs)
+            None if t is None else empty(t.shape, dev, dt) for t in (q, k, v, qs, ks, vs)
         )
     dq, dk, dv, dqs, dks, dvs = grads
     if B == 0 or H == 0 or M == 0 or N == 0:
@@ -783,8 +771,8 @@ def _backward(q, k, v, qs, ks, vs, o, os_, lse, do, dos, distance_aware, causal,
     if fused:
         p_buf = ds_buf = lse  # never dereferenced
     else:
-        p_buf = _empty((B * Hk, R, M), torch.float32, dev)
-        ds_buf = _empty((B * Hk, R, M), torch.float32, dev)
+        p_buf = empty((B * Hk, R, M), dev, torch.float32)
+        ds_buf = empty((B * Hk, R, M), dev, torch.float32)
     if dos is None and vs is not None:
         dos = torch.zeros_like(os_)
     common = dict(
@@ -856,7 +844,7 @@ class _GeometricAttentionFn(torch.autograd.Function):
 def _token_major(shape_bhn, tail, dtype, device):
     """A new (B, N, H, *tail) buffer and its (B, H, N, *tail) view."""
     B, H, N = shape_bhn
-    t = _empty((B, N, H, *tail), dtype, device)
+    t = empty((B, N, H, *tail), device, dtype)
     return t, t.transpose(1, 2)
 
 
@@ -892,8 +880,8 @@ class _PackedAttentionFn(torch.autograd.Function):
         do = _mv_rows(do).unflatten(2, (H, C)).transpose(1, 2)
         if dos is not None and os_ is not None:
             dos = _s_rows(dos).unflatten(2, (H, os_.shape[-1])).transpose(1, 2)
-        dqkv = _empty(qkv.shape, qkv.dtype, qkv.device)
-        dqkv_s = None if qkv_s is None else _empty(qkv_s.shape, qkv.dtype, qkv.device)
+        dqkv = empty(qkv.shape, qkv.device, qkv.dtype)
+        dqkv_s = None if qkv_s is None else empty(qkv_s.shape, qkv.device, qkv.dtype)
         grads = (
             *split_packed_heads(dqkv, heads, kv_heads),
             *split_packed_heads(dqkv_s, heads, kv_heads),

@@ -13,25 +13,35 @@ in the same pass), and finally the un-fold of dW back to coeffs / w_s2mv / w_mv2
 fold's autograd backward).
 
 Operand layouts for TF32 tensor cores, which read both GEMM operands contiguous along the
-reduction: the forward reads the fold's Wᵀ copy (``HPGA_FOLD_TRANSPOSED``, default on), the
-input gradient reads W itself; ``HPGA_WGRAD_KMAJOR`` (default on) has the forward and the
-input-gradient GEMMs store their A operands transposed for the weight gradient.
+reduction:
+
+- the forward reads the fold's Wᵀ copy (N, K), written by the same fold launch; the input
+  gradient reads W (K, N) itself. Read as folded, W reached the forward through 4-byte
+  transposing copies; on an H100 the copy took the captured PGATr step from 3.860 to 3.606 ms
+  (profiling/README.md, H100, 2026-12-15).
+- the forward and input-gradient GEMMs also store their A operands transposed (``[x | s]ᵀ``,
+  ``[gy | gso]ᵀ``, rows padded to 16), saved in place of x and s, so that the weight gradient
+  reads both operands contiguous along its reduction (the rows). Every column block of the GEMM
+  copies its share of the columns, in a loop of its own before the GEMM's
+  (`_copy_a_transposed`). Same call on an H200 (2026-12-17), against row-major operands:
+  captured hPGA-U training step 11.32 → 9.65 ms (9.88 ms when the first column block copied it
+  all), captured PGATr fwd+bwd 2.525 → 2.044 ms (timed with the first column block copying),
+  PGATr peak memory 355 → 389 MB. Stored from inside the GEMM's loop the A tiles left the
+  pipelined shared-memory buffers: 2.261 ms for that PGATr step.
 
 Bytes-moved floor (fp32, weights negligible): forward reads x, s and writes y, s_out:
 ``4·M·(K + N)`` bytes; hPGA shape 4096 rows × (16·16+32 → 16·16+32) ≈ 9.4 MB; large shape
 65536 rows × (16·64 → 16·64) ≈ 537 MB. Backward reads x, s, gy, gso twice (grad-input and weight
 grad) and writes gx, gs: ``≈ 4·M·(2K + 2N + K)`` bytes.
 
-Three implementations, selectable per call (``impl=``) or by ``HPGA_EQUI_LINEAR_IMPL``:
-``"triton"`` (default; the kernels below) and ``"torch"`` (``torch.addmm`` on the same cached
-folded weight), and ``"blade"`` (`equi_linear_blade`: 16-blade batched GEMMs on blade-major
-weights, ≈ 8× fewer multiply-adds, opt-in until measured) so the GPU benchmark can pick per shape.
+Two implementations, selectable per call (``impl=``): ``"triton"`` (the kernels below) and
+``"torch"`` (``torch.addmm`` on the same cached folded weight); ``"auto"`` (the default) picks
+by multiply-adds per call (`_AUTO_TORCH_MACS`).
 """
 
 from __future__ import annotations
 
 import math
-import os
 
 import torch
 import triton
@@ -39,6 +49,8 @@ import triton.language as tl
 
 from hpga_fast.pga.layers import check_residual
 
+from ._common import bucket, cdiv, check_transposed_out, dot_f32, empty, num_sms, tune_bench
+from ._config import AUTOTUNE, INTERPRET
 from ._fold import (
     cached_fold_equi_linear_weight,
     cast_weight_grads,
@@ -49,20 +61,13 @@ from ._fold import (
     weight_dtypes,
 )
 from ._launch import launch
-from ._mv_rows import bucket, cdiv, check_transposed_out, dot_f32, env_choice, num_sms, tune_bench
-from .equi_linear_blade import equi_linear_blade
 
 # ---------------------------------------------------------------------------------------------
 # Constants
 # ---------------------------------------------------------------------------------------------
 
-_INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
-_SINGLE = os.environ.get("HPGA_AUTOTUNE", "1") == "0"  # see _mv_rows.SINGLE_CONFIG
-_IMPLS = ("triton", "torch", "blade")
+_IMPLS = ("triton", "torch")
 _PRECISIONS = ("ieee", "tf32", "tf32x3")
-# Test hook: when True the launchers fill every buffer they allocate with NaN before the launch,
-# so an element the kernels fail to write shows up as NaN in the equivalence tests.
-_POISON = False
 
 
 def _cfg(bm, bn, bk, warps, stages, group=8):
@@ -115,70 +120,44 @@ _WG_CONFIGS_INTERPRET = [_wcfg(64, 64, 64, 4, 1)]
 
 @triton.jit
 def _copy_transposed(src_ptr, stride_m, stride_k, K_LO, K_HI, K_OFF, rows, row_ok, at_ptr,
-                     stride_atk, BLOCK_K: tl.constexpr, PREFETCH: tl.constexpr):  # fmt: skip
+                     stride_atk, BLOCK_K: tl.constexpr):  # fmt: skip
     """``AT[K_OFF + k, rows] = SRC[rows, k]`` for ``K_LO <= k < K_HI``: part of one row block of
     a GEMM's A operand stored transposed, in a loop of its own. Stored from inside the GEMM's
     main loop instead, the A tiles left the pipelined shared-memory buffers for registers
     (offline for sm_90: less shared memory at every pipelined config), and on an H200
     ``_mm_kernel`` took 1.13 ms per PGATr step with those stores against 0.57 ms without
-    (profiling/README.md, sessions 12-14).
-
-    PREFETCH (`at_prefetch`): each step loads the next tile before it transposes and stores
-    its own. Without it a step's plain global loads (no ``cp.async`` here) must land before its
-    shared-memory transpose starts, one load latency per step; with it one tile is always in
-    flight, for more registers (sm_90: about +8 at 64 × 64 × 32, +60 at 64 × 64 × 64)."""
+    (profiling/README.md, 2026-12-15 to 12-17)."""
     rk = tl.arange(0, BLOCK_K)
     rows64 = rows.to(tl.int64)
     src = src_ptr + rows64[:, None] * stride_m
     kk = K_LO + rk
     ok = row_ok[:, None] & (kk < K_HI)[None, :]
-    if PREFETCH:
-        a = tl.load(src + kk[None, :] * stride_k, mask=ok, other=0.0)
     for _ in range(K_LO, K_HI, BLOCK_K):
         kn = kk + BLOCK_K
         okn = row_ok[:, None] & (kn < K_HI)[None, :]
-        if PREFETCH:
-            # (past K_HI every lane is masked: no traffic)
-            an = tl.load(src + kn[None, :] * stride_k, mask=okn, other=0.0)
-        else:
-            a = tl.load(src + kk[None, :] * stride_k, mask=ok, other=0.0)
+        a = tl.load(src + kk[None, :] * stride_k, mask=ok, other=0.0)
         tl.store(at_ptr + (K_OFF + kk)[None, :].to(tl.int64) * stride_atk + rows64[:, None], a,
                  mask=ok)  # fmt: skip
-        if PREFETCH:
-            a = an
         kk = kn
         ok = okn
 
 
 @triton.jit
 def _copy_a_transposed(a1_ptr, s_a1m, s_a1k, K1, a2_ptr, s_a2m, s_a2k, K2, HAS_A2: tl.constexpr,
-                       rows, row_ok, part, parts, at_ptr, stride_atk, BLOCK_K: tl.constexpr,
-                       PREFETCH: tl.constexpr):  # fmt: skip
+                       rows, row_ok, part, parts, at_ptr, stride_atk,
+                       BLOCK_K: tl.constexpr):  # fmt: skip
     """``AT = [A1 | A2]ᵀ`` for one row block: share ``part`` of ``parts`` of the ``K1 + K2``
-    columns, in whole ``BLOCK_K`` steps (a ``part`` past the last share copies nothing)."""
+    columns, in whole ``BLOCK_K`` steps (a ``part`` past the last share copies nothing). The
+    GEMMs give each of their ``parts`` column blocks one share: the first column block copying
+    it all made the other programs wait for it at the tail of the launch."""
     share = tl.cdiv(tl.cdiv(K1 + K2, BLOCK_K), parts) * BLOCK_K
     lo = part * share
     hi = tl.minimum(lo + share, K1 + K2)
     _copy_transposed(a1_ptr, s_a1m, s_a1k, tl.minimum(lo, K1), tl.minimum(hi, K1), 0, rows,
-                     row_ok, at_ptr, stride_atk, BLOCK_K, PREFETCH)  # fmt: skip
+                     row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
     if HAS_A2:
         _copy_transposed(a2_ptr, s_a2m, s_a2k, tl.maximum(lo - K1, 0), tl.maximum(hi - K1, 0), K1,
-                         rows, row_ok, at_ptr, stride_atk, BLOCK_K, PREFETCH)  # fmt: skip
-
-
-@triton.jit
-def _copy_share(pid_n, num_pid_n, has_side, AT_SPLIT: tl.constexpr):
-    """(part, parts) of the transposed copy for a GEMM program of column block ``pid_n`` of
-    ``num_pid_n`` (see `at_split`): 1, the first column block copies it all; 2, every column
-    block its share; 3, nothing where side programs (``has_side``) do it, else as 2."""
-    part = pid_n
-    parts = num_pid_n
-    if AT_SPLIT == 1:
-        parts = 1
-    if AT_SPLIT == 3:
-        if has_side:
-            part = num_pid_n
-    return part, parts
+                         rows, row_ok, at_ptr, stride_atk, BLOCK_K)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -197,8 +176,7 @@ def _mm_kernel(
     HAS_A2: tl.constexpr, HAS_C2: tl.constexpr, WRITE_AT: tl.constexpr,
     HAS_BIAS1: tl.constexpr, BIAS1_EVERY: tl.constexpr, HAS_BIAS2: tl.constexpr,
     HAS_R1: tl.constexpr, HAS_R2: tl.constexpr,
-    PRECISION: tl.constexpr, DOT_F32: tl.constexpr, AT_SPLIT: tl.constexpr,
-    AT_PREFETCH: tl.constexpr,
+    PRECISION: tl.constexpr, DOT_F32: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_N: tl.constexpr, BLOCK_K: tl.constexpr, GROUP_M: tl.constexpr,
 ):
     """C = [A1 | A2] @ B (+ bias), C split column-wise into C1 (N1 cols) and C2 (N2 cols).
@@ -210,24 +188,13 @@ def _mm_kernel(
 
     WRITE_AT: the programs also store their A row block, transposed, into ``AT (K1 + K2, M)``
     (row stride ``stride_atk``): the weight gradient then reads its operands contiguous along
-    its reduction (the rows), as TF32 ``wgmma`` wants. They do so in a loop before the GEMM's
-    (`_copy_a_transposed`; which programs copy: `_copy_share`, `at_split`). With AT_SPLIT 3 the
-    grid may end in side programs, one per row block, that copy and do no GEMM work.
-    AT_PREFETCH: the copy keeps the next tile's loads in flight (`at_prefetch`).
+    its reduction (the rows), as TF32 ``wgmma`` wants. They do so in a loop before the GEMM's,
+    each column block its share of the columns (`_copy_a_transposed`).
     """
     N = N1 + N2
     pid = tl.program_id(0)
     num_pid_m = tl.cdiv(M, BLOCK_M)
     num_pid_n = tl.cdiv(N, BLOCK_N)
-    n_gemm = num_pid_m * num_pid_n
-    if WRITE_AT and AT_SPLIT == 3:
-        # a side program (launched past the GEMM's, see side_programs): one row block's copy
-        if pid >= n_gemm:
-            rs = (pid - n_gemm) * BLOCK_M + tl.arange(0, BLOCK_M)
-            _copy_a_transposed(a1_ptr, stride_a1m, stride_a1k, K1, a2_ptr, stride_a2m,
-                               stride_a2k, K2, HAS_A2, rs, rs < M, 0, 1, at_ptr, stride_atk,
-                               BLOCK_K, AT_PREFETCH)  # fmt: skip
-            return
     # Grouped program order: GROUP_M row blocks share the same B column panels in L2.
     num_pid_in_group = GROUP_M * num_pid_n
     group_id = pid // num_pid_in_group
@@ -248,10 +215,9 @@ def _mm_kernel(
     a_ptrs = a1_ptr + rm_ld[:, None] * stride_a1m + rk[None, :] * stride_a1k
     b_ptrs = b_ptr + rk[:, None] * stride_bk + rn_ld[None, :] * stride_bn
     if WRITE_AT:
-        part, parts = _copy_share(pid_n, num_pid_n, tl.num_programs(0) > n_gemm, AT_SPLIT)
         _copy_a_transposed(a1_ptr, stride_a1m, stride_a1k, K1, a2_ptr, stride_a2m, stride_a2k, K2,
-                           HAS_A2, rm, rm < M, part, parts, at_ptr, stride_atk,
-                           BLOCK_K, AT_PREFETCH)  # fmt: skip
+                           HAS_A2, rm, rm < M, pid_n, num_pid_n, at_ptr, stride_atk,
+                           BLOCK_K)  # fmt: skip
     for k in range(0, K1, BLOCK_K):
         k_ok = (k + rk) < K1
         a = tl.load(a_ptrs, mask=k_ok[None, :], other=0.0)
@@ -397,14 +363,14 @@ def _wgrad_kernel(
 # ---------------------------------------------------------------------------------------------
 
 _mm_tuned = triton.autotune(
-    configs=_MM_CONFIGS_INTERPRET if _INTERPRET else _MM_CONFIGS,
+    configs=_MM_CONFIGS_INTERPRET if INTERPRET else _MM_CONFIGS,
     # Bucketed row count: a new batch size (e.g. the masked decoder rows of hPGA-DP, which vary
     # every step) reuses the tuned config instead of re-running the autotuner.
     key=["M_BUCKET", "N1", "N2", "K1", "K2"],
     do_bench=tune_bench,
 )(_mm_kernel)
 _wgrad_tuned = triton.autotune(
-    configs=_WG_CONFIGS_INTERPRET if _INTERPRET else _WG_CONFIGS,
+    configs=_WG_CONFIGS_INTERPRET if INTERPRET else _WG_CONFIGS,
     key=["K1", "K2", "N1", "N2", "M_BUCKET"],
     do_bench=tune_bench,
 )(_wgrad_kernel)
@@ -442,19 +408,17 @@ def _wgrad_tile(c):
 _RULE_CACHE: dict = {}
 
 
-def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key, work_grid=None):
+def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key):
     """Run ``tuned`` (the autotuner), or under HPGA_AUTOTUNE=0 ``raw`` with `rule_config` (the
-    interpreter keeps its one small config); ``shape_key`` fixes the grid of every config.
-    ``work_grid`` (default ``grid``) is what the rule counts: the GEMM's programs, without the
-    side programs of ``HPGA_AT_SPLIT=3``."""
-    if not _SINGLE or _INTERPRET:
+    interpreter keeps its one small config); ``shape_key`` fixes the grid of every config."""
+    if AUTOTUNE or INTERPRET:
         launch(tuned, grid, *args, **kwargs)
         return
     sms = num_sms(device)
     key = (id(configs), shape_key, sms)
     cfg = _RULE_CACHE.get(key)
     if cfg is None:
-        cfg = rule_config(configs, lambda c: math.prod((work_grid or grid)(c.kwargs)), tile, sms)
+        cfg = rule_config(configs, lambda c: math.prod(grid(c.kwargs)), tile, sms)
         _RULE_CACHE[key] = cfg
     launch(raw, grid(cfg.kwargs),
         *args, **kwargs, **cfg.kwargs, num_warps=cfg.num_warps, num_stages=cfg.num_stages
@@ -466,13 +430,6 @@ def _launch(tuned, raw, configs, tile, grid, device, args, kwargs, shape_key, wo
 # ---------------------------------------------------------------------------------------------
 
 
-def _empty(shape, device, dtype):
-    out = torch.empty(shape, device=device, dtype=dtype)
-    if _POISON:
-        out.fill_(float("nan"))
-    return out
-
-
 def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=None,
                bias1_every=16, precision="ieee", out1=None, out2=None, res1=None, res2=None,
                at_out=None):
@@ -482,10 +439,10 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     m = a1.shape[0]
     dtype = a1.dtype
     if out1 is None:
-        out1 = _empty((m, n1), a1.device, dtype)
+        out1 = empty((m, n1), a1.device, dtype)
     has_c2 = n2 > 0
     if has_c2 and out2 is None:
-        out2 = _empty((m, n2), a1.device, dtype)
+        out2 = empty((m, n2), a1.device, dtype)
     if m == 0 or n1 + n2 == 0:
         return out1, (out2 if has_c2 else None)
     if k1 + k2 == 0:
@@ -498,14 +455,8 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
     r2_ = res2 if has_r2 else out1
     s_bk, s_bn = b_row_col_strides
 
-    split, side_sms, prefetch = copy_split(at_out, a1.device)
-
-    def gemm_grid(meta):
-        return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
-
     def grid(meta):
-        (n_gemm,) = gemm_grid(meta)
-        return (n_gemm + side_programs(n_gemm, cdiv(m, meta["BLOCK_M"]), side_sms),)
+        return (cdiv(m, meta["BLOCK_M"]) * cdiv(n1 + n2, meta["BLOCK_N"]),)
 
     check_transposed_out(at_out, k1 + (k2 if has_a2 else 0), m)
     args = (
@@ -523,10 +474,10 @@ def _launch_mm(a1, a2, b, n1, n2, k1, k2, b_row_col_strides, bias1=None, bias2=N
         HAS_A2=has_a2, HAS_C2=has_c2, WRITE_AT=at_out is not None,
         HAS_BIAS1=bias1 is not None, BIAS1_EVERY=bias1_every, HAS_BIAS2=bias2 is not None,
         HAS_R1=res1 is not None, HAS_R2=has_r2,
-        PRECISION=precision, DOT_F32=dot_f32(dtype), AT_SPLIT=split, AT_PREFETCH=prefetch,
+        PRECISION=precision, DOT_F32=dot_f32(dtype),
     )
     _launch(_mm_tuned, _mm_kernel, _MM_CONFIGS, _mm_tile, grid, a1.device, args, kwargs,
-            (m, n1 + n2), work_grid=gemm_grid)  # fmt: skip
+            (m, n1 + n2))  # fmt: skip
     return out1, (out2 if has_c2 else None)
 
 
@@ -541,99 +492,10 @@ def _split_rows(m: int, k: int, n: int, device: torch.device) -> tuple[int, int]
     return chunk, cdiv(m, chunk)
 
 
-def _wgrad_impl() -> str:
-    return env_choice("HPGA_WGRAD_IMPL", ("triton", "torch"), "triton")
-
-
-def _fold_transposed() -> bool:
-    """``HPGA_FOLD_TRANSPOSED`` (default 1): the fold also writes Wᵀ (N, K), and the forward
-    GEMMs (equi-linear's, the fused bilinear's) read it; 0 reads W (K, N) everywhere.
-
-    TF32 ``wgmma`` wants its B operand with the reduction dimension contiguous. W (K, N), as the
-    fold writes it, gives that to the input-gradient GEMM (``gy @ Wᵀ``) but not to the forward
-    (``x @ W``), which then loads B through 4-byte transposing copies. On an H100 the copy took
-    the captured PGATr step from 3.860 to 3.606 ms (profiling/README.md, session 11).
-    """
-    return env_choice("HPGA_FOLD_TRANSPOSED", ("0", "1"), "1") == "1"
-
-
-def _wgrad_kmajor() -> bool:
-    """``HPGA_WGRAD_KMAJOR`` (default 1): the forward and input-gradient GEMMs also write their A
-    operands transposed (``[x | s]ᵀ``, ``[gy | gso]ᵀ``), so that the weight gradient reads both
-    operands contiguous along its reduction. Its row-major operands are what TF32 ``wgmma``
-    cannot read without a transpose. Same call on an H200 (profiling/README.md, session 14):
-    captured PGATr fwd+bwd 2.525 ms with 0, 2.044 ms with 1 (`at_split` 1); captured hPGA-U
-    training step 11.32 → 9.65 ms (`at_split` 2). Memory: [x | s]ᵀ is saved instead of x and s,
-    padded to 16 rows, and the upstream copy is extra (PGATr peak 355 → 389 MB). 0 keeps the
-    row-major operands.
-    """
-    return env_choice("HPGA_WGRAD_KMAJOR", ("0", "1"), "1") == "1"
-
-
-def at_split() -> int:
-    """``HPGA_AT_SPLIT`` (default 2; it matters only under ``HPGA_WGRAD_KMAJOR=1``): which
-    programs of a GEMM that also stores its A operand transposed (the k-major weight gradient's
-    copies) do the copying, in a loop of their own before the GEMM's loop. 2: every column block
-    its share of the columns; 1: the programs of the first column block all of it, so that they
-    do about twice the work of the others; 3: side programs launched past the GEMM's, on SMs
-    it leaves idle, copy whole row blocks while the GEMM runs (`side_programs`; where the GEMM's
-    grid leaves too few idle, as 2). Same call on an H200 (session 14): captured hPGA-U
-    step 9.88 ms with 1, 9.65 ms with 2; the captured PGATr step was timed with 1 only (2.044
-    ms). Storing each tile from inside the GEMM's loop instead (session 12's layout, since
-    removed) took the A tiles out of the pipelined shared-memory buffers: 2.261 ms for that
-    PGATr step."""
-    return int(env_choice("HPGA_AT_SPLIT", ("1", "2", "3"), "2"))
-
-
-def side_programs(n_gemm: int, row_blocks: int, sms: int) -> int:
-    """Side programs for ``HPGA_AT_SPLIT=3``: one per row block when a GEMM's ``n_gemm``
-    programs leave that many of the card's ``sms`` SMs idle (a 4096-row × 288-column GEMM is 96
-    programs of 128 × 128 on 132 SMs), so that the copies run beside the GEMM instead of before
-    it; else 0, and the GEMM's programs share the copy out as with 2."""
-    return row_blocks if n_gemm + row_blocks <= sms else 0
-
-
-def at_prefetch() -> bool:
-    """``HPGA_AT_PREFETCH`` (default 0; it matters only under ``HPGA_WGRAD_KMAJOR=1``): 1 makes
-    the transposed copies load each next tile before storing the current one, so that a load
-    is in flight while the tile goes through shared memory (`_copy_transposed`). Compiled for
-    sm_90 the copy's loads are plain synchronous ones, so without it each step waits one
-    global-load latency (profiling/README.md, session 15). Costs registers; not yet timed."""
-    return env_choice("HPGA_AT_PREFETCH", ("0", "1"), "0") == "1"
-
-
-def copy_split(at_out: torch.Tensor | None, device: torch.device) -> tuple[int, int, bool]:
-    """(`at_split`, the SMs `side_programs` may fill, `at_prefetch`) for a GEMM launch that
-    writes ``at_out`` (None: no transposed copy). The SM count is 0, so no side programs, unless
-    the split is 3 and there is a copy to make; without a copy the prefetch is off, so that the
-    GEMM compiles once whatever the setting."""
-    split, prefetch = at_split(), at_prefetch()  # (both checked, copy or not)
-    if at_out is None:
-        return split, 0, False
-    return split, (num_sms(device) if split == 3 else 0), prefetch
-
-
 def _pad16(m: int) -> int:
     # row stride of the transposed copies: a multiple of 16 elements keeps every row 16-byte
     # aligned, so the weight gradient's loads along the rows stay vectorised
     return cdiv(m, 16) * 16
-
-
-def _wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2):
-    """The same (1, K + 1, N) partial as the Triton kernel, from cuBLAS: one ``mm`` per block of
-    [a1 | a2]ᵀ [g1 | g2] written into its place, and the column sums (separate reductions:
-    on an H100 they and cuBLAS's split-K reductions cancelled its faster GEMMs, see
-    profiling/README.md, session 10). Precision follows torch's matmul setting."""
-    k, n = k1 + k2, n1 + n2
-    part = torch.empty((1, k + 1, n), device=a1.device, dtype=torch.float32)
-    rows = [(a1, 0, k1)] + ([(a2, k1, k)] if a2 is not None and k2 > 0 else [])
-    cols = [(g1, 0, n1)] + ([(g2, n1, n)] if g2 is not None and n2 > 0 else [])
-    for a, r0, r1 in rows:
-        for g, c0, c1 in cols:
-            torch.mm(a.T.float(), g.float(), out=part[0, r0:r1, c0:c1])
-    for g, c0, c1 in cols:
-        torch.sum(g.float(), 0, out=part[0, k, c0:c1])
-    return part
 
 
 def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
@@ -644,10 +506,8 @@ def _launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, precision="ieee"):
     dev = a1.device
     if m == 0:
         return torch.zeros((1, k + 1, n), device=dev, dtype=torch.float32)
-    if _wgrad_impl() == "torch":
-        return _wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2)
     chunk, split = _split_rows(m, k, n, dev)
-    part = _empty((split, k + 1, n), dev, torch.float32)
+    part = empty((split, k + 1, n), dev, torch.float32)
     has_a2 = a2 is not None and k2 > 0
     has_g2 = g2 is not None and n2 > 0
     a2_ = a2 if has_a2 else a1
@@ -680,20 +540,20 @@ class _FoldedGemm(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x2, s2, coeffs, w_s2mv, w_mv2s, w_s2s, bias, b_s, w, dims, precision,
-                r2=None, rs2=None, wt=None):  # fmt: skip
+                r2, rs2, wt):  # fmt: skip
         ctx.set_materialize_grads(False)
         k1, k2 = 16 * dims.in_mv, dims.in_s
         n1, n2 = 16 * dims.out_mv, dims.out_s
         # wt: Wᵀ stored (N, K), read as B (K, N) with the reduction dimension contiguous
-        b, b_strides = (w, (w.stride(0), w.stride(1))) if wt is None else (
-            wt, (wt.stride(1), wt.stride(0)))
+        b, b_strides = wt, (wt.stride(1), wt.stride(0))
         # k-major weight gradient: the forward also writes [x | s]ᵀ, saved in place of x and s
+        # (not when no weight gradient can follow, nor for an empty batch)
         m = x2.shape[0]
-        kmajor = _wgrad_kmajor() and m > 0 and any(ctx.needs_input_grad[2:8])
+        kmajor = m > 0 and any(ctx.needs_input_grad[2:8])
         xt = None
         if kmajor:
             kx = k1 + (k2 if s2 is not None else 0)
-            xt = _empty((kx, _pad16(m)), x2.device, x2.dtype)
+            xt = empty((kx, _pad16(m)), x2.device, x2.dtype)
         y2, so = _launch_mm(
             x2, s2, b, n1, n2, k1, k2, b_strides,
             bias1=bias, bias2=b_s if n2 else None, precision=precision, res1=r2, res2=rs2,
@@ -721,7 +581,7 @@ class _FoldedGemm(torch.autograd.Function):
         gyt = None
         if ctx.kmajor and (need[0] or need[1]):
             # the input-gradient GEMM reads [gy | gso] anyway: it also writes them transposed
-            gyt = _empty((n1 + (n2 if gso is not None else 0), _pad16(m)), gy.device, gy.dtype)
+            gyt = empty((n1 + (n2 if gso is not None else 0), _pad16(m)), gy.device, gy.dtype)
         gx = gs = None
         if need[0] or need[1]:
             # [gx | gs] = [gy | gso] @ Wᵀ: W read transposed through its strides.
@@ -733,7 +593,7 @@ class _FoldedGemm(torch.autograd.Function):
             gs = gs if need[1] else None
         wgrads = [None] * 6
         if need_w:
-            if not ctx.kmajor:
+            if not ctx.kmajor:  # (an empty batch: the partial is zeros, nothing launches)
                 part = _launch_wgrad(x2, s2, gy, gso, k1, k2, n1, n2, precision=prec)
             else:
                 # operands contiguous along the rows: (M, ·) views with unit row stride; rows
@@ -764,7 +624,7 @@ _AUTO_TORCH_MACS = 4e9
 
 
 def _pick_impl(impl: str | None, macs: float = 0.0) -> str:
-    impl = impl or os.environ.get("HPGA_EQUI_LINEAR_IMPL") or "auto"
+    impl = impl or "auto"
     if impl == "auto":
         return "torch" if macs >= _AUTO_TORCH_MACS else "triton"
     if impl not in _IMPLS:
@@ -773,18 +633,14 @@ def _pick_impl(impl: str | None, macs: float = 0.0) -> str:
 
 
 def default_precision(dtype: torch.dtype, device: torch.device) -> str:
-    """``tl.dot`` input precision for fp32 inputs: ``HPGA_FP32_PRECISION`` if set, else TF32 on a
-    CUDA device only when ``torch.backends.cuda.matmul.allow_tf32`` is on, else exact ``ieee``.
+    """``tl.dot`` input precision for fp32 inputs: TF32 on a CUDA device when
+    ``torch.backends.cuda.matmul.allow_tf32`` is on (`hpga_fast.ops.set_fp32_precision`, the
+    trainer's ``fp32_precision``), else exact ``ieee``; a call's ``precision=`` overrides it.
     (bf16/fp16 inputs use tensor cores regardless; the interpreter always runs ``ieee``.)"""
-    env = os.environ.get("HPGA_FP32_PRECISION")
-    if env:
-        if env not in _PRECISIONS:
-            raise ValueError(f"HPGA_FP32_PRECISION must be one of {_PRECISIONS}, got {env!r}")
-        return env
     if (
         dtype == torch.float32
         and device.type == "cuda"
-        and not _INTERPRET
+        and not INTERPRET
         and torch.backends.cuda.matmul.allow_tf32
     ):
         return "tf32"
@@ -795,7 +651,7 @@ def _triton_precision(precision: str | None, x: torch.Tensor) -> str:
     prec = precision or default_precision(x.dtype, x.device)
     if prec not in _PRECISIONS:
         raise ValueError(f"precision must be one of {_PRECISIONS}, got {prec!r}")
-    if x.dtype != torch.float32 and not _INTERPRET:
+    if x.dtype != torch.float32 and not INTERPRET:
         # Only fp32 operands read the precision; Triton's own default keeps bf16/fp16 dots on
         # the MMA path (the interpreter runs its upcast fp32 dot exactly: "ieee").
         prec = "tf32"
@@ -845,9 +701,8 @@ def equi_linear_mixed(
     b_s : (out_s,) or None
     residual : (r_mv (..., out, 16), r_s (..., out_s) or None) or None, added to the outputs in
         the GEMM's epilogue (r_s exactly when there are output scalars)
-    impl : "auto" (default; by multiply-adds, see ``_AUTO_TORCH_MACS``), "triton", "torch"
-        (``torch.addmm`` on the cached folded weight) or "blade" (`equi_linear_blade`:
-        16-blade batched GEMMs, no folded weight); default from ``HPGA_EQUI_LINEAR_IMPL``
+    impl : "auto" (default; by multiply-adds, see ``_AUTO_TORCH_MACS``), "triton" or "torch"
+        (``torch.addmm`` on the cached folded weight)
     precision : fp32 ``tl.dot`` precision, "ieee" | "tf32" | "tf32x3"; default `default_precision`
 
     Returns
@@ -873,20 +728,11 @@ def equi_linear_mixed(
         s2 = s.to(x.dtype).expand(*lead, dims.in_s).reshape(m, dims.in_s)
     k1, n1 = 16 * dims.in_mv, 16 * dims.out_mv
     impl = _pick_impl(impl, m * (k1 + dims.in_s) * (n1 + dims.out_s))
-    if impl == "blade":
-        mv, s_out = equi_linear_blade(
-            x, s, coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s,
-            precision=_triton_precision(precision, x),
-        )
-        if residual is not None:
-            mv = mv + residual[0]
-            s_out = None if s_out is None else s_out + residual[1]
-        return mv, s_out
     # torch: autograd runs through the fold; triton: the GEMM's backward returns the parameter
     # gradients itself, so the cache holds a plain tensor.
     folded = cached_fold_equi_linear_weight(
         coeffs, None, w_s2mv, w_mv2s, w_s2s, None, dtype=x.dtype, differentiable=impl == "torch",
-        with_t=impl == "triton" and _fold_transposed(),
+        with_t=impl == "triton",
     )
     w = folded.weight
     if impl == "torch":

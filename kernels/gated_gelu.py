@@ -22,10 +22,10 @@ import torch
 import triton
 import triton.language as tl
 
-from hpga_fast.pga.layers import _GELU_C
+from hpga_fast.pga.layers import GELU_C
 
+from ._common import cdiv, empty
 from ._launch import launch
-from ._mv_rows import cdiv
 
 # ---------------------------------------------------------------------------------------------
 # Constants
@@ -36,7 +36,6 @@ _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 _BLOCK_R = 128  # multivectors per program (2048 values)
 _BLOCK_S = 1024  # scalars per program
-_POISON = False  # test hook: fill allocated outputs with NaN before the launch
 
 
 # ---------------------------------------------------------------------------------------------
@@ -164,10 +163,7 @@ def _gelu_bwd_kernel(
 
 
 def _empty(shape, like):
-    out = torch.empty(shape, device=like.device, dtype=like.dtype)
-    if _POISON:
-        out.fill_(float("nan"))
-    return out
+    return empty(shape, like.device, like.dtype)
 
 
 def _launch_fwd(x2, s1):
@@ -189,7 +185,7 @@ def _launch_fwd(x2, s1):
         nbx,
         x2.stride(0),
         y.stride(0),
-        C=_GELU_C,
+        C=GELU_C,
         CUBIC=_CUBIC,
         INV_SQRT2=_INV_SQRT2,
         HAS_S=s1 is not None,
@@ -230,7 +226,7 @@ def _launch_bwd(x2, dy, s1, dso, need_x, need_s):
         dy_.stride(0),
         dy_.stride(1),
         dx.stride(0) if has_dy else 0,
-        C=_GELU_C,
+        C=GELU_C,
         CUBIC=_CUBIC,
         INV_SQRT2=_INV_SQRT2,
         INV_SQRT_2PI=_INV_SQRT_2PI,

@@ -8,8 +8,8 @@ Pair order. Output channel c2 ∈ [0, 2h) multiplies z channels ``lo(c2) = c2 + 
 ``lo(c2) + h``. The kernels compute this index arithmetically, so W and z stay in the natural
 (fold) column order and no permuted copy of the weight is needed.
 
-Two forward paths (``fused=`` per call, default `FUSED`, env ``HPGA_BILINEAR_FUSED``; by default
-fused below ``equi_linear._AUTO_TORCH_MACS`` multiply-adds per call, unfused above):
+Two forward paths (``fused=`` per call; by default fused below ``equi_linear._AUTO_TORCH_MACS``
+multiply-adds per call, unfused above):
 
 - fused (``_fused_fwd_kernel``): one Triton GEMM whose tile holds, for BLOCK_M rows, BLOCK_C
   output channels × (2 factors × 16 components) = BLOCK_C·32 columns of z (the B tile gathers
@@ -41,7 +41,6 @@ at the hPGA-DP shape, 142 GFLOP at the large one: compute bound there unless TF3
 from __future__ import annotations
 
 import importlib
-import os
 
 import torch
 import triton
@@ -59,6 +58,8 @@ from ._bilinear_generated import (
     split32,
     store16,
 )
+from ._common import bucket, cdiv, check_transposed_out, dot_f32, empty, tune_bench
+from ._config import INTERPRET, SINGLE_CONFIG
 from ._fold import (
     cached_fold_equi_linear_weight,
     cast_weight_grads,
@@ -67,32 +68,16 @@ from ._fold import (
     weight_dtypes,
 )
 from ._launch import launch
-from ._mv_rows import (
-    INTERPRET,
-    SINGLE_CONFIG,
-    bucket,
-    cdiv,
-    check_transposed_out,
-    dot_f32,
-    empty,
-    needs_i64,
-    row_configs,
-    tune_bench,
-)
+from ._mv_rows import needs_i64, row_configs
 from .equi_linear import (
     _copy_a_transposed,
-    _copy_share,
-    _fold_transposed,
     _launch_mm,
     _launch_wgrad,
     _pad16,
     _pick_impl,
     _triton_precision,
-    _wgrad_kmajor,
-    copy_split,
     default_precision,
     equi_linear_mixed,
-    side_programs,
 )
 from .join import REF_COMPONENT, scale_rows
 
@@ -104,17 +89,11 @@ _equi_linear = importlib.import_module(f"{__package__}.equi_linear")
 # ---------------------------------------------------------------------------------------------
 
 
-def _fused_mode(value: str) -> bool | None:
-    if value not in ("auto", "0", "1"):
-        raise ValueError(f"HPGA_BILINEAR_FUSED must be auto|0|1, got {value!r}")
-    return None if value == "auto" else value == "1"
-
-
-# None ("auto"): fused below equi_linear's cuBLAS threshold of multiply-adds per call, unfused
-# above it. The fused GEMM is a Triton GEMM like equi_linear's, which cuBLAS beats at large
-# sizes; on an H100 the fused forward of the P-GATr-only denoiser (16384 rows x 1152 -> 4096,
-# 77 GMAC) ran at 52 TFLOP/s in TF32, 2.95 ms per call (profiling/README.md, session 9).
-FUSED = _fused_mode(os.environ.get("HPGA_BILINEAR_FUSED", "auto"))
+# The default path (``fused=None``): fused below equi_linear's cuBLAS threshold of multiply-adds
+# per call, unfused above it. The fused GEMM is a Triton GEMM like equi_linear's, which cuBLAS
+# beats at large sizes; on an H100 the fused forward of the P-GATr-only denoiser (16384 rows x
+# 1152 -> 4096, 77 GMAC) ran at 52 TFLOP/s in TF32, 2.95 ms per call, and the unfused path took
+# that step from 107 to 92 ms (profiling/README.md, 2026-12-15).
 UNFUSED_GEMM_IMPL = "torch"  # the unfused path's projection GEMM: cuBLAS on the folded weight
 LOAD_TILE = True  # row load strategy of the pair kernels (see geometric_product.LOAD_TILE)
 
@@ -156,16 +135,14 @@ def _fused_fwd_kernel(
     x_ptr, s_ptr, w_ptr, b_ptr, r_ptr, o_ptr, z_ptr, at_ptr,
     M, M_BUCKET, K1, K2, H, sxm, ssm, swk, swn, sr, RDIV, sat,
     HAS_S: tl.constexpr, HAS_BIAS: tl.constexpr, SAVE_Z: tl.constexpr, WRITE_AT: tl.constexpr,
-    AT_SPLIT: tl.constexpr, AT_PREFETCH: tl.constexpr,
     PRECISION: tl.constexpr, DOT_F32: tl.constexpr, I64: tl.constexpr,
     BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_K: tl.constexpr,
 ):  # fmt: skip
     """out[rows, c2] = gp | r·join of the two pair factors of ``[x | s] @ W + b``, in-register.
 
     WRITE_AT: the programs also store their [x | s] rows, transposed, into ``AT (K1 + K2, M)``
-    (row stride ``sat``) for the k-major weight gradient (``HPGA_WGRAD_KMAJOR``, see
-    `equi_linear`); AT_SPLIT (which programs copy) and AT_PREFETCH as in
-    `equi_linear._mm_kernel`."""
+    (row stride ``sat``) for the k-major weight gradient (see `equi_linear`), each channel
+    block its share of the columns, as in `equi_linear._mm_kernel`."""
     BN: tl.constexpr = BLOCK_C * 32
     BR: tl.constexpr = BLOCK_M * BLOCK_C
     pid_m = tl.program_id(0)
@@ -186,16 +163,8 @@ def _fused_fwd_kernel(
     acc = tl.zeros((BLOCK_M, BN), dtype=tl.float32)
     if WRITE_AT:
         n_c = tl.cdiv(2 * H, BLOCK_C)
-        if AT_SPLIT == 3:
-            # a side program (a channel block past the last, see side_programs): the row
-            # block's copy, no GEMM work
-            if pid_c >= n_c:
-                _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, 0,
-                                   1, at_ptr, sat, BLOCK_K, AT_PREFETCH)  # fmt: skip
-                return
-        part, parts = _copy_share(pid_c, n_c, tl.num_programs(1) > n_c, AT_SPLIT)
-        _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, part,
-                           parts, at_ptr, sat, BLOCK_K, AT_PREFETCH)  # fmt: skip
+        _copy_a_transposed(x_ptr, sxm, 1, K1, s_ptr, ssm, 1, K2, HAS_S, rows, rmask, pid_c,
+                           n_c, at_ptr, sat, BLOCK_K)  # fmt: skip
     for k0 in range(0, K1, BLOCK_K):
         kk = k0 + ak
         kmask = kk < K1
@@ -417,19 +386,15 @@ def fused_forward(
     z = empty((m, 64 * h), x2.device, x2.dtype) if save_z else None
     if m == 0:
         return out, z
-    # W (K, N) through its strides: row-major as folded, or Wᵀ (N, K) storage read transposed
-    # (the reduction dimension contiguous, which TF32 wgmma wants; HPGA_FOLD_TRANSPOSED=1)
+    # W (K, N) through its strides: Wᵀ (N, K) storage read transposed (the reduction dimension
+    # contiguous, which TF32 wgmma wants; see equi_linear)
     if w.stride(0) != 1 and w.stride(1) != 1:
         w = w.contiguous()
     precision = precision or _precision(x2.dtype, x2.device)
     i64 = needs_i64(m, x2.stride(0), 64 * h, r1.stride(0))
 
-    split, side_sms, prefetch = copy_split(at_out, x2.device)
-
     def grid(meta):
-        pm, pc = cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"])
-        # side programs (HPGA_AT_SPLIT=3): one more channel block, whose programs only copy
-        return (pm, pc + (1 if side_programs(pm * pc, pm, side_sms) else 0))
+        return (cdiv(m, meta["BLOCK_M"]), cdiv(2 * h, meta["BLOCK_C"]))
 
     check_transposed_out(at_out, k1 + k2, m)
     launch(_fused_fwd_kernel, grid,
@@ -438,7 +403,7 @@ def fused_forward(
         m, bucket(m), k1, k2, h, x2.stride(0), 0 if s2 is None else s2.stride(0),
         w.stride(0), w.stride(1), r1.stride(0), rdiv, 0 if at_out is None else at_out.stride(0),
         HAS_S=s2 is not None, HAS_BIAS=bias is not None, SAVE_Z=save_z,
-        WRITE_AT=at_out is not None, AT_SPLIT=split, AT_PREFETCH=prefetch,
+        WRITE_AT=at_out is not None,
         PRECISION=precision, DOT_F32=dot_f32(x2.dtype), I64=i64,
     )  # fmt: skip
     return out, z
@@ -532,16 +497,16 @@ class FusedBilinearFunction(torch.autograd.Function):
     (x2 (M, 16·in), s2 (M, in_s) | None, coeffs, w_s2mv, bias, r1, W, h, dims) -> out."""
 
     @staticmethod
-    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, h: int, dims, rdiv: int = 1, wt=None):
+    def forward(ctx, x2, s2, coeffs, w_s2mv, bias, r1, w, h: int, dims, rdiv, wt):
         # forward runs under no_grad: ask autograd whether a backward can follow
         save_z = any(ctx.needs_input_grad[:6])
         b = None if bias is None else bias.to(x2.dtype)
         # wt: Wᵀ stored (N, K); its .T is W (K, N) with the reduction dimension contiguous
-        wf = w if wt is None else wt.T
+        wf = wt.T
         m, k1 = x2.shape
         k2 = 0 if s2 is None else s2.shape[1]
         # k-major weight gradient (triton backward only): [x | s]ᵀ saved in place of x and s
-        kmajor = (_wgrad_kmajor() and m > 0 and any(ctx.needs_input_grad[2:5])
+        kmajor = (m > 0 and any(ctx.needs_input_grad[2:5])
                   and _pick_impl(None, m * (k1 + k2) * 64 * h) != "torch")  # fmt: skip
         xt = empty((k1 + k2, _pad16(m)), x2.device, x2.dtype) if kmajor else None
         out, z = fused_forward(x2, s2, wf, b, r1, h, save_z=save_z, rdiv=rdiv, at_out=xt)
@@ -630,9 +595,8 @@ def geometric_bilinear(
     w_s2mv : (4h, in_s) or None
     fused : bool or None
         True: GEMM with gp/join in its epilogue (one Triton kernel); False: cuBLAS GEMM on the
-        folded weight, then the gp/join pair kernel. None: `FUSED` (env
-        ``HPGA_BILINEAR_FUSED``: 1, 0, or auto, the default: fused below ``equi_linear``'s
-        cuBLAS threshold of multiply-adds per call).
+        folded weight, then the gp/join pair kernel. None (the default): fused below
+        ``equi_linear``'s cuBLAS threshold of multiply-adds per call.
 
     Returns
     -------
@@ -658,7 +622,6 @@ def geometric_bilinear(
     m = 1
     for d in lead:
         m *= d
-    fused = FUSED if fused is None else fused
     if fused is None:
         k = 16 * coeffs.shape[1] + (0 if s is None or w_s2mv is None else w_s2mv.shape[1])
         # read through the module: one threshold for both ops (tests patch it there)
@@ -679,7 +642,7 @@ def geometric_bilinear(
     # the weight is folded without autograd history: the backward returns the raw weights'
     # gradients itself (one wgrad pass + one un-fold launch)
     folded = cached_fold_equi_linear_weight(
-        coeffs, None, w_s2mv, dtype=x.dtype, differentiable=False, with_t=_fold_transposed()
+        coeffs, None, w_s2mv, dtype=x.dtype, differentiable=False, with_t=True
     )
     out = FusedBilinearFunction.apply(
         x2, s2, coeffs, w_s2mv, bias, r1, folded.weight, h, folded.dims, rdiv, folded.weight_t

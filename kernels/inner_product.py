@@ -15,19 +15,9 @@ import triton.language as tl
 
 from hpga_fast.pga import tables
 
+from ._common import bucket, cdiv, empty, tune_bench
 from ._launch import launch
-from ._mv_rows import (
-    as_rows,
-    bucket,
-    cdiv,
-    check_mv,
-    empty,
-    float_dtype,
-    needs_i64,
-    reduce_to,
-    row_configs,
-    tune_bench,
-)
+from ._mv_rows import as_rows, check_mv, float_dtype, needs_i64, reduce_to, row_configs
 
 # ---------------------------------------------------------------------------------------------
 # Constants

@@ -18,8 +18,6 @@ dx). hPGA shape 4096 rows × (16·16 + 32): 9.4 MB fwd; large 65536 rows × 16·
 
 from __future__ import annotations
 
-import os
-
 import torch
 import triton
 import triton.language as tl
@@ -27,19 +25,17 @@ import triton.language as tl
 from hpga_fast.pga import tables
 from hpga_fast.pga.layers import NORM_EPS
 
+from ._common import cdiv, empty, next_pow2
 from ._launch import launch
-from ._mv_rows import cdiv, next_pow2
 
 # ---------------------------------------------------------------------------------------------
 # Constants
 # ---------------------------------------------------------------------------------------------
 
-_INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
 # Bit i set <=> component i enters the invariant inner product (derived, not typed in).
 _IP_MASK = sum(1 << i for i in tables.INNER_PRODUCT_INDICES)
 _SCALAR_LN_EPS = 1e-5  # F.layer_norm's default, which the reference uses
 _MAX_ROW = 1 << 16  # widest row (C·16 values) held in one register tile
-_POISON = False  # test hook: fill allocated outputs with NaN before the launch
 
 
 # ---------------------------------------------------------------------------------------------
@@ -172,10 +168,7 @@ def _ln_bwd_kernel(
 
 
 def _empty(shape, like):
-    out = torch.empty(shape, device=like.device, dtype=like.dtype)
-    if _POISON:
-        out.fill_(float("nan"))
-    return out
+    return empty(shape, like.device, like.dtype)
 
 
 def _rows_2d(t: torch.Tensor, m: int, n: int) -> torch.Tensor:

@@ -5,18 +5,17 @@ shapes (4 blocks, 16 mv + 32 s channels, 256 × 16 items = 4096 rows), each vari
 against a float64 reference and timed with ``triton.testing.do_bench`` (median) on one card, as
 a CUDA graph of 20 calls (``--eager``: each call eagerly, host overhead included):
 
-- ``wgrad``: the working tree's ``_wgrad_kernel`` (autotuned); ``wgrad-old``: the same kernel of
-  a baseline file (``--old PATH/TO/equi_linear.py``); ``wgrad-torch``: ``HPGA_WGRAD_IMPL=torch``
-  (cuBLAS); ``wgrad-kmajor``: the working tree's kernel on copies of the operands stored
-  transposed (rows contiguous: what TF32 tensor cores read without a transpose; the copies are
-  not timed, so this is a ceiling, not a variant one can run as is); ``wgrad-transpose``: the
-  same with the transposing copies timed;
+- ``wgrad``: the working tree's ``_wgrad_kernel`` (autotuned) on row-major operands;
+  ``wgrad-old``: the same kernel of a baseline file (``--old PATH/TO/equi_linear.py``);
+  ``wgrad-kmajor``: the working tree's kernel on copies of the operands stored transposed (rows
+  contiguous: what TF32 tensor cores read without a transpose, and what the GEMMs write for it;
+  the copies are not timed); ``wgrad-transpose``: the same with the transposing copies timed;
 - ``mm``: the forward GEMM with W (K, N) row-major as the fold writes it, ``mm-wt``: with W
   stored (N, K) (read through swapped strides).
 
 ``--configs`` times instead every launch config of the two GEMMs that ``HPGA_AUTOTUNE=0``'s shape
 rule chooses from (``_MM_CONFIGS`` on the forward with Wᵀ, ``_WG_CONFIGS`` on k-major operands,
-the layouts of ``HPGA_WGRAD_KMAJOR=1``), each forced through the rule's hook and checked against
+the layouts the kernels use), each forced through the rule's hook and checked against
 float64, and marks the config the rule picks: the data to check the rule against (rows
 ``mm/cfgI``, ``wgrad/cfgI``).
 
@@ -94,7 +93,6 @@ def _probe_shape(el, old, dims, m, dev, gen, prec, bench):
     ka1, ka2, kg1, kg2 = (_kmajor(t) for t in (a1, a2, g1, g2))
     variants = {
         "wgrad": lambda: el._launch_wgrad(a1, a2, g1, g2, k1, k2, n1, n2, prec),
-        "wgrad-torch": lambda: el._wgrad_torch(a1, a2, g1, g2, k1, k2, n1, n2),
         "wgrad-kmajor": lambda: el._launch_wgrad(ka1, ka2, kg1, kg2, k1, k2, n1, n2, prec),
     }
 
@@ -128,25 +126,25 @@ def _forced(el, cfg):
     """Equi-linear's launches run ``cfg`` where it is one of a kernel's rule configs: the shape
     rule's path (``HPGA_AUTOTUNE=0``) with `rule_config` answering ``cfg``. Under the
     interpreter too, so that the CPU smoke test runs the same tiles."""
-    saved = el._SINGLE, el._INTERPRET, el.rule_config
+    saved = el.AUTOTUNE, el.INTERPRET, el.rule_config
     real = saved[2]
 
     def rule(configs, programs, tile, sms):
         return cfg if cfg in configs else real(configs, programs, tile, sms)
 
-    el._SINGLE, el._INTERPRET, el.rule_config = True, False, rule
+    el.AUTOTUNE, el.INTERPRET, el.rule_config = False, False, rule
     el._RULE_CACHE.clear()
     try:
         yield
     finally:
-        el._SINGLE, el._INTERPRET, el.rule_config = saved
+        el.AUTOTUNE, el.INTERPRET, el.rule_config = saved
         el._RULE_CACHE.clear()
 
 
 def _sweep_shape(el, dims, m, dev, gen, prec, bench):
     """(variant, µs, rel. error, flop, extra) of every rule config of the forward GEMM (Wᵀ
     layout) and of the weight gradient (k-major operands) at one (k1, k2, n1, n2)."""
-    from hpga_kernels._mv_rows import cdiv, num_sms
+    from hpga_kernels._common import cdiv, num_sms
     from triton.runtime.errors import OutOfResources
 
     k1, k2, n1, n2 = dims

@@ -41,7 +41,6 @@ def main(argv: list[str] | None = None) -> int:
         if not a.stub_launches:
             ap.error("--device cpu needs --stub-launches (the triton backend has no CPU kernels)")
         os.environ["TRITON_INTERPRET"] = "1"
-        os.environ.setdefault("HPGA_FOLD_IMPL", "triton")  # the code path CUDA takes
     elif a.stub_launches:
         ap.error("--stub-launches is for --device cpu")
 
@@ -53,9 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda, but torch sees no CUDA device")
     if a.stub_launches:
+        import hpga_kernels._fold
         import triton.runtime.interpreter as interp
 
         interp.InterpretedFunction.run = lambda self, *args, **kw: None
+        hpga_kernels._fold.FOLD_IMPL = "triton"  # the code path CUDA takes
     sync = torch.cuda.synchronize if a.device == "cuda" else (lambda: None)
 
     with hpga_fast.backend("triton"):

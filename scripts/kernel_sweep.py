@@ -34,7 +34,6 @@ from hpga_fast.profile import atomic_write  # noqa: E402
 A = importlib.import_module("hpga_kernels.attention")
 GB = importlib.import_module("hpga_kernels.geometric_bilinear")
 EL = importlib.import_module("hpga_kernels.equi_linear")
-ELB = importlib.import_module("hpga_kernels.equi_linear_blade")
 make_inputs = importlib.import_module("hpga_kernels._bench_attention").make_inputs
 
 # tag -> ((B, H, Hk, N, M, C, Cv, S, Sv), distance_aware): the three networks' attention calls
@@ -116,9 +115,9 @@ def main() -> int:
         "--linear-shapes", default="", help=f"equi-linear shape tags ({','.join(LINEAR)})"
     )
     ap.add_argument(
-        "--linear-variants", default="triton,triton-cfg0,torch,blade,blade-cfg0",
+        "--linear-variants", default="triton,triton-cfg0,torch",
         help="equi-linear impls: triton (folded GEMM, autotuned), torch (cuBLAS on the folded "
-        "weight), blade (16-blade batched GEMMs); -cfg0 = the autotuner's first config",
+        "weight); -cfg0 = the autotuner's first config",
     )
     a = ap.parse_args()
     t0 = time.time()
@@ -160,8 +159,7 @@ def main() -> int:
     names = ["_attn_fwd_kernel", "_attn_bwd_kernel", "_attn_bwd_dkdv_kernel", "_attn_bwd_dq_kernel"]
     att = [getattr(A, n) for n in names]
     bil = [getattr(GB, n) for n in dir(GB) if isinstance(getattr(GB, n), triton.runtime.Autotuner)]
-    lin = [getattr(mod, n) for mod in (EL, ELB) for n in dir(mod)
-           if isinstance(getattr(mod, n), triton.runtime.Autotuner)]  # fmt: skip
+    lin = [getattr(EL, n) for n in dir(EL) if isinstance(getattr(EL, n), triton.runtime.Autotuner)]
     full = {id(t): list(t.configs) for t in att + bil + lin}
     max_tile = A.FUSED_BWD_MAX_TILE
     tiles = {"fused": 1 << 30, "default": max_tile, "split": 0}

@@ -1,6 +1,6 @@
 """Count what one P-GATr fwd+bwd launches on the triton backend's CUDA code path, on a CPU.
 
-Runs the Triton kernels in the interpreter (TRITON_INTERPRET=1, HPGA_FOLD_IMPL=triton: the code
+Runs the Triton kernels in the interpreter (TRITON_INTERPRET=1, the Triton weight fold: the code
 path CUDA takes) and counts (a) Triton kernel launches by kernel and (b) the torch (aten) ops issued
 around them, by op. On a GPU each of these is a kernel launch (views excepted), so the totals are
 what eager mode pays in launch overhead and what a captured graph replays. Diagnostic only: it
@@ -17,9 +17,9 @@ import os
 import sys
 
 os.environ.setdefault("TRITON_INTERPRET", "1")
-os.environ.setdefault("HPGA_FOLD_IMPL", "triton")
 os.environ.setdefault("HPGA_AUTOTUNE", "0")
 
+import hpga_kernels._fold  # noqa: E402
 import torch  # noqa: E402
 import triton.runtime.interpreter as tri_interp  # noqa: E402
 from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
@@ -79,6 +79,7 @@ def run(blocks: int, mv: int, s: int, batch: int, items: int) -> _Census:
 
 
 def main(argv: list[str] | None = None) -> int:
+    hpga_kernels._fold.FOLD_IMPL = "triton"  # the code path CUDA takes
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--blocks", type=int, default=2)
     p.add_argument("--mv", type=int, default=16)

@@ -7,13 +7,15 @@ backward at 64-token tiles 23x slower than its forward on an H100 (see profiling
 
     python scripts/ptxas_report.py attention --tile 64 64 --prec ieee,tf32
     python scripts/ptxas_report.py bilinear
-    python scripts/ptxas_report.py blade         # the blade-batched equi-linear kernels
     python scripts/ptxas_report.py equi-linear --prec tf32   # folded GEMM and weight gradient
     python scripts/ptxas_report.py equi-linear --prec tf32 --ops --kernels-from /tmp/old/kernels
+    python scripts/ptxas_report.py equi-linear --rule-configs  # only what the shape rule picks
 
 ``--kernels-from`` compiles another checkout's kernels (e.g. ``git worktree add /tmp/old REV``)
 with this script's cases, so that two trees can be compared line by line; constexprs that tree's
-kernels do not take are dropped and named (an older tree may predate a flag). ``--ops`` adds the
+kernels do not take are dropped and named (an older tree may predate a flag), and
+``--constexpr NAME=VALUE`` gives the ones only that tree's kernels take (a flag since removed,
+at the value that was its default). ``--ops`` adds the
 PTX's counts of memory, barrier and tensor-core instructions by family, and ``sig``, a hash of
 those instructions' full opcodes (access widths, cache and shape qualifiers) with their counts:
 two builds with the same ``sig`` differ at most in arithmetic, addressing and control flow.
@@ -199,42 +201,27 @@ def _bilinear(a) -> list[tuple]:
     cases = []
     for prec in a.prec.split(","):
         for cfg in gb._GEMM_CONFIGS:
-            c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, WRITE_AT=False, AT_SPLIT=1,
-                     AT_PREFETCH=False, PRECISION=prec, DOT_F32=False, I64=False,
-                     **cfg.kwargs)  # fmt: skip
-            # W (K, N) row-major as folded; "-wt": Wᵀ (N, K) storage (HPGA_FOLD_TRANSPOSED=1);
-            # also storing [x | s]ᵀ (HPGA_WGRAD_KMAJOR=1) in a loop of its own, by the first
-            # channel block ("-at-split", HPGA_AT_SPLIT=1), shared out ("-at-spread", =2) or
-            # by side programs ("-at-side", =3); "-pf": with HPGA_AT_PREFETCH=1
-            at = {"swk": 1, "WRITE_AT": True}
-            for name, extra in (("fused-fwd", {"swn": 1}), ("fused-fwd-wt", {"swk": 1}),
-                                ("fused-fwd-wt-at-split", {**at, "AT_SPLIT": 1}),
-                                ("fused-fwd-wt-at-spread", {**at, "AT_SPLIT": 2}),
-                                ("fused-fwd-wt-at-side", {**at, "AT_SPLIT": 3}),
-                                ("fused-fwd-wt-at-spread-pf",
-                                 {**at, "AT_SPLIT": 2, "AT_PREFETCH": True})):
+            # W read through its Wᵀ (N, K) storage (swk = 1), as the layer passes it; "-at": also
+            # storing [x | s]ᵀ for the weight gradient (a training forward)
+            c = dict(HAS_S=True, HAS_BIAS=True, SAVE_Z=True, WRITE_AT=False, PRECISION=prec,
+                     DOT_F32=False, I64=False, swk=1, **cfg.kwargs)  # fmt: skip
+            for name, extra in (("fused-fwd", {}), ("fused-fwd-at", {"WRITE_AT": True})):
                 cases.append((name, gb._fused_fwd_kernel, {**c, **extra}, ptrs, set(),
                               cfg.num_warps, cfg.num_stages))  # fmt: skip
     return cases
 
 
-def _blade(a) -> list[tuple]:
-    bl = importlib.import_module("hpga_kernels.equi_linear_blade")
-    ptrs = set("a_ptr as_ptr w_ptr wsm_ptr wms_ptr wss_ptr bias_ptr bs_ptr y_ptr ys_ptr "
-               "scale_ptr x_ptr s_ptr gy_ptr gs_ptr part_ptr".split())  # fmt: skip
-    ints = {"tab_ptr": "*i32", "wmap_ptr": "*i32"}
-    cases = []
-    for prec in a.prec.split(","):
-        for cfg in bl._MM_CONFIGS:
-            c = dict(HAS_SM=True, HAS_MS=True, HAS_SS=True, HAS_BIAS=True, HAS_BIAS_S=True,
-                     PRECISION=prec, DOT_F32=False, **cfg.kwargs)  # fmt: skip
-            cases.append(("blade-mm", bl._blade_mm_kernel, c, ptrs, set(), cfg.num_warps,
-                          cfg.num_stages, ints))  # fmt: skip
-        for cfg in bl._WG_CONFIGS:
-            c = dict(PRECISION=prec, DOT_F32=False, **cfg.kwargs)
-            cases.append(("blade-wgrad", bl._blade_wgrad_kernel, c, ptrs, set(), cfg.num_warps,
-                          cfg.num_stages, ints))  # fmt: skip
-    return cases
+def rule_configs(configs: list, grid_keys: tuple[str, ...]) -> list:
+    """The configs `hpga_kernels.equi_linear.rule_config` can pick: it compares configs by
+    their grids and output tiles only, both set by ``grid_keys``, and takes the earlier config
+    on ties, so a config whose ``grid_keys`` values repeat an earlier one's is never picked."""
+    seen, picked = set(), []
+    for c in configs:
+        key = tuple(c.kwargs[k] for k in grid_keys)
+        if key not in seen:
+            seen.add(key)
+            picked.append(c)
+    return picked
 
 
 def _equi_linear(a) -> list[tuple]:
@@ -242,47 +229,59 @@ def _equi_linear(a) -> list[tuple]:
     wg_ptrs = set("a1_ptr a2_ptr g1_ptr g2_ptr part_ptr".split())
     mm_ptrs = set("a1_ptr a2_ptr b_ptr c1_ptr c2_ptr bias1_ptr bias2_ptr r1_ptr r2_ptr "
                   "at_ptr".split())
+    wg_configs, mm_configs = el._WG_CONFIGS, el._MM_CONFIGS
+    if a.rule_configs:
+        wg_configs = rule_configs(wg_configs, ("BLOCK_K", "BLOCK_N"))
+        mm_configs = rule_configs(mm_configs, ("BLOCK_M", "BLOCK_N"))
     cases = []
     for prec in a.prec.split(","):
-        for cfg in el._WG_CONFIGS:
-            # row-major activations and output gradients, as the backward passes them (the
-            # runtime specialises the unit strides)
-            c = dict(HAS_A2=True, HAS_G2=True, PRECISION=prec, DOT_F32=False, stride_a1k=1,
-                     stride_a2k=1, stride_g1n=1, stride_g2n=1, **cfg.kwargs)  # fmt: skip
-            cases.append(("wgrad", el._wgrad_kernel, c, wg_ptrs, set(), cfg.num_warps,
-                          cfg.num_stages))  # fmt: skip
-        for cfg in el._MM_CONFIGS:
+        for cfg in wg_configs:
+            # "wgrad": both operands as the GEMMs store them transposed (rows contiguous, one
+            # source each); "wgrad-gy": the upstream gradients row-major, as the backward passes
+            # them when no input gradient is wanted (the runtime specialises the unit strides)
+            base = dict(PRECISION=prec, DOT_F32=False, stride_a1m=1, **cfg.kwargs)
+            for name, c in (("wgrad", {**base, "HAS_A2": False, "HAS_G2": False,
+                                       "stride_g1m": 1}),
+                            ("wgrad-gy", {**base, "HAS_A2": False, "HAS_G2": True,
+                                          "stride_g1n": 1, "stride_g2n": 1})):  # fmt: skip
+                cases.append((name, el._wgrad_kernel, c, wg_ptrs, set(), cfg.num_warps,
+                              cfg.num_stages))  # fmt: skip
+        for cfg in mm_configs:
+            # B read with the reduction dimension contiguous (stride_bk = 1): the forward reads
+            # the fold's Wᵀ copy, the input gradient W itself; "-at": also storing the A operand
+            # transposed for the weight gradient (training)
             base = dict(HAS_A2=True, HAS_C2=True, HAS_BIAS1=True, BIAS1_EVERY=16, HAS_BIAS2=True,
-                        HAS_R1=False, HAS_R2=False, WRITE_AT=False, AT_SPLIT=1,
-                        AT_PREFETCH=False,
-                        PRECISION=prec, DOT_F32=False,
-                        stride_a1k=1, stride_a2k=1, stride_c1n=1, stride_c2n=1,
-                        **cfg.kwargs)  # fmt: skip
-            # forward: W (K, N) row-major as folded; input gradient: W read transposed
-            for name, unit in (("mm-fwd", "stride_bn"), ("mm-dgrad", "stride_bk")):
-                cases.append((name, el._mm_kernel, {**base, unit: 1}, mm_ptrs, set(),
-                              cfg.num_warps, cfg.num_stages))  # fmt: skip
-            # HPGA_WGRAD_KMAJOR: the same GEMM also storing its A operand transposed in a loop
-            # of its own, by the first column block ("-at-split", HPGA_AT_SPLIT=1), shared out
-            # over the column blocks ("-at-spread", =2) or by side programs ("-at-side", =3);
-            # "-pf": with HPGA_AT_PREFETCH=1
-            at = {**base, "stride_bk": 1, "WRITE_AT": True}
-            for name, c in (("mm-dgrad-at-split", {**at, "AT_SPLIT": 1}),
-                            ("mm-dgrad-at-spread", {**at, "AT_SPLIT": 2}),
-                            ("mm-dgrad-at-side", {**at, "AT_SPLIT": 3}),
-                            ("mm-dgrad-at-spread-pf", {**at, "AT_SPLIT": 2, "AT_PREFETCH": True})):
+                        HAS_R1=False, HAS_R2=False, WRITE_AT=False, PRECISION=prec,
+                        DOT_F32=False, stride_a1k=1, stride_a2k=1, stride_bk=1, stride_c1n=1,
+                        stride_c2n=1, **cfg.kwargs)  # fmt: skip
+            for name, c in (("mm", base), ("mm-at", {**base, "WRITE_AT": True})):
                 cases.append((name, el._mm_kernel, c, mm_ptrs, set(), cfg.num_warps,
                               cfg.num_stages))  # fmt: skip
     return cases
 
 
+def _constexpr(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` of ``--constexpr``: VALUE an int, True / False, or a string."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"want NAME=VALUE, got {text!r}")
+    if value in ("True", "False"):
+        return name, value == "True"
+    try:
+        return name, int(value)
+    except ValueError:
+        return name, value
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("kernel", choices=("attention", "bilinear", "blade", "equi-linear"))
+    ap.add_argument("kernel", choices=("attention", "bilinear", "equi-linear"))
     ap.add_argument("--tile", type=int, nargs=2, default=(64, 64), metavar=("ROWS", "KEYS"),
                     help="attention BLOCK_R BLOCK_M (64 64: the P-GATr denoiser)")  # fmt: skip
     ap.add_argument("--prec", default="ieee,tf32", help="fp32 dot precisions, comma-separated")
     ap.add_argument("--all-configs", action="store_true", help="every autotune config")
+    ap.add_argument("--rule-configs", action="store_true",
+                    help="equi-linear: only the configs the HPGA_AUTOTUNE=0 shape rule can pick")
     ap.add_argument("--distance-aware", action="store_true")
     ap.add_argument("--multi-kv", action="store_true",
                     help="attention: the path with several key blocks (SINGLE_KV=False)")
@@ -293,17 +292,21 @@ def main(argv=None) -> int:
                     help="also count the PTX's memory, barrier and tensor-core instructions")
     ap.add_argument("--kernels-from", metavar="DIR",
                     help="compile the kernels/ folder of another checkout (to compare trees)")
+    ap.add_argument("--constexpr", type=_constexpr, action="append", default=[],
+                    metavar="NAME=VALUE",
+                    help="extra constexpr for every kernel that takes it (repeatable)")
     a = ap.parse_args(argv)
     if os.environ.get("TRITON_INTERPRET") == "1":
         raise SystemExit("unset TRITON_INTERPRET: this compiles for a GPU target")
     if a.kernels_from:
         use_kernels_from(a.kernels_from)
-    cases = {"attention": _attention, "bilinear": _bilinear, "blade": _blade,
+    cases = {"attention": _attention, "bilinear": _bilinear,
              "equi-linear": _equi_linear}[a.kernel](a)  # fmt: skip
     for name, k, c, ptrs, floats, warps, stages, *types in cases:
+        takes = set(_jit(k).arg_names)
+        c = {**c, **{key: v for key, v in a.constexpr if key in takes}}
         dropped = ""
         if a.kernels_from:
-            takes = set(_jit(k).arg_names)
             dropped = ",".join(sorted(key for key in c if key not in takes))
             c = {key: v for key, v in c.items() if key in takes}
         r = report(k, c, ptrs, floats, warps, stages, a.arch, *types,

@@ -229,6 +229,15 @@ def test_env_info_and_single_process_defaults():
     assert ddp.device_for_rank(torch.device("cpu"), info) == torch.device("cpu")
 
 
+@pytest.mark.parametrize("value", ["ten", "0", "-5", "inf"])
+def test_collective_timeout_env_is_checked(value, monkeypatch):
+    monkeypatch.setenv("HPGA_DIST_TIMEOUT_MIN", "90")
+    assert ddp._timeout() == datetime.timedelta(minutes=90)
+    monkeypatch.setenv("HPGA_DIST_TIMEOUT_MIN", value)
+    with pytest.raises(ValueError, match=f"HPGA_DIST_TIMEOUT_MIN .*'{value}'"):
+        ddp._timeout()
+
+
 def test_sliced_noise_draw_averages_to_the_global_loss():
     """Loss of a global batch = mean of the half-batch losses on the sliced global draw."""
     cfg = _cfg(Path("unused"))

@@ -38,3 +38,45 @@ def test_train_help_lists_keys(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
     assert "python -m hpga_fast.train" in out and "epochs:" in out and "network: hpga_u" in out
+
+
+def _code_files():
+    for pattern in ("hpga_fast/**/*.py", "kernels/*.py", "scripts/*.py", "docs/*.md"):
+        yield from sorted(ROOT.glob(pattern))
+
+
+def test_switches_are_documented_and_read_in_one_place():
+    """Every ``HPGA_*`` environment variable the code or docs name is a row of the README's
+    switch table and vice versa; each is parsed in one file; in the kernel package only
+    ``_config.py`` reads the environment."""
+    names = re.compile(r"\bHPGA_[A-Z0-9_]+\b")
+    used = {n for f in _code_files() for n in names.findall(f.read_text())}
+    readme = (ROOT / "README.md").read_text()
+    table = set(re.findall(r"^\| `(HPGA_[A-Z0-9_]+)` \|", readme, flags=re.M))
+    assert used == table, (sorted(used - table), sorted(table - used))
+    for name in table:
+        read = re.compile(rf"""environ(\.get\(|\[)\s*["']{name}["']|getenv\(\s*["']{name}["']""")
+        readers = [f for f in _code_files() if f.suffix == ".py" and read.search(f.read_text())]
+        assert len(readers) == 1, (name, readers)
+    for f in sorted((ROOT / "kernels").glob("*.py")):
+        if f.name != "_config.py":
+            assert "environ" not in f.read_text() and "getenv" not in f.read_text(), f
+
+
+def test_kernels_import_only_public_pga_names():
+    """The kernel package sits on ``hpga_fast.pga`` only, and on its public names."""
+    import ast
+
+    for f in sorted((ROOT / "kernels").glob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                mods, names = [node.module], [a.name for a in node.names]
+            elif isinstance(node, ast.Import):
+                mods, names = [a.name for a in node.names], []
+            else:
+                continue
+            for mod in mods:
+                if mod.split(".")[0] == "hpga_fast":
+                    assert mod.startswith("hpga_fast.pga"), (f.name, mod)
+                    assert not any(p.startswith("_") for p in mod.split(".")), (f.name, mod)
+                    assert not any(n.startswith("_") for n in names), (f.name, mod, names)

@@ -8,7 +8,6 @@ import pathlib
 import shutil
 import subprocess
 
-import pytest
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -63,18 +62,13 @@ def test_open_loop_chunk_errors_count_only_the_executed_steps():
     assert abs(err["rot_deg"] - 90.0) < 1e-2
 
 
-def test_ptxas_report_parses_register_and_spill_counts():
-    """scripts/ptxas_report.py compiles for sm_90 with Triton's own ptxas (no GPU needed)."""
-    res = _ptxas_report("attention", "--tile", "16", "16", "--prec", "tf32", timeout=600)
+def _fields(line: str) -> dict[str, str]:
+    return dict(f.split("=", 1) for f in line.split() if "=" in f and "{" not in f)
+
+
+def _report_lines(res: subprocess.CompletedProcess) -> list[str]:
     assert res.returncode == 0, res.stderr[-2000:]
-    lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
-    names = [ln.split()[0] for ln in lines]
-    assert names == ["fwd", "bwd-fused", "bwd-split-A", "bwd-split-dkdv", "bwd-split-dq"]
-    for ln in lines:
-        fields = dict(f.split("=", 1) for f in ln.split() if "=" in f and "{" not in f)
-        assert 0 < int(fields["regs"]) <= 255, ln
-        st, ld = fields["spill"].split("/")
-        assert int(st) >= 0 and int(ld) >= 0 and int(fields["shared"]) > 0, ln
+    return [ln for ln in res.stdout.splitlines() if "regs=" in ln]
 
 
 def test_ptx_op_counts_count_predicated_instructions_and_skip_the_rest():
@@ -110,107 +104,119 @@ $L__BB0_1:
 
 
 def test_ptxas_report_kernels_from_another_tree(tmp_path):
-    """``--kernels-from`` compiles the kernels/ folder it is given (here a copy of ours: the same
-    lines must come out, ``ops=`` included), and a folder without a package is refused."""
+    """scripts/ptxas_report.py compiles for sm_90 with Triton's own ptxas (no GPU needed) and
+    parses registers, spills and shared memory. ``--kernels-from`` compiles the kernels/ folder
+    it is given (here a copy of ours: the same lines must come out, ``ops=`` included), and a
+    folder without a package is refused."""
     copy = tmp_path / "other" / "kernels"
     shutil.copytree(ROOT / "kernels", copy, ignore=shutil.ignore_patterns("__pycache__"))
     cmd = ("attention", "--tile", "16", "16", "--prec", "tf32", "--ops")
     runs = [_ptxas_report(*cmd, *extra) for extra in ((), ("--kernels-from", str(copy)))]
-    for res in runs:
-        assert res.returncode == 0, res.stderr[-2000:]
+    ours, theirs = (_report_lines(r) for r in runs)
+    assert [ln.split()[0] for ln in ours] == ["fwd", "bwd-fused", "bwd-split-A",
+                                               "bwd-split-dkdv", "bwd-split-dq"]  # fmt: skip
+    for ln in ours:
+        fields = _fields(ln)
+        assert 0 < int(fields["regs"]) <= 255, ln
+        st, ld = fields["spill"].split("/")
+        assert int(st) >= 0 and int(ld) >= 0 and int(fields["shared"]) > 0, ln
     assert f"kernels from {copy}" in runs[1].stderr, runs[1].stderr[-2000:]
     assert "kernels from" not in runs[0].stderr
-    ours, theirs = (sorted(ln for ln in r.stdout.splitlines() if "regs=" in ln) for r in runs)
-    assert len(ours) == 5 and ours == theirs, (ours, theirs)
+    assert sorted(ours) == sorted(theirs), (ours, theirs)
     assert all(" ops=" in ln and "ld.global:" in ln for ln in ours), ours
     bad = _ptxas_report(*cmd, "--kernels-from", str(tmp_path))
     assert bad.returncode != 0 and "no __init__.py" in bad.stderr and str(tmp_path) in bad.stderr
 
 
-@pytest.mark.parametrize(
-    "args",
-    [
-        ["attention", "--tile", "16", "16", "--prec", "tf32", "--multi-kv"],
-        ["blade", "--prec", "tf32"],
-        ["bilinear", "--prec", "tf32"],
-    ],
-    ids=["attention-multi-kv", "blade", "bilinear"],
-)
-def test_kernels_compile_for_sm90(args):
+def test_kernels_compile_for_sm90_attention_multi_kv():
     """Compiled for the GPU, not only interpreted: on an H100 the several-key-block attention
     backward failed to compile (a loop-carried offset changed shape), which the interpreter
-    cannot see; every kernel here must compile for sm_90 without that."""
-    res = _ptxas_report(*args)
-    assert res.returncode == 0, res.stderr[-2000:]
-    lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
-    blade = importlib.import_module("hpga_kernels.equi_linear_blade")
-    gb = importlib.import_module("hpga_kernels.geometric_bilinear")
-    want = {"attention": 5, "blade": len(blade._MM_CONFIGS) + len(blade._WG_CONFIGS),
-            # W as folded, the Wᵀ copy, the Wᵀ copy while also storing [x | s]ᵀ in a loop of
-            # its own, by the first channel block, shared out (without and with the prefetch),
-            # or by side programs
-            "bilinear": 6 * len(gb._GEMM_CONFIGS)}[args[0]]  # fmt: skip
-    assert len(lines) == want, res.stdout
-    if args[0] == "bilinear":  # the Wᵀ copy gives the B operand 16-byte copies only
-        assert all("async_copy=16 " in ln for ln in lines if ln.startswith("fused-fwd-wt")), lines
-        _assert_split_copy_keeps_pipeline(lines, "fused-fwd-wt")
+    cannot see; it must compile for sm_90 without that."""
+    lines = _report_lines(_ptxas_report("attention", "--tile", "16", "16", "--prec", "tf32",
+                                        "--multi-kv"))  # fmt: skip
+    assert len(lines) == 5, lines
 
 
 def _shared(line: str) -> int:
-    return int(line.split("shared=")[1].split()[0])
+    return int(_fields(line)["shared"])
 
 
-def _spill(line: str) -> int:
-    st, ld = line.split(" spill=")[1].split()[0].split("/")
-    return int(st) + int(ld)
+def _assert_copy_keeps_pipeline(lines: list[str], base: str) -> None:
+    """Per config, in compile order, ``base-at`` (the GEMM also storing its A operand
+    transposed, in a loop of its own) keeps exactly the shared memory of ``base``, the GEMM
+    without the copy. (Stored from inside the GEMM's loop instead, the A tiles left the
+    pipelined buffers and the shared memory shrank at every pipelined config; on an H200 that
+    GEMM was the slower one, profiling/README.md.)"""
+    plain = [ln for ln in lines if ln.split()[0] == base]
+    copying = [ln for ln in lines if ln.split()[0] == base + "-at"]
+    assert plain and len(plain) == len(copying), lines
+    for a, b in zip(plain, copying):
+        assert _shared(a) == _shared(b), (a, b)
 
 
-def _assert_split_copy_keeps_pipeline(lines: list[str], base: str) -> None:
-    """Per config, in compile order: ``base-at-split``, ``base-at-spread``, ``base-at-side`` and
-    ``base-at-spread-pf`` (the transposed copy in a loop of its own, by the first column block,
-    shared out over all, by side programs, or shared out with the next tile's loads in flight)
-    keep exactly the shared memory of ``base``, the GEMM without the copy; the prefetch spills
-    no more than the copy without it (the 128 × 256 GEMM spills, copy or not).
-    (Stored from inside the GEMM's loop instead, the A tiles left the pipelined buffers and the
-    shared memory shrank at every pipelined config; on an H200 that GEMM was the slower one,
-    profiling/README.md.)"""
-    variants = ("-at-split", "-at-spread", "-at-side", "-at-spread-pf")
-    rows = {v: [ln for ln in lines if ln.split()[0] == base + v] for v in ("", *variants)}
-    assert len({len(r) for r in rows.values()}) == 1 and rows[""], lines
-    for plain, *copying in zip(*rows.values()):
-        for line in copying:
-            assert _shared(line) == _shared(plain), (plain, line)
-        spread, prefetch = copying[1], copying[3]
-        assert _spill(prefetch) <= _spill(spread), (spread, prefetch)
+def test_bilinear_compiles_for_sm90():
+    """The fused bilinear forward at every autotune config, with and without the transposed
+    copy of [x | s]: the Wᵀ storage gives the B operand 16-byte asynchronous copies, and the copy
+    keeps the GEMM's shared memory."""
+    gb = importlib.import_module("hpga_kernels.geometric_bilinear")
+    lines = _report_lines(_ptxas_report("bilinear", "--prec", "tf32"))
+    assert len(lines) == 2 * len(gb._GEMM_CONFIGS), lines
+    assert all(_fields(ln)["async_copy"] == "16" for ln in lines), lines
+    _assert_copy_keeps_pipeline(lines, "fused-fwd")
 
 
-def test_wgrad_kernel_loads_16_byte_vectors_for_sm90():
-    """The equi-linear weight gradient compiled for sm_90 at every autotune config: no spills,
-    and its row-major operands copied into shared memory as 16-byte vectors. A variant whose
-    tiles never straddle the x|s boundary got 4-byte transposing copies instead (and a wgmma in
-    flight, and half the shared memory) and measured 1.7x slower on an H100 (session 11)."""
-    res = _ptxas_report("equi-linear", "--prec", "tf32")
-    assert res.returncode == 0, res.stderr[-2000:]
+def test_rule_configs_cover_every_pick_of_the_shape_rule():
+    """``ptxas_report --rule-configs`` compiles `rule_configs`: every config
+    `equi_linear.rule_config` returns over GEMM shapes from one row to a million, on cards of
+    4 to 160 SMs, is among them (the others differ from an earlier config only in what the rule
+    does not look at, so it never picks them)."""
     el = importlib.import_module("hpga_kernels.equi_linear")
-    lines = [ln for ln in res.stdout.splitlines() if "regs=" in ln]
-    wgrad = [ln for ln in lines if ln.startswith("wgrad")]
-    # per GEMM config: forward, input gradient, and the input gradient storing [gy | gso]ᵀ in
-    # a loop of its own, by the first column block, shared out, by side programs, and shared
-    # out with the prefetch
-    assert len(wgrad) == len(el._WG_CONFIGS) and len(lines) == len(wgrad) + 6 * len(
-        el._MM_CONFIGS
-    ), res.stdout
-    _assert_split_copy_keeps_pipeline(lines, "mm-dgrad")
-    for ln in wgrad:
-        fields = dict(f.split("=", 1) for f in ln.split() if "=" in f and "{" not in f)
-        assert fields["spill"] == "0/0", ln
+    pr = _load("ptxas_report")
+
+    def cdiv(a, b):
+        return -(-a // b)
+
+    kinds = ((el._MM_CONFIGS, ("BLOCK_M", "BLOCK_N"), el._mm_tile),
+             (el._WG_CONFIGS, ("BLOCK_K", "BLOCK_N"), el._wgrad_tile))  # fmt: skip
+    for configs, keys, tile in kinds:
+        allowed = pr.rule_configs(configs, keys)
+        picked = set()
+        for rows in (1, 37, 256, 1000, 4096, 16384, 65536, 1 << 20):
+            for cols in (16, 35, 288, 544, 1056, 4096):
+                for sms in (4, 78, 114, 132, 160):
+                    def programs(c, rows=rows, cols=cols, keys=keys):
+                        a, b = (c.kwargs[k] for k in keys)
+                        return cdiv(rows, a) * cdiv(cols, b)
+
+                    picked.add(id(el.rule_config(configs, programs, tile, sms)))
+        assert picked <= {id(c) for c in allowed}, (keys, allowed)
+        assert len(picked) > 1 and len(allowed) < len(configs)
+
+
+def test_equi_linear_gemms_compile_for_sm90():
+    """The equi-linear GEMMs compiled for sm_90 at every config the shape rule can pick.
+    Weight gradient, on the transposed copies (``wgrad``) and on row-major upstream gradients
+    (``wgrad-gy``): no spills, 16-byte asynchronous copies into shared memory, and on the copies
+    a ``wgmma`` kept in flight (the reason for the copies: row-major operands made each dot wait
+    for itself). GEMM (B read with the reduction contiguous): 16-byte copies, and storing the
+    transposed copy keeps its shared memory. Everything fits in an H100's shared memory."""
+    lines = _report_lines(_ptxas_report("equi-linear", "--prec", "tf32", "--rule-configs"))
+    el = importlib.import_module("hpga_kernels.equi_linear")
+    pr = _load("ptxas_report")
+    n_wg = len(pr.rule_configs(el._WG_CONFIGS, ("BLOCK_K", "BLOCK_N")))
+    n_mm = len(pr.rule_configs(el._MM_CONFIGS, ("BLOCK_M", "BLOCK_N")))
+    names = [ln.split()[0] for ln in lines]
+    assert names.count("wgrad") == names.count("wgrad-gy") == n_wg, lines
+    assert names.count("mm") == names.count("mm-at") == n_mm and len(lines) == 2 * (n_wg + n_mm)
+    for ln in lines:
+        fields = _fields(ln)
         assert fields["async_copy"] == "16", ln
-    # the forward reads W (K, N) through 4-byte copies, the input gradient (W read transposed)
-    # through 16-byte ones: why HPGA_FOLD_TRANSPOSED gives the forward a Wᵀ copy
-    fwd = [ln for ln in lines if ln.startswith("mm-fwd") and "BLOCK_M': 64, 'BLOCK_N': 64" in ln]
-    dgrad = [ln for ln in lines if ln.startswith("mm-dgrad")]
-    assert fwd and all("async_copy=4,16" in ln for ln in fwd), fwd
-    assert dgrad and all("async_copy=16 " in ln for ln in dgrad), dgrad
+        assert int(fields["shared"]) <= 232448, ln  # (227 KiB per block on an H100)
+        if ln.startswith("wgrad"):
+            assert fields["spill"] == "0/0", ln
+        if ln.startswith("wgrad "):
+            assert int(fields["wgmma_pending"]) >= 1, ln
+    _assert_copy_keeps_pipeline(lines, "mm")
 
 
 def test_gemm_layout_probe_variants_match_float64(tmp_path):
@@ -227,7 +233,7 @@ def test_gemm_layout_probe_variants_match_float64(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     doc = json.loads(out.read_text())
     got = {(r["shape"], r["variant"]) for r in doc["results"]}
-    variants = {"wgrad", "wgrad-torch", "wgrad-kmajor", "wgrad-transpose", "mm", "mm-wt"}
+    variants = {"wgrad", "wgrad-kmajor", "wgrad-transpose", "mm", "mm-wt"}
     assert got == {(s, v) for s in ("linear-288x288", "hpga_u-out-288x16") for v in variants}
     for r in doc["results"]:
         assert r["rel_err"] < 1e-5, r  # NaN fails too

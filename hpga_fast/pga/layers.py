@@ -18,7 +18,7 @@ from hpga_fast.pga.functional import _check_mv, equi_linear, geometric_product, 
 
 # GATr's normalisation clamps the mean squared norm from below at this value.
 NORM_EPS = 0.01
-_GELU_C = 2.0 * math.sqrt(2.0 / math.pi)
+GELU_C = 2.0 * math.sqrt(2.0 / math.pi)
 
 
 def equi_linear_mixed(
@@ -141,7 +141,7 @@ def gated_gelu(x: torch.Tensor, s: torch.Tensor | None = None):
     """
     _check_mv(x)
     g = x[..., 0:1]
-    y = x * torch.sigmoid(_GELU_C * (g + 0.044715 * g**3))
+    y = x * torch.sigmoid(GELU_C * (g + 0.044715 * g**3))
     return y, None if s is None else F.gelu(s)
 
 

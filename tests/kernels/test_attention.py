@@ -15,6 +15,8 @@ import hpga_fast
 from hpga_fast.pga import layers as L
 
 A = importlib.import_module("hpga_kernels.attention")
+_common = importlib.import_module("hpga_kernels._common")
+_config = importlib.import_module("hpga_kernels._config")
 
 CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if CUDA else "cpu"
@@ -49,7 +51,7 @@ GENERAL_SHAPES = [
 
 @pytest.fixture(autouse=True)
 def _poison(monkeypatch):
-    monkeypatch.setattr(A, "_POISON", True)
+    monkeypatch.setattr(_common, "POISON", True)
 
 
 def _rel(out, ref):
@@ -203,21 +205,18 @@ def test_fused_backward_rule():
 def test_dot_precision_follows_allow_tf32(monkeypatch):
     """fp32 dots follow torch's TF32 flag on CUDA (as the Triton GEMMs do), can be forced, and
     stay exact under the interpreter / on the CPU; half inputs always use tf32."""
-    monkeypatch.delenv("HPGA_FP32_PRECISION", raising=False)
     saved = torch.backends.cuda.matmul.allow_tf32
     try:
         for flag in (False, True):
             torch.backends.cuda.matmul.allow_tf32 = flag
             got = A._dot_precision(torch.float32, torch.device(DEVICE))
-            want = "tf32" if (flag and CUDA and not A._INTERPRET) else "ieee"
+            want = "tf32" if (flag and CUDA and not _config.INTERPRET) else "ieee"
             assert got == want
         assert A._dot_precision(torch.float32, torch.device("cpu")) == "ieee"
         assert A._dot_precision(torch.bfloat16, torch.device(DEVICE)) == "tf32"
-        monkeypatch.setattr(A, "FP32_DOT_PRECISION", "ieee")
-        assert A._dot_precision(torch.float32, torch.device(DEVICE)) == "ieee"
-        monkeypatch.setenv("HPGA_FP32_PRECISION", "tf32x3")
-        monkeypatch.setattr(A, "FP32_DOT_PRECISION", None)
-        assert A._dot_precision(torch.float32, torch.device(DEVICE)) == "tf32x3"
+        for forced in ("ieee", "tf32x3"):
+            monkeypatch.setattr(A, "FP32_DOT_PRECISION", forced)
+            assert A._dot_precision(torch.float32, torch.device(DEVICE)) == forced
     finally:
         torch.backends.cuda.matmul.allow_tf32 = saved
 

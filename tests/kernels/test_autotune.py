@@ -6,7 +6,7 @@ import importlib
 
 import pytest
 
-rows = importlib.import_module("hpga_kernels._mv_rows")
+rows = importlib.import_module("hpga_kernels._common")
 PKG = importlib.import_module("hpga_kernels")
 
 
@@ -34,7 +34,7 @@ def test_host_grid_helpers_match_triton():
     """The launchers' plain-Python ``cdiv`` / ``next_pow2`` give triton's results (they replace
     ``triton.cdiv`` / ``triton.next_power_of_2``, which cost microseconds per host call)."""
     import triton
-    from hpga_kernels._mv_rows import bucket, cdiv, next_pow2
+    from hpga_kernels._common import bucket, cdiv, next_pow2
 
     for a in [0, 1, 2, 3, 15, 16, 17, 127, 128, 129, 4095, 4096, 4097, 65537]:
         assert next_pow2(a) == triton.next_power_of_2(a), a

@@ -16,7 +16,7 @@ from hpga_fast.pga import functional as F
 from hpga_fast.pga import layers as L
 
 K = importlib.import_module("hpga_kernels.equi_linear")
-from hpga_kernels import _fold  # noqa: E402
+from hpga_kernels import _common, _fold  # noqa: E402
 
 CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if CUDA else "cpu"
@@ -39,12 +39,14 @@ GPU_SHAPES = CPU_SHAPES + [
     ((1031,), 67, 61, 13, 11),
 ]
 SHAPES = GPU_SHAPES if CUDA else CPU_SHAPES
+# (67 rows: two row blocks of the interpreter's 64-row tile, the second partial)
+SHAPES_67 = SHAPES + [((67,), 3, 5, 2, 3)]
 LARGE = ((4096, 16), 64, 64, 32, 32) if CUDA else ((3, 70), 16, 16, 32, 32)
 
 
 @pytest.fixture(autouse=True)
 def _poison(monkeypatch):
-    monkeypatch.setattr(K, "_POISON", True)
+    monkeypatch.setattr(_common, "POISON", True)
     _fold.clear_fold_cache()
     yield
     _fold.clear_fold_cache()
@@ -119,33 +121,21 @@ def _check(lead, cin, cout, in_s, out_s, dtype, impl="triton", x=None, s=None, w
             assert _rel(a, b) < tol
 
 
-@pytest.mark.parametrize("impl", ["triton", "torch", "blade"])
+@pytest.mark.parametrize("impl", ["triton", "torch"])
+@pytest.mark.parametrize("upstream", ["random", "sum"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-@pytest.mark.parametrize("shape", SHAPES, ids=str)
-def test_equi_linear_mixed_matches_reference(shape, dtype, impl):
-    _check(*shape, dtype, impl=impl)
-
-
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-@pytest.mark.parametrize("shape", SHAPES, ids=str)
-def test_weight_grad_through_cublas(shape, dtype, monkeypatch):
-    """HPGA_WGRAD_IMPL=torch: the Triton GEMMs with the weight gradient's partial from cuBLAS
-    (into the same buffer the un-fold reads); every grad against the float64 reference."""
-    monkeypatch.setenv("HPGA_WGRAD_IMPL", "torch")
-    _check(*shape, dtype, impl="triton")
-
-
-def test_weight_grad_impl_env_checked(monkeypatch):
-    monkeypatch.setenv("HPGA_WGRAD_IMPL", "cublas")
-    with pytest.raises(ValueError, match="'cublas'"):
-        _check(*SHAPES[-1], torch.float32, impl="triton")
+@pytest.mark.parametrize("shape", SHAPES_67, ids=str)
+def test_equi_linear_mixed_matches_reference(shape, dtype, upstream, impl):
+    """Outputs and every input's and weight's grad against float64, with random upstream
+    gradients and with the stride-0 ones of a plain sum. The Triton backward reads the
+    transposed copies [x | s]ᵀ and [gy | gso]ᵀ the forward and input-gradient GEMMs write."""
+    _check(*shape, dtype, impl=impl, upstream=upstream)
 
 
 @pytest.mark.gpu
-@pytest.mark.parametrize("impl", ["triton", "blade"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_equi_linear_mixed_large(dtype, impl):
-    _check(*LARGE, dtype, impl=impl)
+def test_equi_linear_mixed_large(dtype):
+    _check(*LARGE, dtype, impl="triton")
 
 
 def test_s_given_but_unused_and_s_none():
@@ -173,14 +163,9 @@ def test_no_bias_and_only_mv_grad_used():
         assert _rel(a, r) < 1e-5
 
 
-@pytest.mark.parametrize("impl", ["triton", "torch", "blade"])
-def test_stride0_upstream_gradient(impl):
-    _check((6,), 4, 3, 3, 2, torch.float32, impl=impl, upstream="sum")
-
-
-@pytest.mark.parametrize("impl", ["triton", "blade"])
-def test_blade_no_bias_and_one_output_used(impl):
+def test_no_bias_and_one_output_used():
     # no biases; then only y or only s_out enters the loss (the other's gradient is None)
+    impl = "triton"
     x, s, w = _make((3, 4), 5, 3, 3, 2, torch.float32)
     w["bias"] = w["b_s"] = None
     _check((3, 4), 5, 3, 3, 2, torch.float32, impl=impl, x=x, s=s, w=w)
@@ -199,35 +184,7 @@ def test_blade_no_bias_and_one_output_used(impl):
                 assert _rel(a, r) < 1e-5
 
 
-def test_blade_tables_cover_the_basis():
-    """The per-blade terms rebuild the basis exactly (the kernel's assumptions), and the
-    transposed table is its adjoint: input blade j reads output blade e0·j with that blade's
-    e0 weight."""
-    import numpy as np
-
-    from hpga_fast.pga import tables
-
-    B = importlib.import_module("hpga_kernels.equi_linear_blade")
-    scale, pmap, emap, esrc = B._basis_structure()
-    basis = tables.equi_linear_basis()
-    rebuilt = np.zeros_like(basis)
-    for b in range(16):
-        rebuilt[pmap[b], b, b] = scale[pmap[b]]
-        if emap[b] >= 0:
-            rebuilt[emap[b], b, esrc[b]] = scale[emap[b]]
-    np.testing.assert_allclose(rebuilt, basis, atol=1e-12)
-    assert (emap >= 0).sum() == 8 and len(set(pmap.tolist())) == 5
-    _, wmap, fwd, bwd = (t.cpu().numpy() for t in B._tables(torch.device("cpu")))
-    np.testing.assert_array_equal(wmap[:16], pmap)
-    for b in range(16):
-        if emap[b] >= 0:
-            assert (fwd[0, b], fwd[1, b]) == (esrc[b], b)
-            assert (bwd[0, esrc[b]], bwd[1, esrc[b]]) == (b, b)
-    assert (fwd[0] >= 0).sum() == (bwd[0] >= 0).sum() == 8
-
-
-@pytest.mark.parametrize("impl", ["triton", "blade"])
-def test_non_contiguous_inputs_impl(impl):
+def test_non_contiguous_inputs_and_weights():
     # x with a row stride twice its row length, s strided in its last dim, transposed weights
     xb = torch.randn(10, 3, 16, device=DEVICE)
     sb = torch.randn(5, 8, device=DEVICE)
@@ -240,7 +197,7 @@ def test_non_contiguous_inputs_impl(impl):
     assert not w["coeffs"].is_contiguous() and not w["w_s2mv"].is_contiguous()
     x = xb.clone().requires_grad_()
     s = sb.clone().requires_grad_()
-    _check((5,), 3, 4, 4, 2, torch.float32, impl=impl, x=x[::2], s=s[:, ::2], w=w)
+    _check((5,), 3, 4, 4, 2, torch.float32, impl="triton", x=x[::2], s=s[:, ::2], w=w)
 
 
 def test_non_contiguous_inputs():
@@ -300,6 +257,13 @@ def test_fold_cache_reuse_and_refold_after_step():
     params = [v for v in w.values() if v is not None]
     opt = torch.optim.SGD(params, lr=0.1)
     fold = _fold.cached_fold_equi_linear_weight
+    # outside a scope every call folds: the reference for the cached fold's gradients
+    y1, s1 = K.equi_linear_mixed(x, s, **w)
+    y2, s2 = K.equi_linear_mixed(2 * x, s, **w)
+    (y1.sum() + y2.square().sum() + s1.sum() + s2.sum()).backward()
+    g_uncached = w["coeffs"].grad.clone()
+    for p in params:
+        p.grad = None
     scope = _fold.fold_cache()
     scope.__enter__()
     a = fold(w["coeffs"], None, w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
@@ -309,14 +273,7 @@ def test_fold_cache_reuse_and_refold_after_step():
     y1, s1 = K.equi_linear_mixed(x, s, **w)
     y2, s2 = K.equi_linear_mixed(2 * x, s, **w)
     (y1.sum() + y2.square().sum() + s1.sum() + s2.sum()).backward()
-    g_cached = w["coeffs"].grad.clone()
-    for p in params:
-        p.grad = None
-    with _fold_cache_disabled():
-        y1, s1 = K.equi_linear_mixed(x, s, **w)
-        y2, s2 = K.equi_linear_mixed(2 * x, s, **w)
-        (y1.sum() + y2.square().sum() + s1.sum() + s2.sum()).backward()
-    assert torch.allclose(g_cached, w["coeffs"].grad, rtol=1e-5, atol=1e-5)
+    assert torch.allclose(w["coeffs"].grad, g_uncached, rtol=1e-5, atol=1e-5)
     # backward twice through the same cached fold (gradient accumulation, no step between)
     for p in params:
         p.grad = None
@@ -398,22 +355,6 @@ def test_precision_argument_and_errors():
         K.equi_linear(torch.randn(3, 5, 16), w["coeffs"])
 
 
-class _fold_cache_disabled:
-    def __enter__(self):
-        import os
-
-        self._old = os.environ.get("HPGA_FOLD_CACHE")
-        os.environ["HPGA_FOLD_CACHE"] = "0"
-
-    def __exit__(self, *exc):
-        import os
-
-        if self._old is None:
-            os.environ.pop("HPGA_FOLD_CACHE", None)
-        else:
-            os.environ["HPGA_FOLD_CACHE"] = self._old
-
-
 @pytest.mark.parametrize("dims", [(3, 5, 4, 6), (7, 2, 0, 0), (2, 3, 0, 5), (4, 1, 3, 0)], ids=str)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_triton_fold_matches_torch_fold(dims, dtype, monkeypatch):
@@ -421,7 +362,7 @@ def test_triton_fold_matches_torch_fold(dims, dtype, monkeypatch):
     _, _, w = _make((1,), cin, cout, in_s, out_s, torch.float32)
     args = (w["coeffs"], w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
     fd = _fold.fold_dims(*args)
-    monkeypatch.setenv("HPGA_FOLD_IMPL", "torch")
+    monkeypatch.setattr(_fold, "FOLD_IMPL", "torch")
     ref = _fold._fold_dense(*args, fd, torch.float64)
     got = _fold._fold_triton(*args, fd, dtype)
     assert got.shape == (fd.k, fd.n) and got.dtype == dtype
@@ -434,7 +375,7 @@ def test_triton_fold_matches_torch_fold(dims, dtype, monkeypatch):
 def test_fold_with_transpose(dims, impl, monkeypatch):
     """``with_t``: the same launch also writes Wᵀ stored (N, K), equal to W element by element."""
     cin, cout, in_s, out_s = dims
-    monkeypatch.setenv("HPGA_FOLD_IMPL", impl)
+    monkeypatch.setattr(_fold, "FOLD_IMPL", impl)
     _, _, w = _make((1,), cin, cout, in_s, out_s, torch.float32)
     args = (w["coeffs"], w["w_s2mv"], w["w_mv2s"], w["w_s2s"])
     fd = _fold.fold_dims(*args)
@@ -450,66 +391,22 @@ def test_fold_with_transpose(dims, impl, monkeypatch):
         _fold.cached_fold_equi_linear_weight(*args[:1], with_t=True)
 
 
-@pytest.mark.parametrize("transposed", ["0", "1"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("shape", SHAPES, ids=str)
-def test_forward_reads_transposed_fold(shape, dtype, transposed, monkeypatch):
-    """HPGA_FOLD_TRANSPOSED=1 (the default): the forward GEMM reads Wᵀ (N, K); =0: W (K, N).
-    Every output and grad against the float64 reference, inside a fold-cache scope too (the
-    cached pair is reused)."""
-    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", transposed)
-    _check(*shape, dtype, impl="triton")
+def test_cached_fold_pair_reused(shape, dtype):
+    """Inside a fold-cache scope the forward GEMM's cached Wᵀ copy and the backward's W are
+    reused by a second call: every output and grad against the float64 reference, twice."""
     with _fold.fold_cache():
         x, s, w = _make(*shape[:5], dtype)
         _check(*shape, dtype, impl="triton", x=x, s=s, w=w)
         _check(*shape, dtype, impl="triton", x=x, s=s, w=w)
 
 
-@pytest.mark.parametrize("kmajor,split,sms,prefetch", [
-    ("1", "1", None, "0"), ("0", "1", None, "0"), ("1", "2", None, "0"), ("1", "3", 10**6, "0"),
-    ("1", "3", 0, "0"), ("1", "1", None, "1"), ("1", "2", None, "1"), ("1", "3", 10**6, "1"),
-], ids=["kmajor", "rowmajor", "kmajor-spread", "kmajor-side", "kmajor-side-none",
-        "kmajor-prefetch", "kmajor-spread-prefetch", "kmajor-side-prefetch"])  # fmt: skip
-@pytest.mark.parametrize("upstream", ["random", "sum"])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-# (67 rows: two row blocks of the interpreter's 64-row tile, the second partial)
-@pytest.mark.parametrize("shape", SHAPES + [((67,), 3, 5, 2, 3)], ids=str)
-def test_wgrad_layouts(shape, dtype, upstream, kmajor, split, sms, prefetch, monkeypatch):
-    """HPGA_WGRAD_KMAJOR=1 (the default): the forward and input-gradient GEMMs also write
-    [x | s]ᵀ and [gy | gso]ᵀ (in a loop of their own: HPGA_AT_SPLIT=1 by the first column
-    block, =2 shared out over the column blocks, =3 by side programs past the GEMM's, here
-    forced on by a huge SM count, or off by none, when =3 falls back to =2; HPGA_AT_PREFETCH=1
-    with the next tile's loads in flight), and the weight gradient reads those; =0: it reads
-    x, s, gy, gso row-major.
-    Every output and grad against float64 (random upstream gradients, and stride-0 ones from a
-    plain sum)."""
-    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", kmajor)
-    monkeypatch.setenv("HPGA_AT_SPLIT", split)
-    monkeypatch.setenv("HPGA_AT_PREFETCH", prefetch)
-    if sms is not None:
-        monkeypatch.setattr(K, "num_sms", lambda device: sms)
-    _check(*shape, dtype, impl="triton", upstream=upstream)
-
-
-@pytest.mark.parametrize("n_gemm,row_blocks,sms,side", [
-    (96, 32, 132, 32),  # 4096 x 288 in 128 x 128 tiles on an H100: 36 SMs idle
-    (100, 32, 132, 32),  # exactly full
-    (101, 32, 132, 0),  # one SM short: the GEMM's programs copy (as HPGA_AT_SPLIT=2)
-    (224, 32, 132, 0),  # more than a wave
-    (1, 1, 4, 1),
-])  # fmt: skip
-def test_side_programs_rule(n_gemm, row_blocks, sms, side):
-    assert K.side_programs(n_gemm, row_blocks, sms) == side
-
-
-@pytest.mark.parametrize("case", ["no_input_grad", "s_out_unused", "s_not_given", "cublas"])
-def test_wgrad_kmajor_partial_paths(case, monkeypatch):
+@pytest.mark.parametrize("case", ["no_input_grad", "s_out_unused", "s_not_given"])
+def test_wgrad_kmajor_partial_paths(case):
     """The k-major weight gradient where some operand is absent: no input gradient wanted (no
     transposed upstream copy: the wgrad reads gy row-major), an unused scalar output (gso
-    None), no scalar input given, and cuBLAS reading the transposed copies."""
-    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
-    if case == "cublas":
-        monkeypatch.setenv("HPGA_WGRAD_IMPL", "torch")
+    None), no scalar input given."""
     torch.manual_seed(3)
     lead, cin, cout, in_s, out_s = (3, 7), 5, 4, 3, 6
     x, s, w = _make(lead, cin, cout, in_s, out_s, torch.float32, s_given=case != "s_not_given")
@@ -540,32 +437,6 @@ def test_wgrad_kmajor_partial_paths(case, monkeypatch):
             assert _rel(a, b) < TOL[torch.float32], k
 
 
-def test_wgrad_kmajor_env_checked(monkeypatch):
-    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "on")
-    with pytest.raises(ValueError, match="'on'"):
-        _check(*SHAPES[-1], torch.float32, impl="triton")
-
-
-@pytest.mark.parametrize("value", ["true", "0", "4"])  # (0, the in-loop copy, is gone)
-def test_at_split_env_checked(value, monkeypatch):
-    monkeypatch.setenv("HPGA_AT_SPLIT", value)
-    with pytest.raises(ValueError, match=f"'{value}'"):
-        _check(*SHAPES[-1], torch.float32, impl="triton")
-
-
-@pytest.mark.parametrize("value", ["yes", "2"])
-def test_at_prefetch_env_checked(value, monkeypatch):
-    monkeypatch.setenv("HPGA_AT_PREFETCH", value)
-    with pytest.raises(ValueError, match=f"'{value}'"):
-        _check(*SHAPES[-1], torch.float32, impl="triton")
-
-
-def test_fold_transposed_env_checked(monkeypatch):
-    monkeypatch.setenv("HPGA_FOLD_TRANSPOSED", "yes")
-    with pytest.raises(ValueError, match="'yes'"):
-        _check(*SHAPES[-1], torch.float32, impl="triton")
-
-
 # 131 splits: more than one tile of splits per program (the last one partial)
 @pytest.mark.parametrize("splits", [1, 3, 131])
 @pytest.mark.parametrize("dims", [(3, 5, 4, 6), (7, 2, 0, 0), (2, 3, 0, 5)], ids=str)
@@ -587,9 +458,12 @@ def test_unfold_partials_matches_adjoint(dims, splits):
 
 
 def test_mixed_with_triton_fold(monkeypatch):
-    monkeypatch.setenv("HPGA_FOLD_IMPL", "triton")
+    monkeypatch.setattr(_fold, "FOLD_IMPL", "triton")
     _check((3, 5), 3, 7, 5, 3, torch.float32)
     _check((2, 3), 4, 3, 0, 2, torch.bfloat16)
+    monkeypatch.setattr(_fold, "FOLD_IMPL", "cuda")
+    with pytest.raises(ValueError, match="'cuda'"):
+        _check((3, 5), 3, 7, 5, 3, torch.float32)
 
 
 def test_triton_cache_holds_no_graph():
@@ -632,7 +506,7 @@ if CUDA:
 
 
 @pytest.mark.parametrize("strided", [False, True], ids=["contig", "strided"])
-@pytest.mark.parametrize("impl", ["triton", "torch", "blade"])
+@pytest.mark.parametrize("impl", ["triton", "torch"])
 @pytest.mark.parametrize("shape", RESIDUAL_SHAPES, ids=[str(s) for s in RESIDUAL_SHAPES])
 def test_residual(shape, impl, strided, dtype=torch.float32):
     """y = equi_linear_mixed(...) + residual: outputs and the grads of every input, weight and
@@ -721,48 +595,12 @@ def test_rule_config_fills_the_gpu_with_the_largest_tile():
     assert K._mm_tile(c) == min(K._mm_tile(x) for x in cfgs)
 
 
-def test_rule_counts_gemm_programs_only(monkeypatch):
-    """Under HPGA_AUTOTUNE=0 with HPGA_AT_SPLIT=3 the shape rule sizes the GEMM by its own
-    programs: the side programs added to the launch grid (here: every config's, on a
-    card with a huge SM count) are not counted."""
-    monkeypatch.setattr(K, "_SINGLE", True)
-    monkeypatch.setattr(K, "_INTERPRET", False)
-    monkeypatch.setattr(K, "_RULE_CACHE", {})
-    monkeypatch.setattr(K, "num_sms", lambda device: 10**6)
-    monkeypatch.setenv("HPGA_AT_SPLIT", "3")
-    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
-    counted, launched = {}, []
-    real_rule = K.rule_config
-
-    def rule(configs, programs, tile, sms):
-        if configs is K._MM_CONFIGS:
-            counted.update({id(c): programs(c) for c in configs})
-        return real_rule(configs, programs, tile, sms)
-
-    def fake_launch(fn, grid, *args, **kwargs):
-        launched.append((fn, grid, kwargs))
-
-    monkeypatch.setattr(K, "rule_config", rule)
-    monkeypatch.setattr(K, "launch", fake_launch)
-    m, n, k = 70, 288, 288
-    a = torch.randn(m, k)
-    at = torch.empty(k, K._pad16(m))
-    K._launch_mm(a, None, torch.randn(k, n), n, 0, k, 0, (n, 1), at_out=at)
-    for c in K._MM_CONFIGS:
-        pm, pn = _cdiv(m, c.kwargs["BLOCK_M"]), _cdiv(n, c.kwargs["BLOCK_N"])
-        assert counted[id(c)] == pm * pn, c
-    ((fn, grid, kwargs),) = launched
-    pm = _cdiv(m, kwargs["BLOCK_M"])
-    assert fn is K._mm_kernel and kwargs["AT_SPLIT"] == 3
-    assert grid == (pm * _cdiv(n, kwargs["BLOCK_N"]) + pm,)  # the launch has the side programs
-
-
 @pytest.mark.parametrize("shape", [((3, 5), 3, 7, 5, 3), ((70,), 16, 16, 32, 32)], ids=str)
 def test_rule_config_launches(shape, monkeypatch):
     """The HPGA_AUTOTUNE=0 path (raw kernels launched with the rule's config, outside the
     interpreter's one small config) gives the same outputs and grads as float64."""
-    monkeypatch.setattr(K, "_SINGLE", True)
-    monkeypatch.setattr(K, "_INTERPRET", False)  # fp32 on the CPU: precision stays "ieee"
+    monkeypatch.setattr(K, "AUTOTUNE", False)
+    monkeypatch.setattr(K, "INTERPRET", False)  # fp32 on the CPU: precision stays "ieee"
     picked = []  # one lookup per launch that takes the rule's config
 
     class _Seen(dict):

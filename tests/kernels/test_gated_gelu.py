@@ -11,6 +11,7 @@ import hpga_fast
 from hpga_fast.pga import layers as L
 
 K = importlib.import_module("hpga_kernels.gated_gelu")
+_common = importlib.import_module("hpga_kernels._common")
 
 CUDA = torch.cuda.is_available()
 DEVICE = "cuda" if CUDA else "cpu"
@@ -34,7 +35,7 @@ LARGE = ((4096, 16), 64, 32) if CUDA else ((3, 70), 16, 32)
 
 @pytest.fixture(autouse=True)
 def _poison(monkeypatch):
-    monkeypatch.setattr(K, "_POISON", True)
+    monkeypatch.setattr(_common, "POISON", True)
 
 
 def _rel(out, ref):

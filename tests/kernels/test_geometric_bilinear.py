@@ -16,7 +16,7 @@ from hpga_fast import ops
 from hpga_fast.pga import layers as L
 
 K = importlib.import_module("hpga_kernels.geometric_bilinear")
-from hpga_kernels import _fold, _mv_rows  # noqa: E402
+from hpga_kernels import _common, _fold  # noqa: E402
 
 NAMES = ["x", "s", "coeffs", "reference", "bias", "w_s2mv"]
 
@@ -40,7 +40,7 @@ LARGE = ((4096, 16), 64, 16, 32, True, "item") if CUDA else ((4, 37), 16, 4, 32,
 
 @pytest.fixture(autouse=True)
 def _poison(monkeypatch):
-    monkeypatch.setattr(_mv_rows, "POISON", True)
+    monkeypatch.setattr(_common, "POISON", True)
     _fold.clear_fold_cache()
     yield
     _fold.clear_fold_cache()
@@ -89,48 +89,6 @@ def test_fused_backward_cublas_branch(case, monkeypatch):
     check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
 
 
-# the two layout switches away from their defaults: HPGA_FOLD_TRANSPOSED=0 reads W (K, N) in the
-# forward GEMM instead of the Wᵀ copy; HPGA_WGRAD_KMAJOR=0 saves [x | s] and gz row-major for the
-# weight gradient instead of the transposed copies the forward and input-gradient GEMMs write
-@pytest.mark.parametrize("env", ["HPGA_FOLD_TRANSPOSED=0", "HPGA_WGRAD_KMAJOR=0"])
-@pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
-@pytest.mark.parametrize("case", CASES, ids=str)
-def test_layout_switches(case, fused, env, monkeypatch):
-    """Outputs and every grad against the float64 reference under each layout switch."""
-    monkeypatch.setenv(*env.split("="))
-    inputs = _inputs(*case)
-
-    def fn(*a):
-        return K.geometric_bilinear(*a, fused=fused)
-
-    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
-
-
-@pytest.mark.parametrize("split,sms,prefetch", [
-    ("1", None, "0"), ("2", None, "0"), ("3", 10**6, "0"), ("3", 0, "0"), ("2", None, "1"),
-    ("3", 10**6, "1"),
-], ids=["first-block", "spread", "side", "side-none", "spread-prefetch",
-        "side-prefetch"])  # fmt: skip
-@pytest.mark.parametrize("case", CASES, ids=str)
-def test_fused_transposed_copy(case, split, sms, prefetch, monkeypatch):
-    """HPGA_WGRAD_KMAJOR=1: the fused forward also stores [x | s]ᵀ, in a loop of its own; with
-    HPGA_AT_SPLIT=1 the first channel block's programs copy it all, with =2 every channel block
-    copies its share, with =3 the programs of one more channel block do (forced on here by a
-    huge SM count, or off by none: then as =2); HPGA_AT_PREFETCH=1 with the next tile's loads
-    in flight. The unfused path's GEMM is `test_equi_linear.py`'s."""
-    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", "1")
-    monkeypatch.setenv("HPGA_AT_SPLIT", split)
-    monkeypatch.setenv("HPGA_AT_PREFETCH", prefetch)
-    if sms is not None:
-        monkeypatch.setattr(K._equi_linear, "num_sms", lambda device: sms)
-    inputs = _inputs(*case)
-
-    def fn(*a):
-        return K.geometric_bilinear(*a, fused=True)
-
-    check_against_reference(fn, _ref, inputs, TOL[torch.float32], NAMES)
-
-
 @pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 def test_non_contiguous_and_bf16(fused):
     def fn(*a):
@@ -148,13 +106,11 @@ def test_non_contiguous_and_bf16(fused):
     check_against_reference(fn, _ref, inputs, TOL[torch.bfloat16], NAMES)
 
 
-@pytest.mark.parametrize("fused,kmajor", [(True, "0"), (False, "0"), (True, "1")],
-                         ids=["fused", "unfused", "fused-kmajor"])  # fmt: skip
+@pytest.mark.parametrize("fused", [True, False], ids=["fused", "unfused"])
 @pytest.mark.parametrize("which", [0, 2, 3])
-def test_subset_needs_grad(fused, kmajor, which, monkeypatch):
-    """Only some inputs need a gradient. Under HPGA_WGRAD_KMAJOR=1 the fused path then writes no
-    gzᵀ when no input gradient is needed, and the weight gradient reads gz row-major."""
-    monkeypatch.setenv("HPGA_WGRAD_KMAJOR", kmajor)
+def test_subset_needs_grad(fused, which):
+    """Only some inputs need a gradient. The fused path then writes no gzᵀ when no input
+    gradient is needed, and the weight gradient reads gz row-major."""
     inputs = _inputs((3, 4), 3, 2, 5, True, "item")
     for i, t in enumerate(inputs):
         if t is not None and i != which:
@@ -204,10 +160,9 @@ def test_rejects_bad_input():
 
 @pytest.mark.parametrize("threshold", [1e12, 1.0], ids=["small_fused", "large_unfused"])
 def test_auto_path_by_multiply_adds(threshold, monkeypatch):
-    """fused=None under FUSED=None ("auto"): fused below equi_linear's cuBLAS threshold of
-    multiply-adds, unfused (cuBLAS GEMM + pair kernel) above; both match the reference."""
+    """fused=None (the default): fused below equi_linear's cuBLAS threshold of multiply-adds,
+    unfused (cuBLAS GEMM + pair kernel) above; both match the reference."""
     EL = importlib.import_module("hpga_kernels.equi_linear")
-    monkeypatch.setattr(K, "FUSED", None)
     monkeypatch.setattr(EL, "_AUTO_TORCH_MACS", threshold)
     taken = []
     for name in ("FusedBilinearFunction", "PairsFunction"):
@@ -218,10 +173,3 @@ def test_auto_path_by_multiply_adds(threshold, monkeypatch):
     check_against_reference(K.geometric_bilinear, _ref, inputs, TOL[torch.float32], NAMES)
     want = "FusedBilinearFunction" if threshold > 1 else "PairsFunction"
     assert taken and set(taken) == {want}
-
-
-def test_fused_mode_env_values():
-    assert K._fused_mode("auto") is None
-    assert K._fused_mode("1") is True and K._fused_mode("0") is False
-    with pytest.raises(ValueError, match="'yes'"):
-        K._fused_mode("yes")

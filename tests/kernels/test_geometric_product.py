@@ -17,7 +17,7 @@ from hpga_fast import ops
 from hpga_fast.pga import functional as F
 
 K = importlib.import_module("hpga_kernels.geometric_product")
-from hpga_kernels import _bilinear_codegen, _mv_rows  # noqa: E402
+from hpga_kernels import _bilinear_codegen, _common  # noqa: E402
 from hpga_kernels.outer_product import outer_product  # noqa: E402
 
 OPS = {
@@ -46,7 +46,7 @@ LARGE = (4096, 16, 64, 16) if CUDA else (64, 37, 16)
 
 @pytest.fixture(autouse=True)
 def _poison(monkeypatch):
-    monkeypatch.setattr(_mv_rows, "POISON", True)
+    monkeypatch.setattr(_common, "POISON", True)
 
 
 @pytest.fixture(params=[True, False], ids=["tile", "strided"])

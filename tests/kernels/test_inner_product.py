@@ -13,7 +13,7 @@ from hpga_fast import ops
 from hpga_fast.pga import functional as F
 
 K = importlib.import_module("hpga_kernels.inner_product")
-from hpga_kernels import _mv_rows  # noqa: E402
+from hpga_kernels import _common  # noqa: E402
 
 CPU_SHAPES = [
     ((1, 16), (1, 16)),
@@ -30,7 +30,7 @@ LARGE = (4096, 16, 64, 16) if CUDA else (64, 37, 16)
 
 @pytest.fixture(autouse=True)
 def _poison(monkeypatch):
-    monkeypatch.setattr(_mv_rows, "POISON", True)
+    monkeypatch.setattr(_common, "POISON", True)
 
 
 @pytest.mark.parametrize("shapes", SHAPES, ids=str)

@@ -13,7 +13,7 @@ from hpga_fast import ops
 from hpga_fast.pga import functional as F
 
 K = importlib.import_module("hpga_kernels.join")
-from hpga_kernels import _mv_rows  # noqa: E402
+from hpga_kernels import _common  # noqa: E402
 
 # (x, y, reference)
 CPU_SHAPES = [
@@ -35,7 +35,7 @@ LARGE = ((4096, 16, 64, 16), (4096, 1, 1, 16)) if CUDA else ((16, 37, 16), (16, 
 
 @pytest.fixture(autouse=True)
 def _poison(monkeypatch):
-    monkeypatch.setattr(_mv_rows, "POISON", True)
+    monkeypatch.setattr(_common, "POISON", True)
 
 
 @pytest.fixture(params=[True, False], ids=["tile", "strided"])

@@ -10,7 +10,6 @@ the cache hands the launcher: a slot mixed up there changes the numbers, and the
 from __future__ import annotations
 
 import inspect
-import os
 
 import hpga_kernels
 import pytest
@@ -166,13 +165,12 @@ def test_key_separates_what_triton_specialises_on():
 
 def test_default_switch():
     # under TRITON_INTERPRET=1 (CI) Triton's launch runs every time and nothing is cached; on a GPU
-    # the cache is on unless HPGA_FAST_LAUNCH=0
+    # the cache is on
     _launch.clear_launch_cache()
     x = torch.randn(5, 16, device=DEVICE, requires_grad=True)
     hpga_kernels.geometric_product(x, x).sum().backward()
     if _launch.INTERPRET:
         assert _launch.FAST is False and _launch._CACHE == {}
     else:
-        assert _launch.FAST is (os.environ.get("HPGA_FAST_LAUNCH", "1") == "1")
-        assert bool(_launch._CACHE) is _launch.FAST
+        assert _launch.FAST is True and _launch._CACHE
     _launch.clear_launch_cache()
