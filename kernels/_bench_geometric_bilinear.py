@@ -3,7 +3,7 @@
 `bench_cases()` returns ``(name, reference, candidate, make_inputs)``; ``make_inputs(shape, dtype,
 device)`` returns ``(args, kwargs)``, ``shape = (batch, tokens, C)`` from `SHAPES`: x (B, T, C, 16),
 32 scalar channels, h = C/2 (the PGATr block: 2h = C outputs), reference (B, 1, 16), bias and
-w_s2mv. Compare ``[fused]`` and ``[unfused]`` and set ``geometric_bilinear.FUSED`` to the winner.
+w_s2mv. Compare ``[fused]`` and ``[unfused]`` (``fused=None`` picks by size).
 
 Bytes-moved floor (`bytes_floor`), fp32, M = B·T rows, K = 16·C + 32, N = 64h = 32·C:
 fused forward 4·M·(K + 16·C) without saving z, 4·M·(K + 16·C + N) with it (training);

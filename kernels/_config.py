@@ -15,15 +15,10 @@ from __future__ import annotations
 
 import os
 
-
-def _flag(name: str, default: str) -> bool:
-    value = os.environ.get(name, default)
-    if value not in ("0", "1"):
-        raise ValueError(f"{name} must be 0 or 1, got {value!r}")
-    return value == "1"
-
-
 INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
-AUTOTUNE = _flag("HPGA_AUTOTUNE", "1")
+_AUTOTUNE = os.environ.get("HPGA_AUTOTUNE", "1")
+if _AUTOTUNE not in ("0", "1"):
+    raise ValueError(f"HPGA_AUTOTUNE must be 0 or 1, got {_AUTOTUNE!r}")
+AUTOTUNE = _AUTOTUNE == "1"
 # one config per kernel: always under the interpreter, and on a GPU under HPGA_AUTOTUNE=0
 SINGLE_CONFIG = INTERPRET or not AUTOTUNE

@@ -32,9 +32,8 @@ import contextlib
 import importlib
 import importlib.util
 import json
-import os
+import pathlib
 import sys
-import tempfile
 import time
 
 import torch
@@ -280,15 +279,13 @@ def main(argv=None) -> int:
         card = torch.cuda.get_device_name() if dev.type == "cuda" else "cpu"
         doc = {"card": card, "torch": torch.__version__,
                "triton": triton.__version__, "rows": m, "precision": a.precision,
-               "autotune": os.environ.get("HPGA_AUTOTUNE", "1"),
+               "autotune": "1" if el.AUTOTUNE else "0",
                "timing": "eager per call" if a.eager else f"CUDA graph of {GRAPH_CALLS} calls",
                "command": "python scripts/gemm_layout_probe.py " + " ".join(argv or sys.argv[1:]),
                "results": rows, "totals_ms": totals}  # fmt: skip
-        d = os.path.dirname(os.path.abspath(a.out))
-        os.makedirs(d, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=d, delete=False, suffix=".tmp") as f:
-            json.dump(doc, f, indent=1)
-        os.replace(f.name, a.out)
+        from hpga_fast.profile import atomic_write
+
+        atomic_write(pathlib.Path(a.out), json.dumps(doc, indent=1))
     return 0
 
 

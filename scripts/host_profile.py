@@ -18,6 +18,7 @@ import argparse
 import cProfile
 import io
 import os
+import pathlib
 import pstats
 import sys
 import time
@@ -96,10 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     report = "\n".join([head, area_line, buf.getvalue()])
     print(report)
     if a.out:
-        tmp = a.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(report)
-        os.replace(tmp, a.out)
+        from hpga_fast.profile import atomic_write
+
+        atomic_write(pathlib.Path(a.out), report)
     return 0
 
 

@@ -310,7 +310,7 @@ def test_host_profile_reports_the_eager_step(tmp_path):
     wall = float(head.split(": ")[1].split(" ms/step wall")[0])
     assert 0 < wall < 10_000
     assert "own time per step by area: " in text and "hpga " in text
-    assert not (tmp_path / "host.txt.tmp").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["host.txt"]  # (no temp file left)
     bad = subprocess.run(cmd[:3], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert bad.returncode == 2 and "--stub-launches" in bad.stderr
 

@@ -41,3 +41,17 @@ def test_host_grid_helpers_match_triton():
         assert bucket(a) == triton.next_power_of_2(max(a, 1)), a
         for b in [1, 2, 3, 16, 31, 64, 128, 257]:
             assert cdiv(a, b) == triton.cdiv(a, b) == -(-a // b), (a, b)
+
+
+def test_autotune_switch_is_checked():
+    """``HPGA_AUTOTUNE`` takes 0 or 1; anything else stops the import with the value named."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "HPGA_AUTOTUNE": "yes"}
+    res = subprocess.run([sys.executable, "-c", "import hpga_kernels"], capture_output=True,
+                         text=True, env=env, timeout=300)  # fmt: skip
+    assert res.returncode != 0 and "HPGA_AUTOTUNE must be 0 or 1, got 'yes'" in res.stderr
+    config = importlib.import_module("hpga_kernels._config")
+    assert config.SINGLE_CONFIG is (config.INTERPRET or os.environ.get("HPGA_AUTOTUNE") == "0")
