@@ -76,12 +76,15 @@ def _assert_same(a: list[torch.Tensor], b: list[torch.Tensor]) -> None:
         assert torch.equal(x, y), (i, float((x - y).abs().max()))
 
 
+# CPU: odd channel counts and one block, small enough for the interpreter (every kernel of the
+# PGATr step still launches; a second block would repeat the first one's launch keys)
 @pytest.mark.parametrize("batch,tokens", [(2, 3), (1, 1)] if not CUDA else [(256, 16), (7, 5)])
 def test_pgatr_step_same_with_cached_launch(cached_launch, monkeypatch, batch, tokens):
     torch.manual_seed(0)
-    net = PGATr(16, 16, 16, 2, 8, 8, 8, num_heads=2).to(DEVICE)
-    mv = torch.randn(batch, tokens, 16, 16, device=DEVICE)
-    s = torch.randn(batch, tokens, 8, device=DEVICE)
+    mv_in, hidden, s_in, s_hidden, blocks = (16, 16, 8, 8, 2) if CUDA else (3, 5, 5, 7, 1)
+    net = PGATr(mv_in, mv_in, hidden, blocks, s_in, s_in, s_hidden, num_heads=2).to(DEVICE)
+    mv = torch.randn(batch, tokens, mv_in, 16, device=DEVICE)
+    s = torch.randn(batch, tokens, s_in, device=DEVICE)
     with hpga_fast.backend("triton"):
         monkeypatch.setattr(_launch, "FAST", False)
         want = _pgatr_step(net, mv, s)

@@ -31,8 +31,8 @@ def test_triton_trained_model_matches_reference(tmp_path: Path, monkeypatch):
             "--backend=triton",
             f"--out_dir={tmp_path}",
             "--train.epochs=2",
-            "--train.batch_size=16",
-            "--train.max_steps_per_epoch=3",
+            "--train.batch_size=8",
+            "--train.max_steps_per_epoch=2",
             "--train.lr=3e-3",
             "--train.warmup_steps=0",
             "--train.progress=false",
@@ -47,11 +47,12 @@ def test_triton_trained_model_matches_reference(tmp_path: Path, monkeypatch):
         return real_adamw(*args, **kwargs)
 
     monkeypatch.setattr(torch.optim, "AdamW", fused_adamw)
+    # two optimizer steps of 8 samples (small for the interpreter): the weights change twice
     data = synthetic_tensors(LAYOUT, 48, 2, 16, seed=2)
     part = train(cfg, data, LAYOUT, stop_after_epochs=1)
     tr = part["trainer"]
     assert all(g.get("fused") for g in tr.optimizer.param_groups)
-    batch = {k: v[:16] for k, v in data.items()}
+    batch = {k: v[:8] for k, v in data.items()}
     for model in (tr.policy, tr.eval_model()):
         ref, tri = _loss(model, batch, "reference"), _loss(model, batch, "triton")
         # fp32 kernels vs fp32 reference: equal to ~1e-6; the stale-cache bug gave 7e-4 here
