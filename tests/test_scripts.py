@@ -8,6 +8,7 @@ import pathlib
 import shutil
 import subprocess
 
+import pytest
 import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -101,6 +102,19 @@ $L__BB0_1:
     assert pr.op_counts(narrower) == counts and pr.op_signature(narrower) != sig
     assert pr.op_signature(ptx.replace("mov.u32", "add.s32")) == sig
     assert pr.op_signature(ptx.replace("bar.sync 0;", "")) != sig
+
+
+def test_ptxas_report_constexpr_values():
+    """``--constexpr NAME=VALUE`` (a flag only an older tree's kernels take): ints, booleans and
+    strings; anything without ``=`` is refused."""
+    import argparse
+
+    pr = _load("ptxas_report")
+    assert pr._constexpr("AT_SPLIT=2") == ("AT_SPLIT", 2)
+    assert pr._constexpr("AT_PREFETCH=False") == ("AT_PREFETCH", False)
+    assert pr._constexpr("PRECISION=tf32") == ("PRECISION", "tf32")
+    with pytest.raises(argparse.ArgumentTypeError, match="'AT_SPLIT'"):
+        pr._constexpr("AT_SPLIT")
 
 
 def test_ptxas_report_kernels_from_another_tree(tmp_path):
