@@ -3,7 +3,6 @@ and the markdown block writer for ``--readme FILE``."""
 
 from __future__ import annotations
 
-import os
 import pathlib
 import re
 from collections.abc import Callable
@@ -125,18 +124,10 @@ def capture_graph(run, calls: int = 1) -> torch.cuda.CUDAGraph:
 def graph_replay_ms(run) -> float:
     """Capture ``run`` (one fwd+bwd) in a CUDA graph and time its replays.
 
-    The equi-linear fold cache is switched off while capturing, so the weight folds are part of
-    the graph (as they would be in a training step whose optimizer changes the weights).
+    Outside a ``fold_cache`` scope (none is open here) every equi-linear call folds its weight,
+    so the folds are part of the graph, as in a training step whose optimizer changes the weights.
     """
-    old = os.environ.get("HPGA_FOLD_CACHE")
-    os.environ["HPGA_FOLD_CACHE"] = "0"
-    try:
-        return bench_ms(capture_graph(run).replay)
-    finally:
-        if old is None:
-            os.environ.pop("HPGA_FOLD_CACHE", None)
-        else:
-            os.environ["HPGA_FOLD_CACHE"] = old
+    return bench_ms(capture_graph(run).replay)
 
 
 def update_readme_section(section: str, body: str, readme: pathlib.Path) -> None:

@@ -17,7 +17,6 @@ import dataclasses
 import importlib
 import json
 import logging
-import os
 import pathlib
 import pkgutil
 import sys
@@ -147,7 +146,7 @@ def bench_case(case: Case, backend: str) -> dict:
     args, kwargs = case.make()
     with hpga_fast.backend(backend):
         row = time_call(case.fn, args, kwargs)
-        if _op_graphs() and getattr(case, "graph", True) and backend in GRAPH_BACKENDS:
+        if torch.cuda.is_available() and getattr(case, "graph", True) and backend in GRAPH_BACKENDS:
             # Per-op capture: launch overhead drops out, and an op that cannot be captured is
             # named here rather than only failing the whole network's capture.
             outs = tensors(case.fn(*args, **kwargs))
@@ -256,10 +255,6 @@ GRAPH_BACKENDS = ("triton",)
 PGATR_GRAPH_ORDER = ("triton", "reference", "compile")
 
 
-def _op_graphs() -> bool:
-    # HPGA_BENCH_OP_GRAPH=0 skips the per-op captures (the whole-PGATr capture stays): on an H100
-    # the per-op capture of the geometric product failed and left the process unusable.
-    return torch.cuda.is_available() and os.environ.get("HPGA_BENCH_OP_GRAPH", "1") != "0"
 
 
 def tuning_picks() -> dict:
@@ -269,7 +264,7 @@ def tuning_picks() -> dict:
     folded GEMMs pick by a shape rule instead; its cache is listed under ``"rule"``. Recorded
     beside the PGATr row so that the rule can be checked against what the autotuner chose.
     """
-    from hpga_kernels._mv_rows import autotuners
+    from hpga_kernels._common import autotuners
 
     picks = {
         name: [{"key": [str(k) for k in key], "config": str(cfg)}

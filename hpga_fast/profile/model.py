@@ -248,7 +248,7 @@ def run_model(
     return _model_doc(opts, command, n_samples, networks, partial=False)
 
 
-_ENV_KEYS = ("HPGA_AUTOTUNE", "HPGA_FOLD_CACHE", "HPGA_BACKEND", "HPGA_TUNE_REP_MS")
+_ENV_KEYS = ("HPGA_AUTOTUNE", "HPGA_BACKEND")
 
 
 def _model_doc(
