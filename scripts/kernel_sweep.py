@@ -8,7 +8,8 @@ what the short GPU runs used), against features + torch SDPA; and the bilinear f
 
     python3 scripts/kernel_sweep.py OUT.json [--budget-s 200]
 
-Run on the GPU host (``source scripts/gpu_env.sh`` first). Medians of ``triton.testing.do_bench``.
+Run on the GPU host (``bash scripts/offline_host.sh python scripts/kernel_sweep.py ...``).
+Medians of ``triton.testing.do_bench``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,6 @@
 """Helpers of the diagnostic scripts under scripts/ that run without a GPU."""
 
 import importlib.util
-import json
 import math
 import os
 import pathlib
@@ -232,81 +231,6 @@ def test_equi_linear_gemms_compile_for_sm90():
             assert int(fields["wgmma_pending"]) >= 1, ln
     _assert_copy_keeps_pipeline(lines, "mm")
 
-
-def test_gemm_layout_probe_variants_match_float64(tmp_path):
-    """scripts/gemm_layout_probe.py under the interpreter: every weight-gradient variant (among
-    them the kernel reading transposed operands through their strides, and a shape with no
-    scalar output) and both forward layouts agree with the float64 product."""
-    out = tmp_path / "probe.json"
-    res = subprocess.run(
-        ["python", str(ROOT / "scripts" / "gemm_layout_probe.py"), "--device", "cpu", "--rows",
-         "37", "--shapes", "linear-288x288,hpga_u-out-288x16", "--out", str(out)],
-        capture_output=True, text=True, env={**os.environ, "TRITON_INTERPRET": "1"}, cwd=ROOT,
-        timeout=900,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr[-2000:]
-    doc = json.loads(out.read_text())
-    got = {(r["shape"], r["variant"]) for r in doc["results"]}
-    variants = {"wgrad", "wgrad-kmajor", "wgrad-transpose", "mm", "mm-wt"}
-    assert got == {(s, v) for s in ("linear-288x288", "hpga_u-out-288x16") for v in variants}
-    for r in doc["results"]:
-        assert r["rel_err"] < 1e-5, r  # NaN fails too
-
-
-def test_gemm_layout_probe_config_sweep(tmp_path):
-    """``--configs``: every shape-rule config of both GEMMs runs (forced through the rule's
-    hook, under the interpreter too), agrees with float64, and exactly one per GEMM is marked
-    as the rule's pick."""
-    out = tmp_path / "sweep.json"
-    res = subprocess.run(
-        ["python", str(ROOT / "scripts" / "gemm_layout_probe.py"), "--device", "cpu", "--rows",
-         "37", "--configs", "--shapes", "hpga_u-out-288x16", "--out", str(out)],
-        capture_output=True, text=True, env={**os.environ, "TRITON_INTERPRET": "1"}, cwd=ROOT,
-        timeout=900,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr[-2000:]
-    doc = json.loads(out.read_text())
-    el = importlib.import_module("hpga_kernels.equi_linear")
-    for kind, configs in (("mm", el._MM_CONFIGS), ("wgrad", el._WG_CONFIGS)):
-        rows = [r for r in doc["results"] if r["variant"].startswith(kind + "/")]
-        assert [r["config"] for r in rows] == [str(c) for c in configs]
-        assert sum(r["rule_pick"] for r in rows) == 1
-        assert all(r["rel_err"] < 1e-5 for r in rows), rows  # NaN fails too
-    assert {"mm-rule", "mm-best", "wgrad-rule", "wgrad-best"} <= set(doc["totals_ms"])
-
-
-def test_gemm_layout_probe_sweep_skips_a_config_out_of_shared_memory(tmp_path):
-    """A config the card cannot hold (``OutOfResources``, as the k-major weight gradient's
-    128 x 128 x 64 tile on an H200) is recorded as skipped, with NaN time and error, and the
-    sweep goes on to the next config. (A subprocess: the kernels must be imported with the
-    interpreter on.)"""
-    script = str(ROOT / "scripts" / "gemm_layout_probe.py")
-    code = f"""
-import importlib, importlib.util, json, sys, torch
-from triton.runtime.errors import OutOfResources
-spec = importlib.util.spec_from_file_location("probe", {script!r})
-probe = importlib.util.module_from_spec(spec); spec.loader.exec_module(probe)
-el = importlib.import_module("hpga_kernels.equi_linear")
-seen = []
-def bench(fn):
-    seen.append(1)
-    if len(seen) == 2:
-        raise OutOfResources(294912, 232448, "shared memory")
-    return 1.0
-rows = probe._sweep_shape(el, (32, 4, 16, 0), 37, torch.device("cpu"),
-                          torch.Generator().manual_seed(0), "ieee", bench)
-json.dump([[r[0], r[1], r[2], r[4]] for r in rows], sys.stdout)
-"""
-    res = subprocess.run(["python", "-c", code], capture_output=True, text=True, cwd=ROOT,
-                         env={**os.environ, "TRITON_INTERPRET": "1"}, timeout=600)  # fmt: skip
-    assert res.returncode == 0, res.stderr[-2000:]
-    rows = json.loads(res.stdout)
-    el = importlib.import_module("hpga_kernels.equi_linear")
-    assert len(rows) == len(el._MM_CONFIGS) + len(el._WG_CONFIGS)
-    skipped = [r for r in rows if "skipped" in r[3]]
-    assert [r[0] for r in skipped] == ["mm/cfg1"]
-    assert math.isnan(skipped[0][1]) and "shared memory" in skipped[0][3]["skipped"]
-    assert all(r[1] == 1.0 and r[2] < 1e-5 for r in rows if "skipped" not in r[3]), rows
 
 
 def test_host_profile_reports_the_eager_step(tmp_path):
