@@ -383,44 +383,37 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     renames = {f"{o}_{s}": f"obj_{o}_{s}" for o in spec.objects for s in ("pos", "quat")}
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with h5py.File(tmp, "w") as f:
-            data = f.create_group("data")
-            names, total = [], 0
-            for i, ep in enumerate(episodes):
-                name = f"demo_{i}"
-                g = data.create_group(name)
-                T = len(ep.actions)
-                g.attrs["num_samples"] = T
-                if getattr(ep, "seed", None) is not None:
-                    g.attrs["seed"] = int(ep.seed)
-                g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float64))
-                g.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64))
-                dones = np.zeros(T, dtype=np.int64)
-                dones[-1] = 1
-                g.create_dataset("dones", data=dones)
-                g.create_dataset("states", data=np.asarray(ep.states, dtype=np.float64))
-                og = g.create_group("obs")
-                for k, v in ep.obs.items():
-                    og.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
-                ng = g.create_group("next_obs")
-                for k, v in next_obs_of(ep.obs, getattr(ep, "final_obs", None)).items():
-                    ng.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
-                names.append(name)
-                total += T
-            data.attrs["total"] = total
-            data.attrs["env_args"] = json.dumps(dict(env_args))
-            data.attrs["action_convention"] = "absolute"  # OSC_POSE targets, not offsets
-            for k, v in dict(attrs or {}).items():
-                data.attrs[k] = v
-            split = split_names(names, split_seed, valid_frac)
-            mask = f.create_group("mask")
-            for k, v in split.items():
-                mask.create_dataset(k, data=np.array(v, dtype="S"))
-        os.replace(tmp, path)
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        data = f.create_group("data")
+        names, total = [], 0
+        for i, ep in enumerate(episodes):
+            name = f"demo_{i}"
+            g = data.create_group(name)
+            T = len(ep.actions)
+            g.attrs["num_samples"] = T
+            if getattr(ep, "seed", None) is not None:
+                g.attrs["seed"] = int(ep.seed)
+            g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float64))
+            g.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64))
+            dones = np.zeros(T, dtype=np.int64)
+            dones[-1] = 1
+            g.create_dataset("dones", data=dones)
+            g.create_dataset("states", data=np.asarray(ep.states, dtype=np.float64))
+            og = g.create_group("obs")
+            for k, v in ep.obs.items():
+                og.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
+            ng = g.create_group("next_obs")
+            for k, v in next_obs_of(ep.obs, getattr(ep, "final_obs", None)).items():
+                ng.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
+            names.append(name)
+            total += T
+        data.attrs["total"] = total
+        data.attrs["env_args"] = json.dumps(dict(env_args))
+        data.attrs["action_convention"] = "absolute"  # OSC_POSE targets, not offsets
+        for k, v in dict(attrs or {}).items():
+            data.attrs[k] = v
+        split = split_names(names, split_seed, valid_frac)
+        mask = f.create_group("mask")
+        for k, v in split.items():
+            mask.create_dataset(k, data=np.array(v, dtype="S"))
     log.info("wrote %d demos (%d steps) to %s", len(names), total, path)
