@@ -174,7 +174,7 @@ def test_cell_ids_variants_sweeps_and_trainer_flags(tmp_path):
     assert g2.config(g2.cells[0], "r").diffusion.eta_mask == "denoised"
 
 
-SHIPPED = ("paper-table", "stack-curve", "eta-sweep", "layout-ablation", "fidelity")
+SHIPPED = ("paper-table", "stack-curve", "eta-sweep", "layout-ablation")
 
 
 @pytest.fixture(scope="module")
@@ -198,7 +198,6 @@ def test_shipped_grids(shipped):
         "stack-curve": 4,
         "eta-sweep": 2 * 8 * 5,
         "layout-ablation": 6 * 5,
-        "fidelity": 9,
     }
     assert {p.stem for p in GRID_DIR.glob("*.yaml")} == set(sizes)
     for name, n in sizes.items():
