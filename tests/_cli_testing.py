@@ -7,9 +7,8 @@ import logging
 import os
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
-import numpy as np
+from _fakes import fake_episode
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -70,37 +69,13 @@ def child_env() -> dict[str, str]:
     return env
 
 
-def _fake_episode(task: str, T: int, seed: int):
-    from hpga_fast.envs import TASKS
-    from hpga_fast.envs import geometry as G
-    from hpga_fast.envs.registry import ROBOMIMIC_OBJECT_LAYOUT
-
-    rng = np.random.default_rng(seed)
-    obs = {
-        "robot0_eef_pos": rng.standard_normal((T, 3)),
-        "robot0_eef_quat": G.quat_normalize(rng.standard_normal((T, 4))),
-        "robot0_gripper_qpos": rng.standard_normal((T, 2)),
-    }
-    for o in TASKS[task].objects:
-        obs[f"{o}_pos"] = rng.standard_normal((T, 3))
-        obs[f"{o}_quat"] = G.quat_normalize(rng.standard_normal((T, 4)))
-    layout = ROBOMIMIC_OBJECT_LAYOUT.get(task)
-    if layout is not None:  # robomimic's flat object vector, as the experts store it
-        cols = [obs[k] if k in obs else rng.standard_normal((T, n)) for k, n in layout]
-        obs["object"] = np.concatenate(cols, axis=-1)
-    q = G.quat_normalize(rng.standard_normal((T, 4)))
-    actions = G.pose_to_action(rng.standard_normal((T, 3)), q, rng.uniform(-1, 1, (T, 1)))
-    return SimpleNamespace(
-        seed=seed, actions=actions, rewards=np.zeros(T), states=np.zeros((T, 5)), obs=obs
-    )
-
-
 def write_fake_demos(path: Path, task: str = "lift", n: int = 3, T: int = 30) -> Path:
     """A small robomimic-layout file as the generator writes it (random poses)."""
     from hpga_fast.data.hdf5 import write_demos
 
     env_args = {"env_name": task.capitalize(), "type": 1, "env_kwargs": {}, "task": task}
-    write_demos(path, task, [_fake_episode(task, T, i) for i in range(n)], env_args)
+    eps = [fake_episode(T, i, task, object_vector=True) for i in range(n)]
+    write_demos(path, task, eps, env_args)
     return path
 
 

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from _fakes import fake_episode
 
 from hpga_fast.config import load_config
 from hpga_fast.data.hdf5 import write_demos
-from hpga_fast.envs import TASKS
 from hpga_fast.envs import geometry as G
 from hpga_fast.envs.noise import (
     DEMO_NOISE_SEED_OFFSET,
@@ -23,20 +22,7 @@ from hpga_fast.train import load_training_tensors
 
 
 def _episode(T, seed, task="stack"):
-    rng = np.random.default_rng(seed)
-    obs = {
-        "robot0_eef_pos": rng.standard_normal((T, 3)),
-        "robot0_eef_quat": G.quat_normalize(rng.standard_normal((T, 4))),
-        "robot0_gripper_qpos": rng.standard_normal((T, 2)),
-    }
-    for o in TASKS[task].objects:
-        obs[f"{o}_pos"] = rng.uniform(-0.2, 0.2, (T, 3))
-        obs[f"{o}_quat"] = G.quat_normalize(rng.standard_normal((T, 4)))
-    q = G.quat_normalize(rng.standard_normal((T, 4)))
-    actions = G.pose_to_action(rng.standard_normal((T, 3)), q, rng.uniform(-1, 1, (T, 1)))
-    return SimpleNamespace(
-        seed=seed, actions=actions, rewards=np.zeros(T), states=rng.standard_normal((T, 5)), obs=obs
-    )
+    return fake_episode(T, seed, task, obj_range=0.2)
 
 
 def test_estimate_demo_poses_steps_one_seeded_stream():

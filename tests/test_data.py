@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
-from types import SimpleNamespace
 
 import h5py
 import numpy as np
 import pytest
+from _fakes import fake_episode
 
 from hpga_fast.data.dataset import SequenceDataset
 from hpga_fast.data.hdf5 import Demo, check_layout, read_demos, split_names, write_demos
@@ -20,20 +20,7 @@ HAS_ROBOSUITE = importlib.util.find_spec("robosuite") is not None
 needs_sim = pytest.mark.skipif(not HAS_ROBOSUITE, reason="robosuite not installed")
 
 
-def _fake_episode(T, seed, task="stack"):
-    rng = np.random.default_rng(seed)
-    obs = {
-        "robot0_eef_pos": rng.standard_normal((T, 3)),
-        "robot0_eef_quat": G.quat_normalize(rng.standard_normal((T, 4))),
-        "robot0_gripper_qpos": rng.standard_normal((T, 2)),
-    }
-    for o in TASKS[task].objects:
-        obs[f"{o}_pos"] = rng.standard_normal((T, 3))
-        obs[f"{o}_quat"] = G.quat_normalize(rng.standard_normal((T, 4)))
-    q = G.quat_normalize(rng.standard_normal((T, 4)))
-    actions = G.pose_to_action(rng.standard_normal((T, 3)), q, rng.uniform(-1, 1, (T, 1)))
-    return SimpleNamespace(seed=seed, actions=actions, rewards=np.zeros(T),
-                           states=rng.standard_normal((T, 5)), obs=obs)
+_fake_episode = fake_episode
 
 
 ENV_ARGS = {"env_name": "Stack", "type": 1, "env_kwargs": {"seed": 0}, "task": "stack"}
