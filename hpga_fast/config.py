@@ -12,16 +12,15 @@ Flag values are parsed with ``yaml.safe_load`` (``--unet.down_dims=[128,256,512]
 
 from __future__ import annotations
 
-import copy
 import dataclasses
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from hpga_fast.flags import build as _build
+from hpga_fast.flags import parse_tree
 from hpga_fast.ops import FP32_PRECISIONS
 
 __all__ = [
@@ -87,15 +86,15 @@ class DataConfig:
     # mistyped --data.path is an error, not a 30-minute generation at the typo); true: at any
     # missing path; false: never.
     generate: bool | None = None
-    generate_workers: int = 2
-    obs_horizon: int = 2
-    pred_horizon: int = 16
-    action_horizon: int = 8
+    generate_workers: int = 2  # processes generating missing demos
+    obs_horizon: int = 2  # H_o: observation steps the policy sees
+    pred_horizon: int = 16  # H_p: action steps predicted per call
+    action_horizon: int = 8  # H_a: predicted steps executed before replanning
     # Demo split to train on ("train" = the file's train mask); None: every demo. Success is
     # measured by rollouts, so by default no demos are held out.
     split: str | None = None
     synthetic: bool = False  # random in-memory demos (smoke tests, profiling without robosuite)
-    synthetic_episodes: int = 8
+    synthetic_episodes: int = 8  # episodes of synthetic data
     # Object poses the policy sees, in the training demos and in the rollouts: "state" (exact)
     # or "6d" (as a pose estimator would give them: hpga_fast.envs.noise, the paper's 6D
     # condition; docs/experiments.md). Synthetic data ignores it.
@@ -140,11 +139,11 @@ class DataConfig:
 class UnetConfig:
     """ConditionalUnet1D (FiLM, kernel 5). Paper size: down_dims [128, 256, 512], 512 step emb."""
 
-    down_dims: list[int] = field(default_factory=lambda: [64, 128, 256])
-    kernel_size: int = 5
-    n_groups: int = 8
-    step_embed_dim: int = 128
-    cond_predict_scale: bool = True
+    down_dims: list[int] = field(default_factory=lambda: [64, 128, 256])  # channels per U-Net level
+    kernel_size: int = 5  # 1D convolution width (odd)
+    n_groups: int = 8  # GroupNorm groups (divides every down_dims entry)
+    step_embed_dim: int = 128  # diffusion-step embedding width (even)
+    cond_predict_scale: bool = True  # FiLM predicts scale and bias (false: bias only)
 
     def validate(self, p: str) -> None:
         _check(
@@ -178,12 +177,12 @@ class UnetConfig:
 class TransformerConfig:
     """TransformerForDiffusion (causal; observations as condition tokens)."""
 
-    n_layer: int = 4
-    n_head: int = 4
-    n_emb: int = 128
-    p_drop_emb: float = 0.0
-    p_drop_attn: float = 0.3
-    causal_attn: bool = True
+    n_layer: int = 4  # decoder layers
+    n_head: int = 4  # attention heads
+    n_emb: int = 128  # embedding width (a multiple of n_head)
+    p_drop_emb: float = 0.0  # dropout on the token embeddings
+    p_drop_attn: float = 0.3  # dropout in attention
+    causal_attn: bool = True  # action tokens attend only to earlier ones
     n_cond_layers: int = 0  # 0: an MLP embeds condition tokens; >0: a Transformer encoder
 
     def validate(self, p: str) -> None:
@@ -205,11 +204,11 @@ class TransformerConfig:
 class PGATrConfig:
     """A P-GATr stack (state encoder, action decoder, or the P-GATr-only denoiser)."""
 
-    hidden_mv_channels: int = 4
-    hidden_s_channels: int = 8
-    num_blocks: int = 1
-    num_heads: int = 2
-    multi_query: bool = False
+    hidden_mv_channels: int = 4  # multivector channels per token
+    hidden_s_channels: int = 8  # auxiliary scalar channels per token
+    num_blocks: int = 1  # P-GATr blocks
+    num_heads: int = 2  # attention heads
+    multi_query: bool = False  # one key/value head shared by all query heads
     # GATr's attention always adds the distance features; without them the inner product of
     # two embedded points is a constant and attention cannot tell positions apart.
     distance_aware: bool = True
@@ -228,7 +227,7 @@ class CodecConfig:
     """MLP / Transformer encoder-decoder for the ablations (mlp_*, trans_*)."""
 
     hidden_dim: int = 256  # MLP width, or Transformer embedding width
-    num_layers: int = 2
+    num_layers: int = 2  # MLP layers, or Transformer layers
     num_heads: int = 4  # Transformer codecs only
 
     def validate(self, p: str) -> None:
@@ -281,14 +280,14 @@ class ModelConfig:
 class DiffusionConfig:
     """DDPM (K_max = 100, squaredcos_cap_v2, ε prediction, clip_sample) and the η decoder mask."""
 
-    num_train_steps: int = 100
-    beta_schedule: str = "squaredcos_cap_v2"
-    clip_sample: bool = True
-    clip_sample_range: float = 1.0
+    num_train_steps: int = 100  # K_max: diffusion steps in training
+    beta_schedule: str = "squaredcos_cap_v2"  # noise schedule: squaredcos_cap_v2 or linear
+    clip_sample: bool = True  # clamp the predicted x_0 to the clip range when sampling
+    clip_sample_range: float = 1.0  # the clamp bound
     # CPU default: strided DDPM with 20 steps (measured ~2x lower action error than DDIM-10 on
     # Lift after a few epochs); paper presets use DDPM with all 100 steps.
     sampler: str = "ddpm"
-    num_inference_steps: int = 20
+    num_inference_steps: int = 20  # denoising steps when sampling
     # Timesteps of a chain shorter than K_max: "leading" (t = i·⌊K_max/n⌋, Chi et al.'s default)
     # or "trailing" (starts at K_max − 1; see NoiseSchedule.inference_timesteps).
     timestep_spacing: str = "leading"
@@ -298,7 +297,7 @@ class DiffusionConfig:
     # timesteps t ≤ ⌊η·K_max⌋ − 1 — the paper's stated intent ("well-denoised action latents").
     # "timestep": k is the forward-noise index t itself (the formula read literally).
     eta_mask: str = "denoised"
-    detach_decoder_input: bool = False
+    detach_decoder_input: bool = False  # no decoder-loss gradient into the denoiser
     # Multivector networks: diffuse only the components that vary between actions (point
     # e021/e013/e032, rotor scalar + bivectors, gripper scalar: 8 of the 48), keeping the constant
     # ones (zeros, e123 = 1) pinned. The denoiser still sees all 16·K_a channels; the ε-MSE
@@ -375,16 +374,16 @@ class TrainConfig:
     # Defaults = the no-argument CPU run (small batches and a higher LR for few epochs); the
     # paper presets set batch 256, lr 1e-4, warm-up 500.
     epochs: int = 10
-    batch_size: int = 64
-    lr: float = 3e-4
-    weight_decay: float = 1e-6
-    betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
-    warmup_steps: int = 50
-    lr_schedule: str = "cosine"
+    batch_size: int = 64  # samples per optimisation step
+    lr: float = 3e-4  # AdamW peak learning rate
+    weight_decay: float = 1e-6  # AdamW weight decay
+    betas: list[float] = field(default_factory=lambda: [0.95, 0.999])  # AdamW betas
+    warmup_steps: int = 50  # linear lr warm-up steps
+    lr_schedule: str = "cosine"  # after warm-up: cosine or constant
     grad_clip_norm: float = 0.0  # 0: off (the norm is still computed and logged)
-    ema: bool = True
-    ema_power: float = 0.75
-    ema_max: float = 0.9999
+    ema: bool = True  # keep an EMA of the weights (exported and evaluated)
+    ema_power: float = 0.75  # EMA warm-up power (decay 1 - (1 + step)^-power)
+    ema_max: float = 0.9999  # largest EMA decay
     amp: str = "none"  # "bf16": autocast forward/backward in bfloat16 (CUDA)
     compile: bool = False  # torch.compile the loss function
     # Replay the whole step (fwd, bwd, clip, AdamW) as one CUDA graph after 3 eager steps
@@ -404,8 +403,8 @@ class TrainConfig:
     max_steps_per_epoch: int = 0  # 0: a full pass over the data
     progress: bool = True  # tqdm bars
     tensorboard: bool = True  # used when the package is importable
-    export_shard_mib: float = 16.0
-    export_dtype: str = "float32"
+    export_shard_mib: float = 16.0  # largest model.safetensors shard of an export
+    export_dtype: str = "float32"  # dtype of exported weights: float32 or bfloat16
 
     def validate(self, p: str) -> None:
         _check(self.epochs >= 1, f"{p}.epochs", self.epochs, ">= 1")
@@ -464,8 +463,8 @@ class TrainConfig:
 class EvalConfig:
     """Rollout evaluation (during training and ``python -m hpga_fast.eval``)."""
 
-    rollouts: int = 20
-    workers: int = 2
+    rollouts: int = 20  # episodes to roll out
+    workers: int = 2  # rollout processes
     # episodes a worker runs side by side, with one batched policy call for all of them (the
     # denoising loop dominates CPU rollouts; a batch of 8 costs ~3x one episode's call)
     batch: int = 8
@@ -487,9 +486,10 @@ class EvalConfig:
 class Config:
     """Everything a training run needs. Defaults = the no-argument CPU run."""
 
-    task: str = "lift"
+    task: str = "lift"  # lift, can, stack, square or mug (the robosuite task)
+    # denoiser family: unet, transformer, pgatr, hpga_u, hpga_t, mlp_u/t, trans_u/t
     network: str = "hpga_u"
-    seed: int = 0
+    seed: int = 0  # seeds torch, numpy and the synthetic data
     device: str = "auto"  # auto: cuda if available else cpu
     backend: str = "auto"  # hpga_fast.backend name; auto: reference on CPU, triton on CUDA
     out_dir: str | None = None  # None: runs/{task}_{network}_s{seed}
@@ -558,80 +558,6 @@ class Config:
 
 
 # --------------------------------------------------------------------------- (de)serialisation
-def _coerce(value: Any, tp: Any, key: str) -> Any:
-    """Convert ``value`` to the annotated type ``tp`` or raise ValueError quoting it."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _coerce(value, a, key)
-            except ValueError as e:  # try the next alternative
-                errors.append(e)
-        raise ValueError(f"invalid value {value!r} for '{key}': expected {tp}")
-    if origin is list:
-        (inner,) = typing.get_args(tp)
-        if not isinstance(value, list | tuple):
-            raise ValueError(f"invalid value {value!r} for '{key}': expected a list")
-        return [_coerce(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ValueError(f"invalid value {value!r} for '{key}': expected true or false")
-    if tp is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        raise ValueError(f"invalid value {value!r} for '{key}': expected an int")
-    if tp is float:
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            return float(value)
-        if isinstance(value, str):  # YAML 1.1 reads "1e-4" as a string
-            try:
-                return float(value)
-            except ValueError:
-                pass
-        raise ValueError(f"invalid value {value!r} for '{key}': expected a float")
-    if tp is str:
-        if isinstance(value, str):
-            return value
-        raise ValueError(f"invalid value {value!r} for '{key}': expected a string")
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, value, key)
-    raise TypeError(f"unsupported config type {tp} for '{key}'")
-
-
-def _build(cls: type, data: Any, prefix: str = "", base: Any = None) -> Any:
-    """Overlay mapping ``data`` on a copy of ``base`` (default ``cls()``), a ``cls`` instance."""
-    if not isinstance(data, dict):
-        raise ValueError(
-            f"invalid value {data!r} for '{prefix or cls.__name__}': expected a mapping"
-        )
-    if hasattr(cls, "upgrade_legacy"):
-        data = cls.upgrade_legacy(data)
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    for k in data:
-        if k not in names:
-            full = f"{prefix}.{k}" if prefix else str(k)
-            raise ValueError(f"unknown config key '{full}' (valid keys here: {sorted(names)})")
-    obj = copy.deepcopy(base) if base is not None else cls()
-    for name, v in data.items():
-        full = f"{prefix}.{name}" if prefix else name
-        tp = hints[name]
-        if dataclasses.is_dataclass(tp):
-            setattr(obj, name, _build(tp, v, full, getattr(obj, name)))
-        else:
-            setattr(obj, name, _coerce(v, tp, full))
-    return obj
-
-
 def from_dict(data: dict, base: Config | None = None) -> Config:
     """Overlay the nested mapping ``data`` on ``base`` (default: the defaults) and validate.
 
@@ -643,17 +569,6 @@ def from_dict(data: dict, base: Config | None = None) -> Config:
     cfg = _build(Config, data, "", base if base is not None else Config())
     cfg.validate()
     return cfg
-
-
-def _set_dotted(tree: dict, dotted: str, value: Any) -> None:
-    parts = dotted.split(".")
-    node = tree
-    for p in parts[:-1]:
-        nxt = node.setdefault(p, {})
-        if not isinstance(nxt, dict):
-            raise ValueError(f"unknown config key '{dotted}'")
-        node = nxt
-    node[parts[-1]] = value
 
 
 def _read_yaml(path: Path) -> dict:
@@ -678,30 +593,17 @@ def preset_path(name: str) -> Path:
     return q
 
 
-def parse_cli(argv: list[str]) -> tuple[dict, str | None, str | None]:
-    """Split ``--a.b=v`` flags into a nested dict plus the ``--preset`` and ``--config`` values.
+def parse_cli(
+    argv: list[str], schema: type | None = None
+) -> tuple[dict, str | None, str | None]:
+    """Split ``--a.b=v`` / ``--a.b v`` flags into a nested dict plus ``--preset`` and ``--config``.
 
-    ``--flag`` without ``=`` means ``true`` (``--resume``). Values are YAML-parsed.
+    The one flag style of :mod:`hpga_fast.flags`. With ``schema`` (:class:`Config`) unknown keys
+    are refused naming the closest valid ones, and a bare ``--flag`` is ``true`` for boolean
+    fields only; without it any key is read (values YAML-parsed).
     """
-    tree: dict = {}
-    preset = config_file = None
-    for arg in argv:
-        if not arg.startswith("--"):
-            raise ValueError(f"unexpected argument {arg!r}: flags look like --key=value")
-        body = arg[2:]
-        key, sep, raw = body.partition("=")
-        key = key.replace("-", "_") if key in ("out-dir",) else key
-        value: Any = yaml.safe_load(raw) if sep else True
-        if key == "preset":
-            preset = str(raw)
-            continue
-        if key == "config":
-            config_file = str(raw)
-            continue
-        if not key:
-            raise ValueError(f"empty flag name in {arg!r}")
-        _set_dotted(tree, key, value)
-    return tree, preset, config_file
+    p = parse_tree(argv, schema, extras={"preset": str, "config": str}, positional=0)
+    return p.tree, p.extras.get("preset"), p.extras.get("config")
 
 
 def _leaf_keys(tree: dict, prefix: str = "") -> set[str]:
@@ -715,7 +617,7 @@ def _leaf_keys(tree: dict, prefix: str = "") -> set[str]:
 def given_keys(argv: list[str]) -> set[str]:
     """Dotted keys that ``argv`` sets through flags, ``--preset`` or ``--config`` (what a
     resumed run compares with its checkpoint; the dataclass defaults are not given)."""
-    tree, preset, config_file = parse_cli(list(argv))
+    tree, preset, config_file = parse_cli(list(argv), Config)
     keys = _leaf_keys(tree)
     if preset:
         keys |= _leaf_keys(_read_yaml(preset_path(preset)))
@@ -727,7 +629,7 @@ def given_keys(argv: list[str]) -> set[str]:
 
 def load_config(argv: list[str] | None = None, overrides: dict | None = None) -> Config:
     """Build a :class:`Config` from CLI-style flags (defaults < preset < config file < flags)."""
-    tree, preset, config_file = parse_cli(list(argv or []))
+    tree, preset, config_file = parse_cli(list(argv or []), Config)
     cfg = Config()
     if preset:
         cfg = from_dict(_read_yaml(preset_path(preset)), cfg)

@@ -1,6 +1,6 @@
-"""Train a diffusion policy: ``python -m hpga_fast.train [--key=value ...]``.
+"""Train a diffusion policy: ``python -m hpga_fast.train [--key=value | --key value ...]``.
 
-Flags are LeRobot-style dotted keys into :class:`hpga_fast.config.Config`::
+Flags are dotted keys into :class:`hpga_fast.config.Config` (:mod:`hpga_fast.flags`)::
 
     python -m hpga_fast.train --task=stack --network=hpga_u --train.epochs=30 \\
         --data.path=data/stack.hdf5 --out_dir=runs/stack_hpga_u --device=cuda --backend=triton
@@ -36,6 +36,7 @@ import time
 
 from hpga_fast.cli import UserError, exit_on_sigterm, run_cli
 from hpga_fast.config import Config, given_keys, load_config
+from hpga_fast.flags import help_text
 from hpga_fast.train import distributed as ddp
 from hpga_fast.train.run import train
 from hpga_fast.train.trainer import NonFiniteLoss, resolve_device
@@ -43,6 +44,11 @@ from hpga_fast.train.trainer import NonFiniteLoss, resolve_device
 __all__ = ["main"]
 
 log = logging.getLogger("hpga_fast.train")
+
+_EXTRAS = {
+    "preset": ("str", "configs/NAME.yaml (or a YAML path), applied over the defaults"),
+    "config": ("str", "a YAML file applied over the preset; flags win over both"),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,9 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     ddp.quiet_other_ranks()  # under torchrun: INFO logs from rank 0 only
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
-        # Usage plus every settable key with its default, so users need not read config.py.
-        sys.stdout.write(__doc__ + "\nKeys (defaults of the no-argument run):\n")
-        sys.stdout.write(Config().to_yaml())
+        # Usage plus every settable key with its type, default and help line.
+        sys.stdout.write(help_text(Config, __doc__, extras=_EXTRAS))
         return 0
     exit_on_sigterm()  # finally blocks run: the lock, temp files, a demo generator child
     return run_cli(lambda: _main(argv), log)
