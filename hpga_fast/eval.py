@@ -228,40 +228,33 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-_FLAGS = (
-    "checkpoint",
-    "rollouts",
-    "out",
-    "workers",
-    "seed0",
-    "max_steps",
-    "sampler",
-    "steps",
-    "task",
-    "spacing",
-    "batch",
-    "device",
-)
+@dataclass
+class EvalArgs:
+    """The flags of ``python -m hpga_fast.eval`` (None: the export's ``eval.*`` config)."""
+
+    checkpoint: str | None = None  # required: an export folder, or a run folder with export/
+    rollouts: int | None = None  # episodes to roll out; None: eval.rollouts
+    out: str | None = None  # JSON result file; None: printed to stdout
+    workers: int | None = None  # rollout processes; None: eval.workers
+    seed0: int | None = None  # first rollout seed offset (rollout seeds are disjoint from demos)
+    max_steps: int | None = None  # steps per episode; None: the task's
+    sampler: str | None = None  # ddpm or ddim; None: the policy's
+    steps: int | None = None  # inference steps; None: the policy's
+    task: str | None = None  # roll out on another task with the same observation layout
+    spacing: str | None = None  # timesteps of a short chain: leading or trailing
+    # episodes a worker runs side by side with one batched policy call; None: eval.batch
+    batch: int | None = None
+    device: str = "cpu"  # where each worker runs the policy: cpu or cuda
 
 
 def _parse(argv: list[str]) -> dict[str, Any]:
-    import yaml
+    from hpga_fast.flags import parse
 
-    args: dict[str, Any] = {}
-    for a in argv:
-        key, sep, val = a[2:].partition("=")
-        if not a.startswith("--") or not sep:
-            raise UserError(f"arguments look like --key=value, got {a!r}")
-        if key not in _FLAGS:
-            raise UserError(f"unknown flag {key!r} (valid: {sorted(_FLAGS)})")
-        try:
-            raw = key in ("checkpoint", "out", "device")
-            args[key] = val if raw else yaml.safe_load(val)
-        except yaml.YAMLError:
-            raise UserError(f"invalid value {val!r} for --{key}") from None
-    if "checkpoint" not in args:
+    args, _ = parse(argv, EvalArgs)
+    given = {k: v for k, v in vars(args).items() if v is not None}
+    if "checkpoint" not in given:
         raise UserError("--checkpoint=DIR is required (an export folder or a run folder)")
-    return args
+    return given
 
 
 def _int_arg(args: dict, key: str, lo: int, hi: int | None = None, why: str = "") -> None:
@@ -330,7 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
-        sys.stdout.write(__doc__)
+        from hpga_fast.flags import help_text
+
+        sys.stdout.write(help_text(EvalArgs, __doc__))
         return 0
     exit_on_sigterm()  # rollout workers are ended, as for Ctrl-C
     return run_cli(lambda: _main(argv), log)

@@ -13,28 +13,29 @@ from __future__ import annotations
 
 import logging
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from hpga_fast.cli import UserError, check_writable_dir, run_cli
+from hpga_fast.flags import help_text, parse
 
 __all__ = ["main"]
 
 log = logging.getLogger("hpga_fast.export")
 
 
-def _parse(argv: list[str]) -> dict[str, str | bool]:
-    args: dict[str, str | bool] = {}
-    for a in argv:
-        key, sep, val = a[2:].partition("=")
-        # --overwrite is a bare switch; the other two need a value
-        if not a.startswith("--") or (key == "overwrite") == bool(sep):
-            raise UserError(
-                f"arguments look like --checkpoint=PATH, --out=DIR, --overwrite; got {a!r}"
-            )
-        if key not in ("checkpoint", "out", "overwrite"):
-            raise UserError(f"unknown flag {key!r} (valid: checkpoint, out, overwrite)")
-        args[key] = val if sep else True
-    if not args.get("checkpoint"):
+@dataclass
+class ExportArgs:
+    """The flags of ``python -m hpga_fast.export``."""
+
+    checkpoint: str | None = None  # required: a run folder or its checkpoint.pt
+    out: str | None = None  # the export folder; None: <run>/export
+    overwrite: bool = False  # replace an export already in --out
+
+
+def _parse(argv: list[str]) -> ExportArgs:
+    args, _ = parse(argv, ExportArgs)
+    if not args.checkpoint:
         raise UserError("--checkpoint=PATH is required (a run folder or its checkpoint.pt)")
     return args
 
@@ -43,16 +44,16 @@ def _main(argv: list[str]) -> int:
     from hpga_fast.train import export_checkpoint
 
     args = _parse(argv)
-    ckpt = Path(str(args["checkpoint"]))
+    ckpt = Path(args.checkpoint)
     if ckpt.is_dir():
         ckpt = ckpt / "checkpoint.pt"
     if not ckpt.is_file():
         raise UserError(f"--checkpoint: no checkpoint at {str(ckpt)!r}")
-    out = Path(str(args["out"])) if "out" in args else ckpt.parent / "export"
+    out = Path(args.out) if args.out is not None else ckpt.parent / "export"
     check_writable_dir(out, "--out")
-    if out.is_dir() and any(out.iterdir()) and not args.get("overwrite"):
+    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
         raise UserError(f"--out {str(out)!r} is not empty; pass --overwrite to replace its export")
-    d = export_checkpoint(ckpt, out, overwrite=bool(args.get("overwrite")))
+    d = export_checkpoint(ckpt, out, overwrite=args.overwrite)
     log.info("exported %s to %s", ckpt, d)
     return 0
 
@@ -63,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
-        sys.stdout.write(__doc__)
+        sys.stdout.write(help_text(ExportArgs, __doc__))
         return 0
     return run_cli(lambda: _main(argv), log)
 

@@ -179,6 +179,7 @@ class Parsed:
     tree: dict
     extras: dict[str, Any]
     positional: list[str]
+    rest: list[str]  # unknown flags, as --key=value, when passed through
 
 
 def _set_dotted(tree: dict, dotted: str, value: Any) -> None:
@@ -212,6 +213,7 @@ def parse_tree(
     extras: dict[str, Any] | None = None,
     positional: int | None = 0,
     dashes: bool = False,
+    passthrough: bool = False,
 ) -> Parsed:
     """Read ``argv`` in the one flag style (see the module docstring).
 
@@ -223,6 +225,8 @@ def parse_tree(
     extras : flags that are not fields, name -> type (``{"preset": str}``); kept apart.
     positional : how many positional arguments may come (None: any number).
     dashes : name keys with ``-`` in messages (``--max-attempts``), else with ``_``.
+    passthrough : keep unknown flags in ``rest`` (as ``--key=value``) instead of refusing
+        them, for a CLI that hands them on (``profile model`` passes trainer flags).
 
     Raises
     ------
@@ -235,6 +239,7 @@ def parse_tree(
     tree: dict = {}
     got: dict[str, Any] = {}
     pos: list[str] = []
+    rest: list[str] = []
 
     def name(key: str) -> str:
         return "--" + (key.replace("_", "-") if dashes else key)
@@ -261,7 +266,12 @@ def parse_tree(
         else:
             hint = " (a section; set one of its keys)" if key in sections else ""
             near = "" if hint else _closest(key, [*fields, *extras])
-            raise UserError(f"unknown flag '{name(key)[2:]}'{hint}{near}")
+            near = near.replace("_", "-") if dashes else near
+            if passthrough:
+                rest.append(arg if sep or not _takes_value(argv, i) else f"{arg}={argv[i]}")
+                i += 0 if sep or not _takes_value(argv, i) else 1
+                continue
+            raise UserError(f"unknown flag '{name(key)[2:]}' in {arg!r}{hint}{near}")
         nxt = argv[i] if i < len(argv) else None
         if sep:
             value = _value(raw, tp, name(key))
@@ -281,9 +291,25 @@ def parse_tree(
             raise UserError(f"{name(key)} needs a value ({name(key)}=VALUE or {name(key)} VALUE)")
         if key in extras:
             got[key] = value
+        elif tp is not None and typing.get_origin(tp) is list and not isinstance(value, list):
+            # a list flag given once per item: --extra=A --extra=B
+            _set_dotted(tree, key, [*_get_dotted(tree, key, []), value])
         else:
             _set_dotted(tree, key, value)
-    return Parsed(tree, got, pos)
+    return Parsed(tree, got, pos, rest)
+
+
+def _takes_value(argv: list[str], i: int) -> bool:
+    return i < len(argv) and not argv[i].startswith("--")
+
+
+def _get_dotted(tree: dict, dotted: str, default: Any) -> Any:
+    node: Any = tree
+    for p in dotted.split("."):
+        if not isinstance(node, dict) or p not in node:
+            return default
+        node = node[p]
+    return node
 
 
 def _yaml_or_none(raw: str) -> Any:
@@ -299,13 +325,15 @@ def parse(
     *,
     positional: int | None = 0,
     dashes: bool = False,
-) -> tuple[Any, list[str]]:
-    """Parse ``argv`` into a validated ``cls`` instance; returns it and the positionals.
+    passthrough: bool = False,
+) -> tuple[Any, Parsed]:
+    """Parse ``argv`` into a validated ``cls`` instance; returns it and the :class:`Parsed`
+    (positionals, passed-through flags).
 
     ``cls().validate()`` (when defined) runs after the flags are set; its ``ValueError`` and
     those of :func:`coerce` become :class:`UserError` (one line, exit 2 through ``run_cli``).
     """
-    p = parse_tree(argv, cls, positional=positional, dashes=dashes)
+    p = parse_tree(argv, cls, positional=positional, dashes=dashes, passthrough=passthrough)
 
     def label(key: str) -> str:
         return "--" + (key.replace("_", "-") if dashes else key)
@@ -316,7 +344,7 @@ def parse(
             obj.validate()
     except ValueError as e:
         raise UserError(str(e)) from None
-    return obj, p.positional
+    return obj, p
 
 
 # --------------------------------------------------------------------------- help

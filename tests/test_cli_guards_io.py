@@ -271,7 +271,7 @@ def test_eval_user_error_is_one_stderr_line(tmp_path: Path):
     [
         (["--task=lfit"], "--task: unknown task 'lfit'"),
         (["--episodes=0"], "invalid value 0 for --episodes: expected >= 1"),
-        (["--episodes=x"], "argument --episodes: invalid int value: 'x'"),
+        (["--episodes=x"], "invalid value 'x' for --episodes"),
         (["--workers=0"], "invalid value 0 for --workers"),
         (["--episodes=10", "--max-attempts=5"], "5 for --max-attempts: expected >= --episodes"),
         (["--tail=-1"], "invalid value -1 for --tail"),

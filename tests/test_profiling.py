@@ -304,9 +304,7 @@ def test_convergence_without_readme_writes_only_out_and_its_plots(tmp_path):
 
 def test_convergence_requires_out(tmp_path):
     a, b = _two_runs(tmp_path)
-    with pytest.raises(SystemExit) as exc:
-        profile_main(["convergence", str(a), str(b)])
-    assert exc.value.code == 2
+    assert profile_main(["convergence", str(a), str(b)]) == 2
 
 
 def test_convergence_eval_glob_selects_the_sampler(tmp_path):
@@ -427,9 +425,7 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
     assert "| PGATr(4 blocks, 16mv+32s) | triton | 16.000 |" in text
     # --out is required, and the old --no-readme flag is gone
     for argv in (["kernels", "--ops", "PGATr"], ["kernels", "--out", str(out), "--no-readme"]):
-        with pytest.raises(SystemExit) as exc:
-            profile_main(argv)
-        assert exc.value.code == 2
+        assert profile_main(argv) == 2
 
 
 # ---------------------------------------------------------------------------- package layout

@@ -207,9 +207,7 @@ def test_cli_bad_input_exits_2_with_the_value(tmp_path, caplog):
 
 
 def test_cli_requires_out():
-    with pytest.raises(SystemExit) as exc:
-        profile_main(["ddp", "--nprocs=1,2"])
-    assert exc.value.code == 2
+    assert profile_main(["ddp", "--nprocs=1,2"]) == 2
 
 
 def test_threads_split_the_cores_on_cpu_only():

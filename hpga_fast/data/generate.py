@@ -1,6 +1,6 @@
 """Generate demonstrations into a robomimic-layout hdf5 file.
 
-``python -m hpga_fast.data.generate --task=stack --episodes=200 --seed=0 --out=data/stack.hdf5
+``python -m hpga_fast.data.generate --task stack --episodes 200 --seed 0 --out data/stack.hdf5
 [--workers=N] [--style=scripted|teleop] [--source=expert|mimicgen [--source-demos=FILE]
 [--source-count=10]]``
 
@@ -24,12 +24,12 @@ ends its workers and leaves no file behind.
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import logging
 import math
 import os
 import signal
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -299,15 +299,36 @@ def replay_check(path, demos: list[str] | None = None, env=None) -> dict[str, bo
     return out
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line (exit 2 via run_cli), not usage + message
-        raise UserError(f"{message} (see --help)")
+@dataclass
+class GenerateArgs:
+    """The flags of ``python -m hpga_fast.data.generate``."""
+
+    task: str | None = None  # required: lift, can, stack, square or mug
+    episodes: int | None = None  # successful demos to keep; None: the task's default_demos
+    seed: int = 0  # attempt i uses episode seed seed + i
+    out: str | None = None  # required: the hdf5 file to write
+    workers: int | None = None  # generating processes; None: min(2, cpu count)
+    max_attempts: int | None = None  # give up after this many attempts (>= --episodes)
+    tail: int = 0  # steps kept after the first success
+    no_progress: bool = False  # no progress bar
+    overwrite: bool = False  # replace an existing --out
+    style: str | None = None  # expert style, scripted or teleop; None: the task's recipe
+    source: str | None = None  # expert on every episode, or mimicgen re-targeting
+    # hdf5 of source demos for --source=mimicgen; None: made on the fly
+    source_demos: str | None = None
+    source_count: int | None = None  # source demos made on the fly for --source=mimicgen (10)
 
 
 def _check_args(args) -> None:
     """Everything that can be refused before the first worker starts."""
     from hpga_fast.envs.registry import get_task
 
+    for name in ("task", "out"):
+        if getattr(args, name) is None:
+            raise UserError(f"--{name} is required (see --help)")
+    for name, value, allowed in (("style", args.style, STYLES), ("source", args.source, SOURCES)):
+        if value is not None and value not in allowed:
+            raise UserError(f"invalid value {value!r} for --{name}: expected one of {allowed}")
     try:
         spec = get_task(args.task)
     except ValueError as e:
@@ -343,26 +364,13 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    p = _Parser(description=__doc__.split("\n")[0])
-    p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=int, default=None,
-                   help="successful demos to keep (default: the task's default_demos)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True)
-    p.add_argument("--workers", type=int, default=None, help="default min(2, cpu count)")
-    p.add_argument("--max-attempts", type=int, default=None)
-    p.add_argument("--tail", type=int, default=0, help="steps kept after first success")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    p.add_argument("--style", choices=STYLES, default=None,
-                   help="expert style (default: the task's recipe, see default_recipe)")
-    p.add_argument("--source", choices=SOURCES, default=None,
-                   help="expert on every episode, or MimicGen-style re-targeting")
-    p.add_argument("--source-demos", default=None,
-                   help="hdf5 of source demos for --source=mimicgen (default: made on the fly)")
-    p.add_argument("--source-count", type=int, default=None,
-                   help="source demos made on the fly for --source=mimicgen (default 10)")
-    args = p.parse_args(argv)
+    from hpga_fast.flags import help_text, parse
+
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        sys.stdout.write(help_text(GenerateArgs, __doc__, dashes=True))
+        return 0
+    args, _ = parse(argv, GenerateArgs, dashes=True)
     _check_args(args)
     res = generate(args.task, args.episodes, args.seed, Path(args.out), args.workers,
                    args.max_attempts, tail=args.tail, progress=not args.no_progress,

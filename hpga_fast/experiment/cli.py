@@ -27,49 +27,52 @@ Exit codes: 0 done, 1 some cell failed, 2 bad input (one line naming it, before 
 
 from __future__ import annotations
 
-import argparse
 import logging
 import shlex
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+from hpga_fast.cli import UserError, run_cli
 from hpga_fast.experiment.grid import GridError, load_grid, select_cells
 from hpga_fast.experiment.records import DEFAULT_OUT, load_records
 from hpga_fast.experiment.runner import RunOptions, cell_status, eval_points, run_grid
+from hpga_fast.flags import help_text, parse
 
 __all__ = ["main"]
 
 log = logging.getLogger("hpga_fast.experiment")
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 2 (argparse's default prints the usage)
-        log.error("%s: %s", self.prog, message)
-        raise SystemExit(2)
+@dataclass
+class RunArgs:
+    """``python -m hpga_fast.experiment GRID``: run (or list) a grid's cells."""
+
+    cells: str | None = None  # fnmatch patterns on cell ids, comma-separated; None: every cell
+    dry_run: bool = False  # list the selected cells with their state and a time estimate
+    runs_dir: str | None = None  # one run folder per cell; None: runs/experiments/<grid>
+    out_dir: str = str(DEFAULT_OUT)  # the records, <grid>/<cell>.json
+    workers: int | None = None  # rollout processes; None: the grid's
+    device: str | None = None  # the training device; None: the trainer's default
+    eval_device: str = "cpu"  # where rollout workers run the policy
+    commit: str | None = None  # the tree's commit for the records, where the tree has no .git
+    stop_after: float | None = None  # start no new cell after this many seconds
 
 
-def _run_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m hpga_fast.experiment", add_help=False)
-    p.add_argument("grid")
-    p.add_argument("--cells", default=None)
-    p.add_argument("--dry-run", action="store_true")
-    p.add_argument("--runs-dir", type=Path, default=None)
-    p.add_argument("--out-dir", type=Path, default=DEFAULT_OUT)
-    p.add_argument("--workers", type=int, default=None)
-    p.add_argument("--device", default=None)
-    p.add_argument("--eval-device", default="cpu")
-    p.add_argument("--commit", default=None)
-    p.add_argument("--stop-after", type=float, default=None)
-    return p
+@dataclass
+class ReportArgs:
+    """``python -m hpga_fast.experiment report GRID``: the grid's markdown report."""
+
+    readme: str | None = None  # replace the grid's block in this file instead of printing
+    plots: str | None = None  # write the PNGs into this folder
+    out_dir: str = str(DEFAULT_OUT)  # where the records are read
 
 
-def _report_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m hpga_fast.experiment report", add_help=False)
-    p.add_argument("grid")
-    p.add_argument("--readme", type=Path, default=None)
-    p.add_argument("--plots", type=Path, default=None)
-    p.add_argument("--out-dir", type=Path, default=DEFAULT_OUT)
-    return p
+def _parse(argv: list[str], cls: type):
+    args, p = parse(argv, cls, positional=1, dashes=True)
+    if not p.positional:
+        raise UserError("a grid is required: python -m hpga_fast.experiment GRID (see --help)")
+    return args, p.positional[0]
 
 
 def _check_device(flag: str, value: str | None) -> None:
@@ -129,7 +132,7 @@ def _dry_run(grid, cells, opts: RunOptions) -> None:
 
 
 def _main_run(argv: list[str]) -> int:
-    a = _run_parser().parse_args(argv)
+    a, grid_name = _parse(argv, RunArgs)
     try:
         _check_device("--device", a.device)
         _check_device("--eval-device", a.eval_device)
@@ -137,14 +140,14 @@ def _main_run(argv: list[str]) -> int:
             raise GridError(f"invalid --workers {a.workers!r}: expected an int >= 1")
         if a.stop_after is not None and not a.stop_after >= 0:
             raise GridError(f"invalid --stop-after {a.stop_after!r}: expected seconds >= 0")
-        grid = load_grid(a.grid)
+        grid = load_grid(grid_name)
         cells = select_cells(grid, a.cells)
     except GridError as e:
         log.error("%s", e)
         return 2
     opts = RunOptions(
-        runs_dir=a.runs_dir,
-        out_dir=a.out_dir,
+        runs_dir=Path(a.runs_dir) if a.runs_dir is not None else None,
+        out_dir=Path(a.out_dir),
         workers=a.workers,
         device=a.device,
         eval_device=a.eval_device,
@@ -162,28 +165,30 @@ def _main_report(argv: list[str]) -> int:
     from hpga_fast.experiment.report import render
     from hpga_fast.profile.common import update_readme_section
 
-    a = _report_parser().parse_args(argv)
+    a, grid_name = _parse(argv, ReportArgs)
+    readme = Path(a.readme) if a.readme is not None else None
+    plots = Path(a.plots) if a.plots is not None else None
     try:
-        grid = load_grid(a.grid)
-        if a.readme is not None and a.readme.exists() and not a.readme.is_file():
-            raise GridError(f"--readme {str(a.readme)!r} is not a file")
+        grid = load_grid(grid_name)
+        if readme is not None and readme.exists() and not readme.is_file():
+            raise GridError(f"--readme {str(readme)!r} is not a file")
     except GridError as e:
         log.error("%s", e)
         return 2
-    records = load_records(a.out_dir, grid.name)
-    link_dir = a.readme.resolve().parent if a.readme is not None else None
+    records = load_records(Path(a.out_dir), grid.name)
+    link_dir = readme.resolve().parent if readme is not None else None
     md = render(
         grid,
         records,
-        plots=a.plots.resolve() if a.plots is not None and link_dir else a.plots,
+        plots=plots.resolve() if plots is not None and link_dir else plots,
         link_dir=link_dir,
         records_dir=str(a.out_dir),
     )
-    if a.readme is None:
+    if readme is None:
         sys.stdout.write(md)
     else:
-        update_readme_section(f"experiment:{grid.name}", md, a.readme)
-        log.info("wrote section experiment:%s of %s", grid.name, a.readme)
+        update_readme_section(f"experiment:{grid.name}", md, readme)
+        log.info("wrote section experiment:%s of %s", grid.name, readme)
     return 0
 
 
@@ -192,15 +197,15 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("-h", "--help"):
-        sys.stdout.write(__doc__)
+    if any(a in ("-h", "--help") for a in argv):
+        report = bool(argv) and argv[0] == "report"
+        cls, usage = (ReportArgs, "report GRID") if report else (RunArgs, "GRID")
+        head = f"{__doc__}\nFlags of python -m hpga_fast.experiment {usage}:"
+        sys.stdout.write(help_text(cls, head, dashes=True))
         return 0
     if not argv:
         log.error("a grid is required: python -m hpga_fast.experiment GRID (see --help)")
         return 2
-    try:
-        if argv[0] == "report":
-            return _main_report(argv[1:])
-        return _main_run(argv)
-    except SystemExit as e:  # the parsers' one-line errors
-        return int(e.code or 0)
+    if argv[0] == "report":
+        return run_cli(lambda: _main_report(argv[1:]), log)
+    return run_cli(lambda: _main_run(argv), log)

@@ -61,7 +61,6 @@ between ``<!-- ddp-<card>-x<maxN>:start/end -->`` markers.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
@@ -76,6 +75,9 @@ from collections.abc import Sequence
 import torch
 
 from hpga_fast.atomic import atomic_write
+from hpga_fast.cli import run_cli
+from hpga_fast.flags import parse
+from hpga_fast.profile.args import DdpArgs
 from hpga_fast.profile.common import card_name, update_readme_section
 from hpga_fast.profile.ddp_plan import (
     check_devices,
@@ -371,42 +373,7 @@ def run_scaling(opts: ScalingOptions, command: str) -> dict:
 
 
 # ------------------------------------------------------------------------------ CLI
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m hpga_fast.profile ddp",
-        description="data-parallel (torchrun/DDP) scaling: samples/s, efficiency, loss curves",
-    )
-    p.add_argument("--task", default="stack")
-    p.add_argument("--network", default="hpga_u")
-    p.add_argument("--preset", default=None, help="configs/NAME.yaml (default <task>_<network>)")
-    p.add_argument("--nprocs", default="1,2", help="comma list of process counts (1 is added)")
-    p.add_argument("--batch-per-proc", type=int, default=256)
-    p.add_argument("--steps", type=int, default=500, help="optimisation steps of every run")
-    p.add_argument("--log-every", type=int, default=10, help="steps per logged interval")
-    p.add_argument("--scaling", default="weak", choices=["weak", "strong"])
-    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    p.add_argument("--backend", default="auto", choices=["auto", "reference", "compile", "triton"])
-    p.add_argument("--data.path", dest="data_path", default=None)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--work-dir", default="runs/ddp", help="run folders (logs, intervals)")
-    p.add_argument("--no-plain", dest="plain", action="store_false", help="skip the plain run")
-    p.add_argument(
-        "--extra",
-        action="append",
-        default=[],
-        help="trainer flags passed through to every run, e.g. --extra='--train.lr=1e-4'",
-    )
-    p.add_argument("--out", required=True, metavar="JSON", help="result file")
-    p.add_argument(
-        "--readme",
-        default=None,
-        metavar="FILE",
-        help="also write the table into FILE's <!-- ddp-<card>-x<maxN>:start/end --> block",
-    )
-    return p
-
-
-def options_from_args(args: argparse.Namespace) -> ScalingOptions:
+def options_from_args(args: DdpArgs) -> ScalingOptions:
     """:class:`ScalingOptions` from parsed flags (validates ``--nprocs``)."""
     return ScalingOptions(
         task=args.task,
@@ -419,17 +386,21 @@ def options_from_args(args: argparse.Namespace) -> ScalingOptions:
         scaling=args.scaling,
         device=args.device,
         backend=args.backend,
-        data_path=args.data_path,
+        data_path=args.data.path,
         work_dir=args.work_dir,
         extra=tuple(a for s in args.extra for a in shlex.split(s)),
-        plain=args.plain,
+        plain=not args.no_plain,
         seed=args.seed,
     )
 
 
 def main(argv: list[str]) -> int:
     """``python -m hpga_fast.profile ddp`` (``argv``: the flags after ``ddp``)."""
-    args = _parser().parse_args(argv)
+    return run_cli(lambda: _main(argv), log)
+
+
+def _main(argv: list[str]) -> int:
+    args, _ = parse(argv, DdpArgs, dashes=True)
     command = "python -m hpga_fast.profile " + shlex.join(["ddp", *argv])
     try:
         opts = options_from_args(args)
