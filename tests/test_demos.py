@@ -202,7 +202,7 @@ def test_robomimic_sequence_dataset_loads(lift_file):
                                eps[0].obs["robot0_eef_pos"][1])
 
 
-def test_stats_of_known_paths_and_cli(lift_file, tmp_path, capsys):
+def test_stats_of_known_paths_and_cli(lift_file, tmp_path, capsys, caplog):
     # a straight constant-speed path: ratio 1, no jerk, never still
     line = np.linspace([0, 0, 0], [0.3, 0, 0], 31)
     m = S.demo_motion(line)
@@ -223,10 +223,8 @@ def test_stats_of_known_paths_and_cli(lift_file, tmp_path, capsys):
     np.testing.assert_allclose(row["length_std"], np.std(lengths))
     assert row["demos"] == 3 and 0 <= row["still_frac"] <= 1 and row["strategies"] >= 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["lift.hdf5", "stats"]
-    with pytest.raises(SystemExit) as e:
-        S.main([str(tmp_path / "missing.hdf5")])
-    assert e.value.code == 2
-    assert "missing.hdf5" in capsys.readouterr().err
+    assert S.main([str(tmp_path / "missing.hdf5")]) == 2
+    assert "demo file" in caplog.text and "missing.hdf5' does not exist" in caplog.text
 
 
 def test_stats_plot(lift_file, tmp_path):

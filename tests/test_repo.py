@@ -37,4 +37,5 @@ def test_train_help_lists_keys(capsys):
 
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
-    assert "python -m hpga_fast.train" in out and "epochs:" in out and "network: hpga_u" in out
+    assert "python -m hpga_fast.train" in out and "--train.epochs  (int, default 10)" in out
+    assert "--network  (str, default hpga_u)" in out

@@ -24,17 +24,20 @@ is written elsewhere.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import os
 import sys
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
+from hpga_fast.cli import UserError, run_cli
 from hpga_fast.envs import geometry as G
+from hpga_fast.flags import help_text, parse
 
 log = logging.getLogger(__name__)
 
@@ -169,18 +172,34 @@ def _write_json(dest: Path, obj) -> None:
     os.replace(tmp, dest)
 
 
+@dataclass
+class StatsArgs:
+    """The flags of ``python -m hpga_fast.data.stats FILE...``."""
+
+    out: str | None = None  # write the statistics as JSON here
+    plot: str | None = None  # folder for one PNG per file
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("files", nargs="+", help="demo hdf5 files")
-    p.add_argument("--out", default=None, help="write the statistics as JSON here")
-    p.add_argument("--plot", default=None, help="folder for one PNG per file")
-    args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        usage = "python -m hpga_fast.data.stats FILE... [--out JSON] [--plot DIR]\n\n" + __doc__
+        sys.stdout.write(help_text(StatsArgs, usage))
+        return 0
+    return run_cli(lambda: _main(argv), log)
+
+
+def _main(argv: list[str]) -> int:
+    parsed, p = parse(argv, StatsArgs, positional=None)
+    args = SimpleNamespace(**vars(parsed), files=p.positional)
+    if not args.files:
+        raise UserError("give at least one demo hdf5 file (see --help)")
     for f in args.files:
         if not Path(f).is_file():
-            p.error(f"demo file {f!r} does not exist")
+            raise UserError(f"demo file {f!r} does not exist")
     if args.out is not None and Path(args.out).is_dir():
-        p.error(f"--out={args.out!r} is a folder; give a file name")
+        raise UserError(f"--out={args.out!r} is a folder; give a file name")
     rows = []
     for f in args.files:
         try:
