@@ -259,10 +259,10 @@ def test_generate_cli_rejects_bad_source_flags(tmp_path, caplog):
         assert main(["--task=lift", f"--out={tmp_path / 'o.hdf5'}", *argv]) == 2
         errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
         assert len(errs) == 1 and msg in errs[0] and "\n" not in errs[0]
-    caplog.clear()  # argparse's own choice check, as one logged line too
+    caplog.clear()  # the choice check, as one logged line too
     assert main(["--task=lift", f"--out={tmp_path / 'o.hdf5'}", "--style=human"]) == 2
     errs = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
-    assert len(errs) == 1 and "invalid choice: 'human'" in errs[0]
+    assert len(errs) == 1 and "invalid value 'human' for --style" in errs[0]
     assert not (tmp_path / "o.hdf5").exists()
 
 
