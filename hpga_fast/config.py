@@ -2,12 +2,13 @@
 
 A configuration is built in layers, later ones winning: the dataclass defaults (the no-argument
 CPU default: Lift, a small hPGA-U), a preset ``configs/NAME.yaml`` (``--preset=NAME``), a YAML file
-(``--config=PATH``), then dotted command-line flags (``--train.epochs=30``). Every layer goes
+(``--config=PATH``), then dotted command-line flags (``--train.epochs=30`` or ``--train.epochs
+30``, :mod:`hpga_fast.flags`). Every layer goes
 through :func:`from_dict`, which rejects unknown keys (naming them) and bad values (quoting them)
 with ``ValueError``. Presets are plain data: no ``_target_``, no code, no ``eval``.
 
 Flag values are parsed with ``yaml.safe_load`` (``--unet.down_dims=[128,256,512]``,
-``--train.amp=bf16``, ``--data.path=null``).
+``--train.amp=bf16``, ``--data.path=null``). A field's ``#`` comment is its ``--help`` line.
 """
 
 from __future__ import annotations
