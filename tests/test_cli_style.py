@@ -129,6 +129,7 @@ UNKNOWN = [
     (lambda: ex.main(["--checkpoit", "x"]), "unknown flag 'checkpoit'", "checkpoint"),
     (lambda: gen.main(["--task=lift", "--max-attemps", "3"]), "'max-attemps'", "max-attempts"),
     (lambda: profile_main(["kernels", "--opps=x", "--out=o"]), "'opps'", "ops"),
+    (lambda: profile_main(["kernls", "--out=o"]), "got 'kernls'", "kernels"),
     (lambda: exp.main(["g", "--cell", "x"]), "unknown flag 'cell'", "cells"),
 ]
 

@@ -44,7 +44,7 @@ class KernelsArgs:
 
 @dataclass
 class VariantsArgs:
-    """``profile variants``: time every kernel variant of :mod:`hpga_fast.profile.cases`."""
+    """``profile variants``: time every kernel variant of hpga_fast.profile.cases."""
 
     dtype: str = "fp32"  # fp32 or bf16
     out: str | None = None  # required: json path of the results

@@ -9,6 +9,7 @@ where ``--out`` says (and ``--readme FILE`` when given).
 
 from __future__ import annotations
 
+import difflib
 import json
 import logging
 import pathlib
@@ -53,8 +54,10 @@ def _main(argv: list[str]) -> int:
         sys.stdout.write(__doc__ + "\nSubcommands (each with --help):\n" + "\n".join(lines) + "\n")
         return 0
     if cmd not in _COMMANDS:
+        near = difflib.get_close_matches(str(cmd), list(_COMMANDS), n=1)
+        hint = f"; closest: {near[0]}" if near else ""
         raise UserError(
-            f"expected a subcommand, one of {list(_COMMANDS)}, got {cmd!r} (see --help)"
+            f"expected a subcommand, one of {list(_COMMANDS)}, got {cmd!r}{hint} (see --help)"
         )
     rest = argv[1:]
     if any(a in ("-h", "--help") for a in rest):
