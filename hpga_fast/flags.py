@@ -203,6 +203,8 @@ def _value(raw: str, tp: Any, flag: str) -> Any:
     # A string field keeps what was typed: --out=2026.json, --task=1, --commit=0123abc.
     if tp is not None and _allows(tp, str) and v is not None and not isinstance(v, str):
         return raw
+    if v is None and tp is str:  # --ops= on a field that cannot be null: the empty text
+        return raw
     return v
 
 

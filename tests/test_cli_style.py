@@ -202,3 +202,9 @@ def test_help_lists_every_field_with_its_help(call, cls, dashes, capsys):
 def test_tree_without_schema_reads_any_key():
     p = parse_tree(["--k", "3", "--f", "--g=x y"], None)
     assert p.tree == {"k": 3, "f": True, "g": "x y"}
+
+
+def test_string_fields_keep_the_text_as_typed():
+    a, _ = parse(["--ops=", "--out", "2026.json", "--partial=null"], pargs.KernelsArgs)
+    assert (a.ops, a.out, a.partial) == ("", "2026.json", None)
+    assert load_config(["--out_dir", "123"]).out_dir == "123"
