@@ -94,4 +94,7 @@ def test_installed_package_finds_presets_and_grids_outside_the_repo(installed):
 def test_installed_train_help_runs_outside_the_repo(installed):
     py, work = installed
     res = _run([py, "-m", "hpga_fast.train", "--help"], work)
-    assert "python -m hpga_fast.train" in res.stdout and "network:" in res.stdout
+    assert "python -m hpga_fast.train" in res.stdout
+    # the per-field help lines are read from the installed config.py's comments
+    assert "--network  (str, default hpga_u)" in res.stdout
+    assert "one evaluation when training ends" in res.stdout
