@@ -1,6 +1,7 @@
 # Issue 28: Lift at the paper's 80 epochs, hPGA-U with the fixed defaults against the U-Net
-# (scripts/gpu_cells.py). data: `generate --task=lift --episodes=200 --seed=0` (scripted
-# expert), trimmed to the keys the trainer reads so that it travels to a GPU host.
+# (scripts/gpu_cells.py). data: `python -m hpga_fast.data.generate --task=lift --episodes=200
+# --seed=0 --style=scripted --source=expert --out=data/lift.hdf5`, then
+# `python scripts/trim_demos.py data/lift.hdf5 data/lift-min.hdf5`.
 data: data/lift-min.hdf5
 flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,

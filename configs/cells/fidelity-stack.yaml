@@ -2,8 +2,9 @@
 # "landed" is hPGA-U as it was before the fixes; each single-change cell turns one fix on
 # from there; "fixed" is the current defaults (all of 1-4). Seeds 1 and 2 of the landed,
 # fixed and U-Net cells and of the two best single changes come after the seed-0 screen.
-# data: `generate --task=stack --episodes=200 --seed=0` (scripted expert), trimmed to the keys
-# the trainer reads (no states, joint or object-state vectors) so that it travels to a GPU host.
+# data: `python -m hpga_fast.data.generate --task=stack --episodes=200 --seed=0 --style=scripted
+# --source=expert --out=data/stack.hdf5`, then `python scripts/trim_demos.py data/stack.hdf5
+# data/stack-min.hdf5` (only the keys the trainer reads, so that it travels to a GPU host).
 data: data/stack-min.hdf5
 flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
