@@ -23,8 +23,8 @@ profilers such as proton) were set, and tracing under ``torch.compile`` (Dynamo 
 ``kernel[grid]`` calls itself). The hooks are looked at on a key's first call only: after setting
 one, call ``hpga_kernels.clear_launch_cache()`` so that every launch sees it.
 
-Measured (H200, triton 3.6, ``profiling/README.md`` session 12): the eager PGATr fwd+bwd row
-21.5 → 16.9 ms; on CUDA ``tests/kernels/test_launch.py`` checks that the cached path gives
+Measured (H200, triton 3.6, 2026-12-15; ``profiling/README.md``'s git history): the eager
+PGATr fwd+bwd row 21.5 → 16.9 ms; on CUDA ``tests/kernels/test_launch.py`` checks that the cached path gives
 bit-identical outputs and grads.
 """
 

@@ -298,7 +298,7 @@ def _wgrad_kernel(
     from shared memory untransposed. Here the tiles go through registers (vector loads, the
     x|s boundary summed in), which on an H100 beat a variant whose tiles never straddle and are
     copied straight into shared memory by 4-byte transposing async copies: 1.37 against 2.32 ms
-    per PGATr step (profiling/README.md, session 11). A pre-transposed (reduction-contiguous)
+    per PGATr step (H100, 2026-12-15). A pre-transposed (reduction-contiguous)
     layout measured 0.51 ms: the ceiling for this GEMM.
     """
     K = K1 + K2
