@@ -24,8 +24,8 @@ profilers such as proton) were set, and tracing under ``torch.compile`` (Dynamo 
 one, call ``hpga_kernels.clear_launch_cache()`` so that every launch sees it.
 
 Measured (H200, triton 3.6, 2026-12-15; ``profiling/README.md``'s git history): the eager
-PGATr fwd+bwd row 21.5 → 16.9 ms; on CUDA ``tests/kernels/test_launch.py`` checks that the cached path gives
-bit-identical outputs and grads.
+PGATr fwd+bwd row 21.5 → 16.9 ms; on CUDA ``tests/kernels/test_launch.py`` checks that the
+cached path gives bit-identical outputs and grads.
 """
 
 from __future__ import annotations
