@@ -56,7 +56,6 @@ log = logging.getLogger(__name__)
 FLAT = ("unet", "transformer")
 FLAT_CODEC = ("mlp_u", "mlp_t", "trans_u", "trans_t")  # codecs on flat vectors (ablations)
 FLAT_SPACE = FLAT + FLAT_CODEC  # networks whose diffusion runs on the flat 8-D action
-LATENT = ("hpga_u", "hpga_t", "mlp_u", "mlp_t", "trans_u", "trans_t")
 UNET_DENOISER = ("unet", "hpga_u", "mlp_u", "trans_u")
 STAGED = ("hpga_u", "hpga_t")  # P-GATr codecs, decoder loss under the η mask
 
