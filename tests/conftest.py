@@ -16,3 +16,19 @@ def _seed_per_test(request):
     import torch
 
     torch.manual_seed(zlib.crc32(request.node.nodeid.encode()))
+
+
+@pytest.fixture(scope="module")
+def envs():
+    """``envs(task)``: one simulator per task for the module's tests (seed 0), built on first use
+    (building one costs seconds; a test resets it)."""
+    from hpga_fast.envs import make_env
+
+    cache = {}
+
+    def get(task):
+        if task not in cache:
+            cache[task] = make_env(task, 0)
+        return cache[task]
+
+    return get

@@ -272,20 +272,6 @@ SIM_TASKS = ["lift", "can", "stack", "square"] + (["mug"] if "mug" in TASKS else
 TELEOP_SEED = {"lift": 0, "can": 0, "stack": 0, "square": 1, "mug": 1}
 
 
-@pytest.fixture(scope="module")
-def envs():
-    from hpga_fast.envs import make_env
-
-    cache = {}
-
-    def get(task):
-        if task not in cache:
-            cache[task] = make_env(task, 0)
-        return cache[task]
-
-    return get
-
-
 @pytest.mark.sim
 @needs_sim
 @pytest.mark.parametrize("task", SIM_TASKS)

@@ -36,6 +36,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.multiprocessing as mp
+from _cli_testing import tiny_argv
 
 from hpga_fast.config import load_config
 from hpga_fast.policy.policy import DiffusionPolicy
@@ -366,15 +367,8 @@ def test_torchrun_cli_reaches_checkpoint(tmp_path: Path):
         "--redirects=3",
         "-m",
         "hpga_fast.train",
-        "--preset=tiny",
-        "--data.synthetic=true",
-        "--data.synthetic_episodes=1",
-        "--device=cpu",
-        f"--out_dir={out}",
-        "--train.epochs=1",
-        "--train.max_steps_per_epoch=2",
-        "--train.progress=false",
-        "--train.tensorboard=false",
+        # the tiny preset's own batch (32), split across the ranks
+        *tiny_argv(out, "--train.batch_size=32", "--train.max_steps_per_epoch=2"),
     ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=150)
     rank_logs = {

@@ -198,20 +198,6 @@ def test_extract_obs_synthetic_and_stacked():
 SIM_TASKS = [t for t in BUILTIN] + (["mug"] if "mug" in TASKS else [])
 
 
-@pytest.fixture(scope="module")
-def envs():
-    from hpga_fast.envs import make_env
-
-    cache = {}
-
-    def get(task):
-        if task not in cache:
-            cache[task] = make_env(task, 0)
-        return cache[task]
-
-    return get
-
-
 @pytest.mark.sim
 @needs_sim
 @pytest.mark.parametrize("task", SIM_TASKS)
