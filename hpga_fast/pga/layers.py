@@ -328,3 +328,47 @@ def packed_geometric_attention(
         o_s = o_s.transpose(1, 2).flatten(2, 3)
         o_s = o_s.reshape(*lead, n, o_s.shape[-1])
     return o_mv, o_s
+
+
+def pgatr_block(
+    mv: torch.Tensor,
+    s: torch.Tensor | None,
+    weights,
+    num_heads: int,
+    kv_heads: int,
+    distance_aware: bool = False,
+    causal: bool = False,
+    eps: float = NORM_EPS,
+):
+    """One pre-norm P-GATr block with the join's reference computed from its input.
+
+    ``x + Attn(Norm(x))``, then ``x + Lin(GELU(Bilinear(Norm(x))))``: what ``PGATrBlock`` does
+    when called without a reference, written out on the block's weights.
+
+    Parameters
+    ----------
+    mv : (..., N, C, 16); s : (..., N, S) or None
+    weights : 27 tensors (None where a layer has no such weight), per layer ``coeffs, bias,
+        w_s2mv, w_mv2s, w_s2s, b_s``: the attention's q|k|v and output projections, the
+        bilinear's projection (its first three only) and output projection, the MLP's output
+        projection
+    num_heads, kv_heads, distance_aware, causal : the attention's options
+    eps : the equivariant norms' clamp
+
+    Returns
+    -------
+    mv : (..., N, C, 16); s : (..., N, S) or None
+    """
+    if len(weights) != 27:
+        raise ValueError(f"pgatr_block takes 27 weights, got {len(weights)}")
+    wq, wo, wp, wt, wl = weights[0:6], weights[6:12], weights[12:15], weights[15:21], weights[21:]
+    ref = reference_multivector(mv)
+    h, hs = equi_layer_norm(mv, s, eps)
+    q, qs = equi_linear_mixed(h, hs, *wq)
+    o, os_ = packed_geometric_attention(q, qs, num_heads, kv_heads, distance_aware, causal)
+    x2, s2 = equi_linear_mixed(o, os_, *wo, residual=(mv, s))
+    h, hs = equi_layer_norm(x2, s2, eps)
+    z = geometric_bilinear(h, hs, wp[0], ref, wp[1], wp[2])
+    y, ys = equi_linear_mixed(z, hs, *wt)
+    g, gs = gated_gelu(y, ys)
+    return equi_linear_mixed(g, gs, *wl, residual=(x2, s2))

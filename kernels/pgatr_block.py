@@ -1,0 +1,1130 @@
+"""One P-GATr block, forward and backward, as one Triton kernel each (one program per sequence).
+
+The reference is ``hpga_fast.pga.layers.pgatr_block``: a pre-norm block ``x + Attn(Norm(x))``,
+then ``x + Lin(GELU(Bilinear(Norm(x))))``, with the join's reference computed from the block's
+input (what ``PGATrBlock`` does when it is given no reference). At hPGA-DP sizes (16 tokens, 16
+multivector and 32 scalar channels) the per-op path makes ≈ 36 launches per block for a few µs of
+work each; here the forward is one launch and the backward one launch plus one memset of the
+weight-gradient buffer.
+
+Layout
+------
+A program owns one sequence (``N ≤ MAX_TOKENS`` tokens, padded to ``NP`` ≥ 16 rows) and runs the
+block's stages in order with a CTA barrier between them. Stage outputs go to the program's own
+slice of a workspace, **blade-major** ``(16, NP, W)`` per multivector tensor (W the channel count
+padded to a power of two ≥ 16), so that every stage reads one component of every channel as a
+contiguous ``(NP, W)`` tile. In that form an equi-linear layer is, per output component m, one
+``(NP, in) @ (in, out)`` dot with the coefficients of m's grade map plus, for components with
+e0, one with the e0-map from the source component: the 9-map coefficients are read as they are,
+no folded weight is built (no fold launch; 16–24 small dots instead of one dense GEMM with 90 %
+structural zeros). The forward's workspace is kept for the backward (nothing is recomputed); it
+is 4 bytes × ``workspace_floats`` per sequence (≈ 0.35 MB at hPGA-DP sizes), written and read by
+the same SM, so it mostly stays in L2.
+
+Why a workspace and not registers: Triton register tensors cannot be sliced, and every stage needs
+a different split of the previous one (per head, per component, per gp/join factor); a block's
+state (≈ 85 K floats for one sequence) does not fit one program's registers either.
+
+Backward: the stages in reverse, input gradients through the workspace; weight gradients are
+per-program dots ``dyᵀ x`` reduced over the batch by fp32 atomic adds into one flat buffer (one
+memset), then cast to the weights' dtypes. The multi-query case sums dK / dV over the heads of a
+kv group inside the program.
+
+When it applies (`fits`): scalars present, ``N ≤ MAX_TOKENS``, channel counts ≤ ``MAX_CHANNELS``
+(the widest tile, the bilinear's 4C projection, then has at most 4·MAX_CHANNELS columns), the
+reference computed inside. Otherwise ``PGATrBlock`` runs the per-op kernels.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+import triton
+import triton.language as tl
+
+from hpga_fast.pga.layers import GELU_C, NORM_EPS
+
+from ._bilinear_generated import gp_bwd_x, gp_bwd_y, gp_fwd, join_bwd_x, join_bwd_y, join_fwd
+from ._common import empty
+from ._config import INTERPRET
+from .equi_linear import default_precision
+
+__all__ = ["BlockShape", "fits", "pgatr_block", "workspace_floats"]
+
+# ---------------------------------------------------------------------------------------------
+# Constants
+# ---------------------------------------------------------------------------------------------
+
+# The fused path's limits: tokens per sequence and multivector / scalar channels per token.
+# Why these: the attention holds (NP, NP) logits per head and the bilinear's projection a
+# (NP, 4C) tile per component; beyond 32 tokens or 16 channels the tiles spill on sm_90 and the
+# per-op kernels (which tile rows across programs) are the better choice.
+MAX_TOKENS = 32
+MAX_CHANNELS = 16
+MAX_S_CHANNELS = 64
+NUM_WARPS = 4
+
+_S_LN_EPS = 1e-5  # F.layer_norm's default, which the reference's scalar norm uses
+_GELU_C = tl.constexpr(GELU_C)
+_CUBIC = tl.constexpr(0.044715)
+_INV_SQRT2 = tl.constexpr(1.0 / math.sqrt(2.0))
+_INV_SQRT_2PI = tl.constexpr(1.0 / math.sqrt(2.0 * math.pi))
+
+# the 9 basis maps' values (hpga_fast.pga.tables.equi_linear_basis): grade projections by grade,
+# and the e0-maps (x ↦ e0 ∧ ⟨x⟩_k) into grades 1..4
+_VG0, _VG1, _VG2 = tl.constexpr(1.0), tl.constexpr(0.5), tl.constexpr(1.0 / math.sqrt(6.0))
+_VE_MID = tl.constexpr(1.0 / math.sqrt(3.0))
+
+
+# ---------------------------------------------------------------------------------------------
+# Shapes and workspace layout
+# ---------------------------------------------------------------------------------------------
+
+
+def _p(n: int) -> int:
+    """Tile width of n channels: a power of two, at least 16 (tl.dot's smallest operand)."""
+    return max(16, 1 << (n - 1).bit_length())
+
+
+class BlockShape(NamedTuple):
+    """Sizes of one block: tokens N, channels C / S, heads H (kv heads HK), per-head hmv / hs."""
+
+    N: int
+    C: int
+    S: int
+    H: int
+    HK: int
+    HMV: int
+    HS: int
+
+
+def _layout(sh: BlockShape) -> dict[str, int]:
+    """Tile widths and workspace offsets (floats, per sequence) of the forward and backward."""
+    np_ = _p(sh.N)
+    parts = sh.H + 2 * sh.HK
+    w = {
+        "NP": np_, "CP": _p(sh.C), "SP": _p(sh.S), "QP": _p(parts * sh.HMV),
+        "QSP": _p(parts * sh.HS), "OP": _p(sh.H * sh.HMV), "OSP": _p(sh.H * sh.HS),
+        "HP": _p(sh.HMV), "HSP": _p(sh.HS), "ZP": _p(4 * sh.C), "YP": _p(2 * sh.C),
+        "YSP": _p(2 * sh.S),
+    }  # fmt: skip
+    mv = lambda width: 16 * np_ * width  # noqa: E731
+    fwd = [("XN1", mv(w["CP"])), ("SN1", np_ * w["SP"]), ("QKV", mv(w["QP"])),
+           ("QKVS", np_ * w["QSP"]), ("PA", sh.H * np_ * np_), ("O", mv(w["OP"])),
+           ("OS", np_ * w["OSP"]), ("X2", mv(w["CP"])), ("S2", np_ * w["SP"]),
+           ("XN2", mv(w["CP"])), ("SN2", np_ * w["SP"]), ("Z", mv(w["ZP"])),
+           ("PR", mv(w["YP"])), ("Y", mv(w["YP"])), ("YS", np_ * w["YSP"]),
+           ("G", mv(w["YP"])), ("GS", np_ * w["YSP"])]  # fmt: skip
+    bwd = [("DG", mv(w["YP"])), ("DGS", np_ * w["YSP"]), ("DPR", mv(w["YP"])),
+           ("DSN2", np_ * w["SP"]), ("DZ", mv(w["ZP"])), ("DXN2", mv(w["CP"])),
+           ("DX2", mv(w["CP"])), ("DS2", np_ * w["SP"]), ("DO", mv(w["OP"])),
+           ("DOS", np_ * w["OSP"]), ("DSA", sh.H * np_ * np_), ("DQKV", mv(w["QP"])),
+           ("DQKVS", np_ * w["QSP"]), ("DXN1", mv(w["CP"])), ("DSN1", np_ * w["SP"])]  # fmt: skip
+    for prefix, regions in (("F_", fwd), ("B_", bwd)):
+        off = 0
+        for name, size in regions:
+            w[prefix + name] = off
+            off += size
+        w[prefix + "SIZE"] = off
+    return w
+
+
+def workspace_floats(sh: BlockShape) -> tuple[int, int]:
+    """Floats per sequence of the forward workspace (kept for the backward) and the backward's."""
+    lay = _layout(sh)
+    return lay["F_SIZE"], lay["B_SIZE"]
+
+
+def fits(sh: BlockShape) -> bool:
+    """Whether the fused kernels take this block (see the module docstring)."""
+    return (
+        1 <= sh.N <= MAX_TOKENS and 1 <= sh.C <= MAX_CHANNELS and 1 <= sh.S <= MAX_S_CHANNELS
+        and sh.HK in (1, sh.H) and sh.H * sh.HMV <= 4 * MAX_CHANNELS
+        and sh.HMV <= MAX_CHANNELS and sh.HS <= MAX_S_CHANNELS
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# @triton.jit helpers: tiles, blade tables
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _ld(ptr, sn, sc, N, C, NP: tl.constexpr, CP: tl.constexpr):
+    """(NP, CP) fp32 tile of element (n, c) at ptr + n·sn + c·sc, zero outside (N, C)."""
+    n = tl.arange(0, NP)
+    c = tl.arange(0, CP)
+    mask = (n < N)[:, None] & (c < C)[None, :]
+    return tl.load(ptr + n[:, None] * sn + c[None, :] * sc, mask=mask, other=0.0).to(tl.float32)
+
+
+@triton.jit
+def _st(ptr, val, sn, sc, N, C, NP: tl.constexpr, CP: tl.constexpr):
+    n = tl.arange(0, NP)
+    c = tl.arange(0, CP)
+    mask = (n < N)[:, None] & (c < C)[None, :]
+    tl.store(ptr + n[:, None] * sn + c[None, :] * sc, val.to(ptr.dtype.element_ty), mask=mask)
+
+
+@triton.jit
+def _mat(ptr, R, K, RP: tl.constexpr, KP: tl.constexpr, TRANS: tl.constexpr):
+    """A row-major (R, K) weight as an (RP, KP) tile, or its transpose (KP, RP) with TRANS."""
+    if TRANS:
+        k = tl.arange(0, KP)
+        r = tl.arange(0, RP)
+        mask = (k < K)[:, None] & (r < R)[None, :]
+        return tl.load(ptr + r[None, :] * K + k[:, None], mask=mask, other=0.0).to(tl.float32)
+    else:
+        r = tl.arange(0, RP)
+        k = tl.arange(0, KP)
+        mask = (r < R)[:, None] & (k < K)[None, :]
+        return tl.load(ptr + r[:, None] * K + k[None, :], mask=mask, other=0.0).to(tl.float32)
+
+
+@triton.jit
+def _coef(w_ptr, a, CIN, COUT, CIP: tl.constexpr, COP: tl.constexpr, TRANS: tl.constexpr):
+    """coeffs[:, :, a] of a (COUT, CIN, 9) weight: (CIP, COP) transposed (TRANS) or (COP, CIP)."""
+    if TRANS:
+        i = tl.arange(0, CIP)
+        o = tl.arange(0, COP)
+        mask = (i < CIN)[:, None] & (o < COUT)[None, :]
+        return tl.load(w_ptr + o[None, :] * (CIN * 9) + i[:, None] * 9 + a, mask=mask,
+                       other=0.0).to(tl.float32)  # fmt: skip
+    else:
+        o = tl.arange(0, COP)
+        i = tl.arange(0, CIP)
+        mask = (o < COUT)[:, None] & (i < CIN)[None, :]
+        return tl.load(w_ptr + o[:, None] * (CIN * 9) + i[None, :] * 9 + a, mask=mask,
+                       other=0.0).to(tl.float32)  # fmt: skip
+
+
+@triton.jit
+def _vec(ptr, N, NP: tl.constexpr):
+    n = tl.arange(0, NP)
+    return tl.load(ptr + n, mask=n < N, other=0.0).to(tl.float32)
+
+
+# The blade tables as constexpr arithmetic on a static blade index m (see tables.BLADES):
+#   grade g(m): 0 | 1-4 | 5-10 | 11-14 | 15; grade-map value VG(g): 1, 1/2, 1/√6, 1/2, 1
+#   e0-source of m (the blade b with e0 ∧ b = m; m has e0): 1←0, 5-7←2-4, 11-13←8-10, 15←14,
+#   its map 4 + g(m), value 1 for m ∈ {1, 15}, 1/√3 otherwise
+#   e0-free blades (the inner-product components) 0, 2-4, 8-10, 14: their e0-image is m + 1
+#   for m ∈ {0, 14}, m + 3 otherwise
+
+
+# ---------------------------------------------------------------------------------------------
+# @triton.jit stages: forward
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _ln_fwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, y_ptr, ysm, ysn, ys_ptr, yssn, N, C, S, eps,
+            s_eps, NP: tl.constexpr, CP: tl.constexpr, SP: tl.constexpr):  # fmt: skip
+    """Equivariant norm of the mv channels, plain norm of the scalars; returns Σ x[..., 14]."""
+    sq = tl.zeros((NP,), tl.float32)
+    r14 = tl.zeros((NP,), tl.float32)
+    for m in tl.static_range(16):
+        if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
+            xm = _ld(x_ptr + m * xsm, xsn, xsc, N, C, NP, CP)
+            sq += tl.sum(xm * xm, axis=1)
+            if m == 14:
+                r14 += tl.sum(xm, axis=1)
+    r = 1.0 / tl.sqrt(tl.maximum(sq / C, eps))
+    for m in tl.static_range(16):
+        xm = _ld(x_ptr + m * xsm, xsn, xsc, N, C, NP, CP)
+        _st(y_ptr + m * ysm, xm * r[:, None], ysn, 1, N, C, NP, CP)
+    s = _ld(s_ptr, ssn, 1, N, S, NP, SP)
+    cs = tl.arange(0, SP)
+    mean = tl.sum(s, axis=1) / S
+    d = tl.where((cs < S)[None, :], s - mean[:, None], 0.0)
+    rs = 1.0 / tl.sqrt(tl.sum(d * d, axis=1) / S + s_eps)
+    _st(ys_ptr, d * rs[:, None], yssn, 1, N, S, NP, SP)
+    return tl.sum(r14, axis=0)
+
+
+@triton.jit
+def _el_fwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, b_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_ptr,
+            bs_ptr, y_ptr, ysm, ysn, ysc, ys_ptr, yssn, r_ptr, rsm, rsn, rsc, rs_ptr, rssn,
+            N, CIN, SIN, COUT, SOUT, HAS_SOUT: tl.constexpr, HAS_RES: tl.constexpr,
+            NP: tl.constexpr, CIP: tl.constexpr, SIP: tl.constexpr, COP: tl.constexpr,
+            SOP: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
+    """Blade-major equi-linear with scalars (+ residual): y_m = VG·x_m C_g + VE·x_src C_e."""
+    s = _ld(s_ptr, ssn, 1, N, SIN, NP, SIP)
+    for m in tl.static_range(16):
+        g = (m >= 1) * 1 + (m >= 5) * 1 + (m >= 11) * 1 + (m >= 15) * 1
+        vg = (
+            _VG0 if (g == 0) | (g == 4) else (_VG1 if (g == 1) | (g == 3) else _VG2)
+        )
+        xm = _ld(x_ptr + m * xsm, xsn, xsc, N, CIN, NP, CIP)
+        acc = tl.dot(xm, _coef(w_ptr, g, CIN, COUT, CIP, COP, True), input_precision=PREC) * vg
+        if (m == 1) | (m == 15):
+            xe = _ld(x_ptr + (m - 1) * xsm, xsn, xsc, N, CIN, NP, CIP)
+            acc += tl.dot(xe, _coef(w_ptr, 4 + g, CIN, COUT, CIP, COP, True),
+                          input_precision=PREC)  # fmt: skip
+        if ((m >= 5) & (m <= 7)) | ((m >= 11) & (m <= 13)):
+            xe = _ld(x_ptr + (m - 3) * xsm, xsn, xsc, N, CIN, NP, CIP)
+            acc += tl.dot(xe, _coef(w_ptr, 4 + g, CIN, COUT, CIP, COP, True),
+                          input_precision=PREC) * _VE_MID  # fmt: skip
+        if m == 0:
+            acc += tl.dot(s, _mat(ws2mv_ptr, COUT, SIN, COP, SIP, True), input_precision=PREC)
+            acc += _vec(b_ptr, COUT, COP)[None, :]
+        if HAS_RES:
+            acc += _ld(r_ptr + m * rsm, rsn, rsc, N, COUT, NP, COP)
+        _st(y_ptr + m * ysm, acc, ysn, ysc, N, COUT, NP, COP)
+        if HAS_SOUT:
+            if m == 0:
+                so = tl.dot(xm, _mat(wmv2s_ptr, SOUT, CIN, SOP, CIP, True), input_precision=PREC)
+                so += tl.dot(s, _mat(ws2s_ptr, SOUT, SIN, SOP, SIP, True), input_precision=PREC)
+                so += _vec(bs_ptr, SOUT, SOP)[None, :]
+                if HAS_RES:
+                    so += _ld(rs_ptr, rssn, 1, N, SOUT, NP, SOP)
+                _st(ys_ptr, so, yssn, 1, N, SOUT, NP, SOP)
+
+
+@triton.jit
+def _head(ptr, m, base, N, HMV, NP: tl.constexpr, W: tl.constexpr, HP: tl.constexpr):
+    """Component m of one head's channels [base, base + HMV) of a blade-major (16, NP, W) region."""
+    return _ld(ptr + m * (NP * W) + base, W, 1, N, HMV, NP, HP)
+
+
+@triton.jit
+def _attn_logits(qkv, qkvs, qb, kb, qsb, ksb, N, HMV, HS, scale, DA: tl.constexpr,
+                 CAUSAL: tl.constexpr, NP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
+                 HP: tl.constexpr, HSP: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
+    """Softmax probabilities (NP, NP) of one head: q channels at qb, k channels at kb."""
+    lg = tl.zeros((NP, NP), tl.float32)
+    for m in tl.static_range(16):
+        if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
+            q = _head(qkv, m, qb, N, HMV, NP, QP, HP)
+            k = _head(qkv, m, kb, N, HMV, NP, QP, HP)
+            lg += tl.dot(q, tl.trans(k), input_precision=PREC)
+    if DA:
+        q0 = _head(qkv, 14, qb, N, HMV, NP, QP, HP)
+        k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
+        qq = tl.zeros((NP, HP), tl.float32)
+        kk = tl.zeros((NP, HP), tl.float32)
+        for j in tl.static_range(11, 14):
+            qj = _head(qkv, j, qb, N, HMV, NP, QP, HP)
+            kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+            qq += qj * qj
+            kk += kj * kj
+            lg += 2.0 * tl.dot(q0 * qj, tl.trans(k0 * kj), input_precision=PREC)
+        lg -= tl.dot(q0 * q0, tl.trans(kk), input_precision=PREC)
+        lg -= tl.dot(qq, tl.trans(k0 * k0), input_precision=PREC)
+    qs = _ld(qkvs + qsb, QSP, 1, N, HS, NP, HSP)
+    ks = _ld(qkvs + ksb, QSP, 1, N, HS, NP, HSP)
+    lg += tl.dot(qs, tl.trans(ks), input_precision=PREC)
+    lg = lg * scale
+    rows = tl.arange(0, NP)
+    keys = tl.arange(0, NP)
+    ok = (keys < N)[None, :]
+    if CAUSAL:
+        ok = ok & (keys[None, :] <= rows[:, None])
+    lg = tl.where(ok, lg, float("-inf"))
+    mx = tl.max(lg, axis=1)
+    p = tl.exp(lg - mx[:, None])
+    return p / tl.sum(p, axis=1)[:, None]
+
+
+@triton.jit
+def _attn_fwd(qkv, qkvs, pa, o, os_, N, H, HK, HMV, HS, scale, DA: tl.constexpr,
+              CAUSAL: tl.constexpr, NP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
+              OP: tl.constexpr, OSP: tl.constexpr, HP: tl.constexpr, HSP: tl.constexpr,
+              PREC: tl.constexpr):  # fmt: skip
+    g = H // HK
+    for h in range(H):
+        kh = h // g
+        qb = h * HMV
+        kb = (H + kh) * HMV
+        vb = (H + HK + kh) * HMV
+        p = _attn_logits(qkv, qkvs, qb, kb, h * HS, (H + kh) * HS, N, HMV, HS, scale, DA,
+                         CAUSAL, NP, QP, QSP, HP, HSP, PREC)  # fmt: skip
+        _st(pa + h * NP * NP, p, NP, 1, NP, NP, NP, NP)
+        for m in tl.static_range(16):
+            v = _head(qkv, m, vb, N, HMV, NP, QP, HP)
+            _st(o + m * NP * OP + qb, tl.dot(p, v, input_precision=PREC), OP, 1, N, HMV, NP, HP)
+        vs = _ld(qkvs + (H + HK + kh) * HS, QSP, 1, N, HS, NP, HSP)
+        _st(os_ + h * HS, tl.dot(p, vs, input_precision=PREC), OSP, 1, N, HS, NP, HSP)
+
+
+@triton.jit
+def _pairs_fwd(z, pr, ref, N, C, NP: tl.constexpr, ZP: tl.constexpr, YP: tl.constexpr,
+               PC: tl.constexpr):  # fmt: skip
+    """pr[:, :C] = gp(z[:, :C], z[:, C:2C]); pr[:, C:] = ref · join(z[:, 2C:3C], z[:, 3C:])."""
+    ms = NP * ZP
+    for c0 in range(0, C, PC):
+        cn = C - c0
+        l0 = _ld(z + 0 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l1 = _ld(z + 1 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l2 = _ld(z + 2 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l3 = _ld(z + 3 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l4 = _ld(z + 4 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l5 = _ld(z + 5 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l6 = _ld(z + 6 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l7 = _ld(z + 7 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l8 = _ld(z + 8 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l9 = _ld(z + 9 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l10 = _ld(z + 10 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l11 = _ld(z + 11 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l12 = _ld(z + 12 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l13 = _ld(z + 13 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l14 = _ld(z + 14 * ms + c0, ZP, 1, N, cn, NP, PC)
+        l15 = _ld(z + 15 * ms + c0, ZP, 1, N, cn, NP, PC)
+        rc = c0 + C
+        r0 = _ld(z + 0 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r1 = _ld(z + 1 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r2 = _ld(z + 2 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r3 = _ld(z + 3 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r4 = _ld(z + 4 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r5 = _ld(z + 5 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r6 = _ld(z + 6 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r7 = _ld(z + 7 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r8 = _ld(z + 8 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r9 = _ld(z + 9 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r10 = _ld(z + 10 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r11 = _ld(z + 11 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r12 = _ld(z + 12 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r13 = _ld(z + 13 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r14 = _ld(z + 14 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r15 = _ld(z + 15 * ms + rc, ZP, 1, N, cn, NP, PC)
+        o = gp_fwd(
+            l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+        )  # fmt: skip
+        _st16(pr + c0, o, NP * YP, YP, N, cn, NP, PC, 1.0)
+    for c0 in range(0, C, PC):
+        cn = C - c0
+        lc = 2 * C + c0
+        rc = 3 * C + c0
+        l0 = _ld(z + 0 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l1 = _ld(z + 1 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l2 = _ld(z + 2 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l3 = _ld(z + 3 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l4 = _ld(z + 4 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l5 = _ld(z + 5 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l6 = _ld(z + 6 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l7 = _ld(z + 7 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l8 = _ld(z + 8 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l9 = _ld(z + 9 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l10 = _ld(z + 10 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l11 = _ld(z + 11 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l12 = _ld(z + 12 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l13 = _ld(z + 13 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l14 = _ld(z + 14 * ms + lc, ZP, 1, N, cn, NP, PC)
+        l15 = _ld(z + 15 * ms + lc, ZP, 1, N, cn, NP, PC)
+        r0 = _ld(z + 0 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r1 = _ld(z + 1 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r2 = _ld(z + 2 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r3 = _ld(z + 3 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r4 = _ld(z + 4 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r5 = _ld(z + 5 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r6 = _ld(z + 6 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r7 = _ld(z + 7 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r8 = _ld(z + 8 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r9 = _ld(z + 9 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r10 = _ld(z + 10 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r11 = _ld(z + 11 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r12 = _ld(z + 12 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r13 = _ld(z + 13 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r14 = _ld(z + 14 * ms + rc, ZP, 1, N, cn, NP, PC)
+        r15 = _ld(z + 15 * ms + rc, ZP, 1, N, cn, NP, PC)
+        o = join_fwd(
+            l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
+            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
+        )  # fmt: skip
+        _st16(pr + C + c0, o, NP * YP, YP, N, cn, NP, PC, ref)
+
+
+@triton.jit
+def _st16(ptr, t, ms, sn, N, C, NP: tl.constexpr, CP: tl.constexpr, scale):
+    """Store the 16 components of tuple t, each times scale, to a blade-major region."""
+    for m in tl.static_range(16):
+        _st(ptr + m * ms, t[m] * scale, sn, 1, N, C, NP, CP)
+
+
+@triton.jit
+def _gelu_fwd(y, ys, g, gs, N, C2, S2, NP: tl.constexpr, YP: tl.constexpr, YSP: tl.constexpr):
+    x0 = _ld(y, YP, 1, N, C2, NP, YP)
+    gate = tl.sigmoid(_GELU_C * (x0 + _CUBIC * x0 * x0 * x0))
+    for m in tl.static_range(16):
+        xm = _ld(y + m * NP * YP, YP, 1, N, C2, NP, YP)
+        _st(g + m * NP * YP, xm * gate, YP, 1, N, C2, NP, YP)
+    s = _ld(ys, YSP, 1, N, S2, NP, YSP)
+    _st(gs, 0.5 * s * (1.0 + tl.math.erf(s * _INV_SQRT2)), YSP, 1, N, S2, NP, YSP)
+
+
+# ---------------------------------------------------------------------------------------------
+# @triton.jit stages: backward
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _atomic_tile(ptr, val, s0, s1, R, K, RP: tl.constexpr, KP: tl.constexpr):
+    """ptr[r·s0 + k·s1] += val[r, k] over the (R, K) corner of an (RP, KP) tile."""
+    r = tl.arange(0, RP)
+    k = tl.arange(0, KP)
+    mask = (r < R)[:, None] & (k < K)[None, :]
+    tl.atomic_add(ptr + r[:, None] * s0 + k[None, :] * s1, val, mask=mask)
+
+
+@triton.jit
+def _el_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_ptr,
+            dy_ptr, dysm, dysn, dysc, dys_ptr, dyssn, dx_ptr, dxsm, dxsn, dxsc, ds_ptr, dssn,
+            gw_ptr, gb_ptr, gs2mv_ptr, gmv2s_ptr, gs2s_ptr, gbs_ptr,
+            N, CIN, SIN, COUT, SOUT, HAS_SOUT: tl.constexpr, DS_ADD: tl.constexpr,
+            NP: tl.constexpr, CIP: tl.constexpr, SIP: tl.constexpr, COP: tl.constexpr,
+            SOP: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
+    """Input gradients (dx blade-major, ds; DS_ADD adds to ds already there) and the weight
+    gradients (atomic adds) of `_el_fwd` for output gradients dy, dys."""
+    s = _ld(s_ptr, ssn, 1, N, SIN, NP, SIP)
+    if HAS_SOUT:
+        dys = _ld(dys_ptr, dyssn, 1, N, SOUT, NP, SOP)
+    # input gradients: component mi of x feeds output mi (grade map) and, e0-free, e0 ∧ mi
+    for mi in tl.static_range(16):
+        g = (mi >= 1) * 1 + (mi >= 5) * 1 + (mi >= 11) * 1 + (mi >= 15) * 1
+        vg = (
+            _VG0 if (g == 0) | (g == 4) else (_VG1 if (g == 1) | (g == 3) else _VG2)
+        )
+        dym = _ld(dy_ptr + mi * dysm, dysn, dysc, N, COUT, NP, COP)
+        dx = tl.dot(dym, _coef(w_ptr, g, CIN, COUT, CIP, COP, False), input_precision=PREC) * vg
+        if (mi == 0) | (mi == 14):
+            dye = _ld(dy_ptr + (mi + 1) * dysm, dysn, dysc, N, COUT, NP, COP)
+            dx += tl.dot(dye, _coef(w_ptr, 5 + g, CIN, COUT, CIP, COP, False),
+                         input_precision=PREC)  # fmt: skip
+        if ((mi >= 2) & (mi <= 4)) | ((mi >= 8) & (mi <= 10)):
+            dye = _ld(dy_ptr + (mi + 3) * dysm, dysn, dysc, N, COUT, NP, COP)
+            dx += tl.dot(dye, _coef(w_ptr, 5 + g, CIN, COUT, CIP, COP, False),
+                         input_precision=PREC) * _VE_MID  # fmt: skip
+        if HAS_SOUT:
+            if mi == 0:
+                dx += tl.dot(dys, _mat(wmv2s_ptr, SOUT, CIN, SOP, CIP, False),
+                             input_precision=PREC)  # fmt: skip
+        _st(dx_ptr + mi * dxsm, dx, dxsn, dxsc, N, CIN, NP, CIP)
+    dy0 = _ld(dy_ptr, dysn, dysc, N, COUT, NP, COP)
+    ds = tl.dot(dy0, _mat(ws2mv_ptr, COUT, SIN, COP, SIP, False), input_precision=PREC)
+    if HAS_SOUT:
+        ds += tl.dot(dys, _mat(ws2s_ptr, SOUT, SIN, SOP, SIP, False), input_precision=PREC)
+    if DS_ADD:
+        ds += _ld(ds_ptr, dssn, 1, N, SIN, NP, SIP)
+    _st(ds_ptr, ds, dssn, 1, N, SIN, NP, SIP)
+    # weight gradients: dC[o, i, a] = Σ over the blades of map a of dy_mᵀ x_src(m)
+    accg = tl.zeros((COP, CIP), tl.float32)
+    acce = tl.zeros((COP, CIP), tl.float32)
+    for m in tl.static_range(16):
+        g = (m >= 1) * 1 + (m >= 5) * 1 + (m >= 11) * 1 + (m >= 15) * 1
+        vg = (
+            _VG0 if (g == 0) | (g == 4) else (_VG1 if (g == 1) | (g == 3) else _VG2)
+        )
+        dym = _ld(dy_ptr + m * dysm, dysn, dysc, N, COUT, NP, COP)
+        dyt = tl.trans(dym)
+        xm = _ld(x_ptr + m * xsm, xsn, xsc, N, CIN, NP, CIP)
+        accg += tl.dot(dyt, xm, input_precision=PREC) * vg
+        if (m == 1) | (m == 15):
+            xe = _ld(x_ptr + (m - 1) * xsm, xsn, xsc, N, CIN, NP, CIP)
+            acce += tl.dot(dyt, xe, input_precision=PREC)
+        if ((m >= 5) & (m <= 7)) | ((m >= 11) & (m <= 13)):
+            xe = _ld(x_ptr + (m - 3) * xsm, xsn, xsc, N, CIN, NP, CIP)
+            acce += tl.dot(dyt, xe, input_precision=PREC) * _VE_MID
+        # a grade's last blade: flush its grade map; an e0-group's last blade: its e0-map
+        if (m == 0) | (m == 4) | (m == 10) | (m == 14) | (m == 15):
+            _atomic_tile(gw_ptr + g, accg, CIN * 9, 9, COUT, CIN, COP, CIP)
+            accg = tl.zeros((COP, CIP), tl.float32)
+        if (m == 1) | (m == 7) | (m == 13) | (m == 15):
+            _atomic_tile(gw_ptr + 4 + g, acce, CIN * 9, 9, COUT, CIN, COP, CIP)
+            acce = tl.zeros((COP, CIP), tl.float32)
+        if m == 0:
+            o = tl.arange(0, COP)
+            tl.atomic_add(gb_ptr + o, tl.sum(dym, axis=0), mask=o < COUT)
+            _atomic_tile(gs2mv_ptr, tl.dot(dyt, s, input_precision=PREC), SIN, 1, COUT, SIN,
+                         COP, SIP)  # fmt: skip
+            if HAS_SOUT:
+                dyst = tl.trans(dys)
+                _atomic_tile(gmv2s_ptr, tl.dot(dyst, xm, input_precision=PREC), CIN, 1, SOUT,
+                             CIN, SOP, CIP)  # fmt: skip
+                _atomic_tile(gs2s_ptr, tl.dot(dyst, s, input_precision=PREC), SIN, 1, SOUT,
+                             SIN, SOP, SIP)  # fmt: skip
+                so = tl.arange(0, SOP)
+                tl.atomic_add(gbs_ptr + so, tl.sum(dys, axis=0), mask=so < SOUT)
+
+
+@triton.jit
+def _ln_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, dy_ptr, dysm, dysn, dys_ptr, dyssn,
+            ax_ptr, axsm, axsn, axsc, as_ptr, assn, gref, dx_ptr, dxsm, dxsn, dxsc,
+            ds_ptr, dssn, N, C, S, eps, s_eps, NP: tl.constexpr, CP: tl.constexpr,
+            SP: tl.constexpr):  # fmt: skip
+    """dx = norm backward(dy) + ax (+ gref on component 14), ds likewise; dy blade-major."""
+    sq = tl.zeros((NP,), tl.float32)
+    dot = tl.zeros((NP,), tl.float32)
+    for m in tl.static_range(16):
+        xm = _ld(x_ptr + m * xsm, xsn, xsc, N, C, NP, CP)
+        dot += tl.sum(_ld(dy_ptr + m * dysm, dysn, 1, N, C, NP, CP) * xm, axis=1)
+        if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
+            sq += tl.sum(xm * xm, axis=1)
+    q = sq / C
+    r = 1.0 / tl.sqrt(tl.maximum(q, eps))
+    # d r / d q = -r³/2 where the clamp is inactive, d q / d x = 2 x / C on e0-free components
+    coef = tl.where(q >= eps, r * r * r * dot / C, 0.0)
+    for m in tl.static_range(16):
+        xm = _ld(x_ptr + m * xsm, xsn, xsc, N, C, NP, CP)
+        dx = _ld(dy_ptr + m * dysm, dysn, 1, N, C, NP, CP) * r[:, None]
+        if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
+            dx -= coef[:, None] * xm
+        dx += _ld(ax_ptr + m * axsm, axsn, axsc, N, C, NP, CP)
+        if m == 14:
+            dx += gref
+        _st(dx_ptr + m * dxsm, dx, dxsn, dxsc, N, C, NP, CP)
+    s = _ld(s_ptr, ssn, 1, N, S, NP, SP)
+    gs = _ld(dys_ptr, dyssn, 1, N, S, NP, SP)
+    cs = tl.arange(0, SP)
+    mean = tl.sum(s, axis=1) / S
+    d = tl.where((cs < S)[None, :], s - mean[:, None], 0.0)
+    rs = 1.0 / tl.sqrt(tl.sum(d * d, axis=1) / S + s_eps)
+    sh = d * rs[:, None]
+    mg = tl.sum(gs, axis=1) / S
+    mgs = tl.sum(gs * sh, axis=1) / S
+    ds = rs[:, None] * (gs - mg[:, None] - sh * mgs[:, None])
+    ds += _ld(as_ptr, assn, 1, N, S, NP, SP)
+    _st(ds_ptr, ds, dssn, 1, N, S, NP, SP)
+
+
+@triton.jit
+def _gelu_bwd(y, ys, dg, dgs, dy, dys, N, C2, S2, NP: tl.constexpr, YP: tl.constexpr,
+              YSP: tl.constexpr):  # fmt: skip
+    """dy of the gated GELU (blade-major); dys may alias dgs (elementwise, same layout)."""
+    ms = NP * YP
+    x0 = _ld(y, YP, 1, N, C2, NP, YP)
+    sig = tl.sigmoid(_GELU_C * (x0 + _CUBIC * x0 * x0 * x0))
+    dot = tl.zeros((NP, YP), tl.float32)
+    for m in tl.static_range(16):
+        dot += _ld(dg + m * ms, YP, 1, N, C2, NP, YP) * _ld(y + m * ms, YP, 1, N, C2, NP, YP)
+    d0 = dot * sig * (1.0 - sig) * _GELU_C * (1.0 + 3.0 * _CUBIC * x0 * x0)
+    for m in tl.static_range(16):
+        gm = _ld(dg + m * ms, YP, 1, N, C2, NP, YP) * sig
+        if m == 0:
+            gm += d0
+        _st(dy + m * ms, gm, YP, 1, N, C2, NP, YP)
+    s = _ld(ys, YSP, 1, N, S2, NP, YSP)
+    g = _ld(dgs, YSP, 1, N, S2, NP, YSP)
+    cdf = 0.5 * (1.0 + tl.math.erf(s * _INV_SQRT2))
+    pdf = _INV_SQRT_2PI * tl.exp(-0.5 * s * s)
+    _st(dys, g * (cdf + s * pdf), YSP, 1, N, S2, NP, YSP)
+
+
+@triton.jit
+def _ld16(ptr, ms, sn, N, C, NP: tl.constexpr, CP: tl.constexpr):
+    """The 16 components (a tuple of (NP, CP) tiles) of a blade-major region."""
+    return (
+        _ld(ptr, sn, 1, N, C, NP, CP), _ld(ptr + ms, sn, 1, N, C, NP, CP),
+        _ld(ptr + 2 * ms, sn, 1, N, C, NP, CP), _ld(ptr + 3 * ms, sn, 1, N, C, NP, CP),
+        _ld(ptr + 4 * ms, sn, 1, N, C, NP, CP), _ld(ptr + 5 * ms, sn, 1, N, C, NP, CP),
+        _ld(ptr + 6 * ms, sn, 1, N, C, NP, CP), _ld(ptr + 7 * ms, sn, 1, N, C, NP, CP),
+        _ld(ptr + 8 * ms, sn, 1, N, C, NP, CP), _ld(ptr + 9 * ms, sn, 1, N, C, NP, CP),
+        _ld(ptr + 10 * ms, sn, 1, N, C, NP, CP), _ld(ptr + 11 * ms, sn, 1, N, C, NP, CP),
+        _ld(ptr + 12 * ms, sn, 1, N, C, NP, CP), _ld(ptr + 13 * ms, sn, 1, N, C, NP, CP),
+        _ld(ptr + 14 * ms, sn, 1, N, C, NP, CP), _ld(ptr + 15 * ms, sn, 1, N, C, NP, CP),
+    )  # fmt: skip
+
+
+@triton.jit
+def _pairs_bwd(z, dpr, dz, ref, N, C, NP: tl.constexpr, ZP: tl.constexpr, YP: tl.constexpr,
+               PC: tl.constexpr):  # fmt: skip
+    """dz of `_pairs_fwd` for dpr; returns Σ dpr_join · join (the reference's gradient)."""
+    ms = NP * ZP
+    for c0 in range(0, C, PC):
+        cn = C - c0
+        l = _ld16(z + c0, ms, ZP, N, cn, NP, PC)
+        r = _ld16(z + C + c0, ms, ZP, N, cn, NP, PC)
+        g = _ld16(dpr + c0, NP * YP, YP, N, cn, NP, PC)
+        a = gp_bwd_x(
+            r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12],
+            r[13], r[14], r[15], g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9],
+            g[10], g[11], g[12], g[13], g[14], g[15],
+        )  # fmt: skip
+        _st16(dz + c0, a, ms, ZP, N, cn, NP, PC, 1.0)
+        b = gp_bwd_y(
+            l[0], l[1], l[2], l[3], l[4], l[5], l[6], l[7], l[8], l[9], l[10], l[11], l[12],
+            l[13], l[14], l[15], g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9],
+            g[10], g[11], g[12], g[13], g[14], g[15],
+        )  # fmt: skip
+        _st16(dz + C + c0, b, ms, ZP, N, cn, NP, PC, 1.0)
+    gref = tl.zeros((NP, PC), tl.float32)
+    for c0 in range(0, C, PC):
+        cn = C - c0
+        l = _ld16(z + 2 * C + c0, ms, ZP, N, cn, NP, PC)
+        r = _ld16(z + 3 * C + c0, ms, ZP, N, cn, NP, PC)
+        g = _ld16(dpr + C + c0, NP * YP, YP, N, cn, NP, PC)
+        a = join_bwd_x(
+            r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12],
+            r[13], r[14], r[15], g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9],
+            g[10], g[11], g[12], g[13], g[14], g[15],
+        )  # fmt: skip
+        # Σ_o g[o]·J[o] = Σ_j l[j]·Jx(g)[j] (bilinearity): no forward recompute
+        for m in tl.static_range(16):
+            gref += l[m] * a[m]
+        _st16(dz + 2 * C + c0, a, ms, ZP, N, cn, NP, PC, ref)
+        b = join_bwd_y(
+            l[0], l[1], l[2], l[3], l[4], l[5], l[6], l[7], l[8], l[9], l[10], l[11], l[12],
+            l[13], l[14], l[15], g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9],
+            g[10], g[11], g[12], g[13], g[14], g[15],
+        )  # fmt: skip
+        _st16(dz + 3 * C + c0, b, ms, ZP, N, cn, NP, PC, ref)
+    return tl.sum(tl.sum(gref, axis=1), axis=0)
+
+
+@triton.jit
+def _attn_bwd(qkv, qkvs, pa, do, dos, dsa, dqkv, dqkvs, N, H, HK, HMV, HS, scale,
+              DA: tl.constexpr, NP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
+              OP: tl.constexpr, OSP: tl.constexpr, HP: tl.constexpr, HSP: tl.constexpr,
+              PREC: tl.constexpr):  # fmt: skip
+    """dq, dk, dv (blade-major, into dqkv / dqkvs) from dO; dS of every head goes via dsa."""
+    G = H // HK
+    qms = NP * QP
+    # dS = P ∘ (dP − rowsum(P ∘ dP)) per head, times the logit scale
+    for h in range(H):
+        kh = h // G
+        vb = (H + HK + kh) * HMV
+        p = _ld(pa + h * NP * NP, NP, 1, NP, NP, NP, NP)
+        dp = tl.zeros((NP, NP), tl.float32)
+        for m in tl.static_range(16):
+            dom = _ld(do + m * NP * OP + h * HMV, OP, 1, N, HMV, NP, HP)
+            dp += tl.dot(dom, tl.trans(_head(qkv, m, vb, N, HMV, NP, QP, HP)),
+                         input_precision=PREC)  # fmt: skip
+        dosh = _ld(dos + h * HS, OSP, 1, N, HS, NP, HSP)
+        vs = _ld(qkvs + (H + HK + kh) * HS, QSP, 1, N, HS, NP, HSP)
+        dp += tl.dot(dosh, tl.trans(vs), input_precision=PREC)
+        ds = p * (dp - tl.sum(p * dp, axis=1)[:, None]) * scale
+        _st(dsa + h * NP * NP, ds, NP, 1, NP, NP, NP, NP)
+    tl.debug_barrier()
+    for h in range(H):
+        # dq of head h
+        kh = h // G
+        qb = h * HMV
+        kb = (H + kh) * HMV
+        ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
+        for m in tl.static_range(16):
+            if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)):
+                dq = tl.dot(ds, _head(qkv, m, kb, N, HMV, NP, QP, HP), input_precision=PREC)
+                _st(dqkv + m * qms + qb, dq, QP, 1, N, HMV, NP, HP)
+            elif (m == 1) | ((m >= 5) & (m <= 7)) | (m == 15):
+                _st(dqkv + m * qms + qb, tl.zeros((NP, HP), tl.float32), QP, 1, N, HMV, NP, HP)
+        q0 = _head(qkv, 14, qb, N, HMV, NP, QP, HP)
+        k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
+        dq0 = tl.dot(ds, k0, input_precision=PREC)
+        if DA:
+            kk = tl.zeros((NP, HP), tl.float32)
+            for j in tl.static_range(11, 14):
+                kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+                kk += kj * kj
+            dfb = tl.dot(ds, -(k0 * k0), input_precision=PREC)
+            dq0 += 2.0 * q0 * tl.dot(ds, -kk, input_precision=PREC)
+            for j in tl.static_range(11, 14):
+                qj = _head(qkv, j, qb, N, HMV, NP, QP, HP)
+                kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+                dfj = tl.dot(ds, k0 * kj, input_precision=PREC)
+                dq0 += 2.0 * qj * dfj
+                _st(dqkv + j * qms + qb, 2.0 * qj * dfb + 2.0 * q0 * dfj, QP, 1, N, HMV, NP, HP)
+        else:
+            for j in tl.static_range(11, 14):
+                _st(dqkv + j * qms + qb, tl.zeros((NP, HP), tl.float32), QP, 1, N, HMV, NP, HP)
+        _st(dqkv + 14 * qms + qb, dq0, QP, 1, N, HMV, NP, HP)
+        ks = _ld(qkvs + (H + kh) * HS, QSP, 1, N, HS, NP, HSP)
+        _st(dqkvs + h * HS, tl.dot(ds, ks, input_precision=PREC), QSP, 1, N, HS, NP, HSP)
+    for kh in range(HK):
+        # dk, dv of kv head kh: sums over the G query heads that share it
+        kb = (H + kh) * HMV
+        vb = (H + HK + kh) * HMV
+        for m in tl.static_range(16):
+            dk = tl.zeros((NP, HP), tl.float32)
+            dv = tl.zeros((NP, HP), tl.float32)
+            for g in range(G):
+                h = kh * G + g
+                ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
+                p = _ld(pa + h * NP * NP, NP, 1, NP, NP, NP, NP)
+                dom = _ld(do + m * NP * OP + h * HMV, OP, 1, N, HMV, NP, HP)
+                dv += tl.dot(tl.trans(p), dom, input_precision=PREC)
+                if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
+                    dk += tl.dot(tl.trans(ds), _head(qkv, m, h * HMV, N, HMV, NP, QP, HP),
+                                 input_precision=PREC)  # fmt: skip
+                if DA:
+                    if (m == 14) | ((m >= 11) & (m <= 13)):
+                        q0 = _head(qkv, 14, h * HMV, N, HMV, NP, QP, HP)
+                        k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
+                        dst = tl.trans(ds)
+                        if m == 14:
+                            qq = tl.zeros((NP, HP), tl.float32)
+                            for j in tl.static_range(11, 14):
+                                qj = _head(qkv, j, h * HMV, N, HMV, NP, QP, HP)
+                                qq += qj * qj
+                                kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+                                dk += kj * tl.dot(dst, 2.0 * q0 * qj, input_precision=PREC)
+                            dk += -2.0 * k0 * tl.dot(dst, qq, input_precision=PREC)
+                        else:
+                            qm = _head(qkv, m, h * HMV, N, HMV, NP, QP, HP)
+                            km = _head(qkv, m, kb, N, HMV, NP, QP, HP)
+                            dk += -2.0 * km * tl.dot(dst, q0 * q0, input_precision=PREC)
+                            dk += k0 * tl.dot(dst, 2.0 * q0 * qm, input_precision=PREC)
+            _st(dqkv + m * qms + kb, dk, QP, 1, N, HMV, NP, HP)
+            _st(dqkv + m * qms + vb, dv, QP, 1, N, HMV, NP, HP)
+        dks = tl.zeros((NP, HSP), tl.float32)
+        dvs = tl.zeros((NP, HSP), tl.float32)
+        for g in range(G):
+            h = kh * G + g
+            ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
+            p = _ld(pa + h * NP * NP, NP, 1, NP, NP, NP, NP)
+            qs = _ld(qkvs + h * HS, QSP, 1, N, HS, NP, HSP)
+            dks += tl.dot(tl.trans(ds), qs, input_precision=PREC)
+            dosh = _ld(dos + h * HS, OSP, 1, N, HS, NP, HSP)
+            dvs += tl.dot(tl.trans(p), dosh, input_precision=PREC)
+        _st(dqkvs + (H + kh) * HS, dks, QSP, 1, N, HS, NP, HSP)
+        _st(dqkvs + (H + HK + kh) * HS, dvs, QSP, 1, N, HS, NP, HSP)
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward kernel
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _block_fwd_kernel(
+    x_ptr, s_ptr, y_ptr, ys_ptr, ws_ptr,
+    wq, bq, q_s2mv, q_mv2s, q_s2s, q_bs, wo, bo, o_s2mv, o_mv2s, o_s2s, o_bs,
+    wp, bp, p_s2mv, wt, bt, t_s2mv, t_mv2s, t_s2s, t_bs, wl, bl, l_s2mv, l_mv2s, l_s2s, l_bs,
+    N, eps, s_eps, scale,
+    C: tl.constexpr, S: tl.constexpr, H: tl.constexpr, HK: tl.constexpr, HMV: tl.constexpr,
+    HS: tl.constexpr, DA: tl.constexpr, CAUSAL: tl.constexpr, PREC: tl.constexpr,
+    NP: tl.constexpr, CP: tl.constexpr, SP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
+    OP: tl.constexpr, OSP: tl.constexpr, HP: tl.constexpr, HSP: tl.constexpr,
+    ZP: tl.constexpr, YP: tl.constexpr, YSP: tl.constexpr,
+    F_XN1: tl.constexpr, F_SN1: tl.constexpr, F_QKV: tl.constexpr, F_QKVS: tl.constexpr,
+    F_PA: tl.constexpr, F_O: tl.constexpr, F_OS: tl.constexpr, F_X2: tl.constexpr,
+    F_S2: tl.constexpr, F_XN2: tl.constexpr, F_SN2: tl.constexpr, F_Z: tl.constexpr,
+    F_PR: tl.constexpr, F_Y: tl.constexpr, F_YS: tl.constexpr, F_G: tl.constexpr,
+    F_GS: tl.constexpr, F_SIZE: tl.constexpr, PC: tl.constexpr,
+):  # fmt: skip
+    """One sequence per program: the whole block, stage outputs in the program's workspace."""
+    b = tl.program_id(0).to(tl.int64)
+    x = x_ptr + b * (N * C * 16)
+    xs = s_ptr + b * (N * S)
+    w = ws_ptr + b * F_SIZE
+    QKV_C: tl.constexpr = (H + 2 * HK) * HMV
+    QKV_S: tl.constexpr = (H + 2 * HK) * HS
+    # norm 1 (and the join's reference: the e123 component's mean over tokens and channels)
+    ref = _ln_fwd(x, 1, C * 16, 16, xs, S, w + F_XN1, NP * CP, CP, w + F_SN1, SP, N, C, S,
+                  eps, s_eps, NP, CP, SP) / (N * C)  # fmt: skip
+    tl.debug_barrier()
+    _el_fwd(w + F_XN1, NP * CP, CP, 1, w + F_SN1, SP, wq, bq, q_s2mv, q_mv2s, q_s2s, q_bs,
+            w + F_QKV, NP * QP, QP, 1, w + F_QKVS, QSP, w, 0, 0, 0, w, 0,
+            N, C, S, QKV_C, QKV_S, True, False, NP, CP, SP, QP, QSP, PREC)  # fmt: skip
+    tl.debug_barrier()
+    _attn_fwd(w + F_QKV, w + F_QKVS, w + F_PA, w + F_O, w + F_OS, N, H, HK, HMV, HS, scale, DA,
+              CAUSAL, NP, QP, QSP, OP, OSP, HP, HSP, PREC)  # fmt: skip
+    tl.debug_barrier()
+    # attention output projection + skip (the block input)
+    _el_fwd(w + F_O, NP * OP, OP, 1, w + F_OS, OSP, wo, bo, o_s2mv, o_mv2s, o_s2s, o_bs,
+            w + F_X2, NP * CP, CP, 1, w + F_S2, SP, x, 1, C * 16, 16, xs, S,
+            N, H * HMV, H * HS, C, S, True, True, NP, OP, OSP, CP, SP, PREC)  # fmt: skip
+    tl.debug_barrier()
+    _ln_fwd(w + F_X2, NP * CP, CP, 1, w + F_S2, SP, w + F_XN2, NP * CP, CP, w + F_SN2, SP,
+            N, C, S, eps, s_eps, NP, CP, SP)  # fmt: skip
+    tl.debug_barrier()
+    _el_fwd(w + F_XN2, NP * CP, CP, 1, w + F_SN2, SP, wp, bp, p_s2mv, wp, wp, wp,
+            w + F_Z, NP * ZP, ZP, 1, w, 0, w, 0, 0, 0, w, 0,
+            N, C, S, 4 * C, 1, False, False, NP, CP, SP, ZP, 16, PREC)  # fmt: skip
+    tl.debug_barrier()
+    _pairs_fwd(w + F_Z, w + F_PR, ref, N, C, NP, ZP, YP, PC)
+    tl.debug_barrier()
+    _el_fwd(w + F_PR, NP * YP, YP, 1, w + F_SN2, SP, wt, bt, t_s2mv, t_mv2s, t_s2s, t_bs,
+            w + F_Y, NP * YP, YP, 1, w + F_YS, YSP, w, 0, 0, 0, w, 0,
+            N, 2 * C, S, 2 * C, 2 * S, True, False, NP, YP, SP, YP, YSP, PREC)  # fmt: skip
+    tl.debug_barrier()
+    _gelu_fwd(w + F_Y, w + F_YS, w + F_G, w + F_GS, N, 2 * C, 2 * S, NP, YP, YSP)
+    tl.debug_barrier()
+    # MLP output projection + skip, straight to the token-major output
+    _el_fwd(w + F_G, NP * YP, YP, 1, w + F_GS, YSP, wl, bl, l_s2mv, l_mv2s, l_s2s, l_bs,
+            y_ptr + b * (N * C * 16), 1, C * 16, 16, ys_ptr + b * (N * S), S,
+            w + F_X2, NP * CP, CP, 1, w + F_S2, SP,
+            N, 2 * C, 2 * S, C, S, True, True, NP, YP, YSP, CP, SP, PREC)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# Backward kernel
+# ---------------------------------------------------------------------------------------------
+
+
+@triton.jit
+def _block_bwd_kernel(
+    x_ptr, s_ptr, dy_ptr, dys_ptr, dx_ptr, dxs_ptr, ws_ptr, wb_ptr, gw_ptr,
+    wq, q_s2mv, q_mv2s, q_s2s, wo, o_s2mv, o_mv2s, o_s2s, wp, p_s2mv,
+    wt, t_s2mv, t_mv2s, t_s2s, wl, l_s2mv, l_mv2s, l_s2s,
+    N, eps, s_eps, scale,
+    C: tl.constexpr, S: tl.constexpr, H: tl.constexpr, HK: tl.constexpr, HMV: tl.constexpr,
+    HS: tl.constexpr, DA: tl.constexpr, CAUSAL: tl.constexpr, PREC: tl.constexpr,
+    NP: tl.constexpr, CP: tl.constexpr, SP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
+    OP: tl.constexpr, OSP: tl.constexpr, HP: tl.constexpr, HSP: tl.constexpr,
+    ZP: tl.constexpr, YP: tl.constexpr, YSP: tl.constexpr,
+    F_XN1: tl.constexpr, F_SN1: tl.constexpr, F_QKV: tl.constexpr, F_QKVS: tl.constexpr,
+    F_PA: tl.constexpr, F_O: tl.constexpr, F_OS: tl.constexpr, F_X2: tl.constexpr,
+    F_S2: tl.constexpr, F_XN2: tl.constexpr, F_SN2: tl.constexpr, F_Z: tl.constexpr,
+    F_PR: tl.constexpr, F_Y: tl.constexpr, F_YS: tl.constexpr, F_G: tl.constexpr,
+    F_GS: tl.constexpr, F_SIZE: tl.constexpr,
+    B_DG: tl.constexpr, B_DGS: tl.constexpr, B_DPR: tl.constexpr, B_DSN2: tl.constexpr,
+    B_DZ: tl.constexpr, B_DXN2: tl.constexpr, B_DX2: tl.constexpr, B_DS2: tl.constexpr,
+    B_DO: tl.constexpr, B_DOS: tl.constexpr, B_DSA: tl.constexpr, B_DQKV: tl.constexpr,
+    B_DQKVS: tl.constexpr, B_DXN1: tl.constexpr, B_DSN1: tl.constexpr, B_SIZE: tl.constexpr,
+    G_WQ: tl.constexpr, G_BQ: tl.constexpr, G_QS2MV: tl.constexpr, G_QMV2S: tl.constexpr,
+    G_QS2S: tl.constexpr, G_QBS: tl.constexpr, G_WO: tl.constexpr, G_BO: tl.constexpr,
+    G_OS2MV: tl.constexpr, G_OMV2S: tl.constexpr, G_OS2S: tl.constexpr, G_OBS: tl.constexpr,
+    G_WP: tl.constexpr, G_BP: tl.constexpr, G_PS2MV: tl.constexpr, G_WT: tl.constexpr,
+    G_BT: tl.constexpr, G_TS2MV: tl.constexpr, G_TMV2S: tl.constexpr, G_TS2S: tl.constexpr,
+    G_TBS: tl.constexpr, G_WL: tl.constexpr, G_BL: tl.constexpr, G_LS2MV: tl.constexpr,
+    G_LMV2S: tl.constexpr, G_LS2S: tl.constexpr, G_LBS: tl.constexpr, PC: tl.constexpr,
+):  # fmt: skip
+    """The forward's stages in reverse for one sequence; weight gradients by atomic adds."""
+    b = tl.program_id(0).to(tl.int64)
+    x = x_ptr + b * (N * C * 16)
+    xs = s_ptr + b * (N * S)
+    dy = dy_ptr + b * (N * C * 16)
+    dys = dys_ptr + b * (N * S)
+    w = ws_ptr + b * F_SIZE
+    d = wb_ptr + b * B_SIZE
+    g = gw_ptr
+    QKV_C: tl.constexpr = (H + 2 * HK) * HMV
+    QKV_S: tl.constexpr = (H + 2 * HK) * HS
+    # MLP output projection (its skip gradient, dy itself, is added in norm 2's backward)
+    _el_bwd(w + F_G, NP * YP, YP, 1, w + F_GS, YSP, wl, l_s2mv, l_mv2s, l_s2s,
+            dy, 1, C * 16, 16, dys, S, d + B_DG, NP * YP, YP, 1, d + B_DGS, YSP,
+            g + G_WL, g + G_BL, g + G_LS2MV, g + G_LMV2S, g + G_LS2S, g + G_LBS,
+            N, 2 * C, 2 * S, C, S, True, False, NP, YP, YSP, CP, SP, PREC)  # fmt: skip
+    tl.debug_barrier()
+    # gated GELU: DG -> DPR's space is reused for dY (the out projection's output gradient)
+    _gelu_bwd(w + F_Y, w + F_YS, d + B_DG, d + B_DGS, d + B_DPR, d + B_DGS,
+              N, 2 * C, 2 * S, NP, YP, YSP)  # fmt: skip
+    tl.debug_barrier()
+    # bilinear output projection: dY (in DPR) -> dPR (into DG), d sn2 (first write)
+    _el_bwd(w + F_PR, NP * YP, YP, 1, w + F_SN2, SP, wt, t_s2mv, t_mv2s, t_s2s,
+            d + B_DPR, NP * YP, YP, 1, d + B_DGS, YSP, d + B_DG, NP * YP, YP, 1, d + B_DSN2, SP,
+            g + G_WT, g + G_BT, g + G_TS2MV, g + G_TMV2S, g + G_TS2S, g + G_TBS,
+            N, 2 * C, S, 2 * C, 2 * S, True, False, NP, YP, SP, YP, YSP, PREC)  # fmt: skip
+    tl.debug_barrier()
+    gref = _pairs_bwd(w + F_Z, d + B_DG, d + B_DZ, _ref_of(x, N, C, NP, CP), N, C, NP, ZP, YP,
+                      PC)  # fmt: skip
+    tl.debug_barrier()
+    _el_bwd(w + F_XN2, NP * CP, CP, 1, w + F_SN2, SP, wp, p_s2mv, wp, wp,
+            d + B_DZ, NP * ZP, ZP, 1, d, 0, d + B_DXN2, NP * CP, CP, 1, d + B_DSN2, SP,
+            g + G_WP, g + G_BP, g + G_PS2MV, g, g, g,
+            N, C, S, 4 * C, 1, False, True, NP, CP, SP, ZP, 16, PREC)  # fmt: skip
+    tl.debug_barrier()
+    # norm 2, plus the MLP skip's gradient (dy)
+    _ln_bwd(w + F_X2, NP * CP, CP, 1, w + F_S2, SP, d + B_DXN2, NP * CP, CP, d + B_DSN2, SP,
+            dy, 1, C * 16, 16, dys, S, 0.0, d + B_DX2, NP * CP, CP, 1, d + B_DS2, SP,
+            N, C, S, eps, s_eps, NP, CP, SP)  # fmt: skip
+    tl.debug_barrier()
+    _el_bwd(w + F_O, NP * OP, OP, 1, w + F_OS, OSP, wo, o_s2mv, o_mv2s, o_s2s,
+            d + B_DX2, NP * CP, CP, 1, d + B_DS2, SP, d + B_DO, NP * OP, OP, 1, d + B_DOS, OSP,
+            g + G_WO, g + G_BO, g + G_OS2MV, g + G_OMV2S, g + G_OS2S, g + G_OBS,
+            N, H * HMV, H * HS, C, S, True, False, NP, OP, OSP, CP, SP, PREC)  # fmt: skip
+    tl.debug_barrier()
+    _attn_bwd(w + F_QKV, w + F_QKVS, w + F_PA, d + B_DO, d + B_DOS, d + B_DSA, d + B_DQKV,
+              d + B_DQKVS, N, H, HK, HMV, HS, scale, DA, NP, QP, QSP, OP, OSP, HP, HSP,
+              PREC)  # fmt: skip
+    tl.debug_barrier()
+    _el_bwd(w + F_XN1, NP * CP, CP, 1, w + F_SN1, SP, wq, q_s2mv, q_mv2s, q_s2s,
+            d + B_DQKV, NP * QP, QP, 1, d + B_DQKVS, QSP, d + B_DXN1, NP * CP, CP, 1,
+            d + B_DSN1, SP, g + G_WQ, g + G_BQ, g + G_QS2MV, g + G_QMV2S, g + G_QS2S, g + G_QBS,
+            N, C, S, QKV_C, QKV_S, True, False, NP, CP, SP, QP, QSP, PREC)  # fmt: skip
+    tl.debug_barrier()
+    # norm 1, plus the attention skip's gradient (dX2) and the reference's (mean over N·C)
+    _ln_bwd(x, 1, C * 16, 16, xs, S, d + B_DXN1, NP * CP, CP, d + B_DSN1, SP,
+            d + B_DX2, NP * CP, CP, 1, d + B_DS2, SP, gref / (N * C),
+            dx_ptr + b * (N * C * 16), 1, C * 16, 16, dxs_ptr + b * (N * S), S,
+            N, C, S, eps, s_eps, NP, CP, SP)  # fmt: skip
+
+
+@triton.jit
+def _ref_of(x, N, C, NP: tl.constexpr, CP: tl.constexpr):
+    """The join's reference scale: mean of the block input's e123 component (x token-major)."""
+    return tl.sum(tl.sum(_ld(x + 14, C * 16, 16, N, C, NP, CP), axis=1), axis=0) / (N * C)
+
+
+# ---------------------------------------------------------------------------------------------
+# Launchers
+# ---------------------------------------------------------------------------------------------
+
+# The 27 weights of a block in kernel order: attention q|k|v ("Q") and output ("O") projections,
+# the bilinear's projection ("P", no output scalars) and output ("T"), the MLP's output ("L").
+_GRAD_NAMES = (
+    "G_WQ", "G_BQ", "G_QS2MV", "G_QMV2S", "G_QS2S", "G_QBS",
+    "G_WO", "G_BO", "G_OS2MV", "G_OMV2S", "G_OS2S", "G_OBS",
+    "G_WP", "G_BP", "G_PS2MV",
+    "G_WT", "G_BT", "G_TS2MV", "G_TMV2S", "G_TS2S", "G_TBS",
+    "G_WL", "G_BL", "G_LS2MV", "G_LMV2S", "G_LS2S", "G_LBS",
+)  # fmt: skip
+# the weights the backward kernel reads (biases only enter the forward)
+_BWD_WEIGHTS = (0, 2, 3, 4, 6, 8, 9, 10, 12, 14, 15, 17, 18, 19, 21, 23, 24, 25)
+PAIR_CHUNK = 16  # channels per gp / join chunk: 48 (NP, 16) tiles live in the pair stages
+
+
+def weight_shapes(sh: BlockShape) -> tuple[tuple[int, ...], ...]:
+    """Shapes of the 27 weights (`pgatr_block`'s order) of a block of shape ``sh``."""
+    c, s, qc, qs = sh.C, sh.S, (sh.H + 2 * sh.HK) * sh.HMV, (sh.H + 2 * sh.HK) * sh.HS
+    oc, os_ = sh.H * sh.HMV, sh.H * sh.HS
+
+    def layer(cin, sin, cout, sout):
+        return ((cout, cin, 9), (cout,), (cout, sin), (sout, cin), (sout, sin), (sout,))
+
+    return (
+        *layer(c, s, qc, qs), *layer(oc, os_, c, s), *layer(c, s, 4 * c, 0)[:3],
+        *layer(2 * c, s, 2 * c, 2 * s), *layer(2 * c, 2 * s, c, s),
+    )  # fmt: skip
+
+
+def _grad_offsets(sh: BlockShape) -> tuple[dict[str, int], int]:
+    off, out = 0, {}
+    for name, shape in zip(_GRAD_NAMES, weight_shapes(sh), strict=True):
+        out[name] = off
+        off += math.prod(shape)
+    return out, off
+
+
+def _precision(dtype: torch.dtype, device: torch.device) -> str:
+    # every dot here takes fp32 operands (the workspace is fp32): bf16 / fp16 inputs run TF32
+    if dtype == torch.float32:
+        return default_precision(dtype, device)
+    return "ieee" if INTERPRET else "tf32"
+
+
+def _common_kwargs(sh: BlockShape, distance_aware: bool, causal: bool, prec: str) -> dict:
+    lay = _layout(sh)
+    kw = {k: v for k, v in lay.items() if not k.startswith("B_")}
+    kw.update(C=sh.C, S=sh.S, H=sh.H, HK=sh.HK, HMV=sh.HMV, HS=sh.HS, DA=distance_aware,
+              CAUSAL=causal, PREC=prec, PC=PAIR_CHUNK)  # fmt: skip
+    return kw
+
+
+def _scale(sh: BlockShape, distance_aware: bool) -> float:
+    return 1.0 / math.sqrt(8 * sh.HMV + (5 * sh.HMV if distance_aware else 0) + sh.HS)
+
+
+def _forward(x, s, weights, sh, distance_aware, causal, eps):
+    """x (B, N, C, 16), s (B, N, S) contiguous -> y, ys and the workspace (B, F_SIZE)."""
+    bsz = x.shape[0]
+    prec = _precision(x.dtype, x.device)
+    kw = _common_kwargs(sh, distance_aware, causal, prec)
+    ws = torch.empty((bsz, kw["F_SIZE"]), device=x.device, dtype=torch.float32)
+    y = empty(x.shape, x.device, x.dtype)
+    ys = empty(s.shape, s.device, s.dtype)
+    if bsz:
+        _block_fwd_kernel[(bsz,)](
+            x, s, y, ys, ws, *weights, sh.N, float(eps), _S_LN_EPS,
+            _scale(sh, distance_aware), num_warps=NUM_WARPS, **kw,
+        )  # fmt: skip
+    return y, ys, ws
+
+
+def _backward(x, s, dy, dys, ws, weights, sh, distance_aware, causal, eps):
+    bsz = x.shape[0]
+    prec = _precision(x.dtype, x.device)
+    kw = _common_kwargs(sh, distance_aware, causal, prec)
+    lay = _layout(sh)
+    kw.update({k: v for k, v in lay.items() if k.startswith("B_")})
+    goff, gsize = _grad_offsets(sh)
+    kw.update(goff)
+    gw = torch.zeros(gsize, device=x.device, dtype=torch.float32)
+    dx = empty(x.shape, x.device, x.dtype)
+    dxs = empty(s.shape, s.device, s.dtype)
+    if bsz:
+        wb = torch.empty((bsz, lay["B_SIZE"]), device=x.device, dtype=torch.float32)
+        _block_bwd_kernel[(bsz,)](
+            x, s, dy, dys, dx, dxs, ws, wb, gw, *(weights[i] for i in _BWD_WEIGHTS),
+            sh.N, float(eps), _S_LN_EPS, _scale(sh, distance_aware), num_warps=NUM_WARPS,
+            **kw,
+        )  # fmt: skip
+    grads = []
+    for name, shape, wt in zip(_GRAD_NAMES, weight_shapes(sh), weights, strict=True):
+        o = goff[name]
+        grads.append(gw[o : o + math.prod(shape)].view(shape).to(wt.dtype))
+    return dx, dxs, grads
+
+
+class _BlockFn(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, s, cfg, *weights):
+        sh, distance_aware, causal, eps = cfg
+        y, ys, ws = _forward(x, s, weights, sh, distance_aware, causal, eps)
+        ctx.cfg = cfg
+        ctx.save_for_backward(x, s, ws, *weights)
+        return y, ys
+
+    @staticmethod
+    def backward(ctx, dy, dys):
+        x, s, ws, *weights = ctx.saved_tensors
+        sh, distance_aware, causal, eps = ctx.cfg
+        dy = torch.zeros_like(x) if dy is None else dy.contiguous()
+        dys = torch.zeros_like(s) if dys is None else dys.contiguous()
+        dx, dxs, grads = _backward(x, s, dy, dys, ws, weights, sh, distance_aware, causal, eps)
+        need = ctx.needs_input_grad
+        grads = [g if need[3 + i] else None for i, g in enumerate(grads)]
+        return (dx if need[0] else None, dxs if need[1] else None, None, *grads)
+
+
+# ---------------------------------------------------------------------------------------------
+# Public function
+# ---------------------------------------------------------------------------------------------
+
+
+def block_shape(mv: torch.Tensor, s: torch.Tensor | None, num_heads: int, kv_heads: int,
+                weights) -> BlockShape:  # fmt: skip
+    """The `BlockShape` of ``pgatr_block``'s arguments (per-head widths from the q|k|v weight)."""
+    n, c = mv.shape[-3], mv.shape[-2]
+    sc = 0 if s is None else s.shape[-1]
+    parts = num_heads + 2 * kv_heads
+    return BlockShape(n, c, sc, num_heads, kv_heads, weights[0].shape[0] // parts,
+                      weights[3].shape[0] // parts)  # fmt: skip
+
+
+def pgatr_block(
+    mv: torch.Tensor,
+    s: torch.Tensor,
+    weights,
+    num_heads: int,
+    kv_heads: int,
+    distance_aware: bool = False,
+    causal: bool = False,
+    eps: float = NORM_EPS,
+):
+    """One pre-norm P-GATr block (``hpga_fast.pga.layers.pgatr_block``) as two fused kernels.
+
+    Parameters
+    ----------
+    mv : (..., N, C, 16), fp32 / bf16 / fp16; s : (..., N, S), same dtype
+    weights : the block's 27 weights, in the order of ``hpga_fast.pga.layers.pgatr_block``
+        (`weight_shapes` gives their shapes)
+    num_heads, kv_heads : attention heads H and kv heads (1 or H)
+    distance_aware, causal : attention options; eps : the equivariant norms' clamp
+
+    Returns
+    -------
+    mv : (..., N, C, 16); s : (..., N, S), in the inputs' dtype
+    """
+    if s is None:
+        raise ValueError("the fused P-GATr block needs scalar channels, got s=None")
+    if mv.ndim < 3 or mv.shape[-1] != 16 or s.shape[:-1] != mv.shape[:-2]:
+        raise ValueError(f"pgatr_block expects mv (..., N, C, 16) and s (..., N, S), got "
+                         f"{tuple(mv.shape)} and {tuple(s.shape)}")  # fmt: skip
+    if len(weights) != len(_GRAD_NAMES):
+        raise ValueError(f"pgatr_block takes {len(_GRAD_NAMES)} weights, got {len(weights)}")
+    sh = block_shape(mv, s, num_heads, kv_heads, weights)
+    for i, (w, shape) in enumerate(zip(weights, weight_shapes(sh), strict=True)):
+        if tuple(w.shape) != shape:
+            raise ValueError(f"weight {i} ({_GRAD_NAMES[i][2:]}) must have shape {shape}, got "
+                             f"{tuple(w.shape)}")  # fmt: skip
+    if not fits(sh):
+        raise ValueError(f"the fused P-GATr block does not take {sh} (see pgatr_block.fits)")
+    lead = mv.shape[:-3]
+    x = mv.reshape(-1, *mv.shape[-3:]).contiguous()
+    s2 = s.to(mv.dtype).reshape(-1, *s.shape[-2:]).contiguous()
+    weights = tuple(w.contiguous() for w in weights)
+    y, ys = _BlockFn.apply(x, s2, (sh, bool(distance_aware), bool(causal), float(eps)), *weights)
+    return y.reshape(*lead, *y.shape[1:]), ys.reshape(*lead, *ys.shape[1:])
