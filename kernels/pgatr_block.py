@@ -206,12 +206,35 @@ def _vec(ptr, N, NP: tl.constexpr):
     return tl.load(ptr + n, mask=n < N, other=0.0).to(tl.float32)
 
 
-# The blade tables as constexpr arithmetic on a static blade index m (see tables.BLADES):
-#   grade g(m): 0 | 1-4 | 5-10 | 11-14 | 15; grade-map value VG(g): 1, 1/2, 1/√6, 1/2, 1
-#   e0-source of m (the blade b with e0 ∧ b = m; m has e0): 1←0, 5-7←2-4, 11-13←8-10, 15←14,
-#   its map 4 + g(m), value 1 for m ∈ {1, 15}, 1/√3 otherwise
-#   e0-free blades (the inner-product components) 0, 2-4, 8-10, 14: their e0-image is m + 1
-#   for m ∈ {0, 14}, m + 3 otherwise
+# The blade tables (tables.BLADES, tables.equi_linear_basis) as arithmetic on a blade index m,
+# so that the stages loop over blades at run time (unrolled, the backward took minutes to compile):
+#   grade: 0 | 1-4 | 5-10 | 11-14 | 15; grade-map value 1, 1/2, 1/√6, 1/2, 1
+#   e0-source of a blade m with e0 (e0 ∧ src = m): 1←0, 5-7←2-4, 11-13←8-10, 15←14; its map is
+#   4 + grade(m), value 1 for m ∈ {1, 15}, 1/√3 otherwise
+#   the e0-free (inner-product) blades 0, 2-4, 8-10, 14 are exactly the e0-sources
+
+
+@triton.jit
+def _grade_of(m):
+    return tl.where(m >= 1, 1, 0) + tl.where(m >= 5, 1, 0) + tl.where(m >= 11, 1, 0) + tl.where(
+        m >= 15, 1, 0
+    )
+
+
+@triton.jit
+def _vg(g):
+    return tl.where((g == 1) | (g == 3), 0.5, tl.where(g == 2, _VG2, 1.0))
+
+
+@triton.jit
+def _is_ip(m):
+    return (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14)
+
+
+@triton.jit
+def _ip_blade(i):
+    """The i-th inner-product blade: 0, 2, 3, 4, 8, 9, 10, 14."""
+    return tl.where(i == 0, 0, tl.where(i < 4, i + 1, tl.where(i < 7, i + 4, 14)))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -224,15 +247,11 @@ def _ln_fwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, y_ptr, ysm, ysn, ys_ptr, yssn, N, 
             s_eps, NP: tl.constexpr, CP: tl.constexpr, SP: tl.constexpr):  # fmt: skip
     """Equivariant norm of the mv channels, plain norm of the scalars; returns Σ x[..., 14]."""
     sq = tl.zeros((NP,), tl.float32)
-    r14 = tl.zeros((NP,), tl.float32)
-    for m in tl.static_range(16):
-        if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
-            xm = _ld(x_ptr + m * xsm, xsn, xsc, N, C, NP, CP)
-            sq += tl.sum(xm * xm, axis=1)
-            if m == 14:
-                r14 += tl.sum(xm, axis=1)
+    for i in range(8):
+        xm = _ld(x_ptr + _ip_blade(i) * xsm, xsn, xsc, N, C, NP, CP)
+        sq += tl.sum(xm * xm, axis=1)
     r = 1.0 / tl.sqrt(tl.maximum(sq / C, eps))
-    for m in tl.static_range(16):
+    for m in range(16):
         xm = _ld(x_ptr + m * xsm, xsn, xsc, N, C, NP, CP)
         _st(y_ptr + m * ysm, xm * r[:, None], ysn, 1, N, C, NP, CP)
     s = _ld(s_ptr, ssn, 1, N, S, NP, SP)
@@ -241,7 +260,8 @@ def _ln_fwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, y_ptr, ysm, ysn, ys_ptr, yssn, N, 
     d = tl.where((cs < S)[None, :], s - mean[:, None], 0.0)
     rs = 1.0 / tl.sqrt(tl.sum(d * d, axis=1) / S + s_eps)
     _st(ys_ptr, d * rs[:, None], yssn, 1, N, S, NP, SP)
-    return tl.sum(r14, axis=0)
+    x14 = _ld(x_ptr + 14 * xsm, xsn, xsc, N, C, NP, CP)
+    return tl.sum(tl.sum(x14, axis=1), axis=0)
 
 
 @triton.jit
@@ -252,35 +272,34 @@ def _el_fwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, b_ptr, ws2mv_ptr, wmv2s_ptr
             SOP: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
     """Blade-major equi-linear with scalars (+ residual): y_m = VG·x_m C_g + VE·x_src C_e."""
     s = _ld(s_ptr, ssn, 1, N, SIN, NP, SIP)
-    for m in tl.static_range(16):
-        g = (m >= 1) * 1 + (m >= 5) * 1 + (m >= 11) * 1 + (m >= 15) * 1
-        vg = (
-            _VG0 if (g == 0) | (g == 4) else (_VG1 if (g == 1) | (g == 3) else _VG2)
-        )
+    # component 0: grade-0 map, the scalars' s2mv and the bias; the scalar outputs
+    x0 = _ld(x_ptr, xsn, xsc, N, CIN, NP, CIP)
+    acc = tl.dot(x0, _coef(w_ptr, 0, CIN, COUT, CIP, COP, True), input_precision=PREC)
+    acc += tl.dot(s, _mat(ws2mv_ptr, COUT, SIN, COP, SIP, True), input_precision=PREC)
+    acc += _vec(b_ptr, COUT, COP)[None, :]
+    if HAS_RES:
+        acc += _ld(r_ptr, rsn, rsc, N, COUT, NP, COP)
+    _st(y_ptr, acc, ysn, ysc, N, COUT, NP, COP)
+    if HAS_SOUT:
+        so = tl.dot(x0, _mat(wmv2s_ptr, SOUT, CIN, SOP, CIP, True), input_precision=PREC)
+        so += tl.dot(s, _mat(ws2s_ptr, SOUT, SIN, SOP, SIP, True), input_precision=PREC)
+        so += _vec(bs_ptr, SOUT, SOP)[None, :]
+        if HAS_RES:
+            so += _ld(rs_ptr, rssn, 1, N, SOUT, NP, SOP)
+        _st(ys_ptr, so, yssn, 1, N, SOUT, NP, SOP)
+    for m in range(1, 16):
+        g = _grade_of(m)
         xm = _ld(x_ptr + m * xsm, xsn, xsc, N, CIN, NP, CIP)
-        acc = tl.dot(xm, _coef(w_ptr, g, CIN, COUT, CIP, COP, True), input_precision=PREC) * vg
-        if (m == 1) | (m == 15):
-            xe = _ld(x_ptr + (m - 1) * xsm, xsn, xsc, N, CIN, NP, CIP)
+        acc = tl.dot(xm, _coef(w_ptr, g, CIN, COUT, CIP, COP, True), input_precision=PREC)
+        acc = acc * _vg(g)
+        if ((m >= 5) & (m <= 7)) | ((m >= 11) & (m <= 13)) | (m == 1) | (m == 15):
+            one = (m == 1) | (m == 15)
+            xe = _ld(x_ptr + tl.where(one, m - 1, m - 3) * xsm, xsn, xsc, N, CIN, NP, CIP)
             acc += tl.dot(xe, _coef(w_ptr, 4 + g, CIN, COUT, CIP, COP, True),
-                          input_precision=PREC)  # fmt: skip
-        if ((m >= 5) & (m <= 7)) | ((m >= 11) & (m <= 13)):
-            xe = _ld(x_ptr + (m - 3) * xsm, xsn, xsc, N, CIN, NP, CIP)
-            acc += tl.dot(xe, _coef(w_ptr, 4 + g, CIN, COUT, CIP, COP, True),
-                          input_precision=PREC) * _VE_MID  # fmt: skip
-        if m == 0:
-            acc += tl.dot(s, _mat(ws2mv_ptr, COUT, SIN, COP, SIP, True), input_precision=PREC)
-            acc += _vec(b_ptr, COUT, COP)[None, :]
+                          input_precision=PREC) * tl.where(one, 1.0, _VE_MID)  # fmt: skip
         if HAS_RES:
             acc += _ld(r_ptr + m * rsm, rsn, rsc, N, COUT, NP, COP)
         _st(y_ptr + m * ysm, acc, ysn, ysc, N, COUT, NP, COP)
-        if HAS_SOUT:
-            if m == 0:
-                so = tl.dot(xm, _mat(wmv2s_ptr, SOUT, CIN, SOP, CIP, True), input_precision=PREC)
-                so += tl.dot(s, _mat(ws2s_ptr, SOUT, SIN, SOP, SIP, True), input_precision=PREC)
-                so += _vec(bs_ptr, SOUT, SOP)[None, :]
-                if HAS_RES:
-                    so += _ld(rs_ptr, rssn, 1, N, SOUT, NP, SOP)
-                _st(ys_ptr, so, yssn, 1, N, SOUT, NP, SOP)
 
 
 @triton.jit
@@ -295,17 +314,17 @@ def _attn_logits(qkv, qkvs, qb, kb, qsb, ksb, N, HMV, HS, scale, DA: tl.constexp
                  HP: tl.constexpr, HSP: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
     """Softmax probabilities (NP, NP) of one head: q channels at qb, k channels at kb."""
     lg = tl.zeros((NP, NP), tl.float32)
-    for m in tl.static_range(16):
-        if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
-            q = _head(qkv, m, qb, N, HMV, NP, QP, HP)
-            k = _head(qkv, m, kb, N, HMV, NP, QP, HP)
-            lg += tl.dot(q, tl.trans(k), input_precision=PREC)
+    for i in range(8):
+        m = _ip_blade(i)
+        q = _head(qkv, m, qb, N, HMV, NP, QP, HP)
+        k = _head(qkv, m, kb, N, HMV, NP, QP, HP)
+        lg += tl.dot(q, tl.trans(k), input_precision=PREC)
     if DA:
         q0 = _head(qkv, 14, qb, N, HMV, NP, QP, HP)
         k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
         qq = tl.zeros((NP, HP), tl.float32)
         kk = tl.zeros((NP, HP), tl.float32)
-        for j in tl.static_range(11, 14):
+        for j in range(11, 14):
             qj = _head(qkv, j, qb, N, HMV, NP, QP, HP)
             kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
             qq += qj * qj
@@ -342,7 +361,7 @@ def _attn_fwd(qkv, qkvs, pa, o, os_, N, H, HK, HMV, HS, scale, DA: tl.constexpr,
         p = _attn_logits(qkv, qkvs, qb, kb, h * HS, (H + kh) * HS, N, HMV, HS, scale, DA,
                          CAUSAL, NP, QP, QSP, HP, HSP, PREC)  # fmt: skip
         _st(pa + h * NP * NP, p, NP, 1, NP, NP, NP, NP)
-        for m in tl.static_range(16):
+        for m in range(16):
             v = _head(qkv, m, vb, N, HMV, NP, QP, HP)
             _st(o + m * NP * OP + qb, tl.dot(p, v, input_precision=PREC), OP, 1, N, HMV, NP, HP)
         vs = _ld(qkvs + (H + HK + kh) * HS, QSP, 1, N, HS, NP, HSP)
@@ -447,8 +466,8 @@ def _st16(ptr, t, ms, sn, N, C, NP: tl.constexpr, CP: tl.constexpr, scale):
 @triton.jit
 def _gelu_fwd(y, ys, g, gs, N, C2, S2, NP: tl.constexpr, YP: tl.constexpr, YSP: tl.constexpr):
     x0 = _ld(y, YP, 1, N, C2, NP, YP)
-    gate = tl.sigmoid(_GELU_C * (x0 + _CUBIC * x0 * x0 * x0))
-    for m in tl.static_range(16):
+    gate = tl.sigmoid((x0 + x0 * x0 * x0 * _CUBIC) * _GELU_C)
+    for m in range(16):
         xm = _ld(y + m * NP * YP, YP, 1, N, C2, NP, YP)
         _st(g + m * NP * YP, xm * gate, YP, 1, N, C2, NP, YP)
     s = _ld(ys, YSP, 1, N, S2, NP, YSP)
@@ -479,74 +498,67 @@ def _el_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_
     """Input gradients (dx blade-major, ds; DS_ADD adds to ds already there) and the weight
     gradients (atomic adds) of `_el_fwd` for output gradients dy, dys."""
     s = _ld(s_ptr, ssn, 1, N, SIN, NP, SIP)
-    if HAS_SOUT:
-        dys = _ld(dys_ptr, dyssn, 1, N, SOUT, NP, SOP)
-    # input gradients: component mi of x feeds output mi (grade map) and, e0-free, e0 ∧ mi
-    for mi in tl.static_range(16):
-        g = (mi >= 1) * 1 + (mi >= 5) * 1 + (mi >= 11) * 1 + (mi >= 15) * 1
-        vg = (
-            _VG0 if (g == 0) | (g == 4) else (_VG1 if (g == 1) | (g == 3) else _VG2)
-        )
-        dym = _ld(dy_ptr + mi * dysm, dysn, dysc, N, COUT, NP, COP)
-        dx = tl.dot(dym, _coef(w_ptr, g, CIN, COUT, CIP, COP, False), input_precision=PREC) * vg
-        if (mi == 0) | (mi == 14):
-            dye = _ld(dy_ptr + (mi + 1) * dysm, dysn, dysc, N, COUT, NP, COP)
-            dx += tl.dot(dye, _coef(w_ptr, 5 + g, CIN, COUT, CIP, COP, False),
-                         input_precision=PREC)  # fmt: skip
-        if ((mi >= 2) & (mi <= 4)) | ((mi >= 8) & (mi <= 10)):
-            dye = _ld(dy_ptr + (mi + 3) * dysm, dysn, dysc, N, COUT, NP, COP)
-            dx += tl.dot(dye, _coef(w_ptr, 5 + g, CIN, COUT, CIP, COP, False),
-                         input_precision=PREC) * _VE_MID  # fmt: skip
-        if HAS_SOUT:
-            if mi == 0:
-                dx += tl.dot(dys, _mat(wmv2s_ptr, SOUT, CIN, SOP, CIP, False),
-                             input_precision=PREC)  # fmt: skip
-        _st(dx_ptr + mi * dxsm, dx, dxsn, dxsc, N, CIN, NP, CIP)
+    x0 = _ld(x_ptr, xsn, xsc, N, CIN, NP, CIP)
     dy0 = _ld(dy_ptr, dysn, dysc, N, COUT, NP, COP)
+    # input gradients: component mi of x feeds output mi (grade map) and, e0-free, e0 ∧ mi
+    for mi in range(16):
+        g = _grade_of(mi)
+        dym = _ld(dy_ptr + mi * dysm, dysn, dysc, N, COUT, NP, COP)
+        dx = tl.dot(dym, _coef(w_ptr, g, CIN, COUT, CIP, COP, False), input_precision=PREC)
+        dx = dx * _vg(g)
+        if _is_ip(mi):
+            one = (mi == 0) | (mi == 14)
+            dye = _ld(dy_ptr + tl.where(one, mi + 1, mi + 3) * dysm, dysn, dysc, N, COUT, NP,
+                      COP)  # fmt: skip
+            dx += tl.dot(dye, _coef(w_ptr, 5 + g, CIN, COUT, CIP, COP, False),
+                         input_precision=PREC) * tl.where(one, 1.0, _VE_MID)  # fmt: skip
+        _st(dx_ptr + mi * dxsm, dx, dxsn, dxsc, N, CIN, NP, CIP)
     ds = tl.dot(dy0, _mat(ws2mv_ptr, COUT, SIN, COP, SIP, False), input_precision=PREC)
     if HAS_SOUT:
+        dys = _ld(dys_ptr, dyssn, 1, N, SOUT, NP, SOP)
         ds += tl.dot(dys, _mat(ws2s_ptr, SOUT, SIN, SOP, SIP, False), input_precision=PREC)
+        # component 0 also feeds the scalar outputs: added after the loop above wrote it
+        tl.debug_barrier()
+        dx0 = _ld(dx_ptr, dxsn, dxsc, N, CIN, NP, CIP)
+        dx0 += tl.dot(dys, _mat(wmv2s_ptr, SOUT, CIN, SOP, CIP, False), input_precision=PREC)
+        _st(dx_ptr, dx0, dxsn, dxsc, N, CIN, NP, CIP)
     if DS_ADD:
         ds += _ld(ds_ptr, dssn, 1, N, SIN, NP, SIP)
     _st(ds_ptr, ds, dssn, 1, N, SIN, NP, SIP)
-    # weight gradients: dC[o, i, a] = Σ over the blades of map a of dy_mᵀ x_src(m)
-    accg = tl.zeros((COP, CIP), tl.float32)
-    acce = tl.zeros((COP, CIP), tl.float32)
-    for m in tl.static_range(16):
-        g = (m >= 1) * 1 + (m >= 5) * 1 + (m >= 11) * 1 + (m >= 15) * 1
-        vg = (
-            _VG0 if (g == 0) | (g == 4) else (_VG1 if (g == 1) | (g == 3) else _VG2)
-        )
-        dym = _ld(dy_ptr + m * dysm, dysn, dysc, N, COUT, NP, COP)
-        dyt = tl.trans(dym)
-        xm = _ld(x_ptr + m * xsm, xsn, xsc, N, CIN, NP, CIP)
-        accg += tl.dot(dyt, xm, input_precision=PREC) * vg
-        if (m == 1) | (m == 15):
-            xe = _ld(x_ptr + (m - 1) * xsm, xsn, xsc, N, CIN, NP, CIP)
-            acce += tl.dot(dyt, xe, input_precision=PREC)
-        if ((m >= 5) & (m <= 7)) | ((m >= 11) & (m <= 13)):
-            xe = _ld(x_ptr + (m - 3) * xsm, xsn, xsc, N, CIN, NP, CIP)
-            acce += tl.dot(dyt, xe, input_precision=PREC) * _VE_MID
-        # a grade's last blade: flush its grade map; an e0-group's last blade: its e0-map
-        if (m == 0) | (m == 4) | (m == 10) | (m == 14) | (m == 15):
-            _atomic_tile(gw_ptr + g, accg, CIN * 9, 9, COUT, CIN, COP, CIP)
-            accg = tl.zeros((COP, CIP), tl.float32)
-        if (m == 1) | (m == 7) | (m == 13) | (m == 15):
-            _atomic_tile(gw_ptr + 4 + g, acce, CIN * 9, 9, COUT, CIN, COP, CIP)
-            acce = tl.zeros((COP, CIP), tl.float32)
-        if m == 0:
-            o = tl.arange(0, COP)
-            tl.atomic_add(gb_ptr + o, tl.sum(dym, axis=0), mask=o < COUT)
-            _atomic_tile(gs2mv_ptr, tl.dot(dyt, s, input_precision=PREC), SIN, 1, COUT, SIN,
-                         COP, SIP)  # fmt: skip
-            if HAS_SOUT:
-                dyst = tl.trans(dys)
-                _atomic_tile(gmv2s_ptr, tl.dot(dyst, xm, input_precision=PREC), CIN, 1, SOUT,
-                             CIN, SOP, CIP)  # fmt: skip
-                _atomic_tile(gs2s_ptr, tl.dot(dyst, s, input_precision=PREC), SIN, 1, SOUT,
-                             SIN, SOP, SIP)  # fmt: skip
-                so = tl.arange(0, SOP)
-                tl.atomic_add(gbs_ptr + so, tl.sum(dys, axis=0), mask=so < SOUT)
+    # weight gradients: dC[o, i, a] = value_a · Σ over the output blades m of map a of dy_mᵀ x
+    for g in range(5):
+        lo = tl.where(g == 0, 0, tl.where(g == 1, 1, tl.where(g == 2, 5, tl.where(g == 3, 11, 15))))
+        hi = tl.where(g == 0, 1, tl.where(g == 1, 5, tl.where(g == 2, 11, tl.where(g == 3, 15, 16))))
+        acc = tl.zeros((COP, CIP), tl.float32)
+        for m in range(lo, hi):
+            dym = _ld(dy_ptr + m * dysm, dysn, dysc, N, COUT, NP, COP)
+            xm = _ld(x_ptr + m * xsm, xsn, xsc, N, CIN, NP, CIP)
+            acc += tl.dot(tl.trans(dym), xm, input_precision=PREC)
+        _atomic_tile(gw_ptr + g, acc * _vg(g), CIN * 9, 9, COUT, CIN, COP, CIP)
+    for e in range(4):
+        # e0-map 5 + e: outputs of grade e + 1 that contain e0, from blade m - off
+        one = (e == 0) | (e == 3)
+        lo = tl.where(e == 0, 1, tl.where(e == 1, 5, tl.where(e == 2, 11, 15)))
+        off = tl.where(one, 1, 3)
+        acc = tl.zeros((COP, CIP), tl.float32)
+        for m in range(lo, lo + off):
+            dym = _ld(dy_ptr + m * dysm, dysn, dysc, N, COUT, NP, COP)
+            xe = _ld(x_ptr + (m - off) * xsm, xsn, xsc, N, CIN, NP, CIP)
+            acc += tl.dot(tl.trans(dym), xe, input_precision=PREC)
+        _atomic_tile(gw_ptr + 5 + e, acc * tl.where(one, 1.0, _VE_MID), CIN * 9, 9, COUT, CIN,
+                     COP, CIP)  # fmt: skip
+    dyt = tl.trans(dy0)
+    o = tl.arange(0, COP)
+    tl.atomic_add(gb_ptr + o, tl.sum(dy0, axis=0), mask=o < COUT)
+    _atomic_tile(gs2mv_ptr, tl.dot(dyt, s, input_precision=PREC), SIN, 1, COUT, SIN, COP, SIP)
+    if HAS_SOUT:
+        dyst = tl.trans(dys)
+        _atomic_tile(gmv2s_ptr, tl.dot(dyst, x0, input_precision=PREC), CIN, 1, SOUT, CIN, SOP,
+                     CIP)  # fmt: skip
+        _atomic_tile(gs2s_ptr, tl.dot(dyst, s, input_precision=PREC), SIN, 1, SOUT, SIN, SOP,
+                     SIP)  # fmt: skip
+        so = tl.arange(0, SOP)
+        tl.atomic_add(gbs_ptr + so, tl.sum(dys, axis=0), mask=so < SOUT)
 
 
 @triton.jit
@@ -557,23 +569,22 @@ def _ln_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, dy_ptr, dysm, dysn, dys_ptr, dyssn
     """dx = norm backward(dy) + ax (+ gref on component 14), ds likewise; dy blade-major."""
     sq = tl.zeros((NP,), tl.float32)
     dot = tl.zeros((NP,), tl.float32)
-    for m in tl.static_range(16):
+    for m in range(16):
         xm = _ld(x_ptr + m * xsm, xsn, xsc, N, C, NP, CP)
         dot += tl.sum(_ld(dy_ptr + m * dysm, dysn, 1, N, C, NP, CP) * xm, axis=1)
-        if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
-            sq += tl.sum(xm * xm, axis=1)
+    for i in range(8):
+        xm = _ld(x_ptr + _ip_blade(i) * xsm, xsn, xsc, N, C, NP, CP)
+        sq += tl.sum(xm * xm, axis=1)
     q = sq / C
     r = 1.0 / tl.sqrt(tl.maximum(q, eps))
     # d r / d q = -r³/2 where the clamp is inactive, d q / d x = 2 x / C on e0-free components
     coef = tl.where(q >= eps, r * r * r * dot / C, 0.0)
-    for m in tl.static_range(16):
+    for m in range(16):
         xm = _ld(x_ptr + m * xsm, xsn, xsc, N, C, NP, CP)
         dx = _ld(dy_ptr + m * dysm, dysn, 1, N, C, NP, CP) * r[:, None]
-        if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
-            dx -= coef[:, None] * xm
+        dx -= tl.where(_is_ip(m), coef, 0.0)[:, None] * xm
         dx += _ld(ax_ptr + m * axsm, axsn, axsc, N, C, NP, CP)
-        if m == 14:
-            dx += gref
+        dx += tl.where(m == 14, gref, 0.0)
         _st(dx_ptr + m * dxsm, dx, dxsn, dxsc, N, C, NP, CP)
     s = _ld(s_ptr, ssn, 1, N, S, NP, SP)
     gs = _ld(dys_ptr, dyssn, 1, N, S, NP, SP)
@@ -595,20 +606,18 @@ def _gelu_bwd(y, ys, dg, dgs, dy, dys, N, C2, S2, NP: tl.constexpr, YP: tl.const
     """dy of the gated GELU (blade-major); dys may alias dgs (elementwise, same layout)."""
     ms = NP * YP
     x0 = _ld(y, YP, 1, N, C2, NP, YP)
-    sig = tl.sigmoid(_GELU_C * (x0 + _CUBIC * x0 * x0 * x0))
+    sig = tl.sigmoid((x0 + x0 * x0 * x0 * _CUBIC) * _GELU_C)
     dot = tl.zeros((NP, YP), tl.float32)
-    for m in tl.static_range(16):
+    for m in range(16):
         dot += _ld(dg + m * ms, YP, 1, N, C2, NP, YP) * _ld(y + m * ms, YP, 1, N, C2, NP, YP)
-    d0 = dot * sig * (1.0 - sig) * _GELU_C * (1.0 + 3.0 * _CUBIC * x0 * x0)
-    for m in tl.static_range(16):
-        gm = _ld(dg + m * ms, YP, 1, N, C2, NP, YP) * sig
-        if m == 0:
-            gm += d0
-        _st(dy + m * ms, gm, YP, 1, N, C2, NP, YP)
+    d0 = dot * sig * (1.0 - sig) * _GELU_C * (1.0 + x0 * x0 * (3.0 * _CUBIC))
+    _st(dy, _ld(dg, YP, 1, N, C2, NP, YP) * sig + d0, YP, 1, N, C2, NP, YP)
+    for m in range(1, 16):
+        _st(dy + m * ms, _ld(dg + m * ms, YP, 1, N, C2, NP, YP) * sig, YP, 1, N, C2, NP, YP)
     s = _ld(ys, YSP, 1, N, S2, NP, YSP)
     g = _ld(dgs, YSP, 1, N, S2, NP, YSP)
     cdf = 0.5 * (1.0 + tl.math.erf(s * _INV_SQRT2))
-    pdf = _INV_SQRT_2PI * tl.exp(-0.5 * s * s)
+    pdf = tl.exp(-0.5 * s * s) * _INV_SQRT_2PI
     _st(dys, g * (cdf + s * pdf), YSP, 1, N, S2, NP, YSP)
 
 
@@ -678,7 +687,10 @@ def _attn_bwd(qkv, qkvs, pa, do, dos, dsa, dqkv, dqkvs, N, H, HK, HMV, HS, scale
               DA: tl.constexpr, NP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
               OP: tl.constexpr, OSP: tl.constexpr, HP: tl.constexpr, HSP: tl.constexpr,
               PREC: tl.constexpr):  # fmt: skip
-    """dq, dk, dv (blade-major, into dqkv / dqkvs) from dO; dS of every head goes via dsa."""
+    """dq, dk, dv (blade-major, into dqkv / dqkvs) from dO; dS of every head goes via dsa.
+
+    Features (per channel): the 8 inner-product components, and with DA
+    ``q₀² | ‖q‖² | 2q₀q_j`` against ``−‖k‖² | −k₀² | k₀k_j`` (q₀ = e123, q_j = e0ij)."""
     G = H // HK
     qms = NP * QP
     # dS = P ∘ (dP − rowsum(P ∘ dP)) per head, times the logit scale
@@ -687,7 +699,7 @@ def _attn_bwd(qkv, qkvs, pa, do, dos, dsa, dqkv, dqkvs, N, H, HK, HMV, HS, scale
         vb = (H + HK + kh) * HMV
         p = _ld(pa + h * NP * NP, NP, 1, NP, NP, NP, NP)
         dp = tl.zeros((NP, NP), tl.float32)
-        for m in tl.static_range(16):
+        for m in range(16):
             dom = _ld(do + m * NP * OP + h * HMV, OP, 1, N, HMV, NP, HP)
             dp += tl.dot(dom, tl.trans(_head(qkv, m, vb, N, HMV, NP, QP, HP)),
                          input_precision=PREC)  # fmt: skip
@@ -697,37 +709,39 @@ def _attn_bwd(qkv, qkvs, pa, do, dos, dsa, dqkv, dqkvs, N, H, HK, HMV, HS, scale
         ds = p * (dp - tl.sum(p * dp, axis=1)[:, None]) * scale
         _st(dsa + h * NP * NP, ds, NP, 1, NP, NP, NP, NP)
     tl.debug_barrier()
+    zero = tl.zeros((NP, HP), tl.float32)
     for h in range(H):
         # dq of head h
         kh = h // G
         qb = h * HMV
         kb = (H + kh) * HMV
         ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
-        for m in tl.static_range(16):
-            if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)):
-                dq = tl.dot(ds, _head(qkv, m, kb, N, HMV, NP, QP, HP), input_precision=PREC)
-                _st(dqkv + m * qms + qb, dq, QP, 1, N, HMV, NP, HP)
-            elif (m == 1) | ((m >= 5) & (m <= 7)) | (m == 15):
-                _st(dqkv + m * qms + qb, tl.zeros((NP, HP), tl.float32), QP, 1, N, HMV, NP, HP)
+        for i in range(7):  # inner-product blades but e123
+            m = _ip_blade(i)
+            dq = tl.dot(ds, _head(qkv, m, kb, N, HMV, NP, QP, HP), input_precision=PREC)
+            _st(dqkv + m * qms + qb, dq, QP, 1, N, HMV, NP, HP)
+        for i in range(5):  # no feature: e0, e01-e03, e0123
+            m = tl.where(i == 0, 1, tl.where(i == 4, 15, i + 4))
+            _st(dqkv + m * qms + qb, zero, QP, 1, N, HMV, NP, HP)
         q0 = _head(qkv, 14, qb, N, HMV, NP, QP, HP)
         k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
         dq0 = tl.dot(ds, k0, input_precision=PREC)
         if DA:
             kk = tl.zeros((NP, HP), tl.float32)
-            for j in tl.static_range(11, 14):
+            for j in range(11, 14):
                 kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
                 kk += kj * kj
             dfb = tl.dot(ds, -(k0 * k0), input_precision=PREC)
             dq0 += 2.0 * q0 * tl.dot(ds, -kk, input_precision=PREC)
-            for j in tl.static_range(11, 14):
+            for j in range(11, 14):
                 qj = _head(qkv, j, qb, N, HMV, NP, QP, HP)
                 kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
                 dfj = tl.dot(ds, k0 * kj, input_precision=PREC)
                 dq0 += 2.0 * qj * dfj
                 _st(dqkv + j * qms + qb, 2.0 * qj * dfb + 2.0 * q0 * dfj, QP, 1, N, HMV, NP, HP)
         else:
-            for j in tl.static_range(11, 14):
-                _st(dqkv + j * qms + qb, tl.zeros((NP, HP), tl.float32), QP, 1, N, HMV, NP, HP)
+            for j in range(11, 14):
+                _st(dqkv + j * qms + qb, zero, QP, 1, N, HMV, NP, HP)
         _st(dqkv + 14 * qms + qb, dq0, QP, 1, N, HMV, NP, HP)
         ks = _ld(qkvs + (H + kh) * HS, QSP, 1, N, HS, NP, HSP)
         _st(dqkvs + h * HS, tl.dot(ds, ks, input_precision=PREC), QSP, 1, N, HS, NP, HSP)
@@ -735,38 +749,53 @@ def _attn_bwd(qkv, qkvs, pa, do, dos, dsa, dqkv, dqkvs, N, H, HK, HMV, HS, scale
         # dk, dv of kv head kh: sums over the G query heads that share it
         kb = (H + kh) * HMV
         vb = (H + HK + kh) * HMV
-        for m in tl.static_range(16):
-            dk = tl.zeros((NP, HP), tl.float32)
+        for m in range(16):
             dv = tl.zeros((NP, HP), tl.float32)
             for g in range(G):
                 h = kh * G + g
-                ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
                 p = _ld(pa + h * NP * NP, NP, 1, NP, NP, NP, NP)
                 dom = _ld(do + m * NP * OP + h * HMV, OP, 1, N, HMV, NP, HP)
                 dv += tl.dot(tl.trans(p), dom, input_precision=PREC)
-                if (m == 0) | ((m >= 2) & (m <= 4)) | ((m >= 8) & (m <= 10)) | (m == 14):
-                    dk += tl.dot(tl.trans(ds), _head(qkv, m, h * HMV, N, HMV, NP, QP, HP),
-                                 input_precision=PREC)  # fmt: skip
-                if DA:
-                    if (m == 14) | ((m >= 11) & (m <= 13)):
-                        q0 = _head(qkv, 14, h * HMV, N, HMV, NP, QP, HP)
-                        k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
-                        dst = tl.trans(ds)
-                        if m == 14:
-                            qq = tl.zeros((NP, HP), tl.float32)
-                            for j in tl.static_range(11, 14):
-                                qj = _head(qkv, j, h * HMV, N, HMV, NP, QP, HP)
-                                qq += qj * qj
-                                kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
-                                dk += kj * tl.dot(dst, 2.0 * q0 * qj, input_precision=PREC)
-                            dk += -2.0 * k0 * tl.dot(dst, qq, input_precision=PREC)
-                        else:
-                            qm = _head(qkv, m, h * HMV, N, HMV, NP, QP, HP)
-                            km = _head(qkv, m, kb, N, HMV, NP, QP, HP)
-                            dk += -2.0 * km * tl.dot(dst, q0 * q0, input_precision=PREC)
-                            dk += k0 * tl.dot(dst, 2.0 * q0 * qm, input_precision=PREC)
-            _st(dqkv + m * qms + kb, dk, QP, 1, N, HMV, NP, HP)
             _st(dqkv + m * qms + vb, dv, QP, 1, N, HMV, NP, HP)
+        for i in range(8):
+            m = _ip_blade(i)
+            dk = tl.zeros((NP, HP), tl.float32)
+            for g in range(G):
+                h = kh * G + g
+                ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
+                dk += tl.dot(tl.trans(ds), _head(qkv, m, h * HMV, N, HMV, NP, QP, HP),
+                             input_precision=PREC)  # fmt: skip
+            if DA:
+                if m == 14:
+                    k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
+                    for g in range(G):
+                        h = kh * G + g
+                        dst = tl.trans(_ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP))
+                        q0 = _head(qkv, 14, h * HMV, N, HMV, NP, QP, HP)
+                        qq = tl.zeros((NP, HP), tl.float32)
+                        for j in range(11, 14):
+                            qj = _head(qkv, j, h * HMV, N, HMV, NP, QP, HP)
+                            qq += qj * qj
+                            kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+                            dk += kj * tl.dot(dst, 2.0 * q0 * qj, input_precision=PREC)
+                        dk += -2.0 * k0 * tl.dot(dst, qq, input_precision=PREC)
+            _st(dqkv + m * qms + kb, dk, QP, 1, N, HMV, NP, HP)
+        for i in range(5):
+            m = tl.where(i == 0, 1, tl.where(i == 4, 15, i + 4))
+            _st(dqkv + m * qms + kb, zero, QP, 1, N, HMV, NP, HP)
+        for j in range(11, 14):
+            dk = tl.zeros((NP, HP), tl.float32)
+            if DA:
+                k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
+                kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+                for g in range(G):
+                    h = kh * G + g
+                    dst = tl.trans(_ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP))
+                    q0 = _head(qkv, 14, h * HMV, N, HMV, NP, QP, HP)
+                    qj = _head(qkv, j, h * HMV, N, HMV, NP, QP, HP)
+                    dk += -2.0 * kj * tl.dot(dst, q0 * q0, input_precision=PREC)
+                    dk += k0 * tl.dot(dst, 2.0 * q0 * qj, input_precision=PREC)
+            _st(dqkv + j * qms + kb, dk, QP, 1, N, HMV, NP, HP)
         dks = tl.zeros((NP, HSP), tl.float32)
         dvs = tl.zeros((NP, HSP), tl.float32)
         for g in range(G):
