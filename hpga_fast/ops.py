@@ -110,6 +110,7 @@ _REFERENCE = {
     "geometric_bilinear": _L.geometric_bilinear,
     "geometric_attention": _L.geometric_attention,
     "packed_geometric_attention": _L.packed_geometric_attention,
+    "pgatr_block": _L.pgatr_block,
 }
 
 
@@ -167,6 +168,32 @@ gated_gelu = _make("gated_gelu")
 geometric_bilinear = _make("geometric_bilinear")
 geometric_attention = _make("geometric_attention")
 packed_geometric_attention = _make("packed_geometric_attention")
+pgatr_block = _make("pgatr_block")
+
+# Whether a P-GATr block whose shape fits runs as the fused block kernels on the triton backend
+# (``hpga_kernels.pgatr_block``); off only to time or test the per-op kernels against them.
+_fused_blocks: contextvars.ContextVar[bool] = contextvars.ContextVar("fused_blocks", default=True)
+
+
+@contextlib.contextmanager
+def fused_blocks(enabled: bool):
+    """Scope in which ``PGATrBlock`` does (True, the default) or does not use the fused block
+    kernels; the per-op kernels run otherwise. For timing and testing the two paths."""
+    token = _fused_blocks.set(bool(enabled))
+    try:
+        yield
+    finally:
+        _fused_blocks.reset(token)
+
+
+def fuses_block(x: torch.Tensor, shape: tuple[int, ...]) -> bool:
+    """Whether a block of ``shape`` (tokens, channels, scalars, heads, kv heads, per-head mv and
+    scalar channels) on ``x``'s device runs as the fused block kernels."""
+    if not _fused_blocks.get() or get_backend(x) != "triton":
+        return False
+    mod = importlib.import_module("hpga_kernels.pgatr_block")
+    return mod.fits(mod.BlockShape(*shape))
+
 
 @contextlib.contextmanager
 def frozen_weights():
@@ -228,6 +255,8 @@ __all__ = [
     "equi_linear",
     "equi_linear_mixed",
     "frozen_weights",
+    "fused_blocks",
+    "fuses_block",
     "gated_gelu",
     "geometric_attention",
     "geometric_bilinear",
@@ -239,6 +268,7 @@ __all__ = [
     "join",
     "outer_product",
     "packed_geometric_attention",
+    "pgatr_block",
     "reverse",
     "sandwich",
     "set_backend",

@@ -17,6 +17,7 @@ from .inner_product import inner_product
 from .join import join
 from .layer_norm import equi_layer_norm, equi_layer_norm_with_skip
 from .outer_product import outer_product
+from .pgatr_block import pgatr_block
 
 __all__: list[str] = [
     "clear_fold_cache",
@@ -34,4 +35,5 @@ __all__: list[str] = [
     "join",
     "outer_product",
     "packed_geometric_attention",
+    "pgatr_block",
 ]

@@ -37,6 +37,7 @@ reference computed inside. Otherwise ``PGATrBlock`` runs the per-op kernels.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -49,6 +50,7 @@ from hpga_fast.pga.layers import GELU_C, NORM_EPS
 from ._bilinear_generated import gp_bwd_x, gp_bwd_y, gp_fwd, join_bwd_x, join_bwd_y, join_fwd
 from ._common import empty
 from ._config import INTERPRET
+from ._launch import launch
 from .equi_linear import default_precision
 
 __all__ = ["BlockShape", "fits", "pgatr_block", "workspace_floats"]
@@ -1009,6 +1011,7 @@ def weight_shapes(sh: BlockShape) -> tuple[tuple[int, ...], ...]:
     )  # fmt: skip
 
 
+@functools.lru_cache(maxsize=64)
 def _grad_offsets(sh: BlockShape) -> tuple[dict[str, int], int]:
     off, out = 0, {}
     for name, shape in zip(_GRAD_NAMES, weight_shapes(sh), strict=True):
@@ -1024,11 +1027,17 @@ def _precision(dtype: torch.dtype, device: torch.device) -> str:
     return "ieee" if INTERPRET else "tf32"
 
 
-def _common_kwargs(sh: BlockShape, distance_aware: bool, causal: bool, prec: str) -> dict:
+@functools.lru_cache(maxsize=64)
+def _kernel_kwargs(sh: BlockShape, distance_aware: bool, causal: bool, prec: str,
+                   backward: bool) -> dict:  # fmt: skip
+    """The constexprs of the forward (or backward) kernel: sizes, tile widths, offsets (cached:
+    an eager step launches each block's kernels once, and this is pure host work)."""
     lay = _layout(sh)
-    kw = {k: v for k, v in lay.items() if not k.startswith("B_")}
+    kw = {k: v for k, v in lay.items() if backward or not k.startswith("B_")}
     kw.update(C=sh.C, S=sh.S, H=sh.H, HK=sh.HK, HMV=sh.HMV, HS=sh.HS, DA=distance_aware,
-              CAUSAL=causal, PREC=prec, PC=PAIR_CHUNK)  # fmt: skip
+              CAUSAL=causal, PREC=prec, PC=PAIR_CHUNK, num_warps=NUM_WARPS)  # fmt: skip
+    if backward:
+        kw.update(_grad_offsets(sh)[0])
     return kw
 
 
@@ -1039,37 +1048,28 @@ def _scale(sh: BlockShape, distance_aware: bool) -> float:
 def _forward(x, s, weights, sh, distance_aware, causal, eps):
     """x (B, N, C, 16), s (B, N, S) contiguous -> y, ys and the workspace (B, F_SIZE)."""
     bsz = x.shape[0]
-    prec = _precision(x.dtype, x.device)
-    kw = _common_kwargs(sh, distance_aware, causal, prec)
+    kw = _kernel_kwargs(sh, distance_aware, causal, _precision(x.dtype, x.device), False)
     ws = torch.empty((bsz, kw["F_SIZE"]), device=x.device, dtype=torch.float32)
     y = empty(x.shape, x.device, x.dtype)
     ys = empty(s.shape, s.device, s.dtype)
     if bsz:
-        _block_fwd_kernel[(bsz,)](
-            x, s, y, ys, ws, *weights, sh.N, float(eps), _S_LN_EPS,
-            _scale(sh, distance_aware), num_warps=NUM_WARPS, **kw,
-        )  # fmt: skip
+        launch(_block_fwd_kernel, (bsz,), x, s, y, ys, ws, *weights, sh.N, float(eps),
+               _S_LN_EPS, _scale(sh, distance_aware), **kw)  # fmt: skip
     return y, ys, ws
 
 
 def _backward(x, s, dy, dys, ws, weights, sh, distance_aware, causal, eps):
     bsz = x.shape[0]
-    prec = _precision(x.dtype, x.device)
-    kw = _common_kwargs(sh, distance_aware, causal, prec)
-    lay = _layout(sh)
-    kw.update({k: v for k, v in lay.items() if k.startswith("B_")})
+    kw = _kernel_kwargs(sh, distance_aware, causal, _precision(x.dtype, x.device), True)
     goff, gsize = _grad_offsets(sh)
-    kw.update(goff)
     gw = torch.zeros(gsize, device=x.device, dtype=torch.float32)
     dx = empty(x.shape, x.device, x.dtype)
     dxs = empty(s.shape, s.device, s.dtype)
     if bsz:
-        wb = torch.empty((bsz, lay["B_SIZE"]), device=x.device, dtype=torch.float32)
-        _block_bwd_kernel[(bsz,)](
-            x, s, dy, dys, dx, dxs, ws, wb, gw, *(weights[i] for i in _BWD_WEIGHTS),
-            sh.N, float(eps), _S_LN_EPS, _scale(sh, distance_aware), num_warps=NUM_WARPS,
-            **kw,
-        )  # fmt: skip
+        wb = torch.empty((bsz, kw["B_SIZE"]), device=x.device, dtype=torch.float32)
+        launch(_block_bwd_kernel, (bsz,), x, s, dy, dys, dx, dxs, ws, wb, gw,
+               *(weights[i] for i in _BWD_WEIGHTS), sh.N, float(eps), _S_LN_EPS,
+               _scale(sh, distance_aware), **kw)  # fmt: skip
     grads = []
     for name, shape, wt in zip(_GRAD_NAMES, weight_shapes(sh), weights, strict=True):
         o = goff[name]

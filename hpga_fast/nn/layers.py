@@ -278,8 +278,27 @@ class PGATrBlock(nn.Module):
         self.gelu = GatedGELU()
         self.lin = EquiLinear(hid_mv, mv_channels, hid_s, s_channels)
 
+    def block_weights(self) -> tuple[torch.Tensor, ...]:
+        """The 27 weights in the order of ``hpga_fast.pga.layers.pgatr_block``."""
+        names = ("coeffs", "bias", "w_s2mv", "w_mv2s", "w_s2s", "b_s")
+        layers = ((self.attn.qkv, 6), (self.attn.out, 6), (self.bilinear.proj, 3),
+                  (self.bilinear.out, 6), (self.lin, 6))  # fmt: skip
+        return tuple(getattr(layer, n) for layer, k in layers for n in names[:k])
+
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None, reference=None):
         """mv (..., N, C, 16), s (..., N, S) or None; reference (..., 1, 16) or None (computed)."""
+        a = self.attn
+        if (
+            reference is None and s is not None and mv.ndim >= 3
+            and self.norm1.eps == self.norm2.eps
+            and ops.fuses_block(mv, (mv.shape[-3], mv.shape[-2], s.shape[-1], a.num_heads,
+                                     a.kv_heads, a.hmv, a.hs))
+        ):  # fmt: skip
+            # the whole block as two kernels (forward, backward): see hpga_kernels.pgatr_block
+            return ops.pgatr_block(
+                mv, s, self.block_weights(), a.num_heads, a.kv_heads, a.distance_aware,
+                a.causal, self.norm1.eps,
+            )  # fmt: skip
         # the skip connections are added inside the output projections (one kernel fewer each),
         # the skip branch's and the reference's gradients inside the norm's backward
         if reference is None:

@@ -79,13 +79,16 @@ def _assert_same(a: list[torch.Tensor], b: list[torch.Tensor]) -> None:
 # CPU: odd channel counts and one block, small enough for the interpreter (every kernel of the
 # PGATr step still launches; a second block would repeat the first one's launch keys)
 @pytest.mark.parametrize("batch,tokens", [(2, 3), (1, 1)] if not CUDA else [(256, 16), (7, 5)])
-def test_pgatr_step_same_with_cached_launch(cached_launch, monkeypatch, batch, tokens):
+@pytest.mark.parametrize("fused", [False, True], ids=["per-op", "fused"])
+def test_pgatr_step_same_with_cached_launch(cached_launch, monkeypatch, batch, tokens, fused):
+    if fused and not CUDA and batch * tokens > 2:
+        batch = 1  # one sequence: the interpreter runs the fused kernels' programs one by one
     torch.manual_seed(0)
     mv_in, hidden, s_in, s_hidden, blocks = (16, 16, 8, 8, 2) if CUDA else (3, 5, 5, 7, 1)
     net = PGATr(mv_in, mv_in, hidden, blocks, s_in, s_in, s_hidden, num_heads=2).to(DEVICE)
     mv = torch.randn(batch, tokens, mv_in, 16, device=DEVICE)
     s = torch.randn(batch, tokens, s_in, device=DEVICE)
-    with hpga_fast.backend("triton"):
+    with hpga_fast.backend("triton"), hpga_fast.ops.fused_blocks(fused):
         monkeypatch.setattr(_launch, "FAST", False)
         want = _pgatr_step(net, mv, s)
         monkeypatch.setattr(_launch, "FAST", True)
@@ -94,12 +97,14 @@ def test_pgatr_step_same_with_cached_launch(cached_launch, monkeypatch, batch, t
         second = _pgatr_step(net, mv, s)  # every launch from the cache
     _assert_same(want, first)
     _assert_same(want, second)
-    assert n_keys > 10 and len(_launch._CACHE) == n_keys  # the second step added no key
+    # the second step added no key (the fused blocks make 2 launches where ≈ 20 kernels ran)
+    assert n_keys > (5 if fused else 10) and len(_launch._CACHE) == n_keys
     assert [k[0] for k, e in _launch._CACHE.items() if e is None] == []  # none fell back
     if not CUDA:
         assert len(cached_launch) >= n_keys  # each key launched from the cache at least once
-        assert {"_ln_fwd_kernel", "_ln_bwd_kernel", "_mm_kernel", "_wgrad_kernel"} <= set(
-            cached_launch)
+        block = {"_block_fwd_kernel", "_block_bwd_kernel"} if fused else {
+            "_ln_fwd_kernel", "_ln_bwd_kernel"}
+        assert block | {"_mm_kernel", "_wgrad_kernel"} <= set(cached_launch)
 
 
 @pytest.mark.parametrize("op", ["geometric_product", "join", "inner_product", "outer_product"])

@@ -221,8 +221,10 @@ def test_reference_needs_items_dim():
 
 
 def test_with_skip_through_block_matches_reference():
-    """A P-GATr block (skips through the norm and the output projections) on the triton
-    backend against the float64 reference: output and every parameter's and input's grad."""
+    """A P-GATr block on the per-op triton kernels (skips through the norm and the output
+    projections) against the float64 reference: output and every parameter's and input's grad.
+    (The fused block kernels, which take this shape by default, have tests/kernels/
+    test_pgatr_block.py.)"""
     from hpga_fast.nn.layers import PGATrBlock
 
     torch.manual_seed(3)
@@ -233,7 +235,7 @@ def test_with_skip_through_block_matches_reference():
     s = torch.randn(3, 4, 7, device=DEVICE, requires_grad=True)
     mv64 = mv.detach().double().requires_grad_()
     s64 = s.detach().double().requires_grad_()
-    with hpga_fast.backend("triton"):
+    with hpga_fast.backend("triton"), hpga_fast.ops.fused_blocks(False):
         out = blk(mv, s)
     with hpga_fast.backend("reference"):
         ref = blk64(mv64, s64)
