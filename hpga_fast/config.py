@@ -389,12 +389,18 @@ class TrainConfig:
     compile: bool = False  # torch.compile the loss function
     # Replay the whole step (fwd, bwd, clip, AdamW) as one CUDA graph after 3 eager steps
     # (hpga_fast.train.captured): ~2.8x faster hPGA-U steps on an H100. Needs CUDA, no compile, one
-    # process; sets diffusion.decode_masked_only=false (same loss, fixed shapes).
-    cuda_graph: bool = False
+    # process; sets diffusion.decode_masked_only=false (same loss, fixed shapes). null (the
+    # default): on where it can run (one CUDA device, no compile), falling back to eager steps
+    # if the step cannot be captured; false: eager steps; true: captured or an error.
+    cuda_graph: bool | None = None
     # fp32 math of matmuls, convolutions and the Triton GEMMs (hpga_fast.ops.set_fp32_precision):
     # "torch" keeps torch's defaults (cuDNN convs in TF32, matmuls exact), "tf32" or "ieee" the
     # same for all of them (fair timings across networks).
     fp32_precision: str = "torch"
+    # P-GATr blocks that fit (hpga_kernels.pgatr_block.fits) run as the fused block kernels on
+    # the triton backend; false: the per-op kernels (to compare the two, or to skip the fused
+    # kernels' compile time, ≈ 40 s per block shape on a first run)
+    fused_blocks: bool = True
     log_every: int = 50  # optimisation steps between log lines
     checkpoint_every: int = 1  # epochs; the last epoch is always saved
     eval_every: int = 0  # epochs; 0: evaluate only after training (see eval.after_training)

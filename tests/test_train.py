@@ -181,3 +181,19 @@ def test_captured_step_and_capturable_adamw_on_cpu():
         sched.step()
     assert all(g["lr"] is x for g, x in zip(opt.param_groups, lrs))
     assert [float(x) for x in lrs] == pytest.approx([4e-4, 4e-4])
+
+
+def test_cuda_graph_default_resolves_per_setup():
+    """train.cuda_graph's default (None) turns the captured step on exactly where it can run:
+    one process on a CUDA device without torch.compile; explicit values are kept."""
+    from hpga_fast.train.captured import resolve_cuda_graph
+
+    cuda, cpu = torch.device("cuda"), torch.device("cpu")
+    assert resolve_cuda_graph(None, cuda, False, False) is True
+    assert resolve_cuda_graph(None, cpu, False, False) is False
+    assert resolve_cuda_graph(None, cuda, True, False) is False  # torchrun
+    assert resolve_cuda_graph(None, cuda, False, True) is False  # torch.compile
+    assert resolve_cuda_graph(False, cuda, False, False) is False
+    assert resolve_cuda_graph(True, cpu, False, False) is True  # the trainer then refuses it
+    assert load_config(["--train.cuda_graph=false"]).train.cuda_graph is False
+    assert load_config([]).train.cuda_graph is None

@@ -25,7 +25,20 @@ from typing import Any
 
 import torch
 
-__all__ = ["CapturedStep", "capturable_adamw", "sync_probe"]
+__all__ = ["CaptureError", "CapturedStep", "capturable_adamw", "resolve_cuda_graph", "sync_probe"]
+
+
+class CaptureError(RuntimeError):
+    """The training step cannot be captured as a CUDA graph (it syncs with the host)."""
+
+
+def resolve_cuda_graph(setting: bool | None, device: torch.device, distributed: bool,
+                       compiled: bool) -> bool:  # fmt: skip
+    """``train.cuda_graph`` resolved: an explicit true / false as given; the default (None) on
+    where a captured step can run: one process on a CUDA device, without ``torch.compile``."""
+    if setting is not None:
+        return bool(setting)
+    return device.type == "cuda" and not distributed and not compiled
 
 
 def capturable_adamw(
@@ -129,7 +142,7 @@ class CapturedStep:
                     box: list[Any] = []
                     err = sync_probe(lambda: box.append(self.body(self.static)))
                     if err is not None:
-                        raise RuntimeError(
+                        raise CaptureError(
                             f"the training step cannot be captured as a CUDA graph (it syncs "
                             f"with the host): {err}"
                         )

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hpga_fast import ops
 from hpga_fast.cli import UserError
 from hpga_fast.config import Config
 from hpga_fast.policy.tokens import TokenLayout
@@ -139,7 +140,7 @@ def _train(
     stop_after_epochs: int | None,
     state: dict | None,
 ) -> dict:
-    with _backend_ctx(cfg.backend):
+    with _backend_ctx(cfg.backend), ops.fused_blocks(cfg.train.fused_blocks):
         if data is None or layout is None:
             with ddp.main_first():  # rank 0 generates missing demos before the others read
                 data, layout = load_training_tensors(cfg)

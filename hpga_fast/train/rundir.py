@@ -56,6 +56,7 @@ SAFE = (
     "train.compile",
     "train.cuda_graph",
     "train.fp32_precision",
+    "train.fused_blocks",
 )
 SAFE_SECTIONS = ("eval.",)
 

@@ -22,7 +22,12 @@ from hpga_fast.policy.ema import EMA
 from hpga_fast.policy.policy import DiffusionPolicy
 from hpga_fast.policy.tokens import TokenLayout
 from hpga_fast.train import distributed as ddp
-from hpga_fast.train.captured import CapturedStep, capturable_adamw
+from hpga_fast.train.captured import (
+    CaptureError,
+    CapturedStep,
+    capturable_adamw,
+    resolve_cuda_graph,
+)
 from hpga_fast.train.checkpoint import _atomic_torch_save, _write_export, load_checkpoint_file
 
 __all__ = ["NonFiniteLoss", "Trainer", "resolve_device"]
@@ -181,7 +186,12 @@ class Trainer:
         self.local_batch_size = self.sampler.local_batch_size
         self.steps_per_epoch = self.sampler.steps_per_epoch
         self.total_steps = self.steps_per_epoch * t.epochs
-        self.cuda_graph = t.cuda_graph
+        self.cuda_graph_auto = t.cuda_graph is None
+        self.cuda_graph = resolve_cuda_graph(t.cuda_graph, self.device, ddp.is_distributed(),
+                                             t.compile)  # fmt: skip
+        if self.cuda_graph and self.cuda_graph_auto:
+            log.info("train.cuda_graph: on (the default on one CUDA device: each step replays "
+                     "as one CUDA graph; --train.cuda_graph=false for eager steps)")  # fmt: skip
         if self.cuda_graph:
             if self.device.type != "cuda":
                 raise UserError(
@@ -369,7 +379,17 @@ class Trainer:
                 batch = self._batch(idx)
             timer.start()
             if self._captured is not None:
-                terms, gnorm = self._captured.run()
+                try:
+                    terms, gnorm = self._captured.run()
+                except CaptureError as exc:
+                    if not self.cuda_graph_auto:
+                        raise
+                    # the default's fallback: this step and the rest run eagerly
+                    log.warning("train.cuda_graph: %s; running eager steps from here "
+                                "(--train.cuda_graph=false skips the attempt)", exc)  # fmt: skip
+                    self._captured, self.cuda_graph = None, False
+                    self.optimizer.zero_grad(set_to_none=True)
+                    terms, gnorm = self.train_step(self._batch(idx), params, max_norm)
             else:
                 terms, gnorm = self.train_step(batch, params, max_norm)
             self.scheduler.step()
