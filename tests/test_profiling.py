@@ -391,10 +391,12 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
     reference."""
     calls = []
 
-    def fake(backend, dtype, device):
-        calls.append(backend)
-        ms = {"reference": (40.0, 12.0), "triton": (16.0, 2.0), "compile": (30.0, 6.0)}[backend]
-        return {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": backend,
+    def fake(backend, dtype, device, fused=True):
+        label = backend if fused else f"{backend}-per-op"
+        calls.append(label)
+        ms = {"reference": (40.0, 12.0), "triton": (16.0, 2.0), "compile": (30.0, 6.0),
+              "triton-per-op": (20.0, 4.0)}[label]  # fmt: skip
+        return {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": label,
                 "fwd_bwd_ms": ms[0], "fwd_bwd_graph_ms": ms[1], "kernel_launches": 5,
                 "kernel_ms": 1.0, "peak_mem_mb": 10.0}  # fmt: skip
 
@@ -403,9 +405,10 @@ def test_pgatr_rows_capture_triton_first_and_report_graph_speedups(tmp_path, mon
     rc = profile_main(["kernels", "--backends", "reference,compile,triton", "--ops", "PGATr",
                     "--out", str(out)])  # fmt: skip
     assert rc == 0
-    assert calls == ["triton", "reference", "compile"]
+    # triton twice: its fused block kernels, then the per-op kernels
+    assert calls == ["triton", "triton-per-op", "reference", "compile"]
     rows = json.loads(out.read_text())["rows"]
-    assert [r["backend"] for r in rows] == ["reference", "compile", "triton"]
+    assert [r["backend"] for r in rows] == ["reference", "compile", "triton", "triton-per-op"]
     tri = rows[2]
     assert tri["speedup_fwd_bwd_ms"] == pytest.approx(2.5)
     assert tri["speedup_fwd_bwd_graph_ms"] == pytest.approx(6.0)

@@ -279,9 +279,12 @@ def tuning_picks() -> dict:
     return picks
 
 
-def bench_pgatr(backend: str, dtype, device) -> dict:
-    row = {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": backend}
-    with hpga_fast.backend(backend):
+def bench_pgatr(backend: str, dtype, device, fused: bool = True) -> dict:
+    """The PGATr row; on the triton backend ``fused`` picks the fused block kernels (the default
+    path) or the per-op kernels (``ops.fused_blocks(False)``), reported as "triton-per-op"."""
+    label = backend if backend != "triton" or fused else "triton-per-op"
+    row = {"op": "PGATr(4 blocks, 16mv+32s)", "shape": "256x16", "backend": label}
+    with hpga_fast.backend(backend), ops.fused_blocks(fused):
         net, run = pgatr_case(dtype, device)
         run()
         row["fwd_bwd_ms"] = bench_ms(run)
@@ -339,16 +342,23 @@ def run_kernels(args) -> dict:
         torch.cuda.empty_cache() if torch.cuda.is_available() else None
     if not args.small and (ops_filter is None or "PGATr" in ops_filter):
         done: dict[str, dict] = {}
-        for b in sorted(backends, key=PGATR_GRAPH_ORDER.index):
+        # triton twice: the fused block kernels (its default) and the per-op kernels
+        runs = [(b, f) for b in sorted(backends, key=PGATR_GRAPH_ORDER.index)
+                for f in ((True, False) if b == "triton" else (True,))]  # fmt: skip
+        for b, fused in runs:
+            label = b if fused else f"{b}-per-op"
             try:
-                done[b] = bench_pgatr(b, dtype, device)
+                done[label] = bench_pgatr(b, dtype, device, fused)
             except Exception as exc:
-                log.error("PGATr %s failed: %s", b, exc)
-                done[b] = {"op": "PGATr(4 blocks, 16mv+32s)", "backend": b, "error": repr(exc)}
+                log.error("PGATr %s failed: %s", label, exc)
+                done[label] = {"op": "PGATr(4 blocks, 16mv+32s)", "backend": label,
+                               "error": repr(exc)}  # fmt: skip
             if args.partial:
                 so_far = rows + list(done.values())
                 atomic_write(pathlib.Path(args.partial), json.dumps(so_far, indent=1))
-        rows.extend(done[b] for b in backends)
+        # rows in the order of --backends, triton's per-op row after its fused one
+        rows.extend(done[k] for b in backends
+                    for k in ((b, f"{b}-per-op") if b == "triton" else (b,)))  # fmt: skip
     # speedups relative to reference of the same op/shape
     ref = {(r["op"], r.get("shape")): r for r in rows if r["backend"] == "reference"}
     for r in rows:

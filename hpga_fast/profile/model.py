@@ -41,7 +41,9 @@ Modes, the same for every network (equal treatment):
 ``trace`` (``--modes ...,trace``): five eager steps under ``torch.profiler``: kernel launches
     per step, summed kernel time, and the heaviest kernels (torch ops on a CPU). No MET.
 
-Backends change only the P-GATr parts (``pgatr``, ``hpga_u``, ``hpga_t``); every other network
+Backends change only the P-GATr parts (``pgatr``, ``hpga_u``, ``hpga_t``); ``triton-per-op`` is
+the triton backend with the per-op kernels in place of the fused P-GATr blocks (which triton
+uses by default where a block fits, ``hpga_kernels.pgatr_block``); every other network
 runs once per mode with ``backend: "none"``. Result keys: ``"<network>@<backend>"`` for eager
 and ``"<network>@<backend>+<mode>"`` otherwise (``"unet@none"``, ``"hpga_u@triton+graph"``),
 all in the one JSON file ``--out`` names (required; ``--merge`` adds to an existing file).
@@ -100,12 +102,22 @@ def _make_trainer(cfg, data, layout, out_dir: str):
     return Trainer(cfg, data, layout)
 
 
+# The triton backend with the per-op kernels instead of the fused P-GATr blocks (the fused
+# kernels are triton's default path; this backend name times the other one beside it).
+PER_OP = "triton-per-op"
+
+
+@contextlib.contextmanager
 def _backend_ctx(backend: str):
     if backend == "none":
-        return contextlib.nullcontext()
+        yield
+        return
     import hpga_fast
 
-    return hpga_fast.backend(backend)
+    with hpga_fast.backend("triton" if backend == PER_OP else backend), hpga_fast.ops.fused_blocks(
+        backend != PER_OP
+    ):
+        yield
 
 
 def _mode_overrides(mode: str) -> dict:
@@ -196,8 +208,9 @@ def run_model(
     import hpga_fast.ops as ops
 
     for b in opts.backends:
-        if b not in ops.BACKENDS:
-            raise ValueError(f"unknown backend {b!r} in --backends; choose from {ops.BACKENDS}")
+        if b not in (*ops.BACKENDS, PER_OP):
+            raise ValueError(f"unknown backend {b!r} in --backends; choose from "
+                             f"{(*ops.BACKENDS, PER_OP)}")  # fmt: skip
     for m in opts.modes:
         if m not in MODES:
             raise ValueError(f"unknown mode {m!r}; choose from {list(MODES)}")
