@@ -110,15 +110,19 @@ class RolloutPolicy:
         """One denoising run for several episodes: their executable chunks ``(H_a, 7)`` each."""
         from hpga_fast.envs.geometry import pose_to_action
 
+        from hpga_fast import ops
+
         stacks = [self._stack(h) for h in histories]
         obs = {k: torch.cat([st[k] for st in stacks]) for k in _OBS_KEYS}
-        out = self.policy.predict_action(
-            obs,
-            generator=self.gen,
-            sampler=self.sampler,
-            num_inference_steps=self.steps,
-            spacing=self.spacing,
-        )
+        # the P-GATr kernels the policy was trained with (train.fused_blocks of its config)
+        with ops.fused_blocks(self.policy.cfg.train.fused_blocks):
+            out = self.policy.predict_action(
+                obs,
+                generator=self.gen,
+                sampler=self.sampler,
+                num_inference_steps=self.steps,
+                spacing=self.spacing,
+            )
         s, e = out["start"], out["end"]
         pos = out["action_pos"][:, s:e].double().cpu().numpy()
         quat = out["action_quat"][:, s:e].double().cpu().numpy()
