@@ -7,6 +7,7 @@ backward at 64-token tiles 23x slower than its forward on an H100 (see profiling
 
     python scripts/ptxas_report.py attention --tile 64 64 --prec ieee,tf32
     python scripts/ptxas_report.py bilinear
+    python scripts/ptxas_report.py block --prec tf32 --distance-aware   # fused P-GATr block
     python scripts/ptxas_report.py equi-linear --prec tf32   # folded GEMM and weight gradient
     python scripts/ptxas_report.py equi-linear --prec tf32 --ops --kernels-from /tmp/old/kernels
     python scripts/ptxas_report.py equi-linear --rule-configs  # only what the shape rule picks
@@ -211,6 +212,23 @@ def _bilinear(a) -> list[tuple]:
     return cases
 
 
+def _block(a) -> list[tuple]:
+    """The fused P-GATr block kernels at hPGA-DP's block (16 tokens, 16 mv / 32 scalar channels,
+    4 heads; ``--multi-kv``: one kv head; ``--distance-aware``)."""
+    pb = importlib.import_module("hpga_kernels.pgatr_block")
+    sh = pb.BlockShape(16, 16, 32, 4, 1 if a.multi_kv else 4, 4, 8)
+    floats = {"eps", "s_eps", "scale"}
+    cases = []
+    for prec in a.prec.split(","):
+        for name, k, bwd in (("block-fwd", pb._block_fwd_kernel, False),
+                             ("block-bwd", pb._block_bwd_kernel, True)):  # fmt: skip
+            c = dict(pb._kernel_kwargs(sh, a.distance_aware, False, prec, bwd))
+            warps = c.pop("num_warps")
+            ptrs = {n for n in _jit(k).arg_names if n not in c and n not in floats and n != "N"}
+            cases.append((name, k, c, ptrs, floats, warps, 1))
+    return cases
+
+
 def rule_configs(configs: list, grid_keys: tuple[str, ...]) -> list:
     """The configs `hpga_kernels.equi_linear.rule_config` can pick: it compares configs by
     their grids and output tiles only, both set by ``grid_keys``, and takes the earlier config
@@ -275,7 +293,7 @@ def _constexpr(text: str) -> tuple[str, object]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("kernel", choices=("attention", "bilinear", "equi-linear"))
+    ap.add_argument("kernel", choices=("attention", "bilinear", "block", "equi-linear"))
     ap.add_argument("--tile", type=int, nargs=2, default=(64, 64), metavar=("ROWS", "KEYS"),
                     help="attention BLOCK_R BLOCK_M (64 64: the P-GATr denoiser)")  # fmt: skip
     ap.add_argument("--prec", default="ieee,tf32", help="fp32 dot precisions, comma-separated")
@@ -300,7 +318,7 @@ def main(argv=None) -> int:
         raise SystemExit("unset TRITON_INTERPRET: this compiles for a GPU target")
     if a.kernels_from:
         use_kernels_from(a.kernels_from)
-    cases = {"attention": _attention, "bilinear": _bilinear,
+    cases = {"attention": _attention, "bilinear": _bilinear, "block": _block,
              "equi-linear": _equi_linear}[a.kernel](a)  # fmt: skip
     for name, k, c, ptrs, floats, warps, stages, *types in cases:
         takes = set(_jit(k).arg_names)
@@ -312,7 +330,7 @@ def main(argv=None) -> int:
         r = report(k, c, ptrs, floats, warps, stages, a.arch, *types,
                    divisible=not a.no_divisibility)  # fmt: skip
         shown = {key: v for key, v in c.items() if key.startswith("BLOCK") or key == "DOT_PREC"}
-        shown.update({key: v for key, v in c.items() if key == "PRECISION"})
+        shown.update({key: v for key, v in c.items() if key in ("PRECISION", "PREC")})
         print(f"{name:15s} {shown} warps={warps} regs={r['regs']} "
               f"spill={r['spill_st']}/{r['spill_ld']} B stack={r['stack']} B "
               f"shared={r['shared']} B "

@@ -318,3 +318,15 @@ def test_trim_demos_keeps_what_the_trainer_reads(tmp_path):
         tensors.append(load_training_tensors(cfg)[0])
     assert tensors[0].keys() == tensors[1].keys()
     assert all(torch.equal(tensors[0][k], tensors[1][k]) for k in tensors[0])
+
+
+def test_fused_block_kernels_compile_for_sm90():
+    """The fused P-GATr block kernels compile for sm_90 at hPGA-DP's block (the interpreter
+    accepts code the GPU compiler refuses, e.g. reassigned constexprs), within the register
+    file: at most a few bytes of spill (8 B in the backward at 4 warps, 2026-12-18)."""
+    lines = _report_lines(_ptxas_report("block", "--prec", "tf32", "--distance-aware"))
+    assert [ln.split()[0] for ln in lines] == ["block-fwd", "block-bwd"]
+    for ln in lines:
+        fields = _fields(ln)
+        st, ld = fields["spill"].split("/")
+        assert int(fields["regs"]) <= 255 and int(st) <= 64 and int(ld) <= 64, ln
