@@ -60,12 +60,15 @@ __all__ = ["BlockShape", "fits", "pgatr_block", "workspace_floats"]
 # ---------------------------------------------------------------------------------------------
 
 # The fused path's limits: tokens per sequence and multivector / scalar channels per token.
-# Why these: the attention holds (NP, NP) logits per head and the bilinear's projection a
-# (NP, 4C) tile per component; beyond 32 tokens or 16 channels the tiles spill on sm_90 and the
-# per-op kernels (which tile rows across programs) are the better choice.
-MAX_TOKENS = 32
+# Why these: the attention holds (NP, NP) logits per head and the equi-linear stages (NP, 4C)
+# tiles; 64 tokens covers hPGA-DP's decoders (16 steps × up to 3 slots on Stack), and wider
+# blocks (the P-GATr-only denoiser, 64 channels) keep the per-op kernels, which tile rows and
+# channels across programs.
+MAX_TOKENS = 64
 MAX_CHANNELS = 16
 MAX_S_CHANNELS = 64
+# 4 warps; the backward at 64-token tiles 8 (ptxas, sm_90, TF32, hPGA-DP's Stack decoder block of
+# 48 tokens: 772 B of spill loads per thread at 4 warps, 252 B at 8; none at 16 tokens)
 NUM_WARPS = 4
 
 _S_LN_EPS = 1e-5  # F.layer_norm's default, which the reference's scalar norm uses
@@ -372,90 +375,34 @@ def _attn_fwd(qkv, qkvs, pa, o, os_, N, H, HK, HMV, HS, scale, DA: tl.constexpr,
 
 @triton.jit
 def _pairs_fwd(z, pr, ref, N, C, NP: tl.constexpr, ZP: tl.constexpr, YP: tl.constexpr,
-               PC: tl.constexpr):  # fmt: skip
-    """pr[:, :C] = gp(z[:, :C], z[:, C:2C]); pr[:, C:] = ref · join(z[:, 2C:3C], z[:, 3C:])."""
+               PC: tl.constexpr, RC: tl.constexpr):  # fmt: skip
+    """pr[:, :C] = gp(z[:, :C], z[:, C:2C]); pr[:, C:] = ref · join(z[:, 2C:3C], z[:, 3C:]),
+    in (RC rows × PC channels) chunks: 48 such tiles are live at once."""
     ms = NP * ZP
-    for c0 in range(0, C, PC):
-        cn = C - c0
-        l0 = _ld(z + 0 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l1 = _ld(z + 1 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l2 = _ld(z + 2 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l3 = _ld(z + 3 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l4 = _ld(z + 4 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l5 = _ld(z + 5 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l6 = _ld(z + 6 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l7 = _ld(z + 7 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l8 = _ld(z + 8 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l9 = _ld(z + 9 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l10 = _ld(z + 10 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l11 = _ld(z + 11 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l12 = _ld(z + 12 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l13 = _ld(z + 13 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l14 = _ld(z + 14 * ms + c0, ZP, 1, N, cn, NP, PC)
-        l15 = _ld(z + 15 * ms + c0, ZP, 1, N, cn, NP, PC)
-        rc = c0 + C
-        r0 = _ld(z + 0 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r1 = _ld(z + 1 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r2 = _ld(z + 2 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r3 = _ld(z + 3 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r4 = _ld(z + 4 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r5 = _ld(z + 5 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r6 = _ld(z + 6 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r7 = _ld(z + 7 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r8 = _ld(z + 8 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r9 = _ld(z + 9 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r10 = _ld(z + 10 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r11 = _ld(z + 11 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r12 = _ld(z + 12 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r13 = _ld(z + 13 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r14 = _ld(z + 14 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r15 = _ld(z + 15 * ms + rc, ZP, 1, N, cn, NP, PC)
-        o = gp_fwd(
-            l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
-            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
-        )  # fmt: skip
-        _st16(pr + c0, o, NP * YP, YP, N, cn, NP, PC, 1.0)
-    for c0 in range(0, C, PC):
-        cn = C - c0
-        lc = 2 * C + c0
-        rc = 3 * C + c0
-        l0 = _ld(z + 0 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l1 = _ld(z + 1 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l2 = _ld(z + 2 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l3 = _ld(z + 3 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l4 = _ld(z + 4 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l5 = _ld(z + 5 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l6 = _ld(z + 6 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l7 = _ld(z + 7 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l8 = _ld(z + 8 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l9 = _ld(z + 9 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l10 = _ld(z + 10 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l11 = _ld(z + 11 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l12 = _ld(z + 12 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l13 = _ld(z + 13 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l14 = _ld(z + 14 * ms + lc, ZP, 1, N, cn, NP, PC)
-        l15 = _ld(z + 15 * ms + lc, ZP, 1, N, cn, NP, PC)
-        r0 = _ld(z + 0 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r1 = _ld(z + 1 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r2 = _ld(z + 2 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r3 = _ld(z + 3 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r4 = _ld(z + 4 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r5 = _ld(z + 5 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r6 = _ld(z + 6 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r7 = _ld(z + 7 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r8 = _ld(z + 8 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r9 = _ld(z + 9 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r10 = _ld(z + 10 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r11 = _ld(z + 11 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r12 = _ld(z + 12 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r13 = _ld(z + 13 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r14 = _ld(z + 14 * ms + rc, ZP, 1, N, cn, NP, PC)
-        r15 = _ld(z + 15 * ms + rc, ZP, 1, N, cn, NP, PC)
-        o = join_fwd(
-            l0, l1, l2, l3, l4, l5, l6, l7, l8, l9, l10, l11, l12, l13, l14, l15,
-            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11, r12, r13, r14, r15,
-        )  # fmt: skip
-        _st16(pr + C + c0, o, NP * YP, YP, N, cn, NP, PC, ref)
+    for r0 in range(0, N, RC):
+        rn = N - r0
+        zr = z + r0 * ZP
+        pp = pr + r0 * YP
+        for c0 in range(0, C, PC):
+            cn = C - c0
+            l = _ld16(zr + c0, ms, ZP, rn, cn, RC, PC)
+            r = _ld16(zr + C + c0, ms, ZP, rn, cn, RC, PC)
+            o = gp_fwd(
+            l[0], l[1], l[2], l[3], l[4], l[5], l[6], l[7], l[8], l[9], l[10], l[11], l[12],
+            l[13], l[14], l[15], r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9],
+            r[10], r[11], r[12], r[13], r[14], r[15],
+            )  # fmt: skip
+            _st16(pp + c0, o, NP * YP, YP, rn, cn, RC, PC, 1.0)
+        for c0 in range(0, C, PC):
+            cn = C - c0
+            l = _ld16(zr + 2 * C + c0, ms, ZP, rn, cn, RC, PC)
+            r = _ld16(zr + 3 * C + c0, ms, ZP, rn, cn, RC, PC)
+            o = join_fwd(
+            l[0], l[1], l[2], l[3], l[4], l[5], l[6], l[7], l[8], l[9], l[10], l[11], l[12],
+            l[13], l[14], l[15], r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9],
+            r[10], r[11], r[12], r[13], r[14], r[15],
+            )  # fmt: skip
+            _st16(pp + C + c0, o, NP * YP, YP, rn, cn, RC, PC, ref)
 
 
 @triton.jit
@@ -640,47 +587,52 @@ def _ld16(ptr, ms, sn, N, C, NP: tl.constexpr, CP: tl.constexpr):
 
 @triton.jit
 def _pairs_bwd(z, dpr, dz, ref, N, C, NP: tl.constexpr, ZP: tl.constexpr, YP: tl.constexpr,
-               PC: tl.constexpr):  # fmt: skip
+               PC: tl.constexpr, RC: tl.constexpr):  # fmt: skip
     """dz of `_pairs_fwd` for dpr; returns Σ dpr_join · join (the reference's gradient)."""
     ms = NP * ZP
-    for c0 in range(0, C, PC):
-        cn = C - c0
-        l = _ld16(z + c0, ms, ZP, N, cn, NP, PC)
-        r = _ld16(z + C + c0, ms, ZP, N, cn, NP, PC)
-        g = _ld16(dpr + c0, NP * YP, YP, N, cn, NP, PC)
-        a = gp_bwd_x(
+    gref = tl.zeros((RC, PC), tl.float32)
+    for r0 in range(0, N, RC):
+        rn = N - r0
+        zr = z + r0 * ZP
+        dzr = dz + r0 * ZP
+        gr = dpr + r0 * YP
+        for c0 in range(0, C, PC):
+            cn = C - c0
+            l = _ld16(zr + c0, ms, ZP, rn, cn, RC, PC)
+            r = _ld16(zr + C + c0, ms, ZP, rn, cn, RC, PC)
+            g = _ld16(gr + c0, NP * YP, YP, rn, cn, RC, PC)
+            a = gp_bwd_x(
             r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12],
             r[13], r[14], r[15], g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9],
             g[10], g[11], g[12], g[13], g[14], g[15],
-        )  # fmt: skip
-        _st16(dz + c0, a, ms, ZP, N, cn, NP, PC, 1.0)
-        b = gp_bwd_y(
+            )  # fmt: skip
+            _st16(dzr + c0, a, ms, ZP, rn, cn, RC, PC, 1.0)
+            b = gp_bwd_y(
             l[0], l[1], l[2], l[3], l[4], l[5], l[6], l[7], l[8], l[9], l[10], l[11], l[12],
             l[13], l[14], l[15], g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9],
             g[10], g[11], g[12], g[13], g[14], g[15],
-        )  # fmt: skip
-        _st16(dz + C + c0, b, ms, ZP, N, cn, NP, PC, 1.0)
-    gref = tl.zeros((NP, PC), tl.float32)
-    for c0 in range(0, C, PC):
-        cn = C - c0
-        l = _ld16(z + 2 * C + c0, ms, ZP, N, cn, NP, PC)
-        r = _ld16(z + 3 * C + c0, ms, ZP, N, cn, NP, PC)
-        g = _ld16(dpr + C + c0, NP * YP, YP, N, cn, NP, PC)
-        a = join_bwd_x(
+            )  # fmt: skip
+            _st16(dzr + C + c0, b, ms, ZP, rn, cn, RC, PC, 1.0)
+        for c0 in range(0, C, PC):
+            cn = C - c0
+            l = _ld16(zr + 2 * C + c0, ms, ZP, rn, cn, RC, PC)
+            r = _ld16(zr + 3 * C + c0, ms, ZP, rn, cn, RC, PC)
+            g = _ld16(gr + C + c0, NP * YP, YP, rn, cn, RC, PC)
+            a = join_bwd_x(
             r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], r[10], r[11], r[12],
             r[13], r[14], r[15], g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9],
             g[10], g[11], g[12], g[13], g[14], g[15],
-        )  # fmt: skip
-        # Σ_o g[o]·J[o] = Σ_j l[j]·Jx(g)[j] (bilinearity): no forward recompute
-        for m in tl.static_range(16):
-            gref += l[m] * a[m]
-        _st16(dz + 2 * C + c0, a, ms, ZP, N, cn, NP, PC, ref)
-        b = join_bwd_y(
+            )  # fmt: skip
+            # Σ_o g[o]·J[o] = Σ_j l[j]·Jx(g)[j] (bilinearity): no forward recompute
+            for m in tl.static_range(16):
+                gref += l[m] * a[m]
+            _st16(dzr + 2 * C + c0, a, ms, ZP, rn, cn, RC, PC, ref)
+            b = join_bwd_y(
             l[0], l[1], l[2], l[3], l[4], l[5], l[6], l[7], l[8], l[9], l[10], l[11], l[12],
             l[13], l[14], l[15], g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9],
             g[10], g[11], g[12], g[13], g[14], g[15],
-        )  # fmt: skip
-        _st16(dz + 3 * C + c0, b, ms, ZP, N, cn, NP, PC, ref)
+            )  # fmt: skip
+            _st16(dzr + 3 * C + c0, b, ms, ZP, rn, cn, RC, PC, ref)
     return tl.sum(tl.sum(gref, axis=1), axis=0)
 
 
@@ -832,7 +784,7 @@ def _block_fwd_kernel(
     F_PA: tl.constexpr, F_O: tl.constexpr, F_OS: tl.constexpr, F_X2: tl.constexpr,
     F_S2: tl.constexpr, F_XN2: tl.constexpr, F_SN2: tl.constexpr, F_Z: tl.constexpr,
     F_PR: tl.constexpr, F_Y: tl.constexpr, F_YS: tl.constexpr, F_G: tl.constexpr,
-    F_GS: tl.constexpr, F_SIZE: tl.constexpr, PC: tl.constexpr,
+    F_GS: tl.constexpr, F_SIZE: tl.constexpr, PC: tl.constexpr, RC: tl.constexpr,
 ):  # fmt: skip
     """One sequence per program: the whole block, stage outputs in the program's workspace."""
     b = tl.program_id(0).to(tl.int64)
@@ -864,7 +816,7 @@ def _block_fwd_kernel(
             w + F_Z, NP * ZP, ZP, 1, w, 0, w, 0, 0, 0, w, 0,
             N, C, S, 4 * C, 1, False, False, NP, CP, SP, ZP, 16, PREC)  # fmt: skip
     tl.debug_barrier()
-    _pairs_fwd(w + F_Z, w + F_PR, ref, N, C, NP, ZP, YP, PC)
+    _pairs_fwd(w + F_Z, w + F_PR, ref, N, C, NP, ZP, YP, PC, RC)
     tl.debug_barrier()
     _el_fwd(w + F_PR, NP * YP, YP, 1, w + F_SN2, SP, wt, bt, t_s2mv, t_mv2s, t_s2s, t_bs,
             w + F_Y, NP * YP, YP, 1, w + F_YS, YSP, w, 0, 0, 0, w, 0,
@@ -911,6 +863,7 @@ def _block_bwd_kernel(
     G_BT: tl.constexpr, G_TS2MV: tl.constexpr, G_TMV2S: tl.constexpr, G_TS2S: tl.constexpr,
     G_TBS: tl.constexpr, G_WL: tl.constexpr, G_BL: tl.constexpr, G_LS2MV: tl.constexpr,
     G_LMV2S: tl.constexpr, G_LS2S: tl.constexpr, G_LBS: tl.constexpr, PC: tl.constexpr,
+    RC: tl.constexpr,
 ):  # fmt: skip
     """The forward's stages in reverse for one sequence; weight gradients by atomic adds."""
     b = tl.program_id(0).to(tl.int64)
@@ -940,7 +893,7 @@ def _block_bwd_kernel(
             N, 2 * C, S, 2 * C, 2 * S, True, False, NP, YP, SP, YP, YSP, PREC)  # fmt: skip
     tl.debug_barrier()
     gref = _pairs_bwd(w + F_Z, d + B_DG, d + B_DZ, _ref_of(x, N, C, NP, CP), N, C, NP, ZP, YP,
-                      PC)  # fmt: skip
+                      PC, RC)  # fmt: skip
     tl.debug_barrier()
     _el_bwd(w + F_XN2, NP * CP, CP, 1, w + F_SN2, SP, wp, p_s2mv, wp, wp,
             d + B_DZ, NP * ZP, ZP, 1, d, 0, d + B_DXN2, NP * CP, CP, 1, d + B_DSN2, SP,
@@ -994,7 +947,10 @@ _GRAD_NAMES = (
 )  # fmt: skip
 # the weights the backward kernel reads (biases only enter the forward)
 _BWD_WEIGHTS = (0, 2, 3, 4, 6, 8, 9, 10, 12, 14, 15, 17, 18, 19, 21, 23, 24, 25)
-PAIR_CHUNK = 16  # channels per gp / join chunk: 48 (NP, 16) tiles live in the pair stages
+# gp / join chunks of PAIR_ROWS tokens × PAIR_CHUNK channels: 48 such tiles are live in the pair
+# stages (their register use does not grow with the token count)
+PAIR_CHUNK = 16
+PAIR_ROWS = 16
 
 
 def weight_shapes(sh: BlockShape) -> tuple[tuple[int, ...], ...]:
@@ -1035,7 +991,8 @@ def _kernel_kwargs(sh: BlockShape, distance_aware: bool, causal: bool, prec: str
     lay = _layout(sh)
     kw = {k: v for k, v in lay.items() if backward or not k.startswith("B_")}
     kw.update(C=sh.C, S=sh.S, H=sh.H, HK=sh.HK, HMV=sh.HMV, HS=sh.HS, DA=distance_aware,
-              CAUSAL=causal, PREC=prec, PC=PAIR_CHUNK, num_warps=NUM_WARPS)  # fmt: skip
+              CAUSAL=causal, PREC=prec, PC=PAIR_CHUNK, RC=PAIR_ROWS,
+              num_warps=8 if backward and lay["NP"] >= 64 else NUM_WARPS)  # fmt: skip
     if backward:
         kw.update(_grad_offsets(sh)[0])
     return kw

@@ -83,6 +83,7 @@ def _check(blk, b, n, dtype=torch.float32, layout="contiguous", tol=None):
         (2, 5, 4, 8, 2, False, True),  # odd tokens, distance-aware
         (3, 1, 3, 5, 1, False, False),  # one token, odd channels, one head, plain logits
         (2, 7, 4, 6, 2, True, True),  # multi-query: dK / dV summed over the heads
+        (1, 21, 4, 8, 2, False, True),  # two row chunks of the gp / join stages (16 + 5)
     ],
 )
 def test_fused_block_matches_reference(b, n, c, s, heads, mq, da):
@@ -125,7 +126,8 @@ def test_block_uses_fused_kernels_and_matches_per_op():
 def test_fits_rule_and_bad_input():
     sh = pgatr_block.BlockShape
     assert pgatr_block.fits(sh(16, 16, 32, 4, 4, 4, 8))  # hPGA-DP's encoder / decoder blocks
-    assert not pgatr_block.fits(sh(64, 16, 32, 4, 4, 4, 8))  # too many tokens
+    assert pgatr_block.fits(sh(48, 16, 32, 4, 4, 4, 8))  # hPGA-DP's Stack decoder block
+    assert not pgatr_block.fits(sh(65, 16, 32, 4, 4, 4, 8))  # too many tokens
     assert not pgatr_block.fits(sh(16, 64, 32, 4, 4, 16, 8))  # the P-GATr-only denoiser's width
     assert not pgatr_block.fits(sh(16, 16, 0, 4, 4, 4, 1))  # no scalars
     blk = _block(4, 8, 2)
@@ -137,11 +139,12 @@ def test_fits_rule_and_bad_input():
 
 
 # hPGA-DP's encoder / decoder block: 16 mv / 32 scalar channels, 4 heads, distance-aware; 256
-# sequences on a GPU, one in the interpreter (same tiles per program, seconds instead of minutes)
+# sequences on a GPU, one in the interpreter (same tiles per program, seconds instead of minutes);
+# 48 tokens (Stack's decoder: 64-token tiles, 8 warps in the backward) on the GPU only
 REAL_B = 256 if CUDA else 1
 
 
-@pytest.mark.parametrize("n", [16, 5])
+@pytest.mark.parametrize("n", [16, 5, 48] if CUDA else [16, 5])
 def test_fused_block_real_shape(n):
     # exact fp32 dots here: TF32 (the training default) is timed by the profiler, not tested
     prev = torch.backends.cuda.matmul.allow_tf32
