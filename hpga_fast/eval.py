@@ -108,9 +108,8 @@ class RolloutPolicy:
     @torch.no_grad()
     def act_batch(self, histories: list[list[dict]]) -> list[np.ndarray]:
         """One denoising run for several episodes: their executable chunks ``(H_a, 7)`` each."""
-        from hpga_fast.envs.geometry import pose_to_action
-
         from hpga_fast import ops
+        from hpga_fast.envs.geometry import pose_to_action
 
         stacks = [self._stack(h) for h in histories]
         obs = {k: torch.cat([st[k] for st in stacks]) for k in _OBS_KEYS}

@@ -476,8 +476,9 @@ def _el_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_
     _st(ds_ptr, ds, dssn, 1, N, SIN, NP, SIP)
     # weight gradients: dC[o, i, a] = value_a · Σ over the output blades m of map a of dy_mᵀ x
     for g in range(5):
+        # grade g's blades [lo, hi): 0 | 1-4 | 5-10 | 11-14 | 15
         lo = tl.where(g == 0, 0, tl.where(g == 1, 1, tl.where(g == 2, 5, tl.where(g == 3, 11, 15))))
-        hi = tl.where(g == 0, 1, tl.where(g == 1, 5, tl.where(g == 2, 11, tl.where(g == 3, 15, 16))))
+        hi = tl.where(g == 4, 16, tl.where(g == 3, 15, tl.where(g == 2, 11, 4 * g + 1)))
         acc = tl.zeros((COP, CIP), tl.float32)
         for m in range(lo, hi):
             dym = _ld(dy_ptr + m * dysm, dysn, dysc, N, COUT, NP, COP)

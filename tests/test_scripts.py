@@ -1,6 +1,7 @@
 """Helpers of the diagnostic scripts under scripts/ that run without a GPU."""
 
 import importlib.util
+import json
 import math
 import os
 import pathlib
@@ -330,3 +331,25 @@ def test_fused_block_kernels_compile_for_sm90():
         fields = _fields(ln)
         st, ld = fields["spill"].split("/")
         assert int(fields["regs"]) <= 255 and int(st) <= 64 and int(ld) <= 64, ln
+
+
+def test_compare_loss_curves(tmp_path, capsys):
+    """scripts/compare_loss_curves.py: per-epoch losses of two runs, the largest relative gap
+    to the first, a PNG; a missing metrics file or an existing PNG is one line, exit 2."""
+    cl = _load("compare_loss_curves")
+    for name, losses in (("a", [1.0, 0.5, 0.25]), ("b", [1.0, 0.55, 0.25])):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.jsonl").write_text("".join(
+            json.dumps({"epoch": e + 1, "loss": v, "met_s": 1.0}) + "\n"
+            for e, v in enumerate(losses)))  # fmt: skip
+    png = tmp_path / "c.png"
+    assert cl.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "largest relative gap to a over 3 epochs: 10.00%" in out
+    assert png.stat().st_size > 0
+    with pytest.raises(SystemExit) as e:
+        cl.main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(png)])
+    assert e.value.code == 2 and "not overwriting" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cl.main([str(tmp_path / "a"), str(tmp_path), "--out", str(tmp_path / "d.png")])
+    assert e.value.code == 2 and "no metrics.jsonl" in capsys.readouterr().err

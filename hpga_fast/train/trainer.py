@@ -23,8 +23,8 @@ from hpga_fast.policy.policy import DiffusionPolicy
 from hpga_fast.policy.tokens import TokenLayout
 from hpga_fast.train import distributed as ddp
 from hpga_fast.train.captured import (
-    CaptureError,
     CapturedStep,
+    CaptureError,
     capturable_adamw,
     resolve_cuda_graph,
 )

@@ -12,12 +12,11 @@ import importlib
 
 import pytest
 import torch
+from _mv_testing import CUDA, DEVICE, rel
 
 import hpga_fast
 from hpga_fast.nn.layers import PGATrBlock
 from hpga_fast.pga import layers as L
-
-from _mv_testing import CUDA, DEVICE, rel
 
 # the module (the package's ``pgatr_block`` attribute is the function of that name)
 pgatr_block = importlib.import_module("hpga_kernels.pgatr_block")

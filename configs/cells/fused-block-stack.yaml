@@ -1,0 +1,11 @@
+# Issue 31: hPGA-U on Stack at the paper's 30 epochs, the fused P-GATr block kernels against the
+# per-op kernels, same seed (scripts/gpu_cells.py); compare the curves with
+# `python scripts/compare_loss_curves.py CELL_A CELL_B --out PNG`.
+# data: as configs/cells/fidelity-stack.yaml (data/stack-min.hdf5).
+data: data/stack-min.hdf5
+flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
+        --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
+        --train.checkpoint_every=30]
+cells:
+  - {name: stack-hpga_u-fused-s0, preset: stack_hpga_u, seed: 0}
+  - {name: stack-hpga_u-per-op-s0, preset: stack_hpga_u, seed: 0, flags: [--train.fused_blocks=false]}
