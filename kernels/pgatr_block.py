@@ -67,8 +67,9 @@ __all__ = ["BlockShape", "fits", "pgatr_block", "workspace_floats"]
 MAX_TOKENS = 64
 MAX_CHANNELS = 16
 MAX_S_CHANNELS = 64
-# 4 warps; the backward at 64-token tiles 8 (ptxas, sm_90, TF32, hPGA-DP's Stack decoder block of
-# 48 tokens: 772 B of spill loads per thread at 4 warps, 252 B at 8; none at 16 tokens)
+# 4 warps; the backward at 64-token tiles 8 (ptxas, sm_90, TF32, Triton 3.9, hPGA-DP's Stack
+# decoder block of 48 tokens: 772 B of spill loads per thread at 4 warps, 252 B at 8;
+# profiling/README.md has the table)
 NUM_WARPS = 4
 
 _S_LN_EPS = 1e-5  # F.layer_norm's default, which the reference's scalar norm uses
@@ -314,34 +315,36 @@ def _head(ptr, m, base, N, HMV, NP: tl.constexpr, W: tl.constexpr, HP: tl.conste
 
 
 @triton.jit
-def _attn_logits(qkv, qkvs, qb, kb, qsb, ksb, N, HMV, HS, scale, DA: tl.constexpr,
+def _attn_logits(qkv, qkvs, qb, kb, qsb, ksb, r0, N, HMV, HS, scale, DA: tl.constexpr,
                  CAUSAL: tl.constexpr, NP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
-                 HP: tl.constexpr, HSP: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
-    """Softmax probabilities (NP, NP) of one head: q channels at qb, k channels at kb."""
-    lg = tl.zeros((NP, NP), tl.float32)
+                 HP: tl.constexpr, HSP: tl.constexpr, RQ: tl.constexpr,
+                 PREC: tl.constexpr):  # fmt: skip
+    """Softmax probabilities (RQ, NP) of query rows [r0, r0 + RQ) of one head against every key:
+    q channels at qb, k channels at kb of the q|k|v region."""
+    lg = tl.zeros((RQ, NP), tl.float32)
     for i in range(8):
         m = _ip_blade(i)
-        q = _head(qkv, m, qb, N, HMV, NP, QP, HP)
+        q = _hrow(qkv, m, qb, r0, N, HMV, NP, QP, HP, RQ)
         k = _head(qkv, m, kb, N, HMV, NP, QP, HP)
         lg += tl.dot(q, tl.trans(k), input_precision=PREC)
     if DA:
-        q0 = _head(qkv, 14, qb, N, HMV, NP, QP, HP)
+        q0 = _hrow(qkv, 14, qb, r0, N, HMV, NP, QP, HP, RQ)
         k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
-        qq = tl.zeros((NP, HP), tl.float32)
+        qq = tl.zeros((RQ, HP), tl.float32)
         kk = tl.zeros((NP, HP), tl.float32)
         for j in range(11, 14):
-            qj = _head(qkv, j, qb, N, HMV, NP, QP, HP)
+            qj = _hrow(qkv, j, qb, r0, N, HMV, NP, QP, HP, RQ)
             kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
             qq += qj * qj
             kk += kj * kj
             lg += 2.0 * tl.dot(q0 * qj, tl.trans(k0 * kj), input_precision=PREC)
         lg -= tl.dot(q0 * q0, tl.trans(kk), input_precision=PREC)
         lg -= tl.dot(qq, tl.trans(k0 * k0), input_precision=PREC)
-    qs = _ld(qkvs + qsb, QSP, 1, N, HS, NP, HSP)
+    qs = _ld(qkvs + r0 * QSP + qsb, QSP, 1, N - r0, HS, RQ, HSP)
     ks = _ld(qkvs + ksb, QSP, 1, N, HS, NP, HSP)
     lg += tl.dot(qs, tl.trans(ks), input_precision=PREC)
     lg = lg * scale
-    rows = tl.arange(0, NP)
+    rows = r0 + tl.arange(0, RQ)
     keys = tl.arange(0, NP)
     ok = (keys < N)[None, :]
     if CAUSAL:
@@ -353,24 +356,35 @@ def _attn_logits(qkv, qkvs, qb, kb, qsb, ksb, N, HMV, HS, scale, DA: tl.constexp
 
 
 @triton.jit
+def _hrow(ptr, m, base, r0, N, HMV, NP: tl.constexpr, W: tl.constexpr, HP: tl.constexpr,
+          RQ: tl.constexpr):  # fmt: skip
+    """Rows [r0, r0 + RQ) of `_head` (zero past N)."""
+    return _ld(ptr + m * (NP * W) + r0 * W + base, W, 1, N - r0, HMV, RQ, HP)
+
+
+@triton.jit
 def _attn_fwd(qkv, qkvs, pa, o, os_, N, H, HK, HMV, HS, scale, DA: tl.constexpr,
               CAUSAL: tl.constexpr, NP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
               OP: tl.constexpr, OSP: tl.constexpr, HP: tl.constexpr, HSP: tl.constexpr,
-              PREC: tl.constexpr):  # fmt: skip
+              RQ: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
+    """Per head and chunk of RQ query rows (the (RQ, NP) tiles keep 64-token sequences in
+    registers): probabilities into pa (H, NP, NP), outputs into o / os_."""
     g = H // HK
     for h in range(H):
         kh = h // g
         qb = h * HMV
-        kb = (H + kh) * HMV
         vb = (H + HK + kh) * HMV
-        p = _attn_logits(qkv, qkvs, qb, kb, h * HS, (H + kh) * HS, N, HMV, HS, scale, DA,
-                         CAUSAL, NP, QP, QSP, HP, HSP, PREC)  # fmt: skip
-        _st(pa + h * NP * NP, p, NP, 1, NP, NP, NP, NP)
-        for m in range(16):
-            v = _head(qkv, m, vb, N, HMV, NP, QP, HP)
-            _st(o + m * NP * OP + qb, tl.dot(p, v, input_precision=PREC), OP, 1, N, HMV, NP, HP)
-        vs = _ld(qkvs + (H + HK + kh) * HS, QSP, 1, N, HS, NP, HSP)
-        _st(os_ + h * HS, tl.dot(p, vs, input_precision=PREC), OSP, 1, N, HS, NP, HSP)
+        for r0 in range(0, N, RQ):
+            p = _attn_logits(qkv, qkvs, qb, (H + kh) * HMV, h * HS, (H + kh) * HS, r0, N, HMV,
+                             HS, scale, DA, CAUSAL, NP, QP, QSP, HP, HSP, RQ, PREC)  # fmt: skip
+            _st(pa + h * NP * NP + r0 * NP, p, NP, 1, N - r0, NP, RQ, NP)
+            for m in range(16):
+                v = _head(qkv, m, vb, N, HMV, NP, QP, HP)
+                _st(o + m * NP * OP + r0 * OP + qb, tl.dot(p, v, input_precision=PREC), OP, 1,
+                    N - r0, HMV, RQ, HP)  # fmt: skip
+            vs = _ld(qkvs + (H + HK + kh) * HS, QSP, 1, N, HS, NP, HSP)
+            _st(os_ + r0 * OSP + h * HS, tl.dot(p, vs, input_precision=PREC), OSP, 1, N - r0, HS,
+                RQ, HSP)  # fmt: skip
 
 
 @triton.jit
@@ -641,8 +655,9 @@ def _pairs_bwd(z, dpr, dz, ref, N, C, NP: tl.constexpr, ZP: tl.constexpr, YP: tl
 def _attn_bwd(qkv, qkvs, pa, do, dos, dsa, dqkv, dqkvs, N, H, HK, HMV, HS, scale,
               DA: tl.constexpr, NP: tl.constexpr, QP: tl.constexpr, QSP: tl.constexpr,
               OP: tl.constexpr, OSP: tl.constexpr, HP: tl.constexpr, HSP: tl.constexpr,
-              PREC: tl.constexpr):  # fmt: skip
-    """dq, dk, dv (blade-major, into dqkv / dqkvs) from dO; dS of every head goes via dsa.
+              RQ: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
+    """dq, dk, dv (blade-major, into dqkv / dqkvs) from dO, in chunks of RQ query rows; dS of
+    every head goes through dsa.
 
     Features (per channel): the 8 inner-product components, and with DA
     ``q₀² | ‖q‖² | 2q₀q_j`` against ``−‖k‖² | −k₀² | k₀k_j`` (q₀ = e123, q_j = e0ij)."""
@@ -652,115 +667,124 @@ def _attn_bwd(qkv, qkvs, pa, do, dos, dsa, dqkv, dqkvs, N, H, HK, HMV, HS, scale
     for h in range(H):
         kh = h // G
         vb = (H + HK + kh) * HMV
-        p = _ld(pa + h * NP * NP, NP, 1, NP, NP, NP, NP)
-        dp = tl.zeros((NP, NP), tl.float32)
-        for m in range(16):
-            dom = _ld(do + m * NP * OP + h * HMV, OP, 1, N, HMV, NP, HP)
-            dp += tl.dot(dom, tl.trans(_head(qkv, m, vb, N, HMV, NP, QP, HP)),
-                         input_precision=PREC)  # fmt: skip
-        dosh = _ld(dos + h * HS, OSP, 1, N, HS, NP, HSP)
-        vs = _ld(qkvs + (H + HK + kh) * HS, QSP, 1, N, HS, NP, HSP)
-        dp += tl.dot(dosh, tl.trans(vs), input_precision=PREC)
-        ds = p * (dp - tl.sum(p * dp, axis=1)[:, None]) * scale
-        _st(dsa + h * NP * NP, ds, NP, 1, NP, NP, NP, NP)
+        for r0 in range(0, N, RQ):
+            rn = N - r0
+            p = _ld(pa + h * NP * NP + r0 * NP, NP, 1, rn, NP, RQ, NP)
+            dp = tl.zeros((RQ, NP), tl.float32)
+            for m in range(16):
+                dom = _hrow(do, m, h * HMV, r0, N, HMV, NP, OP, HP, RQ)
+                dp += tl.dot(dom, tl.trans(_head(qkv, m, vb, N, HMV, NP, QP, HP)),
+                             input_precision=PREC)  # fmt: skip
+            dosh = _ld(dos + r0 * OSP + h * HS, OSP, 1, rn, HS, RQ, HSP)
+            vs = _ld(qkvs + (H + HK + kh) * HS, QSP, 1, N, HS, NP, HSP)
+            dp += tl.dot(dosh, tl.trans(vs), input_precision=PREC)
+            ds = p * (dp - tl.sum(p * dp, axis=1)[:, None]) * scale
+            _st(dsa + h * NP * NP + r0 * NP, ds, NP, 1, rn, NP, RQ, NP)
     tl.debug_barrier()
-    zero = tl.zeros((NP, HP), tl.float32)
+    zero = tl.zeros((RQ, HP), tl.float32)
     for h in range(H):
-        # dq of head h
+        # dq of head h, row chunk by row chunk
         kh = h // G
         qb = h * HMV
         kb = (H + kh) * HMV
-        ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
-        for i in range(7):  # inner-product blades but e123
-            m = _ip_blade(i)
-            dq = tl.dot(ds, _head(qkv, m, kb, N, HMV, NP, QP, HP), input_precision=PREC)
-            _st(dqkv + m * qms + qb, dq, QP, 1, N, HMV, NP, HP)
-        for i in range(5):  # no feature: e0, e01-e03, e0123
-            m = tl.where(i == 0, 1, tl.where(i == 4, 15, i + 4))
-            _st(dqkv + m * qms + qb, zero, QP, 1, N, HMV, NP, HP)
-        q0 = _head(qkv, 14, qb, N, HMV, NP, QP, HP)
         k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
-        dq0 = tl.dot(ds, k0, input_precision=PREC)
-        if DA:
-            kk = tl.zeros((NP, HP), tl.float32)
-            for j in range(11, 14):
-                kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
-                kk += kj * kj
-            dfb = tl.dot(ds, -(k0 * k0), input_precision=PREC)
-            dq0 += 2.0 * q0 * tl.dot(ds, -kk, input_precision=PREC)
-            for j in range(11, 14):
-                qj = _head(qkv, j, qb, N, HMV, NP, QP, HP)
-                kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
-                dfj = tl.dot(ds, k0 * kj, input_precision=PREC)
-                dq0 += 2.0 * qj * dfj
-                _st(dqkv + j * qms + qb, 2.0 * qj * dfb + 2.0 * q0 * dfj, QP, 1, N, HMV, NP, HP)
-        else:
-            for j in range(11, 14):
-                _st(dqkv + j * qms + qb, zero, QP, 1, N, HMV, NP, HP)
-        _st(dqkv + 14 * qms + qb, dq0, QP, 1, N, HMV, NP, HP)
-        ks = _ld(qkvs + (H + kh) * HS, QSP, 1, N, HS, NP, HSP)
-        _st(dqkvs + h * HS, tl.dot(ds, ks, input_precision=PREC), QSP, 1, N, HS, NP, HSP)
+        for r0 in range(0, N, RQ):
+            rn = N - r0
+            ds = _ld(dsa + h * NP * NP + r0 * NP, NP, 1, rn, NP, RQ, NP)
+            dq_at = dqkv + r0 * QP + qb
+            for i in range(7):  # inner-product blades but e123
+                m = _ip_blade(i)
+                dq = tl.dot(ds, _head(qkv, m, kb, N, HMV, NP, QP, HP), input_precision=PREC)
+                _st(dq_at + m * qms, dq, QP, 1, rn, HMV, RQ, HP)
+            for i in range(5):  # no feature: e0, e01-e03, e0123
+                m = tl.where(i == 0, 1, tl.where(i == 4, 15, i + 4))
+                _st(dq_at + m * qms, zero, QP, 1, rn, HMV, RQ, HP)
+            q0 = _hrow(qkv, 14, qb, r0, N, HMV, NP, QP, HP, RQ)
+            dq0 = tl.dot(ds, k0, input_precision=PREC)
+            if DA:
+                kk = tl.zeros((NP, HP), tl.float32)
+                for j in range(11, 14):
+                    kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+                    kk += kj * kj
+                dfb = tl.dot(ds, -(k0 * k0), input_precision=PREC)
+                dq0 += 2.0 * q0 * tl.dot(ds, -kk, input_precision=PREC)
+                for j in range(11, 14):
+                    qj = _hrow(qkv, j, qb, r0, N, HMV, NP, QP, HP, RQ)
+                    kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+                    dfj = tl.dot(ds, k0 * kj, input_precision=PREC)
+                    dq0 += 2.0 * qj * dfj
+                    _st(dq_at + j * qms, 2.0 * qj * dfb + 2.0 * q0 * dfj, QP, 1, rn, HMV, RQ, HP)
+            else:
+                for j in range(11, 14):
+                    _st(dq_at + j * qms, zero, QP, 1, rn, HMV, RQ, HP)
+            _st(dq_at + 14 * qms, dq0, QP, 1, rn, HMV, RQ, HP)
+            ks = _ld(qkvs + (H + kh) * HS, QSP, 1, N, HS, NP, HSP)
+            _st(dqkvs + r0 * QSP + h * HS, tl.dot(ds, ks, input_precision=PREC), QSP, 1, rn, HS,
+                RQ, HSP)  # fmt: skip
+    zk = tl.zeros((NP, HP), tl.float32)
     for kh in range(HK):
-        # dk, dv of kv head kh: sums over the G query heads that share it
+        # dk, dv of kv head kh: sums over the G query heads that share it and their row chunks
         kb = (H + kh) * HMV
         vb = (H + HK + kh) * HMV
+        k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
         for m in range(16):
             dv = tl.zeros((NP, HP), tl.float32)
             for g in range(G):
                 h = kh * G + g
-                p = _ld(pa + h * NP * NP, NP, 1, NP, NP, NP, NP)
-                dom = _ld(do + m * NP * OP + h * HMV, OP, 1, N, HMV, NP, HP)
-                dv += tl.dot(tl.trans(p), dom, input_precision=PREC)
+                for r0 in range(0, N, RQ):
+                    p = _ld(pa + h * NP * NP + r0 * NP, NP, 1, N - r0, NP, RQ, NP)
+                    dom = _hrow(do, m, h * HMV, r0, N, HMV, NP, OP, HP, RQ)
+                    dv += tl.dot(tl.trans(p), dom, input_precision=PREC)
             _st(dqkv + m * qms + vb, dv, QP, 1, N, HMV, NP, HP)
         for i in range(8):
             m = _ip_blade(i)
             dk = tl.zeros((NP, HP), tl.float32)
             for g in range(G):
                 h = kh * G + g
-                ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
-                dk += tl.dot(tl.trans(ds), _head(qkv, m, h * HMV, N, HMV, NP, QP, HP),
-                             input_precision=PREC)  # fmt: skip
-            if DA:
-                if m == 14:
-                    k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
-                    for g in range(G):
-                        h = kh * G + g
-                        dst = tl.trans(_ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP))
-                        q0 = _head(qkv, 14, h * HMV, N, HMV, NP, QP, HP)
-                        qq = tl.zeros((NP, HP), tl.float32)
-                        for j in range(11, 14):
-                            qj = _head(qkv, j, h * HMV, N, HMV, NP, QP, HP)
-                            qq += qj * qj
-                            kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
-                            dk += kj * tl.dot(dst, 2.0 * q0 * qj, input_precision=PREC)
-                        dk += -2.0 * k0 * tl.dot(dst, qq, input_precision=PREC)
+                for r0 in range(0, N, RQ):
+                    dst = tl.trans(_ld(dsa + h * NP * NP + r0 * NP, NP, 1, N - r0, NP, RQ, NP))
+                    dk += tl.dot(dst, _hrow(qkv, m, h * HMV, r0, N, HMV, NP, QP, HP, RQ),
+                                 input_precision=PREC)  # fmt: skip
+                    if DA:
+                        if m == 14:
+                            q0 = _hrow(qkv, 14, h * HMV, r0, N, HMV, NP, QP, HP, RQ)
+                            qq = tl.zeros((RQ, HP), tl.float32)
+                            for j in range(11, 14):
+                                qj = _hrow(qkv, j, h * HMV, r0, N, HMV, NP, QP, HP, RQ)
+                                qq += qj * qj
+                                kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
+                                dk += kj * tl.dot(dst, 2.0 * q0 * qj, input_precision=PREC)
+                            dk += -2.0 * k0 * tl.dot(dst, qq, input_precision=PREC)
             _st(dqkv + m * qms + kb, dk, QP, 1, N, HMV, NP, HP)
         for i in range(5):
             m = tl.where(i == 0, 1, tl.where(i == 4, 15, i + 4))
-            _st(dqkv + m * qms + kb, zero, QP, 1, N, HMV, NP, HP)
+            _st(dqkv + m * qms + kb, zk, QP, 1, N, HMV, NP, HP)
         for j in range(11, 14):
             dk = tl.zeros((NP, HP), tl.float32)
             if DA:
-                k0 = _head(qkv, 14, kb, N, HMV, NP, QP, HP)
                 kj = _head(qkv, j, kb, N, HMV, NP, QP, HP)
                 for g in range(G):
                     h = kh * G + g
-                    dst = tl.trans(_ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP))
-                    q0 = _head(qkv, 14, h * HMV, N, HMV, NP, QP, HP)
-                    qj = _head(qkv, j, h * HMV, N, HMV, NP, QP, HP)
-                    dk += -2.0 * kj * tl.dot(dst, q0 * q0, input_precision=PREC)
-                    dk += k0 * tl.dot(dst, 2.0 * q0 * qj, input_precision=PREC)
+                    for r0 in range(0, N, RQ):
+                        dst = tl.trans(_ld(dsa + h * NP * NP + r0 * NP, NP, 1, N - r0, NP, RQ,
+                                           NP))  # fmt: skip
+                        q0 = _hrow(qkv, 14, h * HMV, r0, N, HMV, NP, QP, HP, RQ)
+                        qj = _hrow(qkv, j, h * HMV, r0, N, HMV, NP, QP, HP, RQ)
+                        dk += -2.0 * kj * tl.dot(dst, q0 * q0, input_precision=PREC)
+                        dk += k0 * tl.dot(dst, 2.0 * q0 * qj, input_precision=PREC)
             _st(dqkv + j * qms + kb, dk, QP, 1, N, HMV, NP, HP)
         dks = tl.zeros((NP, HSP), tl.float32)
         dvs = tl.zeros((NP, HSP), tl.float32)
         for g in range(G):
             h = kh * G + g
-            ds = _ld(dsa + h * NP * NP, NP, 1, NP, NP, NP, NP)
-            p = _ld(pa + h * NP * NP, NP, 1, NP, NP, NP, NP)
-            qs = _ld(qkvs + h * HS, QSP, 1, N, HS, NP, HSP)
-            dks += tl.dot(tl.trans(ds), qs, input_precision=PREC)
-            dosh = _ld(dos + h * HS, OSP, 1, N, HS, NP, HSP)
-            dvs += tl.dot(tl.trans(p), dosh, input_precision=PREC)
+            for r0 in range(0, N, RQ):
+                rn = N - r0
+                ds = _ld(dsa + h * NP * NP + r0 * NP, NP, 1, rn, NP, RQ, NP)
+                p = _ld(pa + h * NP * NP + r0 * NP, NP, 1, rn, NP, RQ, NP)
+                qs = _ld(qkvs + r0 * QSP + h * HS, QSP, 1, rn, HS, RQ, HSP)
+                dks += tl.dot(tl.trans(ds), qs, input_precision=PREC)
+                dosh = _ld(dos + r0 * OSP + h * HS, OSP, 1, rn, HS, RQ, HSP)
+                dvs += tl.dot(tl.trans(p), dosh, input_precision=PREC)
         _st(dqkvs + (H + kh) * HS, dks, QSP, 1, N, HS, NP, HSP)
         _st(dqkvs + (H + HK + kh) * HS, dvs, QSP, 1, N, HS, NP, HSP)
 
@@ -803,7 +827,7 @@ def _block_fwd_kernel(
             N, C, S, QKV_C, QKV_S, True, False, NP, CP, SP, QP, QSP, PREC)  # fmt: skip
     tl.debug_barrier()
     _attn_fwd(w + F_QKV, w + F_QKVS, w + F_PA, w + F_O, w + F_OS, N, H, HK, HMV, HS, scale, DA,
-              CAUSAL, NP, QP, QSP, OP, OSP, HP, HSP, PREC)  # fmt: skip
+              CAUSAL, NP, QP, QSP, OP, OSP, HP, HSP, RC, PREC)  # fmt: skip
     tl.debug_barrier()
     # attention output projection + skip (the block input)
     _el_fwd(w + F_O, NP * OP, OP, 1, w + F_OS, OSP, wo, bo, o_s2mv, o_mv2s, o_s2s, o_bs,
@@ -912,7 +936,7 @@ def _block_bwd_kernel(
             N, H * HMV, H * HS, C, S, True, False, NP, OP, OSP, CP, SP, PREC)  # fmt: skip
     tl.debug_barrier()
     _attn_bwd(w + F_QKV, w + F_QKVS, w + F_PA, d + B_DO, d + B_DOS, d + B_DSA, d + B_DQKV,
-              d + B_DQKVS, N, H, HK, HMV, HS, scale, DA, NP, QP, QSP, OP, OSP, HP, HSP,
+              d + B_DQKVS, N, H, HK, HMV, HS, scale, DA, NP, QP, QSP, OP, OSP, HP, HSP, RC,
               PREC)  # fmt: skip
     tl.debug_barrier()
     _el_bwd(w + F_XN1, NP * CP, CP, 1, w + F_SN1, SP, wq, q_s2mv, q_mv2s, q_s2s,
