@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -197,3 +198,37 @@ def test_cuda_graph_default_resolves_per_setup():
     assert resolve_cuda_graph(True, cpu, False, False) is True  # the trainer then refuses it
     assert load_config(["--train.cuda_graph=false"]).train.cuda_graph is False
     assert load_config([]).train.cuda_graph is None
+
+
+def test_default_cuda_graph_falls_back_to_eager_steps(tmp_path: Path, caplog):
+    """With train.cuda_graph left at its default, a step that cannot be captured is logged and
+    redone eagerly, and training goes on; an explicit true keeps the error."""
+    from hpga_fast.train.captured import CaptureError
+    from hpga_fast.train.trainer import _TB, Trainer
+
+    class Uncapturable:  # what CapturedStep does when its probe step syncs with the host
+        calls = 0
+
+        def load(self, idx):
+            pass
+
+        def run(self):
+            Uncapturable.calls += 1
+            raise CaptureError("the training step cannot be captured as a CUDA graph: sync")
+
+    for setting in (None, True):
+        cfg = _cfg(tmp_path / str(setting), "--train.epochs=1")
+        tr = Trainer(cfg, _data(), LAYOUT)
+        tr.cuda_graph, tr.cuda_graph_auto = True, setting is None
+        tr._captured = Uncapturable()
+        tb = _TB(tmp_path / str(setting), enabled=False)
+        if setting is None:
+            with caplog.at_level("WARNING"):
+                rec = tr.train_epoch(tb)
+            assert math.isfinite(rec["loss"]) and tr.step == tr.steps_per_epoch == 3
+            assert tr._captured is None and tr.cuda_graph is False
+            assert "running eager steps" in caplog.text
+        else:
+            with pytest.raises(CaptureError):
+                tr.train_epoch(tb)
+    assert Uncapturable.calls == 2
