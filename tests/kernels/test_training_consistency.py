@@ -17,8 +17,11 @@ from hpga_fast.train import synthetic_tensors, train
 LAYOUT = TokenLayout(n_obj=1)
 
 
-def _loss(policy, batch, backend, fused=True):
-    with hpga_fast.backend(backend), hpga_fast.ops.fused_blocks(fused), torch.no_grad():
+def _loss(policy, batch, backend):
+    # the per-op kernels, whose folded-weight cache this is about (the fused block kernels read
+    # the coefficients directly; tests/kernels/test_pgatr_block.py checks them, and 8 sequences
+    # through them take minutes in the interpreter)
+    with hpga_fast.backend(backend), hpga_fast.ops.fused_blocks(False), torch.no_grad():
         g = torch.Generator().manual_seed(5)
         return float(policy.compute_loss(batch, generator=g))
 
@@ -38,6 +41,7 @@ def test_triton_trained_model_matches_reference(tmp_path: Path, monkeypatch):
             "--train.progress=false",
             "--train.tensorboard=false",
             "--eval.after_training=false",
+            "--train.fused_blocks=false",  # trained on the per-op kernels too (see _loss)
         ]
     )
     real_adamw = torch.optim.AdamW
@@ -49,17 +53,11 @@ def test_triton_trained_model_matches_reference(tmp_path: Path, monkeypatch):
     monkeypatch.setattr(torch.optim, "AdamW", fused_adamw)
     # two optimizer steps of 8 samples (small for the interpreter): the weights change twice
     data = synthetic_tensors(LAYOUT, 48, 2, 16, seed=2)
-    # trained on the per-op kernels, whose folded-weight cache this is about (the fused block
-    # kernels read the coefficients directly; training through them costs minutes in the
-    # interpreter, and tests/kernels/test_pgatr_block.py checks their gradients)
-    with hpga_fast.ops.fused_blocks(False):
-        part = train(cfg, data, LAYOUT, stop_after_epochs=1)
+    part = train(cfg, data, LAYOUT, stop_after_epochs=1)
     tr = part["trainer"]
     assert all(g.get("fused") for g in tr.optimizer.param_groups)
     batch = {k: v[:8] for k, v in data.items()}
     for model in (tr.policy, tr.eval_model()):
-        ref = _loss(model, batch, "reference")
+        ref, tri = _loss(model, batch, "reference"), _loss(model, batch, "triton")
         # fp32 kernels vs fp32 reference: equal to ~1e-6; the stale-cache bug gave 7e-4 here
-        for fused in (False, True):
-            tri = _loss(model, batch, "triton", fused)
-            assert abs(ref - tri) <= 2e-5 * max(1.0, abs(ref)), (ref, tri, fused)
+        assert abs(ref - tri) <= 2e-5 * max(1.0, abs(ref)), (ref, tri)
