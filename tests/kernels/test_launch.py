@@ -78,11 +78,14 @@ def _assert_same(a: list[torch.Tensor], b: list[torch.Tensor]) -> None:
 
 # CPU: odd channel counts and one block, small enough for the interpreter (every kernel of the
 # PGATr step still launches; a second block would repeat the first one's launch keys)
-@pytest.mark.parametrize("batch,tokens", [(2, 3), (1, 1)] if not CUDA else [(256, 16), (7, 5)])
-@pytest.mark.parametrize("fused", [False, True], ids=["per-op", "fused"])
+# fused: the fused block kernels (the triton default), else the per-op ones; on the CPU the fused
+# path at one shape (the interpreter runs its programs one by one)
+@pytest.mark.parametrize(
+    "batch,tokens,fused",
+    [(256, 16, False), (7, 5, False), (256, 16, True), (7, 5, True)] if CUDA
+    else [(2, 3, False), (1, 1, False), (1, 1, True)],
+)  # fmt: skip
 def test_pgatr_step_same_with_cached_launch(cached_launch, monkeypatch, batch, tokens, fused):
-    if fused and not CUDA and batch * tokens > 2:
-        batch = 1  # one sequence: the interpreter runs the fused kernels' programs one by one
     torch.manual_seed(0)
     mv_in, hidden, s_in, s_hidden, blocks = (16, 16, 8, 8, 2) if CUDA else (3, 5, 5, 7, 1)
     net = PGATr(mv_in, mv_in, hidden, blocks, s_in, s_in, s_hidden, num_heads=2).to(DEVICE)

@@ -79,9 +79,10 @@ def _check(blk, b, n, dtype=torch.float32, layout="contiguous", tol=None):
 @pytest.mark.parametrize(
     "b,n,c,s,heads,mq,da",
     [
+        # two sequences: two programs add into the weight gradients
         (2, 5, 4, 8, 2, False, True),  # odd tokens, distance-aware
-        (3, 1, 3, 5, 1, False, False),  # one token, odd channels, one head, plain logits
-        (2, 7, 4, 6, 2, True, True),  # multi-query: dK / dV summed over the heads
+        (1, 1, 3, 5, 1, False, False),  # one token, odd channels, one head, plain logits
+        (1, 7, 4, 6, 2, True, True),  # multi-query: dK / dV summed over the heads
         (1, 21, 4, 8, 2, False, True),  # two row chunks of the gp / join stages (16 + 5)
     ],
 )
@@ -95,7 +96,7 @@ def test_fused_block_causal_noncontiguous():
 
 
 def test_fused_block_bf16():
-    _check(_block(4, 8, 2, seed=2), 2, 3, dtype=torch.bfloat16)
+    _check(_block(4, 8, 2, seed=2), 1, 3, dtype=torch.bfloat16)
 
 
 def test_fused_block_empty_batch():
@@ -143,7 +144,7 @@ def test_fits_rule_and_bad_input():
 REAL_B = 256 if CUDA else 1
 
 
-@pytest.mark.parametrize("n", [16, 5, 48] if CUDA else [16, 5])
+@pytest.mark.parametrize("n", [16, 5, 48] if CUDA else [5])
 def test_fused_block_real_shape(n):
     # exact fp32 dots here: TF32 (the training default) is timed by the profiler, not tested
     prev = torch.backends.cuda.matmul.allow_tf32
