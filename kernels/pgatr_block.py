@@ -18,12 +18,19 @@ contiguous ``(NP, W)`` tile. In that form an equi-linear layer is, per output co
 e0, one with the e0-map from the source component: the 9-map coefficients are read as they are,
 no folded weight is built (no fold launch; 16–24 small dots instead of one dense GEMM with 90 %
 structural zeros). The forward's workspace is kept for the backward (nothing is recomputed); it
-is 4 bytes × ``workspace_floats`` per sequence (≈ 0.35 MB at hPGA-DP sizes), written and read by
-the same SM, so it mostly stays in L2.
+is 4 bytes × ``workspace_floats`` per sequence: 0.32 MB for a 16-token hPGA-DP block, 1.34 MB
+for Stack's 48-token decoder block (64-token tiles), plus a backward workspace of about the same
+size while the backward runs. It is written and read by the same SM, so much of it stays in L2.
+Gp / join and attention run in chunks of 16 tokens (query rows), so that their tiles do not grow
+with the sequence.
 
 Why a workspace and not registers: Triton register tensors cannot be sliced, and every stage needs
 a different split of the previous one (per head, per component, per gp/join factor); a block's
-state (≈ 85 K floats for one sequence) does not fit one program's registers either.
+state (≈ 80 K floats for one 16-token sequence) does not fit one program's registers either.
+
+Not measured on a GPU yet (2026-12-18): one program per sequence runs its ≈ 250 stage-loop
+iterations one after another through L2, so the kernels may be latency-bound at the 1–2 CTAs an
+SM holds; profiling/README.md lists the measurement still to make.
 
 Backward: the stages in reverse, input gradients through the workspace; weight gradients are
 per-program dots ``dyᵀ x`` reduced over the batch by fp32 atomic adds into one flat buffer (one
