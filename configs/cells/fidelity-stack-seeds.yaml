@@ -1,0 +1,21 @@
+# Issue 28, second call: seeds 1 and 2 of the landed, fixed and U-Net cells of
+# configs/cells/fidelity-stack.yaml (same data and flags). The two best single changes of the
+# seed-0 screen get their seeds 1 and 2 in a third call (which two is known only after it).
+# "landed" is hPGA-U as it was before the fixes, "fixed" the current defaults (all of 1-4).
+# data: `python -m hpga_fast.data.generate --task=stack --episodes=200 --seed=0 --style=scripted
+# --source=expert --out=data/stack.hdf5`, then `python scripts/trim_demos.py data/stack.hdf5
+# data/stack-min.hdf5` (only the keys the trainer reads, so that it travels to a GPU host).
+data: data/stack-min.hdf5
+flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
+        --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
+        --train.fused_blocks=false, --train.checkpoint_every=30]
+landed: &landed [--diffusion.latent_norm=false, --model.encoder.distance_aware=false,
+                 --model.decoder.distance_aware=false, --model.decoder_identity_init=false,
+                 --diffusion.decoder_loss_over=all]
+cells:
+  - {name: stack-hpga_u-landed-s1, preset: stack_hpga_u, seed: 1, flags: *landed}
+  - {name: stack-hpga_u-fixed-s1, preset: stack_hpga_u, seed: 1}
+  - {name: stack-unet-s1, preset: stack_unet, seed: 1}
+  - {name: stack-hpga_u-landed-s2, preset: stack_hpga_u, seed: 2, flags: *landed}
+  - {name: stack-hpga_u-fixed-s2, preset: stack_hpga_u, seed: 2}
+  - {name: stack-unet-s2, preset: stack_unet, seed: 2}
