@@ -4,8 +4,8 @@ The reference is ``hpga_fast.pga.layers.pgatr_block``: a pre-norm block ``x + At
 then ``x + Lin(GELU(Bilinear(Norm(x))))``, with the join's reference computed from the block's
 input (what ``PGATrBlock`` does when it is given no reference). At hPGA-DP sizes (16 tokens, 16
 multivector and 32 scalar channels) the per-op path makes ≈ 36 launches per block for a few µs of
-work each; here the forward is one launch and the backward one launch plus one memset of the
-weight-gradient buffer.
+work each; here the forward is one launch and the backward one launch plus one reduction (the
+sum of the per-sequence weight gradients).
 
 Layout
 ------
@@ -33,9 +33,12 @@ iterations one after another through L2, so the kernels may be latency-bound at 
 SM holds; profiling/README.md lists the measurement still to make.
 
 Backward: the stages in reverse, input gradients through the workspace; weight gradients are
-per-program dots ``dyᵀ x`` reduced over the batch by fp32 atomic adds into one flat buffer (one
-memset), then cast to the weights' dtypes. The multi-query case sums dK / dV over the heads of a
-kv group inside the program.
+per-program dots ``dyᵀ x``, each program storing its sequence's into its own row of a
+``(B, gradient floats)`` buffer (≈ 0.2 MB per sequence at hPGA-DP sizes), summed over the batch
+by one torch reduction and cast to the weights' dtypes. Why not atomic adds into one buffer:
+their order varies between runs, so the weight gradients would differ in the last bits from run
+to run; this way a step is reproducible, at the cost of that buffer's write and read. The
+multi-query case sums dK / dV over the heads of a kv group inside the program.
 
 When it applies (`fits`): scalars present, ``N ≤ MAX_TOKENS``, channel counts ≤ ``MAX_CHANNELS``
 (the widest tile, the bilinear's 4C projection, then has at most 4·MAX_CHANNELS columns), the
@@ -450,12 +453,12 @@ def _gelu_fwd(y, ys, g, gs, N, C2, S2, NP: tl.constexpr, YP: tl.constexpr, YSP: 
 
 
 @triton.jit
-def _atomic_tile(ptr, val, s0, s1, R, K, RP: tl.constexpr, KP: tl.constexpr):
-    """ptr[r·s0 + k·s1] += val[r, k] over the (R, K) corner of an (RP, KP) tile."""
+def _store_tile(ptr, val, s0, s1, R, K, RP: tl.constexpr, KP: tl.constexpr):
+    """ptr[r·s0 + k·s1] = val[r, k] over the (R, K) corner of an (RP, KP) tile."""
     r = tl.arange(0, RP)
     k = tl.arange(0, KP)
     mask = (r < R)[:, None] & (k < K)[None, :]
-    tl.atomic_add(ptr + r[:, None] * s0 + k[None, :] * s1, val, mask=mask)
+    tl.store(ptr + r[:, None] * s0 + k[None, :] * s1, val, mask=mask)
 
 
 @triton.jit
@@ -466,7 +469,8 @@ def _el_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_
             NP: tl.constexpr, CIP: tl.constexpr, SIP: tl.constexpr, COP: tl.constexpr,
             SOP: tl.constexpr, PREC: tl.constexpr):  # fmt: skip
     """Input gradients (dx blade-major, ds; DS_ADD adds to ds already there) and the weight
-    gradients (atomic adds) of `_el_fwd` for output gradients dy, dys."""
+    gradients of this sequence (each weight element stored once) of `_el_fwd` for output
+    gradients dy, dys."""
     s = _ld(s_ptr, ssn, 1, N, SIN, NP, SIP)
     x0 = _ld(x_ptr, xsn, xsc, N, CIN, NP, CIP)
     dy0 = _ld(dy_ptr, dysn, dysc, N, COUT, NP, COP)
@@ -505,7 +509,7 @@ def _el_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_
             dym = _ld(dy_ptr + m * dysm, dysn, dysc, N, COUT, NP, COP)
             xm = _ld(x_ptr + m * xsm, xsn, xsc, N, CIN, NP, CIP)
             acc += tl.dot(tl.trans(dym), xm, input_precision=PREC)
-        _atomic_tile(gw_ptr + g, acc * _vg(g), CIN * 9, 9, COUT, CIN, COP, CIP)
+        _store_tile(gw_ptr + g, acc * _vg(g), CIN * 9, 9, COUT, CIN, COP, CIP)
     for e in range(4):
         # e0-map 5 + e: outputs of grade e + 1 that contain e0, from blade m - off
         one = (e == 0) | (e == 3)
@@ -516,20 +520,20 @@ def _el_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_
             dym = _ld(dy_ptr + m * dysm, dysn, dysc, N, COUT, NP, COP)
             xe = _ld(x_ptr + (m - off) * xsm, xsn, xsc, N, CIN, NP, CIP)
             acc += tl.dot(tl.trans(dym), xe, input_precision=PREC)
-        _atomic_tile(gw_ptr + 5 + e, acc * tl.where(one, 1.0, _VE_MID), CIN * 9, 9, COUT, CIN,
+        _store_tile(gw_ptr + 5 + e, acc * tl.where(one, 1.0, _VE_MID), CIN * 9, 9, COUT, CIN,
                      COP, CIP)  # fmt: skip
     dyt = tl.trans(dy0)
     o = tl.arange(0, COP)
-    tl.atomic_add(gb_ptr + o, tl.sum(dy0, axis=0), mask=o < COUT)
-    _atomic_tile(gs2mv_ptr, tl.dot(dyt, s, input_precision=PREC), SIN, 1, COUT, SIN, COP, SIP)
+    tl.store(gb_ptr + o, tl.sum(dy0, axis=0), mask=o < COUT)
+    _store_tile(gs2mv_ptr, tl.dot(dyt, s, input_precision=PREC), SIN, 1, COUT, SIN, COP, SIP)
     if HAS_SOUT:
         dyst = tl.trans(dys)
-        _atomic_tile(gmv2s_ptr, tl.dot(dyst, x0, input_precision=PREC), CIN, 1, SOUT, CIN, SOP,
+        _store_tile(gmv2s_ptr, tl.dot(dyst, x0, input_precision=PREC), CIN, 1, SOUT, CIN, SOP,
                      CIP)  # fmt: skip
-        _atomic_tile(gs2s_ptr, tl.dot(dyst, s, input_precision=PREC), SIN, 1, SOUT, SIN, SOP,
+        _store_tile(gs2s_ptr, tl.dot(dyst, s, input_precision=PREC), SIN, 1, SOUT, SIN, SOP,
                      SIP)  # fmt: skip
         so = tl.arange(0, SOP)
-        tl.atomic_add(gbs_ptr + so, tl.sum(dys, axis=0), mask=so < SOUT)
+        tl.store(gbs_ptr + so, tl.sum(dys, axis=0), mask=so < SOUT)
 
 
 @triton.jit
@@ -894,10 +898,11 @@ def _block_bwd_kernel(
     G_WP: tl.constexpr, G_BP: tl.constexpr, G_PS2MV: tl.constexpr, G_WT: tl.constexpr,
     G_BT: tl.constexpr, G_TS2MV: tl.constexpr, G_TMV2S: tl.constexpr, G_TS2S: tl.constexpr,
     G_TBS: tl.constexpr, G_WL: tl.constexpr, G_BL: tl.constexpr, G_LS2MV: tl.constexpr,
-    G_LMV2S: tl.constexpr, G_LS2S: tl.constexpr, G_LBS: tl.constexpr, PC: tl.constexpr,
-    RC: tl.constexpr,
+    G_LMV2S: tl.constexpr, G_LS2S: tl.constexpr, G_LBS: tl.constexpr, G_SIZE: tl.constexpr,
+    PC: tl.constexpr, RC: tl.constexpr,
 ):  # fmt: skip
-    """The forward's stages in reverse for one sequence; weight gradients by atomic adds."""
+    """The forward's stages in reverse for one sequence; its weight gradients into row b of the
+    (B, G_SIZE) partials."""
     b = tl.program_id(0).to(tl.int64)
     x = x_ptr + b * (N * C * 16)
     xs = s_ptr + b * (N * S)
@@ -905,7 +910,7 @@ def _block_bwd_kernel(
     dys = dys_ptr + b * (N * S)
     w = ws_ptr + b * F_SIZE
     d = wb_ptr + b * B_SIZE
-    g = gw_ptr
+    g = gw_ptr + b * G_SIZE
     QKV_C: tl.constexpr = (H + 2 * HK) * HMV
     QKV_S: tl.constexpr = (H + 2 * HK) * HS
     # MLP output projection (its skip gradient, dy itself, is added in norm 2's backward)
@@ -1026,7 +1031,8 @@ def _kernel_kwargs(sh: BlockShape, distance_aware: bool, causal: bool, prec: str
               CAUSAL=causal, PREC=prec, PC=PAIR_CHUNK, RC=PAIR_ROWS,
               num_warps=8 if backward and lay["NP"] >= 64 else NUM_WARPS)  # fmt: skip
     if backward:
-        kw.update(_grad_offsets(sh)[0])
+        goff, gsize = _grad_offsets(sh)
+        kw.update(goff, G_SIZE=gsize)
     return kw
 
 
@@ -1051,14 +1057,18 @@ def _backward(x, s, dy, dys, ws, weights, sh, distance_aware, causal, eps):
     bsz = x.shape[0]
     kw = _kernel_kwargs(sh, distance_aware, causal, _precision(x.dtype, x.device), True)
     goff, gsize = _grad_offsets(sh)
-    gw = torch.zeros(gsize, device=x.device, dtype=torch.float32)
     dx = empty(x.shape, x.device, x.dtype)
     dxs = empty(s.shape, s.device, s.dtype)
     if bsz:
         wb = torch.empty((bsz, kw["B_SIZE"]), device=x.device, dtype=torch.float32)
-        launch(_block_bwd_kernel, (bsz,), x, s, dy, dys, dx, dxs, ws, wb, gw,
+        # every program writes its whole row: no zero fill
+        part = empty((bsz, gsize), x.device, torch.float32)
+        launch(_block_bwd_kernel, (bsz,), x, s, dy, dys, dx, dxs, ws, wb, part,
                *(weights[i] for i in _BWD_WEIGHTS), sh.N, float(eps), _S_LN_EPS,
                _scale(sh, distance_aware), **kw)  # fmt: skip
+        gw = part.sum(dim=0)  # a fixed-order reduction: the same gradients in every run
+    else:
+        gw = torch.zeros(gsize, device=x.device, dtype=torch.float32)
     grads = []
     for name, shape, wt in zip(_GRAD_NAMES, weight_shapes(sh), weights, strict=True):
         o = goff[name]

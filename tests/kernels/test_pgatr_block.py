@@ -13,6 +13,7 @@ import importlib
 import pytest
 import torch
 from _mv_testing import CUDA, DEVICE, rel
+from hpga_kernels import _common
 
 import hpga_fast
 from hpga_fast.nn.layers import PGATrBlock
@@ -25,6 +26,13 @@ pgatr_block = importlib.import_module("hpga_kernels.pgatr_block")
 # against the float64 reference of the same (rounded) values is that of fp32 plus the output's
 # bf16 rounding
 TOL = {torch.float32: 1e-5, torch.bfloat16: 1e-2}
+
+
+@pytest.fixture(autouse=True)
+def _poison(monkeypatch):
+    # outputs, input gradients and the per-sequence weight-gradient rows start as NaN: an
+    # element a kernel forgets to write fails here instead of passing by luck
+    monkeypatch.setattr(_common, "POISON", True)
 
 
 def _block(c, s, heads, mq=False, da=True, causal=False, seed=0):
