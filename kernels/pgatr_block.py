@@ -474,14 +474,23 @@ def _el_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_
     s = _ld(s_ptr, ssn, 1, N, SIN, NP, SIP)
     x0 = _ld(x_ptr, xsn, xsc, N, CIN, NP, CIP)
     dy0 = _ld(dy_ptr, dysn, dysc, N, COUT, NP, COP)
-    # input gradients: component mi of x feeds output mi (grade map) and, e0-free, e0 ∧ mi
-    for mi in range(16):
+    if HAS_SOUT:
+        dys = _ld(dys_ptr, dyssn, 1, N, SOUT, NP, SOP)
+    # input gradients: component mi of x feeds output mi (grade map) and, e0-free, e0 ∧ mi;
+    # component 0 also the scalar outputs (and maps to e0 with value 1)
+    dx = tl.dot(dy0, _coef(w_ptr, 0, CIN, COUT, CIP, COP, False), input_precision=PREC)
+    dy1 = _ld(dy_ptr + dysm, dysn, dysc, N, COUT, NP, COP)
+    dx += tl.dot(dy1, _coef(w_ptr, 5, CIN, COUT, CIP, COP, False), input_precision=PREC)
+    if HAS_SOUT:
+        dx += tl.dot(dys, _mat(wmv2s_ptr, SOUT, CIN, SOP, CIP, False), input_precision=PREC)
+    _st(dx_ptr, dx, dxsn, dxsc, N, CIN, NP, CIP)
+    for mi in range(1, 16):
         g = _grade_of(mi)
         dym = _ld(dy_ptr + mi * dysm, dysn, dysc, N, COUT, NP, COP)
         dx = tl.dot(dym, _coef(w_ptr, g, CIN, COUT, CIP, COP, False), input_precision=PREC)
         dx = dx * _vg(g)
         if _is_ip(mi):
-            one = (mi == 0) | (mi == 14)
+            one = mi == 14
             dye = _ld(dy_ptr + tl.where(one, mi + 1, mi + 3) * dysm, dysn, dysc, N, COUT, NP,
                       COP)  # fmt: skip
             dx += tl.dot(dye, _coef(w_ptr, 5 + g, CIN, COUT, CIP, COP, False),
@@ -489,13 +498,7 @@ def _el_bwd(x_ptr, xsm, xsn, xsc, s_ptr, ssn, w_ptr, ws2mv_ptr, wmv2s_ptr, ws2s_
         _st(dx_ptr + mi * dxsm, dx, dxsn, dxsc, N, CIN, NP, CIP)
     ds = tl.dot(dy0, _mat(ws2mv_ptr, COUT, SIN, COP, SIP, False), input_precision=PREC)
     if HAS_SOUT:
-        dys = _ld(dys_ptr, dyssn, 1, N, SOUT, NP, SOP)
         ds += tl.dot(dys, _mat(ws2s_ptr, SOUT, SIN, SOP, SIP, False), input_precision=PREC)
-        # component 0 also feeds the scalar outputs: added after the loop above wrote it
-        tl.debug_barrier()
-        dx0 = _ld(dx_ptr, dxsn, dxsc, N, CIN, NP, CIP)
-        dx0 += tl.dot(dys, _mat(wmv2s_ptr, SOUT, CIN, SOP, CIP, False), input_precision=PREC)
-        _st(dx_ptr, dx0, dxsn, dxsc, N, CIN, NP, CIP)
     if DS_ADD:
         ds += _ld(ds_ptr, dssn, 1, N, SIN, NP, SIP)
     _st(ds_ptr, ds, dssn, 1, N, SIN, NP, SIP)
