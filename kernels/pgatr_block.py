@@ -9,7 +9,8 @@ sum of the per-sequence weight gradients).
 
 Layout
 ------
-(The stages' ``@triton.jit`` helpers are in ``_block_stages.py``.) A program owns one sequence (``N ≤ MAX_TOKENS`` tokens, padded to ``NP`` ≥ 16 rows) and runs the
+(The stages' ``@triton.jit`` helpers are in ``_block_stages.py``.) A program owns one
+sequence (``N ≤ MAX_TOKENS`` tokens, padded to ``NP`` ≥ 16 rows) and runs the
 block's stages in order with a CTA barrier between them. Stage outputs go to the program's own
 slice of a workspace, **blade-major** ``(16, NP, W)`` per multivector tensor (W the channel count
 padded to a power of two ≥ 16), so that every stage reads one component of every channel as a
