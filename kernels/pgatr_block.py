@@ -350,6 +350,7 @@ PAIR_CHUNK = 16
 PAIR_ROWS = 16
 
 
+@functools.lru_cache(maxsize=64)
 def weight_shapes(sh: BlockShape) -> tuple[tuple[int, ...], ...]:
     """Shapes of the 27 weights (`pgatr_block`'s order) of a block of shape ``sh``."""
     c, s, qc, qs = sh.C, sh.S, (sh.H + 2 * sh.HK) * sh.HMV, (sh.H + 2 * sh.HK) * sh.HS
