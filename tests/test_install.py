@@ -7,7 +7,9 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import site
 import subprocess
+import sys
 import venv
 from pathlib import Path
 
@@ -30,6 +32,15 @@ def _run(cmd: list, cwd: Path, timeout: int = 300) -> subprocess.CompletedProces
     return res
 
 
+def _running_site_packages() -> list[str]:
+    """The site-packages folders of the interpreter running the tests (a venv's own, plus the
+    system's or the user's where that interpreter sees them)."""
+    dirs = list(site.getsitepackages())
+    if site.ENABLE_USER_SITE:
+        dirs.append(site.getusersitepackages())
+    return [d for d in dirs if d in sys.path and Path(d).is_dir()]
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> tuple[Path, Path]:
     """(the venv's python, a folder outside the repository) after ``pip install`` of a copy of
@@ -44,16 +55,28 @@ def installed(tmp_path_factory) -> tuple[Path, Path]:
             shutil.copytree(REPO / name, src / name, ignore=ignore)
         else:
             shutil.copy(REPO / name, src / name)
-    # no pip of its own: the system's pip and setuptools (seen through the system site) install
-    # into this venv, offline; torch, numpy, ... come from the system site as well
-    venv.create(root / "venv", system_site_packages=True, with_pip=False)
+    # The venv is built on the interpreter running this test: a .pth file puts the running
+    # environment's site-packages (torch, numpy, pip, setuptools, ...) after the venv's own, so the
+    # install is offline and needs nothing from the system site (where a fresh machine, whose
+    # packages live in CI's own venv, has no torch). Paths named in a .pth are not scanned for
+    # .pth files, so the running environment's editable install of hpga_fast stays invisible.
+    venv.create(root / "venv", system_site_packages=False, with_pip=False)
     py = root / "venv" / "bin" / "python"
+    purelib = "import sysconfig; print(sysconfig.get_paths()['purelib'])"
+    venv_site = Path(_run([py, "-c", purelib], root).stdout.strip())
+    (venv_site / "_running_env.pth").write_text("\n".join(_running_site_packages()) + "\n")
     has_wheel = subprocess.run(
         [py, "-c", "import setuptools.command.bdist_wheel"], capture_output=True
     ).returncode
     if has_wheel != 0:  # setuptools < 70.1 builds wheels only with the `wheel` package
         _run([py, "-m", "pip", "install", "-q", "wheel"], root)
-    _run([py, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation", src], root)
+    # --ignore-installed: the running environment's hpga_fast (seen through the .pth) is left
+    # alone instead of pip trying to uninstall it
+    _run(
+        [py, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+         "--ignore-installed", "--no-index", src],
+        root,
+    )  # fmt: skip
     shutil.rmtree(src)  # what runs below can only come from the venv
     work = root / "elsewhere"
     work.mkdir()
