@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from hpga_fast.cli import die_with_parent
 from hpga_fast.envs.noise import PoseNoise, PoseNoiseConfig
 from hpga_fast.envs.registry import extract_obs, get_task, make_env, reset_env, task_success
 
@@ -56,7 +58,13 @@ def _make_wrapper(obs_wrapper, seed: int):
 
 
 def _init_worker(task: str, policy_factory: Callable, env_seed: int, env_kw: dict,
-                 n_threads: int | None) -> None:
+                 n_threads: int | None, pool_worker: bool = False) -> None:
+    if pool_worker:
+        # Ctrl-C reaches the whole process group: the parent ends the pool (one line from the
+        # CLI), the workers must not each print a KeyboardInterrupt traceback; a parent killed
+        # outright takes them with it.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        die_with_parent()
     _W.clear()
     _W["task"] = task
     _W["envs"] = [make_env(task, env_seed, **env_kw)]
@@ -237,7 +245,7 @@ def evaluate(
         ctx = mp.get_context("spawn")
         n_threads = max(1, (os.cpu_count() or 1) // workers)
         with ctx.Pool(workers, initializer=_init_worker,
-                      initargs=(spec.name, policy_factory, base, env_kw, n_threads)) as pool:
+                      initargs=(spec.name, policy_factory, base, env_kw, n_threads, True)) as pool:
             for group in pool.imap_unordered(_run_group, jobs):
                 outcomes += group
                 bar.update(len(group))

@@ -16,6 +16,7 @@ wins; ``train.epochs``, ``eval.*``, logging, checkpoint and export cadence may c
 else that differs is refused) or ``--overwrite``. ``train.lock`` marks a run directory in use.
 Mistakes in the request (flags, files, run directory) print one line and exit 2; a non-finite
 loss or gradient norm stops training (exit 1) and keeps the last good checkpoint and exports.
+Ctrl-C prints one line naming the last checkpoint and the command that resumes it (exit 130).
 
 Outputs in ``out_dir``: ``config.yaml``, ``checkpoint.pt`` (atomic, every
 ``train.checkpoint_every`` epochs), ``metrics.jsonl`` (one line per epoch: loss terms, MET,
@@ -31,6 +32,7 @@ EMA, logging and evaluation excluded — timed with CUDA events on GPU and ``per
 from __future__ import annotations
 
 import logging
+import shlex
 import sys
 import time
 
@@ -38,12 +40,14 @@ from hpga_fast.cli import UserError, exit_on_sigterm, run_cli
 from hpga_fast.config import Config, given_keys, load_config
 from hpga_fast.flags import help_text
 from hpga_fast.train import distributed as ddp
-from hpga_fast.train.run import train
+from hpga_fast.train.run import TrainingInterrupted, train
 from hpga_fast.train.trainer import NonFiniteLoss, resolve_device
 
 __all__ = ["main"]
 
 log = logging.getLogger("hpga_fast.train")
+
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, the shell's convention for Ctrl-C
 
 _EXTRAS = {
     "preset": ("str", "configs/NAME.yaml (or a YAML path), applied over the defaults"),
@@ -85,7 +89,39 @@ def _main(argv: list[str]) -> int:
     except NonFiniteLoss as e:  # expected failure mode: one line, not a traceback
         log.error("%s", e)
         return 1
+    except TrainingInterrupted as e:  # Ctrl-C: one line from rank 0, nothing from the others
+        if ddp.env_info().rank == 0:  # (the process group is gone by now: torchrun's env)
+            log.error("%s", interrupt_message(e, argv))
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:  # before the run directory was opened (nothing trained)
+        if ddp.env_info().rank == 0:
+            log.error("training interrupted before the run started: nothing was trained")
+        return EXIT_INTERRUPTED
     log.info("total wall time %.1f s", time.perf_counter() - t0)
     if "success_rate" in summary:
         log.info("success rate %.3f", summary["success_rate"])
     return 0
+
+
+def interrupt_message(e: TrainingInterrupted, argv: list[str]) -> str:
+    """The one line a Ctrl-C of ``train`` prints: where training stood, the last checkpoint and
+    the command that continues from it (or, before the first checkpoint, starts again)."""
+    launch = "python -m hpga_fast.train"
+    if ddp.env_info().launched:
+        launch = "torchrun [the same launch options] -m hpga_fast.train"
+    where = "" if e.epoch is None else f" during epoch {e.epoch + 1} of {e.epochs}"
+    if e.epoch is not None and e.epoch >= e.epochs:
+        where = " after the last epoch (exporting or evaluating)"
+    if e.checkpoint is None:
+        again = shlex.join([*[a for a in argv if a not in ("--resume", "--overwrite")],
+                            "--overwrite"])  # fmt: skip
+        return (
+            f"training interrupted{where}, before the first checkpoint: nothing to resume in "
+            f"{str(e.out_dir)!r}; start again with: {launch} {again}"
+        )
+    epoch, step = e.saved_at
+    out = shlex.quote(f"--out_dir={e.out_dir}")
+    return (
+        f"training interrupted{where}; last checkpoint {str(e.checkpoint)!r} (epoch {epoch}, "
+        f"step {step}); continue with: {launch} {out} --resume"
+    )

@@ -24,9 +24,31 @@ from hpga_fast.train.data import load_training_tensors, robosuite_available
 from hpga_fast.train.rundir import open_run_dir, resume_config
 from hpga_fast.train.trainer import _TB, Trainer, _append_jsonl, resolve_device
 
-__all__ = ["evaluate_export", "train"]
+__all__ = ["TrainingInterrupted", "evaluate_export", "train"]
 
 log = logging.getLogger("hpga_fast.train")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`train`, with what a resume would continue from.
+
+    Attributes
+    ----------
+    out_dir : Path
+        The run directory.
+    checkpoint : Path or None
+        The last checkpoint written (by this call or the run it resumed), None before the first.
+    saved_at : (epoch, step) or None
+        Where that checkpoint stands.
+    epoch, epochs : int or None
+        The epochs completed when interrupted (None before the trainer existed) and the total.
+    """
+
+    def __init__(self, out_dir: Path, checkpoint: Path | None, saved_at: tuple[int, int] | None,
+                 epoch: int | None, epochs: int) -> None:  # fmt: skip
+        super().__init__(f"training interrupted in {out_dir}")
+        self.out_dir, self.checkpoint, self.saved_at = out_dir, checkpoint, saved_at
+        self.epoch, self.epochs = epoch, epochs
 
 
 def _backend_ctx(name: str):
@@ -79,6 +101,7 @@ def train(
     """Run (or resume) training as configured; returns a summary dict.
 
     ``data``/``layout`` may be given directly (tests); otherwise they are loaded per ``cfg``.
+    Ctrl-C raises :class:`TrainingInterrupted` (a KeyboardInterrupt) naming the last checkpoint.
     ``stop_after_epochs`` ends this call after that many epochs *of this call* without the
     final export/evaluation, as if the process had been killed right after a checkpoint
     (tests use it to check that ``--resume`` reproduces an unbroken run). ``given``: the dotted
@@ -111,11 +134,24 @@ def train(
         run = _on_main(lambda: open_run_dir(out_dir, cfg.resume, cfg.overwrite), share=False)
         # Done with: a config.yaml reused with --config must not overwrite another run unasked.
         cfg = dataclasses.replace(cfg, overwrite=False)
+        progress: dict = {}  # the trainer, once it exists (for an interrupt's report)
         try:
-            return _train(cfg, data, layout, stop_after_epochs, state)
+            return _train(cfg, data, layout, stop_after_epochs, state, progress)
+        except KeyboardInterrupt:
+            raise _interrupted(cfg, out_dir, ckpt, state, progress.get("trainer")) from None
         finally:
             if run is not None:
                 run.close()
+
+
+def _interrupted(cfg: Config, out_dir: Path, ckpt: Path, state: dict | None,
+                 trainer: Trainer | None) -> TrainingInterrupted:  # fmt: skip
+    saved_at = None if trainer is None else trainer.saved_at
+    if saved_at is None and state is not None:  # resumed, interrupted before the state loaded
+        saved_at = (int(state["epoch"]), int(state["step"]))
+    epoch = None if trainer is None else max(trainer.epoch, saved_at[0] if saved_at else 0)
+    return TrainingInterrupted(out_dir, ckpt if saved_at is not None else None, saved_at,
+                               epoch, cfg.train.epochs)  # fmt: skip
 
 
 def _on_main(fn, share: bool = True):
@@ -139,6 +175,7 @@ def _train(
     layout: TokenLayout | None,
     stop_after_epochs: int | None,
     state: dict | None,
+    progress: dict,
 ) -> dict:
     with _backend_ctx(cfg.backend), ops.fused_blocks(cfg.train.fused_blocks):
         if data is None or layout is None:
@@ -150,6 +187,7 @@ def _train(
                 f"{TokenLayout(**state['layout'])} ({str(cfg.resolved_out_dir())!r})"
             )
         trainer = Trainer(cfg, data, layout)
+        progress["trainer"] = trainer
         cfg = trainer.cfg  # as resolved by the setup: what config.yaml and the exports record
         main_rank = ddp.is_main()
         if main_rank:
