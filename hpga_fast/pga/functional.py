@@ -43,18 +43,30 @@ def table(name: str, like: torch.Tensor) -> torch.Tensor:
     return t
 
 
-def inner_index(like: torch.Tensor) -> torch.Tensor:
-    """The 8 components without e0 as an index tensor on ``like``'s device (cached).
+def _runs(indices: tuple[int, ...]) -> tuple[tuple[int, int], ...]:
+    """Maximal runs ``(start, stop)`` of consecutive indices: (0, 2, 3, 4) -> ((0, 1), (2, 5))."""
+    runs: list[list[int]] = []
+    for i in indices:
+        if runs and runs[-1][1] == i:
+            runs[-1][1] = i + 1
+        else:
+            runs.append([i, i + 1])
+    return tuple((a, b) for a, b in runs)
 
-    Indexing with a Python list would copy a fresh index tensor host-to-device on every call,
-    which also breaks CUDA-graph capture.
+
+# the 8 components without e0 as 4 slices: 0, 2:5, 8:11, 14
+_INNER_RUNS = _runs(tables.INNER_PRODUCT_INDICES)
+
+
+def inner_components(x: torch.Tensor) -> torch.Tensor:
+    """The 8 components without e0 (``tables.INNER_PRODUCT_INDICES``): (..., 16) -> (..., 8).
+
+    Slices joined, not ``x[..., index_tensor]``: a gather's backward is an ``index_put``, which
+    torch 2.13's inductor miscompiles on the CPU when it tiles it in 2D with several threads (an
+    out-of-bounds scatter that aborts the process, pytorch/pytorch#191837), and the slices need
+    no index tensor on the device either (which would break CUDA-graph capture if made per call).
     """
-    key = ("inner_idx", like.device, torch.long)
-    t = _TABLE_CACHE.get(key)
-    if t is None:
-        t = torch.tensor(tables.INNER_PRODUCT_INDICES, device=like.device, dtype=torch.long)
-        _TABLE_CACHE[key] = t
-    return t
+    return torch.cat([x[..., a:b] for a, b in _INNER_RUNS], dim=-1)
 
 
 def _bilinear(name: str, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -97,8 +109,7 @@ def inner_product(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Invariant inner product ``Σ_{i without e0} x[i] y[i]``: (..., 16) × (..., 16) -> (..., 1)."""
     _check_mv(x, "x")
     _check_mv(y, "y")
-    idx = inner_index(x)
-    return (x[..., idx] * y[..., idx]).sum(-1, keepdim=True)
+    return (inner_components(x) * inner_components(y)).sum(-1, keepdim=True)
 
 
 def reverse(x: torch.Tensor) -> torch.Tensor:

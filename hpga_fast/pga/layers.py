@@ -14,7 +14,13 @@ import math
 import torch
 import torch.nn.functional as F
 
-from hpga_fast.pga.functional import _check_mv, equi_linear, geometric_product, inner_index, join
+from hpga_fast.pga.functional import (
+    _check_mv,
+    equi_linear,
+    geometric_product,
+    inner_components,
+    join,
+)
 
 # GATr's normalisation clamps the mean squared norm from below at this value.
 NORM_EPS = 0.01
@@ -98,8 +104,7 @@ def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float =
     (x_normed (..., C, 16), s_normed (..., S) or None)
     """
     _check_mv(x)
-    idx = inner_index(x)
-    sq = (x[..., idx] ** 2).sum(-1).mean(-1, keepdim=True)
+    sq = (inner_components(x) ** 2).sum(-1).mean(-1, keepdim=True)
     y = x / torch.sqrt(torch.clamp(sq, min=eps))[..., None]
     s_out = None if s is None else F.layer_norm(s, s.shape[-1:])
     return y, s_out
@@ -188,8 +193,7 @@ def attention_features(
 
     Returns (..., 8C [+5C] [+S]).
     """
-    idx = inner_index(mv)
-    feats = [mv[..., idx].flatten(-2)]
+    feats = [inner_components(mv).flatten(-2)]
     if distance_aware:
         t = mv[..., 11:14]
         t0 = mv[..., 14:15]
