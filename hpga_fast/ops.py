@@ -133,6 +133,7 @@ def _dispatch(name: str, x: torch.Tensor, *args, **kwargs):
     if b == "reference":
         fn = _REFERENCE[name]
     elif b == "compile":
+        _F.warm_tables(x)  # the derived tables exist before the trace reads them
         fn = _compiled(name)
     else:
         if not (x.is_cuda or _interpret()):

@@ -33,6 +33,23 @@ _BUILDERS = {
 _TABLE_CACHE: dict[tuple[str, torch.device, torch.dtype], torch.Tensor] = {}
 
 
+_WARM: set[tuple[torch.device, torch.dtype]] = set()
+
+
+def warm_tables(like: torch.Tensor) -> None:
+    """Build every derived table for ``like``'s device and dtype now, outside any trace.
+
+    ``torch.compile`` calls this before its compiled functions: a table first built inside a
+    trace would have its derivation (Python loops over the blade products) traced too, which
+    took minutes for one geometric product on a 2-core CPU instead of seconds.
+    """
+    key = (like.device, like.dtype)
+    if key not in _WARM:
+        for name in _BUILDERS:
+            table(name, like)
+        _WARM.add(key)
+
+
 def table(name: str, like: torch.Tensor) -> torch.Tensor:
     """A derived table as a tensor on ``like``'s device and dtype (cached)."""
     key = (name, like.device, like.dtype)
