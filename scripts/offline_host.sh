@@ -7,18 +7,37 @@
 # writes is its own business (scripts/gpu_cells.py packs its results into one tar).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-mkdir -p /tmp/hpga_path
-ln -sfn "$root/kernels" /tmp/hpga_path/hpga_kernels
-export PYTHONPATH="$root:/tmp/hpga_path${PYTHONPATH:+:$PYTHONPATH}"
-export PYTHONUNBUFFERED=1 NUMBA_CACHE_DIR=/tmp/numba-cache MUJOCO_GL=${MUJOCO_GL:-egl}
-if [ -f "$root/.simbundle/sim-py312.tgz" ]; then
-    mkdir -p /tmp/sim && tar xzf "$root/.simbundle/sim-py312.tgz" -C /tmp/sim
-    export PYTHONPATH="$PYTHONPATH:/tmp/sim"
+tmp="${TMPDIR:-/tmp}"  # the bundle, the wheels and the import links go here
+mkdir -p "$tmp/hpga_path"
+ln -sfn "$root/kernels" "$tmp/hpga_path"/hpga_kernels
+export PYTHONPATH="$root:$tmp/hpga_path${PYTHONPATH:+:$PYTHONPATH}"
+export PYTHONUNBUFFERED=1 NUMBA_CACHE_DIR="$tmp/numba-cache" MUJOCO_GL=${MUJOCO_GL:-egl}
+# Several copies may start at once (cells side by side): the first unpacks under a lock into a
+# fresh folder and renames it into place; the others wait, then find it done.
+unpack_once() {  # unpack_once DEST STAMP COMMAND... : run COMMAND into DEST.tmp once per STAMP
+    local dest="$1" stamp="$2"; shift 2
+    (
+        flock 9
+        if [ "$(cat "$dest/.unpacked" 2>/dev/null)" != "$stamp" ]; then
+            rm -rf "$dest.tmp" && mkdir -p "$dest.tmp"
+            "$@" "$dest.tmp"
+            echo "$stamp" > "$dest.tmp/.unpacked"
+            rm -rf "$dest" && mv "$dest.tmp" "$dest"
+        fi
+    ) 9> "$dest.lock"
+}
+untar_into() { tar xzf "$1" -C "$2"; }
+pip_into() { python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
+    --target "${@: -1}" "${@:1:$#-1}"; }
+bundle="$root/.simbundle/sim-py312.tgz"
+if [ -f "$bundle" ]; then
+    unpack_once "$tmp/sim" "$(stat -c %s-%Y "$bundle")" untar_into "$bundle"
+    export PYTHONPATH="$PYTHONPATH:$tmp/sim"
 fi
 if compgen -G "$root/.whl/*.whl" > /dev/null; then
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-        --target /tmp/site "$root"/.whl/*.whl
-    export PYTHONPATH="/tmp/site:$PYTHONPATH"
+    unpack_once "$tmp/site" "$(stat -c %n-%s-%Y "$root"/.whl/*.whl | md5sum | cut -c1-32)" \
+        pip_into "$root"/.whl/*.whl
+    export PYTHONPATH="$tmp/site:$PYTHONPATH"
 fi
 python3 -c "import torch, triton; print('torch', torch.__version__, 'triton', triton.__version__,
 torch.cuda.get_device_name() if torch.cuda.is_available() else 'no GPU')"

@@ -76,7 +76,10 @@ def main(argv=None) -> int:
             policy.decoder = dec
             with torch.no_grad():
                 out = policy.predict_action(
-                    batch, generator=torch.Generator().manual_seed(a.seed + 1), sampler="ddpm",
+                    # the sampling generator lives where the policy samples (a CPU one fails
+                    # on CUDA: "Expected a 'cuda' device type for generator")
+                    batch, generator=torch.Generator(a.device).manual_seed(a.seed + 1),
+                    sampler="ddpm",
                     num_inference_steps=a.steps,
                 )  # fmt: skip
             err = chunk_errors(out, batch)
