@@ -335,6 +335,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str]) -> int:
+    from hpga_fast.envs.gl import NO_GL, use_backend
+
+    use_backend(NO_GL)  # before any check imports robosuite: rollouts render nothing
     args = _parse(argv)
     export_dir, cfg = _check_args(args)
     res = run_rollouts(

@@ -5,13 +5,15 @@
 # simulator bundle .simbundle/sim-py312.tgz (made by shared/tools/sim_bundle.sh) and any wheels
 # in .whl/ when they are there, prints the card and versions, and runs COMMAND. What COMMAND
 # writes is its own business (scripts/gpu_cells.py packs its results into one tar).
+# MUJOCO_GL is not set here: the tools bind no OpenGL unless a video is asked for, then EGL on
+# a GPU host (hpga_fast/envs/gl.py); set it only to choose the renderer yourself.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 tmp="${TMPDIR:-/tmp}"  # the bundle, the wheels and the import links go here
 mkdir -p "$tmp/hpga_path"
 ln -sfn "$root/kernels" "$tmp/hpga_path"/hpga_kernels
 export PYTHONPATH="$root:$tmp/hpga_path${PYTHONPATH:+:$PYTHONPATH}"
-export PYTHONUNBUFFERED=1 NUMBA_CACHE_DIR="$tmp/numba-cache" MUJOCO_GL=${MUJOCO_GL:-egl}
+export PYTHONUNBUFFERED=1 NUMBA_CACHE_DIR="$tmp/numba-cache"
 # Several copies may start at once (cells side by side): the first unpacks under a lock into a
 # fresh folder and renames it into place; the others wait, then find it done.
 unpack_once() {  # unpack_once DEST STAMP COMMAND... : run COMMAND into DEST.tmp once per STAMP

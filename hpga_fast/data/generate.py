@@ -83,14 +83,26 @@ def _init_worker(task: str, env_seed: int, max_steps: int | None, tail: int,
         # die mid-task on their own; a parent killed outright takes them with it.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         die_with_parent()
+    from hpga_fast.envs.gl import NO_GL, use_backend
+
+    use_backend(NO_GL)  # generation renders nothing: no OpenGL library needed (envs.gl)
     from hpga_fast.envs.registry import make_env
 
     _W.update(task=task, env=make_env(task, env_seed), max_steps=max_steps, tail=tail,
               expert_cls=expert_cls)
 
 
+def _pool_init(*args) -> None:
+    from hpga_fast.envs.pool import guarded_start
+
+    guarded_start(_W, _init_worker, *args)
+
+
 def _attempt(seed: int):
     from hpga_fast.envs.experts import run_expert_episode
+    from hpga_fast.envs.pool import check_started
+
+    check_started(_W, "demo generation")  # a worker that could not start ends generate()
 
     ep = run_expert_episode(_W["env"], _W["task"], seed, max_steps=_W["max_steps"],
                             tail=_W["tail"], expert_cls=_W.get("expert_cls"))
@@ -180,6 +192,9 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     from tqdm import tqdm
 
     from hpga_fast.data.hdf5 import write_demos
+    from hpga_fast.envs.gl import NO_GL, use_backend
+
+    use_backend(NO_GL)  # before robosuite is imported here (the source demos, the env args)
     from hpga_fast.envs.registry import get_task
 
     spec = get_task(task)
@@ -213,8 +228,11 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     pool = None
     try:
         if workers > 1:
+            from hpga_fast.envs.gl import NO_GL, use_backend
+
+            use_backend(NO_GL)  # workers inherit it (an `import robosuite` here rewrites it)
             pool = mp.get_context("spawn").Pool(
-                workers, initializer=_init_worker,
+                workers, initializer=_pool_init,
                 initargs=(spec.name, seed, max_steps, tail, expert_cls, True))
         else:
             _init_worker(spec.name, seed, max_steps, tail, expert_cls)
@@ -364,7 +382,10 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
+    from hpga_fast.envs.gl import NO_GL, use_backend
     from hpga_fast.flags import help_text, parse
+
+    use_backend(NO_GL)  # before the checks import robosuite (the Mug task's module)
 
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):

@@ -32,7 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from hpga_fast.envs.gl import NO_GL, use_backend
 from hpga_fast.envs.noise import PoseNoise, PoseNoiseConfig
+from hpga_fast.envs.pool import check_started, guarded_start
 from hpga_fast.envs.registry import extract_obs, get_task, make_env, reset_env, task_success
 
 log = logging.getLogger(__name__)
@@ -56,8 +58,9 @@ def _make_wrapper(obs_wrapper, seed: int):
 
 
 def _init_worker(task: str, policy_factory: Callable, env_seed: int, env_kw: dict,
-                 n_threads: int | None) -> None:
+                 n_threads: int | None, gl_backend: str = NO_GL) -> None:
     _W.clear()
+    use_backend(gl_backend)  # before this process first imports robosuite (envs.gl)
     _W["task"] = task
     _W["envs"] = [make_env(task, env_seed, **env_kw)]
     _W["env_seed"], _W["env_kw"] = env_seed, env_kw
@@ -158,7 +161,12 @@ def _lockstep(seeds: list[int], max_steps: int, obs_wrapper) -> list[dict]:
     return [e.result() for e in done]
 
 
+def _pool_init(*args) -> None:
+    guarded_start(_W, _init_worker, *args)
+
+
 def _run_group(args) -> list[dict]:
+    check_started(_W, "rollout")
     seeds, max_steps, obs_wrapper = args
     if hasattr(_W["policy"], "act_batch"):
         return _lockstep(list(seeds), max_steps, obs_wrapper)
@@ -221,11 +229,12 @@ def evaluate(
     # at most ceil(n / workers) per group, so that every worker gets work
     per = max(1, min(int(batch), -(-len(seeds) // workers)))
     jobs = [(seeds[i : i + per], max_steps, obs_wrapper) for i in range(0, len(seeds), per)]
+    gl_backend = NO_GL  # nothing is rendered: no OpenGL library is needed
     t0 = time.perf_counter()
     bar = tqdm(total=len(seeds), desc=f"eval {spec.name}", disable=not progress, leave=False)
     outcomes = []
     if workers == 1:
-        _init_worker(spec.name, policy_factory, base, env_kw, None)
+        _init_worker(spec.name, policy_factory, base, env_kw, None, gl_backend)
         try:
             for j in jobs:
                 outcomes += _run_group(j)
@@ -236,8 +245,12 @@ def evaluate(
     else:
         ctx = mp.get_context("spawn")
         n_threads = max(1, (os.cpu_count() or 1) // workers)
-        with ctx.Pool(workers, initializer=_init_worker,
-                      initargs=(spec.name, policy_factory, base, env_kw, n_threads)) as pool:
+        # the workers inherit this process's environment, which an earlier `import robosuite`
+        # may have rewritten (envs.gl); a worker that cannot start ends this call (envs.pool)
+        use_backend(gl_backend)
+        with ctx.Pool(workers, initializer=_pool_init,
+                      initargs=(spec.name, policy_factory, base, env_kw, n_threads,
+                                gl_backend)) as pool:
             for group in pool.imap_unordered(_run_group, jobs):
                 outcomes += group
                 bar.update(len(group))
