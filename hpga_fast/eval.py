@@ -9,7 +9,12 @@ are disjoint from demo seeds), ``--max_steps=T`` (default: the task's), ``--samp
 ``--steps=K`` (inference steps),
 ``--spacing=leading|trailing`` (timesteps of a short chain), ``--batch=K`` (episodes a worker
 runs side by side with one batched policy call; default ``eval.batch``), ``--task=NAME``
-(override), ``--device=cpu|cuda`` (where each worker runs the policy; default cpu).
+(override), ``--device=cpu|cuda`` (where each worker runs the policy; default cpu),
+``--video=N`` (film the first N rollouts: MP4 files ``seed<S>_<success|failure>.mp4`` in
+``<out stem>_videos/`` beside ``--out``, see :mod:`hpga_fast.envs.video`; needs ``--out``).
+Without ``--video`` nothing needs OpenGL; with it, rendering uses EGL on a GPU host and OSMesa
+on a CPU (``MUJOCO_GL`` chooses otherwise), and a missing library is one line naming what to
+install, before any rollout.
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
@@ -35,7 +40,8 @@ import torch
 from hpga_fast.atomic import atomic_write
 from hpga_fast.cli import UserError, check_writable_file, exit_on_sigterm, run_cli
 
-__all__ = ["PolicyFactory", "RolloutPolicy", "run_rollouts", "resolve_export_dir", "main"]
+__all__ = ["PolicyFactory", "RolloutPolicy", "run_rollouts", "resolve_export_dir", "main",
+           "video_dir_for", "pick_videos"]
 
 log = logging.getLogger("hpga_fast.eval")
 _OBS_KEYS = ("eef_pos", "eef_quat", "gripper", "obj_pos", "obj_quat", "scalars")
@@ -164,8 +170,13 @@ def run_rollouts(
     spacing: str | None = None,
     batch: int | None = None,
     device: str = "cpu",
+    video: int = 0,
+    video_dir: str | Path | None = None,
 ) -> dict:
     """Roll the exported policy out; returns the evaluate() result plus provenance and timing.
+
+    ``video=N`` films the first N rollouts into ``video_dir`` (required then); the result's
+    ``video_dir`` names it and each filmed outcome its file (``outcomes[i]["video"]``).
 
     ``device="cuda"`` runs each worker's policy on the GPU (workers are spawned, each with its
     own CUDA context), which on a GPU host takes the denoising loop off the CPU cores that step
@@ -190,6 +201,13 @@ def run_rollouts(
     factory = PolicyFactory(str(export_dir), device, sampler, steps, spacing=spacing)
     condition = cfg.data.condition
     obs_wrapper = PoseNoiseConfig() if condition == "6d" else None
+    spec = None
+    if video:
+        from hpga_fast.envs.video import VideoSpec
+
+        if video_dir is None:
+            raise ValueError("video needs a video_dir")
+        spec = VideoSpec(int(video), str(video_dir))
     t0 = time.perf_counter()
     log.info("evaluating %s: %d rollouts on %s", export_dir, n, task or cfg.task)
     res = evaluate(
@@ -201,8 +219,11 @@ def run_rollouts(
         max_steps=max_steps if max_steps is not None else ev.max_steps,
         batch=batch or ev.batch,
         obs_wrapper=obs_wrapper,
+        **({"video": spec} if spec is not None else {}),
     )
     res = dict(res)
+    if spec is not None:
+        res["video_dir"] = str(video_dir)
     res.setdefault("wall_s", time.perf_counter() - t0)
     res["policy"] = {
         "export_dir": str(export_dir),
@@ -248,6 +269,36 @@ class EvalArgs:
     # episodes a worker runs side by side with one batched policy call; None: eval.batch
     batch: int | None = None
     device: str = "cpu"  # where each worker runs the policy: cpu or cuda
+    video: int | None = None  # film the first N rollouts (MP4s beside --out); None: none
+
+
+def video_dir_for(out: str | Path) -> Path:
+    """Where the videos of the eval JSON ``out`` go: ``<out stem>_videos/`` beside it."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}_videos")
+
+
+def pick_videos(eval_json: str | Path) -> dict[str, Path | None]:
+    """One success and one failure video of an evaluation (the lowest seed of each), for a
+    report that keeps two videos per cell: ``{"success": path or None, "failure": ...}``.
+
+    ``eval_json``: the JSON ``eval --out`` or ``train`` wrote (its ``video_dir`` and the
+    filmed outcomes' ``video`` names); files that are gone count as missing.
+    """
+    res = json.loads(Path(eval_json).read_text())
+    picked: dict[str, Path | None] = {"success": None, "failure": None}
+    vdir = res.get("video_dir")
+    if vdir is None:
+        return picked
+    vdir = Path(vdir)
+    if not vdir.is_absolute():
+        vdir = Path(eval_json).parent / vdir
+    for o in sorted(res.get("outcomes", []), key=lambda o: o["seed"]):
+        key = "success" if o.get("success") else "failure"
+        path = vdir / o["video"] if o.get("video") else None
+        if picked[key] is None and path is not None and path.is_file():
+            picked[key] = path
+    return picked
 
 
 def _parse(argv: list[str]) -> dict[str, Any]:
@@ -315,6 +366,14 @@ def _check_args(args: dict[str, Any]):
             )
     if "out" in args:
         check_writable_file(args["out"], "--out")
+    _int_arg(args, "video", 0)
+    if args.get("video"):
+        if "out" not in args:
+            raise UserError("--video needs --out=FILE.json (the videos go beside it)")
+        vdir = video_dir_for(args["out"])
+        if vdir.exists() and (not vdir.is_dir() or any(vdir.iterdir())):
+            raise UserError(f"--video: {str(vdir)!r} exists and is not empty; move it away or "
+                            "choose another --out")
     if importlib.util.find_spec("robosuite") is None:
         raise UserError("rollouts need robosuite (pip install -e '.[sim]')")
     return export_dir, cfg
@@ -337,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str]) -> int:
     from hpga_fast.envs.gl import NO_GL, use_backend
 
-    use_backend(NO_GL)  # before any check imports robosuite: rollouts render nothing
+    use_backend(NO_GL)  # before any check imports robosuite; filming workers set their own
     args = _parse(argv)
     export_dir, cfg = _check_args(args)
     res = run_rollouts(
@@ -353,7 +412,11 @@ def _main(argv: list[str]) -> int:
         spacing=args.get("spacing"),
         batch=args.get("batch"),
         device=args.get("device", "cpu"),
+        video=args.get("video", 0),
+        video_dir=video_dir_for(args["out"]) if args.get("video") else None,
     )
+    if args.get("video"):
+        res["video_dir"] = video_dir_for(args["out"]).name  # beside the JSON: relative to it
     text = json.dumps(res, indent=2)
     if "out" in args:
         out = Path(args["out"])

@@ -22,6 +22,7 @@ called once per group).
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import multiprocessing as mp
 import os
@@ -32,10 +33,11 @@ from typing import Any
 
 import numpy as np
 
-from hpga_fast.envs.gl import NO_GL, use_backend
+from hpga_fast.envs.gl import NO_GL, render_backend, use_backend
 from hpga_fast.envs.noise import PoseNoise, PoseNoiseConfig
 from hpga_fast.envs.pool import check_started, guarded_start
 from hpga_fast.envs.registry import extract_obs, get_task, make_env, reset_env, task_success
+from hpga_fast.envs.video import Recorder, VideoSpec, check_render
 
 log = logging.getLogger(__name__)
 
@@ -58,10 +60,14 @@ def _make_wrapper(obs_wrapper, seed: int):
 
 
 def _init_worker(task: str, policy_factory: Callable, env_seed: int, env_kw: dict,
-                 n_threads: int | None, gl_backend: str = NO_GL) -> None:
+                 n_threads: int | None, gl_backend: str = NO_GL, video=None) -> None:
     _W.clear()
     use_backend(gl_backend)  # before this process first imports robosuite (envs.gl)
-    _W["task"] = task
+    if gl_backend != NO_GL and importlib.util.find_spec("triton") is not None:
+        # triton's libtriton carries its own LLVM; loaded after OSMesa's llvmpipe (the first
+        # policy call imports it) it segfaults (CPU, 2026-12-21), loaded before it is fine
+        import triton  # noqa: F401
+    _W["task"], _W["video"] = task, video
     _W["envs"] = [make_env(task, env_seed, **env_kw)]
     _W["env_seed"], _W["env_kw"] = env_seed, env_kw
     _W["policy"] = policy_factory()
@@ -81,7 +87,7 @@ def _worker_envs(n: int) -> list:
 class _Episode:
     """One seeded episode in progress: its env, observation history and action queue."""
 
-    def __init__(self, task: str, env, seed: int, obs_wrapper) -> None:
+    def __init__(self, task: str, env, seed: int, obs_wrapper, recorder=None) -> None:
         self.task, self.env, self.seed = task, env, int(seed)
         self.wrapper = _make_wrapper(obs_wrapper, seed)
         self.t0 = time.perf_counter()
@@ -89,6 +95,10 @@ class _Episode:
         self.success, self.length, self.calls = False, 0, 0
         self.queue: list[np.ndarray] = []
         self.history = [self._observe(reset_env(env, seed))]
+        # envs.video.Recorder of a filmed episode; `boundaries`: steps where a chunk began
+        self.recorder, self.boundaries, self.video = recorder, [], None
+        if recorder is not None:
+            recorder.add(env, 0, self.boundaries, False)
 
     def _observe(self, raw) -> dict:
         o = extract_obs(self.task, raw)
@@ -103,6 +113,7 @@ class _Episode:
         self.queue = list(chunk)
         self.calls += 1
         self.t_pol += seconds
+        self.boundaries.append(self.length)
 
     def step(self) -> None:
         ts = time.perf_counter()
@@ -110,11 +121,18 @@ class _Episode:
         self.length += 1
         self.success = task_success(self.env)
         self.t_sim += time.perf_counter() - ts
+        if self.recorder is not None:
+            self.recorder.add(self.env, self.length, self.boundaries, self.success)
         if not self.success:
             self.history.append(self._observe(raw))
 
+    def finish(self) -> None:
+        if self.recorder is not None:
+            self.video = self.recorder.close(self.success)
+            self.recorder = None
+
     def result(self) -> dict:
-        return {
+        out = {
             "seed": self.seed,
             "success": bool(self.success),
             "length": int(self.length),
@@ -123,6 +141,9 @@ class _Episode:
             "sim_s": self.t_sim,
             "episode_s": time.perf_counter() - self.t0,
         }
+        if self.video is not None:
+            out["video"] = self.video
+        return out
 
 
 def _lockstep(seeds: list[int], max_steps: int, obs_wrapper) -> list[dict]:
@@ -136,8 +157,24 @@ def _lockstep(seeds: list[int], max_steps: int, obs_wrapper) -> list[dict]:
     if hasattr(policy, "reset"):
         policy.reset()
     envs = _worker_envs(len(seeds))
-    active = [_Episode(task, env, s, obs_wrapper) for env, s in zip(envs, seeds)]
+    video = _W.get("video")
+    active = []
+    for env, s in zip(envs, seeds):
+        filmed = video is not None and s - _W["env_seed"] < video.n
+        rec = Recorder(video, s, max_steps) if filmed else None
+        active.append(_Episode(task, env, s, obs_wrapper, rec))
     done = []
+    try:
+        _run_episodes(policy, active, done, max_steps)
+    finally:
+        for e in active + done:  # an error mid-episode leaves no partial video behind
+            if e.recorder is not None:
+                e.recorder.abort()
+    return [e.result() for e in done]
+
+
+def _run_episodes(policy, active: list[_Episode], done: list[_Episode], max_steps: int) -> None:
+    """Step ``active`` episodes in lockstep until each is done (moved to ``done``)."""
     while active:
         need = [e for e in active if not e.queue]
         if need:
@@ -156,9 +193,12 @@ def _lockstep(seeds: list[int], max_steps: int, obs_wrapper) -> list[dict]:
         running = []
         for e in active:
             e.step()
-            (done if e.success or e.length >= max_steps else running).append(e)
-        active = running
-    return [e.result() for e in done]
+            if e.success or e.length >= max_steps:
+                e.finish()
+                done.append(e)
+            else:
+                running.append(e)
+        active[:] = running
 
 
 def _pool_init(*args) -> None:
@@ -185,6 +225,7 @@ def evaluate(
     progress: bool = True,
     env_kw: dict | None = None,
     batch: int = 1,
+    video: VideoSpec | None = None,
 ) -> dict:
     """Evaluate a policy on ``n_rollouts`` seeded episodes.
 
@@ -204,13 +245,19 @@ def evaluate(
         ``act_batch`` once for all of them: on a CPU the policy's denoising loop, not the
         simulator, dominates, and a batch of 8 costs ~3x one episode's call, not 8x. Policies
         without ``act_batch`` run one episode at a time whatever ``batch`` says.
+    video : film the first ``video.n`` episodes (:mod:`hpga_fast.envs.video`) inside the
+        workers, which then render with OpenGL (``envs.gl.render_backend``; checked before any
+        episode, a missing library is a :class:`hpga_fast.cli.UserError`) and always run in
+        spawned processes, even for ``workers=1``: this process may have bound no OpenGL.
+        Without it nothing needs OpenGL (``MUJOCO_GL=disable``).
 
     Returns
     -------
     dict with ``task``, ``n_rollouts``, ``success_rate``, ``outcomes`` (list of dicts with
     ``seed``, ``success``, ``length`` and per-episode timings, ordered by seed), ``mean_length``,
     ``wall_s``, ``env_steps``, ``steps_per_s`` (env steps over wall time, all workers),
-    ``policy_s`` and ``sim_s`` (summed over episodes), ``workers``.
+    ``policy_s`` and ``sim_s`` (summed over episodes), ``workers``; a filmed episode's
+    outcome has ``video`` (its file name in ``video.out_dir``).
     """
     from tqdm import tqdm
 
@@ -230,10 +277,16 @@ def evaluate(
     per = max(1, min(int(batch), -(-len(seeds) // workers)))
     jobs = [(seeds[i : i + per], max_steps, obs_wrapper) for i in range(0, len(seeds), per)]
     gl_backend = NO_GL  # nothing is rendered: no OpenGL library is needed
+    if video is not None and video.n > 0:
+        gl_backend = render_backend()
+        check_render(gl_backend)
+        env_kw["has_offscreen_renderer"] = True
+    else:
+        video = None
     t0 = time.perf_counter()
     bar = tqdm(total=len(seeds), desc=f"eval {spec.name}", disable=not progress, leave=False)
     outcomes = []
-    if workers == 1:
+    if workers == 1 and video is None:
         _init_worker(spec.name, policy_factory, base, env_kw, None, gl_backend)
         try:
             for j in jobs:
@@ -250,7 +303,7 @@ def evaluate(
         use_backend(gl_backend)
         with ctx.Pool(workers, initializer=_pool_init,
                       initargs=(spec.name, policy_factory, base, env_kw, n_threads,
-                                gl_backend)) as pool:
+                                gl_backend, video)) as pool:
             for group in pool.imap_unordered(_run_group, jobs):
                 outcomes += group
                 bar.update(len(group))
