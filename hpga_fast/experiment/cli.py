@@ -6,6 +6,7 @@
         [--out-dir=DIR] [--workers=N] [--device=cuda] [--eval-device=cpu] [--commit=SHA]
         [--stop-after=SECONDS]
     python -m hpga_fast.experiment report GRID [--readme=FILE] [--plots=DIR] [--out-dir=DIR]
+        [--html=DIR]
 
 ``GRID`` is a grid name in ``configs/experiments/`` (``paper-table``) or a YAML path.
 ``--cells`` picks cells by fnmatch patterns on their ids (``'*-hpga_u-state-*,*-unet-state-*'``),
@@ -20,7 +21,9 @@ seconds (a time-limited GPU call then ends between cells).
 
 ``report`` prints the markdown to stdout; ``--readme`` instead replaces the text between
 ``<!-- experiment:GRID:start -->`` and ``<!-- experiment:GRID:end -->`` in that file (appending
-the block if absent); ``--plots`` writes the PNGs there.
+the block if absent); ``--plots`` writes the PNGs there; ``--html`` instead writes one static
+page, ``DIR/<grid>.html``, with the table, the plots and each cell's videos
+(:mod:`hpga_fast.experiment.html`).
 
 Exit codes: 0 done, 1 some cell failed, 2 bad input (one line naming it, before any work).
 """
@@ -65,6 +68,7 @@ class ReportArgs:
 
     readme: str | None = None  # replace the grid's block in this file instead of printing
     plots: str | None = None  # write the PNGs into this folder
+    html: str | None = None  # write DIR/<grid>.html (table, plots, videos) instead of printing
     out_dir: str = str(DEFAULT_OUT)  # where the records are read
 
 
@@ -176,6 +180,13 @@ def _main_report(argv: list[str]) -> int:
         log.error("%s", e)
         return 2
     records = load_records(Path(a.out_dir), grid.name)
+    if a.html is not None:
+        from hpga_fast.cli import check_writable_dir
+        from hpga_fast.experiment.html import write_html
+
+        page = write_html(grid, records, check_writable_dir(a.html, "--html"), Path(a.out_dir))
+        log.info("wrote %s", page)
+        return 0
     link_dir = readme.resolve().parent if readme is not None else None
     md = render(
         grid,
