@@ -478,9 +478,12 @@ class EvalConfig:
     seed0: int = 0  # rollout seeds: envs.rollout.EVAL_SEED_OFFSET + seed0 + i (disjoint from demos)
     max_steps: int | None = None  # None: the task's max_steps
     after_training: bool = True  # one evaluation when training ends (skipped without robosuite)
+    # film the first N rollouts of each evaluation: MP4s in the run folder, GIFs in TensorBoard
+    video: int = 0
 
     def validate(self, p: str) -> None:
         _check(self.rollouts >= 1, f"{p}.rollouts", self.rollouts, ">= 1")
+        _check(self.video >= 0, f"{p}.video", self.video, ">= 0")
         _check(self.workers >= 1, f"{p}.workers", self.workers, ">= 1")
         _check(self.batch >= 1, f"{p}.batch", self.batch, ">= 1")
         _check(self.seed0 >= 0, f"{p}.seed0", self.seed0, ">= 0")

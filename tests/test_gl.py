@@ -74,6 +74,7 @@ def broken_robosuite(tmp_path: Path, monkeypatch):
 
 
 def test_use_backend_sets_both_variables_and_refuses_unknown(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "")  # restored after the test
     monkeypatch.setenv("PYOPENGL_PLATFORM", "egl")
     gl.use_backend("osmesa")
     assert (os.environ["MUJOCO_GL"], os.environ["PYOPENGL_PLATFORM"]) == ("osmesa", "osmesa")
@@ -84,10 +85,14 @@ def test_use_backend_sets_both_variables_and_refuses_unknown(monkeypatch):
 
 
 def test_render_backend_follows_the_user_then_the_host(monkeypatch):
+    monkeypatch.setattr(gl, "_USER_GL", "")
+    monkeypatch.delenv("PYOPENGL_PLATFORM", raising=False)
     monkeypatch.setenv("MUJOCO_GL", "osmesa")
     assert gl.render_backend() == "osmesa"
-    monkeypatch.setenv("MUJOCO_GL", "disable")
+    gl.use_backend(gl.NO_GL)  # ours, not the user's: the host decides
     assert gl.render_backend() == ("egl" if gl.gpu_host() else "osmesa")
+    monkeypatch.setattr(gl, "_USER_GL", "egl")  # as the user's environment had it at start
+    assert gl.render_backend() == "egl"
 
 
 @pytest.mark.sim

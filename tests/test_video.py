@@ -81,3 +81,21 @@ def test_eval_video_without_gl_is_one_line_naming_the_package(trained, tmp_path,
 def test_eval_video_flags_are_checked_first(trained, argv, needle, caplog):
     assert ev.main([f"--checkpoint={trained}", *argv]) == 2
     one_error(caplog, needle)
+
+
+def test_train_eval_video_films_its_periodic_evaluations(tmp_path, monkeypatch):
+    pytest.importorskip("tensorboard")  # the [log] extra
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    run = tmp_path / "run"
+    argv = tiny_argv(run, "--train.epochs=2", "--train.eval_every=1", "--eval.rollouts=1",
+                     "--eval.workers=1", "--eval.max_steps=3", "--eval.video=1",
+                     "--train.tensorboard=true")
+    assert tr.main(argv) == 0
+    (video,) = sorted((run / "eval_epoch1_videos").iterdir())
+    assert video.name.startswith("seed10000000_") and video.suffix == ".mp4"
+    acc = EventAccumulator(str(run / "tb"), size_guidance={"images": 0}).Reload()
+    (event,) = acc.Images(f"eval/video/{video.stem}")
+    assert event.step == 1 and event.width == 256
+    assert event.encoded_image_string[:6] == b"GIF89a"

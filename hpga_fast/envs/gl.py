@@ -14,6 +14,9 @@ Two traps this module exists for:
   ``osmesa`` or ``glx``. It has already imported mujoco by then, so its own process is not
   affected, but every process spawned afterwards inherits ``egl``. Hence :func:`use_backend`
   is called again right before worker processes start, and first thing inside each worker.
+* OSMesa's llvmpipe and triton each carry an LLVM: a process that loaded libOSMesa before
+  ``import triton`` segfaults there (CPU, 2026-12-21). So only the processes that render bind
+  OSMesa, and they import triton first.
 * ``PYOPENGL_PLATFORM`` must agree with ``MUJOCO_GL`` (mujoco's ``osmesa`` module refuses
   ``PYOPENGL_PLATFORM=egl``), so both are set together.
 """
@@ -28,6 +31,10 @@ __all__ = ["NO_GL", "RENDER_BACKENDS", "gpu_host", "render_backend", "use_backen
 
 NO_GL = "disable"
 RENDER_BACKENDS = ("egl", "osmesa")
+# The user's MUJOCO_GL as this module first saw it (the CLIs import it first thing, before they
+# set "disable" for themselves), and the value use_backend last set.
+_USER_GL = os.environ.get("MUJOCO_GL", "").lower().strip()
+_ours: str | None = None
 
 
 def use_backend(backend: str) -> None:
@@ -40,7 +47,8 @@ def use_backend(backend: str) -> None:
     if backend != NO_GL and backend not in RENDER_BACKENDS:
         raise ValueError(f"GL backend must be {NO_GL!r} or one of {RENDER_BACKENDS}, got "
                          f"{backend!r}")
-    os.environ["MUJOCO_GL"] = backend
+    global _ours
+    os.environ["MUJOCO_GL"] = _ours = backend
     if backend in RENDER_BACKENDS:
         os.environ["PYOPENGL_PLATFORM"] = backend
     elif os.environ.get("PYOPENGL_PLATFORM", "").lower() in RENDER_BACKENDS:
@@ -58,11 +66,14 @@ def render_backend() -> str:
     """The backend that renders frames here: ``MUJOCO_GL`` when the user set it to ``egl`` or
     ``osmesa``, else ``egl`` on a GPU host and ``osmesa`` on a CPU.
 
-    An ``egl`` found after robosuite was imported may be robosuite's own rewrite (module
-    docstring), not the user's choice, and is then decided by the host instead.
+    The user's value is the current one unless :func:`use_backend` set it, or robosuite may
+    have (an ``egl`` once robosuite is imported, module docstring); else the one this module
+    found at import.
     """
-    chosen = os.environ.get("MUJOCO_GL", "").lower().strip()
-    rewritten = chosen == "egl" and "robosuite" in sys.modules
-    if chosen in RENDER_BACKENDS and not rewritten:
-        return chosen
+    now = os.environ.get("MUJOCO_GL", "").lower().strip()
+    rewritten = now == "egl" and "robosuite" in sys.modules
+    if now in RENDER_BACKENDS and now != _ours and not rewritten:
+        return now
+    if _USER_GL in RENDER_BACKENDS:
+        return _USER_GL
     return "egl" if gpu_host() else "osmesa"

@@ -68,6 +68,11 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str]) -> int:
     import yaml
 
+    from hpga_fast.envs.gl import NO_GL, use_backend
+
+    # this process renders nothing (rollout workers set their own; OSMesa's LLVM here would
+    # also crash the later triton import: hpga_fast.envs.gl)
+    use_backend(NO_GL)
     try:
         cfg = load_config(argv)
         given = given_keys(argv)

@@ -55,8 +55,13 @@ def _truncate_metrics(path: Path, epoch: int) -> None:
     os.replace(tmp, path)
 
 
-def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None) -> dict | None:
-    """Rollouts of an exported policy (CPU worker processes); None when robosuite is missing."""
+def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None,
+                    video_dir: Path | None = None) -> dict | None:
+    """Rollouts of an exported policy (CPU worker processes); None when robosuite is missing.
+
+    With ``eval.video=N`` the first N rollouts are filmed into ``video_dir``
+    (:mod:`hpga_fast.envs.video`), whose name the result's ``video_dir`` then holds.
+    """
     if not robosuite_available():
         log.warning(
             "robosuite is not importable: skipping rollout evaluation (evaluate later on a CPU "
@@ -66,7 +71,11 @@ def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None) 
         return None
     from hpga_fast.eval import run_rollouts
 
-    return run_rollouts(export_dir, cfg, rollouts=rollouts)
+    video = cfg.eval.video if video_dir is not None else 0
+    res = run_rollouts(export_dir, cfg, rollouts=rollouts, video=video, video_dir=video_dir)
+    if video:
+        res["video_dir"] = Path(video_dir).name  # beside the run's JSON files: relative to them
+    return res
 
 
 def train(
@@ -141,6 +150,11 @@ def _train(
     state: dict | None,
 ) -> dict:
     with _backend_ctx(cfg.backend), ops.fused_blocks(cfg.train.fused_blocks):
+        if cfg.eval.video and robosuite_available():  # a missing GL library: now, not at eval
+            from hpga_fast.envs.gl import render_backend
+            from hpga_fast.envs.video import check_render
+
+            _on_main(lambda: check_render(render_backend()))
         if data is None or layout is None:
             with ddp.main_first():  # rank 0 generates missing demos before the others read
                 data, layout = load_training_tensors(cfg)
@@ -204,10 +218,12 @@ def _train(
             if main_rank and export_now and e < cfg.train.epochs and not evaluate_now:
                 trainer.export(f"export_epoch{e}")
             if main_rank and evaluate_now and e < cfg.train.epochs:
-                res = evaluate_export(cfg, trainer.export(f"export_epoch{e}"))
+                vdir = trainer.out_dir / f"eval_epoch{e}_videos"
+                res = evaluate_export(cfg, trainer.export(f"export_epoch{e}"), video_dir=vdir)
                 if res is not None:
                     rec["success"] = res["success_rate"]
                     tb.scalar("eval/success", res["success_rate"], e)
+                    tb.videos(res, vdir, e)
                     log.info("epoch %d: success %.3f", e, res["success_rate"])
             if main_rank:
                 _append_jsonl(metrics_path, rec)
@@ -234,11 +250,13 @@ def _train(
             "cuda_device": torch.cuda.get_device_name() if trainer.device.type == "cuda" else None,
         }
         if cfg.eval.after_training:
-            last_eval = evaluate_export(cfg, export_dir)
+            vdir = trainer.out_dir / "eval_videos"  # hpga_fast.eval.video_dir_for(eval.json)
+            last_eval = evaluate_export(cfg, export_dir, video_dir=vdir)
             if last_eval is not None:
                 (trainer.out_dir / "eval.json").write_text(json.dumps(last_eval, indent=2))
                 summary["success_rate"] = last_eval["success_rate"]
                 tb.scalar("eval/success", last_eval["success_rate"], trainer.epoch)
+                tb.videos(last_eval, vdir, trainer.epoch)
                 _append_jsonl(
                     metrics_path,
                     {

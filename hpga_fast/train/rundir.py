@@ -37,7 +37,7 @@ RUN_FILES = (
     "summary.json",
     "eval.json",
 )
-RUN_DIRS = ("export", "tb")  # and export_epoch*/
+RUN_DIRS = ("export", "tb")  # and export_epoch*/, eval*_videos/
 # Keys that --resume takes from the command line whenever they differ: where and how the run
 # executes, not what it computes.
 RUNTIME = ("device", "backend", "out_dir", "cpu_threads", "resume", "overwrite")
@@ -133,7 +133,9 @@ def _remove_previous_run(d: Path) -> None:
     for p in sorted(d.iterdir()):
         # .export*.tmp-*/.old-*: an export killed while save_pretrained wrote or swapped it
         partial = p.name.startswith(".export") and (".tmp-" in p.name or ".old-" in p.name)
-        if p.is_dir() and (p.name in RUN_DIRS or p.name.startswith("export_epoch") or partial):
+        videos = p.name.startswith("eval") and p.name.endswith("_videos")  # eval.video
+        if p.is_dir() and (p.name in RUN_DIRS or p.name.startswith("export_epoch") or partial
+                           or videos):
             shutil.rmtree(p)
             gone.append(p.name + "/")
     if gone:

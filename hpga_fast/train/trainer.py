@@ -134,6 +134,14 @@ class _TB:
         if self.w is not None:
             self.w.add_scalar(tag, value, step)
 
+    def videos(self, res: dict, video_dir: Path, step: int) -> None:
+        """The filmed rollouts of an evaluation result as animated images (``eval/video/...``)."""
+        if self.w is None:
+            return
+        from hpga_fast.train.tb_video import log_videos
+
+        log_videos(self.w, res, video_dir, step)
+
     def close(self) -> None:
         if self.w is not None:
             self.w.close()
