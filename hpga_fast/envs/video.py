@@ -35,8 +35,8 @@ __all__ = ["VideoSpec", "Recorder", "check_render", "read_video", "INSTALL_HINT"
 
 # What a host lacks when the backend's probe fails (Debian package names).
 INSTALL_HINT = {
-    "osmesa": "install Debian's libosmesa6 (apt-get install libosmesa6) and PyOpenGL 3.1.7 "
-    "(pip install -e '.[sim]'; PyOpenGL 4.0.0 finds no OSMesa)",
+    "osmesa": "install Debian's libosmesa6 (apt-get install libosmesa6) and PyOpenGL "
+    "(pip install -e '.[sim]')",
     "egl": "install an EGL loader: Debian's libegl1 libglvnd0 libopengl0 (apt-get install, or "
     "unpack their .debs and put their lib folder on LD_LIBRARY_PATH, see docs/videos.md); "
     "or render on the CPU with MUJOCO_GL=osmesa",
