@@ -178,7 +178,7 @@ def _videos_section(grid: Grid, records_dir: Path, page_dir: Path) -> str:
                    f'{html.escape(c.id)}</code></p>')
         for outcome, p in vids.items():
             src = html.escape(os.path.relpath(p, page_dir))
-            out.append(f'<figure><video controls muted preload="metadata" src="{src}" '
+            out.append(f'<figure><video controls muted preload="auto" src="{src}" '
                        f'data-outcome="{outcome}"></video><figcaption>{outcome}</figcaption>'
                        "</figure>")
         out.append("</div>")
