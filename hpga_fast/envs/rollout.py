@@ -18,6 +18,12 @@ process. Each worker builds its envs and policy once and reuses them across its 
 with ``act_batch(histories: list[list[dict]]) -> list[np.ndarray]``, asks it once for every
 episode whose chunk is used up (such a policy must not keep per-episode state: ``reset()`` is
 called once per group).
+
+OpenGL: none unless ``video`` is given (``MUJOCO_GL=disable`` in every worker, see
+:mod:`hpga_fast.envs.gl`); filmed episodes render in the workers (:mod:`hpga_fast.envs.video`).
+A worker that cannot start (its initializer raised) makes ``evaluate`` raise
+:class:`hpga_fast.envs.pool.WorkerStartError` with the worker's error, instead of the pool
+respawning it forever.
 """
 
 from __future__ import annotations
