@@ -29,9 +29,12 @@ Why a workspace and not registers: Triton register tensors cannot be sliced, and
 a different split of the previous one (per head, per component, per gp/join factor); a block's
 state (≈ 80 K floats for one 16-token sequence) does not fit one program's registers either.
 
-Not measured on a GPU yet (2026-12-18): one program per sequence runs its ≈ 250 stage-loop
-iterations one after another through L2, so the kernels may be latency-bound at the 1–2 CTAs an
-SM holds; profiling/README.md lists the measurement still to make.
+Measured on an H100 (2026-12-21, profiling/README.md): 4 blocks of 256 × 16 tokens take 2.41 ms
+captured against the per-op kernels' 2.06 ms (the backward kernel alone 1.74 ms: one program per
+sequence runs its ≈ 250 stage-loop iterations one after another through L2, latency-bound at the
+1–2 CTAs an SM holds), and 7.59 ms eager against 29.80 ms. Hence ``train.fused_blocks`` is off
+by default (training steps are captured by default) and pays off in eager steps. With TF32 dots
+the 64-row tiles were wrong (see ``TF32_MAX_TOKENS``).
 
 Backward: the stages in reverse, input gradients through the workspace; weight gradients are
 per-program dots ``dyᵀ x``, each program storing its sequence's into its own row of a
@@ -374,11 +377,20 @@ def _grad_offsets(sh: BlockShape) -> tuple[dict[str, int], int]:
     return out, off
 
 
-def _precision(dtype: torch.dtype, device: torch.device) -> str:
+# Sequences longer than this run their dots in exact fp32 even where TF32 is asked for: with TF32
+# dots the 64-row tiles (33-64 tokens, e.g. Stack's 48-token decoder) faulted on an H100 (illegal
+# memory access at 256 sequences) and gave a wrong dx at 73 sequences (8.8e-2 relative), while
+# 16-32 tokens with TF32 and 48 tokens exact passed (H100 / H200, Triton 3.6.0, 2026-12-21).
+TF32_MAX_TOKENS = 32
+
+
+def _precision(sh: BlockShape, dtype: torch.dtype, device: torch.device) -> str:
+    if sh.N > TF32_MAX_TOKENS or INTERPRET:
+        return "ieee"
     # every dot here takes fp32 operands (the workspace is fp32): bf16 / fp16 inputs run TF32
     if dtype == torch.float32:
         return default_precision(dtype, device)
-    return "ieee" if INTERPRET else "tf32"
+    return "tf32"
 
 
 @functools.lru_cache(maxsize=64)
@@ -404,7 +416,7 @@ def _scale(sh: BlockShape, distance_aware: bool) -> float:
 def _forward(x, s, weights, sh, distance_aware, causal, eps):
     """x (B, N, C, 16), s (B, N, S) contiguous -> y, ys and the workspace (B, F_SIZE)."""
     bsz = x.shape[0]
-    kw = _kernel_kwargs(sh, distance_aware, causal, _precision(x.dtype, x.device), False)
+    kw = _kernel_kwargs(sh, distance_aware, causal, _precision(sh, x.dtype, x.device), False)
     ws = torch.empty((bsz, kw["F_SIZE"]), device=x.device, dtype=torch.float32)
     y = empty(x.shape, x.device, x.dtype)
     ys = empty(s.shape, s.device, s.dtype)
@@ -416,7 +428,7 @@ def _forward(x, s, weights, sh, distance_aware, causal, eps):
 
 def _backward(x, s, dy, dys, ws, weights, sh, distance_aware, causal, eps):
     bsz = x.shape[0]
-    kw = _kernel_kwargs(sh, distance_aware, causal, _precision(x.dtype, x.device), True)
+    kw = _kernel_kwargs(sh, distance_aware, causal, _precision(sh, x.dtype, x.device), True)
     goff, gsize = _grad_offsets(sh)
     dx = empty(x.shape, x.device, x.dtype)
     dxs = empty(s.shape, s.device, s.dtype)

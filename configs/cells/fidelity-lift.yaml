@@ -5,7 +5,7 @@
 data: data/lift-min.hdf5
 flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
-        --train.fused_blocks=false, --train.checkpoint_every=80]
+        --train.checkpoint_every=80]
 cells:
   - {name: lift-hpga_u-fixed-s0, preset: lift_hpga_u, seed: 0}
   - {name: lift-unet-s0, preset: lift_unet, seed: 0}

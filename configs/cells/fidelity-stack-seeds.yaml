@@ -8,7 +8,7 @@
 data: data/stack-min.hdf5
 flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
-        --train.fused_blocks=false, --train.checkpoint_every=30]
+        --train.checkpoint_every=30]
 landed: &landed [--diffusion.latent_norm=false, --model.encoder.distance_aware=false,
                  --model.decoder.distance_aware=false, --model.decoder_identity_init=false,
                  --diffusion.decoder_loss_over=all]

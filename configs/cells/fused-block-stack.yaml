@@ -7,5 +7,5 @@ flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_p
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
         --train.checkpoint_every=30]
 cells:
-  - {name: stack-hpga_u-fused-s0, preset: stack_hpga_u, seed: 0}
-  - {name: stack-hpga_u-per-op-s0, preset: stack_hpga_u, seed: 0, flags: [--train.fused_blocks=false]}
+  - {name: stack-hpga_u-fused-s0, preset: stack_hpga_u, seed: 0, flags: [--train.fused_blocks=true]}
+  - {name: stack-hpga_u-per-op-s0, preset: stack_hpga_u, seed: 0}

@@ -161,3 +161,32 @@ def test_fused_block_real_shape(n):
         _check(_block(16, 32, 4, seed=5), REAL_B, n)
     finally:
         torch.backends.cuda.matmul.allow_tf32 = prev
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("n", [16, 48] if CUDA else [5])
+def test_fused_block_real_shape_tf32(n):
+    """With TF32 asked for (the paper grids' setting): 48 tokens faulted / gave a wrong dx with
+    TF32 dots on an H100 (2026-12-21), so sequences over TF32_MAX_TOKENS run exact dots; the
+    bound is the one of a block of TF32 dots against float64 (unmeasured on a GPU as written)."""
+    prev = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = True
+    try:
+        # 73 sequences: the odd batch at which 48 tokens gave the wrong dx
+        _check(_block(16, 32, 4, seed=5), 73 if CUDA else 1, n, tol=3e-3)
+    finally:
+        torch.backends.cuda.matmul.allow_tf32 = prev
+
+
+def test_long_sequences_run_exact_dots_where_tf32_is_asked_for(monkeypatch):
+    sh = pgatr_block.BlockShape
+    monkeypatch.setattr(pgatr_block, "INTERPRET", False)
+    monkeypatch.setattr(pgatr_block, "default_precision", lambda dtype, device: "tf32")
+    cuda = torch.device("cuda")
+    short, long = sh(32, 16, 32, 4, 4, 4, 8), sh(33, 16, 32, 4, 4, 4, 8)
+    assert pgatr_block._precision(short, torch.float32, cuda) == "tf32"
+    assert pgatr_block._precision(short, torch.bfloat16, cuda) == "tf32"
+    assert pgatr_block._precision(long, torch.float32, cuda) == "ieee"
+    assert pgatr_block._precision(long, torch.bfloat16, cuda) == "ieee"
+    monkeypatch.setattr(pgatr_block, "default_precision", lambda dtype, device: "ieee")
+    assert pgatr_block._precision(short, torch.float32, cuda) == "ieee"
