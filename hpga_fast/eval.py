@@ -10,6 +10,8 @@ are disjoint from demo seeds), ``--max_steps=T`` (default: the task's), ``--samp
 ``--spacing=leading|trailing`` (timesteps of a short chain), ``--batch=K`` (episodes a worker
 runs side by side with one batched policy call; default ``eval.batch``), ``--task=NAME``
 (override), ``--device=cpu|cuda`` (where each worker runs the policy; default cpu).
+``--open-loop`` scores sampled chunks against the demos instead, no simulator
+(:mod:`hpga_fast.openloop`: ``--frames``, ``--data``, ``--steps``, ``--sampler``, ``--seed0``).
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
@@ -248,6 +250,10 @@ class EvalArgs:
     # episodes a worker runs side by side with one batched policy call; None: eval.batch
     batch: int | None = None
     device: str = "cpu"  # where each worker runs the policy: cpu or cuda
+    # sampled chunks against the demos, no simulator (hpga_fast.openloop; DDPM-20 by default)
+    open_loop: bool = False
+    frames: int | None = None  # --open-loop: training frames scored; None: 96
+    data: str | None = None  # --open-loop: the demo file; None: the run's data.path
 
 
 def _parse(argv: list[str]) -> dict[str, Any]:
@@ -336,6 +342,13 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str]) -> int:
     args = _parse(argv)
+    if args.pop("open_loop", False):
+        from hpga_fast.openloop import run_from_eval_flags
+
+        return _write_result(args, run_from_eval_flags(args))
+    for k in ("frames", "data"):
+        if k in args:
+            raise UserError(f"--{k} applies to --open-loop only")
     export_dir, cfg = _check_args(args)
     res = run_rollouts(
         export_dir,
@@ -351,6 +364,10 @@ def _main(argv: list[str]) -> int:
         batch=args.get("batch"),
         device=args.get("device", "cpu"),
     )
+    return _write_result(args, res)
+
+
+def _write_result(args: dict[str, Any], res: dict) -> int:
     text = json.dumps(res, indent=2)
     if "out" in args:
         out = Path(args["out"])

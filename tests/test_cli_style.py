@@ -84,7 +84,7 @@ CASES = [
     (
         "experiment",
         lambda argv: exp._parse(argv, exp.RunArgs),
-        ["stack-curve", "--cells=*-unet-*", "--workers=3", "--stop-after=60", "--dry-run=true"],
+        ["stack-curve", "--cells=*-unet-*", "--workers=3", "--deadline-s=60", "--dry-run=true"],
         None,
     ),
 ]
@@ -99,7 +99,7 @@ def test_both_flag_forms_parse_the_same(name, read, argv, want):
     else:  # experiment: (RunArgs, grid)
         args, grid = a
         assert grid == "stack-curve" and args.cells == "*-unet-*" and args.workers == 3
-        assert args.stop_after == 60.0 and args.dry_run
+        assert args.deadline_s == 60.0 and args.dry_run
 
 
 def test_profile_ddp_list_flag_repeats_and_dotted_key():

@@ -11,6 +11,7 @@ import hashlib
 import importlib.util
 import json
 import logging
+import math
 from pathlib import Path
 
 import pytest
@@ -52,7 +53,8 @@ def _tiny_grid(tmp_path: Path, **extra) -> Path:
             {"task": "lift", "network": "hpga_u", "condition": "6d"},
         ],
         "set": dict(TINY_SET),
-        "eval": {"rollouts": 1, "max_steps": 8},
+        # the open-loop fit needs a real export: on in the end-to-end test only
+        "eval": {"rollouts": 1, "max_steps": 8, "open_loop_frames": 0},
     }
     body.update(extra)
     return _grid_file(tmp_path, body)
@@ -265,7 +267,8 @@ def test_run_kill_resume_skip_report(tmp_path, monkeypatch):
     from hpga_fast.train import train
 
     monkeypatch.chdir(tmp_path)
-    grid = load_grid(_tiny_grid(tmp_path))
+    ev = {"rollouts": 1, "max_steps": 8, "open_loop_frames": 8, "open_loop_steps": 2}
+    grid = load_grid(_tiny_grid(tmp_path, eval=ev))
     opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec", workers=1)
     first, second = grid.cells
     calls = []
@@ -319,6 +322,13 @@ def test_run_kill_resume_skip_report(tmp_path, monkeypatch):
     ]
     assert r2["command"]["train"].startswith("python -m hpga_fast.train --preset=tiny")
     assert r2["torch"] and "git_commit" in r2
+    # the open-loop column: the real fit of the final export (8 synthetic frames, DDPM-2)
+    ol = r2["open_loop"]
+    assert ol["frames"] == 8 and ol["steps"] == 2 and ol["data"] == "synthetic"
+    for k in ("action_pos", "action_grip", "rot_deg"):
+        assert math.isfinite(ol[k]) and ol[k] > 0, (k, ol)
+    assert set(ol["no_decoder"]) == {"action_pos", "action_grip", "rot_deg"}  # hPGA-U decodes
+    assert "no_decoder" not in recs[first.id]["open_loop"]  # the U-Net has no action decoder
 
     md = render(grid, recs)
     r1 = recs[first.id]
@@ -465,19 +475,36 @@ def test_missing_demos_generated_with_seed_0_by_the_trainers_loader(tmp_path, mo
     }
 
 
-def test_stop_after_starts_no_new_cell(tmp_path):
-    grid = load_grid(_tiny_grid(tmp_path))
-    opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec")
+def test_open_loop_column_is_cached_and_a_failed_fit_does_not_cost_the_rollouts(tmp_path):
+    grid = load_grid(_tiny_grid(tmp_path, eval={"rollouts": 2, "open_loop_frames": 5}))
+    opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec", eval_device="cpu")
     first, second = grid.cells
-    tcalls, ecalls = [], []
-    done = run_grid(grid, grid.cells, opts, _fake_train(tcalls), _fake_eval(ecalls), 0.0)
-    assert done["not_started"] == [first.id, second.id] and not tcalls
-    assert run_cell(grid, first, opts, _fake_train(tcalls), _fake_eval(ecalls)) == "recorded"
-    done = run_grid(grid, grid.cells, opts, _fake_train(tcalls), _fake_eval(ecalls), 0.0)
-    assert done["skipped"] == [first.id] and done["not_started"] == [second.id]
-    assert len(tcalls) == 1
-    done = run_grid(grid, grid.cells, opts, _fake_train(tcalls), _fake_eval(ecalls), 600.0)
-    assert done["recorded"] == [second.id] and len(tcalls) == 2
+    fits = []
+
+    def fit(export_dir, **kw):
+        fits.append((Path(export_dir).name, kw))
+        if "hpga_u" in str(export_dir):
+            raise RuntimeError("Expected a 'cuda' device type for generator\nmore")
+        return {"action_pos": 0.01, "frames": kw["frames"]}
+
+    ecalls = []
+    assert run_cell(grid, first, opts, _fake_train([]), _fake_eval(ecalls), fit) == "recorded"
+    assert fits == [("export", {"frames": 5, "steps": 20, "device": "cpu"})]
+    rec = json.loads(record_path(opts.out_dir, grid.name, first.id).read_text())
+    assert rec["open_loop"] == {"action_pos": 0.01, "frames": 5}
+    cached = opts.runs_for(grid) / first.id / "experiment-eval" / "open-loop.json"
+    assert json.loads(cached.read_text())["result"] == rec["open_loop"]
+    # a failed fit is one line in the record, and the cell is still rolled out and recorded
+    assert run_cell(grid, second, opts, _fake_train([]), _fake_eval(ecalls), fit) == "recorded"
+    rec2 = json.loads(record_path(opts.out_dir, grid.name, second.id).read_text())
+    msg = "RuntimeError: Expected a 'cuda' device type for generator"
+    assert rec2["open_loop"] == {"error": msg}  # its first line
+    assert len(ecalls) == 2 and rec2["n_rollouts"] == 2
+    # the cached fit is reused: the record removed, the cell is re-recorded without a new fit
+    record_path(opts.out_dir, grid.name, first.id).unlink()
+    fits.clear()
+    assert run_cell(grid, first, opts, _fake_train([]), _fake_eval(ecalls), fit) == "recorded"
+    assert not fits
 
 
 def test_curve_and_evaluation_resume(tmp_path):

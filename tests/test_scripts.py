@@ -2,7 +2,6 @@
 
 import importlib.util
 import json
-import math
 import os
 import pathlib
 import shutil
@@ -30,38 +29,6 @@ def _ptxas_report(*args: str, timeout: int = 900) -> subprocess.CompletedProcess
         ["python", str(ROOT / "scripts" / "ptxas_report.py"), *args],
         capture_output=True, text=True, env=env, cwd=ROOT, timeout=timeout,
     )  # fmt: skip
-
-
-def test_open_loop_chunk_errors_count_only_the_executed_steps():
-    fit = _load("open_loop_fit")
-    b, hp = 3, 16
-    demo = {
-        "action_pos": torch.randn(b, hp, 3),
-        "action_grip": torch.randn(b, hp, 1),
-        "action_quat": torch.nn.functional.normalize(torch.randn(b, hp, 4), dim=-1),
-    }
-    out = {k: v.clone() for k, v in demo.items()}
-    out["start"], out["end"] = 1, 9
-    zero = fit.chunk_errors(out, demo)
-    assert all(abs(v) < 1e-5 for v in zero.values()), zero
-    # shift positions by 2 cm and flip gripper by 0.5 inside the slice; rotate 90° about z
-    out["action_pos"][:, 1:9] += torch.tensor([0.02, 0.0, 0.0])
-    out["action_grip"][:, 1:9] += 0.5
-    out["action_pos"][:, 9:] += 10.0  # outside the executed slice: must not count
-    half = math.sqrt(0.5)
-    rot = torch.tensor([0.0, 0.0, half, half])  # xyzw, 90° about z
-    x, y, z, w = demo["action_quat"].unbind(-1)
-    rx, ry, rz, rw = rot
-    out["action_quat"] = -torch.stack([  # the sign flip is the same rotation
-        rw * x + rx * w + ry * z - rz * y,
-        rw * y - rx * z + ry * w + rz * x,
-        rw * z + rx * y - ry * x + rz * w,
-        rw * w - rx * x - ry * y - rz * z,
-    ], dim=-1)  # fmt: skip
-    err = fit.chunk_errors(out, demo)
-    assert abs(err["action_pos"] - 0.02) < 1e-5
-    assert abs(err["action_grip"] - 0.5) < 1e-5
-    assert abs(err["rot_deg"] - 90.0) < 1e-2
 
 
 def _fields(line: str) -> dict[str, str]:

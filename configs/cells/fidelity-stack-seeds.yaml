@@ -5,13 +5,17 @@
 # data: `python -m hpga_fast.data.generate --task=stack --episodes=200 --seed=0 --style=scripted
 # --source=expert --out=data/stack.hdf5`, then `python scripts/trim_demos.py data/stack.hdf5
 # data/stack-min.hdf5` (only the keys the trainer reads, so that it travels to a GPU host).
+# On a GPU host: `HPGA_AUTOTUNE=0 bash scripts/offline_host.sh python -m hpga_fast.experiment fidelity-stack-seeds --device=cuda
+# --eval-device=cuda --workers=4 --parallel=4 --deadline-s=540 --cell-s=140 --commit=SHA
+# --pack=$OUT/fidelity-stack-seeds.tar`, then `tar -xf fidelity-stack-seeds.tar -C profiling/results/experiments`.
 data: data/stack-min.hdf5
 flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
         --train.fused_blocks=false, --train.checkpoint_every=30]
-landed: &landed [--diffusion.latent_norm=false, --model.encoder.distance_aware=false,
-                 --model.decoder.distance_aware=false, --model.decoder_identity_init=false,
-                 --diffusion.decoder_loss_over=all]
+anchors:
+  landed: &landed [--diffusion.latent_norm=false, --model.encoder.distance_aware=false,
+                   --model.decoder.distance_aware=false, --model.decoder_identity_init=false,
+                   --diffusion.decoder_loss_over=all]
 cells:
   - {name: stack-hpga_u-landed-s1, preset: stack_hpga_u, seed: 1, flags: *landed}
   - {name: stack-hpga_u-fixed-s1, preset: stack_hpga_u, seed: 1}

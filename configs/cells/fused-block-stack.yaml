@@ -1,7 +1,10 @@
 # Issue 31: hPGA-U on Stack at the paper's 30 epochs, the fused P-GATr block kernels against the
-# per-op kernels, same seed (scripts/gpu_cells.py); compare the curves with
+# per-op kernels, same seed (a cells file of python -m hpga_fast.experiment); compare the curves with
 # `python scripts/compare_loss_curves.py CELL_A CELL_B --out PNG`.
 # data: as configs/cells/fidelity-stack.yaml (data/stack-min.hdf5).
+# On a GPU host: `HPGA_AUTOTUNE=0 bash scripts/offline_host.sh python -m hpga_fast.experiment fused-block-stack --device=cuda
+# --eval-device=cuda --workers=4 --parallel=4 --deadline-s=540 --cell-s=140 --commit=SHA
+# --pack=$OUT/fused-block-stack.tar`, then `tar -xf fused-block-stack.tar -C profiling/results/experiments`.
 data: data/stack-min.hdf5
 flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,

@@ -4,10 +4,11 @@
 
     python -m hpga_fast.experiment GRID [--cells=PAT[,PAT...]] [--dry-run] [--runs-dir=DIR]
         [--out-dir=DIR] [--workers=N] [--device=cuda] [--eval-device=cpu] [--commit=SHA]
-        [--stop-after=SECONDS]
+        [--parallel=N] [--deadline-s=SECONDS] [--cell-s=SECONDS] [--pack=FILE.tar]
     python -m hpga_fast.experiment report GRID [--readme=FILE] [--plots=DIR] [--out-dir=DIR]
 
-``GRID`` is a grid name in ``configs/experiments/`` (``paper-table``) or a YAML path.
+``GRID`` is a grid or cells file name in ``configs/experiments/`` (``paper-table``) or
+``configs/cells/`` (``fidelity-stack``), or a YAML path.
 ``--cells`` picks cells by fnmatch patterns on their ids (``'*-hpga_u-state-*,*-unet-state-*'``),
 run in the grid's order. ``--dry-run`` lists the selected cells with their state and an estimate
 of the GPU and CPU time still to spend (see :mod:`hpga_fast.experiment.estimate`).
@@ -15,8 +16,14 @@ of the GPU and CPU time still to spend (see :mod:`hpga_fast.experiment.estimate`
 ``--out-dir`` (default ``profiling/results/experiments``) the records, ``<grid>/<cell>.json``.
 ``--workers`` sets the rollout processes, ``--device`` the training device, ``--eval-device``
 where rollout workers run the policy, ``--commit`` the tree's commit for the records where the
-tree has no ``.git`` (a GPU host's copy). ``--stop-after`` starts no new cell after that many
-seconds (a time-limited GPU call then ends between cells).
+tree has no ``.git`` (a GPU host's copy).
+
+``--parallel``, ``--deadline-s`` and ``--pack`` run each cell in a child process
+(:mod:`hpga_fast.experiment.parallel`): ``--parallel`` at a time; no cell starts with fewer than
+``--cell-s`` seconds left before ``--deadline-s`` (counted from the start), and a cell still
+running at the deadline is ended (it resumes from its checkpoint next time); ``--pack`` rewrites
+one tar of the records and the runs' small files after every cell (a GPU host returns few
+files). Without them the cells run one after another in this process.
 
 ``report`` prints the markdown to stdout; ``--readme`` instead replaces the text between
 ``<!-- experiment:GRID:start -->`` and ``<!-- experiment:GRID:end -->`` in that file (appending
@@ -33,7 +40,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from hpga_fast.cli import UserError, run_cli
+from hpga_fast.cli import UserError, check_writable_file, exit_on_sigterm, run_cli
 from hpga_fast.experiment.grid import GridError, load_grid, select_cells
 from hpga_fast.experiment.records import DEFAULT_OUT, load_records
 from hpga_fast.experiment.runner import RunOptions, cell_status, eval_points, run_grid
@@ -56,7 +63,10 @@ class RunArgs:
     device: str | None = None  # the training device; None: the trainer's default
     eval_device: str = "cpu"  # where rollout workers run the policy
     commit: str | None = None  # the tree's commit for the records, where the tree has no .git
-    stop_after: float | None = None  # start no new cell after this many seconds
+    parallel: int = 1  # cells at a time, each in a child process (several share one GPU)
+    deadline_s: float | None = None  # end the call after this many seconds (cells in children)
+    cell_s: float = 0.0  # start no cell with fewer seconds than this left before the deadline
+    pack: str | None = None  # rewrite this tar of records and small run files after each cell
 
 
 @dataclass
@@ -138,8 +148,20 @@ def _main_run(argv: list[str]) -> int:
         _check_device("--eval-device", a.eval_device)
         if a.workers is not None and a.workers < 1:
             raise GridError(f"invalid --workers {a.workers!r}: expected an int >= 1")
-        if a.stop_after is not None and not a.stop_after >= 0:
-            raise GridError(f"invalid --stop-after {a.stop_after!r}: expected seconds >= 0")
+        if a.parallel < 1:
+            raise GridError(f"invalid --parallel {a.parallel!r}: expected an int >= 1")
+        if a.deadline_s is not None and not a.deadline_s > 0:
+            raise GridError(f"invalid --deadline-s {a.deadline_s!r}: expected seconds > 0")
+        if not a.cell_s >= 0:
+            raise GridError(f"invalid --cell-s {a.cell_s!r}: expected seconds >= 0")
+        if a.cell_s and a.deadline_s is None:
+            raise GridError(f"--cell-s {a.cell_s!r} needs --deadline-s")
+        if a.pack is not None:
+            if not a.pack.endswith(".tar"):
+                raise GridError(f"invalid --pack {a.pack!r}: expected a FILE.tar")
+            if Path(a.pack).exists():
+                raise GridError(f"--pack {a.pack!r} exists; remove it or name another file")
+            check_writable_file(a.pack, "--pack")
         grid = load_grid(grid_name)
         cells = select_cells(grid, a.cells)
     except GridError as e:
@@ -157,7 +179,13 @@ def _main_run(argv: list[str]) -> int:
     if a.dry_run:
         _dry_run(grid, cells, opts)
         return 0
-    done = run_grid(grid, cells, opts, stop_after_s=a.stop_after)
+    if a.parallel > 1 or a.deadline_s is not None or a.pack is not None:
+        from hpga_fast.experiment.parallel import run_parallel
+
+        pack = Path(a.pack) if a.pack is not None else None
+        done = run_parallel(grid, cells, opts, a.parallel, a.deadline_s, a.cell_s, pack)
+    else:
+        done = run_grid(grid, cells, opts)
     return 1 if done["failed"] else 0
 
 
@@ -208,4 +236,5 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if argv[0] == "report":
         return run_cli(lambda: _main_report(argv[1:]), log)
+    exit_on_sigterm()  # a deadline's SIGTERM ends rollout workers and child cells, as Ctrl-C
     return run_cli(lambda: _main_run(argv), log)

@@ -26,6 +26,11 @@ A grid is a YAML mapping (``configs/experiments/NAME.yaml``)::
       curve_every: 0                # >0: export every N epochs and evaluate every export
       curve_sampler: null           # sampler / steps of those intermediate evaluations
       curve_steps: null
+      open_loop_frames: 96          # open-loop fit of the final export (0: none), DDPM with
+      open_loop_steps: 20           # these steps (hpga_fast.openloop)
+
+A cells file (``configs/cells/*.yaml``, :mod:`~hpga_fast.experiment.cellsfile`) is the other
+format: named runs, each a preset, a seed and trainer flags, on one demo file.
 
 A cell's id is ``<task>-<network>-<condition>-s<seed>`` plus ``-<variant>`` for a variant other
 than ``base`` (``stack-hpga_u-state-s0-eta0.05``). Ids are stable: records, run folders and
@@ -50,6 +55,7 @@ import yaml
 from hpga_fast.config import CONDITIONS, NETWORKS, PRESET_DIR, TASKS, Config, load_config
 
 __all__ = [
+    "CELLS_DIR",
     "GRID_DIR",
     "Cell",
     "EvalSpec",
@@ -62,6 +68,7 @@ __all__ = [
 ]
 
 GRID_DIR = PRESET_DIR / "experiments"
+CELLS_DIR = PRESET_DIR / "cells"  # cells files (hpga_fast.experiment.cellsfile)
 BASE = "base"
 _GRID_KEYS = {
     "name",
@@ -108,6 +115,8 @@ class EvalSpec:
     curve_every: int = 0
     curve_sampler: str | None = None
     curve_steps: int | None = None
+    open_loop_frames: int = 96
+    open_loop_steps: int = 20
 
 
 @dataclass(frozen=True)
@@ -123,14 +132,22 @@ class Variant:
 
 @dataclass(frozen=True)
 class Cell:
+    """One run of a grid. Cells of a cells file also carry their ``name`` (the id), ``preset``
+    and trainer ``flags`` (task, network and condition are then read from their config)."""
+
     task: str
     network: str
     condition: str
     seed: int
     variant: Variant
+    name: str | None = None
+    preset: str | None = None
+    flags: tuple[str, ...] = ()
 
     @property
     def id(self) -> str:
+        if self.name is not None:
+            return self.name
         base = f"{self.task}-{self.network}-{self.condition}-s{self.seed}"
         return base if self.variant.name == BASE else f"{base}-{self.variant.name}"
 
@@ -149,6 +166,8 @@ class Grid:
 
     # ------------------------------------------------------------------ per cell
     def preset_for(self, cell: Cell) -> str:
+        if cell.preset is not None:
+            return cell.preset
         return self.preset.format(task=cell.task, network=cell.network)
 
     def train_argv(self, cell: Cell, run_dir: str | Path, device: str | None = None) -> list[str]:
@@ -158,15 +177,18 @@ class Grid:
         variant's overrides, then what the runner owns (out_dir, no in-trainer evaluation,
         exports for a curve, the device).
         """
-        argv = [
-            f"--preset={self.preset_for(cell)}",
-            f"--task={cell.task}",
-            f"--network={cell.network}",
-            f"--seed={cell.seed}",
-            f"--data.condition={cell.condition}",
-        ]
-        argv += [_flag(k, v) for k, v in self.set.items()]
-        argv += [_flag(k, v) for k, v in cell.variant.overrides]
+        if cell.name is not None:  # a cells file's run: its preset, seed and flags as given
+            argv = [f"--preset={cell.preset}", f"--seed={cell.seed}", *cell.flags]
+        else:
+            argv = [
+                f"--preset={self.preset_for(cell)}",
+                f"--task={cell.task}",
+                f"--network={cell.network}",
+                f"--seed={cell.seed}",
+                f"--data.condition={cell.condition}",
+            ]
+            argv += [_flag(k, v) for k, v in self.set.items()]
+            argv += [_flag(k, v) for k, v in cell.variant.overrides]
         argv += [f"--out_dir={run_dir}", "--eval.after_training=false"]
         if self.eval.curve_every:
             argv.append(f"--train.export_every={self.eval.curve_every}")
@@ -201,17 +223,18 @@ def _flag(key: str, value: Any) -> str:
 
 # ---------------------------------------------------------------------- loading
 def grid_path(name: str | Path) -> Path:
-    """A grid file path, or a grid name in ``configs/experiments/``."""
+    """A grid file path, or a name in ``configs/experiments/`` or ``configs/cells/``."""
     p = Path(name)
     if p.suffix in (".yaml", ".yml"):
         if not p.is_file():
             raise GridError(f"grid file {str(p)!r} not found")
         return p
-    q = GRID_DIR / f"{name}.yaml"
-    if not q.is_file():
-        avail = sorted(x.stem for x in GRID_DIR.glob("*.yaml"))
-        raise GridError(f"unknown grid {str(name)!r} (a .yaml path, or one of {avail})")
-    return q
+    for d in (GRID_DIR, CELLS_DIR):
+        q = d / f"{name}.yaml"
+        if q.is_file():
+            return q
+    avail = sorted(x.stem for d in (GRID_DIR, CELLS_DIR) for x in d.glob("*.yaml"))
+    raise GridError(f"unknown grid {str(name)!r} (a .yaml path, or one of {avail})")
 
 
 def _list(grid: Path, key: str, v: Any, kind: type) -> list:
@@ -291,8 +314,8 @@ def _eval_spec(grid: Path, d: Any) -> EvalSpec:
             if v not in (None, "ddpm", "ddim"):
                 raise GridError(f"grid {str(grid)!r}: invalid eval.{k} {v!r}: 'ddpm' or 'ddim'")
             continue
-        nullable = k not in ("rollouts", "curve_every")
-        least = 0 if k == "curve_every" else 1
+        nullable = k not in ("rollouts", "curve_every", "open_loop_frames", "open_loop_steps")
+        least = 0 if k in ("curve_every", "open_loop_frames") else 1
         is_int = isinstance(v, int) and not isinstance(v, bool)
         if not ((v is None and nullable) or (is_int and v >= least)):
             raise GridError(
@@ -318,6 +341,10 @@ def load_grid(name: str | Path) -> Grid:
         raise GridError(f"grid {str(path)!r} is not valid YAML: {first}") from None
     if not isinstance(raw, dict):
         raise GridError(f"grid {str(path)!r} must hold a mapping, got {type(raw).__name__}")
+    from hpga_fast.experiment.cellsfile import is_cells_file, load_cells_file
+
+    if is_cells_file(raw):
+        return load_cells_file(path, raw)
     unknown = sorted(set(raw) - _GRID_KEYS)
     if unknown:
         raise GridError(

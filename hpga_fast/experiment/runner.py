@@ -12,12 +12,18 @@ made it and with which trainer flags):
 * new: demos are generated if missing (the trainer's generator, seed 0 for every cell, so that
   which cell runs first does not change the data), then training.
 
-Evaluation results are cached in the run folder (``experiment-eval/<point>.json``), so a kill
-during a long evaluation loses only that evaluation. The record is written once, atomically,
-at the end. A cell that fails is logged and the next one runs; ``run_grid`` reports which failed.
+After training, the final export's open-loop fit (``eval.open_loop_frames`` sampled chunks
+against the cell's demos, :mod:`hpga_fast.openloop`; the record's ``open_loop`` column) runs
+before the rollouts; a fit that fails is recorded as ``{"error": ...}`` and the rollouts still
+run. Evaluation results are cached in the run folder (``experiment-eval/<point>.json``,
+``experiment-eval/open-loop.json``), so a kill during a long evaluation loses only that one.
+The record is written once, atomically, at the end. A cell that fails is logged and the next
+one runs; ``run_grid`` reports which failed.
 
-Seams for tests: ``train_fn(argv) -> exit code`` (default :func:`hpga_fast.train.main`) and
-``eval_fn(export_dir, **kw) -> result`` (default :func:`hpga_fast.eval.run_rollouts`).
+Seams for tests: ``train_fn(argv) -> exit code`` (default :func:`hpga_fast.train.main`),
+``eval_fn(export_dir, **kw) -> result`` (default :func:`hpga_fast.eval.run_rollouts`) and
+``fit_fn(export_dir, **kw) -> result`` (default :func:`hpga_fast.openloop.open_loop_fit`).
+Cells in child processes, several at a time and under a deadline: :mod:`.parallel`.
 """
 
 from __future__ import annotations
@@ -62,6 +68,7 @@ log = logging.getLogger("hpga_fast.experiment")
 
 TrainFn = Callable[[list[str]], int]
 EvalFn = Callable[..., dict]
+FitFn = Callable[..., dict]
 
 
 class CellError(RuntimeError):
@@ -222,6 +229,33 @@ def _ensure_data(cfg) -> dict[str, Any]:
     return {"path": str(path), "sha256": h.hexdigest(), "generated_here": generated}
 
 
+def _default_fit(export_dir: Path, **kw) -> dict:
+    from hpga_fast.openloop import open_loop_fit
+
+    return open_loop_fit(export_dir, **kw)
+
+
+def _open_loop(grid: Grid, cell: Cell, run_dir: Path, opts: RunOptions, fit_fn: FitFn):
+    """The final export's open-loop fit (cached), ``{"error": ...}`` if it fails, or None."""
+    ev = grid.eval
+    if not ev.open_loop_frames:
+        return None
+    kw = {"frames": ev.open_loop_frames, "steps": ev.open_loop_steps, "device": opts.eval_device}
+    f = run_dir / "experiment-eval" / "open-loop.json"
+    if f.is_file():
+        cached = json.loads(f.read_text())
+        if cached.get("settings") == kw:
+            return cached["result"]
+    log.info("cell %s: open-loop fit (%d frames, DDPM-%d)", cell.id, kw["frames"], kw["steps"])
+    try:
+        res = fit_fn(run_dir / "export", **kw)
+    except Exception as e:  # a diagnostic: its failure must not cost the cell its rollouts
+        log.exception("cell %s: the open-loop fit failed: %s", cell.id, e)
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
+    atomic_write(f, json.dumps({"settings": kw, "result": res}) + "\n")
+    return res
+
+
 def eval_points(grid: Grid, epochs: int, run_dir: Path) -> list[dict]:
     """The evaluations of one cell: the final export, plus every export of a curve."""
     ev = grid.eval
@@ -306,10 +340,12 @@ def run_cell(
     opts: RunOptions,
     train_fn: TrainFn | None = None,
     eval_fn: EvalFn | None = None,
+    fit_fn: FitFn | None = None,
 ) -> str:
     """Bring one cell to "recorded"; returns what was done ("skipped" or "recorded")."""
     train_fn = train_fn or _default_train
     eval_fn = eval_fn or _default_eval
+    fit_fn = fit_fn or _default_fit
     st = cell_status(grid, cell, opts)
     if st.state == "recorded":
         log.info("cell %s: recorded already (%s), skipped", cell.id, st.record)
@@ -356,6 +392,9 @@ def run_cell(
     marker = json.loads(_marker(run_dir).read_text())
     summary = json.loads((run_dir / "summary.json").read_text())
     trained_cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    if not is_export_dir(run_dir / "export"):
+        raise CellError(f"cell {cell.id}: no export at {str(run_dir / 'export')!r} to evaluate")
+    open_loop = _open_loop(grid, cell, run_dir, opts, fit_fn)
     evals = _evaluate(grid, cell, run_dir, int(summary["epochs"]), opts, eval_fn)
     final = evals["final"]
     record: dict[str, Any] = {
@@ -375,6 +414,7 @@ def run_cell(
             "wall_s": final.get("wall_s"),
             "device": opts.eval_device,
         },
+        "open_loop": open_loop,
         **met_stats(run_dir / "metrics.jsonl"),
         "parameters": summary.get("parameters"),
         "card": summary.get("cuda_device") or "cpu",
@@ -421,38 +461,25 @@ def run_grid(
     opts: RunOptions,
     train_fn: TrainFn | None = None,
     eval_fn: EvalFn | None = None,
-    stop_after_s: float | None = None,
+    fit_fn: FitFn | None = None,
 ) -> dict[str, list[str]]:
-    """Run ``cells`` in order; a failing cell is logged and the next one runs.
+    """Run ``cells`` in order, in this process; a failing cell is logged and the next one runs.
 
-    ``stop_after_s``: start no cell (other than recorded ones, skipped at no cost) once that
-    many seconds have passed, so that a time-limited call ends between cells, not inside one.
-
-    Returns ``{"recorded": [...], "skipped": [...], "failed": [...], "not_started": [...]}``
-    (cell ids). An interrupt (KeyboardInterrupt, a kill) stops the grid at once; finished cells
-    are already recorded.
+    Returns ``{"recorded": [...], "skipped": [...], "failed": [...], "not_started": []}``
+    (cell ids; ``not_started`` is filled by :func:`.parallel.run_parallel` under a deadline).
+    An interrupt (KeyboardInterrupt, a kill) stops the grid at once; finished cells are
+    already recorded.
     """
     done: dict[str, list[str]] = {"recorded": [], "skipped": [], "failed": [], "not_started": []}
-    t0 = time.perf_counter()
     for i, cell in enumerate(cells):
-        late = stop_after_s is not None and time.perf_counter() - t0 > stop_after_s
-        if late and not record_path(opts.out_dir, grid.name, cell.id).is_file():
-            done["not_started"].append(cell.id)
-            continue
         log.info("=== cell %d/%d: %s", i + 1, len(cells), cell.id)
         try:
-            done[run_cell(grid, cell, opts, train_fn, eval_fn)].append(cell.id)
+            done[run_cell(grid, cell, opts, train_fn, eval_fn, fit_fn)].append(cell.id)
         except Exception as e:  # one bad cell must not cost the rest of a GPU call
             log.exception("cell %s failed: %s", cell.id, e)
             done["failed"].append(cell.id)
         finally:
             _release_memory()
-    if done["not_started"]:
-        log.info(
-            "--stop-after reached: %d cell(s) not started (%s)",
-            len(done["not_started"]),
-            ", ".join(done["not_started"]),
-        )
     log.info(
         "grid %s: %d recorded, %d skipped, %d failed%s",
         grid.name,
