@@ -333,6 +333,9 @@ def test_run_kill_resume_skip_report(tmp_path, monkeypatch):
     md = render(grid, recs)
     r1 = recs[first.id]
     met1, met2 = f"{r1['met_s']:.2f} (cpu) [3.12]", f"{r2['met_s']:.2f} (cpu) [4.42]"
+    # and the open-loop column: position and rotation error of the fit
+    met1 += f" | {r1['open_loop']['action_pos']:.4f} m, {r1['open_loop']['rot_deg']:.1f}°"
+    met2 += f" | {r2['open_loop']['action_pos']:.4f} m, {r2['open_loop']['rot_deg']:.1f}°"
     assert f"| U-Net (State) | {r1['success']:.2f} @2ep [0.54] | {met1} |" in md
     assert f"| hPGA-U (6D) | {r2['success']:.2f} @2ep [0.96] | {met2} |" in md
     assert "Every cell of the grid is recorded." in md

@@ -91,10 +91,38 @@ def _check_device(flag: str, value: str | None) -> None:
     raise GridError(f"invalid {flag} {value!r}: expected 'auto', 'cpu' or 'cuda[:N]'")
 
 
+def _demos(cfg) -> str:
+    """synthetic | present | to generate | missing (the trainer generates demos only at the
+    task's default path, or where ``data.generate`` says so)."""
+    if cfg.data.synthetic:
+        return "synthetic"
+    path = cfg.resolved_data_path()
+    if path.exists():
+        return "present"
+    gen = cfg.data.generate
+    return "to generate" if gen or (gen is None and path == cfg.default_data_path()) else "missing"
+
+
+def _check_demos(grid, cells, opts: RunOptions) -> None:
+    """A cell that is not recorded and whose demo file can be neither read nor generated fails
+    before any cell runs (e.g. a cells file's data: not carried to the GPU host)."""
+    for c in cells:
+        if cell_status(grid, c, opts).state == "recorded":
+            continue
+        cfg = grid.config(c, "runs/_check", opts.device)
+        if _demos(cfg) == "missing":
+            raise GridError(
+                f"cell {c.id}: demo file {str(cfg.resolved_data_path())!r} not found (demos "
+                f"are generated only at {str(cfg.default_data_path())!r} or with "
+                "--data.generate=true)"
+            )
+
+
 def _dry_run(grid, cells, opts: RunOptions) -> None:
     from hpga_fast.experiment.estimate import ESTIMATE_BASIS, estimate_cell
 
-    paper = grid.preset == "{task}_{network}"
+    # estimates exist for the paper presets only (a cells file's cells name theirs)
+    paper = all(grid.preset_for(c) == f"{c.task}_{c.network}" for c in cells)
     rows, gpu_tot, cpu_tot = [], 0.0, 0.0
     for c in cells:
         st = cell_status(grid, c, opts)
@@ -116,11 +144,7 @@ def _dry_run(grid, cells, opts: RunOptions) -> None:
             gpu_tot += est[0]
             cpu_tot += est[1]
             gpu, cpu = f"{est[0]:.0f}", f"{est[1]:.0f}"
-        data = (
-            "synthetic"
-            if cfg.data.synthetic
-            else ("present" if cfg.resolved_data_path().exists() else "to generate")
-        )
+        data = _demos(cfg)
         state = st.state + (f" (epoch {st.epochs_done})" if st.state == "checkpoint" else "")
         rows.append(f"| {c.id} | {state} | {epochs} | {len(evals)} | {gpu} | {cpu} | {data} |")
     out = sys.stdout
@@ -138,7 +162,9 @@ def _dry_run(grid, cells, opts: RunOptions) -> None:
             f"These are {ESTIMATE_BASIS}.\n"
         )
     else:
-        out.write(f"No estimate: preset {grid.preset!r} is not the paper presets.\n")
+        paper_names = {f"{c.task}_{c.network}" for c in cells}
+        other = sorted({grid.preset_for(c) for c in cells} - paper_names)
+        out.write(f"No estimate: preset(s) {', '.join(other)} are not the paper presets.\n")
 
 
 def _main_run(argv: list[str]) -> int:
@@ -179,6 +205,11 @@ def _main_run(argv: list[str]) -> int:
     if a.dry_run:
         _dry_run(grid, cells, opts)
         return 0
+    try:
+        _check_demos(grid, cells, opts)
+    except GridError as e:
+        log.error("%s", e)
+        return 2
     if a.parallel > 1 or a.deadline_s is not None or a.pack is not None:
         from hpga_fast.experiment.parallel import run_parallel
 

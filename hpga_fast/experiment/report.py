@@ -94,10 +94,23 @@ def _group(grid: Grid, records: dict, **match) -> tuple[list[Cell], list[dict]]:
     return cells, [records[c.id] for c in cells if c.id in records]
 
 
+def _open_loop(recs: list[dict]) -> str | None:
+    """Mean open-loop position / rotation error of the records that have one (None: none)."""
+    fits = [r["open_loop"] for r in recs if "action_pos" in (r.get("open_loop") or {})]
+    if not fits:
+        return None
+    pos = statistics.fmean(f["action_pos"] for f in fits)
+    rot = statistics.fmean(f["rot_deg"] for f in fits)
+    return f"{pos:.4f} m, {rot:.1f}°" + (f" ({len(fits)})" if len(fits) > 1 else "")
+
+
 def _success_table(grid: Grid, records: dict) -> str:
     tasks = ordered({c.task for c in grid.cells}, TASK_ORDER)
+    # the open-loop column where some record has a fit (older records have none)
+    fit_col = _open_loop(list(records.values())) is not None
     head = "| network | " + " | ".join(tasks) + " | MET s/epoch |"
-    lines = [head, "|---" * (len(tasks) + 2) + "|"]
+    head += " open-loop error (pos, rot) |" if fit_col else ""
+    lines = [head, "|---" * (len(tasks) + 2 + fit_col) + "|"]
     for net, cond, var in _rows(grid):
         cols = []
         for t in tasks:
@@ -118,6 +131,8 @@ def _success_table(grid: Grid, records: dict) -> str:
         met = f"{statistics.fmean(mets):.2f} ({', '.join(cards)})" if mets else "missing"
         pm = paper_met(net, cond) if var == BASE else None
         met += f" [{pm:.2f}]" if pm is not None else ""
+        if fit_col:
+            met += f" | {_open_loop(recs) or 'missing'}"
         lines.append(f"| {_row_label(net, cond, var)} | " + " | ".join(cols) + f" | {met} |")
     return "\n".join(lines) + "\n"
 
