@@ -4,8 +4,14 @@
 # It makes hpga_fast and hpga_kernels importable from the tree without a build step, unpacks the
 # simulator bundle .simbundle/sim-py312.tgz (made by shared/tools/sim_bundle.sh) and any wheels
 # in .whl/ when they are there, prints the card and versions, and runs COMMAND. What COMMAND
-# writes is its own business (scripts/gpu_cells.py packs its results into one tar).
+# writes is its own business (python -m hpga_fast.experiment --pack=FILE.tar packs its results
+# into one tar). `bash scripts/offline_host.sh --help` prints this.
 set -euo pipefail
+if [ $# -eq 0 ] || [ "$1" = "--help" ] || [ "$1" = "-h" ]; then
+    sed -n '2,/^set -euo/p' "${BASH_SOURCE[0]}" | sed '$d' | sed 's/^# \{0,1\}//'
+    [ $# -eq 0 ] && { echo "offline_host.sh: a COMMAND is required" >&2; exit 2; }
+    exit 0
+fi
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 tmp="${TMPDIR:-/tmp}"  # the bundle, the wheels and the import links go here
 mkdir -p "$tmp/hpga_path"
