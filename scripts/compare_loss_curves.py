@@ -3,9 +3,10 @@
     python scripts/compare_loss_curves.py RUN_A RUN_B [...] --out PNG [--labels a,b]
 
 Each RUN is a run directory (or a folder holding its ``metrics.jsonl``, as the experiment
-runner's ``--pack`` tar holds them under ``<grid>/runs/<cell>/``). Prints one line per epoch (the losses and the relative gap
-of each run to the first) and the largest gap, and draws the curves into ``--out``. Made for
-issue 31's check that the fused P-GATr block kernels train like the per-op kernels (same seed).
+runner's ``--pack`` tar holds them under ``<grid>/runs/<cell>/``). Prints one line per epoch
+(the losses and the relative gap of each run to the first) and the largest gap, and draws the
+curves into ``--out``. Made for issue 31's check that the fused P-GATr block kernels train like
+the per-op kernels (same seed).
 """
 
 from __future__ import annotations

@@ -95,10 +95,41 @@ def _graph_time(fn, inputs) -> float:
     return graph_replay_ms(run)
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("out")
-    ap.add_argument("--budget-s", type=float, default=200.0)
+def _fail(msg: str) -> None:
+    sys.stderr.write(f"kernel_sweep: {msg}\n")
+    raise SystemExit(2)
+
+
+def _tags(flag: str, value: str, known) -> list[str]:
+    tags = [t for t in value.split(",") if t]
+    for t in tags:
+        if t not in known:
+            _fail(f"unknown shape {t!r} in {flag} (one of {', '.join(known)})")
+    return tags
+
+
+def _check_variants(a) -> None:
+    """Every variant name is known before the first timing (a sweep is minutes of GPU time)."""
+    for v in [v for v in a.variants.split(",") if v]:
+        parts = v.split("/")
+        ok = v == "sdpa" or (
+            len(parts) in (2, 3) and parts[0] in ("ieee", "tf32", "auto")
+            and parts[1] in ("fused", "default", "split") and parts[2:] in ([], ["cfg0"])
+        )  # fmt: skip
+        if not ok:
+            _fail(f"unknown attention variant {v!r} in --variants (PREC/BWD[/cfg0] or sdpa)")
+    for v in [v for v in a.bilinear_variants.split(",") if v]:
+        if v not in ("fused", "unfused", "fused-cfg0", "unfused-cfg0"):
+            _fail(f"unknown bilinear variant {v!r} in --bilinear-variants")
+    for v in [v for v in a.linear_variants.split(",") if v]:
+        if v not in ("triton", "triton-cfg0", "torch"):
+            _fail(f"unknown equi-linear variant {v!r} in --linear-variants")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out", help="the JSON written (rewritten after every row)")
+    ap.add_argument("--budget-s", type=float, default=200.0, help="stop after this many s")
     ap.add_argument("--shapes", default=",".join(ATTN), help="attention shape tags")
     ap.add_argument(
         "--variants",
@@ -120,7 +151,15 @@ def main() -> int:
         help="equi-linear impls: triton (folded GEMM, autotuned), torch (cuBLAS on the folded "
         "weight); -cfg0 = the autotuner's first config",
     )
-    a = ap.parse_args()
+    a = ap.parse_args(argv)
+    _tags("--shapes", a.shapes, ATTN)
+    _tags("--bilinear-shapes", a.bilinear_shapes, BILINEAR)
+    _tags("--linear-shapes", a.linear_shapes, LINEAR)
+    _check_variants(a)
+    if pathlib.Path(a.out).exists():
+        _fail(f"{a.out!r} exists; not overwriting it")
+    if not torch.cuda.is_available():
+        _fail("needs a CUDA device (it times kernels on the GPU)")
     t0 = time.time()
     torch.backends.cuda.matmul.allow_tf32 = True
     torch.backends.cudnn.allow_tf32 = True

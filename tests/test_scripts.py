@@ -320,3 +320,145 @@ def test_compare_loss_curves(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         cl.main([str(tmp_path / "a"), str(tmp_path), "--out", str(tmp_path / "d.png")])
     assert e.value.code == 2 and "no metrics.jsonl" in capsys.readouterr().err
+
+
+_HELP_ALL = """
+import contextlib, io, json, runpy, sys
+out = {}
+for path in sys.argv[1:]:
+    buf = io.StringIO()
+    sys.argv = [path, "--help"]
+    try:
+        with contextlib.redirect_stdout(buf):
+            runpy.run_path(path, run_name="__main__")
+        code = 0
+    except SystemExit as e:
+        code = e.code or 0
+    out[path] = [code, buf.getvalue()]
+sys.stdout.write(json.dumps(out))
+"""
+
+
+def test_every_script_has_help_and_a_test():
+    """scripts/ holds developer tools only: each answers --help (exit 0, a usage line) and is
+    exercised by a test under tests/ (its name appears there outside this check)."""
+    scripts = sorted((ROOT / "scripts").glob("*.py"))
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    res = subprocess.run(["python", "-c", _HELP_ALL, *map(str, scripts)], capture_output=True,
+                         text=True, cwd=ROOT, env=env, timeout=600)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = json.loads(res.stdout)
+    for p in scripts:
+        code, text = got[str(p)]
+        assert code == 0 and text.startswith("usage: "), (p.name, code, text[:300])
+    sh = subprocess.run(["bash", str(ROOT / "scripts" / "offline_host.sh"), "--help"],
+                        capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert sh.returncode == 0 and "offline_host.sh COMMAND" in sh.stdout, sh.stderr
+    none = subprocess.run(["bash", str(ROOT / "scripts" / "offline_host.sh")],
+                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert none.returncode == 2 and "a COMMAND is required" in none.stderr
+    here = pathlib.Path(__file__)
+    head, tail = here.read_text().split("\ndef test_every_script_has_help_and_a_test(")
+    own = head + tail.split("\ndef ", 1)[1]  # this file without this check
+    others = own + "".join(f.read_text() for f in here.parent.rglob("test_*.py") if f != here)
+    for p in [*scripts, ROOT / "scripts" / "offline_host.sh"]:
+        assert p.stem in others or p.name in others, f"{p.name} has no test"
+
+
+def _stack_export(tmp_path):
+    """Two fake Stack demos and an (untrained, perturbed) tiny hPGA-U export fitted to them."""
+    from _fakes import fake_episode
+
+    from hpga_fast.config import from_dict, tiny_preset
+    from hpga_fast.data.hdf5 import write_demos
+    from hpga_fast.policy.policy import DiffusionPolicy
+    from hpga_fast.policy.tokens import TokenLayout
+    from hpga_fast.train import load_training_tensors
+
+    data = tmp_path / "stack.hdf5"
+    eps = [fake_episode(T, i, "stack", object_vector=True) for i, T in enumerate((21, 17))]
+    write_demos(data, "stack", eps, {"env_name": "Stack", "type": 1, "env_kwargs": {}})
+    cfg = from_dict(dict(tiny_preset(), network="hpga_u", task="stack",
+                         data={"path": str(data)}))  # fmt: skip
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(cfg, TokenLayout(n_obj=2, n_scalars=0))
+    tensors, _ = load_training_tensors(cfg)
+    policy.fit_normalizer(tensors)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    return policy.eval().save_pretrained(tmp_path / "export"), data, tensors
+
+
+def test_check_export_scores_the_same_batch_under_each_backend(tmp_path, capsys):
+    ce = _load("check_export")
+    ex, data, tensors = _stack_export(tmp_path)
+    assert ce.main([str(ex), str(data), "--backends", "reference,reference", "--n", "8"]) == 0
+    out = capsys.readouterr().out
+    assert "relative loss gap 0 (ok)" in out
+    printed = [ln for ln in out.splitlines() if "backend=reference" in ln]
+    assert len(printed) == 2 and printed[0] == printed[1]
+    # the loss it prints is the policy's on 8 samples drawn with seed 0, noise with seed 1
+    from hpga_fast.policy.policy import load_policy
+
+    pol = load_policy(ex, "cpu")
+    idx = torch.randint(0, tensors["eef_pos"].shape[0], (8,),
+                        generator=torch.Generator().manual_seed(0))  # fmt: skip
+    with torch.no_grad():
+        _, terms = pol.compute_loss({k: v[idx] for k, v in tensors.items()},
+                                    generator=torch.Generator().manual_seed(1),
+                                    return_terms=True)  # fmt: skip
+    assert f"'loss': {round(float(terms['loss']), 6)}" in printed[0]
+    for argv, needle in (
+        ([str(ex), str(data), "--backends", "reference"], "at least two"),
+        ([str(ex), str(data), "--backends", "reference,tpu"], "unknown backend 'tpu'"),
+        ([str(ex), str(tmp_path / "none.hdf5")], "none.hdf5"),
+        ([str(tmp_path), str(data)], str(tmp_path)),
+    ):
+        with pytest.raises(SystemExit) as e:
+            ce.main(argv)
+        err = capsys.readouterr().err.strip()
+        assert e.value.code == 2 and needle in err and len(err.splitlines()) == 1, (argv, err)
+
+
+def test_kernel_sweep_refuses_bad_input_before_any_timing(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("HPGA_AUTOTUNE", os.environ.get("HPGA_AUTOTUNE", "1"))  # restored after
+    ks = _load("kernel_sweep")
+    out = tmp_path / "sweep.json"
+    cases = [
+        (["--shapes", "hpga_u-encoder,nope"], "unknown shape 'nope' in --shapes"),
+        (["--linear-shapes", "x"], "unknown shape 'x' in --linear-shapes"),
+        (["--variants", "ieee/bogus"], "unknown attention variant 'ieee/bogus'"),
+        (["--bilinear-variants", "fused,fast"], "unknown bilinear variant 'fast'"),
+    ]
+    if not torch.cuda.is_available():
+        cases.append(([], "needs a CUDA device"))
+    for extra, needle in cases:
+        with pytest.raises(SystemExit) as e:
+            ks.main([str(out), *extra])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and needle in err, (extra, err)
+    out.write_text("{}")
+    with pytest.raises(SystemExit) as e:
+        ks.main([str(out)])
+    assert e.value.code == 2 and "not overwriting" in capsys.readouterr().err
+    assert out.read_text() == "{}"
+
+
+def test_launch_census_counts_the_fused_block_path():
+    """scripts/launch_census.py in the interpreter: one P-GATr block fused into one forward and
+    one backward kernel, and the totals are the sums of the per-kernel counts."""
+    res = subprocess.run(
+        ["python", str(ROOT / "scripts" / "launch_census.py"), "--blocks", "1", "--mv", "2",
+         "--s", "4", "--batch", "1", "--items", "2"],
+        capture_output=True, text=True, cwd=ROOT, timeout=600,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = res.stdout.splitlines()
+    assert lines[0].startswith("PGATr(1 blocks, 2 mv + 4 s) fwd+bwd on the triton path")
+    for ln in lines[1:3]:
+        total, parts = ln.split(":", 1)
+        counts = {k: int(n) for n, k in (p.split() for p in parts.split(","))}
+        assert int(total.split()[0]) == sum(counts.values()) > 0, ln
+    triton = dict((k, int(n)) for n, k in (p.split() for p in lines[1].split(":", 1)[1].split(",")))
+    assert triton["_block_fwd_kernel"] == 1 and triton["_block_bwd_kernel"] == 1, triton
