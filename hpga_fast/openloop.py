@@ -62,10 +62,19 @@ def chunk_errors(out: dict, batch: dict) -> dict[str, float]:
     return res
 
 
+def _export_dir(path: str | Path) -> Path:
+    """``path`` when it is an export folder, else a run folder's ``export/`` when it has one
+    (as eval's ``--checkpoint``; this module does not import eval, which imports it)."""
+    from hpga_fast.policy.export import is_export_dir
+
+    p = Path(path)
+    return p / "export" if not is_export_dir(p) and is_export_dir(p / "export") else p
+
+
 def _frames(cfg, data_path: str | None, frames: int, seed: int, device: str) -> dict:
     from hpga_fast.cli import UserError
     from hpga_fast.config import from_dict
-    from hpga_fast.train import load_training_tensors
+    from hpga_fast.train.data import load_training_tensors
 
     if data_path is not None:
         cfg = from_dict({"data": {"path": data_path, "synthetic": False}}, base=copy.deepcopy(cfg))
@@ -99,10 +108,9 @@ def open_loop_fit(
         ``no_decoder`` (the same three errors without it).
     """
     from hpga_fast import ops
-    from hpga_fast.eval import resolve_export_dir
     from hpga_fast.policy.policy import load_policy
 
-    export_dir = resolve_export_dir(export_dir)
+    export_dir = _export_dir(export_dir)
     policy = load_policy(export_dir, device)
     batch = _frames(policy.cfg, data_path, frames, seed, device)
     res: dict[str, Any] = {
@@ -154,14 +162,13 @@ def run_from_eval_flags(args: dict[str, Any]) -> dict[str, Any]:
     ``--sampler`` the chain (default DDPM-20), ``--frames`` how many (default 96).
     """
     from hpga_fast.cli import UserError, check_writable_file
-    from hpga_fast.eval import resolve_export_dir
     from hpga_fast.policy.export import read_config, read_meta
 
     extra = sorted(k for k in args if k not in _OPEN_LOOP_FLAGS)
     if extra:
         raise UserError(f"--{extra[0]} does not apply to --open-loop (no rollouts run)")
     try:
-        export_dir = resolve_export_dir(args["checkpoint"])
+        export_dir = _export_dir(args["checkpoint"])
         cfg = read_config(export_dir, read_meta(export_dir))
     except (FileNotFoundError, ValueError) as e:
         raise UserError(str(e)) from None

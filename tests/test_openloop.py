@@ -110,6 +110,7 @@ def test_unet_has_no_decoder_variant(tmp_path):
         (["--open-loop", "--data=nowhere.hdf5"], "'nowhere.hdf5'"),
         (["--open-loop", "--device=tpu"], "'tpu'"),
         (["--frames=4"], "--frames applies to --open-loop only"),
+        (["--open-loop", "--checkpoint=nowhere"], "'nowhere'"),
     ],
 )
 def test_open_loop_flags_are_one_line_and_exit_2(tmp_path, caplog, extra, needle):

@@ -25,7 +25,7 @@ import re
 from pathlib import Path
 from typing import Any
 
-from hpga_fast.experiment.grid import (
+from hpga_fast.experiment.spec import (
     BASE,
     Cell,
     Grid,
