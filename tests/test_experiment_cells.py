@@ -8,6 +8,7 @@ import importlib.util
 import json
 import logging
 import os
+import signal
 import sys
 import tarfile
 import time
@@ -278,3 +279,28 @@ def test_a_real_cell_through_a_child_process(tmp_path, monkeypatch):
     assert rec["epochs"] == 1 and rec["train_argv"][:2] == ["--preset=tiny", "--seed=0"]
     assert "cells/runs/lift-unet-s0/experiment-eval/open-loop.json" in names
     assert (tmp_path / "rec" / "cells" / "lift-unet-s0.json").is_file()
+
+
+def test_an_interrupt_ends_the_running_cells_and_still_packs(tmp_path):
+    g = load_grid(_three(tmp_path))
+    opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec")
+    pidf = tmp_path / "grandchild.pid"
+
+    def fake(grid, cell, o):
+        if cell.id == "a-s0":
+            return [sys.executable, "-c", _SLOW, str(pidf)]
+        while not pidf.exists():  # the slow cell is running: now Ctrl-C, in the main thread
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(1)  # the main thread has ended the running cells: this one must not start
+        return [sys.executable, "-c", "import time; time.sleep(120)"]
+
+    t0 = time.monotonic()
+    with pytest.raises(KeyboardInterrupt):
+        run_parallel(g, g.cells[:2], opts, parallel=2, tar=tmp_path / "x.tar", child_cmd=fake)
+    assert time.monotonic() - t0 < 20 and not _alive(int(pidf.read_text()))
+    with tarfile.open(tmp_path / "x.tar") as tf:
+        status = json.load(tf.extractfile("cells/runs/status.json"))
+    assert status["interrupted"] and status["cells"]["a-s0"]["state"] == "cut"
+    time.sleep(1.5)  # b's thread has returned by now: its child never started
+    assert not (opts.runs_for(g) / "b-s1.log").exists()

@@ -131,6 +131,8 @@ def run_parallel(
     runs.mkdir(parents=True, exist_ok=True)
     lock = threading.Lock()
     running: dict[str, subprocess.Popen] = {}
+    starting = threading.Lock()  # a child starts, or all are ended: never both at once
+    stop = threading.Event()
     status: dict = {
         "grid": grid.name,
         "deadline_s": deadline_s,
@@ -155,24 +157,28 @@ def run_parallel(
             log.info("cell %s: not started, %.0f s left (< --cell-s %.0f)", cell.id, left, cell_s)
             return "not_started"
         cmd = child_cmd(grid, cell, opts)
-        log.info("cell %s: started (%s)", cell.id, runs / f"{cell.id}.log")
-        st["state"] = "running"
-        c0 = time.monotonic()
-        with open(runs / f"{cell.id}.log", "w") as fh:
-            # its own session: the deadline ends the cell's whole process group
-            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
-                                    start_new_session=True)  # fmt: skip
+        with starting:
+            if stop.is_set():  # interrupted meanwhile
+                st["state"] = "not_started"
+                return "not_started"
+            log.info("cell %s: started (%s)", cell.id, runs / f"{cell.id}.log")
+            st["state"] = "running"
+            c0 = time.monotonic()
+            with open(runs / f"{cell.id}.log", "w") as fh:  # the child holds its own copy
+                # its own session: the deadline ends the cell's whole process group
+                proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
+                                        start_new_session=True)  # fmt: skip
             running[cell.id] = proc
-            try:
-                rc = proc.wait(left)
-            except subprocess.TimeoutExpired:
-                _end(proc)
-                rc = None
-            finally:
-                running.pop(cell.id, None)
+        try:
+            rc = proc.wait(left)
+        except subprocess.TimeoutExpired:
+            _end(proc)
+            rc = None
+        finally:
+            running.pop(cell.id, None)
         st["wall_s"] = round(time.monotonic() - c0, 1)
         recorded = record_path(opts.out_dir, grid.name, cell.id).is_file()
-        if rc is None:
+        if rc is None or stop.is_set():  # ended at the deadline, or by an interrupt
             st["state"] = "recorded" if recorded else "cut"
         else:
             st["state"], st["rc"] = ("recorded" if rc == 0 and recorded else "failed"), rc
@@ -186,8 +192,14 @@ def run_parallel(
         states = list(ex.map(one, cells))
     except BaseException:  # Ctrl-C or SIGTERM: no new cell, and the running ones are ended
         ex.shutdown(wait=False, cancel_futures=True)
-        for proc in list(running.values()):
+        with starting:
+            stop.set()
+            procs = dict(running)
+        for cid, proc in procs.items():
             _end(proc)
+            status["cells"][cid]["state"] = "cut"
+        status["interrupted"] = True
+        repack()  # what finished still comes back
         raise
     ex.shutdown()
     kinds = ("recorded", "skipped", "failed", "not_started", "cut")
