@@ -26,6 +26,11 @@ A grid is a YAML mapping (``configs/experiments/NAME.yaml``)::
       curve_every: 0                # >0: export every N epochs and evaluate every export
       curve_sampler: null           # sampler / steps of those intermediate evaluations
       curve_steps: null
+      open_loop_frames: 96          # open-loop fit of the final export (0: none), DDPM with
+      open_loop_steps: 20           # these steps (hpga_fast.openloop)
+
+A cells file (``configs/cells/*.yaml``, :mod:`~hpga_fast.experiment.cellsfile`) is the other
+format: named runs, each a preset, a seed and trainer flags, on one demo file.
 
 A cell's id is ``<task>-<network>-<condition>-s<seed>`` plus ``-<variant>`` for a variant other
 than ``base`` (``stack-hpga_u-state-s0-eta0.05``). Ids are stable: records, run folders and
@@ -38,18 +43,29 @@ loaded, so an unknown network, key or value fails at once, before any training.
 from __future__ import annotations
 
 import itertools
-import json
 import re
-import shlex
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from hpga_fast.config import CONDITIONS, NETWORKS, PRESET_DIR, TASKS, Config, load_config
+from hpga_fast.config import CONDITIONS, NETWORKS, PRESET_DIR, TASKS
+from hpga_fast.experiment.cellsfile import is_cells_file, load_cells_file
+from hpga_fast.experiment.spec import (  # noqa: F401 (re-exported: the grid's types)
+    BASE,
+    Cell,
+    EvalSpec,
+    Grid,
+    GridError,
+    Variant,
+    _check_configs,
+    _eval_spec,
+    _flag,
+    train_command,
+)
 
 __all__ = [
+    "CELLS_DIR",
     "GRID_DIR",
     "Cell",
     "EvalSpec",
@@ -62,7 +78,7 @@ __all__ = [
 ]
 
 GRID_DIR = PRESET_DIR / "experiments"
-BASE = "base"
+CELLS_DIR = PRESET_DIR / "cells"  # cells files (hpga_fast.experiment.cellsfile)
 _GRID_KEYS = {
     "name",
     "description",
@@ -92,126 +108,20 @@ _RESERVED = {
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.]+$")
 
 
-class GridError(ValueError):
-    """A bad grid file or value; the message is one line naming it."""
-
-
-@dataclass(frozen=True)
-class EvalSpec:
-    """How each cell is evaluated (see the module docstring's ``eval:`` section)."""
-
-    rollouts: int = 50
-    max_steps: int | None = None
-    batch: int | None = None
-    sampler: str | None = None
-    steps: int | None = None
-    curve_every: int = 0
-    curve_sampler: str | None = None
-    curve_steps: int | None = None
-
-
-@dataclass(frozen=True)
-class Variant:
-    """A named override set: dotted config keys -> values (``base``: none)."""
-
-    name: str
-    overrides: tuple[tuple[str, Any], ...] = ()
-
-    def as_dict(self) -> dict[str, Any]:
-        return dict(self.overrides)
-
-
-@dataclass(frozen=True)
-class Cell:
-    task: str
-    network: str
-    condition: str
-    seed: int
-    variant: Variant
-
-    @property
-    def id(self) -> str:
-        base = f"{self.task}-{self.network}-{self.condition}-s{self.seed}"
-        return base if self.variant.name == BASE else f"{base}-{self.variant.name}"
-
-
-@dataclass
-class Grid:
-    name: str
-    path: Path
-    description: str
-    preset: str
-    set: dict[str, Any]
-    variants: dict[str, Variant]
-    sweep: dict[str, list]
-    cells: list[Cell]
-    eval: EvalSpec = field(default_factory=EvalSpec)
-
-    # ------------------------------------------------------------------ per cell
-    def preset_for(self, cell: Cell) -> str:
-        return self.preset.format(task=cell.task, network=cell.network)
-
-    def train_argv(self, cell: Cell, run_dir: str | Path, device: str | None = None) -> list[str]:
-        """The trainer's flags for ``cell`` (``python -m hpga_fast.train <flags>``).
-
-        Layers, later winning: the preset, the cell's identity, the grid's ``set``, the
-        variant's overrides, then what the runner owns (out_dir, no in-trainer evaluation,
-        exports for a curve, the device).
-        """
-        argv = [
-            f"--preset={self.preset_for(cell)}",
-            f"--task={cell.task}",
-            f"--network={cell.network}",
-            f"--seed={cell.seed}",
-            f"--data.condition={cell.condition}",
-        ]
-        argv += [_flag(k, v) for k, v in self.set.items()]
-        argv += [_flag(k, v) for k, v in cell.variant.overrides]
-        argv += [f"--out_dir={run_dir}", "--eval.after_training=false"]
-        if self.eval.curve_every:
-            argv.append(f"--train.export_every={self.eval.curve_every}")
-        if device:
-            argv.append(f"--device={device}")
-        return argv
-
-    def config(self, cell: Cell, run_dir: str | Path, device: str | None = None) -> Config:
-        return load_config(self.train_argv(cell, run_dir, device))
-
-    def find(self, cell_id: str) -> Cell:
-        for c in self.cells:
-            if c.id == cell_id:
-                return c
-        raise KeyError(cell_id)
-
-
-def train_command(argv: list[str]) -> str:
-    return shlex.join(["python", "-m", "hpga_fast.train", *argv])
-
-
-def _flag(key: str, value: Any) -> str:
-    """``--key=value`` that :func:`hpga_fast.config.parse_cli` reads back as ``value``."""
-    if isinstance(value, str):
-        try:
-            if yaml.safe_load(value) == value:
-                return f"--{key}={value}"
-        except yaml.YAMLError:  # e.g. "[x": quoted below
-            pass
-    return f"--{key}={json.dumps(value)}"
-
-
 # ---------------------------------------------------------------------- loading
 def grid_path(name: str | Path) -> Path:
-    """A grid file path, or a grid name in ``configs/experiments/``."""
+    """A grid file path, or a name in ``configs/experiments/`` or ``configs/cells/``."""
     p = Path(name)
     if p.suffix in (".yaml", ".yml"):
         if not p.is_file():
             raise GridError(f"grid file {str(p)!r} not found")
         return p
-    q = GRID_DIR / f"{name}.yaml"
-    if not q.is_file():
-        avail = sorted(x.stem for x in GRID_DIR.glob("*.yaml"))
-        raise GridError(f"unknown grid {str(name)!r} (a .yaml path, or one of {avail})")
-    return q
+    for d in (GRID_DIR, CELLS_DIR):
+        q = d / f"{name}.yaml"
+        if q.is_file():
+            return q
+    avail = sorted(x.stem for d in (GRID_DIR, CELLS_DIR) for x in d.glob("*.yaml"))
+    raise GridError(f"unknown grid {str(name)!r} (a .yaml path, or one of {avail})")
 
 
 def _list(grid: Path, key: str, v: Any, kind: type) -> list:
@@ -277,31 +187,6 @@ def _sweep_variants(grid: Path, sweep: Any) -> tuple[dict[str, list], list[Varia
     return lists, out
 
 
-def _eval_spec(grid: Path, d: Any) -> EvalSpec:
-    if d is None:
-        return EvalSpec()
-    if not isinstance(d, dict):
-        raise GridError(f"grid {str(grid)!r}: 'eval' must be a mapping")
-    names = set(EvalSpec.__dataclass_fields__)
-    for k in d:
-        if k not in names:
-            raise GridError(f"grid {str(grid)!r}: unknown eval key {k!r} (valid: {sorted(names)})")
-    for k, v in d.items():
-        if k.endswith("sampler"):
-            if v not in (None, "ddpm", "ddim"):
-                raise GridError(f"grid {str(grid)!r}: invalid eval.{k} {v!r}: 'ddpm' or 'ddim'")
-            continue
-        nullable = k not in ("rollouts", "curve_every")
-        least = 0 if k == "curve_every" else 1
-        is_int = isinstance(v, int) and not isinstance(v, bool)
-        if not ((v is None and nullable) or (is_int and v >= least)):
-            raise GridError(
-                f"grid {str(grid)!r}: invalid eval.{k} {v!r}: expected an int >= {least}"
-                + (" or null" if nullable else "")
-            )
-    return EvalSpec(**d)
-
-
 def load_grid(name: str | Path) -> Grid:
     """Read and validate a grid; every cell's training config is built once to check it.
 
@@ -318,6 +203,8 @@ def load_grid(name: str | Path) -> Grid:
         raise GridError(f"grid {str(path)!r} is not valid YAML: {first}") from None
     if not isinstance(raw, dict):
         raise GridError(f"grid {str(path)!r} must hold a mapping, got {type(raw).__name__}")
+    if is_cells_file(raw):
+        return load_cells_file(path, raw)
     unknown = sorted(set(raw) - _GRID_KEYS)
     if unknown:
         raise GridError(
@@ -429,15 +316,6 @@ def _cells(path: Path, raw: dict, variants: dict[str, Variant]) -> list[Cell]:
         for t, n, c, s, v in itertools.product(tasks, nets, conds, seeds, vnames):
             out.append(Cell(t, n, c, int(s), variants[v]))
     return out
-
-
-def _check_configs(grid: Grid) -> None:
-    for cell in grid.cells:
-        try:
-            grid.config(cell, "runs/_check")
-        except ValueError as e:
-            msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-            raise GridError(f"grid {str(grid.path)!r}, cell {cell.id}: {msg}") from None
 
 
 def select_cells(grid: Grid, patterns: str | None) -> list[Cell]:
