@@ -15,6 +15,8 @@ runs side by side with one batched policy call; default ``eval.batch``), ``--tas
 Without ``--video`` nothing needs OpenGL; with it, rendering uses EGL on a GPU host and OSMesa
 on a CPU (``MUJOCO_GL`` chooses otherwise), and a missing library is one line naming what to
 install, before any rollout.
+``--open-loop`` scores sampled chunks against the demos instead, no simulator
+(:mod:`hpga_fast.openloop`: ``--frames``, ``--data``, ``--steps``, ``--sampler``, ``--seed0``).
 
 The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and timing, as
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
@@ -270,6 +272,10 @@ class EvalArgs:
     batch: int | None = None
     device: str = "cpu"  # where each worker runs the policy: cpu or cuda
     video: int | None = None  # film the first N rollouts (MP4s beside --out); None: none
+    # sampled chunks against the demos, no simulator (hpga_fast.openloop; DDPM-20 by default)
+    open_loop: bool = False
+    frames: int | None = None  # --open-loop: training frames scored; None: 96
+    data: str | None = None  # --open-loop: the demo file; None: the run's data.path
 
 
 def video_dir_for(out: str | Path) -> Path:
@@ -398,6 +404,15 @@ def _main(argv: list[str]) -> int:
 
     use_backend(NO_GL)  # before any check imports robosuite; filming workers set their own
     args = _parse(argv)
+    if args.pop("open_loop", False):
+        from hpga_fast.openloop import run_from_eval_flags
+
+        if args.get("video"):
+            raise UserError("--video films rollouts; --open-loop runs none")
+        return _write_result(args, run_from_eval_flags(args))
+    for k in ("frames", "data"):
+        if k in args:
+            raise UserError(f"--{k} applies to --open-loop only")
     export_dir, cfg = _check_args(args)
     res = run_rollouts(
         export_dir,
@@ -417,6 +432,10 @@ def _main(argv: list[str]) -> int:
     )
     if args.get("video"):
         res["video_dir"] = video_dir_for(args["out"]).name  # beside the JSON: relative to it
+    return _write_result(args, res)
+
+
+def _write_result(args: dict[str, Any], res: dict) -> int:
     text = json.dumps(res, indent=2)
     if "out" in args:
         out = Path(args["out"])
