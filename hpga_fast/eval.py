@@ -284,21 +284,26 @@ def video_dir_for(out: str | Path) -> Path:
     return out.with_name(f"{out.stem}_videos")
 
 
-def pick_videos(eval_json: str | Path) -> dict[str, Path | None]:
+def pick_videos(result: str | Path | dict) -> dict[str, Path | None]:
     """One success and one failure video of an evaluation (the lowest seed of each), for a
     report that keeps two videos per cell: ``{"success": path or None, "failure": ...}``.
 
-    ``eval_json``: the JSON ``eval --out`` or ``train`` wrote (its ``video_dir`` and the
-    filmed outcomes' ``video`` names); files that are gone count as missing.
+    ``result``: the JSON file ``eval --out`` or ``train`` wrote (a relative ``video_dir`` is
+    relative to it), or a :func:`run_rollouts` result (``video_dir`` as passed to it). Uses
+    its ``video_dir`` and the filmed outcomes' ``video`` names; files that are gone count as
+    missing.
     """
-    res = json.loads(Path(eval_json).read_text())
+    if isinstance(result, dict):
+        res, base = result, Path(".")
+    else:
+        res, base = json.loads(Path(result).read_text()), Path(result).parent
     picked: dict[str, Path | None] = {"success": None, "failure": None}
     vdir = res.get("video_dir")
     if vdir is None:
         return picked
     vdir = Path(vdir)
     if not vdir.is_absolute():
-        vdir = Path(eval_json).parent / vdir
+        vdir = base / vdir
     for o in sorted(res.get("outcomes", []), key=lambda o: o["seed"]):
         key = "success" if o.get("success") else "failure"
         path = vdir / o["video"] if o.get("video") else None

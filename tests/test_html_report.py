@@ -83,14 +83,20 @@ def page(tmp_path: Path) -> tuple[Path, Path, object]:
     (ev_dir / "eval_videos").mkdir(parents=True)
     for name in ("seed1_failure.mp4", "seed2_success.mp4"):
         _mp4(ev_dir / "eval_videos" / name)
-    (ev_dir / "eval.json").write_text(json.dumps({"video_dir": "eval_videos", "outcomes": [
+    outcomes = [
         {"seed": 1, "success": False, "video": "seed1_failure.mp4"},
         {"seed": 2, "success": True, "video": "seed2_success.mp4"},
         {"seed": 3, "success": False},
-    ]}))
+    ]
+    (ev_dir / "eval.json").write_text(json.dumps({"video_dir": "eval_videos",
+                                                  "outcomes": outcomes}))
     kept = keep_cell_videos(ev_dir / "eval.json", recs, grid.name, grid.cells[0].id)
     assert sorted(kept) == ["failure", "success"]
     assert cell_videos(recs, grid.name, grid.cells[0].id) == kept
+    # the runner's form: run_rollouts' result, video_dir as it was passed; one failure only
+    res = {"video_dir": str(ev_dir / "eval_videos"), "outcomes": outcomes[:1] + outcomes[2:]}
+    kept = keep_cell_videos(res, recs, grid.name, grid.cells[1].id)
+    assert sorted(kept) == ["failure"] and kept["failure"].name.endswith("_failure.mp4")
     out = tmp_path / "site"
     assert main(["report", str(gpath), f"--out-dir={recs}", f"--html={out}"]) == 0
     return out / f"{grid.name}.html", recs, grid
@@ -111,7 +117,7 @@ def test_html_page_has_the_paper_table_plots_and_videos(page):
     imgs = sorted(p.imgs)
     assert imgs == ["plots/tinyhtml-lift-curve.png", "plots/tinyhtml-met.png"]
     assert all((path.parent / i).stat().st_size > 1000 for i in imgs)
-    assert sorted(v["data-outcome"] for v in p.videos) == ["failure", "success"]
+    assert [v["data-outcome"] for v in p.videos] == ["success", "failure", "failure"]
     for v in p.videos:
         frames, size = read_video(path.parent / v["src"])
         assert frames.shape == (8, 64, 64, 3) and size == (64, 64)
@@ -132,4 +138,4 @@ def test_html_page_renders_in_headless_chromium(page):
     p.feed(dom)
     assert p.tables and p.tables[0][0] == ["network", "lift", "MET s/epoch"]
     # every video element loaded its file: 64x64, 8 frames at 20 fps = 0.40 s
-    assert [v.get("data-loaded") for v in p.videos] == ["64x64@0.40"] * 2, p.videos
+    assert [v.get("data-loaded") for v in p.videos] == ["64x64@0.40"] * 3, p.videos

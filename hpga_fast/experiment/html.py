@@ -9,8 +9,8 @@ are linked, not copied, by paths relative to the page, so the page works from th
 was written to (open it in a browser; nothing is fetched from the network).
 
 Where a cell's videos live: ``<records>/<grid>/videos/<cell>_success.mp4`` and
-``..._failure.mp4``; the experiment runner calls :func:`keep_cell_videos` with the eval JSON of
-a cell's final evaluation to put them there.
+``..._failure.mp4``; the experiment runner calls :func:`keep_cell_videos` with the result (or
+eval JSON) of a cell's final evaluation to put them there.
 """
 
 from __future__ import annotations
@@ -43,19 +43,21 @@ def cell_videos(records_dir: Path, grid_name: str, cell_id: str) -> dict[str, Pa
     return {o: p for o, p in found.items() if p.is_file()}
 
 
-def keep_cell_videos(eval_json: Path, records_dir: Path, grid_name: str, cell_id: str
+def keep_cell_videos(result: Path | dict, records_dir: Path, grid_name: str, cell_id: str
                      ) -> dict[str, Path]:
     """Copy one success and one failure video of a cell's evaluation beside its record.
 
-    ``eval_json``: what ``eval --out`` (or ``train`` with ``eval.video``) wrote; the videos
-    are picked by :func:`hpga_fast.eval.pick_videos`. Returns the kept paths by outcome; a
-    kept video of the same name is replaced (the cell was evaluated again).
+    ``result``: the JSON ``eval --out`` (or ``train`` with ``eval.video``) wrote, or the dict
+    :func:`hpga_fast.eval.run_rollouts` returned for ``video=N, video_dir=DIR`` (what the
+    runner's ``eval_fn`` gets); the videos are picked by :func:`hpga_fast.eval.pick_videos`.
+    Returns the kept paths by outcome; a kept video of the same name is replaced (the cell was
+    evaluated again).
     """
     from hpga_fast.eval import pick_videos
 
     d = _video_dir(records_dir, grid_name)
     kept = {}
-    for outcome, src in pick_videos(eval_json).items():
+    for outcome, src in pick_videos(result).items():
         if src is None:
             continue
         d.mkdir(parents=True, exist_ok=True)
