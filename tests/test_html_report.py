@@ -127,8 +127,9 @@ def _chromium() -> str | None:
     return shutil.which("chromium") or shutil.which("chromium-browser")
 
 
-@pytest.mark.skipif(_chromium() is None, reason="Debian's chromium is not installed")
 def test_html_page_renders_in_headless_chromium(page):
+    # no skip where it is missing: .ci/run installs it (Debian's chromium), as a user would
+    assert _chromium() is not None, "headless Chromium is needed: apt-get install chromium"
     path, _, _ = page
     cmd = [_chromium(), "--headless", "--no-sandbox", "--disable-gpu",
            "--allow-file-access-from-files", "--virtual-time-budget=10000", "--dump-dom",
