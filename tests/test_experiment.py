@@ -612,3 +612,37 @@ def test_report_cli_writes_readme_block_in_place(tmp_path, capsys):
     assert "| U-Net (State) | 0.50 [0.54] | 2.00 (cpu) [3.12] |" in text
     assert main(["report", str(path), f"--out-dir={tmp_path}/rec"]) == 0
     assert "| U-Net (State) | 0.50 [0.54] |" in capsys.readouterr().out
+
+
+def test_video_keeps_one_success_and_one_failure_per_cell(tmp_path):
+    """--video=N: the final evaluation films its first N rollouts, and one success and one
+    failure video of them land beside the records, where the results page finds them."""
+    from hpga_fast.experiment.html import cell_videos
+
+    ev = {"rollouts": 6, "max_steps": 8, "open_loop_frames": 0}
+    grid = load_grid(_tiny_grid(tmp_path, eval=ev))
+    n = grid.eval.rollouts  # the fake's first `epochs` rollouts succeed, the rest fail
+    opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec", video=n)
+    cell = grid.cells[0]
+    plain, calls = _fake_eval([]), []
+
+    def filming(export_dir, **kw):
+        calls.append(kw)
+        res = plain(export_dir, **kw)
+        vdir = Path(kw["video_dir"])
+        vdir.mkdir(parents=True, exist_ok=True)
+        for o in res["outcomes"][: kw["video"]]:
+            o["video"] = f"seed{o['seed']}_{'success' if o['success'] else 'failure'}.mp4"
+            (vdir / o["video"]).write_bytes(o["video"].encode())
+        return dict(res, video_dir=str(vdir))
+
+    assert run_cell(grid, cell, opts, _fake_train([]), filming) == "recorded"
+    assert [c["video"] for c in calls] == [n]
+    kept = cell_videos(opts.out_dir, grid.name, cell.id)
+    assert set(kept) == {"success", "failure"}
+    assert kept["success"].read_bytes().endswith(b"success.mp4")
+    assert kept["failure"].read_bytes().endswith(b"failure.mp4")
+    # the cached evaluation's settings do not include the filming (outcomes are the same)
+    cached = json.loads((opts.runs_for(grid) / cell.id / "experiment-eval" / "final.json")
+                        .read_text())
+    assert "video" not in cached["settings"]

@@ -70,6 +70,9 @@ class RunArgs:
     deadline_s: float | None = None  # end the call after this many seconds (cells in children)
     cell_s: float = 0.0  # start no cell with fewer seconds than this left before the deadline
     pack: str | None = None  # rewrite this tar of records and small run files after each cell
+    # film the first N rollouts of each cell's final evaluation and keep one success and one
+    # failure video beside the records (needs OpenGL and the imageio-ffmpeg wheel; 0: none)
+    video: int = 0
 
 
 @dataclass
@@ -180,6 +183,8 @@ def _main_run(argv: list[str]) -> int:
             raise GridError(f"invalid --workers {a.workers!r}: expected an int >= 1")
         if a.parallel < 1:
             raise GridError(f"invalid --parallel {a.parallel!r}: expected an int >= 1")
+        if a.video < 0:
+            raise GridError(f"invalid --video {a.video!r}: expected an int >= 0")
         if a.deadline_s is not None and not a.deadline_s > 0:
             raise GridError(f"invalid --deadline-s {a.deadline_s!r}: expected seconds > 0")
         if not a.cell_s >= 0:
@@ -205,6 +210,7 @@ def _main_run(argv: list[str]) -> int:
         eval_device=a.eval_device,
         commit=a.commit,
         command=shlex.join(["python", "-m", "hpga_fast.experiment", *argv]),
+        video=a.video,
     )
     if a.dry_run:
         _dry_run(grid, cells, opts)

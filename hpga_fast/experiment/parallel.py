@@ -62,7 +62,7 @@ def child_command(grid: Grid, cell: Cell, opts: RunOptions) -> list[str]:
            f"--runs-dir={opts.runs_for(grid)}", f"--out-dir={opts.out_dir}",
            f"--eval-device={opts.eval_device}"]  # fmt: skip
     for flag, v in (("--workers", opts.workers), ("--device", opts.device),
-                    ("--commit", opts.commit)):  # fmt: skip
+                    ("--commit", opts.commit), ("--video", opts.video or None)):  # fmt: skip
         if v is not None:
             cmd.append(f"{flag}={v}")
     return cmd

@@ -86,6 +86,9 @@ class RunOptions:
     eval_device: str = "cpu"  # where rollout workers run the policy
     commit: str | None = None  # the tree's commit where .git is absent (GPU host copies)
     command: str = ""  # the experiment command line, for the records
+    # film the first N rollouts of each cell's final evaluation; one success and one failure
+    # are kept beside the records (<out_dir>/<grid>/videos/), for the results page
+    video: int = 0
 
     def runs_for(self, grid: Grid) -> Path:
         return Path(self.runs_dir) if self.runs_dir else DEFAULT_RUNS / grid.name
@@ -316,8 +319,15 @@ def _evaluate(
         if not is_export_dir(pt["export"]):
             raise CellError(f"cell {cell.id}: no export at {str(pt['export'])!r} to evaluate")
         log.info("cell %s: evaluating %s (%d rollouts)", cell.id, pt["name"], kw["rollouts"])
-        res = eval_fn(pt["export"], **kw)
         settings = {k: kw[k] for k in kw if k != "workers"}
+        film = opts.video > 0 and pt["name"] == "final"
+        if film:  # filming changes no outcome: not part of the cached settings
+            kw = dict(kw, video=opts.video, video_dir=cache / f"{pt['name']}_videos")
+        res = eval_fn(pt["export"], **kw)
+        if film:
+            from hpga_fast.experiment.html import keep_cell_videos
+
+            keep_cell_videos(res, opts.out_dir, grid.name, cell.id)
         atomic_write(f, json.dumps({"settings": settings, "result": res}) + "\n")
         out[pt["name"]] = dict(res, epoch=pt["epoch"])
     return out
