@@ -91,11 +91,16 @@ def autotuners() -> list:
     from triton.runtime.autotuner import Autotuner
 
     pkg = importlib.import_module(__package__)
-    found = []
-    for info in pkgutil.iter_modules(pkg.__path__):
+    # public modules first, each tuner once: a kernel defined in a private module and imported
+    # by its front module (``attention`` from ``_attention_fwd``) is listed under the front's name
+    infos = sorted(pkgutil.iter_modules(pkg.__path__), key=lambda i: (i.name[0] == "_", i.name))
+    found, seen = [], set()
+    for info in infos:
         if info.name.startswith("_bench"):
             continue
         mod = importlib.import_module(f"{__package__}.{info.name}")
-        found += [(f"{info.name}.{name}", obj) for name, obj in vars(mod).items()
-                  if isinstance(obj, Autotuner)]  # fmt: skip
+        for name, obj in vars(mod).items():
+            if isinstance(obj, Autotuner) and id(obj) not in seen:
+                seen.add(id(obj))
+                found.append((f"{info.name}.{name}", obj))
     return found
