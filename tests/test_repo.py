@@ -81,3 +81,21 @@ def test_kernels_import_only_public_pga_names():
                     assert mod.startswith("hpga_fast.pga"), (f.name, mod)
                     assert not any(p.startswith("_") for p in mod.split(".")), (f.name, mod)
                     assert not any(n.startswith("_") for n in names), (f.name, mod, names)
+
+
+MAX_LINES = 700
+
+
+def test_no_source_file_over_700_lines():
+    """Files of a few hundred lines, one concern each: no ``.py`` file under hpga_fast/, kernels/,
+    scripts/ or tests/ is over 700 lines, except generated code (a first line saying so)."""
+    long = []
+    for top in ("hpga_fast", "kernels", "scripts", "tests"):
+        for f in sorted((ROOT / top).rglob("*.py")):
+            text = f.read_text()
+            if text.startswith('"""GENERATED'):
+                continue
+            n = len(text.splitlines())
+            if n > MAX_LINES:
+                long.append(f"{f.relative_to(ROOT)}: {n} lines")
+    assert not long, long
