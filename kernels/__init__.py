@@ -1,7 +1,10 @@
 """hpga_kernels: fused Triton kernels for the PGA primitives (imported as ``hpga_kernels``).
 
 One file per fused op, each ordered: constants, ``@triton.jit`` helpers, forward kernel, backward
-kernel, launchers, ``torch.autograd.Function``, public function. Every public function has the
+kernel, launchers, ``torch.autograd.Function``, public function; where that outgrew a few hundred
+lines, the jit helpers and kernels sit in private modules beside it, imported by the op's file
+(``_attention_stages`` / ``_attention_fwd`` / ``_attention_bwd``, ``_equi_linear_gemm``,
+``_block_stages``; ``_fold`` for the folded weights). Every public function has the
 signature of its reference in ``hpga_fast.pga`` (functional/layers) and is checked against it in
 ``tests/kernels/``. Triton is imported only here, never by ``import hpga_fast``.
 """
