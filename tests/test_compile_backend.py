@@ -37,32 +37,42 @@ def _mv(*shape: int) -> torch.Tensor:
     return torch.randn(*shape, 16, dtype=torch.float64)
 
 
+def _weight(t: torch.Tensor) -> torch.nn.Parameter:
+    """A weight as the layers hold it: dynamo guards on the type, a Parameter, not a Tensor."""
+    return torch.nn.Parameter(t.double())
+
+
 def _cases() -> dict[str, tuple]:
-    """op name -> its arguments (float64; tensors get gradients); small shapes."""
-    n, c, s, h = 6, 4, 8, 2  # tokens, mv channels, scalars, heads
+    """op name -> its arguments (float64; tensors get gradients).
+
+    Shapes, and Parameter weights, as the P-GATr of the training-step test calls the op with
+    (2 x 16 tokens, 4 mv / 8 scalar channels, 2 heads): that test then compiles only the calls
+    left over (each graph costs seconds of C++ compilation on a small CPU).
+    """
+    n, c, s, h = 16, 4, 8, 2  # tokens, mv channels, scalars, heads
     x, y = _mv(2, n, c), _mv(2, n, c)
     xs = torch.randn(2, n, s, dtype=torch.float64)
-    w = torch.randn(3, c, 9, dtype=torch.float64)
+    w = torch.randn(c, c, 9, dtype=torch.float64)
     block = PGATrBlock(c, s, h).double()
     ref = x.mean(dim=(-3, -2))[..., None, :]  # (2, 1, 16)
-    mixed = (w, torch.randn(3), torch.randn(3, s), torch.randn(5, c), torch.randn(5, s),
-             torch.randn(5))  # fmt: skip
-    mixed = tuple(t.double() for t in mixed)
-    residual = (_mv(2, n, 3), torch.randn(2, n, 5, dtype=torch.float64))
+    mixed = (w, torch.randn(c), torch.randn(c, s), torch.randn(s, c), torch.randn(s, s),
+             torch.randn(s))  # fmt: skip
+    mixed = tuple(_weight(t) for t in mixed)
+    bilinear = (_weight(torch.randn(4 * c, c, 9)), ref, _weight(torch.randn(4 * c)),
+                _weight(torch.randn(4 * c, s)))  # fmt: skip
+    residual = (_mv(2, n, c), torch.randn(2, n, s, dtype=torch.float64))
     qkv, qkv_s = _mv(2, n, 3 * h * 2), torch.randn(2, n, 3 * h * 4, dtype=torch.float64)
     return {
         "geometric_product": (x, y),
         "outer_product": (x, y),
         "join": (x, y, ref[:, None]),  # reference (2, 1, 1, 16)
         "inner_product": (x, y),
-        "equi_linear": (x, w, torch.randn(3, dtype=torch.float64)),
+        "equi_linear": (x, w, torch.randn(c, dtype=torch.float64)),
         "equi_linear_mixed": (x, xs, *mixed, residual),
         "equi_layer_norm": (x, xs),
         "equi_layer_norm_with_skip": (x, xs, 0.01, True),
-        "gated_gelu": (x, xs),
-        "geometric_bilinear": (x, xs, torch.randn(8, c, 9, dtype=torch.float64), ref,
-                               torch.randn(8, dtype=torch.float64),
-                               torch.randn(8, s, dtype=torch.float64)),  # fmt: skip
+        "gated_gelu": (_mv(2, n, 2 * c), torch.randn(2, n, 2 * s, dtype=torch.float64)),
+        "geometric_bilinear": (x, xs, *bilinear),
         "geometric_attention": (_mv(2, h, n, 2), _mv(2, h, n, 2), _mv(2, h, n, 3),
                                 torch.randn(2, h, n, 4, dtype=torch.float64),
                                 torch.randn(2, h, n, 4, dtype=torch.float64),
@@ -84,6 +94,8 @@ def _leaves(args) -> list[torch.Tensor]:
 
 def _cast(args, dtype):
     """The arguments with every tensor a fresh leaf of ``dtype`` that requires grad."""
+    if isinstance(args, torch.nn.Parameter):
+        return torch.nn.Parameter(args.detach().to(dtype))
     if isinstance(args, torch.Tensor):
         return args.detach().to(dtype).requires_grad_(args.is_floating_point())
     if isinstance(args, tuple | list):
