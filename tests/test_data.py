@@ -43,7 +43,8 @@ def test_write_read_roundtrip(fake_file):
     for d, ep in zip(demos, eps):
         assert len(d) == len(ep.actions)
         np.testing.assert_array_equal(d.actions, ep.actions)
-        np.testing.assert_array_equal(d.obs["eef_pos"], ep.obs["robot0_eef_pos"])
+        # observations are stored float32, what the trainer reads
+        np.testing.assert_array_equal(d.obs["eef_pos"], np.float32(ep.obs["robot0_eef_pos"]))
         np.testing.assert_allclose(np.abs(d.obs["obj_quat"][:, 1]), np.abs(ep.obs["cubeB_quat"]))
         assert d.obs["obj_pos"].shape == (len(ep.actions), 2, 3)
         assert d.obs["scalars"].shape == (len(ep.actions), 0)

@@ -171,9 +171,15 @@ def test_robomimic_documented_layout(lift_file):
             raw_last = ep.final_obs.get("robot0_eef_pos")
             last = g["next_obs/robot0_eef_pos"][-1]
             expect = raw_last if raw_last is not None else ep.obs["robot0_eef_pos"][-1]
-            np.testing.assert_array_equal(last, expect)
-            np.testing.assert_array_equal(g["next_obs/obj_cube_pos"][-1],
-                                          ep.final_obs.get("cube_pos", ep.obs["cube_pos"][-1]))
+            # observations are stored float32 (what the trainer reads)
+            np.testing.assert_array_equal(last, np.float32(expect))
+            np.testing.assert_array_equal(
+                g["next_obs/obj_cube_pos"][-1],
+                np.float32(ep.final_obs.get("cube_pos", ep.obs["cube_pos"][-1])))
+            assert g["obs/robot0_eef_pos"].dtype == np.float32
+            assert g["obs/robot0_eef_pos"].compression == "gzip"
+            assert g["states"].dtype == g["actions"].dtype == np.float64  # replay needs them
+            assert g["next_obs/robot0_eef_pos"].is_virtual  # no second copy of obs
         for key in ("train", "valid"):
             names = [n.decode() for n in f[f"mask/{key}"][()]]
             assert set(names) <= {"demo_0", "demo_1", "demo_2"}

@@ -344,20 +344,66 @@ def split_names(names: Sequence[str], seed: int, valid_frac: float = 0.1) -> dic
     return {"train": train, "valid": valid}
 
 
-def next_obs_of(obs: Mapping[str, np.ndarray], final: Mapping[str, np.ndarray] | None
-                ) -> dict[str, np.ndarray]:
-    """robomimic's ``next_obs``: ``obs[k][t + 1]``, and for the last step the observation after
-    the last action (``final[k]``; the last observation repeated where ``final`` lacks k)."""
+# Storage: every dataset gzip-compressed (byte-shuffled first, which makes float columns
+# compress), one chunk per dataset (a demo's arrays are small and read whole), and HDF5 1.10's
+# file format, whose single-chunk index costs a few bytes where 1.8's B-tree node costs ~2 KB per
+# dataset (thousands of datasets per file); h5py >= 2.10 / HDF5 >= 1.10 read it, as robomimic
+# needs anyway. Observations are float32, what the trainer reads (SequenceDataset.arrays).
+LIBVER = ("v110", "latest")
+OBS_DTYPE = np.float32
+GZIP_LEVEL = 4
+
+
+def put_dataset(group, name: str, data: np.ndarray):
+    """Create ``group[name]`` holding ``data``, compressed (see :data:`LIBVER`)."""
+    data = np.ascontiguousarray(data)
+    if data.size == 0:
+        return group.create_dataset(name, data=data)
+    return group.create_dataset(name, data=data, chunks=data.shape, compression="gzip",
+                                compression_opts=GZIP_LEVEL, shuffle=True)
+
+
+def write_next_obs(demo_group, obs: Mapping[str, np.ndarray],
+                   final: Mapping[str, np.ndarray] | None) -> None:
+    """robomimic's ``next_obs/<key>`` without a second copy of ``obs``.
+
+    Each ``next_obs/<key>`` is an HDF5 virtual dataset: rows ``0..T-2`` map onto rows
+    ``1..T-1`` of ``obs/<key>`` in the same file, row ``T-1`` onto ``final_obs/<key>`` (1, ...),
+    the observation after the last action (:func:`next_obs_of`). h5py and robomimic read it as a
+    plain (T, ...) array.
+    """
+    import h5py
+
+    base = demo_group.name
+    fg = demo_group.create_group("final_obs")
+    ng = demo_group.create_group("next_obs")
+    for k, last in next_obs_last(obs, final).items():
+        v = demo_group["obs"][k]
+        put_dataset(fg, k, last[None].astype(v.dtype))
+        T = v.shape[0]
+        layout = h5py.VirtualLayout(shape=v.shape, dtype=v.dtype)
+        if T > 1:
+            layout[: T - 1] = h5py.VirtualSource(".", f"{base}/obs/{k}", shape=v.shape,
+                                                 dtype=v.dtype)[1:]
+        layout[T - 1:] = h5py.VirtualSource(".", f"{base}/final_obs/{k}",
+                                            shape=(1,) + v.shape[1:], dtype=v.dtype)
+        ng.create_virtual_dataset(k, layout)
+
+
+def next_obs_last(obs: Mapping[str, np.ndarray], final: Mapping[str, np.ndarray] | None
+                  ) -> dict[str, np.ndarray]:
+    """The last row of robomimic's ``next_obs`` per key: ``final[k]``, or the last observation
+    repeated where ``final`` lacks k."""
     out = {}
     for k, v in obs.items():
         v = np.asarray(v)
-        last = np.asarray(final[k]).reshape(v.shape[1:]) if final and k in final else v[-1]
-        out[k] = np.concatenate([v[1:], last[None]], axis=0)
+        out[k] = np.asarray(final[k]).reshape(v.shape[1:]) if final and k in final else v[-1]
     return out
 
 
 def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_seed: int = 0,
-                valid_frac: float = 0.1, attrs: Mapping | None = None) -> None:
+                valid_frac: float = 0.1, attrs: Mapping | None = None,
+                masks: Mapping[str, Sequence[str]] | None = None) -> None:
     """Write episodes in the robomimic layout, atomically (temp file + ``os.replace``).
 
     Parameters
@@ -371,6 +417,11 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
     valid_frac : share of demos in ``mask/valid``.
     attrs : extra attributes of the ``data`` group (e.g. ``action_convention``,
         ``controller_type``, ``demo_style``); values must be str, int or float.
+    masks : filter key -> demo names to store as ``mask/<key>`` (None: a train/valid split
+        from ``split_seed``).
+
+    An episode may carry ``name`` (its group name; default ``demo_<i>``), ``attrs`` (the demo
+    group's attributes) and ``states = None`` (no ``states`` dataset).
 
     Each demo also gets ``next_obs/<key>`` (robomimic's layout) from the episode's ``obs`` and,
     for the last step, its ``final_obs`` where the episode has one.
@@ -383,28 +434,33 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     renames = {f"{o}_{s}": f"obj_{o}_{s}" for o in spec.objects for s in ("pos", "quat")}
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w", libver=LIBVER) as f:
         data = f.create_group("data")
         names, total = [], 0
         for i, ep in enumerate(episodes):
-            name = f"demo_{i}"
+            name = getattr(ep, "name", None) or f"demo_{i}"
             g = data.create_group(name)
             T = len(ep.actions)
             g.attrs["num_samples"] = T
             if getattr(ep, "seed", None) is not None:
                 g.attrs["seed"] = int(ep.seed)
-            g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float64))
-            g.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64))
+            for k, v in dict(getattr(ep, "attrs", None) or {}).items():
+                g.attrs[k] = v
+            # actions and states stay float64: replay (generate.replay_check, data.convert)
+            # restores states and re-runs actions, and contact dynamics amplify rounding
+            put_dataset(g, "actions", np.asarray(ep.actions, dtype=np.float64))
+            put_dataset(g, "rewards", np.asarray(ep.rewards, dtype=np.float64))
             dones = np.zeros(T, dtype=np.int64)
             dones[-1] = 1
-            g.create_dataset("dones", data=dones)
-            g.create_dataset("states", data=np.asarray(ep.states, dtype=np.float64))
+            put_dataset(g, "dones", dones)
+            if getattr(ep, "states", None) is not None:
+                put_dataset(g, "states", np.asarray(ep.states, dtype=np.float64))
             og = g.create_group("obs")
             for k, v in ep.obs.items():
-                og.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
-            ng = g.create_group("next_obs")
-            for k, v in next_obs_of(ep.obs, getattr(ep, "final_obs", None)).items():
-                ng.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
+                put_dataset(og, renames.get(k, k), np.asarray(v, dtype=OBS_DTYPE))
+            write_next_obs(g, {renames.get(k, k): v for k, v in ep.obs.items()},
+                           {renames.get(k, k): v
+                            for k, v in (getattr(ep, "final_obs", None) or {}).items()})
             names.append(name)
             total += T
         data.attrs["total"] = total
@@ -412,7 +468,7 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
         data.attrs["action_convention"] = "absolute"  # OSC_POSE targets, not offsets
         for k, v in dict(attrs or {}).items():
             data.attrs[k] = v
-        split = split_names(names, split_seed, valid_frac)
+        split = split_names(names, split_seed, valid_frac) if masks is None else masks
         mask = f.create_group("mask")
         for k, v in split.items():
             mask.create_dataset(k, data=np.array(v, dtype="S"))
