@@ -129,6 +129,18 @@ def test_converted_actions_track_and_succeed(delta_file, tmp_path):
         assert json.loads(f["data"].attrs["env_args"])["source_env_name"] == "Lift"
     # our own replay (absolute controller, our model) agrees
     assert all(replay_check(out).values())
+    # robomimic 0.3.0 reads the compact converted file (its defaults load next_obs too)
+    import robomimic.utils.obs_utils as ObsUtils
+    from robomimic.utils.dataset import SequenceDataset
+
+    keys = ["robot0_eef_pos", "robot0_eef_quat", "object"]
+    ObsUtils.initialize_obs_utils_with_obs_specs({"obs": {"low_dim": keys}})
+    ds = SequenceDataset(str(out), obs_keys=keys, dataset_keys=("actions", "rewards", "dones"),
+                         seq_length=4, filter_by_attribute="train")
+    assert len(ds) == len(demos[0].actions)
+    np.testing.assert_allclose(ds[0]["actions"], demos[0].actions[:4], rtol=1e-6)
+    np.testing.assert_allclose(ds[0]["next_obs"]["robot0_eef_pos"][0],
+                               demos[0].obs["eef_pos"][1], rtol=1e-6)
 
 
 def test_tiny_training_run_reads_converted_file(delta_file, tmp_path):

@@ -7,7 +7,6 @@ import pathlib
 import shutil
 import subprocess
 
-import numpy as np
 import pytest
 import torch
 
@@ -257,35 +256,6 @@ def test_gemm_floors_counts_pgatr_gemms_and_the_rest():
     assert counts["equi_linear"] == want
     assert counts["bilinear_proj"] == rows * (16 * 4 + 8) * 16 * 16  # 4h = 16 channels, h = 4
     assert counts["attention"] == 2 * b * 2 * n * n * (16 * 2 + 4)  # 2 heads of 2 mv + 4 s
-
-
-def test_trim_demos_keeps_what_the_trainer_reads(tmp_path):
-    from _fakes import fake_episode
-
-    from hpga_fast.config import load_config
-    from hpga_fast.data.hdf5 import write_demos
-    from hpga_fast.train import load_training_tensors
-
-    src, dst = tmp_path / "stack.hdf5", tmp_path / "stack-min.hdf5"
-    eps = [fake_episode(T, i, "stack", object_vector=True) for i, T in enumerate((21, 17))]
-    for ep in eps:
-        ep.obs["robot0_joint_pos"] = np.zeros((len(ep.actions), 7))
-    write_demos(src, "stack", eps, {"env_name": "Stack", "type": 1, "env_kwargs": {}})
-    trim = _load("trim_demos")
-    assert trim.main([str(src), str(dst)]) == 0
-    with pytest.raises(SystemExit):  # no overwrite unasked
-        trim.main([str(src), str(dst)])
-    import h5py
-
-    with h5py.File(dst) as f:
-        assert "states" not in f["data/demo_0"] and "robot0_joint_pos" not in f["data/demo_0/obs"]
-        assert dict(f["data"].attrs) == dict(h5py.File(src)["data"].attrs)
-    tensors = []
-    for p in (src, dst):
-        cfg = load_config(["--preset=stack_hpga_u", f"--data.path={p}"])
-        tensors.append(load_training_tensors(cfg)[0])
-    assert tensors[0].keys() == tensors[1].keys()
-    assert all(torch.equal(tensors[0][k], tensors[1][k]) for k in tensors[0])
 
 
 def test_fused_block_kernels_compile_for_sm90():

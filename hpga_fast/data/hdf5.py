@@ -5,20 +5,27 @@ Layout (robomimic's, plus per-object pose keys of our own)::
     data                     attrs: env_args (JSON: env_name, type, env_kwargs [, task]),
                                     total (sum of num_samples), action_convention,
                                     controller_type, demo_style, demo_source
-    data/demo_<i>            attrs: num_samples (T) [, seed]
-        actions      (T, 7)  absolute OSC_POSE targets (pos 3, axis-angle 3, gripper 1)
+    data/demo_<i>            attrs: num_samples (T) [, seed] [, model_file, convert_* (converted)]
+        actions      (T, 7)  absolute OSC_POSE targets (pos 3, axis-angle 3, gripper 1), float64
         rewards      (T,)
         dones        (T,)    1 at the last step
-        states       (T, S)  robosuite flattened sim states (time, qpos, qvel), before actions
-        obs/robot0_eef_pos       (T, 3)
+        states       (T, S)  robosuite flattened sim states (time, qpos, qvel), before actions,
+                             float64
+        obs/robot0_eef_pos       (T, 3)  float32, as every obs key
         obs/robot0_eef_quat      (T, 4) xyzw (hand body, robosuite's key)
         obs/robot0_gripper_qpos  (T, 2)
         obs/obj_<name>_pos       (T, 3)  per TaskSpec.objects (ours)
         obs/obj_<name>_quat      (T, 4)  xyzw
         obs/object               (T, D)  robomimic's flat object vector
         obs/<scalar key>         (T, k)  per TaskSpec.extra_scalars
-        next_obs/<key>           every obs key, one step later (robomimic's next_obs)
+        next_obs/<key>           every obs key, one step later (robomimic's next_obs): a
+                                 virtual dataset over obs/<key> rows 1.. and final_obs/<key>
+        final_obs/<key>          (1, ...) the observation after the last action
         (obs/robot0_joint_pos, ..._vel, ..._eef_quat_site, ..._gripper_qvel: stored, unused)
+
+Every dataset is gzip-compressed (after HDF5's byte shuffle), see :func:`put_dataset`; the file
+uses HDF5 1.10's format (virtual datasets, compact chunk indexes). Files of the plain layout
+(robomimic's own, uncompressed float64) read the same.
     mask/train, mask/valid   byte strings of demo names
 
 What :func:`read_demos` needs per demo: ``actions``, ``obs/robot0_eef_pos``,
@@ -29,7 +36,8 @@ from the first source present: ``obs/obj_<name>_pos|_quat`` (ours), ``obs/<name>
 first, as in robomimic's released datasets -- not available for mug). ``rewards``, ``dones`` and
 ``states`` are read when present; ``num_samples`` and every per-step array must agree in length.
 ``data.attrs["env_args"]`` names the task (our ``task`` field, or ``env_name`` matched against
-the registry) unless ``task=`` is given. ``mask/*`` is optional: without it every demo counts as
+the registry, or a published name of :mod:`hpga_fast.data.published`) unless ``task=`` is
+given. ``mask/*`` is optional: without it every demo counts as
 ``train``. ``next_obs/<key>`` (robomimic's, same keys as ``obs``) is written, not needed.
 ``data.attrs`` also record ``action_convention`` ("absolute": actions are OSC_POSE targets;
 "delta": robosuite delta commands) and ``controller_type``, and how the demos were made
@@ -141,6 +149,11 @@ def _infer_task(path, env_args: dict, task: str | None) -> str:
     if env_args.get("task") in TASKS:
         return env_args["task"]
     matches = [s.name for s in TASKS.values() if s.env_name == env_args["env_name"]]
+    if not matches:  # a published name (robomimic's, MimicGen's Stack_D0, ...)
+        from hpga_fast.data.published import PUBLISHED_ENVS
+
+        matches = [PUBLISHED_ENVS[env_args["env_name"]]] if env_args["env_name"] in \
+            PUBLISHED_ENVS else []
     if len(matches) != 1:
         raise _err(path, None, "data.attrs['env_args']",
                    f"cannot tell the task from env_name {env_args['env_name']!r}; pass task=")
