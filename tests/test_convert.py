@@ -100,14 +100,19 @@ def delta_file(tmp_path_factory):
     return path
 
 
-def test_converted_actions_track_and_succeed(delta_file, tmp_path):
+@pytest.fixture(scope="module")
+def converted(delta_file):
+    out, report = delta_file.with_name("lift_abs.hdf5"), delta_file.with_name("report.json")
+    assert main([str(delta_file), str(out), "--workers=1", "--no-progress",
+                 f"--report={report}"]) == 0
+    return out, json.loads(report.read_text())
+
+
+def test_converted_actions_track_and_succeed(delta_file, converted):
     from hpga_fast.data.generate import replay_check
     from hpga_fast.data.hdf5 import read_demos
 
-    out, report = tmp_path / "lift_abs.hdf5", tmp_path / "report.json"
-    assert main([str(delta_file), str(out), "--workers=1", "--no-progress",
-                 f"--report={report}"]) == 0
-    rep = json.loads(report.read_text())
+    out, rep = converted
     assert sorted(rep) == ["demo_1", "demo_2"]
     for r in rep.values():
         assert r["delta_success"] and r["abs_success"]
@@ -143,12 +148,12 @@ def test_converted_actions_track_and_succeed(delta_file, tmp_path):
                                demos[0].obs["eef_pos"][1], rtol=1e-6)
 
 
-def test_tiny_training_run_reads_converted_file(delta_file, tmp_path):
-    import hpga_fast.train as tr
-    from tests._cli_testing import tiny_argv
+def test_tiny_training_run_reads_converted_file(converted, tmp_path):
+    from _cli_testing import tiny_argv
 
-    out = tmp_path / "lift_abs.hdf5"
-    assert main([str(delta_file), str(out), "--workers=1", "--no-progress", "--model=env"]) == 0
+    import hpga_fast.train as tr
+
+    out, _ = converted
     run = tmp_path / "run"
     assert tr.main(tiny_argv(run, "--data.synthetic=false", f"--data.path={out}",
                              "--task=lift")) == 0
@@ -183,6 +188,8 @@ def _wide_actions(f):
     ("mimicgen mug", _env_name("MugCleanup_D0"), "not our mug-in-drawer task"),
     ("action width", _wide_actions, "demo 'demo_1': actions of shape (48, 14)"),
     ("no states", lambda f: f["data/demo_2"].pop("states"), "demo 'demo_2': no 'states'"),
+    ("no model xml", lambda f: f["data/demo_1"].attrs.__delitem__("model_file"),
+     "demo 'demo_1': no model_file attribute; pass --model=env"),
 ])
 def test_bad_inputs_one_line(delta_file, tmp_path, caplog, case, edit, expect):
     bad = _edit(delta_file, tmp_path / "bad.hdf5", edit)
