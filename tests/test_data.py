@@ -222,11 +222,11 @@ def test_generated_file_layout_and_replay(demo_files, task):
         cfg = env_args["env_kwargs"]["controller_configs"]["body_parts"]["right"]
         assert cfg["input_type"] == "absolute" and cfg["input_ref_frame"] == "world"
         assert "object" in f["data/demo_0/obs"]
-    # robomimic's object vector decodes to the same poses as our per-object keys
+    # object poses are stored once, in robomimic's object vector, and decoded from it
     with h5py.File(path) as f:
         o = f["data/demo_0/obs"]
-        obj0 = spec.objects[0]
-        np.testing.assert_array_equal(o["object"][:, :3], o[f"obj_{obj0}_pos"][()])
+        assert not any(k.startswith("obj_") or k.endswith("_cos") for k in o), sorted(o)
+        np.testing.assert_array_equal(o["object"][:, :3], demos[0].obs["obj_pos"][:, 0])
     # replaying actions from the stored initial state reproduces success
     assert replay_check(path) == {"demo_0": True, "demo_1": True, "demo_2": True}
 

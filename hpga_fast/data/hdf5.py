@@ -14,14 +14,18 @@ Layout (robomimic's, plus per-object pose keys of our own)::
         obs/robot0_eef_pos       (T, 3)  float32, as every obs key
         obs/robot0_eef_quat      (T, 4) xyzw (hand body, robosuite's key)
         obs/robot0_gripper_qpos  (T, 2)
-        obs/obj_<name>_pos       (T, 3)  per TaskSpec.objects (ours)
+        obs/obj_<name>_pos       (T, 3)  per TaskSpec.objects (ours; tasks without a layout)
         obs/obj_<name>_quat      (T, 4)  xyzw
         obs/object               (T, D)  robomimic's flat object vector
         obs/<scalar key>         (T, k)  per TaskSpec.extra_scalars
         next_obs/<key>           every obs key, one step later (robomimic's next_obs): a
-                                 virtual dataset over obs/<key> rows 1.. and final_obs/<key>
-        final_obs/<key>          (1, ...) the observation after the last action
-        (obs/robot0_joint_pos, ..._vel, ..._eef_quat_site, ..._gripper_qvel: stored, unused)
+                                 virtual dataset over obs/<key> rows 1.. and final_obs
+        final_obs    (1, D)  the observation after the last action, every obs key's columns
+        (obs/robot0_joint_pos, ..._vel, ..._gripper_qvel: stored, unused)
+
+Not stored (:func:`stored_obs`): keys derivable from stored ones -- ``robot0_joint_pos_cos``/
+``_sin``, ``robot0_eef_quat_site``, and ``obj_<name>_pos|_quat`` where ``obs/object`` holds them
+(tasks with a robomimic object layout; ``read_demos`` decodes it).
 
 Every dataset is gzip-compressed (after HDF5's byte shuffle), see :func:`put_dataset`; the file
 uses HDF5 1.10's format (virtual datasets, compact chunk indexes). Files of the plain layout
@@ -363,6 +367,9 @@ def split_names(names: Sequence[str], seed: int, valid_frac: float = 0.1) -> dic
 # dataset (thousands of datasets per file); h5py >= 2.10 / HDF5 >= 1.10 read it, as robomimic
 # needs anyway. Observations are float32, what the trainer reads (SequenceDataset.arrays).
 LIBVER = ("v110", "latest")
+# obs keys not stored: functions of another stored key (joint_pos; eef_quat times the fixed
+# site-from-body rotation, hpga_fast.envs.registry.SITE_FROM_BODY)
+DERIVED_OBS = ("robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_eef_quat_site")
 OBS_DTYPE = np.float32
 GZIP_LEVEL = 4
 
@@ -381,26 +388,54 @@ def write_next_obs(demo_group, obs: Mapping[str, np.ndarray],
     """robomimic's ``next_obs/<key>`` without a second copy of ``obs``.
 
     Each ``next_obs/<key>`` is an HDF5 virtual dataset: rows ``0..T-2`` map onto rows
-    ``1..T-1`` of ``obs/<key>`` in the same file, row ``T-1`` onto ``final_obs/<key>`` (1, ...),
-    the observation after the last action (:func:`next_obs_of`). h5py and robomimic read it as a
-    plain (T, ...) array.
+    ``1..T-1`` of ``obs/<key>`` in the same file, row ``T-1`` onto its columns of the one
+    ``final_obs`` dataset (1, sum of widths; the observation after the last action, see
+    :func:`next_obs_last`; attribute ``keys``: JSON ``[key, first column, width]``). One
+    dataset rather than one per key: each HDF5 dataset costs ~0.5 KB of headers, per demo.
+    h5py and robomimic read ``next_obs/<key>`` as a plain (T, k) array. ``obs`` values are
+    (T, k) datasets of one dtype.
     """
     import h5py
 
     base = demo_group.name
-    fg = demo_group.create_group("final_obs")
+    og = demo_group["obs"]
+    last = next_obs_last(obs, final)
+    keys = [k for k in obs if k in og]
+    if not keys:
+        return
+    dtype = og[keys[0]].dtype
+    row = np.concatenate([np.asarray(last[k], dtype=dtype).reshape(1, -1) for k in keys], axis=1)
+    fin = put_dataset(demo_group, "final_obs", row)
+    cols, c = [], 0
     ng = demo_group.create_group("next_obs")
-    for k, last in next_obs_last(obs, final).items():
-        v = demo_group["obs"][k]
-        put_dataset(fg, k, last[None].astype(v.dtype))
-        T = v.shape[0]
-        layout = h5py.VirtualLayout(shape=v.shape, dtype=v.dtype)
+    for k in keys:
+        v = og[k]
+        T, w = v.shape
+        layout = h5py.VirtualLayout(shape=v.shape, dtype=dtype)
         if T > 1:
             layout[: T - 1] = h5py.VirtualSource(".", f"{base}/obs/{k}", shape=v.shape,
-                                                 dtype=v.dtype)[1:]
-        layout[T - 1:] = h5py.VirtualSource(".", f"{base}/final_obs/{k}",
-                                            shape=(1,) + v.shape[1:], dtype=v.dtype)
+                                                 dtype=dtype)[1:]
+        layout[T - 1:] = h5py.VirtualSource(".", f"{base}/final_obs", shape=row.shape,
+                                            dtype=dtype)[:, c:c + w]
         ng.create_virtual_dataset(k, layout)
+        cols.append([k, c, w])
+        c += w
+    fin.attrs["keys"] = json.dumps(cols)
+
+
+def stored_obs(task: str, obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The observation keys a file stores: ``obs`` as (T, k) arrays of :data:`OBS_DTYPE`,
+    less what is derivable from another stored key (:data:`DERIVED_OBS`; and each object's
+    pose keys where robomimic's ``object`` vector holds them, :func:`read_demos` decodes it)."""
+    from hpga_fast.envs.registry import ROBOMIMIC_OBJECT_LAYOUT, get_task
+
+    spec = get_task(task)
+    drop = set(DERIVED_OBS)
+    if "object" in obs and spec.name in ROBOMIMIC_OBJECT_LAYOUT:
+        drop |= {f"{pre}{o}_{s}" for o in spec.objects for s in ("pos", "quat")
+                 for pre in ("", "obj_")}
+    return {k: np.asarray(v, dtype=OBS_DTYPE).reshape(len(v), -1) for k, v in obs.items()
+            if k not in drop}
 
 
 def next_obs_last(obs: Mapping[str, np.ndarray], final: Mapping[str, np.ndarray] | None
@@ -469,9 +504,10 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
             if getattr(ep, "states", None) is not None:
                 put_dataset(g, "states", np.asarray(ep.states, dtype=np.float64))
             og = g.create_group("obs")
-            for k, v in ep.obs.items():
-                put_dataset(og, renames.get(k, k), np.asarray(v, dtype=OBS_DTYPE))
-            write_next_obs(g, {renames.get(k, k): v for k, v in ep.obs.items()},
+            obs = stored_obs(spec.name, ep.obs)
+            for k, v in obs.items():
+                put_dataset(og, renames.get(k, k), v)
+            write_next_obs(g, {renames.get(k, k): v for k, v in obs.items()},
                            {renames.get(k, k): v
                             for k, v in (getattr(ep, "final_obs", None) or {}).items()})
             names.append(name)
