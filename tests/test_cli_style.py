@@ -15,6 +15,7 @@ from hpga_fast import eval as ev
 from hpga_fast import export as ex
 from hpga_fast.cli import UserError
 from hpga_fast.config import Config, load_config
+from hpga_fast.data import convert as conv
 from hpga_fast.data import generate as gen
 from hpga_fast.experiment import cli as exp
 from hpga_fast.flags import field_help, leaf_fields, parse, parse_tree
@@ -76,6 +77,13 @@ CASES = [
          "no_progress": True},  # fmt: skip
     ),
     (
+        "convert",
+        lambda argv: (lambda a, p: {**vars(a), "files": p.positional})(
+            *parse(argv, conv.ConvertArgs, positional=2, dashes=True)),
+        ["in.hdf5", "out.hdf5", "--workers=2", "--model=env", "--no-progress=true"],
+        {"workers": 2, "model": "env", "no_progress": True, "files": ["in.hdf5", "out.hdf5"]},
+    ),
+    (
         "profile kernels",
         lambda argv: vars(parse(argv, pargs.KernelsArgs, dashes=True)[0]),
         ["--backends=reference,triton", "--ops=PGATr", "--out=k.json", "--no-tf32=true"],
@@ -129,6 +137,7 @@ UNKNOWN = [
     (lambda: ex.main(["--checkpoit", "x"]), "unknown flag 'checkpoit'", "checkpoint"),
     (lambda: gen.main(["--task=lift", "--max-attemps", "3"]), "'max-attemps'", "max-attempts"),
     (lambda: profile_main(["kernels", "--opps=x", "--out=o"]), "'opps'", "ops"),
+    (lambda: conv.main(["a.hdf5", "b.hdf5", "--worker=2"]), "unknown flag 'worker'", "workers"),
     (lambda: profile_main(["kernls", "--out=o"]), "got 'kernls'", "kernels"),
     (lambda: exp.main(["g", "--cell", "x"]), "unknown flag 'cell'", "cells"),
 ]

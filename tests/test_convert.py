@@ -208,3 +208,17 @@ def test_truncated_file_one_line(delta_file, tmp_path, caplog):
     assert main([str(bad), str(tmp_path / "o.hdf5"), "--no-progress"]) == 2
     errs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
     assert len(errs) == 1 and "not a readable HDF5 file" in errs[0], errs
+
+
+def test_trainer_refuses_the_unconverted_file(delta_file, tmp_path, caplog):
+    """A published file records no action_convention; its delta controller config decides."""
+    from _cli_testing import tiny_argv
+
+    import hpga_fast.train as tr
+
+    argv = tiny_argv(tmp_path / "run", "--data.synthetic=false", f"--data.path={delta_file}",
+                     "--task=lift")
+    assert tr.main(argv) == 2
+    errs = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errs) == 1 and "holds 'delta' actions" in errs[0]
+    assert "python -m hpga_fast.data.convert" in errs[0]

@@ -7,8 +7,10 @@ mismatch is one ``ValueError`` naming the file's side and the run's.
 
 Action convention: ``data.attrs["action_convention"]`` is ``"absolute"`` (OSC_POSE targets,
 what the policies train on and :mod:`hpga_fast.envs` executes) or ``"delta"`` (robosuite's
-default controller input: offsets from the current pose). Files written before the attribute
-existed are read as absolute, with a warning.
+default controller input: offsets from the current pose). Without the attribute (robomimic's
+and MimicGen's published files) the recorded controller config decides (delta: refused, with
+the ``hpga_fast.data.convert`` command); files with neither are read as absolute, with a
+warning.
 """
 
 from __future__ import annotations
@@ -76,12 +78,19 @@ def check_demo_file(path: str | Path, task: str) -> dict:
                 f"data file {str(path)!r}: data.attrs['action_convention'] is {conv!r}, "
                 f"expected one of {list(ACTION_CONVENTIONS)}"
             )
+        if conv is None:  # robomimic's / MimicGen's files: their controller config says it
+            from hpga_fast.data.published import file_controller
+
+            try:
+                conv = "delta" if file_controller(env_args)["delta"] else None
+            except ValueError:  # no controller config recorded
+                pass
         if conv is not None and conv != POLICY_ACTION_CONVENTION:
             raise ValueError(
                 f"data file {str(path)!r} holds {conv!r} actions "
                 f"(data.attrs['action_convention']), but the policies train on "
-                f"{POLICY_ACTION_CONVENTION!r} OSC_POSE targets; generate absolute demos with "
-                "python -m hpga_fast.data.generate"
+                f"{POLICY_ACTION_CONVENTION!r} OSC_POSE targets; convert it with "
+                f"python -m hpga_fast.data.convert {path} OUT.hdf5"
             )
         if conv is None:
             log.warning(
