@@ -113,7 +113,8 @@ def test_shipped_cells_files_load_by_name():
         for c in g.cells:
             cfg = g.config(c, "r")
             assert cfg.device == "cuda" and cfg.train.cuda_graph is True, c.id
-            assert cfg.data.path.endswith("-min.hdf5") and cfg.eval.after_training is False
+            # the generator's own file: compact, it travels to the GPU host as written
+            assert cfg.data.path == f"data/{cfg.task}.hdf5" and cfg.eval.after_training is False
     landed = load_grid("fidelity-stack").cells[0]
     assert landed.id == "stack-hpga_u-landed-s0"
     cfg = load_grid("fidelity-stack").config(landed, "r")

@@ -3,7 +3,7 @@
 ``configs/cells/NAME.yaml`` (``python -m hpga_fast.experiment NAME``)::
 
     description: one line for the report
-    data: data/stack-min.hdf5              # the demos of every cell (--data.path)
+    data: data/stack.hdf5                  # the demos of every cell (--data.path)
     flags: [--train.cuda_graph=true, ...]  # trainer flags of every cell
     anchors:                               # free: YAML anchors for the cells' flags
       landed: &landed [--diffusion.latent_norm=false, ...]
