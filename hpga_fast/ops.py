@@ -1,12 +1,14 @@
-"""The dispatch front that the ``nn`` layers call: one function per PGA primitive, three backends.
+"""The dispatch front that the ``nn`` layers call: one function per PGA primitive, four backends.
 
-- ``reference``: the torch functions of ``hpga_fast.pga`` (the default on CPU).
-- ``compile``: ``torch.compile`` of those same functions.
+- ``reference``: the torch functions of ``hpga_fast.pga`` (the float64 oracle of every test).
+- ``dense``: the same math in fast torch forms (``hpga_fast.pga.dense``: folded dense GEMMs,
+  fused attention; the default on CPU, where training and sampling run it).
+- ``compile``: ``torch.compile`` of the reference functions.
 - ``triton``: the fused kernels of ``hpga_kernels`` (the default on CUDA). Asking for it where
   Triton cannot run raises `BackendUnavailable`; there is no silent fallback.
 
 Select with ``with hpga_fast.backend("triton"): ...``, `set_backend`, or the ``HPGA_BACKEND``
-environment variable (``auto`` = pick per device).
+environment variable (``auto`` = pick per device: ``triton`` on CUDA, ``dense`` elsewhere).
 """
 
 from __future__ import annotations
@@ -19,10 +21,11 @@ import os
 
 import torch
 
+from hpga_fast.pga import dense as _D
 from hpga_fast.pga import functional as _F
 from hpga_fast.pga import layers as _L
 
-BACKENDS = ("reference", "compile", "triton")
+BACKENDS = ("reference", "dense", "compile", "triton")
 _active: contextvars.ContextVar[str | None] = contextvars.ContextVar("hpga_backend", default=None)
 
 
@@ -39,7 +42,7 @@ def _validate(name: str | None) -> str | None:
 
 
 def set_backend(name: str | None) -> None:
-    """Set the backend for this context (``None``/``'auto'``: reference on CPU, triton on CUDA)."""
+    """Set the backend for this context (``None``/``'auto'``: dense on CPU, triton on CUDA)."""
     name = _validate(name)
     if name == "triton":
         triton_status(raise_error=True)
@@ -93,7 +96,7 @@ def get_backend(x: torch.Tensor | None = None) -> str:
         return name
     if x is not None and x.is_cuda and triton_status() is None:
         return "triton"
-    return "reference"
+    return "dense"
 
 
 # name -> reference implementation
@@ -114,6 +117,10 @@ _REFERENCE = {
 }
 
 
+# name -> fast torch form (the same math; tests/test_dense.py holds it to the reference)
+_DENSE = {name: getattr(_D, name) for name in _REFERENCE}
+
+
 @functools.cache
 def _compiled(name: str):
     return torch.compile(_REFERENCE[name], dynamic=None)
@@ -132,6 +139,8 @@ def _dispatch(name: str, x: torch.Tensor, *args, **kwargs):
     b = get_backend(x)
     if b == "reference":
         fn = _REFERENCE[name]
+    elif b == "dense":
+        fn = _DENSE[name]
     elif b == "compile":
         fn = _compiled(name)
     else:

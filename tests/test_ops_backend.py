@@ -9,9 +9,11 @@ import hpga_fast
 from hpga_fast import ops
 
 
-def test_default_on_cpu_is_reference(monkeypatch):
+def test_default_on_cpu_is_dense(monkeypatch):
     monkeypatch.delenv("HPGA_BACKEND", raising=False)
-    assert ops.get_backend(torch.zeros(16)) == "reference"
+    assert ops.get_backend(torch.zeros(16)) == "dense"
+    monkeypatch.setenv("HPGA_BACKEND", "auto")
+    assert ops.get_backend(torch.zeros(16)) == "dense"
 
 
 def test_context_manager_and_restore(monkeypatch):
@@ -21,7 +23,7 @@ def test_context_manager_and_restore(monkeypatch):
         with hpga_fast.backend("reference"):
             assert ops.get_backend() == "reference"
         assert ops.get_backend() == "compile"
-    assert ops.get_backend(torch.zeros(16)) == "reference"
+    assert ops.get_backend(torch.zeros(16)) == "dense"
 
 
 def test_env_var(monkeypatch):
