@@ -498,7 +498,7 @@ class Config:
     network: str = "hpga_u"
     seed: int = 0  # seeds torch, numpy and the synthetic data
     device: str = "auto"  # auto: cuda if available else cpu
-    backend: str = "auto"  # hpga_fast.backend name; auto: reference on CPU, triton on CUDA
+    backend: str = "auto"  # hpga_fast.backend name; auto: dense on CPU, triton on CUDA
     out_dir: str | None = None  # None: runs/{task}_{network}_s{seed}
     # torch intra-op threads on CPU; 0: torch's default. 1 by default: on small 2-core hosts
     # two threads contend with the demo/rollout processes and each other (measured much slower).
@@ -518,10 +518,10 @@ class Config:
         _check(self.task in TASKS, "task", self.task, f"one of {list(TASKS)}")
         _check(self.network in NETWORKS, "network", self.network, f"one of {list(NETWORKS)}")
         _check(
-            self.backend in ("auto", "reference", "compile", "triton"),
+            self.backend in ("auto", "reference", "dense", "compile", "triton"),
             "backend",
             self.backend,
-            "'auto', 'reference', 'compile' or 'triton'",
+            "'auto', 'reference', 'dense', 'compile' or 'triton'",
         )
         _check(
             self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),

@@ -126,7 +126,7 @@ class DdpArgs:
     log_every: int = 10  # steps per logged interval
     scaling: str = "weak"  # weak (batch per process fixed) or strong (total batch fixed)
     device: str = "auto"  # auto, cpu or cuda
-    backend: str = "auto"  # auto, reference, compile or triton
+    backend: str = "auto"  # auto, reference, dense, compile or triton
     data: DataPath = field(default_factory=DataPath)
     seed: int = 0  # the seed of every run
     work_dir: str = "runs/ddp"  # run folders (logs, intervals)
@@ -140,5 +140,5 @@ class DdpArgs:
     def validate(self) -> None:
         _one_of("scaling", self.scaling, ("weak", "strong"))
         _one_of("device", self.device, ("auto", "cpu", "cuda"))
-        _one_of("backend", self.backend, ("auto", "reference", "compile", "triton"))
+        _one_of("backend", self.backend, ("auto", "reference", "dense", "compile", "triton"))
         _required("out", self.out)

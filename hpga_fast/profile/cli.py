@@ -3,7 +3,8 @@
 ``kernels`` / ``variants``: per-op kernel benchmarks (:mod:`hpga_fast.profile.kernels`, cases in
 :mod:`hpga_fast.profile.cases`); ``model``: training-step timing (:mod:`hpga_fast.profile.model`);
 ``convergence``: success curves from run dirs (:mod:`hpga_fast.profile.convergence`); ``ddp``:
-data-parallel scaling under torchrun (:mod:`hpga_fast.profile.ddp`). Every command writes only
+data-parallel scaling under torchrun (:mod:`hpga_fast.profile.ddp`); ``cpu``: the 4-block
+P-GATr per backend against GATr on the CPU (:mod:`hpga_fast.profile.cpu`). Every command writes only
 where ``--out`` says (and ``--readme FILE`` when given).
 """
 
@@ -19,7 +20,7 @@ import types
 from hpga_fast.atomic import atomic_write
 from hpga_fast.cli import UserError, run_cli
 from hpga_fast.flags import help_text, parse
-from hpga_fast.profile import ddp, kernels
+from hpga_fast.profile import cpu, ddp, kernels
 from hpga_fast.profile.args import ConvergenceArgs, DdpArgs, KernelsArgs, ModelArgs, VariantsArgs
 from hpga_fast.profile.common import update_readme_section
 from hpga_fast.profile.convergence import ConvergenceError, run_convergence
@@ -38,6 +39,7 @@ _COMMANDS = {
     "model": ModelArgs,
     "convergence": ConvergenceArgs,
     "ddp": DdpArgs,
+    "cpu": cpu.CpuArgs,
 }
 
 
@@ -74,6 +76,8 @@ def _main(argv: list[str]) -> int:
         return _model(rest, command)
     if cmd == "convergence":
         return _convergence(rest, command)
+    if cmd == "cpu":
+        return _cpu(rest, command)
     cls = _COMMANDS[cmd]
     parsed, _ = parse(rest, cls, dashes=True)
     args = types.SimpleNamespace(**vars(parsed), tf32=not parsed.no_tf32, argv=argv)
@@ -88,6 +92,18 @@ def _main(argv: list[str]) -> int:
     log.info("wrote %s\n%s", out, table)
     if args.readme:
         update_readme_section(f"kernels-{result['card']}{suffix}", table, pathlib.Path(args.readme))
+    return 0
+
+
+def _cpu(rest: list[str], command: str) -> int:
+    args, _ = parse(rest, cpu.CpuArgs, dashes=True)
+    result = cpu.run_cpu(args, command)
+    out = pathlib.Path(args.out)
+    atomic_write(out, json.dumps(result, indent=1))
+    table = cpu.markdown(result)
+    log.info("wrote %s\n%s", out, table)
+    if args.readme:
+        update_readme_section("cpu-pgatr", table, pathlib.Path(args.readme))
     return 0
 
 
