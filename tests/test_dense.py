@@ -70,6 +70,8 @@ def _mv(*shape, seed):
 
 
 BATCHES = [(7,), (3, 5), (0,)]
+# channels (in, out): the folded GEMM below dense.BY_COMPONENT_MIN_CHANNELS, per component above
+CHANNELS = [(5, 3), (17, 19)]
 
 
 @pytest.mark.parametrize("lead", BATCHES)
@@ -88,11 +90,12 @@ def test_join(lead):
     _compare(F_.join, dense.join, [_mv(*lead, seed=1), _mv(*lead, seed=2), ref])
 
 
+@pytest.mark.parametrize("ci,co", CHANNELS)
 @pytest.mark.parametrize("lead", [(11,), (2, 3), (0,)])
 @pytest.mark.parametrize("bias", [True, False])
-def test_equi_linear(lead, bias):
-    x, c = _mv(*lead, 5, seed=1), _t(7, 5, 9, seed=2)
-    b = _t(7, seed=3) if bias else None
+def test_equi_linear(lead, bias, ci, co):
+    x, c = _mv(*lead, ci, seed=1), _t(co, ci, 9, seed=2)
+    b = _t(co, seed=3) if bias else None
     _compare(F_.equi_linear, dense.equi_linear, [x, c, b])
 
 
@@ -107,10 +110,11 @@ MIXED = [
 ]
 
 
+@pytest.mark.parametrize("ci,co", CHANNELS)
 @pytest.mark.parametrize("n", [13, 0])
 @pytest.mark.parametrize("in_s,out_s,ws,bias,residual", MIXED)
-def test_equi_linear_mixed(n, in_s, out_s, ws, bias, residual):
-    ci, co = 5, 3
+def test_equi_linear_mixed(n, in_s, out_s, ws, bias, residual, ci, co):
+    assert min(CHANNELS[1]) >= dense.BY_COMPONENT_MIN_CHANNELS > max(CHANNELS[0])
     x = _mv(n, ci, seed=1)
     s = _t(n, in_s, seed=2) if in_s else None
     c = _t(co, ci, 9, seed=3)
@@ -209,9 +213,11 @@ def _block_and_weights(mv_ch=5, s_ch=3, heads=2, multi_query=False):
     return blk, [None if w is None else w.detach().double() for w in blk.block_weights()]
 
 
-@pytest.mark.parametrize("n,multi_query", [(7, False), (7, True), (0, False)])
-def test_pgatr_block(n, multi_query):
-    blk, weights = _block_and_weights(multi_query=multi_query)
+@pytest.mark.parametrize("n,multi_query,mv_ch", [(7, False, 5), (7, True, 5), (0, False, 5),
+                                                 (3, False, 16)])  # fmt: skip
+def test_pgatr_block(n, multi_query, mv_ch):
+    """16 channels: the per-component equi-linear inside the block too."""
+    blk, weights = _block_and_weights(mv_ch=mv_ch, multi_query=multi_query)
     a = blk.attn
 
     def f(impl):
@@ -220,7 +226,7 @@ def test_pgatr_block(n, multi_query):
 
         return run
 
-    mv, s = _mv(n, 11, 5, seed=1) * 0.5, _t(n, 11, 3, seed=2)
+    mv, s = _mv(n, 11, mv_ch, seed=1) * 0.5, _t(n, 11, 3, seed=2)
     _compare(f(L.pgatr_block), f(dense.pgatr_block), [mv, s, *weights])
 
 

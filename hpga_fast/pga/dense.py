@@ -4,9 +4,15 @@ Same math as :mod:`hpga_fast.pga.layers` (the float64 oracle the tests compare a
 for a CPU: every sparse map becomes one dense BLAS call on folded operands, and the small
 elementwise ops are fewer.
 
-- Equi-linear with scalar channels: the 9-map coefficients, the scalar weights and both biases
-  fold into one ``(out·16 + out_s, in·16 + in_s)`` matrix; the layer is one ``linear`` on the
-  flattened ``[mv | s]`` input (the reference's einsum over the basis runs three contractions).
+- Equi-linear with scalar channels: below 16 channels in or out, the 9-map coefficients, the
+  scalar weights and both biases fold into one ``(out·16 + out_s, in·16 + in_s)`` matrix and the
+  layer is one ``linear`` on the flattened ``[mv | s]`` input (the reference's einsum over the
+  basis runs three contractions). From 16 channels on, per output component: each component
+  takes its grade's map from the same component and at most one e0 map from one other, so the
+  layer is two batched GEMMs over the 16 components (``in × out`` each, 1/8 of the folded
+  matrix's multiply-adds; measured ≈ 1.4× faster fwd+bwd at 16 → 48 and 32 → 32 channels, and
+  slower at 4 and 8 channels, where the copies to component-major order cost more than the
+  GEMM saves).
 - Geometric product and join: the outer product of the two factors ``(..., 256)`` times the
   dense ``(256, 16)`` table, one GEMM (192 of its 256 rows are non-zero for the geometric
   product).
@@ -147,6 +153,65 @@ def fold_mixed(
     return w
 
 
+# From this many channels (in and out) the equi-linear runs per component (see the module doc).
+BY_COMPONENT_MIN_CHANNELS = 16
+
+
+def _component_maps():
+    """Per output component m of the 9 basis maps: the grade map's index and scale, and the e0
+    map's index, its source component and scale (scale 0 where no e0 map reaches m)."""
+    basis = tables.equi_linear_basis()
+    grade, g_scale, e0, src, e_scale = [], [], [], [], []
+    for m in range(16):
+        a = next(a for a in range(5) if basis[a, m, m] != 0)
+        grade.append(a)
+        g_scale.append(basis[a, m, m])
+        hits = [(a, n) for a in range(5, 9) for n in range(16) if basis[a, m, n] != 0]
+        assert len(hits) <= 1  # the basis has at most one e0 term per output component
+        a, n = hits[0] if hits else (5, m)
+        e0.append(a)
+        src.append(n)
+        e_scale.append(basis[a, m, n] if hits else 0.0)
+    return grade, g_scale, e0, src, e_scale
+
+
+def _component_tables(like: torch.Tensor):
+    key = ("components", like.device, like.dtype)
+    t = _CACHE.get(key)
+    if t is None:
+        grade, g_scale, e0, src, e_scale = _component_maps()
+        idx = torch.tensor([grade, e0, src], device=like.device)
+        scale = torch.tensor([g_scale, e_scale], device=like.device, dtype=like.dtype)
+        t = _CACHE[key] = (idx, scale)
+    return t
+
+
+def _by_component(x, s, coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s, uses_s):
+    """The equi-linear layer as two batched GEMMs over the output components."""
+    o, i = coeffs.shape[:2]
+    lead = x.shape[:-2]
+    (grade, e0, src), (g_scale, e_scale) = _component_tables(coeffs)
+    xc = x.reshape(-1, i, 16).permute(2, 0, 1)  # (16, M, in): component-major view
+    w_grade = coeffs[:, :, grade].permute(2, 1, 0) * g_scale[:, None, None]  # (16, in, out)
+    w_e0 = coeffs[:, :, e0].permute(2, 1, 0) * e_scale[:, None, None]
+    y = torch.baddbmm(torch.bmm(xc, w_grade), xc.index_select(0, src), w_e0)  # (16, M, out)
+    y = y.permute(1, 2, 0)  # (M, out, 16)
+    flat_s = None if s is None else s.reshape(-1, s.shape[-1])
+    extra = bias  # what component 0 of each output channel gets besides the maps
+    if uses_s and w_s2mv is not None:
+        extra = F.linear(flat_s, w_s2mv, bias)  # (M, out)
+    if extra is not None:
+        y = y + F.pad(extra[..., None], (0, 15))  # also makes y token-major contiguous
+    mv = y.reshape(*lead, o, 16)
+    if w_mv2s is None:
+        return mv, None
+    if uses_s and w_s2s is not None:
+        s_out = F.linear(torch.cat([xc[0], flat_s], -1), torch.cat([w_mv2s, w_s2s], 1), b_s)
+    else:
+        s_out = F.linear(xc[0], w_mv2s, b_s)
+    return mv, s_out.reshape(*lead, w_mv2s.shape[0])
+
+
 def _fold_bias(o: int, bias, b_s, out_s: int, like: torch.Tensor):
     if bias is None and b_s is None:
         return None
@@ -201,14 +266,17 @@ def equi_linear_mixed(
     o, i = coeffs.shape[:2]
     uses_s = s is not None and (w_s2mv is not None or (w_s2s is not None and w_mv2s is not None))
     out_s = 0 if w_mv2s is None else w_mv2s.shape[0]
-    lead = x.shape[:-2]
-    inp = x.reshape(*lead, i * 16)
-    if uses_s:
-        inp = torch.cat([inp, s], dim=-1)
-    w = fold_mixed(coeffs, w_s2mv, w_mv2s, w_s2s, uses_s)
-    y = F.linear(inp, w, _fold_bias(o, bias, b_s, out_s, coeffs))
-    mv = y[..., : o * 16].unflatten(-1, (o, 16))
-    s_out = y[..., o * 16 :] if out_s else None
+    if min(o, i) >= BY_COMPONENT_MIN_CHANNELS:
+        mv, s_out = _by_component(x, s, coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s, uses_s)
+    else:
+        lead = x.shape[:-2]
+        inp = x.reshape(*lead, i * 16)
+        if uses_s:
+            inp = torch.cat([inp, s], dim=-1)
+        w = fold_mixed(coeffs, w_s2mv, w_mv2s, w_s2s, uses_s)
+        y = F.linear(inp, w, _fold_bias(o, bias, b_s, out_s, coeffs))
+        mv = y[..., : o * 16].unflatten(-1, (o, 16))
+        s_out = y[..., o * 16 :] if out_s else None
     if residual is not None:
         mv = mv + residual[0]
         if s_out is not None:
