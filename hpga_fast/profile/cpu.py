@@ -189,6 +189,6 @@ def markdown(result: dict) -> str:
         lines.append(f"| {name} | {r['ms']:.1f} | {ratio} |")
     la, lb = result["loadavg_before"], result["loadavg_after"]
     lines.append("")
-    lines.append(f"{result['threads']} torch threads, load average {la[0]:.1f} before and "
+    lines.append(f"{result['threads']} torch thread(s), load average {la[0]:.1f} before and "
                  f"{lb[0]:.1f} after; `{result['command']}`")  # fmt: skip
     return "\n".join(lines) + "\n"
