@@ -15,7 +15,7 @@ elementwise ops are fewer.
   GEMM saves).
 - Geometric product and join: the outer product of the two factors ``(..., 256)`` times the
   dense ``(256, 16)`` table, one GEMM (192 of its 256 rows are non-zero for the geometric
-  product).
+  product), with a hand-written backward (:class:`_Product`).
 - Attention: queries carry the 16 components with the e0 ones zeroed instead of a gather of the
   8 Euclidean ones (same logits; a gather's backward is a scatter), then torch's fused
   ``scaled_dot_product_attention`` with the reference's scale.
@@ -31,6 +31,7 @@ import math
 
 import torch
 import torch.nn.functional as F
+from torch.autograd.function import once_differentiable
 
 from hpga_fast.pga import tables
 from hpga_fast.pga.functional import _check_mv
@@ -89,11 +90,35 @@ def _table(name: str, like: torch.Tensor) -> torch.Tensor:
 
 
 # --------------------------------------------------------------------------- bilinear products
+class _Product(torch.autograd.Function):
+    """``linear(outer(x, y), table)`` with a backward that never forms the outer product's
+    gradient twice: ``G = g @ table`` once, then ``G y`` and ``x G`` as batched mat-vecs
+    (autograd's own backward multiplies and reduces the 256-wide G once per factor; this
+    measured ≈ 1.45× faster fwd+bwd at 512 × 16 × 16 multivectors, 1 thread)."""
+
+    @staticmethod
+    def forward(ctx, x, y, t):
+        ctx.save_for_backward(x, y, t)
+        shape = (*x.shape, 16)  # x and y already broadcast to one shape
+        # expanded operands: measured faster than a broadcasting multiply on the CPU
+        outer = x.unsqueeze(-1).expand(shape) * y.unsqueeze(-2).expand(shape)
+        return F.linear(outer.flatten(-2), t)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        x, y, t = ctx.saved_tensors
+        big = (g @ t).unflatten(-1, (16, 16))  # d loss / d outer[j, k]
+        gx = (big @ y.unsqueeze(-1)).squeeze(-1) if ctx.needs_input_grad[0] else None
+        gy = (x.unsqueeze(-2) @ big).squeeze(-2) if ctx.needs_input_grad[1] else None
+        return gx, gy, None
+
+
 def _bilinear(name: str, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     _check_mv(x, "x")
     _check_mv(y, "y")
-    outer = (x[..., :, None] * y[..., None, :]).flatten(-2)  # (..., 256), broadcasts x and y
-    return F.linear(outer, _table(name, outer))
+    x, y = torch.broadcast_tensors(x, y)  # autograd sums the gradients back over broadcasting
+    return _Product.apply(x, y, _table(name, x))
 
 
 def geometric_product(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
