@@ -216,9 +216,10 @@ def _by_component(x, s, coeffs, bias, w_s2mv, w_mv2s, w_s2s, b_s, uses_s):
     o, i = coeffs.shape[:2]
     lead = x.shape[:-2]
     (grade, e0, src), (g_scale, e_scale) = _component_tables(coeffs)
-    xc = x.reshape(-1, i, 16).permute(2, 0, 1)  # (16, M, in): component-major view
-    w_grade = coeffs[:, :, grade].permute(2, 1, 0) * g_scale[:, None, None]  # (16, in, out)
-    w_e0 = coeffs[:, :, e0].permute(2, 1, 0) * e_scale[:, None, None]
+    # component-major copies: bmm on strided batches copies every batch item on its own
+    xc = x.reshape(-1, i, 16).permute(2, 0, 1).contiguous()  # (16, M, in)
+    w_grade = (coeffs[:, :, grade] * g_scale).permute(2, 1, 0).contiguous()  # (16, in, out)
+    w_e0 = (coeffs[:, :, e0] * e_scale).permute(2, 1, 0).contiguous()
     y = torch.baddbmm(torch.bmm(xc, w_grade), xc.index_select(0, src), w_e0)  # (16, M, out)
     y = y.permute(1, 2, 0)  # (M, out, 16)
     flat_s = None if s is None else s.reshape(-1, s.shape[-1])
