@@ -4,10 +4,12 @@
 
     python -m hpga_fast.experiment GRID [--cells=PAT[,PAT...]] [--dry-run] [--runs-dir=DIR]
         [--out-dir=DIR] [--workers=N] [--device=cuda] [--eval-device=cpu] [--commit=SHA]
-        [--stop-after=SECONDS]
+        [--parallel=N] [--deadline-s=SECONDS] [--cell-s=SECONDS] [--pack=FILE.tar]
     python -m hpga_fast.experiment report GRID [--readme=FILE] [--plots=DIR] [--out-dir=DIR]
+        [--html=DIR]
 
-``GRID`` is a grid name in ``configs/experiments/`` (``paper-table``) or a YAML path.
+``GRID`` is a grid or cells file name in ``configs/experiments/`` (``paper-table``) or
+``configs/cells/`` (``fidelity-stack``), or a YAML path.
 ``--cells`` picks cells by fnmatch patterns on their ids (``'*-hpga_u-state-*,*-unet-state-*'``),
 run in the grid's order. ``--dry-run`` lists the selected cells with their state and an estimate
 of the GPU and CPU time still to spend (see :mod:`hpga_fast.experiment.estimate`).
@@ -15,12 +17,20 @@ of the GPU and CPU time still to spend (see :mod:`hpga_fast.experiment.estimate`
 ``--out-dir`` (default ``profiling/results/experiments``) the records, ``<grid>/<cell>.json``.
 ``--workers`` sets the rollout processes, ``--device`` the training device, ``--eval-device``
 where rollout workers run the policy, ``--commit`` the tree's commit for the records where the
-tree has no ``.git`` (a GPU host's copy). ``--stop-after`` starts no new cell after that many
-seconds (a time-limited GPU call then ends between cells).
+tree has no ``.git`` (a GPU host's copy).
+
+``--parallel``, ``--deadline-s`` and ``--pack`` run each cell in a child process
+(:mod:`hpga_fast.experiment.parallel`): ``--parallel`` at a time; no cell starts with fewer than
+``--cell-s`` seconds left before ``--deadline-s`` (counted from the start), and a cell still
+running at the deadline is ended (it resumes from its checkpoint next time); ``--pack`` rewrites
+one tar of the records and the runs' small files after every cell (a GPU host returns few
+files). Without them the cells run one after another in this process.
 
 ``report`` prints the markdown to stdout; ``--readme`` instead replaces the text between
 ``<!-- experiment:GRID:start -->`` and ``<!-- experiment:GRID:end -->`` in that file (appending
-the block if absent); ``--plots`` writes the PNGs there.
+the block if absent); ``--plots`` writes the PNGs there; ``--html`` instead writes one static
+page, ``DIR/<grid>.html``, with the table, the plots and each cell's videos
+(:mod:`hpga_fast.experiment.html`).
 
 Exit codes: 0 done, 1 some cell failed, 2 bad input (one line naming it, before any work).
 """
@@ -33,7 +43,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from hpga_fast.cli import UserError, run_cli
+from hpga_fast.cli import UserError, check_writable_file, exit_on_sigterm, run_cli
 from hpga_fast.experiment.grid import GridError, load_grid, select_cells
 from hpga_fast.experiment.records import DEFAULT_OUT, load_records
 from hpga_fast.experiment.runner import RunOptions, cell_status, eval_points, run_grid
@@ -56,7 +66,13 @@ class RunArgs:
     device: str | None = None  # the training device; None: the trainer's default
     eval_device: str = "cpu"  # where rollout workers run the policy
     commit: str | None = None  # the tree's commit for the records, where the tree has no .git
-    stop_after: float | None = None  # start no new cell after this many seconds
+    parallel: int = 1  # cells at a time, each in a child process (several share one GPU)
+    deadline_s: float | None = None  # end the call after this many seconds (cells in children)
+    cell_s: float = 0.0  # start no cell with fewer seconds than this left before the deadline
+    pack: str | None = None  # rewrite this tar of records and small run files after each cell
+    # film the first N rollouts of each cell's final evaluation and keep one success and one
+    # failure video beside the records (needs OpenGL and the imageio-ffmpeg wheel; 0: none)
+    video: int = 0
 
 
 @dataclass
@@ -65,6 +81,7 @@ class ReportArgs:
 
     readme: str | None = None  # replace the grid's block in this file instead of printing
     plots: str | None = None  # write the PNGs into this folder
+    html: str | None = None  # write DIR/<grid>.html (table, plots, videos) instead of printing
     out_dir: str = str(DEFAULT_OUT)  # where the records are read
 
 
@@ -81,10 +98,38 @@ def _check_device(flag: str, value: str | None) -> None:
     raise GridError(f"invalid {flag} {value!r}: expected 'auto', 'cpu' or 'cuda[:N]'")
 
 
+def _demos(cfg) -> str:
+    """synthetic | present | to generate | missing (the trainer generates demos only at the
+    task's default path, or where ``data.generate`` says so)."""
+    if cfg.data.synthetic:
+        return "synthetic"
+    path = cfg.resolved_data_path()
+    if path.exists():
+        return "present"
+    gen = cfg.data.generate
+    return "to generate" if gen or (gen is None and path == cfg.default_data_path()) else "missing"
+
+
+def _check_demos(grid, cells, opts: RunOptions) -> None:
+    """A cell that is not recorded and whose demo file can be neither read nor generated fails
+    before any cell runs (e.g. a cells file's data: not carried to the GPU host)."""
+    for c in cells:
+        if cell_status(grid, c, opts).state == "recorded":
+            continue
+        cfg = grid.config(c, "runs/_check", opts.device)
+        if _demos(cfg) == "missing":
+            raise GridError(
+                f"cell {c.id}: demo file {str(cfg.resolved_data_path())!r} not found (demos "
+                f"are generated only at {str(cfg.default_data_path())!r} or with "
+                "--data.generate=true)"
+            )
+
+
 def _dry_run(grid, cells, opts: RunOptions) -> None:
     from hpga_fast.experiment.estimate import ESTIMATE_BASIS, estimate_cell
 
-    paper = grid.preset == "{task}_{network}"
+    # estimates exist for the paper presets only (a cells file's cells name theirs)
+    paper = all(grid.preset_for(c) == f"{c.task}_{c.network}" for c in cells)
     rows, gpu_tot, cpu_tot = [], 0.0, 0.0
     for c in cells:
         st = cell_status(grid, c, opts)
@@ -106,11 +151,7 @@ def _dry_run(grid, cells, opts: RunOptions) -> None:
             gpu_tot += est[0]
             cpu_tot += est[1]
             gpu, cpu = f"{est[0]:.0f}", f"{est[1]:.0f}"
-        data = (
-            "synthetic"
-            if cfg.data.synthetic
-            else ("present" if cfg.resolved_data_path().exists() else "to generate")
-        )
+        data = _demos(cfg)
         state = st.state + (f" (epoch {st.epochs_done})" if st.state == "checkpoint" else "")
         rows.append(f"| {c.id} | {state} | {epochs} | {len(evals)} | {gpu} | {cpu} | {data} |")
     out = sys.stdout
@@ -128,7 +169,9 @@ def _dry_run(grid, cells, opts: RunOptions) -> None:
             f"These are {ESTIMATE_BASIS}.\n"
         )
     else:
-        out.write(f"No estimate: preset {grid.preset!r} is not the paper presets.\n")
+        paper_names = {f"{c.task}_{c.network}" for c in cells}
+        other = sorted({grid.preset_for(c) for c in cells} - paper_names)
+        out.write(f"No estimate: preset(s) {', '.join(other)} are not the paper presets.\n")
 
 
 def _main_run(argv: list[str]) -> int:
@@ -138,8 +181,22 @@ def _main_run(argv: list[str]) -> int:
         _check_device("--eval-device", a.eval_device)
         if a.workers is not None and a.workers < 1:
             raise GridError(f"invalid --workers {a.workers!r}: expected an int >= 1")
-        if a.stop_after is not None and not a.stop_after >= 0:
-            raise GridError(f"invalid --stop-after {a.stop_after!r}: expected seconds >= 0")
+        if a.parallel < 1:
+            raise GridError(f"invalid --parallel {a.parallel!r}: expected an int >= 1")
+        if a.video < 0:
+            raise GridError(f"invalid --video {a.video!r}: expected an int >= 0")
+        if a.deadline_s is not None and not a.deadline_s > 0:
+            raise GridError(f"invalid --deadline-s {a.deadline_s!r}: expected seconds > 0")
+        if not a.cell_s >= 0:
+            raise GridError(f"invalid --cell-s {a.cell_s!r}: expected seconds >= 0")
+        if a.cell_s and a.deadline_s is None:
+            raise GridError(f"--cell-s {a.cell_s!r} needs --deadline-s")
+        if a.pack is not None:
+            if not a.pack.endswith(".tar"):
+                raise GridError(f"invalid --pack {a.pack!r}: expected a FILE.tar")
+            if Path(a.pack).exists():
+                raise GridError(f"--pack {a.pack!r} exists; remove it or name another file")
+            check_writable_file(a.pack, "--pack")
         grid = load_grid(grid_name)
         cells = select_cells(grid, a.cells)
     except GridError as e:
@@ -153,11 +210,23 @@ def _main_run(argv: list[str]) -> int:
         eval_device=a.eval_device,
         commit=a.commit,
         command=shlex.join(["python", "-m", "hpga_fast.experiment", *argv]),
+        video=a.video,
     )
     if a.dry_run:
         _dry_run(grid, cells, opts)
         return 0
-    done = run_grid(grid, cells, opts, stop_after_s=a.stop_after)
+    try:
+        _check_demos(grid, cells, opts)
+    except GridError as e:
+        log.error("%s", e)
+        return 2
+    if a.parallel > 1 or a.deadline_s is not None or a.pack is not None:
+        from hpga_fast.experiment.parallel import run_parallel
+
+        pack = Path(a.pack) if a.pack is not None else None
+        done = run_parallel(grid, cells, opts, a.parallel, a.deadline_s, a.cell_s, pack)
+    else:
+        done = run_grid(grid, cells, opts)
     return 1 if done["failed"] else 0
 
 
@@ -176,6 +245,13 @@ def _main_report(argv: list[str]) -> int:
         log.error("%s", e)
         return 2
     records = load_records(Path(a.out_dir), grid.name)
+    if a.html is not None:
+        from hpga_fast.cli import check_writable_dir
+        from hpga_fast.experiment.html import write_html
+
+        page = write_html(grid, records, check_writable_dir(a.html, "--html"), Path(a.out_dir))
+        log.info("wrote %s", page)
+        return 0
     link_dir = readme.resolve().parent if readme is not None else None
     md = render(
         grid,
@@ -208,4 +284,5 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if argv[0] == "report":
         return run_cli(lambda: _main_report(argv[1:]), log)
+    exit_on_sigterm()  # a deadline's SIGTERM ends rollout workers and child cells, as Ctrl-C
     return run_cli(lambda: _main_run(argv), log)

@@ -24,9 +24,31 @@ from hpga_fast.train.data import load_training_tensors, robosuite_available
 from hpga_fast.train.rundir import open_run_dir, resume_config
 from hpga_fast.train.trainer import _TB, Trainer, _append_jsonl, resolve_device
 
-__all__ = ["evaluate_export", "train"]
+__all__ = ["TrainingInterrupted", "evaluate_export", "train"]
 
 log = logging.getLogger("hpga_fast.train")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`train`, with what a resume would continue from.
+
+    Attributes
+    ----------
+    out_dir : Path
+        The run directory.
+    checkpoint : Path or None
+        The last checkpoint written (by this call or the run it resumed), None before the first.
+    saved_at : (epoch, step) or None
+        Where that checkpoint stands.
+    epoch, epochs : int or None
+        The epochs completed when interrupted (None before the trainer existed) and the total.
+    """
+
+    def __init__(self, out_dir: Path, checkpoint: Path | None, saved_at: tuple[int, int] | None,
+                 epoch: int | None, epochs: int) -> None:  # fmt: skip
+        super().__init__(f"training interrupted in {out_dir}")
+        self.out_dir, self.checkpoint, self.saved_at = out_dir, checkpoint, saved_at
+        self.epoch, self.epochs = epoch, epochs
 
 
 def _backend_ctx(name: str):
@@ -55,8 +77,13 @@ def _truncate_metrics(path: Path, epoch: int) -> None:
     os.replace(tmp, path)
 
 
-def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None) -> dict | None:
-    """Rollouts of an exported policy (CPU worker processes); None when robosuite is missing."""
+def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None,
+                    video_dir: Path | None = None) -> dict | None:
+    """Rollouts of an exported policy (CPU worker processes); None when robosuite is missing.
+
+    With ``eval.video=N`` the first N rollouts are filmed into ``video_dir``
+    (:mod:`hpga_fast.envs.video`), whose name the result's ``video_dir`` then holds.
+    """
     if not robosuite_available():
         log.warning(
             "robosuite is not importable: skipping rollout evaluation (evaluate later on a CPU "
@@ -66,7 +93,11 @@ def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None) 
         return None
     from hpga_fast.eval import run_rollouts
 
-    return run_rollouts(export_dir, cfg, rollouts=rollouts)
+    video = cfg.eval.video if video_dir is not None else 0
+    res = run_rollouts(export_dir, cfg, rollouts=rollouts, video=video, video_dir=video_dir)
+    if video:
+        res["video_dir"] = Path(video_dir).name  # beside the run's JSON files: relative to them
+    return res
 
 
 def train(
@@ -79,6 +110,7 @@ def train(
     """Run (or resume) training as configured; returns a summary dict.
 
     ``data``/``layout`` may be given directly (tests); otherwise they are loaded per ``cfg``.
+    Ctrl-C raises :class:`TrainingInterrupted` (a KeyboardInterrupt) naming the last checkpoint.
     ``stop_after_epochs`` ends this call after that many epochs *of this call* without the
     final export/evaluation, as if the process had been killed right after a checkpoint
     (tests use it to check that ``--resume`` reproduces an unbroken run). ``given``: the dotted
@@ -111,11 +143,24 @@ def train(
         run = _on_main(lambda: open_run_dir(out_dir, cfg.resume, cfg.overwrite), share=False)
         # Done with: a config.yaml reused with --config must not overwrite another run unasked.
         cfg = dataclasses.replace(cfg, overwrite=False)
+        progress: dict = {}  # the trainer, once it exists (for an interrupt's report)
         try:
-            return _train(cfg, data, layout, stop_after_epochs, state)
+            return _train(cfg, data, layout, stop_after_epochs, state, progress)
+        except KeyboardInterrupt:
+            raise _interrupted(cfg, out_dir, ckpt, state, progress.get("trainer")) from None
         finally:
             if run is not None:
                 run.close()
+
+
+def _interrupted(cfg: Config, out_dir: Path, ckpt: Path, state: dict | None,
+                 trainer: Trainer | None) -> TrainingInterrupted:  # fmt: skip
+    saved_at = None if trainer is None else trainer.saved_at
+    if saved_at is None and state is not None:  # resumed, interrupted before the state loaded
+        saved_at = (int(state["epoch"]), int(state["step"]))
+    epoch = None if trainer is None else max(trainer.epoch, saved_at[0] if saved_at else 0)
+    return TrainingInterrupted(out_dir, ckpt if saved_at is not None else None, saved_at,
+                               epoch, cfg.train.epochs)  # fmt: skip
 
 
 def _on_main(fn, share: bool = True):
@@ -139,8 +184,14 @@ def _train(
     layout: TokenLayout | None,
     stop_after_epochs: int | None,
     state: dict | None,
+    progress: dict,
 ) -> dict:
     with _backend_ctx(cfg.backend), ops.fused_blocks(cfg.train.fused_blocks):
+        if cfg.eval.video and robosuite_available():  # a missing GL library: now, not at eval
+            from hpga_fast.envs.gl import render_backend
+            from hpga_fast.envs.video import check_render
+
+            _on_main(lambda: check_render(render_backend()))
         if data is None or layout is None:
             with ddp.main_first():  # rank 0 generates missing demos before the others read
                 data, layout = load_training_tensors(cfg)
@@ -150,6 +201,7 @@ def _train(
                 f"{TokenLayout(**state['layout'])} ({str(cfg.resolved_out_dir())!r})"
             )
         trainer = Trainer(cfg, data, layout)
+        progress["trainer"] = trainer
         cfg = trainer.cfg  # as resolved by the setup: what config.yaml and the exports record
         main_rank = ddp.is_main()
         if main_rank:
@@ -204,10 +256,12 @@ def _train(
             if main_rank and export_now and e < cfg.train.epochs and not evaluate_now:
                 trainer.export(f"export_epoch{e}")
             if main_rank and evaluate_now and e < cfg.train.epochs:
-                res = evaluate_export(cfg, trainer.export(f"export_epoch{e}"))
+                vdir = trainer.out_dir / f"eval_epoch{e}_videos"
+                res = evaluate_export(cfg, trainer.export(f"export_epoch{e}"), video_dir=vdir)
                 if res is not None:
                     rec["success"] = res["success_rate"]
                     tb.scalar("eval/success", res["success_rate"], e)
+                    tb.videos(res, vdir, e)
                     log.info("epoch %d: success %.3f", e, res["success_rate"])
             if main_rank:
                 _append_jsonl(metrics_path, rec)
@@ -234,11 +288,13 @@ def _train(
             "cuda_device": torch.cuda.get_device_name() if trainer.device.type == "cuda" else None,
         }
         if cfg.eval.after_training:
-            last_eval = evaluate_export(cfg, export_dir)
+            vdir = trainer.out_dir / "eval_videos"  # hpga_fast.eval.video_dir_for(eval.json)
+            last_eval = evaluate_export(cfg, export_dir, video_dir=vdir)
             if last_eval is not None:
                 (trainer.out_dir / "eval.json").write_text(json.dumps(last_eval, indent=2))
                 summary["success_rate"] = last_eval["success_rate"]
                 tb.scalar("eval/success", last_eval["success_rate"], trainer.epoch)
+                tb.videos(last_eval, vdir, trainer.epoch)
                 _append_jsonl(
                     metrics_path,
                     {
