@@ -28,6 +28,7 @@ weight's gradient to the float64 reference.
 from __future__ import annotations
 
 import math
+import sys
 
 import torch
 import torch.nn.functional as F
@@ -39,6 +40,7 @@ from hpga_fast.pga.layers import (
     NORM_EPS,
     check_packed_qkv,
     check_residual,
+    compose_block,
     reference_multivector,
     split_packed_heads,
 )
@@ -461,16 +463,5 @@ def pgatr_block(
     -------
     mv : (..., N, C, 16); s : (..., N, S) or None
     """
-    if len(weights) != 27:
-        raise ValueError(f"pgatr_block takes 27 weights, got {len(weights)}")
-    wq, wo, wp, wt, wl = weights[0:6], weights[6:12], weights[12:15], weights[15:21], weights[21:]
-    ref = reference_multivector(mv)
-    h, hs = equi_layer_norm(mv, s, eps)
-    q, qs = equi_linear_mixed(h, hs, *wq)
-    o, os_ = packed_geometric_attention(q, qs, num_heads, kv_heads, distance_aware, causal)
-    x2, s2 = equi_linear_mixed(o, os_, *wo, residual=(mv, s))
-    h, hs = equi_layer_norm(x2, s2, eps)
-    z = geometric_bilinear(h, hs, wp[0], ref, wp[1], wp[2])
-    y, ys = equi_linear_mixed(z, hs, *wt)
-    g, gs = gated_gelu(y, ys)
-    return equi_linear_mixed(g, gs, *wl, residual=(x2, s2))
+    return compose_block(sys.modules[__name__], mv, s, weights, num_heads, kv_heads,
+                         distance_aware, causal, eps)  # fmt: skip

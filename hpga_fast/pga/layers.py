@@ -10,6 +10,7 @@ Shapes: multivectors ``(..., channels, 16)``, scalars ``(..., s_channels)``.
 from __future__ import annotations
 
 import math
+import sys
 
 import torch
 import torch.nn.functional as F
@@ -363,16 +364,25 @@ def pgatr_block(
     -------
     mv : (..., N, C, 16); s : (..., N, S) or None
     """
+    return compose_block(sys.modules[__name__], mv, s, weights, num_heads, kv_heads,
+                         distance_aware, causal, eps)  # fmt: skip
+
+
+def compose_block(prims, mv, s, weights, num_heads, kv_heads, distance_aware, causal, eps):
+    """`pgatr_block` on the primitives of ``prims`` (a module with ``reference_multivector``,
+    ``equi_layer_norm``, ``equi_linear_mixed``, ``packed_geometric_attention``,
+    ``geometric_bilinear``, ``gated_gelu``): the reference's and the dense backend's block are
+    this one composition."""
     if len(weights) != 27:
         raise ValueError(f"pgatr_block takes 27 weights, got {len(weights)}")
     wq, wo, wp, wt, wl = weights[0:6], weights[6:12], weights[12:15], weights[15:21], weights[21:]
-    ref = reference_multivector(mv)
-    h, hs = equi_layer_norm(mv, s, eps)
-    q, qs = equi_linear_mixed(h, hs, *wq)
-    o, os_ = packed_geometric_attention(q, qs, num_heads, kv_heads, distance_aware, causal)
-    x2, s2 = equi_linear_mixed(o, os_, *wo, residual=(mv, s))
-    h, hs = equi_layer_norm(x2, s2, eps)
-    z = geometric_bilinear(h, hs, wp[0], ref, wp[1], wp[2])
-    y, ys = equi_linear_mixed(z, hs, *wt)
-    g, gs = gated_gelu(y, ys)
-    return equi_linear_mixed(g, gs, *wl, residual=(x2, s2))
+    ref = prims.reference_multivector(mv)
+    h, hs = prims.equi_layer_norm(mv, s, eps)
+    q, qs = prims.equi_linear_mixed(h, hs, *wq)
+    o, os_ = prims.packed_geometric_attention(q, qs, num_heads, kv_heads, distance_aware, causal)
+    x2, s2 = prims.equi_linear_mixed(o, os_, *wo, residual=(mv, s))
+    h, hs = prims.equi_layer_norm(x2, s2, eps)
+    z = prims.geometric_bilinear(h, hs, wp[0], ref, wp[1], wp[2])
+    y, ys = prims.equi_linear_mixed(z, hs, *wt)
+    g, gs = prims.gated_gelu(y, ys)
+    return prims.equi_linear_mixed(g, gs, *wl, residual=(x2, s2))
