@@ -5,20 +5,31 @@ Layout (robomimic's, plus per-object pose keys of our own)::
     data                     attrs: env_args (JSON: env_name, type, env_kwargs [, task]),
                                     total (sum of num_samples), action_convention,
                                     controller_type, demo_style, demo_source
-    data/demo_<i>            attrs: num_samples (T) [, seed]
-        actions      (T, 7)  absolute OSC_POSE targets (pos 3, axis-angle 3, gripper 1)
+    data/demo_<i>            attrs: num_samples (T) [, seed] [, model_file, convert_* (converted)]
+        actions      (T, 7)  absolute OSC_POSE targets (pos 3, axis-angle 3, gripper 1), float64
         rewards      (T,)
         dones        (T,)    1 at the last step
-        states       (T, S)  robosuite flattened sim states (time, qpos, qvel), before actions
-        obs/robot0_eef_pos       (T, 3)
+        states       (T, S)  robosuite flattened sim states (time, qpos, qvel), before actions,
+                             float64
+        obs/robot0_eef_pos       (T, 3)  float32, as every obs key
         obs/robot0_eef_quat      (T, 4) xyzw (hand body, robosuite's key)
         obs/robot0_gripper_qpos  (T, 2)
-        obs/obj_<name>_pos       (T, 3)  per TaskSpec.objects (ours)
+        obs/obj_<name>_pos       (T, 3)  per TaskSpec.objects (ours; tasks without a layout)
         obs/obj_<name>_quat      (T, 4)  xyzw
         obs/object               (T, D)  robomimic's flat object vector
         obs/<scalar key>         (T, k)  per TaskSpec.extra_scalars
-        next_obs/<key>           every obs key, one step later (robomimic's next_obs)
-        (obs/robot0_joint_pos, ..._vel, ..._eef_quat_site, ..._gripper_qvel: stored, unused)
+        next_obs/<key>           every obs key, one step later (robomimic's next_obs): a
+                                 virtual dataset over obs/<key> rows 1.. and final_obs
+        final_obs    (1, D)  the observation after the last action, every obs key's columns
+        (obs/robot0_joint_pos, ..._vel, ..._gripper_qvel: stored, unused)
+
+Not stored (:func:`stored_obs`): keys derivable from stored ones -- ``robot0_joint_pos_cos``/
+``_sin``, ``robot0_eef_quat_site``, and ``obj_<name>_pos|_quat`` where ``obs/object`` holds them
+(tasks with a robomimic object layout; ``read_demos`` decodes it).
+
+Every dataset is gzip-compressed (after HDF5's byte shuffle), see :func:`put_dataset`; the file
+uses HDF5 1.10's format (virtual datasets, compact chunk indexes). Files of the plain layout
+(robomimic's own, uncompressed float64) read the same.
     mask/train, mask/valid   byte strings of demo names
 
 What :func:`read_demos` needs per demo: ``actions``, ``obs/robot0_eef_pos``,
@@ -29,7 +40,8 @@ from the first source present: ``obs/obj_<name>_pos|_quat`` (ours), ``obs/<name>
 first, as in robomimic's released datasets -- not available for mug). ``rewards``, ``dones`` and
 ``states`` are read when present; ``num_samples`` and every per-step array must agree in length.
 ``data.attrs["env_args"]`` names the task (our ``task`` field, or ``env_name`` matched against
-the registry) unless ``task=`` is given. ``mask/*`` is optional: without it every demo counts as
+the registry, or a published name of :mod:`hpga_fast.data.published`) unless ``task=`` is
+given. ``mask/*`` is optional: without it every demo counts as
 ``train``. ``next_obs/<key>`` (robomimic's, same keys as ``obs``) is written, not needed.
 ``data.attrs`` also record ``action_convention`` ("absolute": actions are OSC_POSE targets;
 "delta": robosuite delta commands) and ``controller_type``, and how the demos were made
@@ -141,6 +153,11 @@ def _infer_task(path, env_args: dict, task: str | None) -> str:
     if env_args.get("task") in TASKS:
         return env_args["task"]
     matches = [s.name for s in TASKS.values() if s.env_name == env_args["env_name"]]
+    if not matches:  # a published name (robomimic's, MimicGen's Stack_D0, ...)
+        from hpga_fast.data.published import PUBLISHED_ENVS
+
+        matches = [PUBLISHED_ENVS[env_args["env_name"]]] if env_args["env_name"] in \
+            PUBLISHED_ENVS else []
     if len(matches) != 1:
         raise _err(path, None, "data.attrs['env_args']",
                    f"cannot tell the task from env_name {env_args['env_name']!r}; pass task=")
@@ -344,20 +361,97 @@ def split_names(names: Sequence[str], seed: int, valid_frac: float = 0.1) -> dic
     return {"train": train, "valid": valid}
 
 
-def next_obs_of(obs: Mapping[str, np.ndarray], final: Mapping[str, np.ndarray] | None
-                ) -> dict[str, np.ndarray]:
-    """robomimic's ``next_obs``: ``obs[k][t + 1]``, and for the last step the observation after
-    the last action (``final[k]``; the last observation repeated where ``final`` lacks k)."""
+# Storage: every dataset gzip-compressed (byte-shuffled first, which makes float columns
+# compress), one chunk per dataset (a demo's arrays are small and read whole), and HDF5 1.10's
+# file format, whose single-chunk index costs a few bytes where 1.8's B-tree node costs ~2 KB per
+# dataset (thousands of datasets per file); h5py >= 2.10 / HDF5 >= 1.10 read it, as robomimic
+# needs anyway. Observations are float32, what the trainer reads (SequenceDataset.arrays).
+LIBVER = ("v110", "latest")
+# obs keys not stored: functions of another stored key (joint_pos; eef_quat times the fixed
+# site-from-body rotation, hpga_fast.envs.registry.SITE_FROM_BODY)
+DERIVED_OBS = ("robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_eef_quat_site")
+OBS_DTYPE = np.float32
+GZIP_LEVEL = 4
+
+
+def put_dataset(group, name: str, data: np.ndarray):
+    """Create ``group[name]`` holding ``data``, compressed (see :data:`LIBVER`)."""
+    data = np.ascontiguousarray(data)
+    if data.size == 0:
+        return group.create_dataset(name, data=data)
+    return group.create_dataset(name, data=data, chunks=data.shape, compression="gzip",
+                                compression_opts=GZIP_LEVEL, shuffle=True)
+
+
+def write_next_obs(demo_group, obs: Mapping[str, np.ndarray],
+                   final: Mapping[str, np.ndarray] | None) -> None:
+    """robomimic's ``next_obs/<key>`` without a second copy of ``obs``.
+
+    Each ``next_obs/<key>`` is an HDF5 virtual dataset: rows ``0..T-2`` map onto rows
+    ``1..T-1`` of ``obs/<key>`` in the same file, row ``T-1`` onto its columns of the one
+    ``final_obs`` dataset (1, sum of widths; the observation after the last action, see
+    :func:`next_obs_last`; attribute ``keys``: JSON ``[key, first column, width]``). One
+    dataset rather than one per key: each HDF5 dataset costs ~0.5 KB of headers, per demo.
+    h5py and robomimic read ``next_obs/<key>`` as a plain (T, k) array. ``obs`` values are
+    (T, k) datasets of one dtype.
+    """
+    import h5py
+
+    base = demo_group.name
+    og = demo_group["obs"]
+    last = next_obs_last(obs, final)
+    keys = [k for k in obs if k in og]
+    if not keys:
+        return
+    dtype = og[keys[0]].dtype
+    row = np.concatenate([np.asarray(last[k], dtype=dtype).reshape(1, -1) for k in keys], axis=1)
+    fin = put_dataset(demo_group, "final_obs", row)
+    cols, c = [], 0
+    ng = demo_group.create_group("next_obs")
+    for k in keys:
+        v = og[k]
+        T, w = v.shape
+        layout = h5py.VirtualLayout(shape=v.shape, dtype=dtype)
+        if T > 1:
+            layout[: T - 1] = h5py.VirtualSource(".", f"{base}/obs/{k}", shape=v.shape,
+                                                 dtype=dtype)[1:]
+        layout[T - 1:] = h5py.VirtualSource(".", f"{base}/final_obs", shape=row.shape,
+                                            dtype=dtype)[:, c:c + w]
+        ng.create_virtual_dataset(k, layout)
+        cols.append([k, c, w])
+        c += w
+    fin.attrs["keys"] = json.dumps(cols)
+
+
+def stored_obs(task: str, obs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The observation keys a file stores: ``obs`` as (T, k) arrays of :data:`OBS_DTYPE`,
+    less what is derivable from another stored key (:data:`DERIVED_OBS`; and each object's
+    pose keys where robomimic's ``object`` vector holds them, :func:`read_demos` decodes it)."""
+    from hpga_fast.envs.registry import ROBOMIMIC_OBJECT_LAYOUT, get_task
+
+    spec = get_task(task)
+    drop = set(DERIVED_OBS)
+    if "object" in obs and spec.name in ROBOMIMIC_OBJECT_LAYOUT:
+        drop |= {f"{pre}{o}_{s}" for o in spec.objects for s in ("pos", "quat")
+                 for pre in ("", "obj_")}
+    return {k: np.asarray(v, dtype=OBS_DTYPE).reshape(len(v), -1) for k, v in obs.items()
+            if k not in drop}
+
+
+def next_obs_last(obs: Mapping[str, np.ndarray], final: Mapping[str, np.ndarray] | None
+                  ) -> dict[str, np.ndarray]:
+    """The last row of robomimic's ``next_obs`` per key: ``final[k]``, or the last observation
+    repeated where ``final`` lacks k."""
     out = {}
     for k, v in obs.items():
         v = np.asarray(v)
-        last = np.asarray(final[k]).reshape(v.shape[1:]) if final and k in final else v[-1]
-        out[k] = np.concatenate([v[1:], last[None]], axis=0)
+        out[k] = np.asarray(final[k]).reshape(v.shape[1:]) if final and k in final else v[-1]
     return out
 
 
 def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_seed: int = 0,
-                valid_frac: float = 0.1, attrs: Mapping | None = None) -> None:
+                valid_frac: float = 0.1, attrs: Mapping | None = None,
+                masks: Mapping[str, Sequence[str]] | None = None) -> None:
     """Write episodes in the robomimic layout, atomically (temp file + ``os.replace``).
 
     Parameters
@@ -371,6 +465,11 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
     valid_frac : share of demos in ``mask/valid``.
     attrs : extra attributes of the ``data`` group (e.g. ``action_convention``,
         ``controller_type``, ``demo_style``); values must be str, int or float.
+    masks : filter key -> demo names to store as ``mask/<key>`` (None: a train/valid split
+        from ``split_seed``).
+
+    An episode may carry ``name`` (its group name; default ``demo_<i>``), ``attrs`` (the demo
+    group's attributes) and ``states = None`` (no ``states`` dataset).
 
     Each demo also gets ``next_obs/<key>`` (robomimic's layout) from the episode's ``obs`` and,
     for the last step, its ``final_obs`` where the episode has one.
@@ -383,28 +482,34 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     renames = {f"{o}_{s}": f"obj_{o}_{s}" for o in spec.objects for s in ("pos", "quat")}
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w", libver=LIBVER) as f:
         data = f.create_group("data")
         names, total = [], 0
         for i, ep in enumerate(episodes):
-            name = f"demo_{i}"
+            name = getattr(ep, "name", None) or f"demo_{i}"
             g = data.create_group(name)
             T = len(ep.actions)
             g.attrs["num_samples"] = T
             if getattr(ep, "seed", None) is not None:
                 g.attrs["seed"] = int(ep.seed)
-            g.create_dataset("actions", data=np.asarray(ep.actions, dtype=np.float64))
-            g.create_dataset("rewards", data=np.asarray(ep.rewards, dtype=np.float64))
+            for k, v in dict(getattr(ep, "attrs", None) or {}).items():
+                g.attrs[k] = v
+            # actions and states stay float64: replay (generate.replay_check, data.convert)
+            # restores states and re-runs actions, and contact dynamics amplify rounding
+            put_dataset(g, "actions", np.asarray(ep.actions, dtype=np.float64))
+            put_dataset(g, "rewards", np.asarray(ep.rewards, dtype=np.float64))
             dones = np.zeros(T, dtype=np.int64)
             dones[-1] = 1
-            g.create_dataset("dones", data=dones)
-            g.create_dataset("states", data=np.asarray(ep.states, dtype=np.float64))
+            put_dataset(g, "dones", dones)
+            if getattr(ep, "states", None) is not None:
+                put_dataset(g, "states", np.asarray(ep.states, dtype=np.float64))
             og = g.create_group("obs")
-            for k, v in ep.obs.items():
-                og.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
-            ng = g.create_group("next_obs")
-            for k, v in next_obs_of(ep.obs, getattr(ep, "final_obs", None)).items():
-                ng.create_dataset(renames.get(k, k), data=np.asarray(v, dtype=np.float64))
+            obs = stored_obs(spec.name, ep.obs)
+            for k, v in obs.items():
+                put_dataset(og, renames.get(k, k), v)
+            write_next_obs(g, {renames.get(k, k): v for k, v in obs.items()},
+                           {renames.get(k, k): v
+                            for k, v in (getattr(ep, "final_obs", None) or {}).items()})
             names.append(name)
             total += T
         data.attrs["total"] = total
@@ -412,7 +517,7 @@ def write_demos(path, task: str, episodes: Sequence, env_args: Mapping, split_se
         data.attrs["action_convention"] = "absolute"  # OSC_POSE targets, not offsets
         for k, v in dict(attrs or {}).items():
             data.attrs[k] = v
-        split = split_names(names, split_seed, valid_frac)
+        split = split_names(names, split_seed, valid_frac) if masks is None else masks
         mask = f.create_group("mask")
         for k, v in split.items():
             mask.create_dataset(k, data=np.array(v, dtype="S"))
