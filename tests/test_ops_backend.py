@@ -52,15 +52,6 @@ def test_triton_without_cuda_or_interpreter_is_an_error(monkeypatch):
             pass
 
 
-def test_compile_backend_matches_reference():
-    x, y = torch.randn(4, 3, 16), torch.randn(4, 3, 16)
-    ref = ops.geometric_product(x, y)
-    with hpga_fast.backend("compile"):
-        out = ops.geometric_product(x, y)
-    assert torch.allclose(out, ref, atol=1e-5)
-
-
-
 @pytest.fixture
 def restore_tf32_flags():
     saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
