@@ -3,7 +3,7 @@
 # seed-0 screen get their seeds 1 and 2 in a third call (which two is known only after it).
 # "landed" is hPGA-U as it was before the fixes, "fixed" the current defaults (all of 1-4).
 # data: `python -m hpga_fast.data.generate --task=stack --episodes=200 --seed=0 --style=scripted
-# --source=expert --out=data/stack.hdf5` (the generator's file is compact -- gzip, float32
+# --source=expert --out=data/stack-scripted.hdf5` (the generator's file is compact -- gzip, float32
 # observations -- so it travels to a GPU host as written; the runs of 2026-12 used a copy
 # trimmed to the trainer's keys, which loads the same tensors).
 # On a GPU host (python -m hpga_fast.experiment; the demo file carried):
@@ -11,7 +11,7 @@
 #     fidelity-stack-seeds --parallel=4 --workers=4 --eval-device=cuda --deadline-s=540 \
 #     --cell-s=140 --commit=SHA --pack=$OUT/fidelity-stack-seeds.tar
 # then here: tar -xf fidelity-stack-seeds.tar -C profiling/results/experiments
-data: data/stack.hdf5
+data: data/stack-scripted.hdf5
 flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_precision=tf32,
         --eval.after_training=false, --train.progress=false, --train.tensorboard=false,
         --train.checkpoint_every=30]
