@@ -232,3 +232,22 @@ def test_default_cuda_graph_falls_back_to_eager_steps(tmp_path: Path, caplog):
             with pytest.raises(CaptureError):
                 tr.train_epoch(tb)
     assert Uncapturable.calls == 2
+
+
+@pytest.mark.parametrize(
+    "flags,fused",
+    [
+        ([], False),  # one CUDA device: the step is captured, so the per-op kernels
+        (["--train.cuda_graph=false"], True),  # eager steps: fused
+        (["--train.fused_blocks=true"], True),  # as given
+        (["--train.cuda_graph=false", "--train.fused_blocks=false"], False),
+    ],
+)
+def test_fused_blocks_default_follows_the_step(monkeypatch, flags, fused):
+    from hpga_fast.train import run
+
+    cfg = load_config(["--device=cpu", *flags])
+    # as on one CUDA device, where a captured step is the default (no GPU needed to decide)
+    monkeypatch.setattr(run, "resolve_device", lambda name: torch.device("cuda"))
+    monkeypatch.setattr(run.ddp, "device_for_rank", lambda d: d)
+    assert run._fuses_blocks(cfg) is fused

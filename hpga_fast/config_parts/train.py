@@ -37,11 +37,12 @@ class TrainConfig:
     # "torch" keeps torch's defaults (cuDNN convs in TF32, matmuls exact), "tf32" or "ieee" the
     # same for all of them (fair timings across networks).
     fp32_precision: str = "torch"
-    # true: P-GATr blocks that fit (hpga_kernels.pgatr_block.fits) run as the fused block kernels
-    # on the triton backend. Off by default: in a captured step (the default on one GPU) the
-    # per-op kernels measured faster (4 blocks fwd+bwd 2.06 vs 2.41 ms, H100 2026-12-21); in eager
-    # steps the fused ones were (7.6 vs 29.8 ms). Costs ≈ 40 s compile per block shape at start.
-    fused_blocks: bool = False
+    # P-GATr blocks that fit (hpga_kernels.pgatr_block.fits) as the fused block kernels on the
+    # triton backend: true / false as given; the default (None) fuses them in eager steps and not
+    # in captured ones, where each path measured faster (hPGA-U Stack step on an H200, TF32,
+    # 2026-12-21: captured 9.76 ms per-op vs 13.08 fused; eager 31.88 fused vs 47.21 per-op).
+    # Fused costs ≈ 40 s compile per block shape at start.
+    fused_blocks: bool | None = None
     log_every: int = 50  # optimisation steps between log lines
     checkpoint_every: int = 1  # epochs; the last epoch is always saved
     eval_every: int = 0  # epochs; 0: evaluate only after training (see eval.after_training)

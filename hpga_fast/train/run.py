@@ -19,6 +19,7 @@ from hpga_fast.cli import UserError
 from hpga_fast.config import Config
 from hpga_fast.policy.tokens import TokenLayout
 from hpga_fast.train import distributed as ddp
+from hpga_fast.train.captured import resolve_cuda_graph
 from hpga_fast.train.checkpoint import load_checkpoint_file
 from hpga_fast.train.data import load_training_tensors, robosuite_available
 from hpga_fast.train.rundir import open_run_dir, resume_config
@@ -178,6 +179,16 @@ def _on_main(fn, share: bool = True):
     return shared if share else out
 
 
+def _fuses_blocks(cfg: Config) -> bool:
+    """``train.fused_blocks`` resolved: as given, else fused exactly where steps run eager (the
+    per-op kernels measured faster in a captured step, the fused ones in an eager step)."""
+    t = cfg.train
+    if t.fused_blocks is not None:
+        return bool(t.fused_blocks)
+    device = ddp.device_for_rank(resolve_device(cfg.device))
+    return not resolve_cuda_graph(t.cuda_graph, device, ddp.is_distributed(), t.compile)
+
+
 def _train(
     cfg: Config,
     data: dict[str, torch.Tensor] | None,
@@ -186,7 +197,7 @@ def _train(
     state: dict | None,
     progress: dict,
 ) -> dict:
-    with _backend_ctx(cfg.backend), ops.fused_blocks(cfg.train.fused_blocks):
+    with _backend_ctx(cfg.backend), ops.fused_blocks(_fuses_blocks(cfg)):
         if cfg.eval.video and robosuite_available():  # a missing GL library: now, not at eval
             from hpga_fast.envs.gl import render_backend
             from hpga_fast.envs.video import check_render

@@ -8,6 +8,7 @@ scalar channels, 4 heads, distance-aware).
 
 from __future__ import annotations
 
+import copy
 import importlib
 
 import pytest
@@ -163,19 +164,55 @@ def test_fused_block_real_shape(n):
         torch.backends.cuda.matmul.allow_tf32 = prev
 
 
+def _module_errors(blk, mv, s, fused: bool) -> dict[str, float]:
+    """PGATrBlock on the triton backend (fused or per-op kernels): the relative error of its
+    outputs, input gradients and every parameter's gradient against the float64 module."""
+    ref64 = copy.deepcopy(blk).double()
+
+    def run(module, x, y, backend, fuse):
+        module.zero_grad(set_to_none=True)  # nothing carried over from an earlier pass
+        x, y = x.detach().clone().requires_grad_(), y.detach().clone().requires_grad_()
+        with hpga_fast.backend(backend), hpga_fast.ops.fused_blocks(fuse):
+            a, b = module(x, y)
+        g = torch.Generator().manual_seed(11)
+        ga = torch.randn(a.shape, generator=g, dtype=torch.float64).to(a)
+        gb = torch.randn(b.shape, generator=g, dtype=torch.float64).to(b)
+        ((a * ga).sum() + (b * gb).sum()).backward()
+        out = {"out_mv": a, "out_s": b, "dmv": x.grad, "ds": y.grad}
+        out.update({k: p.grad for k, p in module.named_parameters()})
+        return {k: v.detach().double().cpu() for k, v in out.items()}
+
+    want = run(ref64, mv.double(), s.double(), "reference", False)
+    got = run(blk, mv, s, "triton", fused)
+    assert got.keys() == want.keys()
+    return {k: rel(got[k], want[k]) for k in want}
+
+
 @pytest.mark.gpu
 @pytest.mark.parametrize("n", [16, 48] if CUDA else [5])
 def test_fused_block_real_shape_tf32(n):
-    """With TF32 asked for (the paper grids' setting): 48 tokens faulted / gave a wrong dx with
-    TF32 dots on an H100 (2026-12-21), so sequences over TF32_MAX_TOKENS run exact dots; the
-    bound is the one of a block of TF32 dots against float64 (unmeasured on a GPU as written)."""
+    """With TF32 (the paper grids' setting) the fused block is as accurate as the per-op kernels
+    at the same precision, tensor by tensor. TF32 through a whole block is ~1e-3..5e-3 off the
+    float64 reference in the weight gradients on both paths (H200, 2026-12-21,
+    profiling/results/pgatr-block-tf32-grad-probe-h200.txt), so a fixed 3e-4 bound would fail
+    the per-op kernels too. 48 tokens faulted / gave a wrong dx with TF32 dots (H100,
+    2026-12-21): sequences over TF32_MAX_TOKENS run exact dots, and match per-op TF32 here."""
     prev = torch.backends.cuda.matmul.allow_tf32
     torch.backends.cuda.matmul.allow_tf32 = True
     try:
-        # 73 sequences: the odd batch at which 48 tokens gave the wrong dx
-        _check(_block(16, 32, 4, seed=5), 73 if CUDA else 1, n, tol=3e-3)
+        blk = _block(16, 32, 4, seed=5)
+        b = 73 if CUDA else 1  # the odd batch at which 48 tokens gave the wrong dx
+        mv = torch.randn(b, n, 16, 16, device=DEVICE)
+        s = torch.randn(b, n, 32, device=DEVICE)
+        fused = _module_errors(blk, mv, s, fused=True)
+        per_op = _module_errors(blk, mv, s, fused=False)
     finally:
         torch.backends.cuda.matmul.allow_tf32 = prev
+    for name in per_op:
+        assert fused[name] < 1e-2, f"{name}: {fused[name]:.2e}"
+        assert fused[name] <= 1.25 * per_op[name] + 1e-6, (
+            f"{name}: fused {fused[name]:.2e} vs per-op {per_op[name]:.2e}"
+        )
 
 
 def test_long_sequences_run_exact_dots_where_tf32_is_asked_for(monkeypatch):
