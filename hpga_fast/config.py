@@ -85,9 +85,11 @@ class Config:
     device: str = "auto"  # auto: cuda if available else cpu
     backend: str = "auto"  # hpga_fast.backend name; auto: dense on CPU, triton on CUDA
     out_dir: str | None = None  # None: runs/{task}_{network}_s{seed}
-    # torch intra-op threads on CPU; 0: torch's default. 1 by default: on small 2-core hosts
-    # two threads contend with the demo/rollout processes and each other (measured much slower).
-    cpu_threads: int = 1
+    # torch intra-op threads of training on a CPU; 0: torch's default (the physical cores) shared
+    # among this host's torchrun processes. Nothing else runs while a step does (demos are made
+    # before, rollout workers -- one thread each -- after or between epochs): 2 threads took a
+    # 2-core box's main-job step from 265 to 177 ms (2026-12-21).
+    cpu_threads: int = 0
     resume: bool = False  # continue the run in out_dir from its checkpoint.pt
     overwrite: bool = False  # start a new run in a non-empty out_dir, replacing the old run
     data: DataConfig = field(default_factory=DataConfig)

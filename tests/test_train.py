@@ -251,3 +251,16 @@ def test_fused_blocks_default_follows_the_step(monkeypatch, flags, fused):
     monkeypatch.setattr(run, "resolve_device", lambda name: torch.device("cuda"))
     monkeypatch.setattr(run.ddp, "device_for_rank", lambda d: d)
     assert run._fuses_blocks(cfg) is fused
+
+
+def test_cpu_threads_default_shares_the_cores_among_local_ranks(monkeypatch):
+    from hpga_fast.train import trainer
+
+    monkeypatch.setattr(trainer, "_DEFAULT_THREADS", 8)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    assert trainer.cpu_threads(3) == 3  # as given
+    assert trainer.cpu_threads(0) == 8  # one process: every core
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "3")
+    assert trainer.cpu_threads(0) == 2  # torchrun, 3 ranks on this host
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "16")
+    assert trainer.cpu_threads(0) == 1  # never none

@@ -50,9 +50,9 @@ Numbers
 Threads on CPU
     The processes share the host's cores, so CPU numbers show gloo/DDP overhead and core
     contention, not GPU scaling. Each child gets ``OMP_NUM_THREADS = max(1, cpu_count // N)``
-    and the same value as ``--cpu_threads`` (the trainer otherwise pins torch to one thread);
-    ``--extra=--cpu_threads=K`` overrides the latter. On CUDA the environment is left as is
-    (torchrun sets ``OMP_NUM_THREADS=1`` itself when unset) and N may not exceed the number of
+    and the same value as ``--cpu_threads`` (the trainer otherwise takes torch's default threads
+    divided by the local ranks); ``--extra=--cpu_threads=K`` overrides the latter. On CUDA the
+    environment is left as is (torchrun sets ``OMP_NUM_THREADS=1`` itself when unset) and N may not exceed the number of
     visible GPUs.
 
 Results: the ``--out`` JSON (atomic write) and, only with ``--readme FILE``, a table in FILE
@@ -204,8 +204,9 @@ def train_command(
         "--eval.after_training=false",
     ]
     if threads is not None:
-        # The trainer pins torch to cpu_threads (default 1) on CPU, which would override
-        # OMP_NUM_THREADS; pass the same count so the recorded threads are the ones used.
+        # The trainer sets torch's threads to cpu_threads (default: its share of the cores) on
+        # CPU, which would override OMP_NUM_THREADS; pass the same count so the recorded threads
+        # are the ones used.
         flags.append(f"--cpu_threads={threads}")
     if opts.data_path:
         flags.append(f"--data.path={opts.data_path}")

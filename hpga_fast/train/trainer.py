@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import random
 import time
 from pathlib import Path
@@ -41,6 +42,20 @@ def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise UserError(f"device {name!r} requested but CUDA is not available")
     return torch.device(name)
+
+
+# torch's intra-op thread count when this process started (the physical cores), before the
+# trainer changes it
+_DEFAULT_THREADS = torch.get_num_threads()
+
+
+def cpu_threads(setting: int) -> int:
+    """``cpu_threads`` resolved: as given, else torch's default shared among the processes of
+    this host's torchrun job (``LOCAL_WORLD_SIZE``), at least one."""
+    if setting:
+        return int(setting)
+    local = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
+    return max(1, _DEFAULT_THREADS // max(1, local))
 
 
 def _epoch_seed(seed: int, epoch: int) -> int:
@@ -167,8 +182,8 @@ class Trainer:
         self.device = ddp.device_for_rank(resolve_device(cfg.device))  # cuda:LOCAL_RANK in DDP
         self.out_dir = cfg.resolved_out_dir()
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        if cfg.cpu_threads and self.device.type == "cpu":
-            torch.set_num_threads(cfg.cpu_threads)
+        if self.device.type == "cpu":
+            torch.set_num_threads(cpu_threads(cfg.cpu_threads))
         _seed_everything(cfg.seed)
         set_fp32_precision(cfg.train.fp32_precision)
         self.data = {k: v.to(self.device) for k, v in data.items()}
@@ -226,7 +241,7 @@ class Trainer:
                 _param_groups(self.policy, t.weight_decay), t.lr, t.betas, self.device
             )
         else:
-            fused = self.device.type == "cuda"
+            fused = self.device.type in ("cuda", "cpu")
             self.optimizer = torch.optim.AdamW(
                 _param_groups(self.policy, t.weight_decay),
                 lr=t.lr,
