@@ -1,4 +1,5 @@
 import os
+import signal
 import tempfile
 import zlib
 
@@ -14,6 +15,18 @@ os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(tempfile.gettempdir(), "hp
 if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     _share = max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
     os.environ.setdefault("OMP_NUM_THREADS", str(_share))
+
+
+@pytest.fixture(autouse=True)
+def _sigint_untouched():
+    """A test that leaves SIGINT ignored or re-handled breaks every later Ctrl-C test in its
+    worker (and, ignored, in every process it starts): restore it and fail that test."""
+    before = signal.getsignal(signal.SIGINT)
+    yield
+    after = signal.getsignal(signal.SIGINT)
+    if after is not before:
+        signal.signal(signal.SIGINT, before)
+        pytest.fail(f"the test changed SIGINT's handler from {before!r} to {after!r}")
 
 
 @pytest.fixture(autouse=True)
