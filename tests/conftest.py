@@ -19,14 +19,22 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
 
 @pytest.fixture(autouse=True)
 def _sigint_untouched():
-    """A test that leaves SIGINT ignored or re-handled breaks every later Ctrl-C test in its
-    worker (and, ignored, in every process it starts): restore it and fail that test."""
+    """A test that leaves SIGINT ignored, re-handled or blocked breaks every later Ctrl-C test in
+    its worker (an ignored or blocked SIGINT is inherited by every process it starts, too):
+    restore it and fail that test."""
     before = signal.getsignal(signal.SIGINT)
     yield
     after = signal.getsignal(signal.SIGINT)
+    blocked = signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    if blocked:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
     if after is not before:
         signal.signal(signal.SIGINT, before)
-        pytest.fail(f"the test changed SIGINT's handler from {before!r} to {after!r}")
+    if blocked or after is not before:
+        pytest.fail(
+            f"the test left SIGINT {'blocked' if blocked else 'unblocked'}, its handler "
+            f"{before!r} -> {after!r}"
+        )
 
 
 @pytest.fixture(autouse=True)
