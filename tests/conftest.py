@@ -21,8 +21,12 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
 def _sigint_untouched():
     """A test that leaves SIGINT ignored, re-handled or blocked breaks every later Ctrl-C test in
     its worker (an ignored or blocked SIGINT is inherited by every process it starts, too):
-    restore it and fail that test."""
+    restore it and fail that test. Native code can also set SIGINT's disposition behind Python's
+    back (``getsignal`` then still names Python's handler), so each test starts by installing
+    that handler again."""
     before = signal.getsignal(signal.SIGINT)
+    if before is not None:
+        signal.signal(signal.SIGINT, before)
     yield
     after = signal.getsignal(signal.SIGINT)
     blocked = signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
