@@ -9,6 +9,13 @@ import pytest
 # otherwise; site-packages may be read-only.
 os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(tempfile.gettempdir(), "hpga-numba-cache"))
 
+# pytest-xdist workers share the machine's cores: each takes its share for torch, as do the
+# CLIs it starts (the trainer's default threads are torch's default), instead of every worker
+# running one thread per core
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    _share = max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
+    os.environ.setdefault("OMP_NUM_THREADS", str(_share))
+
 
 @pytest.fixture(autouse=True)
 def _sigint_untouched():
