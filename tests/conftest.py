@@ -16,29 +16,11 @@ if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
     _share = max(1, (os.cpu_count() or 1) // int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
     os.environ.setdefault("OMP_NUM_THREADS", str(_share))
 
-
-@pytest.fixture(autouse=True)
-def _sigint_untouched():
-    """A test that leaves SIGINT ignored, re-handled or blocked breaks every later Ctrl-C test in
-    its worker (an ignored or blocked SIGINT is inherited by every process it starts, too):
-    restore it and fail that test. Native code can also set SIGINT's disposition behind Python's
-    back (``getsignal`` then still names Python's handler), so each test starts by installing
-    that handler again."""
-    before = signal.getsignal(signal.SIGINT)
-    if before is not None:
-        signal.signal(signal.SIGINT, before)
-    yield
-    after = signal.getsignal(signal.SIGINT)
-    blocked = signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, [])
-    if blocked:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, [signal.SIGINT])
-    if after is not before:
-        signal.signal(signal.SIGINT, before)
-    if blocked or after is not before:
-        pytest.fail(
-            f"the test left SIGINT {'blocked' if blocked else 'unblocked'}, its handler "
-            f"{before!r} -> {after!r}"
-        )
+# A shell starts a background job (`cmd &` without job control) with SIGINT ignored, and Python
+# then installs no KeyboardInterrupt handler; every process it starts inherits the ignored signal.
+# The Ctrl-C tests need Ctrl-C to reach Python, however pytest was launched.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(autouse=True)

@@ -192,6 +192,16 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")  # a zombie has ended
 
 
+def _ends_soon(pid: int, within_s: float = 5.0) -> bool:
+    """A signalled process dies when it next runs: on a loaded machine that is not at once."""
+    t_end = time.monotonic() + within_s
+    while _alive(pid):
+        if time.monotonic() > t_end:
+            return False
+        time.sleep(0.02)
+    return True
+
+
 def test_deadline_ends_running_cells_and_the_tar_holds_what_finished(tmp_path):
     g = load_grid(_three(tmp_path))
     opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec")
@@ -211,7 +221,7 @@ def test_deadline_ends_running_cells_and_the_tar_holds_what_finished(tmp_path):
     assert time.monotonic() - t0 < 20  # the slow cell was ended at the deadline
     assert done["recorded"] == ["a-s0"] and done["cut"] == ["b-s1"]
     assert done["failed"] == ["b-s1"]  # a cut cell counts as failed for the exit code
-    assert not _alive(int(pidf.read_text()))  # its process group went with it
+    assert _ends_soon(int(pidf.read_text()))  # its process group went with it
     assert [p.name for p in out.iterdir()] == ["x.tar"]  # one file in the output folder
     with tarfile.open(out / "x.tar") as tf:
         names = set(tf.getnames())
@@ -302,7 +312,7 @@ def test_an_interrupt_ends_the_running_cells_and_still_packs(tmp_path):
     t0 = time.monotonic()
     with pytest.raises(KeyboardInterrupt):
         run_parallel(g, g.cells[:2], opts, parallel=2, tar=tmp_path / "x.tar", child_cmd=fake)
-    assert time.monotonic() - t0 < 20 and not _alive(int(pidf.read_text()))
+    assert time.monotonic() - t0 < 20 and _ends_soon(int(pidf.read_text()))
     with tarfile.open(tmp_path / "x.tar") as tf:
         status = json.load(tf.extractfile("cells/runs/status.json"))
     assert status["interrupted"] and status["cells"]["a-s0"]["state"] == "cut"

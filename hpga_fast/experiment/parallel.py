@@ -97,17 +97,23 @@ def pack(tar: Path, grid: Grid, cells: list[Cell], opts: RunOptions, status: dic
 
 
 def _end(proc: subprocess.Popen) -> None:
-    """SIGTERM to the child's process group (its rollout workers too), SIGKILL after a grace."""
-    for sig, wait in ((signal.SIGTERM, GRACE_S), (signal.SIGKILL, None)):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(wait)
-            return
-        except subprocess.TimeoutExpired:
-            continue
+    """SIGTERM to the child's process group (its rollout workers too), SIGKILL after a grace.
+
+    The group is SIGKILLed once the child has gone, too: a grandchild that ignores SIGTERM, or has
+    not yet run since it was signalled, would otherwise outlive the cell."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(GRACE_S)
+    except subprocess.TimeoutExpired:
+        pass
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
 
 
 def run_parallel(
