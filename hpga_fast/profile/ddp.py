@@ -52,8 +52,8 @@ Threads on CPU
     contention, not GPU scaling. Each child gets ``OMP_NUM_THREADS = max(1, cpu_count // N)``
     and the same value as ``--cpu_threads`` (the trainer otherwise takes torch's default threads
     divided by the local ranks); ``--extra=--cpu_threads=K`` overrides the latter. On CUDA the
-    environment is left as is (torchrun sets ``OMP_NUM_THREADS=1`` itself when unset) and N may not exceed the number of
-    visible GPUs.
+    environment is left as is (torchrun sets ``OMP_NUM_THREADS=1`` itself when unset) and N may
+    not exceed the number of visible GPUs.
 
 Results: the ``--out`` JSON (atomic write) and, only with ``--readme FILE``, a table in FILE
 between ``<!-- ddp-<card>-x<maxN>:start/end -->`` markers.
