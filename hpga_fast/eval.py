@@ -182,8 +182,10 @@ def run_rollouts(
 
     ``device="cuda"`` runs each worker's policy on the GPU (workers are spawned, each with its
     own CUDA context), which on a GPU host takes the denoising loop off the CPU cores that step
-    the simulators. Under ``data.condition=6d`` the rollouts see estimated object poses
-    (:class:`hpga_fast.envs.noise.PoseNoise`, seeded per episode), as the policy did in training.
+    the simulators; without an explicit ``batch`` a worker then runs its whole share of the
+    episodes side by side (at least ``eval.batch``). Under ``data.condition=6d`` the rollouts see
+    estimated object poses (:class:`hpga_fast.envs.noise.PoseNoise`, seeded per episode), as the
+    policy did in training.
     """
     from hpga_fast.envs.noise import PoseNoiseConfig
     from hpga_fast.envs.rollout import evaluate
@@ -200,6 +202,11 @@ def run_rollouts(
         check_spacing(spacing)  # before the workers start, not inside each of them
     if device not in ("cpu", "cuda"):
         raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
+    nw = workers or ev.workers
+    if batch is None and device == "cuda":
+        # one group per worker: a denoising call on the GPU costs about the same at batch 13 as
+        # at 8, and the workers' CUDA contexts time-slice the one card, so fewer, larger calls
+        batch = max(ev.batch, -(-n // nw))
     factory = PolicyFactory(str(export_dir), device, sampler, steps, spacing=spacing)
     condition = cfg.data.condition
     obs_wrapper = PoseNoiseConfig() if condition == "6d" else None
@@ -217,7 +224,7 @@ def run_rollouts(
         factory,
         n_rollouts=n,
         seed0=ev.seed0 if seed0 is None else seed0,
-        workers=workers or ev.workers,
+        workers=nw,
         max_steps=max_steps if max_steps is not None else ev.max_steps,
         batch=batch or ev.batch,
         obs_wrapper=obs_wrapper,

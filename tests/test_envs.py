@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import json
 
 import numpy as np
 import pytest
@@ -342,3 +343,28 @@ def test_rollout_evaluate_in_process_and_workers():
                   progress=False)
     assert [o["seed"] for o in r2["outcomes"]] == [o["seed"] for o in r1["outcomes"]]
     assert r2["workers"] == 2 and r2["env_steps"] == 12
+
+
+@pytest.mark.parametrize(
+    "device, workers, batch, expect",
+    [("cpu", 4, None, 8), ("cuda", 4, None, 13), ("cuda", 10, None, 8), ("cuda", 4, 3, 3)],
+)
+def test_gpu_rollouts_run_a_workers_whole_share_at_once(tmp_path, monkeypatch, device, workers,
+                                                        batch, expect):  # fmt: skip
+    """50 rollouts: on the GPU each worker's ceil(50 / workers) episodes form one batch (at least
+    eval.batch = 8); the CPU keeps eval.batch, and an explicit batch is used as given."""
+    import hpga_fast.envs.rollout as rollout
+    from hpga_fast.config import load_config
+    from hpga_fast.eval import run_rollouts
+
+    seen = {}
+
+    def fake_evaluate(task, factory, **kw):
+        seen.update(kw)
+        return {"success_rate": 0.0, "outcomes": [], "wall_s": 0.0}
+
+    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
+    (tmp_path / "config.json").write_text(json.dumps({"epoch": 1}))
+    cfg = load_config(["--preset=tiny"])
+    run_rollouts(tmp_path, cfg, rollouts=50, workers=workers, batch=batch, device=device)
+    assert seen["batch"] == expect and seen["workers"] == workers
