@@ -9,6 +9,7 @@ import json
 import h5py
 import numpy as np
 import pytest
+import torch
 from _fakes import fake_episode
 
 from hpga_fast.data.dataset import SequenceDataset
@@ -255,3 +256,58 @@ def test_generation_attempt_cap(tmp_path):
         generate("lift", episodes=1, seed=0, out=tmp_path / "x.hdf5", workers=1,
                  max_steps=3, max_attempts=1, progress=False)
     assert not (tmp_path / "x.hdf5").exists()
+
+
+# ----------------------------------------------------------------------------- trim
+@pytest.mark.parametrize("task, object_vector", [("stack", False), ("can", True)])
+def test_trimmed_copy_trains_on_the_same_tensors(tmp_path, task, object_vector):
+    """The copy drops states, next_obs and unused obs keys, is smaller, and the trainer loads
+    exactly the original's tensors from it (object poses decoded from robomimic's vector too)."""
+    from hpga_fast.config import load_config
+    from hpga_fast.data.trim import main as trim_main
+    from hpga_fast.train import load_training_tensors
+
+    src, dst = tmp_path / "full.hdf5", tmp_path / "sub" / "lean.hdf5"
+    eps = [_fake_episode(T, i, task, object_vector=object_vector, obj_range=0.2)
+           for i, T in enumerate((23, 17, 41))]  # fmt: skip
+    for ep in eps:  # as the generator stores them: unused joint keys beside the read ones
+        ep.obs["robot0_joint_pos"] = np.ones((len(ep.actions), 7))
+    write_demos(src, task, eps, {"env_name": TASKS[task].env_name, "type": 1, "env_kwargs": {}})
+    assert trim_main([str(src), str(dst)]) == 0
+    with h5py.File(dst) as f:
+        g = f["data/demo_1"]
+        assert "states" not in g and "next_obs" not in g and "final_obs" not in g
+        assert "robot0_joint_pos" not in g["obs"] and "robot0_eef_pos" in g["obs"]
+        assert ("object" in g["obs"]) is object_vector
+        assert set(f["mask"]) == {"train", "valid"}
+        assert g["actions"].compression == "gzip"
+    assert dst.stat().st_size < src.stat().st_size
+    flags = ["--preset=tiny", f"--task={task}"]
+    full, lay_a = load_training_tensors(load_config(flags + [f"--data.path={src}"]))
+    lean, lay_b = load_training_tensors(load_config(flags + [f"--data.path={dst}"]))
+    assert lay_a == lay_b and set(full) == set(lean) and len(full["action_pos"]) > 0
+    for k in full:
+        torch.testing.assert_close(lean[k], full[k], rtol=0, atol=0, msg=k)
+    a, b = read_demos(src), read_demos(dst)
+    assert [d.name for d in a] == [d.name for d in b] and b[0].states is None
+    assert [d.splits for d in a] == [d.splits for d in b]
+
+
+def test_trim_refuses_bad_input_in_one_line(fake_file, tmp_path, caplog):
+    from hpga_fast.data.trim import main as trim_main
+
+    src, _ = fake_file
+    (tmp_path / "taken.hdf5").write_bytes(b"x")
+    (tmp_path / "text.hdf5").write_text("not hdf5")
+    cases = [
+        ([str(tmp_path / "nope.hdf5"), str(tmp_path / "o.hdf5")], "is not a file"),
+        ([str(src), str(tmp_path / "taken.hdf5")], "exists; pass --overwrite"),
+        ([str(src), str(src)], "are the same file"),
+        ([str(tmp_path / "text.hdf5"), str(tmp_path / "o.hdf5")], "not a readable hdf5 file"),
+        ([str(src)], "give the input and the output file"),
+    ]
+    for argv, match in cases:
+        caplog.clear()
+        assert trim_main(argv) == 2, argv
+        assert match in caplog.text and len(caplog.records) == 1, caplog.text
+    assert not (tmp_path / "o.hdf5").exists() and (tmp_path / "taken.hdf5").read_bytes() == b"x"
