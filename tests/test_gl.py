@@ -1,4 +1,5 @@
-"""No OpenGL unless frames are rendered, and pool workers that cannot start end their caller.
+"""No OpenGL unless frames are rendered, and pool workers that cannot start, or die while
+working, end their caller.
 
 The worker tests put a broken ``robosuite`` package first on ``sys.path`` (spawned workers get
 the parent's ``sys.path``), as a GPU host without ``libEGL`` broke every rollout worker at
@@ -35,6 +36,30 @@ class StillPolicy:
         o = history[-1]
         q = G.quat_multiply(o["eef_quat"], np.array([0, 0, -np.sqrt(0.5), np.sqrt(0.5)]))
         return np.repeat(G.pose_to_action(o["eef_pos"], q, -1.0)[0][None], 2, axis=0)
+
+
+class DyingPolicy(StillPolicy):
+    """Kills its own process at its first action, as a crash in native code would."""
+
+    def act(self, history):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def dying_policy():
+    return DyingPolicy()
+
+
+def _square_or_die(x):
+    if x == "die":
+        os.kill(os.getpid(), signal.SIGKILL)
+    return x * x
+
+
+def _pid(_):
+    import time
+
+    time.sleep(0.05)  # long enough that both workers take some
+    return os.getpid()
 
 
 def still_policy_without_gl():
@@ -133,3 +158,27 @@ def test_a_demo_worker_that_cannot_start_ends_generate(broken_robosuite, tmp_pat
         generate("lift", episodes=2, out=out, workers=2, progress=False, style="scripted",
                  source="expert")
     assert not out.exists()
+
+
+def test_worker_pool_maps_and_a_worker_that_dies_ends_the_map():
+    from hpga_fast.envs.pool import WorkerDiedError, WorkerPool
+
+    with deadline(120):
+        with WorkerPool(2, int, (), "test") as pool:  # int(): a do-nothing initializer
+            assert sorted(pool.imap_unordered(_square_or_die, [3, 1, 2])) == [1, 4, 9]
+            assert list(pool.imap_unordered(_square_or_die, [])) == []
+        with pytest.raises(WorkerDiedError, match="a test worker process died while working"):
+            with WorkerPool(2, int, (), "test") as pool:
+                pids = set(pool.imap_unordered(_pid, range(6)))
+                list(pool.imap_unordered(_square_or_die, [1, "die", 2, 3]))
+    assert pids and all(not Path(f"/proc/{p}").exists() for p in pids)  # ended and reaped
+
+
+@pytest.mark.sim
+@needs_sim
+def test_a_rollout_worker_that_dies_mid_episode_ends_evaluate():
+    from hpga_fast.envs.pool import WorkerDiedError
+    from hpga_fast.envs.rollout import evaluate
+
+    with deadline(120), pytest.raises(WorkerDiedError, match="a rollout worker process died"):
+        evaluate("lift", dying_policy, n_rollouts=4, workers=2, max_steps=3, progress=False)

@@ -187,10 +187,20 @@ def _replay(env, state0, actions):
     return np.array(pos), np.array(quat), ok
 
 
+def _pool_init(*args) -> None:
+    from hpga_fast.envs.pool import guarded_start
+
+    guarded_start(_W, _init_worker, *args)
+
+
 def convert_demo(name: str) -> tuple[str, np.ndarray | None, dict]:
     """Absolute actions (T, 7) of one demo and its report (``error`` set when it failed)."""
     import h5py
     from scipy.spatial.transform import Rotation
+
+    from hpga_fast.envs.pool import check_started
+
+    check_started(_W, "conversion")  # a worker that could not start ends convert()
 
     t0 = time.perf_counter()
     with h5py.File(_W["path"], "r") as f:
@@ -276,13 +286,12 @@ def convert(inp, out, workers: int | None = None, model: str = "file",
 
     Raises UserError (one line) for a bad input or a conversion that is off.
     """
-    import multiprocessing as mp
-
     import robosuite
     from tqdm import tqdm
 
     from hpga_fast.data.generate import env_args_for
     from hpga_fast.data.hdf5 import write_demos
+    from hpga_fast.envs.pool import WorkerPool
 
     inp, out = Path(inp), Path(out)
     info = inspect_input(inp, model)
@@ -295,8 +304,7 @@ def convert(inp, out, workers: int | None = None, model: str = "file",
     bar = tqdm(total=len(names), desc=f"convert {task}", disable=not progress)
     try:
         if workers > 1:
-            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker,
-                                                initargs=(*init, True))
+            pool = WorkerPool(workers, _pool_init, (*init, True), "conversion")
             it = pool.imap_unordered(convert_demo, names)
         else:
             _init_worker(*init)
@@ -309,7 +317,6 @@ def convert(inp, out, workers: int | None = None, model: str = "file",
     finally:
         if pool is not None:
             pool.terminate()
-            pool.join()
         _W.clear()
         bar.close()
     for name in names:

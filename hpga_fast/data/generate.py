@@ -187,12 +187,11 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     dict with ``path``, ``episodes``, ``attempts``, ``success_rate``, ``steps``, ``wall_s``,
     ``steps_per_s``.
     """
-    import multiprocessing as mp
-
     from tqdm import tqdm
 
     from hpga_fast.data.hdf5 import write_demos
     from hpga_fast.envs.gl import NO_GL, use_backend
+    from hpga_fast.envs.pool import WorkerPool
 
     use_backend(NO_GL)  # before robosuite is imported here (the source demos, the env args)
     from hpga_fast.envs.registry import get_task
@@ -231,9 +230,9 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
             from hpga_fast.envs.gl import NO_GL, use_backend
 
             use_backend(NO_GL)  # workers inherit it (an `import robosuite` here rewrites it)
-            pool = mp.get_context("spawn").Pool(
-                workers, initializer=_pool_init,
-                initargs=(spec.name, seed, max_steps, tail, expert_cls, True))
+            pool = WorkerPool(workers, _pool_init,
+                              (spec.name, seed, max_steps, tail, expert_cls, True),
+                              "demo generation")  # fmt: skip
         else:
             _init_worker(spec.name, seed, max_steps, tail, expert_cls)
         next_i = 0
@@ -262,7 +261,6 @@ def generate(task: str, episodes: int | None = None, seed: int = 0, out: str | o
     finally:
         if pool is not None:
             pool.terminate()
-            pool.join()
         _W.clear()
         bar.close()
     ordered = [results[i] for i in sorted(results)]

@@ -7,21 +7,35 @@ the CPU 2026-12-21: 93 workers in 90 s). Here the initializer's exception is kep
 worker's state instead, the worker stays up, and its first task raises
 :class:`WorkerStartError` carrying the original error and traceback, which the pool sends back
 to the caller's ``imap``: the caller ends at once with the reason.
+
+A worker that dies *while working* (killed, out of memory, a crash in native code such as the
+simulator or an OpenGL library) is the other way a ``multiprocessing.Pool`` hangs: it starts a
+replacement, and the lost task's result never comes. :class:`WorkerPool` runs on
+``concurrent.futures``' process pool instead, which marks itself broken when a worker process
+ends abruptly; its :meth:`WorkerPool.imap_unordered` then raises :class:`WorkerDiedError`.
 """
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
 
-__all__ = ["WorkerStartError", "guarded_start", "check_started"]
+__all__ = ["WorkerDiedError", "WorkerPool", "WorkerStartError", "check_started", "guarded_start"]
 
 _KEY = "_start_error"
 
 
 class WorkerStartError(RuntimeError):
     """A pool worker could not start; the message holds its error and traceback."""
+
+
+class WorkerDiedError(RuntimeError):
+    """A pool worker process ended while tasks were running or waiting."""
 
 
 def guarded_start(state: dict, init: Callable[..., None], *args) -> None:
@@ -41,3 +55,61 @@ def check_started(state: dict, what: str) -> None:
             f"a {what} worker (pid {os.getpid()}) could not start: {line}\n"
             f"worker traceback:\n{tb}"
         )
+
+
+class WorkerPool:
+    """``workers`` spawned processes, each set up by ``initializer(*initargs)``.
+
+    Use as a context manager: leaving it normally waits for the workers to exit; leaving it on
+    an exception (Ctrl-C included) ends them at once.
+
+    Parameters
+    ----------
+    workers : number of processes (>= 1).
+    initializer, initargs : run once in each worker (wrap it with :func:`guarded_start`).
+    what : names the workers in errors ("rollout", "demo generation").
+    """
+
+    def __init__(self, workers: int, initializer: Callable[..., None], initargs: tuple,
+                 what: str) -> None:  # fmt: skip
+        self.what = what
+        self._ex = ProcessPoolExecutor(int(workers), mp_context=mp.get_context("spawn"),
+                                       initializer=initializer, initargs=initargs)  # fmt: skip
+
+    def imap_unordered(self, fn: Callable[[Any], Any], items: Iterable) -> Iterator:
+        """``fn(item)`` for every item, in the order they finish; raises
+        :class:`WorkerDiedError` as soon as a worker process has died."""
+        pending = {self._ex.submit(fn, x) for x in items}
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in done:
+                    yield f.result()
+        except BrokenProcessPool:
+            raise WorkerDiedError(
+                f"a {self.what} worker process died while working (killed by a signal, out of "
+                f"memory, or a crash in native code such as the simulator); stopped instead of "
+                f"waiting for its lost work"
+            ) from None
+        finally:
+            for f in pending:
+                f.cancel()
+
+    def terminate(self) -> None:
+        """End every worker now (running tasks are lost)."""
+        procs = list((getattr(self._ex, "_processes", None) or {}).values())
+        self._ex.shutdown(wait=False, cancel_futures=True)
+        for p in procs:  # the executor has no public way to stop a running task
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(5)
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self._ex.shutdown(wait=True)
+        else:
+            self.terminate()

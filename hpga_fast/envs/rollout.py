@@ -23,14 +23,14 @@ OpenGL: none unless ``video`` is given (``MUJOCO_GL=disable`` in every worker, s
 :mod:`hpga_fast.envs.gl`); filmed episodes render in the workers (:mod:`hpga_fast.envs.video`).
 A worker that cannot start (its initializer raised) makes ``evaluate`` raise
 :class:`hpga_fast.envs.pool.WorkerStartError` with the worker's error, instead of the pool
-respawning it forever.
+respawning it forever; one that dies mid-episode (a crash in native code, the OOM killer)
+raises :class:`hpga_fast.envs.pool.WorkerDiedError` instead of waiting for it.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import logging
-import multiprocessing as mp
 import os
 import signal
 import sys
@@ -43,7 +43,7 @@ import numpy as np
 from hpga_fast.cli import die_with_parent
 from hpga_fast.envs.gl import NO_GL, render_backend, use_backend
 from hpga_fast.envs.noise import PoseNoise, PoseNoiseConfig
-from hpga_fast.envs.pool import check_started, guarded_start
+from hpga_fast.envs.pool import WorkerPool, check_started, guarded_start
 from hpga_fast.envs.registry import extract_obs, get_task, make_env, reset_env, task_success
 from hpga_fast.envs.video import Recorder, VideoSpec, check_render
 
@@ -309,14 +309,12 @@ def evaluate(
         finally:
             _W.clear()
     else:
-        ctx = mp.get_context("spawn")
         n_threads = max(1, (os.cpu_count() or 1) // workers)
         # the workers inherit this process's environment, which an earlier `import robosuite`
         # may have rewritten (envs.gl); a worker that cannot start ends this call (envs.pool)
         use_backend(gl_backend)
-        with ctx.Pool(workers, initializer=_pool_init,
-                      initargs=(spec.name, policy_factory, base, env_kw, n_threads,
-                                gl_backend, video)) as pool:
+        with WorkerPool(workers, _pool_init, (spec.name, policy_factory, base, env_kw, n_threads,
+                                              gl_backend, video), "rollout") as pool:
             for group in pool.imap_unordered(_run_group, jobs):
                 outcomes += group
                 bar.update(len(group))
