@@ -45,6 +45,7 @@ __all__ = [
     "help_text",
     "leaf_fields",
     "parse",
+    "parse_in_out",
     "parse_tree",
 ]
 
@@ -438,3 +439,30 @@ def help_text(
         for w in textwrap.wrap(hlp, 92):
             lines.append("      " + w)
     return "\n".join(lines) + "\n"
+
+
+def parse_in_out(argv: list[str], cls: type, prog: str, doc: str):
+    """The ``prog IN OUT [flags]`` form of the data tools: ``(args, in_path, out_path)``, or
+    None after printing ``--help``.
+
+    Checked before any work (:class:`UserError`, one line): two files given, OUT writable and
+    not IN, and OUT absent unless ``cls`` has ``overwrite`` set.
+    """
+    import sys
+    from pathlib import Path
+
+    from hpga_fast.cli import check_writable_file
+
+    if any(a in ("-h", "--help") for a in argv):
+        sys.stdout.write(help_text(cls, f"{prog} IN OUT [flags]\n\n{doc}", dashes=True))
+        return None
+    args, p = parse(argv, cls, positional=2, dashes=True)
+    if len(p.positional) != 2:
+        raise UserError(f"give the input and the output file: {prog} IN OUT (see --help)")
+    inp, out = (Path(x) for x in p.positional)
+    out = check_writable_file(out, "OUT")
+    if inp.resolve() == out.resolve():
+        raise UserError(f"IN and OUT are the same file {str(inp)!r}")
+    if out.exists() and not getattr(args, "overwrite", False):
+        raise UserError(f"OUT {str(out)!r} exists; pass --overwrite to replace it")
+    return args, inp, out

@@ -356,27 +356,17 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    from hpga_fast.flags import help_text, parse
+    from hpga_fast.flags import parse_in_out
 
     argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        usage = "python -m hpga_fast.data.convert IN OUT [flags]\n\n" + __doc__
-        sys.stdout.write(help_text(ConvertArgs, usage, dashes=True))
+    got = parse_in_out(argv, ConvertArgs, "python -m hpga_fast.data.convert", __doc__)
+    if got is None:
         return 0
-    args, p = parse(argv, ConvertArgs, positional=2, dashes=True)
-    if len(p.positional) != 2:
-        raise UserError("give the input and the output file: python -m hpga_fast.data.convert "
-                        "IN OUT (see --help)")
-    inp, out = (Path(x) for x in p.positional)
+    args, inp, out = got
     if args.model not in MODELS:
         raise UserError(f"invalid value {args.model!r} for --model: expected one of {MODELS}")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"invalid value {args.workers!r} for --workers: expected >= 1")
-    out = check_writable_file(out, "OUT")
-    if out.exists() and not args.overwrite:
-        raise UserError(f"OUT {str(out)!r} exists; pass --overwrite to replace it")
-    if inp.resolve() == out.resolve():
-        raise UserError(f"IN and OUT are the same file {str(inp)!r}")
     if args.report is not None:
         check_writable_file(args.report, "--report")
     reports = convert(inp, out, args.workers, args.model, progress=not args.no_progress)

@@ -25,7 +25,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from hpga_fast.cli import UserError, check_writable_file, run_cli
+from hpga_fast.cli import UserError, run_cli
 
 __all__ = ["TrimArgs", "trim", "main"]
 
@@ -95,25 +95,15 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    from hpga_fast.flags import help_text, parse
+    from hpga_fast.flags import parse_in_out
 
     argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        usage = "python -m hpga_fast.data.trim IN OUT [flags]\n\n" + __doc__
-        sys.stdout.write(help_text(TrimArgs, usage, dashes=True))
+    got = parse_in_out(argv, TrimArgs, "python -m hpga_fast.data.trim", __doc__)
+    if got is None:
         return 0
-    args, p = parse(argv, TrimArgs, positional=2, dashes=True)
-    if len(p.positional) != 2:
-        raise UserError("give the input and the output file: python -m hpga_fast.data.trim "
-                        "IN OUT (see --help)")  # fmt: skip
-    inp, out = (Path(x) for x in p.positional)
+    _, inp, out = got
     if not inp.is_file():
         raise UserError(f"IN {str(inp)!r} is not a file")
-    out = check_writable_file(out, "OUT")
-    if inp.resolve() == out.resolve():
-        raise UserError(f"IN and OUT are the same file {str(inp)!r}")
-    if out.exists() and not args.overwrite:
-        raise UserError(f"OUT {str(out)!r} exists; pass --overwrite to replace it")
     try:
         import h5py
 
