@@ -91,17 +91,18 @@ class WorkerPool:
                 f"memory, or a crash in native code such as the simulator); stopped instead of "
                 f"waiting for its lost work"
             ) from None
-        finally:
-            for f in pending:
-                f.cancel()
+        # Tasks still pending when the caller stops are not cancelled: ending the workers
+        # (terminate) makes the executor fail them itself, and a future cancelled meanwhile
+        # makes its manager thread die with InvalidStateError (CPython 3.11's terminate_broken).
 
     def terminate(self) -> None:
         """End every worker now (running tasks are lost)."""
         procs = list((getattr(self._ex, "_processes", None) or {}).values())
-        self._ex.shutdown(wait=False, cancel_futures=True)
         for p in procs:  # the executor has no public way to stop a running task
             if p.is_alive():
                 p.terminate()
+        # its manager thread sees the workers gone, fails what was pending and exits
+        self._ex.shutdown(wait=True)
         for p in procs:
             p.join(5)
 
