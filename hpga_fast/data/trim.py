@@ -4,8 +4,9 @@
 
 A GPU call here carries at most 64 MiB, the simulator bundle (≈ 41 MB) included, and a recipe
 file is mostly simulator states: the 200 teleop-style Lift demos of the main job take 7.6 MiB,
-their copy 1.9 MiB. The copy keeps every attribute, the ``mask/`` filter keys, and per demo ``actions``,
-``rewards``, ``dones`` and the observation keys :func:`hpga_fast.data.hdf5.read_demos` reads
+their copy 1.9 MiB. The copy keeps every attribute, the ``mask/`` filter keys, and per demo
+``actions``, ``rewards``, ``dones`` and the observation keys
+:func:`hpga_fast.data.hdf5.read_demos` reads
 (end-effector pose, gripper, object poses or robomimic's ``object`` vector, the task's scalar
 keys), each compressed as the generator writes them. It drops ``states``, ``next_obs``,
 ``final_obs`` and the stored but unused joint and gripper-velocity keys.
