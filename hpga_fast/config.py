@@ -83,7 +83,7 @@ class Config:
     network: str = "hpga_u"
     seed: int = 0  # seeds torch, numpy and the synthetic data
     device: str = "auto"  # auto: cuda if available else cpu
-    backend: str = "auto"  # hpga_fast.backend name; auto: dense on CPU, triton on CUDA
+    backend: str = "auto"  # hpga_fast.backend name; auto: native on CPU, triton on CUDA
     out_dir: str | None = None  # None: runs/{task}_{network}_s{seed}
     # torch intra-op threads of training on a CPU; 0: torch's default (the physical cores) shared
     # among this host's torchrun processes. Nothing else runs while a step does (demos are made
@@ -105,10 +105,10 @@ class Config:
         _check(self.task in TASKS, "task", self.task, f"one of {list(TASKS)}")
         _check(self.network in NETWORKS, "network", self.network, f"one of {list(NETWORKS)}")
         _check(
-            self.backend in ("auto", "reference", "dense", "compile", "triton"),
+            self.backend in ("auto", "reference", "dense", "native", "compile", "triton"),
             "backend",
             self.backend,
-            "'auto', 'reference', 'dense', 'compile' or 'triton'",
+            "'auto', 'reference', 'dense', 'native', 'compile' or 'triton'",
         )
         _check(
             self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),

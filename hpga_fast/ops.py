@@ -2,13 +2,17 @@
 
 - ``reference``: the torch functions of ``hpga_fast.pga`` (the float64 oracle of every test).
 - ``dense``: the same math in fast torch forms (``hpga_fast.pga.dense``: folded dense GEMMs,
-  fused attention; the default on CPU, where training and sampling run it).
+  fused attention).
+- ``native``: ``dense`` with C kernels for the bilinear products and the equi-linear layers
+  (``hpga_fast.pga.native``, compiled once per machine with the system C compiler; the default
+  on CPU where one is found, where training and sampling run it).
 - ``compile``: ``torch.compile`` of the reference functions.
 - ``triton``: the fused kernels of ``hpga_kernels`` (the default on CUDA). Asking for it where
   Triton cannot run raises `BackendUnavailable`; there is no silent fallback.
 
 Select with ``with hpga_fast.backend("triton"): ...``, `set_backend`, or the ``HPGA_BACKEND``
-environment variable (``auto`` = pick per device: ``triton`` on CUDA, ``dense`` elsewhere).
+environment variable (``auto`` = pick per device: ``triton`` on CUDA, ``native`` elsewhere, or
+``dense`` where the native kernels cannot be built: no C compiler; a warning says so once).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import contextlib
 import contextvars
 import functools
 import importlib
+import logging
 import os
 
 import torch
@@ -24,8 +29,11 @@ import torch
 from hpga_fast.pga import dense as _D
 from hpga_fast.pga import functional as _F
 from hpga_fast.pga import layers as _L
+from hpga_fast.pga import native as _N
+from hpga_fast.pga import native_lib as _native_lib
 
-BACKENDS = ("reference", "dense", "compile", "triton")
+BACKENDS = ("reference", "dense", "native", "compile", "triton")
+log = logging.getLogger(__name__)
 _active: contextvars.ContextVar[str | None] = contextvars.ContextVar("hpga_backend", default=None)
 
 
@@ -41,11 +49,17 @@ def _validate(name: str | None) -> str | None:
     return name
 
 
-def set_backend(name: str | None) -> None:
-    """Set the backend for this context (``None``/``'auto'``: dense on CPU, triton on CUDA)."""
-    name = _validate(name)
+def _check_available(name: str | None) -> None:
     if name == "triton":
         triton_status(raise_error=True)
+    elif name == "native":
+        native_status(raise_error=True)
+
+
+def set_backend(name: str | None) -> None:
+    """Set the backend for this context (``None``/``'auto'``: native on CPU, triton on CUDA)."""
+    name = _validate(name)
+    _check_available(name)
     _active.set(name)
 
 
@@ -53,8 +67,7 @@ def set_backend(name: str | None) -> None:
 def backend(name: str | None):
     """Context manager selecting the backend, e.g. ``with backend("reference"): ...``."""
     name = _validate(name)
-    if name == "triton":
-        triton_status(raise_error=True)
+    _check_available(name)
     token = _active.set(name)
     try:
         yield
@@ -85,18 +98,34 @@ def triton_status(raise_error: bool = False) -> str | None:
     return reason
 
 
+def native_status(raise_error: bool = False) -> str | None:
+    """None when the native backend's C kernels are built and load here, else the reason."""
+    reason = _native_lib.status()
+    if reason and raise_error:
+        raise BackendUnavailable(f"backend 'native' cannot run here: {reason}")
+    return reason
+
+
+@functools.lru_cache(maxsize=1)
+def _cpu_default() -> str:
+    reason = native_status()
+    if reason is None:
+        return "native"
+    log.warning("the CPU runs the 'dense' backend, about 3x slower than 'native': %s", reason)
+    return "dense"
+
+
 def get_backend(x: torch.Tensor | None = None) -> str:
     """The backend that an op on tensor ``x`` would use now."""
     name = _active.get()
     if name is None:
         name = _validate(os.environ.get("HPGA_BACKEND") or None)
-        if name == "triton":
-            triton_status(raise_error=True)
+        _check_available(name)
     if name is not None:
         return name
-    if x is not None and x.is_cuda and triton_status() is None:
-        return "triton"
-    return "dense"
+    if x is not None and x.is_cuda:
+        return "triton" if triton_status() is None else "dense"
+    return _cpu_default()
 
 
 # name -> reference implementation
@@ -119,6 +148,8 @@ _REFERENCE = {
 
 # name -> fast torch form (the same math; tests/test_dense.py holds it to the reference)
 _DENSE = {name: getattr(_D, name) for name in _REFERENCE}
+# name -> the native backend's (its C kernels, else the dense forms it shares)
+_NATIVE = {name: getattr(_N, name) for name in _REFERENCE}
 
 
 @functools.cache
@@ -141,6 +172,8 @@ def _dispatch(name: str, x: torch.Tensor, *args, **kwargs):
         fn = _REFERENCE[name]
     elif b == "dense":
         fn = _DENSE[name]
+    elif b == "native":
+        fn = _NATIVE[name]
     elif b == "compile":
         _F.warm_tables(x)  # the derived tables exist before the trace reads them
         fn = _compiled(name)

@@ -1,4 +1,5 @@
-"""The ``dense`` backend (hpga_fast.pga.dense) against the float64 reference.
+"""The CPU backends, ``dense`` (hpga_fast.pga.dense) and ``native`` (hpga_fast.pga.native: its
+C kernels for the products and the equi-linear layers), against the float64 reference.
 
 Every op in fp32 on fresh random inputs, odd and prime sizes and an empty batch: its outputs and
 the gradients of every input and weight (for a random upstream gradient) within 1e-5 relative
@@ -12,11 +13,13 @@ import torch
 
 import hpga_fast
 from hpga_fast.nn import PGATr
-from hpga_fast.pga import dense
+from hpga_fast.pga import dense, native
 from hpga_fast.pga import functional as F_
 from hpga_fast.pga import layers as L
 
 TOL = 1e-5
+# the ops whose forms differ between the two backends run on both (native shares the others)
+IMPLS = pytest.mark.parametrize("impl", [dense, native], ids=["dense", "native"])
 
 
 def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -76,27 +79,31 @@ CHANNELS = [(5, 3), (17, 19)]
 
 @pytest.mark.parametrize("lead", BATCHES)
 @pytest.mark.parametrize("op", ["geometric_product", "outer_product", "inner_product"])
-def test_products(op, lead):
-    _compare(getattr(F_, op), getattr(dense, op), [_mv(*lead, seed=1), _mv(*lead, seed=2)])
+@IMPLS
+def test_products(impl, op, lead):
+    _compare(getattr(F_, op), getattr(impl, op), [_mv(*lead, seed=1), _mv(*lead, seed=2)])
 
 
-def test_product_broadcasts():
-    _compare(F_.geometric_product, dense.geometric_product, [_mv(5, 1, seed=1), _mv(1, 3, seed=2)])
+@IMPLS
+def test_product_broadcasts(impl):
+    _compare(F_.geometric_product, impl.geometric_product, [_mv(5, 1, seed=1), _mv(1, 3, seed=2)])
 
 
 @pytest.mark.parametrize("lead", BATCHES)
-def test_join(lead):
+@IMPLS
+def test_join(impl, lead):
     ref = _mv(*lead[:-1], 1, seed=3) if lead[-1] else _mv(0, seed=3)
-    _compare(F_.join, dense.join, [_mv(*lead, seed=1), _mv(*lead, seed=2), ref])
+    _compare(F_.join, impl.join, [_mv(*lead, seed=1), _mv(*lead, seed=2), ref])
 
 
 @pytest.mark.parametrize("ci,co", CHANNELS)
 @pytest.mark.parametrize("lead", [(11,), (2, 3), (0,)])
 @pytest.mark.parametrize("bias", [True, False])
-def test_equi_linear(lead, bias, ci, co):
+@IMPLS
+def test_equi_linear(impl, lead, bias, ci, co):
     x, c = _mv(*lead, ci, seed=1), _t(co, ci, 9, seed=2)
     b = _t(co, seed=3) if bias else None
-    _compare(F_.equi_linear, dense.equi_linear, [x, c, b])
+    _compare(F_.equi_linear, impl.equi_linear, [x, c, b])
 
 
 # (in_s, out_s, which scalar weights, bias, residual)
@@ -113,7 +120,8 @@ MIXED = [
 @pytest.mark.parametrize("ci,co", CHANNELS)
 @pytest.mark.parametrize("n", [13, 0])
 @pytest.mark.parametrize("in_s,out_s,ws,bias,residual", MIXED)
-def test_equi_linear_mixed(n, in_s, out_s, ws, bias, residual, ci, co):
+@IMPLS
+def test_equi_linear_mixed(impl, n, in_s, out_s, ws, bias, residual, ci, co):
     assert min(CHANNELS[1]) >= dense.BY_COMPONENT_MIN_CHANNELS > max(CHANNELS[0])
     x = _mv(n, ci, seed=1)
     s = _t(n, in_s, seed=2) if in_s else None
@@ -134,7 +142,7 @@ def test_equi_linear_mixed(n, in_s, out_s, ws, bias, residual, ci, co):
         return f
 
     args = [x, s, c, b, w_s2mv, w_mv2s, w_s2s, b_s, r_mv, r_s]
-    _compare(call(L.equi_linear_mixed), call(dense.equi_linear_mixed), args)
+    _compare(call(L.equi_linear_mixed), call(impl.equi_linear_mixed), args)
 
 
 @pytest.mark.parametrize("shape", [(7, 3), (2, 5, 1), (0, 3)])
@@ -158,14 +166,15 @@ def test_norm_with_skip_and_reference():
 
 @pytest.mark.parametrize("n", [5, 0])
 @pytest.mark.parametrize("scalars", [True, False])
-def test_geometric_bilinear(n, scalars):
+@IMPLS
+def test_geometric_bilinear(impl, n, scalars):
     h, ci = 3, 5
     x = _mv(n, 2, ci, seed=1)
     s = _t(n, 2, 7, seed=2) if scalars else None
     ref = _mv(n, 1, seed=3)
     args = [x, s, _t(4 * h, ci, 9, seed=4), ref, _t(4 * h, seed=5),
             _t(4 * h, 7, seed=6) if scalars else None]  # fmt: skip
-    _compare(L.geometric_bilinear, dense.geometric_bilinear, args)
+    _compare(L.geometric_bilinear, impl.geometric_bilinear, args)
 
 
 ATTN = [  # (B, H, Hk, N, M, C, S, distance_aware, causal)
@@ -215,7 +224,8 @@ def _block_and_weights(mv_ch=5, s_ch=3, heads=2, multi_query=False):
 
 @pytest.mark.parametrize("n,multi_query,mv_ch", [(7, False, 5), (7, True, 5), (0, False, 5),
                                                  (3, False, 16)])  # fmt: skip
-def test_pgatr_block(n, multi_query, mv_ch):
+@IMPLS
+def test_pgatr_block(impl, n, multi_query, mv_ch):
     """16 channels: the per-component equi-linear inside the block too."""
     blk, weights = _block_and_weights(mv_ch=mv_ch, multi_query=multi_query)
     a = blk.attn
@@ -227,11 +237,12 @@ def test_pgatr_block(n, multi_query, mv_ch):
         return run
 
     mv, s = _mv(n, 11, mv_ch, seed=1) * 0.5, _t(n, 11, 3, seed=2)
-    _compare(f(L.pgatr_block), f(dense.pgatr_block), [mv, s, *weights])
+    _compare(f(L.pgatr_block), f(impl.pgatr_block), [mv, s, *weights])
 
 
-def test_pgatr_model_dense_matches_float64_reference():
-    """A whole P-GATr (two blocks) through the nn modules: the dense backend in fp32 against
+@pytest.mark.parametrize("backend", ["dense", "native"])
+def test_pgatr_model_matches_float64_reference(backend):
+    """A whole P-GATr (two blocks) through the nn modules: the CPU backend in fp32 against
     the reference backend in float64, outputs and every parameter's gradient."""
     torch.manual_seed(0)
     net = PGATr(3, 2, 5, 2, 4, 3, 6, num_heads=2, distance_aware=True)
@@ -241,7 +252,7 @@ def test_pgatr_model_dense_matches_float64_reference():
     with hpga_fast.backend("reference"):
         r = ref(mv, s)
         (r[0].square().sum() + r[1].square().sum()).backward()
-    with hpga_fast.backend("dense"):
+    with hpga_fast.backend(backend):
         f = net(mv.float(), s.float())
         (f[0].square().sum() + f[1].square().sum()).backward()
     for a, b in zip(f, r):
@@ -250,11 +261,12 @@ def test_pgatr_model_dense_matches_float64_reference():
         assert _rel(p.grad, q.grad) < TOL, name
 
 
-def test_dense_rejects_bad_shapes():
+@IMPLS
+def test_cpu_backends_reject_bad_shapes(impl):
     with pytest.raises(ValueError, match=r"\(\.\.\., 16\)"):
-        dense.geometric_product(torch.zeros(3, 15), torch.zeros(3, 16))
+        impl.geometric_product(torch.zeros(3, 15), torch.zeros(3, 16))
     with pytest.raises(ValueError, match="coeffs"):
-        dense.equi_linear(torch.zeros(2, 4, 16), torch.zeros(3, 5, 9))
+        impl.equi_linear(torch.zeros(2, 4, 16), torch.zeros(3, 5, 9))
     with pytest.raises(ValueError, match="residual"):
-        dense.equi_linear_mixed(torch.zeros(2, 4, 16), None, torch.zeros(3, 4, 9),
+        impl.equi_linear_mixed(torch.zeros(2, 4, 16), None, torch.zeros(3, 4, 9),
                                 w_mv2s=torch.zeros(2, 4), residual=(torch.zeros(2, 3, 16), None))

@@ -9,11 +9,13 @@ import hpga_fast
 from hpga_fast import ops
 
 
-def test_default_on_cpu_is_dense(monkeypatch):
+def test_default_on_cpu_is_native(monkeypatch):
+    """The suite's machines have a C compiler (tests/test_native.py checks the refusal and the
+    dense default without one)."""
     monkeypatch.delenv("HPGA_BACKEND", raising=False)
-    assert ops.get_backend(torch.zeros(16)) == "dense"
+    assert ops.get_backend(torch.zeros(16)) == "native"
     monkeypatch.setenv("HPGA_BACKEND", "auto")
-    assert ops.get_backend(torch.zeros(16)) == "dense"
+    assert ops.get_backend(torch.zeros(16)) == "native"
 
 
 def test_context_manager_and_restore(monkeypatch):
@@ -23,7 +25,7 @@ def test_context_manager_and_restore(monkeypatch):
         with hpga_fast.backend("reference"):
             assert ops.get_backend() == "reference"
         assert ops.get_backend() == "compile"
-    assert ops.get_backend(torch.zeros(16)) == "dense"
+    assert ops.get_backend(torch.zeros(16)) == "native"
 
 
 def test_env_var(monkeypatch):

@@ -18,7 +18,7 @@ def test_cpu_benchmark_rows_and_table(tmp_path):
                f"--out={out}"])  # fmt: skip
     assert rc == 0
     doc = json.loads(out.read_text())
-    assert list(doc["rows"]) == ["reference", "dense"]
+    assert list(doc["rows"]) == ["reference", "dense", "native"]
     for row in doc["rows"].values():
         assert row["ms"] > 0 and len(row["ms_rounds"]) == 2
     assert doc["sizes"]["batch"] == 2 and len(doc["loadavg_before"]) == 3

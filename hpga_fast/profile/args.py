@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from hpga_fast.ops import FP32_PRECISIONS
+from hpga_fast.ops import BACKENDS, FP32_PRECISIONS
 
 __all__ = ["ConvergenceArgs", "DdpArgs", "KernelsArgs", "ModelArgs", "VariantsArgs"]
 
@@ -140,5 +140,5 @@ class DdpArgs:
     def validate(self) -> None:
         _one_of("scaling", self.scaling, ("weak", "strong"))
         _one_of("device", self.device, ("auto", "cpu", "cuda"))
-        _one_of("backend", self.backend, ("auto", "reference", "dense", "compile", "triton"))
+        _one_of("backend", self.backend, ("auto", *BACKENDS))
         _required("out", self.out)

@@ -3,13 +3,14 @@
 The model: 4 pre-norm blocks, 16 multivector and 32 scalar channels (in, hidden and out), 4
 heads, distance-aware attention, on a batch of 32 sequences of 16 tokens; one timed call is
 the forward and the backward of ``Σ mv_out² + Σ s_out²`` (fresh gradients each call). Each of
-our backends (``--backends``, default ``reference,dense``) runs the same ``hpga_fast.nn.PGATr``
-weights; GATr (``gatr``, v1.4.x, imported from wherever Python finds it: it is not a dependency)
-runs ``gatr.GATr`` at the same sizes: ``SelfAttentionConfig(num_heads=4, multi_query=False,
-increase_hidden_channels=1)`` (4 mv and 8 scalar channels per head, as ours), its default MLP
-(C -> 2C -> C, as ours). GATr imports xformers at module level; where xformers is missing a stub
-module stands in for it (GATr then runs torch's ``scaled_dot_product_attention``, its own path
-for a dense mask), and the result says so.
+our backends (``--backends``, default ``reference,dense,native``) runs the same
+``hpga_fast.nn.PGATr`` weights; GATr (``gatr``, v1.4.x, imported from wherever Python finds
+it: it is not a dependency) runs ``gatr.GATr`` at the same sizes:
+``SelfAttentionConfig(num_heads=4, multi_query=False, increase_hidden_channels=1)`` (4 mv and
+8 scalar channels per head, as ours), its default MLP (C -> 2C -> C, as ours). GATr imports
+xformers at module level; where xformers is missing a stub module stands in for it (GATr then
+runs torch's ``scaled_dot_product_attention``, its own path for a dense mask), and the result
+says so.
 
 Timing: every implementation is warmed up, then ``--repeats`` rounds, each timing ``--iters``
 calls of every implementation in turn (interleaved, so a change in the machine's load hits all
@@ -43,7 +44,7 @@ SIZES = {"blocks": 4, "mv": 16, "s": 32, "heads": 4}
 class CpuArgs:
     """``profile cpu``: the 4-block P-GATr fwd+bwd per backend against GATr, on the CPU."""
 
-    backends: str = "reference,dense"  # comma list of our backends to time
+    backends: str = "reference,dense,native"  # comma list of our backends to time
     gatr: bool = True  # also time GATr (must be importable: python -c 'import gatr')
     batch: int = 32  # sequences per call
     tokens: int = 16  # tokens per sequence
