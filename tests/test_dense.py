@@ -198,16 +198,21 @@ def test_geometric_attention(b, h, hk, n, m, c, s, dist, causal):
     _compare(f(L.geometric_attention), f(dense.geometric_attention), [q, k, v, qs, ks, vs])
 
 
-@pytest.mark.parametrize("lead,hk", [((2,), 3), ((2, 3), 1), ((0,), 3)])
-def test_packed_attention(lead, hk):
+@pytest.mark.parametrize(
+    "lead,hk,dist,causal,scalars",
+    [((2,), 3, True, False, True), ((2, 3), 1, True, True, True), ((2,), 3, False, True, False),
+     ((0,), 3, True, False, True)],
+)  # fmt: skip
+@IMPLS
+def test_packed_attention(impl, lead, hk, dist, causal, scalars):
     h, c, s, n = 3, 2, 5, 7
     qkv = _mv(*lead, n, (h + 2 * hk) * c, seed=1)
-    qkv_s = _t(*lead, n, (h + 2 * hk) * s, seed=2)
+    qkv_s = _t(*lead, n, (h + 2 * hk) * s, seed=2) if scalars else None
 
-    def f(impl):
-        return lambda a, b: impl(a, b, h, hk, distance_aware=True, causal=False)
+    def f(fn):
+        return lambda a, b: fn(a, b, h, hk, distance_aware=dist, causal=causal)
 
-    _compare(f(L.packed_geometric_attention), f(dense.packed_geometric_attention), [qkv, qkv_s])
+    _compare(f(L.packed_geometric_attention), f(impl.packed_geometric_attention), [qkv, qkv_s])
 
 
 def _block_and_weights(mv_ch=5, s_ch=3, heads=2, multi_query=False):

@@ -65,6 +65,21 @@ def test_bilinear_and_linear_in_float64():
         assert _rel(u, v) < TOL64
 
 
+@pytest.mark.parametrize("hk", [3, 1])
+def test_packed_attention_in_float64(hk):
+    """The features kernel with distance terms, scalars and multi-query, through SDPA."""
+    h, c, sc, n = 3, 2, 5, 7
+    qkv = _t(2, n, (h + 2 * hk) * c, 16, seed=1).requires_grad_()
+    qs = _t(2, n, (h + 2 * hk) * sc, seed=2).requires_grad_()
+    a = native.packed_geometric_attention(qkv, qs, h, hk, distance_aware=True, causal=True)
+    b = L.packed_geometric_attention(qkv, qs, h, hk, distance_aware=True, causal=True)
+    ups = [_t(*t.shape, seed=3 + i) for i, t in enumerate(b)]
+    for u, v in zip(a, b):
+        assert _rel(u, v) < TOL64
+    for ga, gb in zip(_grads(a, (qkv, qs), ups), _grads(b, (qkv, qs), ups)):
+        assert _rel(ga, gb) < TOL64
+
+
 def test_results_do_not_depend_on_the_thread_count():
     """Each row and each weight-gradient block belongs to one thread: 1 and 2 threads give the
     same bits (rows above the kernels' threshold for a parallel loop)."""

@@ -16,6 +16,7 @@ to the float64 reference.
 
 from __future__ import annotations
 
+import math
 import sys
 
 import torch
@@ -25,7 +26,13 @@ from torch.autograd.function import once_differentiable
 from hpga_fast.pga import dense as _D
 from hpga_fast.pga import native_lib, native_src
 from hpga_fast.pga.functional import _check_mv
-from hpga_fast.pga.layers import NORM_EPS, check_residual, compose_block, reference_multivector
+from hpga_fast.pga.layers import (
+    NORM_EPS,
+    check_packed_qkv,
+    check_residual,
+    compose_block,
+    reference_multivector,
+)
 
 __all__ = [
     "equi_layer_norm",
@@ -50,10 +57,8 @@ equi_layer_norm_with_skip = _D.equi_layer_norm_with_skip
 gated_gelu = _D.gated_gelu
 inner_product = _D.inner_product
 geometric_attention = _D.geometric_attention
-packed_geometric_attention = _D.packed_geometric_attention
 
 _SUFFIX = {torch.float32: "f32", torch.float64: "f64"}
-_CACHE: dict[tuple[torch.device, torch.dtype], tuple[torch.Tensor, ...]] = {}
 
 
 def _runs(*ts: torch.Tensor | None) -> bool:
@@ -152,31 +157,21 @@ class _PairProducts(torch.autograd.Function):
 
 
 # --------------------------------------------------------------------------- equi-linear
-def _component_tables(like: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    key = (like.device, like.dtype)
-    t = _CACHE.get(key)
-    if t is None:
-        grade, g_scale, e0, _, e_scale = native_src.component_maps()
-        t = _CACHE[key] = (
-            torch.tensor(grade, device=like.device),
-            torch.tensor(g_scale, device=like.device, dtype=like.dtype),
-            torch.tensor(e0, device=like.device),
-            torch.tensor(e_scale, device=like.device, dtype=like.dtype),
-        )
-    return t
-
-
 class _Linear(torch.autograd.Function):
     """``y[p, o, k] = Σ_i wg[o, i, k] x[p, i, k] + we[o, i, k] x[p, i, src[k]]`` (+ extra[p, o]
-    on component 0, + add[p, o, k]); x (m, in, 16), wg and we (out, in, 16)."""
+    on component 0, + add[p, o, k]); x (m, in, 16), coeffs (out, in, 9), whose grade and e0
+    maps the kernels lay out per component (wg, we: (out, in, 16)) and whose gradient they fold
+    back, so the weights cost no autograd nodes of their own."""
 
     @staticmethod
-    def forward(ctx, x, wg, we, extra, add):
-        x, wg, we = x.contiguous(), wg.contiguous(), we.contiguous()
+    def forward(ctx, x, coeffs, extra, add):
+        x, coeffs = x.contiguous(), coeffs.contiguous()
         extra = None if extra is None else extra.contiguous()
         add = None if add is None else add.contiguous()
         m, ci = x.shape[0], x.shape[1]
-        co = wg.shape[0]
+        co = coeffs.shape[0]
+        wg, we = coeffs.new_empty(co, ci, 16), coeffs.new_empty(co, ci, 16)
+        _fn("linear_fold", x)(_p(coeffs), _p(wg), _p(we), co * ci)
         y = x.new_empty(m, co, 16)
         _fn("linear_fwd", x)(_p(x), _p(wg), _p(we), _p(extra), _p(add), _p(y), m, ci, co,
                              _threads())  # fmt: skip
@@ -189,16 +184,20 @@ class _Linear(torch.autograd.Function):
     def backward(ctx, g):
         x, wg, we = ctx.saved_tensors
         g = g.contiguous()
-        need_x, need_w = ctx.needs_input_grad[0], any(ctx.needs_input_grad[1:3])
+        need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         gx = torch.empty_like(x) if need_x else None
         gwg = torch.empty_like(wg) if need_w else None
         gwe = torch.empty_like(we) if need_w else None
         if need_x or need_w:
             _fn("linear_bwd", x)(_p(x), _p(wg), _p(we), _p(g), _p(gx), _p(gwg), _p(gwe),
                                  x.shape[0], x.shape[1], wg.shape[0], _threads())  # fmt: skip
-        g_extra = g[..., 0] if ctx.has[0] and ctx.needs_input_grad[3] else None
-        g_add = g if ctx.has[1] and ctx.needs_input_grad[4] else None
-        return gx, gwg, gwe, g_extra, g_add
+        gc = None
+        if need_w:
+            gc = wg.new_empty(*wg.shape[:2], 9)
+            _fn("linear_unfold", x)(_p(gwg), _p(gwe), _p(gc), wg.shape[0] * wg.shape[1])
+        g_extra = g[..., 0] if ctx.has[0] and ctx.needs_input_grad[2] else None
+        g_add = g if ctx.has[1] and ctx.needs_input_grad[3] else None
+        return gx, gc, g_extra, g_add
 
 
 def equi_linear(x: torch.Tensor, coeffs: torch.Tensor, bias: torch.Tensor | None = None):
@@ -232,9 +231,6 @@ def equi_linear_mixed(
     o, i = coeffs.shape[:2]
     lead = x.shape[:-2]
     uses_s = s is not None and (w_s2mv is not None or (w_s2s is not None and w_mv2s is not None))
-    grade, g_scale, e0, e_scale = _component_tables(coeffs)
-    wg = coeffs.index_select(2, grade) * g_scale  # (out, in, 16): the grade map per component
-    we = coeffs.index_select(2, e0) * e_scale  # the e0 map per component (0 where none)
     xf = x.reshape(-1, i, 16)
     flat_s = None if s is None else s.reshape(-1, s.shape[-1])
     extra = None  # what component 0 of each output channel gets besides the maps
@@ -243,7 +239,7 @@ def equi_linear_mixed(
     elif bias is not None:
         extra = bias.expand(xf.shape[0], o)
     add = None if residual is None else residual[0].reshape(-1, o, 16)
-    mv = _Linear.apply(xf, wg, we, extra, add).reshape(*lead, o, 16)
+    mv = _Linear.apply(xf, coeffs, extra, add).reshape(*lead, o, 16)
     if w_mv2s is None:
         return mv, None
     x0 = xf[..., 0]
@@ -277,6 +273,83 @@ def geometric_bilinear(
     r = reference[..., 14].expand(lead)  # one reference component per row
     out = _PairProducts.apply(z.reshape(-1, *z.shape[-2:]), r.reshape(-1))
     return out.reshape(*lead, *out.shape[-2:])
+
+
+# --------------------------------------------------------------------------- attention
+class _AttentionFeatures(torch.autograd.Function):
+    """Heads and features of a packed q|k|v projection in one pass: qkv (b, n, P·c, 16), qs
+    (b, n, P·sc) or None -> qf (b, h, n, F), kf (b, hk, n, F), v (b, hk, n, 16·c + sc); see
+    the kernel's comment in :mod:`hpga_fast.pga.native_src`."""
+
+    @staticmethod
+    def forward(ctx, qkv, qs, h: int, hk: int, dist: bool):
+        qkv = qkv.contiguous()
+        qs = None if qs is None else qs.contiguous()
+        b, n = qkv.shape[:2]
+        c = qkv.shape[2] // (h + 2 * hk)
+        sc = 0 if qs is None else qs.shape[2] // (h + 2 * hk)
+        f = native_src.attention_features(c, sc, dist)
+        qf, kf = qkv.new_empty(b, h, n, f), qkv.new_empty(b, hk, n, f)
+        v = qkv.new_empty(b, hk, n, 16 * c + sc)
+        dims = (b, n, h, hk, c, sc, int(dist), _threads())
+        _fn("attn_features_fwd", qkv)(_p(qkv), _p(qs), _p(qf), _p(kf), _p(v), *dims)
+        ctx.save_for_backward(qkv)
+        ctx.dims, ctx.has_s = dims[:-1], qs is not None
+        return qf, kf, v
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, gqf, gkf, gv):
+        (qkv,) = ctx.saved_tensors
+        b, n, h, hk, c, sc, dist = ctx.dims
+        gqf = torch.zeros_like(gqf) if gqf is None else gqf.contiguous()
+        gkf = torch.zeros_like(gkf) if gkf is None else gkf.contiguous()
+        gv = torch.zeros_like(gv) if gv is None else gv.contiguous()
+        gqkv = torch.empty_like(qkv)
+        gqs = qkv.new_empty(b, n, (h + 2 * hk) * sc) if ctx.has_s else None
+        _fn("attn_features_bwd", qkv)(_p(qkv), _p(gqf), _p(gkf), _p(gv), _p(gqkv), _p(gqs),
+                                      *ctx.dims, _threads())  # fmt: skip
+        return gqkv, gqs, None, None, None
+
+
+def packed_geometric_attention(
+    qkv_mv: torch.Tensor,
+    qkv_s: torch.Tensor | None,
+    num_heads: int,
+    kv_heads: int,
+    distance_aware: bool = False,
+    causal: bool = False,
+):
+    """GATr multivector attention on one packed q|k|v projection: the heads' features from one
+    kernel, then torch's ``scaled_dot_product_attention``; as
+    :func:`hpga_fast.pga.layers.packed_geometric_attention`.
+
+    Returns
+    -------
+    out_mv : (..., N, H·C, 16); out_s : (..., N, H·S) or None
+    """
+    if not _runs(qkv_mv, qkv_s):
+        return _D.packed_geometric_attention(qkv_mv, qkv_s, num_heads, kv_heads, distance_aware,
+                                             causal)  # fmt: skip
+    check_packed_qkv(qkv_mv, qkv_s, num_heads, kv_heads)
+    lead, n = qkv_mv.shape[:-3], qkv_mv.shape[-3]
+    b, parts = math.prod(lead), num_heads + 2 * kv_heads
+    c = qkv_mv.shape[-2] // parts
+    qs = None if qkv_s is None else qkv_s.reshape(b, n, qkv_s.shape[-1])
+    qf, kf, v = _AttentionFeatures.apply(qkv_mv.reshape(b, n, parts * c, 16), qs, num_heads,
+                                         kv_heads, distance_aware)  # fmt: skip
+    if kv_heads != num_heads:  # multi-query: one key/value head for every query head
+        kf, v = kf.expand(-1, num_heads, -1, -1), v.expand(-1, num_heads, -1, -1)
+    scale = 1.0 / math.sqrt(qf.shape[-1]) if qf.shape[-1] else 1.0
+    if b == 0 or n == 0:  # torch's fused kernel refuses zero-sized inputs
+        out = torch.softmax(qf @ kf.transpose(-1, -2) * scale, dim=-1) @ v
+    else:
+        out = F.scaled_dot_product_attention(qf, kf, v, is_causal=causal, scale=scale)
+    out = out.transpose(1, 2)  # (b, n, h, 16·c + sc)
+    o_mv = out[..., : 16 * c].reshape(*lead, n, num_heads * c, 16)
+    sc = 0 if qkv_s is None else qkv_s.shape[-1] // parts
+    o_s = None if qkv_s is None else out[..., 16 * c :].reshape(*lead, n, num_heads * sc)
+    return o_mv, o_s
 
 
 def pgatr_block(

@@ -72,9 +72,16 @@ def _signatures(lib) -> None:
         getattr(lib, f"bilinear_bwd_{suf}").argtypes = [_P, _P, _P, _P, _P, _I64, _I64, _INT]
         getattr(lib, f"linear_fwd_{suf}").argtypes = [_P] * 6 + dims
         getattr(lib, f"linear_bwd_{suf}").argtypes = [_P] * 7 + dims
-        for name in (f"{k}_{d}_{suf}" for k in (*native_src.PRODUCTS, "bilinear", "linear")
-                     for d in ("fwd", "bwd")):  # fmt: skip
-            getattr(lib, name).restype = None
+        getattr(lib, f"linear_fold_{suf}").argtypes = [_P, _P, _P, _I64]
+        getattr(lib, f"linear_unfold_{suf}").argtypes = [_P, _P, _P, _I64]
+        heads = [_I64] * 6 + [_INT, _INT]  # b, n, h, hk, c, sc, dist, nt
+        getattr(lib, f"attn_features_fwd_{suf}").argtypes = [_P] * 5 + heads
+        getattr(lib, f"attn_features_bwd_{suf}").argtypes = [_P] * 6 + heads
+        names = [f"{k}_{d}" for k in (*native_src.PRODUCTS, "bilinear", "linear")
+                 for d in ("fwd", "bwd")]  # fmt: skip
+        names += ["linear_fold", "linear_unfold", "attn_features_fwd", "attn_features_bwd"]
+        for name in names:
+            getattr(lib, f"{name}_{suf}").restype = None
 
 
 def _build(cc: str) -> Path:

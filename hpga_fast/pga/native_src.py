@@ -25,7 +25,7 @@ import functools
 
 from hpga_fast.pga import tables
 
-__all__ = ["component_maps", "source", "PRODUCTS"]
+__all__ = ["component_maps", "source", "PRODUCTS", "attention_features"]
 
 PRODUCTS = ("gp", "outer", "join")
 # Rows (pairs of multivectors, or tokens) below which a loop runs on one thread: starting the
@@ -164,7 +164,37 @@ def _linear_fns(t: str, suf: str) -> str:
         + ";"
         for k in range(16)
     )
+    grade, g_scale, e0, _, _ = component_maps()
+    fold = "\n".join(
+        f"        wg[16 * q + {k}] = {g_scale[k]!r} * c[{grade[k]}];"
+        f" we[16 * q + {k}] = {e_scale[k]!r} * c[{e0[k]}];"
+        for k in range(16)
+    )
+    unfold = "\n".join(
+        f"        gc[{a}] = "
+        + _sum(
+            [f"+ {g_scale[k]!r} * gwg[16 * q + {k}]" for k in range(16) if grade[k] == a]
+            + [f"+ {e_scale[k]!r} * gwe[16 * q + {k}]" for k in hit if e0[k] == a]
+        )
+        + ";"
+        for a in range(9)
+    )
     return f"""
+// the 9 basis coefficients of each (out, in) pair -> per-component weights (grade and e0 maps)
+void linear_fold_{suf}(const {t}* restrict coeffs, {t}* restrict wg, {t}* restrict we, int64_t n) {{
+    for (int64_t q = 0; q < n; ++q) {{
+        const {t}* c = coeffs + 9 * q;
+{fold}
+    }}
+}}
+// the per-component weight gradients -> the 9 basis coefficients' gradients
+void linear_unfold_{suf}(const {t}* restrict gwg, const {t}* restrict gwe, {t}* restrict gcoeffs,
+        int64_t n) {{
+    for (int64_t q = 0; q < n; ++q) {{
+        {t}* gc = gcoeffs + 9 * q;
+{unfold}
+    }}
+}}
 // xs[k] = x[src[k]], straight-line so that the compiler can emit one permute
 static inline void permute_{suf}(const {t}* restrict x, {t}* restrict xs) {{
 {perm}
@@ -295,6 +325,114 @@ void linear_bwd_{suf}(const {t}* restrict x, const {t}* restrict wg, const {t}* 
 """
 
 
+def attention_features(channels: int, scalars: int, distance_aware: bool) -> int:
+    """Features per head of the native attention: 8 Euclidean components per channel (the
+    reference's inner product), 5 distance terms per channel, the scalars; their count is the
+    reference's logit scale's."""
+    return (13 if distance_aware else 8) * channels + scalars
+
+
+def _attention_fns(t: str, suf: str) -> str:
+    eu = tables.INNER_PRODUCT_INDICES
+    q_mv = "\n".join(f"                f[{j}] = m[{e}];" for j, e in enumerate(eu))
+    g_mv = "\n".join(f"                gm[{e}] = gf[{j}];" for j, e in enumerate(eu))
+    return f"""
+// Head split and features of a packed q|k|v projection. qkv (b, n, P·c, 16), qs (b, n, P·sc)
+// or NULL, P = h + 2·hk: queries qf (b, h, n, F), keys kf (b, hk, n, F), values vv (b, hk, n,
+// 16·c + sc). Per channel the 8 Euclidean components, then (dist) per channel queries
+// [t0², |t|², 2 t0 t] and keys [-|t|², -t0², t0 t] (t = components 11..13, t0 = 14), then the
+// scalars: a query's features dotted with a key's give the reference's logit.
+void attn_features_fwd_{suf}(const {t}* restrict qkv, const {t}* restrict qs, {t}* restrict qf,
+        {t}* restrict kf, {t}* restrict vv, int64_t b, int64_t n, int64_t h, int64_t hk,
+        int64_t c, int64_t sc, int dist, int nt) {{
+    const int64_t P = h + 2 * hk, F = (dist ? 13 : 8) * c + sc, V = 16 * c + sc;
+    #pragma omp parallel for schedule(static) num_threads(nt) if(b * n >= {_PARALLEL_MIN_ROWS} / 4)
+    for (int64_t r = 0; r < b * n; ++r) {{
+        const int64_t bi = r / n, ni = r % n;
+        for (int64_t hh = 0; hh < h + hk; ++hh) {{
+            const int is_q = hh < h;
+            const int64_t head = is_q ? hh : hh - h;
+            {t}* f = is_q ? qf + ((bi * h + head) * n + ni) * F
+                          : kf + ((bi * hk + head) * n + ni) * F;
+            {t}* fd = f + 8 * c;
+            for (int64_t ch = 0; ch < c; ++ch) {{
+                const {t}* m = qkv + (r * P * c + hh * c + ch) * 16;
+{q_mv.replace("f[", "f[8 * ch + ")}
+                if (dist) {{
+                    const {t} t0 = m[14], t1 = m[11], t2 = m[12], t3 = m[13];
+                    const {t} tt = t1 * t1 + t2 * t2 + t3 * t3;
+                    {t}* d = fd + 5 * ch;
+                    if (is_q) {{
+                        d[0] = t0 * t0; d[1] = tt; d[2] = 2 * t0 * t1; d[3] = 2 * t0 * t2;
+                        d[4] = 2 * t0 * t3;
+                    }} else {{
+                        d[0] = -tt; d[1] = -t0 * t0; d[2] = t0 * t1; d[3] = t0 * t2; d[4] = t0 * t3;
+                    }}
+                }}
+            }}
+            {t}* fs = f + (dist ? 13 : 8) * c;
+            for (int64_t j = 0; j < sc; ++j) fs[j] = qs[r * P * sc + hh * sc + j];
+        }}
+        for (int64_t head = 0; head < hk; ++head) {{
+            {t}* v = vv + ((bi * hk + head) * n + ni) * V;
+            const {t}* m = qkv + (r * P * c + (h + hk + head) * c) * 16;
+            for (int64_t j = 0; j < 16 * c; ++j) v[j] = m[j];
+            for (int64_t j = 0; j < sc; ++j)
+                v[16 * c + j] = qs[r * P * sc + (h + hk + head) * sc + j];
+        }}
+    }}
+}}
+// The gradients of qkv and qs (every element written) from those of qf, kf and vv.
+void attn_features_bwd_{suf}(const {t}* restrict qkv, const {t}* restrict gqf,
+        const {t}* restrict gkf, const {t}* restrict gvv, {t}* restrict gqkv, {t}* restrict gqs,
+        int64_t b, int64_t n, int64_t h, int64_t hk, int64_t c, int64_t sc, int dist, int nt) {{
+    const int64_t P = h + 2 * hk, F = (dist ? 13 : 8) * c + sc, V = 16 * c + sc;
+    #pragma omp parallel for schedule(static) num_threads(nt) if(b * n >= {_PARALLEL_MIN_ROWS} / 4)
+    for (int64_t r = 0; r < b * n; ++r) {{
+        const int64_t bi = r / n, ni = r % n;
+        for (int64_t hh = 0; hh < h + hk; ++hh) {{
+            const int is_q = hh < h;
+            const int64_t head = is_q ? hh : hh - h;
+            const {t}* gf0 = is_q ? gqf + ((bi * h + head) * n + ni) * F
+                                  : gkf + ((bi * hk + head) * n + ni) * F;
+            for (int64_t ch = 0; ch < c; ++ch) {{
+                const {t}* m = qkv + (r * P * c + hh * c + ch) * 16;
+                {t}* gm = gqkv + (r * P * c + hh * c + ch) * 16;
+                const {t}* gf = gf0 + 8 * ch;
+                for (int k = 0; k < 16; ++k) gm[k] = 0;
+{g_mv}
+                if (dist) {{
+                    const {t} t0 = m[14], t1 = m[11], t2 = m[12], t3 = m[13];
+                    const {t}* g = gf0 + 8 * c + 5 * ch;
+                    if (is_q) {{
+                        gm[14] += 2 * t0 * g[0] + 2 * (t1 * g[2] + t2 * g[3] + t3 * g[4]);
+                        gm[11] = 2 * t1 * g[1] + 2 * t0 * g[2];
+                        gm[12] = 2 * t2 * g[1] + 2 * t0 * g[3];
+                        gm[13] = 2 * t3 * g[1] + 2 * t0 * g[4];
+                    }} else {{
+                        gm[14] += -2 * t0 * g[1] + (t1 * g[2] + t2 * g[3] + t3 * g[4]);
+                        gm[11] = -2 * t1 * g[0] + t0 * g[2];
+                        gm[12] = -2 * t2 * g[0] + t0 * g[3];
+                        gm[13] = -2 * t3 * g[0] + t0 * g[4];
+                    }}
+                }}
+            }}
+            const {t}* gs = gf0 + (dist ? 13 : 8) * c;
+            if (gqs) for (int64_t j = 0; j < sc; ++j) gqs[r * P * sc + hh * sc + j] = gs[j];
+        }}
+        for (int64_t head = 0; head < hk; ++head) {{
+            const {t}* gv = gvv + ((bi * hk + head) * n + ni) * V;
+            {t}* gm = gqkv + (r * P * c + (h + hk + head) * c) * 16;
+            for (int64_t j = 0; j < 16 * c; ++j) gm[j] = gv[j];
+            if (gqs)
+                for (int64_t j = 0; j < sc; ++j)
+                    gqs[r * P * sc + (h + hk + head) * sc + j] = gv[16 * c + j];
+        }}
+    }}
+}}
+"""
+
+
 @functools.cache
 def source() -> str:
     """The whole C translation unit (both precisions)."""
@@ -304,4 +442,5 @@ def source() -> str:
             parts.append(_product_fns(kind, t, suf))
         parts.append(_bilinear_fns(t, suf))
         parts.append(_linear_fns(t, suf))
+        parts.append(_attention_fns(t, suf))
     return "".join(parts)
