@@ -1,5 +1,6 @@
 """The CPU backends, ``dense`` (hpga_fast.pga.dense) and ``native`` (hpga_fast.pga.native: its
-C kernels for the products and the equi-linear layers), against the float64 reference.
+C kernels for the products, the equi-linear layers, the norm and the gated GELU), against the
+float64 reference.
 
 Every op in fp32 on fresh random inputs, odd and prime sizes and an empty batch: its outputs and
 the gradients of every input and weight (for a random upstream gradient) within 1e-5 relative
@@ -145,23 +146,27 @@ def test_equi_linear_mixed(impl, n, in_s, out_s, ws, bias, residual, ci, co):
     _compare(call(L.equi_linear_mixed), call(impl.equi_linear_mixed), args)
 
 
-@pytest.mark.parametrize("shape", [(7, 3), (2, 5, 1), (0, 3)])
-def test_norm_gelu(shape):
+@pytest.mark.parametrize("shape", [(7, 3), (2, 5, 1), (0, 3), (293, 17)])
+@IMPLS
+def test_norm_gelu(impl, shape):
+    """(293, 17): enough rows for the native kernels' parallel loops."""
     x, s = _mv(*shape, seed=1), _t(*shape[:-1], 11, seed=2)
     if shape[0]:
         x[0, 0] *= 0.01  # below the clamp: the clamped branch too
-    _compare(L.equi_layer_norm, dense.equi_layer_norm, [x, s])
-    _compare(L.gated_gelu, dense.gated_gelu, [x, s])
-    _compare(L.gated_gelu, dense.gated_gelu, [x, None])
+    _compare(L.equi_layer_norm, impl.equi_layer_norm, [x, s])
+    _compare(L.equi_layer_norm, impl.equi_layer_norm, [x, None])
+    _compare(L.gated_gelu, impl.gated_gelu, [x, s])
+    _compare(L.gated_gelu, impl.gated_gelu, [x, None])
 
 
-def test_norm_with_skip_and_reference():
+@IMPLS
+def test_norm_with_skip_and_reference(impl):
     x, s = _mv(3, 5, 7, seed=1), _t(3, 5, 2, seed=2)
 
     def f(impl):
         return lambda x, s: impl(x, s, 0.01, reference=True)
 
-    _compare(f(L.equi_layer_norm_with_skip), f(dense.equi_layer_norm_with_skip), [x, s])
+    _compare(f(L.equi_layer_norm_with_skip), f(impl.equi_layer_norm_with_skip), [x, s])
 
 
 @pytest.mark.parametrize("n", [5, 0])

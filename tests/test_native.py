@@ -80,6 +80,19 @@ def test_packed_attention_in_float64(hk):
         assert _rel(ga, gb) < TOL64
 
 
+def test_norm_and_gelu_in_float64():
+    """The layer norm (rows below its clamp too) and the gated GELU: outputs and gradients."""
+    x = _t(300, 7, 16, seed=1)
+    x[:5] *= 0.01  # mean square below eps: the clamped branch's gradient is r g alone
+    x.requires_grad_()
+    up = _t(300, 7, 16, seed=2)
+    for ours, ref in [(native.equi_layer_norm, L.equi_layer_norm),
+                      (native.gated_gelu, L.gated_gelu)]:  # fmt: skip
+        a, b = ours(x)[0], ref(x)[0]
+        assert _rel(a, b) < TOL64
+        assert _rel(_grads(a, x, up)[0], _grads(b, x, up)[0]) < TOL64
+
+
 def test_results_do_not_depend_on_the_thread_count():
     """Each row and each weight-gradient block belongs to one thread: 1 and 2 threads give the
     same bits (rows above the kernels' threshold for a parallel loop)."""

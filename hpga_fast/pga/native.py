@@ -1,5 +1,6 @@
-"""The ``native`` backend: the P-GATr primitives with C kernels for the bilinear products and
-the equi-linear layers (the CPU default wherever a C compiler is found).
+"""The ``native`` backend: the P-GATr primitives with C kernels for the bilinear products, the
+equi-linear layers, the attention features, the layer norm and the gated GELU (the CPU default
+wherever a C compiler is found).
 
 On the CPU the ``dense`` backend's time went mostly to forms that suit a GPU's BLAS more than a
 CPU's: the products' 256-wide outer product and its backward's batched mat-vecs, and the
@@ -7,7 +8,10 @@ component-major copies of the per-component GEMMs (copies ≈ 25 %, products ≈
 P-GATr's fwd+bwd on 2 cores). The kernels of :mod:`hpga_fast.pga.native_src` read the
 ``(..., C, 16)`` layout where it is, one multivector a 16-wide row; the geometric product's
 fwd+bwd on 8,192 pairs took 0.15 ms against the dense form's 6.6 ms (2 threads, 2026-12-22).
-The norms, the nonlinearity and attention stay the dense backend's torch forms.
+The dense forms of the norm and the GELU spent most of their time in broadcast multiplies of
+autograd's backward (≈ 1.4 ms per norm fwd+bwd at 512 × 16 channels, 2 threads); one C pass
+each way replaces them. The scalar channels' layer norm and GELU, and attention itself
+(torch's ``scaled_dot_product_attention``), stay torch's.
 
 Float32 and float64 run the kernels; another dtype or a non-CPU tensor runs the dense forms of
 the same math. ``tests/test_native.py`` holds outputs and every input's and weight's gradient
@@ -52,9 +56,6 @@ __all__ = [
 ]
 
 # the dense backend's torch forms, used as they are
-equi_layer_norm = _D.equi_layer_norm
-equi_layer_norm_with_skip = _D.equi_layer_norm_with_skip
-gated_gelu = _D.gated_gelu
 inner_product = _D.inner_product
 geometric_attention = _D.geometric_attention
 
@@ -273,6 +274,81 @@ def geometric_bilinear(
     r = reference[..., 14].expand(lead)  # one reference component per row
     out = _PairProducts.apply(z.reshape(-1, *z.shape[-2:]), r.reshape(-1))
     return out.reshape(*lead, *out.shape[-2:])
+
+
+# --------------------------------------------------------------------------- norm, nonlinearity
+class _Norm(torch.autograd.Function):
+    """Equivariant layer norm of ``x (m, c, 16)``; the per-row mean square is saved."""
+
+    @staticmethod
+    def forward(ctx, x, eps: float):
+        x = x.contiguous()
+        m, c = x.shape[0], x.shape[1]
+        y, sq = torch.empty_like(x), x.new_empty(m)
+        _fn("norm_fwd", x)(_p(x), _p(y), _p(sq), m, c, eps, _threads())
+        ctx.save_for_backward(x, sq)
+        ctx.eps = eps
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        x, sq = ctx.saved_tensors
+        g = g.contiguous()
+        gx = torch.empty_like(x)
+        _fn("norm_bwd", x)(_p(x), _p(sq), _p(g), _p(gx), x.shape[0], x.shape[1], ctx.eps,
+                           _threads())  # fmt: skip
+        return gx, None
+
+
+class _Gelu(torch.autograd.Function):
+    """Gated GELU of ``x (n, 16)``, gated by component 0."""
+
+    @staticmethod
+    def forward(ctx, x):
+        x = x.contiguous()
+        y = torch.empty_like(x)
+        _fn("gelu_fwd", x)(_p(x), _p(y), x.numel() // 16, _D.GELU_C, _threads())
+        ctx.save_for_backward(x)
+        return y
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, g):
+        (x,) = ctx.saved_tensors
+        g = g.contiguous()
+        gx = torch.empty_like(x)
+        _fn("gelu_bwd", x)(_p(x), _p(g), _p(gx), x.numel() // 16, _D.GELU_C, _threads())
+        return gx
+
+
+def equi_layer_norm(x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS):
+    """``x / sqrt(clamp(mean_c <x_c, x_c>, eps))``, plain layer norm on s; x (..., C, 16),
+    s (..., S); as :func:`hpga_fast.pga.layers.equi_layer_norm`."""
+    _check_mv(x)
+    if not _runs(x, s) or x.shape[-2] == 0:
+        return _D.equi_layer_norm(x, s, eps)
+    y = _Norm.apply(x.reshape(-1, *x.shape[-2:]), float(eps)).reshape(x.shape)
+    return y, None if s is None else F.layer_norm(s, s.shape[-1:])
+
+
+def equi_layer_norm_with_skip(
+    x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS, reference: bool = False
+):
+    """As :func:`hpga_fast.pga.layers.equi_layer_norm_with_skip`."""
+    y, ys = equi_layer_norm(x, s, eps)
+    if not reference:
+        return y, ys, x, s
+    return y, ys, x, s, reference_multivector(x)
+
+
+def gated_gelu(x: torch.Tensor, s: torch.Tensor | None = None):
+    """``x · σ(2√(2/π)(g + 0.044715 g³))``, g = x[..., 0]; exact GELU on s; x (..., C, 16)."""
+    _check_mv(x)
+    if not _runs(x, s):
+        return _D.gated_gelu(x, s)
+    y = _Gelu.apply(x.reshape(-1, 16)).reshape(x.shape)
+    return y, None if s is None else F.gelu(s)
 
 
 # --------------------------------------------------------------------------- attention

@@ -77,7 +77,12 @@ def _signatures(lib) -> None:
         heads = [_I64] * 6 + [_INT, _INT]  # b, n, h, hk, c, sc, dist, nt
         getattr(lib, f"attn_features_fwd_{suf}").argtypes = [_P] * 5 + heads
         getattr(lib, f"attn_features_bwd_{suf}").argtypes = [_P] * 6 + heads
-        names = [f"{k}_{d}" for k in (*native_src.PRODUCTS, "bilinear", "linear")
+        real = ctypes.c_float if suf == "f32" else ctypes.c_double
+        getattr(lib, f"norm_fwd_{suf}").argtypes = [_P, _P, _P, _I64, _I64, real, _INT]
+        getattr(lib, f"norm_bwd_{suf}").argtypes = [_P, _P, _P, _P, _I64, _I64, real, _INT]
+        getattr(lib, f"gelu_fwd_{suf}").argtypes = [_P, _P, _I64, real, _INT]
+        getattr(lib, f"gelu_bwd_{suf}").argtypes = [_P, _P, _P, _I64, real, _INT]
+        names = [f"{k}_{d}" for k in (*native_src.PRODUCTS, "bilinear", "linear", "norm", "gelu")
                  for d in ("fwd", "bwd")]  # fmt: skip
         names += ["linear_fold", "linear_unfold", "attn_features_fwd", "attn_features_bwd"]
         for name in names:
@@ -102,7 +107,7 @@ def _build(cc: str) -> Path:
         c_file.write_text(src)
         so_tmp = Path(tmp) / "native.so"
         log.info("compiling the native CPU kernels with %s (once per machine)", cc)
-        proc = subprocess.run([cc, *flags, "-o", str(so_tmp), str(c_file)],
+        proc = subprocess.run([cc, *flags, "-o", str(so_tmp), str(c_file), "-lm"],
                               capture_output=True, text=True)  # fmt: skip
         if proc.returncode != 0:
             err = (proc.stderr or proc.stdout).strip().splitlines()

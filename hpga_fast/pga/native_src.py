@@ -14,6 +14,9 @@ Every multivector here is 16 contiguous floats, the last axis of the torch layou
   over 16-wide rows, ``xs`` being ``x`` with its components permuted by ``src``. The compiler
   vectorises the 16-wide rows (one AVX-512 register, or two AVX2 ones).
 
+- Attention features, layer norm, gated GELU: one pass over the rows each way (see their
+  comments).
+
 Each function exists for ``float`` and ``double`` (suffix ``_f32`` / ``_f64``); the float64
 kernels let the tests compare against the reference oracle at float64 precision. The loops over
 rows run under OpenMP with the thread count passed in (torch's intra-op thread count).
@@ -433,14 +436,86 @@ void attn_features_bwd_{suf}(const {t}* restrict qkv, const {t}* restrict gqf,
 """
 
 
+def _pointwise_fns(t: str, suf: str) -> str:
+    eu = set(tables.INNER_PRODUCT_INDICES)
+    w = ", ".join("1" if k in eu else "0" for k in range(16))
+    sqrt, exp = ("sqrtf", "expf") if t == "float" else ("sqrt", "exp")
+    return f"""
+static const {t} EUCLID_{suf}[16] = {{{w}}};
+// Equivariant layer norm of m rows of c multivectors: sq[p] = mean over the channels of the
+// squared Euclidean components (saved for the backward), y = x / sqrt(max(sq, eps)).
+void norm_fwd_{suf}(const {t}* restrict x, {t}* restrict y, {t}* restrict sq, int64_t m,
+        int64_t c, {t} eps, int nt) {{
+    #pragma omp parallel for schedule(static) num_threads(nt) if(m * c >= {_PARALLEL_MIN_ROWS} * 4)
+    for (int64_t p = 0; p < m; ++p) {{
+        const {t}* xp = x + p * 16 * c;
+        {t} acc[16] = {{0}};
+        for (int64_t ch = 0; ch < c; ++ch)
+            for (int k = 0; k < 16; ++k)
+                acc[k] += EUCLID_{suf}[k] * xp[16 * ch + k] * xp[16 * ch + k];
+        {t} total = 0;
+        for (int k = 0; k < 16; ++k) total += acc[k];
+        total /= ({t})c;
+        sq[p] = total;
+        const {t} r = 1 / {sqrt}(total > eps ? total : eps);
+        for (int64_t j = 0; j < 16 * c; ++j) y[p * 16 * c + j] = xp[j] * r;
+    }}
+}}
+// gx = r g - [sq >= eps] r^3 (sum g x) / c * euclid * x, r = 1 / sqrt(max(sq, eps))
+void norm_bwd_{suf}(const {t}* restrict x, const {t}* restrict sq, const {t}* restrict g,
+        {t}* restrict gx, int64_t m, int64_t c, {t} eps, int nt) {{
+    #pragma omp parallel for schedule(static) num_threads(nt) if(m * c >= {_PARALLEL_MIN_ROWS} * 4)
+    for (int64_t p = 0; p < m; ++p) {{
+        const {t}* xp = x + p * 16 * c;
+        const {t}* gp = g + p * 16 * c;
+        {t} acc[16] = {{0}};
+        for (int64_t j = 0; j < 16 * c; ++j) acc[j % 16] += gp[j] * xp[j];
+        {t} dot = 0;
+        for (int k = 0; k < 16; ++k) dot += acc[k];
+        const {t} s = sq[p], r = 1 / {sqrt}(s > eps ? s : eps);
+        const {t} coef = s >= eps ? r * r * r * dot / ({t})c : 0;
+        for (int64_t ch = 0; ch < c; ++ch)
+            for (int k = 0; k < 16; ++k)
+                gx[p * 16 * c + 16 * ch + k] = r * gp[16 * ch + k]
+                                             - coef * EUCLID_{suf}[k] * xp[16 * ch + k];
+    }}
+}}
+// Gated GELU of n multivectors: y = x * sigmoid(a), a = C (x0 + 0.044715 x0^3)
+void gelu_fwd_{suf}(const {t}* restrict x, {t}* restrict y, int64_t n, {t} cg, int nt) {{
+    #pragma omp parallel for schedule(static) num_threads(nt) if(n >= {_PARALLEL_MIN_ROWS} * 4)
+    for (int64_t p = 0; p < n; ++p) {{
+        const {t} g = x[16 * p], a = cg * (g + ({t})0.044715 * g * g * g);
+        const {t} sg = 1 / (1 + {exp}(-a));
+        for (int k = 0; k < 16; ++k) y[16 * p + k] = x[16 * p + k] * sg;
+    }}
+}}
+// gx = gy sigmoid(a), and on component 0 + (sum gy x) sigmoid'(a) da/dx0
+void gelu_bwd_{suf}(const {t}* restrict x, const {t}* restrict gy, {t}* restrict gx, int64_t n,
+        {t} cg, int nt) {{
+    #pragma omp parallel for schedule(static) num_threads(nt) if(n >= {_PARALLEL_MIN_ROWS} * 4)
+    for (int64_t p = 0; p < n; ++p) {{
+        const {t} g = x[16 * p], a = cg * (g + ({t})0.044715 * g * g * g);
+        const {t} sg = 1 / (1 + {exp}(-a));
+        {t} dot = 0;
+        for (int k = 0; k < 16; ++k) {{
+            dot += gy[16 * p + k] * x[16 * p + k];
+            gx[16 * p + k] = gy[16 * p + k] * sg;
+        }}
+        gx[16 * p] += dot * sg * (1 - sg) * cg * (1 + 3 * ({t})0.044715 * g * g);
+    }}
+}}
+"""
+
+
 @functools.cache
 def source() -> str:
     """The whole C translation unit (both precisions)."""
-    parts = ["#include <stdint.h>\n#include <stdlib.h>\n"]
+    parts = ["#include <math.h>\n#include <stdint.h>\n#include <stdlib.h>\n"]
     for t, suf in (("float", "f32"), ("double", "f64")):
         for kind in PRODUCTS:
             parts.append(_product_fns(kind, t, suf))
         parts.append(_bilinear_fns(t, suf))
         parts.append(_linear_fns(t, suf))
         parts.append(_attention_fns(t, suf))
+        parts.append(_pointwise_fns(t, suf))
     return "".join(parts)
