@@ -1,11 +1,12 @@
-"""The dispatch front that the ``nn`` layers call: one function per PGA primitive, four backends.
+"""The dispatch front that the ``nn`` layers call: one function per PGA primitive, five backends.
 
 - ``reference``: the torch functions of ``hpga_fast.pga`` (the float64 oracle of every test).
 - ``dense``: the same math in fast torch forms (``hpga_fast.pga.dense``: folded dense GEMMs,
   fused attention).
-- ``native``: ``dense`` with C kernels for the bilinear products and the equi-linear layers
-  (``hpga_fast.pga.native``, compiled once per machine with the system C compiler; the default
-  on CPU where one is found, where training and sampling run it).
+- ``native``: ``dense`` with C kernels for the bilinear products, the equi-linear layers, the
+  attention features, the layer norm and the gated GELU (``hpga_fast.pga.native``, compiled
+  once per machine with the system C compiler; the default on CPU where one is found, where
+  training and sampling run it).
 - ``compile``: ``torch.compile`` of the reference functions.
 - ``triton``: the fused kernels of ``hpga_kernels`` (the default on CUDA). Asking for it where
   Triton cannot run raises `BackendUnavailable`; there is no silent fallback.

@@ -1,4 +1,5 @@
-"""Fast torch forms of the P-GATr layer primitives (the ``dense`` backend, the CPU default).
+"""Fast torch forms of the P-GATr layer primitives (the ``dense`` backend: the CPU
+default where no C compiler builds the ``native`` one, whose fallback forms these are).
 
 Same math as :mod:`hpga_fast.pga.layers` (the float64 oracle the tests compare against), written
 for a CPU: every sparse map becomes one dense BLAS call on folded operands, and the small

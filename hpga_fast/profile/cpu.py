@@ -136,6 +136,18 @@ def _gatr(x, s):
     return call, sum(p.numel() for p in params), note, version
 
 
+def _cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux), else what ``platform`` knows."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def run_cpu(args: CpuArgs, command: str) -> dict:
     """Time every implementation interleaved; returns the result document."""
     if args.threads:
@@ -170,7 +182,7 @@ def run_cpu(args: CpuArgs, command: str) -> dict:
         "sizes": {**SIZES, "batch": args.batch, "tokens": args.tokens},
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
-        "cpu": platform.processor() or platform.machine(),
+        "cpu": _cpu_name(),
         "cores": os.cpu_count(),
         "loadavg_before": load0,
         "loadavg_after": os.getloadavg(),
@@ -190,6 +202,6 @@ def markdown(result: dict) -> str:
         lines.append(f"| {name} | {r['ms']:.1f} | {ratio} |")
     la, lb = result["loadavg_before"], result["loadavg_after"]
     lines.append("")
-    lines.append(f"{result['threads']} torch thread(s), load average {la[0]:.1f} before and "
-                 f"{lb[0]:.1f} after; `{result['command']}`")  # fmt: skip
+    lines.append(f"{result['threads']} torch thread(s) on {result['cpu']}, load average "
+                 f"{la[0]:.1f} before and {lb[0]:.1f} after; `{result['command']}`")  # fmt: skip
     return "\n".join(lines) + "\n"
