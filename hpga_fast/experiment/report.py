@@ -283,7 +283,9 @@ def render(
         "Ours: mean ± std (sample std) over the recorded seeds, (recorded/planned) where several "
         "are planned, @Nep where our epochs differ from the paper's; [paper]. MET: mean s/epoch "
         "of forward + backward + optimizer over the row's recorded cells (first epoch included), "
-        "with the card; [paper, RTX 4090].",
+        "with the card; [paper, RTX 4090]. Cells run with `--parallel` share their card, so "
+        "their MET is a per-epoch cost only where a cell trained alone (the runs' "
+        "`status.json` says how many ran at once).",
         "",
         _success_table(grid, records),
     ]
