@@ -44,6 +44,7 @@ from hpga_fast.pga.layers import (
     compose_block,
     reference_multivector,
     split_packed_heads,
+    with_skip,
 )
 
 __all__ = [
@@ -60,6 +61,7 @@ __all__ = [
     "outer_product",
     "packed_geometric_attention",
     "pgatr_block",
+    "reference_multivector",  # compose_block takes it from this module
 ]
 
 GELU_C = 2.0 * math.sqrt(2.0 / math.pi)
@@ -326,10 +328,7 @@ def equi_layer_norm_with_skip(
     x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS, reference: bool = False
 ):
     """As :func:`hpga_fast.pga.layers.equi_layer_norm_with_skip`."""
-    y, ys = equi_layer_norm(x, s, eps)
-    if not reference:
-        return y, ys, x, s
-    return y, ys, x, s, reference_multivector(x)
+    return with_skip(equi_layer_norm, x, s, eps, reference)
 
 
 def gated_gelu(x: torch.Tensor, s: torch.Tensor | None = None):

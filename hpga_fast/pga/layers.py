@@ -132,7 +132,13 @@ def equi_layer_norm_with_skip(
     x_normed : (..., C, 16); s_normed : (..., S) or None; x; s; with ``reference``: the
     reference (..., 1, 16) of x (..., N, C, 16)
     """
-    y, ys = equi_layer_norm(x, s, eps)
+    return with_skip(equi_layer_norm, x, s, eps, reference)
+
+
+def with_skip(norm, x, s, eps: float, reference: bool):
+    """``equi_layer_norm_with_skip`` on a backend's ``norm(x, s, eps)``: every backend returns
+    the same tuple around its own norm."""
+    y, ys = norm(x, s, eps)
     if not reference:
         return y, ys, x, s
     return y, ys, x, s, reference_multivector(x)

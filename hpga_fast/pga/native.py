@@ -36,6 +36,7 @@ from hpga_fast.pga.layers import (
     check_residual,
     compose_block,
     reference_multivector,
+    with_skip,
 )
 
 __all__ = [
@@ -336,10 +337,7 @@ def equi_layer_norm_with_skip(
     x: torch.Tensor, s: torch.Tensor | None = None, eps: float = NORM_EPS, reference: bool = False
 ):
     """As :func:`hpga_fast.pga.layers.equi_layer_norm_with_skip`."""
-    y, ys = equi_layer_norm(x, s, eps)
-    if not reference:
-        return y, ys, x, s
-    return y, ys, x, s, reference_multivector(x)
+    return with_skip(equi_layer_norm, x, s, eps, reference)
 
 
 def gated_gelu(x: torch.Tensor, s: torch.Tensor | None = None):
