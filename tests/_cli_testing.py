@@ -69,12 +69,15 @@ def child_env() -> dict[str, str]:
     return env
 
 
-def write_fake_demos(path: Path, task: str = "lift", n: int = 3, T: int = 30) -> Path:
-    """A small robomimic-layout file as the generator writes it (random poses)."""
+def write_fake_demos(
+    path: Path, task: str = "lift", n: int = 3, T: int = 30, first: int = 0
+) -> Path:
+    """A small robomimic-layout file as the generator writes it (random poses; episode ``i``
+    drawn from seed ``first + i``)."""
     from hpga_fast.data.hdf5 import write_demos
 
     env_args = {"env_name": task.capitalize(), "type": 1, "env_kwargs": {}, "task": task}
-    eps = [fake_episode(T, i, task, object_vector=True) for i in range(n)]
+    eps = [fake_episode(T, i, task, object_vector=True) for i in range(first, first + n)]
     write_demos(path, task, eps, env_args)
     return path
 

@@ -24,6 +24,10 @@ class DataConfig:
     # Demo split to train on ("train" = the file's train mask); None: every demo. Success is
     # measured by rollouts, so by default no demos are held out.
     split: str | None = None
+    # Held-out demos of the same task (e.g. made with another generator seed) for the validation
+    # ε-loss logged every epoch (train.val_samples windows, fixed noise and timesteps); None: no
+    # validation loss. Never generated: a missing file is an error before training starts.
+    val_path: str | None = None
     synthetic: bool = False  # random in-memory demos (smoke tests, profiling without robosuite)
     synthetic_episodes: int = 8  # episodes of synthetic data
     # Object poses the policy sees, in the training demos and in the rollouts: "state" (exact)

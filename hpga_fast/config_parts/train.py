@@ -44,6 +44,9 @@ class TrainConfig:
     # Fused costs ≈ 40 s compile per block shape at start.
     fused_blocks: bool | None = None
     log_every: int = 50  # optimisation steps between log lines
+    # windows of data.val_path scored each epoch (evenly spaced over its samples; all of them
+    # when it has fewer), with the EMA weights and the same noise and timesteps every epoch
+    val_samples: int = 2048
     checkpoint_every: int = 1  # epochs; the last epoch is always saved
     eval_every: int = 0  # epochs; 0: evaluate only after training (see eval.after_training)
     # epochs; also write export_epoch{E}/ every N epochs (evaluate later, e.g. on another host,
@@ -89,6 +92,7 @@ class TrainConfig:
             self.fp32_precision,
             "one of " + ", ".join(map(repr, FP32_PRECISIONS)),
         )
+        _check(self.val_samples >= 1, f"{p}.val_samples", self.val_samples, ">= 1")
         _check(self.log_every >= 1, f"{p}.log_every", self.log_every, ">= 1")
         _check(self.checkpoint_every >= 1, f"{p}.checkpoint_every", self.checkpoint_every, ">= 1")
         _check(self.eval_every >= 0, f"{p}.eval_every", self.eval_every, ">= 0")

@@ -113,7 +113,9 @@ def met_stats(metrics_path: Path) -> dict[str, Any]:
     Returns ``met_s`` (mean over epochs, the paper's MET and the trainer's summary value),
     ``met_median_s`` (steady state: the first epoch holds JIT compilation and graph capture),
     ``met_first_epoch_s``, ``epochs``, ``train_time_s`` (sum of MET) and ``epoch_wall_s``
-    (summed wall time of the epochs, over every invocation of a resumed run).
+    (summed wall time of the epochs, over every invocation of a resumed run); and, of the last
+    epoch, ``loss_eps`` (the training ε-loss) and ``val_loss_eps`` (the held-out ε-loss,
+    ``data.val_path``; None without it).
     """
     import statistics
 
@@ -128,6 +130,7 @@ def met_stats(metrics_path: Path) -> dict[str, Any]:
     mets = [float(r["met_s"]) for r in recs]
     if not mets:
         return {"met_s": None, "met_median_s": None, "met_first_epoch_s": None, "epochs": 0}
+    last = recs[-1]
     return {
         "met_s": statistics.fmean(mets),
         "met_median_s": statistics.median(mets),
@@ -135,4 +138,6 @@ def met_stats(metrics_path: Path) -> dict[str, Any]:
         "epochs": int(recs[-1]["epoch"]),
         "train_time_s": float(sum(mets)),
         "epoch_wall_s": float(sum(float(r.get("epoch_wall_s", 0.0)) for r in recs)),
+        "loss_eps": last.get("loss_eps"),
+        "val_loss_eps": last.get("val_loss_eps"),
     }

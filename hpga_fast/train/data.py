@@ -18,7 +18,13 @@ from hpga_fast.config import Config
 from hpga_fast.policy.normalizer import ACTION_KEYS, OBS_KEYS
 from hpga_fast.policy.tokens import TokenLayout
 
-__all__ = ["DATA_KEYS", "load_training_tensors", "robosuite_available", "synthetic_tensors"]
+__all__ = [
+    "DATA_KEYS",
+    "load_training_tensors",
+    "load_validation_tensors",
+    "robosuite_available",
+    "synthetic_tensors",
+]
 
 log = logging.getLogger("hpga_fast.train")
 DATA_KEYS = OBS_KEYS + ACTION_KEYS
@@ -134,11 +140,53 @@ def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLa
             layout, n, cfg.data.obs_horizon, cfg.data.pred_horizon, seed=cfg.seed
         )
         return data, layout
+    path = _data_path(cfg)
+    data, layout, n_demos, n = _demo_tensors(cfg, path, cfg.data.split)
+    log.info("loaded %d demos from %s: %d training samples", n_demos, path, n)
+    return data, layout
+
+
+def load_validation_tensors(cfg: Config, layout: TokenLayout) -> dict[str, torch.Tensor] | None:
+    """The held-out demos of ``data.val_path`` as stacked CPU tensors (None when unset).
+
+    Every window of every demo (no split); the file must exist (it is never generated) and fit
+    the training data's token layout.
+
+    Raises
+    ------
+    UserError
+        The file is missing, is not a demo file of the task, or has another token layout.
+    """
+    if cfg.data.val_path is None:
+        return None
+    if cfg.data.synthetic:
+        raise UserError("data.val_path needs real demos; got data.synthetic=true")
+    path = Path(cfg.data.val_path)
+    if not path.is_file():
+        raise UserError(f"validation demos {str(path)!r} (--data.val_path) not found")
+    if path.resolve() == cfg.resolved_data_path().resolve():
+        raise UserError(
+            f"--data.val_path={str(path)!r} is the training file itself; validation needs "
+            "held-out demos (e.g. generated with another --seed)"
+        )
+    data, val_layout, n_demos, n = _demo_tensors(cfg, path, None)
+    if val_layout != layout:
+        raise UserError(
+            f"validation demos {str(path)!r} have token layout {val_layout}, the training "
+            f"data {layout}"
+        )
+    log.info("validation: %d held-out demos from %s (%d windows)", n_demos, path, n)
+    return data
+
+
+def _demo_tensors(
+    cfg: Config, path: Path, split: str | None
+) -> tuple[dict[str, torch.Tensor], TokenLayout, int, int]:
+    """(tensors, layout, demos, samples) of one demo file, checked against the task."""
     from hpga_fast.data.checks import check_demo_file
     from hpga_fast.data.dataset import SequenceDataset
     from hpga_fast.data.hdf5 import read_demos
 
-    path = _data_path(cfg)
     try:
         check_demo_file(path, cfg.task)  # task, keys, object vector, action convention
         demos = read_demos(path, task=cfg.task)
@@ -151,7 +199,7 @@ def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLa
         obs_horizon=cfg.data.obs_horizon,
         pred_horizon=cfg.data.pred_horizon,
         action_horizon=cfg.data.action_horizon,
-        split=cfg.data.split,
+        split=split,
     )
     data = _stack_dataset(ds)
     layout = TokenLayout(
@@ -159,8 +207,7 @@ def load_training_tensors(cfg: Config) -> tuple[dict[str, torch.Tensor], TokenLa
         n_grip=int(data["gripper"].shape[-1]),
         n_scalars=int(data["scalars"].shape[-1]),
     )
-    log.info("loaded %d demos from %s: %d training samples", len(demos), path, len(ds))
-    return data, layout
+    return data, layout, len(demos), len(ds)
 
 
 def _estimated_pose_demos(demos: list) -> list:

@@ -21,7 +21,11 @@ from hpga_fast.policy.tokens import TokenLayout
 from hpga_fast.train import distributed as ddp
 from hpga_fast.train.captured import resolve_cuda_graph
 from hpga_fast.train.checkpoint import load_checkpoint_file
-from hpga_fast.train.data import load_training_tensors, robosuite_available
+from hpga_fast.train.data import (
+    load_training_tensors,
+    load_validation_tensors,
+    robosuite_available,
+)
 from hpga_fast.train.rundir import open_run_dir, resume_config
 from hpga_fast.train.trainer import _TB, Trainer, _append_jsonl, resolve_device
 
@@ -78,8 +82,20 @@ def _truncate_metrics(path: Path, epoch: int) -> None:
     os.replace(tmp, path)
 
 
-def evaluate_export(cfg: Config, export_dir: Path, rollouts: int | None = None,
-                    video_dir: Path | None = None) -> dict | None:
+def _last_metric(path: Path, key: str) -> float | None:
+    """``key`` of the last epoch line of ``metrics.jsonl`` that has it (None: none has)."""
+    val = None
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            if key in rec and not rec.get("final_eval"):
+                val = float(rec[key])
+    return val
+
+
+def evaluate_export(
+    cfg: Config, export_dir: Path, rollouts: int | None = None, video_dir: Path | None = None
+) -> dict | None:
     """Rollouts of an exported policy (CPU worker processes); None when robosuite is missing.
 
     With ``eval.video=N`` the first N rollouts are filmed into ``video_dir``
@@ -211,7 +227,8 @@ def _train(
                 f"--resume: the data's token layout {layout} differs from the checkpoint's "
                 f"{TokenLayout(**state['layout'])} ({str(cfg.resolved_out_dir())!r})"
             )
-        trainer = Trainer(cfg, data, layout)
+        val_data = load_validation_tensors(cfg, layout)
+        trainer = Trainer(cfg, data, layout, val_data)
         progress["trainer"] = trainer
         cfg = trainer.cfg  # as resolved by the setup: what config.yaml and the exports record
         main_rank = ddp.is_main()
@@ -249,16 +266,21 @@ def _train(
                 return {"stopped_at_epoch": trainer.epoch, "trainer": trainer}
             epochs_this_call += 1
             rec = trainer.train_epoch(tb)
+            rec.update(trainer.validate())
             e = trainer.epoch
             log.info(
-                "epoch %d/%d done: loss %.5f | MET %.2f s (wall %.2f s) | %.1f ms/step",
+                "epoch %d/%d done: loss %.5f%s | MET %.2f s (wall %.2f s) | %.1f ms/step",
                 e,
                 cfg.train.epochs,
                 rec["loss"],
+                f" val_loss_eps {rec['val_loss_eps']:.5f}" if "val_loss_eps" in rec else "",
                 rec["met_s"],
                 rec["epoch_wall_s"],
                 rec["ms_per_step"],
             )
+            for k in ("val_loss_eps", "val_loss_dec", "val_loss"):
+                if k in rec:
+                    tb.scalar(f"epoch/{k}", rec[k], e)
             tb.scalar("epoch/loss", rec["loss"], e)
             tb.scalar("epoch/met_s", rec["met_s"], e)
             tb.scalar("epoch/wall_s", rec["epoch_wall_s"], e)
@@ -290,6 +312,7 @@ def _train(
             "epochs": trainer.epoch,
             "steps": trainer.step,
             "met_s": float(np.mean(mets)) if mets else None,
+            "val_loss_eps": _last_metric(metrics_path, "val_loss_eps"),
             "train_time_s": trainer.train_time_s,
             "train_wall_s": train_wall,
             "parameters": trainer.param_counts,

@@ -47,6 +47,8 @@ def resolve_device(name: str) -> torch.device:
 # torch's intra-op thread count when this process started (the physical cores), before the
 # trainer changes it
 _DEFAULT_THREADS = torch.get_num_threads()
+# seed of the validation draw (timesteps and noise): one fixed draw for every epoch and run
+VAL_SEED = 20261224
 
 
 def cpu_threads(setting: int) -> int:
@@ -174,9 +176,19 @@ class Trainer:
     data : dict of CPU tensors ``(N, ...)``
         See :func:`~hpga_fast.train.data.load_training_tensors`.
     layout : TokenLayout
+    val_data : dict of CPU tensors ``(N_val, ...)``, optional
+        Held-out windows for :meth:`validate` (:func:`~hpga_fast.train.data.
+        load_validation_tensors`); at most ``train.val_samples`` of them, evenly spaced, are
+        kept on the device.
     """
 
-    def __init__(self, cfg: Config, data: dict[str, torch.Tensor], layout: TokenLayout) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        data: dict[str, torch.Tensor],
+        layout: TokenLayout,
+        val_data: dict[str, torch.Tensor] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.layout = layout
         self.device = ddp.device_for_rank(resolve_device(cfg.device))  # cuda:LOCAL_RANK in DDP
@@ -188,6 +200,13 @@ class Trainer:
         set_fp32_precision(cfg.train.fp32_precision)
         self.data = {k: v.to(self.device) for k, v in data.items()}
         self.n = int(self.data["eef_pos"].shape[0])
+        self.val_data: dict[str, torch.Tensor] | None = None
+        if val_data is not None:
+            n_val = int(val_data["eef_pos"].shape[0])
+            keep = torch.linspace(0, n_val - 1, min(cfg.train.val_samples, n_val)).round().long()
+            self.val_data = {
+                k: v.index_select(0, keep).to(self.device) for k, v in val_data.items()
+            }
         self.policy = DiffusionPolicy(cfg, layout).to(self.device)
         self.policy.fit_normalizer(self.data)
         counts = self.policy.parameter_counts()
@@ -346,6 +365,42 @@ class Trainer:
 
     def eval_model(self) -> DiffusionPolicy:
         return self.ema.model if self.ema else self.policy
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """The validation loss terms of the evaluated weights (the EMA's where kept).
+
+        Every call scores the same windows with the same timesteps and noise (a generator
+        seeded with ``VAL_SEED``, batches of the training batch size), so epochs and runs that
+        diffuse the same targets compare on the same draw. Outside the MET timer.
+
+        Returns
+        -------
+        dict: ``val_loss_eps``, ``val_loss_dec`` (where the network has a decoder; the η-masked
+        term as in training) and ``val_loss``, means over the windows; ``val_s`` the seconds
+        taken. Empty without validation data.
+        """
+        if self.val_data is None:
+            return {}
+        t0 = time.perf_counter()
+        model = self.eval_model()
+        was_training = model.training
+        model.eval()
+        gen = torch.Generator(device=self.device).manual_seed(VAL_SEED)
+        n = int(self.val_data["eef_pos"].shape[0])
+        sums: dict[str, float] = {}
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.amp):
+            for i in range(0, n, self.batch_size):
+                batch = {k: v[i : i + self.batch_size] for k, v in self.val_data.items()}
+                rows = int(batch["eef_pos"].shape[0])
+                _, terms = model.compute_loss(batch, generator=gen, return_terms=True)
+                for k in ("loss_eps", "loss_dec", "loss"):
+                    if k in terms:
+                        sums[k] = sums.get(k, 0.0) + float(terms[k]) * rows
+        model.train(was_training)
+        out = {f"val_{k}": v / n for k, v in sums.items()}
+        out["val_s"] = time.perf_counter() - t0
+        return out
 
     def export(self, sub: str = "export") -> Path:
         d = self.out_dir / sub
