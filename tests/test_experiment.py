@@ -12,10 +12,13 @@ import importlib.util
 import json
 import logging
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 import yaml
+from _cli_testing import child_env, one_error, stderr_lines
 
 from hpga_fast.config import PAPER_EPOCHS, load_config
 from hpga_fast.experiment import load_grid
@@ -612,6 +615,47 @@ def test_report_cli_writes_readme_block_in_place(tmp_path, capsys):
     assert "| U-Net (State) | 0.50 [0.54] | 2.00 (cpu) [3.12] |" in text
     assert main(["report", str(path), f"--out-dir={tmp_path}/rec"]) == 0
     assert "| U-Net (State) | 0.50 [0.54] |" in capsys.readouterr().out
+
+
+def _report_with_a_met_record(tmp_path: Path) -> Path:
+    """A grid with one recorded cell (its MET is plotted on the page, so --html draws)."""
+    path = _tiny_grid(tmp_path)
+    g = load_grid(path)
+    rec = {"cell": g.cells[0].id, "success": 0.5, "met_s": 2.0, "card": "cpu"}
+    (tmp_path / "rec" / "tiny2").mkdir(parents=True)
+    (tmp_path / "rec" / "tiny2" / f"{g.cells[0].id}.json").write_text(json.dumps(rec))
+    return path
+
+
+def test_report_plots_without_matplotlib_exit_2_with_one_line(tmp_path, caplog, monkeypatch):
+    """The main job's install (.[sim,log]) has no matplotlib: --html and --plots name the
+    extra that carries it in one line, exit 2, and write nothing."""
+    path = _report_with_a_met_record(tmp_path)
+    site, plots = tmp_path / "site", tmp_path / "plots"
+    cmd = (
+        "import sys; sys.modules['matplotlib'] = None; "  # what a missing package looks like
+        "from hpga_fast.experiment.cli import main; "
+        f"sys.exit(main(['report', {str(path)!r}, '--html={site}', '--out-dir={tmp_path}/rec']))"
+    )
+    res = subprocess.run([sys.executable, "-c", cmd], capture_output=True, text=True,
+                         cwd=tmp_path, env=child_env(), timeout=120)  # fmt: skip
+    assert res.returncode == 2, res.stderr
+    lines = stderr_lines(res.stderr)
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert lines[0].endswith(
+        "ERROR hpga_fast.experiment: --html: the report's plots need matplotlib "
+        "(pip install -e '.[plot]')"
+    ), lines
+    assert not site.exists()
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with caplog.at_level(logging.ERROR):
+        assert main(["report", str(path), f"--plots={plots}", f"--out-dir={tmp_path}/rec"]) == 2
+    one_error(caplog, "--plots: the report's plots need matplotlib", "'.[plot]'")
+    assert not plots.exists()
+    caplog.clear()  # the markdown alone needs no matplotlib
+    assert main(["report", str(path), f"--out-dir={tmp_path}/rec"]) == 0
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
 
 
 def test_video_keeps_one_success_and_one_failure_per_cell(tmp_path):

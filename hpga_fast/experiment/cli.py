@@ -30,13 +30,15 @@ files). Without them the cells run one after another in this process.
 ``<!-- experiment:GRID:start -->`` and ``<!-- experiment:GRID:end -->`` in that file (appending
 the block if absent); ``--plots`` writes the PNGs there; ``--html`` instead writes one static
 page, ``DIR/<grid>.html``, with the table, the plots and each cell's videos
-(:mod:`hpga_fast.experiment.html`).
+(:mod:`hpga_fast.experiment.html`). ``--plots`` and ``--html`` need matplotlib (the ``plot``
+extra: ``pip install -e '.[plot]'``).
 
 Exit codes: 0 done, 1 some cell failed, 2 bad input (one line naming it, before any work).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import shlex
 import sys
@@ -230,6 +232,13 @@ def _main_run(argv: list[str]) -> int:
     return 1 if done["failed"] else 0
 
 
+def _check_matplotlib(flag: str) -> None:
+    """The report's plots (``--html``, ``--plots``) need matplotlib, which the ``plot`` extra
+    carries and the main job's ``.[sim,log]`` does not: refuse before anything is written."""
+    if importlib.util.find_spec("matplotlib") is None:
+        raise UserError(f"{flag}: the report's plots need matplotlib (pip install -e '.[plot]')")
+
+
 def _main_report(argv: list[str]) -> int:
     from hpga_fast.experiment.report import render
     from hpga_fast.profile.common import update_readme_section
@@ -244,6 +253,8 @@ def _main_report(argv: list[str]) -> int:
     except GridError as e:
         log.error("%s", e)
         return 2
+    if a.html is not None or plots is not None:
+        _check_matplotlib("--html" if a.html is not None else "--plots")
     records = load_records(Path(a.out_dir), grid.name)
     if a.html is not None:
         from hpga_fast.cli import check_writable_dir
