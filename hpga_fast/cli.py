@@ -3,8 +3,10 @@
 A :class:`UserError` is a mistake in what the user asked for (a bad flag, a missing or wrong
 file, an occupied run directory). The CLIs (``train``, ``eval``, ``export``,
 ``data.generate``) print it as one line and exit with code 2, before any expensive work where
-the check allows; every other exception keeps its traceback. This module imports nothing from
-the package, so any layer may use it.
+the check allows. A :class:`OneLineError` is a failure the user did not cause but whose
+message says all a traceback would (a worker process killed while working,
+:class:`hpga_fast.envs.pool.WorkerDiedError`): one line and exit code 1. Every other exception
+keeps its traceback. This module imports nothing from the package, so any layer may use it.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 
 __all__ = [
     "UserError",
+    "OneLineError",
     "run_cli",
     "check_writable_file",
     "check_writable_dir",
@@ -32,6 +35,7 @@ __all__ = [
     "run_child",
 ]
 
+EXIT_FAILED = 1
 EXIT_USAGE = 2
 
 
@@ -42,8 +46,15 @@ class UserError(ValueError):
     """
 
 
+class OneLineError(RuntimeError):
+    """A failure outside the user's request whose message is the whole story (where a worker
+    died, and how); the CLIs print it as one line and exit with code 1, without a traceback.
+    """
+
+
 def run_cli(body: Callable[[], int], log: logging.Logger) -> int:
-    """Run a CLI's ``body``: a :class:`UserError` becomes one logged line and exit code 2.
+    """Run a CLI's ``body``: a :class:`UserError` becomes one logged line and exit code 2, a
+    :class:`OneLineError` one logged line and exit code 1.
 
     Anything else propagates with its traceback (a bug, or a failure the user cannot fix by
     changing the command line).
@@ -53,6 +64,9 @@ def run_cli(body: Callable[[], int], log: logging.Logger) -> int:
     except UserError as e:
         log.error("%s", _one_line(str(e)))
         return EXIT_USAGE
+    except OneLineError as e:
+        log.error("%s", _one_line(str(e)))
+        return EXIT_FAILED
 
 
 def _one_line(msg: str) -> str:

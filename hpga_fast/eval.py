@@ -22,8 +22,10 @@ The JSON holds ``success_rate``, per-seed ``outcomes``, episode ``lengths`` and 
 returned by :func:`hpga_fast.envs.rollout.evaluate`, plus the policy's provenance.
 
 Every flag, the export (loaded once) and that ``--out`` can be written are checked before the
-simulator starts; a mistake is one line and exit code 2. A run without an export (killed
-before it) can be exported with ``python -m hpga_fast.export --checkpoint=RUN/checkpoint.pt``.
+simulator starts; a mistake is one line and exit code 2. A rollout worker that dies while
+working (killed, out of memory, a crash in the simulator) ends the evaluation with one line
+naming it and how it ended, exit code 1. A run without an export (killed before it) can be
+exported with ``python -m hpga_fast.export --checkpoint=RUN/checkpoint.pt``.
 """
 
 from __future__ import annotations

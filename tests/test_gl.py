@@ -10,9 +10,13 @@ from __future__ import annotations
 
 import contextlib
 import importlib.util
+import logging
 import os
+import re
 import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +57,13 @@ def _square_or_die(x):
     if x == "die":
         os.kill(os.getpid(), signal.SIGKILL)
     return x * x
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def _pid(_):
@@ -160,18 +171,39 @@ def test_a_demo_worker_that_cannot_start_ends_generate(broken_robosuite, tmp_pat
     assert not out.exists()
 
 
-def test_worker_pool_maps_and_a_worker_that_dies_ends_the_map():
+def test_worker_pool_maps_and_a_worker_that_dies_ends_the_map(caplog):
+    from hpga_fast.cli import run_cli
     from hpga_fast.envs.pool import WorkerDiedError, WorkerPool
 
     with deadline(120):
         with WorkerPool(2, int, (), "test") as pool:  # int(): a do-nothing initializer
             assert sorted(pool.imap_unordered(_square_or_die, [3, 1, 2])) == [1, 4, 9]
             assert list(pool.imap_unordered(_square_or_die, [])) == []
-        with pytest.raises(WorkerDiedError, match="a test worker process died while working"):
+        with pytest.raises(WorkerDiedError) as info:
             with WorkerPool(2, int, (), "test") as pool:
                 pids = set(pool.imap_unordered(_pid, range(6)))
                 list(pool.imap_unordered(_square_or_die, [1, "die", 2, 3]))
     assert pids and all(not Path(f"/proc/{p}").exists() for p in pids)  # ended and reaped
+    # which worker, and how: the one that killed itself, not the ones the pool ended after it
+    assert re.fullmatch(
+        r"a test worker process died while working \(pid (\d+) killed by "
+        r"SIGKILL: out of memory, or killed from outside\); stopped instead of "
+        r"waiting for its lost work",
+        str(info.value),
+    ), str(info.value)
+    assert int(re.search(r"pid (\d+)", str(info.value))[1]) in pids
+
+    def dies():
+        with WorkerPool(2, int, (), "test") as pool:
+            list(pool.imap_unordered(_square_or_die, ["die"]))
+
+    # every CLI runs its body through run_cli: one error line, exit code 1 (not a usage error)
+    with deadline(120), caplog.at_level(logging.ERROR):
+        assert run_cli(dies, logging.getLogger("test")) == 1
+    errors = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert len(errors) == 1 and "\n" not in errors[0], errors
+    assert errors[0].startswith("a test worker process died while working (pid ")
+    assert not any(r.exc_info for r in caplog.records)  # no traceback logged with it
 
 
 @pytest.mark.sim
@@ -182,3 +214,42 @@ def test_a_rollout_worker_that_dies_mid_episode_ends_evaluate():
 
     with deadline(120), pytest.raises(WorkerDiedError, match="a rollout worker process died"):
         evaluate("lift", dying_policy, n_rollouts=4, workers=2, max_steps=3, progress=False)
+
+
+@pytest.mark.sim
+@needs_sim
+def test_a_rollout_worker_killed_mid_eval_ends_the_eval_cli_with_one_line(tmp_path: Path):
+    """``python -m hpga_fast.eval`` whose worker is SIGKILLed: exit code 1 and one error line
+    naming the worker and the signal, no traceback (train's evaluation, data.generate,
+    data.convert and the experiment CLI share the handling: hpga_fast.cli.run_cli)."""
+    from _cli_testing import REPO, child_env, descendants, tiny_argv
+
+    from hpga_fast import train as tr
+
+    run = tmp_path / "run"
+    assert tr.main(tiny_argv(run)) == 0
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hpga_fast.eval", f"--checkpoint={run}", "--rollouts=4",
+         "--workers=2"],
+        stderr=subprocess.PIPE, text=True, env=child_env(), cwd=REPO,
+    )  # fmt: skip
+    try:
+        t_end, workers = time.monotonic() + 90, []
+        while len(workers) < 2 and time.monotonic() < t_end and proc.poll() is None:
+            time.sleep(0.1)
+            workers = [p for p in descendants(proc.pid) if b"spawn_main" in _cmdline(p)]
+        assert len(workers) == 2, f"rollout workers not found; exit code {proc.poll()}"
+        os.kill(workers[0], signal.SIGKILL)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, err[-3000:]
+    assert "Traceback" not in err, err[-3000:]
+    errors = [ln for ln in err.splitlines() if " ERROR " in ln]
+    assert len(errors) == 1, err[-3000:]
+    assert (
+        f"ERROR hpga_fast.eval: a rollout worker process died while working (pid "
+        f"{workers[0]} killed by SIGKILL: out of memory, or killed from outside)"
+    ) in errors[0]

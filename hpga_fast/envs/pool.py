@@ -12,18 +12,24 @@ A worker that dies *while working* (killed, out of memory, a crash in native cod
 simulator or an OpenGL library) is the other way a ``multiprocessing.Pool`` hangs: it starts a
 replacement, and the lost task's result never comes. :class:`WorkerPool` runs on
 ``concurrent.futures``' process pool instead, which marks itself broken when a worker process
-ends abruptly; its :meth:`WorkerPool.imap_unordered` then raises :class:`WorkerDiedError`.
+ends abruptly; its :meth:`WorkerPool.imap_unordered` then raises :class:`WorkerDiedError`,
+naming the worker and how it ended (the CLIs print it as one line, exit code 1: a
+:class:`hpga_fast.cli.OneLineError`).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
+import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
+
+from hpga_fast.cli import OneLineError
 
 __all__ = ["WorkerDiedError", "WorkerPool", "WorkerStartError", "check_started", "guarded_start"]
 
@@ -34,8 +40,29 @@ class WorkerStartError(RuntimeError):
     """A pool worker could not start; the message holds its error and traceback."""
 
 
-class WorkerDiedError(RuntimeError):
-    """A pool worker process ended while tasks were running or waiting."""
+class WorkerDiedError(OneLineError):
+    """A pool worker process ended while tasks were running or waiting (a ``RuntimeError``)."""
+
+
+# signals that mean the process crashed in its own (native) code
+_CRASH_SIGNALS = {signal.SIGSEGV, signal.SIGBUS, signal.SIGABRT, signal.SIGILL, signal.SIGFPE}
+
+
+def _how_ended(pid: int | None, code: int) -> str:
+    """``pid 123 killed by SIGKILL: why`` from a ``multiprocessing`` exit code."""
+    if code >= 0:
+        return f"pid {pid} exited with code {code}"
+    try:
+        sig = signal.Signals(-code)
+    except ValueError:
+        return f"pid {pid} killed by signal {-code}"
+    if sig == signal.SIGKILL:
+        why = "out of memory, or killed from outside"
+    elif sig in _CRASH_SIGNALS:
+        why = "a crash in native code such as the simulator or an OpenGL library"
+    else:
+        why = "killed from outside"
+    return f"pid {pid} killed by {sig.name}: {why}"
 
 
 def guarded_start(state: dict, init: Callable[..., None], *args) -> None:
@@ -87,13 +114,29 @@ class WorkerPool:
                     yield f.result()
         except BrokenProcessPool:
             raise WorkerDiedError(
-                f"a {self.what} worker process died while working (killed by a signal, out of "
-                f"memory, or a crash in native code such as the simulator); stopped instead of "
-                f"waiting for its lost work"
+                f"a {self.what} worker process died while working ({self._deaths()}); stopped "
+                "instead of waiting for its lost work"
             ) from None
         # Tasks still pending when the caller stops are not cancelled: ending the workers
         # (terminate) makes the executor fail them itself, and a future cancelled meanwhile
         # makes its manager thread die with InvalidStateError (CPython 3.11's terminate_broken).
+
+    def _deaths(self, wait_s: float = 2.0) -> str:
+        """How the workers that had ended when the pool broke ended. The executor ends the
+        others with SIGTERM right after it noticed; those are left out when another had ended
+        otherwise."""
+        procs = list((getattr(self._ex, "_processes", None) or {}).values())
+        deadline = time.monotonic() + wait_s
+        while True:  # the exit code can lag the pipe that told the executor of the death
+            ended = [(p.pid, p.exitcode) for p in procs if p.exitcode is not None]
+            if ended or not procs or time.monotonic() > deadline:
+                break
+            time.sleep(0.01)
+        if not ended:
+            return ("exit status unknown: killed by a signal, out of memory, or a crash in "
+                    "native code such as the simulator")  # fmt: skip
+        first = [e for e in ended if e[1] != -signal.SIGTERM] or ended
+        return "; ".join(_how_ended(pid, code) for pid, code in first)
 
     def terminate(self) -> None:
         """End every worker now (running tasks are lost)."""
