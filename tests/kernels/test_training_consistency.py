@@ -21,8 +21,12 @@ def _loss(policy, batch, backend):
     # the per-op kernels, whose folded-weight cache this is about (the fused block kernels read
     # the coefficients directly; tests/kernels/test_pgatr_block.py checks them, and 8 sequences
     # through them take minutes in the interpreter)
+    # compute_loss takes the batch and the generator on the model's device, as the trainer
+    # gives them (a CPU batch fails in the normalizer, a CPU generator in torch.randint)
+    dev = next(policy.parameters()).device
+    batch = {k: v.to(dev) for k, v in batch.items()}
     with hpga_fast.backend(backend), hpga_fast.ops.fused_blocks(False), torch.no_grad():
-        g = torch.Generator().manual_seed(5)
+        g = torch.Generator(device=dev).manual_seed(5)
         return float(policy.compute_loss(batch, generator=g))
 
 
