@@ -204,3 +204,29 @@ def test_sampler_steps_match_diffusers(method, n, clip):
         x = b
     # diffusers keeps its tables in float32
     assert worst < 1e-5, worst
+
+
+# ------------------------------------------------- observation scaling (model.obs_scaling)
+def test_per_dim_obs_scaling_scales_observations_only():
+    data = _data()
+    geo, per_dim = _policy("hpga_u"), _policy("hpga_u")
+    per_dim.cfg.model.obs_scaling = "per_dim"
+    per_dim.normalizer = type(per_dim.normalizer)("multivector_obs_per_dim",
+                                                  LAYOUT.feature_shapes())  # fmt: skip
+    geo.fit_normalizer(data)
+    per_dim.fit_normalizer(data)
+    ng, npd = geo.normalizer.normalize_dict(data), per_dim.normalizer.normalize_dict(data)
+    for k in ("eef_pos", "eef_quat", "obj_pos", "obj_quat"):
+        flat = npd[k].flatten(0, -2) if k.startswith("eef") else npd[k].flatten(0, -3)
+        flat = flat.reshape(-1, flat.shape[-1])
+        assert torch.allclose(flat.amin(0), -torch.ones(flat.shape[-1]), atol=1e-5), k
+        assert torch.allclose(flat.amax(0), torch.ones(flat.shape[-1]), atol=1e-5), k
+    # geometric: one isotropic scale, quaternions untouched; the actions the same in both
+    assert torch.equal(ng["eef_quat"], data["eef_quat"])
+    for k in ("action_pos", "action_quat", "action_grip", "gripper"):
+        assert torch.equal(ng[k], npd[k]), k
+
+
+def test_obs_scaling_is_validated():
+    with pytest.raises(ValueError, match="obs_scaling"):
+        from_dict(dict(tiny_preset(), model=dict(obs_scaling="perdim")))

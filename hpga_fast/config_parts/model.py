@@ -138,6 +138,11 @@ class ModelConfig:
     decoder_identity_init: bool = True
     # Flat baselines: per-dimension "minmax" (to [-1, 1], Chi et al.) or "gaussian".
     flat_normalizer: str = "minmax"
+    # Multivector networks' observations: "geometric" (one workspace offset and isotropic scale
+    # for every position, quaternions as they are: E(3)-equivariant) or "per_dim" (each
+    # observation position and quaternion dimension to [-1, 1] before the embedding, as Chi et
+    # al.'s normaliser; a non-equivariant control). Actions stay geometric either way.
+    obs_scaling: str = "geometric"
 
     def validate(self, p: str) -> None:
         for k in ("unet", "transformer", "encoder", "decoder", "pgatr_denoiser", "codec"):
@@ -147,4 +152,10 @@ class ModelConfig:
             f"{p}.flat_normalizer",
             self.flat_normalizer,
             "'minmax' or 'gaussian'",
+        )
+        _check(
+            self.obs_scaling in ("geometric", "per_dim"),
+            f"{p}.obs_scaling",
+            self.obs_scaling,
+            "'geometric' or 'per_dim'",
         )
