@@ -113,8 +113,12 @@ def _demos(cfg) -> str:
 
 
 def _check_demos(grid, cells, opts: RunOptions) -> None:
-    """A cell that is not recorded and whose demo file can be neither read nor generated fails
-    before any cell runs (e.g. a cells file's data: not carried to the GPU host)."""
+    """A cell that is not recorded and whose demo file can be neither read nor generated, or
+    whose validation demos (``data.val_path``, never generated) are missing, fails before any
+    cell runs (e.g. a cells file's data: not carried to the GPU host); so does a grid that will
+    roll out where robosuite cannot be imported (a GPU host without the simulator bundle)."""
+    from hpga_fast.train.data import robosuite_available
+
     for c in cells:
         if cell_status(grid, c, opts).state == "recorded":
             continue
@@ -124,6 +128,16 @@ def _check_demos(grid, cells, opts: RunOptions) -> None:
                 f"cell {c.id}: demo file {str(cfg.resolved_data_path())!r} not found (demos "
                 f"are generated only at {str(cfg.default_data_path())!r} or with "
                 "--data.generate=true)"
+            )
+        if cfg.data.val_path is not None and not Path(cfg.data.val_path).is_file():
+            raise GridError(
+                f"cell {c.id}: validation demos {cfg.data.val_path!r} (data.val_path) not found"
+            )
+        if not robosuite_available():  # every cell rolls out (eval.rollouts >= 1)
+            raise GridError(
+                f"cell {c.id}: its {grid.eval.rollouts} rollouts need robosuite, which cannot "
+                "be imported here (pip install -e '.[sim]'; on a GPU host without a package "
+                "index carry .simbundle/ for scripts/offline_host.sh)"
             )
 
 
