@@ -43,6 +43,7 @@ from typing import Any
 import yaml
 
 from hpga_fast.atomic import atomic_write
+from hpga_fast.cli import OneLineError
 from hpga_fast.experiment.grid import Cell, Grid, train_command
 from hpga_fast.experiment.records import (
     DEFAULT_OUT,
@@ -486,7 +487,10 @@ def run_grid(
         try:
             done[run_cell(grid, cell, opts, train_fn, eval_fn, fit_fn)].append(cell.id)
         except Exception as e:  # one bad cell must not cost the rest of a GPU call
-            log.exception("cell %s failed: %s", cell.id, e)
+            # a dead worker's message is the whole story (hpga_fast.cli.OneLineError)
+            (log.error if isinstance(e, OneLineError) else log.exception)(
+                "cell %s failed: %s", cell.id, e
+            )
             done["failed"].append(cell.id)
         finally:
             _release_memory()
