@@ -230,3 +230,62 @@ def test_per_dim_obs_scaling_scales_observations_only():
 def test_obs_scaling_is_validated():
     with pytest.raises(ValueError, match="obs_scaling"):
         from_dict(dict(tiny_preset(), model=dict(obs_scaling="perdim")))
+
+
+# ------------------------------------- the denoiser sees the diffused components (8 of 48)
+@pytest.mark.parametrize("network", ["hpga_u", "hpga_t"])
+def test_denoiser_reads_and_predicts_only_the_diffused_components(network):
+    policy = _policy(network)
+    data = _data()
+    policy.fit_normalizer(data)
+    active = action_blade_mask().flatten()
+    assert policy._denoised_idx.tolist() == active.nonzero().flatten().tolist()
+    if network == "hpga_u":  # the U-Net's first convolution has 8 input channels, not 48
+        first = next(m for m in policy.denoiser.modules() if isinstance(m, torch.nn.Conv1d))
+        assert first.in_channels == int(action_blade_mask().sum()) == 8
+    B = 4
+    x = torch.randn(B, 16, 48)
+    t = torch.randint(0, 100, (B,))
+    cond = policy._encode_obs(policy.normalizer.normalize_dict({k: v[:B] for k, v in data.items()}))
+    eps = policy._denoise(x, t, cond)
+    pinned = ~active
+    assert eps.shape == x.shape and not eps[..., pinned].any()
+    assert eps[..., ~pinned].abs().sum() > 0
+    # the pinned inputs are not read: changing them changes nothing
+    y = x.clone()
+    y[..., pinned] = torch.randn_like(y[..., pinned])
+    assert torch.equal(policy._denoise(y, t, cond), eps)
+
+
+def test_denoiser_channels_all_keeps_the_wide_denoiser_and_old_configs_keep_it():
+    from hpga_fast.config import Config
+    from hpga_fast.config_parts.diffusion import DiffusionConfig
+
+    wide = _policy("hpga_u", denoiser_channels="all")
+    assert wide._denoised_idx is None
+    first = next(m for m in wide.denoiser.modules() if isinstance(m, torch.nn.Conv1d))
+    assert first.in_channels == 48
+    # a section dumped before the key existed (every other key) keeps the 48-channel denoiser;
+    # a partial one (a preset, a config file) gets the default
+    saved = Config().to_dict()
+    del saved["diffusion"]["denoiser_channels"]
+    assert from_dict(saved).diffusion.denoiser_channels == "all"
+    assert from_dict({"diffusion": {"eta": 0.1}}).diffusion.denoiser_channels == "diffused"
+    assert DiffusionConfig().denoiser_channels == "diffused"
+    with pytest.raises(ValueError, match="denoiser_channels"):
+        from_dict({"diffusion": {"denoiser_channels": "eight"}})
+
+
+def test_export_from_before_denoiser_channels_loads_its_wide_denoiser(tmp_path):
+    import json
+
+    wide = _policy("hpga_u", denoiser_channels="all")
+    wide.fit_normalizer(_data())
+    d = wide.save_pretrained(tmp_path / "old")
+    meta = json.loads((d / "config.json").read_text())
+    del meta["config"]["diffusion"]["denoiser_channels"]  # as written before 2026-12-24
+    (d / "config.json").write_text(json.dumps(meta))
+    back = DiffusionPolicy.from_pretrained(d)
+    assert back.cfg.diffusion.denoiser_channels == "all" and back._denoised_idx is None
+    for k, v in wide.state_dict().items():
+        assert torch.equal(back.state_dict()[k], v), k

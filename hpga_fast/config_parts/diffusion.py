@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from hpga_fast.config_parts.common import _check
 
@@ -31,9 +31,14 @@ class DiffusionConfig:
     detach_decoder_input: bool = False  # no decoder-loss gradient into the denoiser
     # Multivector networks: diffuse only the components that vary between actions (point
     # e021/e013/e032, rotor scalar + bivectors, gripper scalar: 8 of the 48), keeping the constant
-    # ones (zeros, e123 = 1) pinned. The denoiser still sees all 16·K_a channels; the ε-MSE
-    # averages over the diffused components. False: noise on all 48 (the DESIGN.md reading).
+    # ones (zeros, e123 = 1) pinned; the ε-MSE averages over the diffused components. False:
+    # noise on all 48 (the DESIGN.md reading).
     active_blades_only: bool = True
+    # hPGA-U/T with active_blades_only: the channels the denoiser reads and predicts per step.
+    # "diffused": only the 8 diffused components, as the flat baselines' 8-D action (the pinned
+    # 40 are constants: as extra input channels they only shrank the default init of the weights
+    # on the 8 that carry data, ≈ 2.4x in the U-Net's first convolution). "all": all 16·K_a.
+    denoiser_channels: str = "diffused"
     # Clamp ẑ_a,0 to the clip range before decoding in training, as the sampler's final x_0 is
     # clamped at inference; without it the unmasked ablations see ẑ_a,0 blown up by 1/√ᾱ_k.
     clip_decoder_input: bool = True
@@ -55,7 +60,22 @@ class DiffusionConfig:
     # constant blades included (which weighs the decoder term ~1/6 of the ε term).
     decoder_loss_over: str = "diffused"
 
+    @staticmethod
+    def upgrade_legacy(data: dict) -> dict:
+        """A section saved before 2026-12-24 (every other key, no ``denoiser_channels``) comes
+        from a run whose denoiser saw all 16·K_a channels: it keeps them, so its weights load."""
+        old = {f.name for f in fields(DiffusionConfig)} - {"denoiser_channels"}
+        if "denoiser_channels" in data or not old <= set(data):
+            return data
+        return dict(data, denoiser_channels="all")
+
     def validate(self, p: str) -> None:
+        _check(
+            self.denoiser_channels in ("diffused", "all"),
+            f"{p}.denoiser_channels",
+            self.denoiser_channels,
+            "'diffused' or 'all'",
+        )
         _check(self.num_train_steps >= 2, f"{p}.num_train_steps", self.num_train_steps, ">= 2")
         _check(
             self.beta_schedule in ("squaredcos_cap_v2", "linear"),

@@ -156,6 +156,13 @@ class DiffusionPolicy(nn.Module):
             sample_dim, cond_step_dim = tk.ACTION_DIM, layout.flat_obs_dim
         else:
             sample_dim, cond_step_dim = 16 * k_a, 16 * k_o
+        # the flattened (K_a·16) indices the denoiser reads and predicts; None: all of them
+        dc = cfg.diffusion
+        idx = None
+        if self.network in STAGED and dc.active_blades_only and dc.denoiser_channels == "diffused":
+            idx = tk.action_blade_mask().flatten().nonzero().squeeze(-1)
+            sample_dim = int(idx.numel())
+        self.register_buffer("_denoised_idx", idx, persistent=False)
 
         self.encoder: nn.Module | None = None
         self.decoder: nn.Module | None = None
@@ -241,10 +248,21 @@ class DiffusionPolicy(nn.Module):
 
     # -------------------------------------------------------------- internals
     def _denoise(self, sample: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """ε̂ for ``sample`` (B, H_p, D) given the condition ``cond`` (B, H_o, C)."""
+        """ε̂ for ``sample`` (B, H_p, D) given the condition ``cond`` (B, H_o, C).
+
+        With ``diffusion.denoiser_channels="diffused"`` the denoiser sees the diffused
+        components only; ε̂ is 0 on the pinned ones (which every caller masks or re-pins).
+        """
+        idx = self._denoised_idx
+        x = sample if idx is None else sample.index_select(-1, idx)
         if isinstance(self.denoiser, ConditionalUnet1D):
-            return self.denoiser(sample, t, cond.flatten(1))
-        return self.denoiser(sample, t, cond.reshape(cond.shape[0], cond.shape[1], -1))
+            eps = self.denoiser(x, t, cond.flatten(1))
+        else:
+            eps = self.denoiser(x, t, cond.reshape(cond.shape[0], cond.shape[1], -1))
+        if idx is None:
+            return eps
+        # index_copy, not boolean indexing: no host sync, so the step stays capturable
+        return sample.new_zeros(sample.shape).index_copy(-1, idx, eps.to(sample.dtype))
 
     def _encode_obs(self, nobs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Normalised obs -> condition: flat (B, H_o, D_o) or latent tokens (B, H_o, K_o, 16)."""
