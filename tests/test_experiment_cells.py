@@ -122,7 +122,7 @@ def test_cells_file_is_a_grid_of_named_runs(tmp_path):
 
 def test_shipped_cells_files_load_by_name():
     sizes = {"fidelity-stack": 12, "fidelity-stack-seeds": 6, "fidelity-lift": 4,
-             "fused-block-stack": 2, "fidelity-recipe-stack": 6}  # fmt: skip
+             "fused-block-stack": 2, "fidelity-recipe-stack": 8}  # fmt: skip
     recipe = {"fidelity-recipe-stack"}  # the generator's default recipe at the default path
     assert {p.stem for p in CELLS_DIR.glob("*.yaml")} == set(sizes)
     for name, n in sizes.items():
