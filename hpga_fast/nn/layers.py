@@ -45,6 +45,9 @@ class EquiLinear(nn.Module):
     in_s_channels, out_s_channels : int or None
     bias : bool
         Bias on component 0 of each output multivector channel (and on the output scalars).
+    init : {"default", "small"}
+        ``"small"`` scales every weight of the default init by 0.1 (GATr's ``output_init=
+        "small"`` of its attention outputs: a pre-norm block then starts close to its skip).
     """
 
     def __init__(
@@ -54,8 +57,12 @@ class EquiLinear(nn.Module):
         in_s_channels: int | None = None,
         out_s_channels: int | None = None,
         bias: bool = True,
+        init: str = "default",
     ) -> None:
         super().__init__()
+        if init not in ("default", "small"):
+            raise ValueError(f"init must be 'default' or 'small', got {init!r}")
+        self.init = init
         for name, v in (("in_mv_channels", in_mv_channels), ("out_mv_channels", out_mv_channels)):
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive int, got {v!r}")
@@ -99,6 +106,10 @@ class EquiLinear(nn.Module):
             self.w_mv2s.normal_(0.0, 1.0 / math.sqrt(fan_in))
         if self.w_s2s is not None:
             self.w_s2s.normal_(0.0, 1.0 / math.sqrt(fan_in))
+        if self.init == "small":
+            for w in (self.coeffs, self.w_s2mv, self.w_mv2s, self.w_s2s):
+                if w is not None:
+                    w.mul_(0.1)
 
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None, residual=None):
         """mv (..., in_mv, 16), s (..., in_s) or None -> (mv (..., out_mv, 16), s or None).
@@ -175,6 +186,21 @@ class GeometricBilinear(nn.Module):
         self.hidden = h
         self.proj = EquiLinear(in_mv_channels, 4 * h, in_s_channels, None)
         self.out = EquiLinear(2 * h, out_mv_channels, in_s_channels, out_s_channels)
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """The projections' default init, then the geometric product's right factor close to
+        the unit scalar (GATr's ``"almost_unit_scalar"``: half the weights, bias 1 on
+        component 0), so that at the start ``gp(l, r) ≈ l`` passes its left factor on."""
+        self.proj.reset_parameters()
+        self.out.reset_parameters()
+        h, p = self.hidden, self.proj
+        p.coeffs[h : 2 * h].mul_(0.5)
+        if p.w_s2mv is not None:
+            p.w_s2mv[h : 2 * h].mul_(0.5)
+        if p.bias is not None:
+            p.bias[h : 2 * h].fill_(1.0)
 
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None, reference: torch.Tensor):
         """mv (..., C, 16), s (..., S) or None, reference (..., 16) broadcast over channels."""
@@ -225,9 +251,12 @@ class GeometricAttention(nn.Module):
         # one projection for q | k | v (heads concatenated in that order): one GEMM and one
         # weight-grad reduction instead of two, and the attention reads it without copies
         self.qkv = EquiLinear(mv_channels, parts * self.hmv, s_channels, parts * hs if hs else None)
+        # GATr's attention output starts small (output_init="small"): each pre-norm block
+        # begins close to its skip connection
         self.out = EquiLinear(
-            num_heads * self.hmv, mv_channels, num_heads * hs if hs else None, s_channels
-        )
+            num_heads * self.hmv, mv_channels, num_heads * hs if hs else None, s_channels,
+            init="small",
+        )  # fmt: skip
         self.register_load_state_dict_pre_hook(_merge_q_kv)
 
     def forward(self, mv: torch.Tensor, s: torch.Tensor | None = None, residual=None):
