@@ -127,9 +127,13 @@ class WorkerPool:
         otherwise."""
         procs = list((getattr(self._ex, "_processes", None) or {}).values())
         deadline = time.monotonic() + wait_s
-        while True:  # the exit code can lag the pipe that told the executor of the death
+        # The exit code can lag the pipe that told the executor of the death, and while the
+        # executor's thread reaps a worker (it joins them all) that worker reads as still
+        # running here: wait until every worker has ended (the executor SIGTERMs the others),
+        # else a SIGTERMed one could be named instead of the one that died first.
+        while True:
             ended = [(p.pid, p.exitcode) for p in procs if p.exitcode is not None]
-            if ended or not procs or time.monotonic() > deadline:
+            if len(ended) == len(procs) or time.monotonic() > deadline:
                 break
             time.sleep(0.01)
         if not ended:
