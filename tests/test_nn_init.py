@@ -33,7 +33,7 @@ def test_attention_output_starts_small_and_gp_right_factor_near_one():
     assert torch.equal(bl.proj.bias[h : 2 * h], torch.ones(h))
     assert not bl.proj.bias[:h].any() and not bl.proj.bias[2 * h :].any()
     # the right factor's weights are half of the left factor's scale (the same default law)
-    left, right = bl.proj.coeffs[:h], bl.proj.coeffs[h : 2 * h]
+    left, right = bl.proj.coeffs.detach()[:h], bl.proj.coeffs.detach()[h : 2 * h]
     ratio = right.std() / left.std()
     assert 0.3 < float(ratio) < 0.8, float(ratio)
 
