@@ -85,6 +85,9 @@ class ReportArgs:
     plots: str | None = None  # write the PNGs into this folder
     html: str | None = None  # write DIR/<grid>.html (table, plots, videos) instead of printing
     out_dir: str = str(DEFAULT_OUT)  # where the records are read
+    # the MET column from this `profile model` result (each network alone on its card, one
+    # entry per network) instead of the cells' own, possibly shared-card, times
+    met: str | None = None
 
 
 def _parse(argv: list[str], cls: type):
@@ -254,17 +257,20 @@ def _check_matplotlib(flag: str) -> None:
 
 
 def _main_report(argv: list[str]) -> int:
-    from hpga_fast.experiment.report import render
+    from hpga_fast.experiment.report import load_clean_met, render
     from hpga_fast.profile.common import update_readme_section
 
     a, grid_name = _parse(argv, ReportArgs)
     readme = Path(a.readme) if a.readme is not None else None
     plots = Path(a.plots) if a.plots is not None else None
+    clean_met = None
     try:
         grid = load_grid(grid_name)
         if readme is not None and readme.exists() and not readme.is_file():
             raise GridError(f"--readme {str(readme)!r} is not a file")
-    except GridError as e:
+        if a.met is not None:
+            clean_met = load_clean_met(a.met)
+    except (GridError, ValueError) as e:
         log.error("%s", e)
         return 2
     if a.html is not None or plots is not None:
@@ -274,7 +280,8 @@ def _main_report(argv: list[str]) -> int:
         from hpga_fast.cli import check_writable_dir
         from hpga_fast.experiment.html import write_html
 
-        page = write_html(grid, records, check_writable_dir(a.html, "--html"), Path(a.out_dir))
+        page = write_html(grid, records, check_writable_dir(a.html, "--html"), Path(a.out_dir),
+                          clean_met)
         log.info("wrote %s", page)
         return 0
     link_dir = readme.resolve().parent if readme is not None else None
@@ -284,6 +291,7 @@ def _main_report(argv: list[str]) -> int:
         plots=plots.resolve() if plots is not None and link_dir else plots,
         link_dir=link_dir,
         records_dir=str(a.out_dir),
+        clean_met=clean_met,
     )
     if readme is None:
         sys.stdout.write(md)

@@ -68,15 +68,21 @@ def keep_cell_videos(result: Path | dict, records_dir: Path, grid_name: str, cel
     return kept
 
 
-def _met_plot(path: Path, grid: Grid, records: dict) -> bool:
-    """Bars of MET per row label, ours beside the paper's; False when no record has MET."""
+def _met_plot(path: Path, grid: Grid, records: dict, clean_met=None) -> bool:
+    """Bars of MET per row label, ours beside the paper's; False when no record has MET.
+    ``clean_met`` (:class:`~hpga_fast.experiment.report.CleanMet`): each network's MET alone on
+    its card instead of the records'."""
     from hpga_fast.experiment.report import _row_label, _rows
 
     rows = []
     for net, cond, var in _rows(grid):
-        mets = [records[c.id]["met_s"] for c in grid.cells
-                if (c.network, c.condition, c.variant.name) == (net, cond, var)
-                and c.id in records and records[c.id].get("met_s") is not None]
+        if clean_met is not None:
+            m = clean_met.met_s.get(net)
+            mets = [m] if m is not None else []
+        else:
+            mets = [records[c.id]["met_s"] for c in grid.cells
+                    if (c.network, c.condition, c.variant.name) == (net, cond, var)
+                    and c.id in records and records[c.id].get("met_s") is not None]
         if mets:
             rows.append((_row_label(net, cond, var), statistics.fmean(mets), paper_met(net, cond)))
     if not rows:
@@ -190,7 +196,7 @@ def _videos_section(grid: Grid, records_dir: Path, page_dir: Path) -> str:
 
 
 def write_html(grid: Grid, records: dict[str, dict], out_dir: Path,
-               records_dir: Path) -> Path:
+               records_dir: Path, clean_met=None) -> Path:
     """Write ``out_dir/<grid>.html`` (and its PNGs under ``out_dir/plots/``); returns the
     page's path."""
     from hpga_fast.experiment.report import render
@@ -198,10 +204,11 @@ def write_html(grid: Grid, records: dict[str, dict], out_dir: Path,
     out_dir = Path(out_dir).resolve()
     plots = out_dir / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    md = render(grid, records, plots=plots, link_dir=out_dir, records_dir=str(records_dir))
+    md = render(grid, records, plots=plots, link_dir=out_dir, records_dir=str(records_dir),
+                clean_met=clean_met)
     body = [markdown_to_html(md)]
     met_png = plots / f"{grid.name}-met.png"
-    if _met_plot(met_png, grid, records):
+    if _met_plot(met_png, grid, records, clean_met):
         body += ["<h2>MET</h2>", f'<p><img alt="MET" src="plots/{met_png.name}"></p>']
     body.append(_videos_section(grid, Path(records_dir), out_dir))
     body.append(_MARK_LOADED)

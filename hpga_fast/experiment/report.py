@@ -15,8 +15,10 @@ the paper's budget for the task; the paper's value follows in brackets.
 
 from __future__ import annotations
 
+import json
 import os
 import statistics
+from dataclasses import dataclass
 from pathlib import Path
 
 from hpga_fast.atomic import atomic_path
@@ -37,7 +39,7 @@ from hpga_fast.profile.paper import (
     paper_success,
 )
 
-__all__ = ["render", "short_card"]
+__all__ = ["CleanMet", "load_clean_met", "render", "short_card"]
 
 ETA_KEY = "diffusion.eta"
 
@@ -49,6 +51,61 @@ def _shown(path: Path | str) -> str:
         return str(p.relative_to(ROOT))
     except ValueError:
         return str(path)
+
+
+@dataclass(frozen=True)
+class CleanMet:
+    """Per-network MET from one ``python -m hpga_fast.profile model`` result (each network
+    alone on its card), for the report's MET column instead of the cells' own times (cells run
+    with ``--parallel`` share their card)."""
+
+    path: str
+    card: str
+    task: str  # the task whose epoch was timed (the paper's MET averages over all tasks)
+    met_s: dict[str, float]  # network -> s/epoch
+    entry: dict[str, str]  # network -> the profile entry it came from ("hpga_u@triton+graph")
+
+    def cell(self, network: str) -> str:
+        m = self.met_s.get(network)
+        return "not profiled" if m is None else f"{m:.2f} ({short_card(self.card)}, alone)"
+
+
+def load_clean_met(path: str | Path) -> CleanMet:
+    """The MET of every network in a ``profile model`` result file.
+
+    A network with several timed entries (backends or modes) is ambiguous: the file must hold
+    one entry per network (``profile model --networks=... --backends=B --modes=M``).
+
+    Raises
+    ------
+    ValueError
+        The file is missing, not a ``profile model`` result, or ambiguous (one line).
+    """
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+        nets = data["networks"]
+        card = str(data.get("device_name") or data.get("card") or "?")
+        task = str(data.get("task", "?"))
+    except FileNotFoundError:
+        raise ValueError(f"--met {str(p)!r}: no such file") from None
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"--met {str(p)!r}: not a `profile model` result ({e})") from None
+    met: dict[str, float] = {}
+    entry: dict[str, str] = {}
+    for key, e in nets.items():
+        if not isinstance(e, dict) or e.get("met_s") is None:
+            continue
+        net = str(e.get("network", key.split("@")[0]))
+        if net in met:
+            raise ValueError(
+                f"--met {str(p)!r}: network {net!r} has several entries ({entry[net]}, {key}); "
+                "give a file with one entry per network"
+            )
+        met[net], entry[net] = float(e["met_s"]), key
+    if not met:
+        raise ValueError(f"--met {str(p)!r}: no entry with a MET")
+    return CleanMet(str(path), card, task, met, entry)
 
 
 def short_card(name: str | None) -> str:
@@ -104,7 +161,7 @@ def _open_loop(recs: list[dict]) -> str | None:
     return f"{pos:.4f} m, {rot:.1f}°" + (f" ({len(fits)})" if len(fits) > 1 else "")
 
 
-def _success_table(grid: Grid, records: dict) -> str:
+def _success_table(grid: Grid, records: dict, clean: CleanMet | None = None) -> str:
     tasks = ordered({c.task for c in grid.cells}, TASK_ORDER)
     # the open-loop column where some record has a fit (older records have none)
     fit_col = _open_loop(list(records.values())) is not None
@@ -126,9 +183,12 @@ def _success_table(grid: Grid, records: dict) -> str:
             p = paper_success(net, cond, t) if var == BASE else None
             cols.append(txt + (f" [{p:.2f}]" if p is not None else ""))
         _, recs = _group(grid, records, network=net, condition=cond, variant=var)
-        mets = [r["met_s"] for r in recs if r.get("met_s") is not None]
-        cards = sorted({short_card(r.get("card")) for r in recs})
-        met = f"{statistics.fmean(mets):.2f} ({', '.join(cards)})" if mets else "missing"
+        if clean is not None:
+            met = clean.cell(net)
+        else:
+            mets = [r["met_s"] for r in recs if r.get("met_s") is not None]
+            cards = sorted({short_card(r.get("card")) for r in recs})
+            met = f"{statistics.fmean(mets):.2f} ({', '.join(cards)})" if mets else "missing"
         pm = paper_met(net, cond) if var == BASE else None
         met += f" [{pm:.2f}]" if pm is not None else ""
         if fit_col:
@@ -267,8 +327,10 @@ def render(
     plots: Path | None = None,
     link_dir: Path | None = None,
     records_dir: Path | str = "profiling/results/experiments",
+    clean_met: CleanMet | None = None,
 ) -> str:
-    """The grid's report as markdown; PNGs go to ``plots`` (none when None)."""
+    """The grid's report as markdown; PNGs go to ``plots`` (none when None). ``clean_met``:
+    the MET column from a ``profile model`` result instead of the cells' own times."""
     ids = [c.id for c in grid.cells]
     have = [i for i in ids if i in records]
     out = [f"### Experiment `{grid.name}`", ""]
@@ -281,13 +343,21 @@ def render(
         f"({len(have)} of {len(ids)} cells).",
         "",
         "Ours: mean ± std (sample std) over the recorded seeds, (recorded/planned) where several "
-        "are planned, @Nep where our epochs differ from the paper's; [paper]. MET: mean s/epoch "
-        "of forward + backward + optimizer over the row's recorded cells (first epoch included), "
-        "with the card; [paper, RTX 4090]. Cells run with `--parallel` share their card, so "
-        "their MET is a per-epoch cost only where a cell trained alone (the runs' "
-        "`status.json` says how many ran at once).",
+        "are planned, @Nep where our epochs differ from the paper's; [paper]. "
+        + (
+            "MET: s/epoch of forward + backward + optimizer of each network alone on its card, "
+            f"from `{_shown(clean_met.path)}` ({clean_met.task} epochs; entries "
+            + ", ".join(f"`{v}`" for v in clean_met.entry.values())
+            + "); [paper, RTX 4090]. The cells' own times stay in their records."
+            if clean_met is not None
+            else "MET: mean s/epoch of forward + backward + optimizer over the row's recorded "
+            "cells (first epoch included), with the card; [paper, RTX 4090]. Cells run with "
+            "`--parallel` share their card, so their MET is a per-epoch cost only where a cell "
+            "trained alone (the runs' `status.json` says how many ran at once); `--met=FILE` "
+            "takes the column from a `profile model` result instead."
+        ),
         "",
-        _success_table(grid, records),
+        _success_table(grid, records, clean_met),
     ]
     if grid.eval.curve_every:
         out.append(_curve_section(grid, records, plots, link_dir))
