@@ -221,9 +221,17 @@ def process_group(device: torch.device) -> Iterator[DistInfo]:
         backend,
         device,
     )
+    failed = True
     try:
         yield info
+        failed = False
     finally:
+        if not failed:
+            # destroy_process_group is collective: a rank that destroys while another still
+            # works (rank 0 exports after the last barrier) can abort in gloo's teardown
+            # ("terminate called without an active exception", seen once on a loaded 2-core
+            # CI box); on the failure path no barrier, which the failed peer would never reach
+            torch.distributed.barrier()
         torch.distributed.destroy_process_group()
 
 
