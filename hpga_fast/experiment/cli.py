@@ -122,6 +122,7 @@ def _check_demos(grid, cells, opts: RunOptions) -> None:
     roll out where robosuite cannot be imported (a GPU host without the simulator bundle)."""
     from hpga_fast.train.data import robosuite_available
 
+    simulator = robosuite_available()
     for c in cells:
         if cell_status(grid, c, opts).state == "recorded":
             continue
@@ -136,7 +137,7 @@ def _check_demos(grid, cells, opts: RunOptions) -> None:
             raise GridError(
                 f"cell {c.id}: validation demos {cfg.data.val_path!r} (data.val_path) not found"
             )
-        if not robosuite_available():  # every cell rolls out (eval.rollouts >= 1)
+        if not simulator:  # every cell rolls out (eval.rollouts >= 1)
             raise GridError(
                 f"cell {c.id}: its {grid.eval.rollouts} rollouts need robosuite, which cannot "
                 "be imported here (pip install -e '.[sim]'; on a GPU host without a package "
@@ -270,7 +271,7 @@ def _main_report(argv: list[str]) -> int:
             raise GridError(f"--readme {str(readme)!r} is not a file")
         if a.met is not None:
             clean_met = load_clean_met(a.met)
-    except (GridError, ValueError) as e:
+    except ValueError as e:  # a GridError, or load_clean_met's
         log.error("%s", e)
         return 2
     if a.html is not None or plots is not None:

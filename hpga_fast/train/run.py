@@ -82,17 +82,6 @@ def _truncate_metrics(path: Path, epoch: int) -> None:
     os.replace(tmp, path)
 
 
-def _last_metric(path: Path, key: str) -> float | None:
-    """``key`` of the last epoch line of ``metrics.jsonl`` that has it (None: none has)."""
-    val = None
-    for line in path.read_text().splitlines():
-        if line.strip():
-            rec = json.loads(line)
-            if key in rec and not rec.get("final_eval"):
-                val = float(rec[key])
-    return val
-
-
 def evaluate_export(
     cfg: Config, export_dir: Path, rollouts: int | None = None, video_dir: Path | None = None
 ) -> dict | None:
@@ -305,14 +294,16 @@ def _train(
             return {"rank": trainer.rank, "epochs": trainer.epoch, "steps": trainer.step}
         export_dir = trainer.export()
         train_wall = time.perf_counter() - t_start
-        mets = [json.loads(x)["met_s"] for x in metrics_path.read_text().splitlines() if x.strip()]
+        # every line is an epoch's here (the final evaluation's line comes after the summary)
+        epochs = [json.loads(x) for x in metrics_path.read_text().splitlines() if x.strip()]
+        mets = [r["met_s"] for r in epochs]
         summary = {
             "task": cfg.task,
             "network": cfg.network,
             "epochs": trainer.epoch,
             "steps": trainer.step,
             "met_s": float(np.mean(mets)) if mets else None,
-            "val_loss_eps": _last_metric(metrics_path, "val_loss_eps"),
+            "val_loss_eps": epochs[-1].get("val_loss_eps") if epochs else None,
             "train_time_s": trainer.train_time_s,
             "train_wall_s": train_wall,
             "parameters": trainer.param_counts,
