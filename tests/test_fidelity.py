@@ -206,30 +206,20 @@ def test_sampler_steps_match_diffusers(method, n, clip):
     assert worst < 1e-5, worst
 
 
-# ------------------------------------------------- observation scaling (model.obs_scaling)
-def test_per_dim_obs_scaling_scales_observations_only():
-    data = _data()
-    geo, per_dim = _policy("hpga_u"), _policy("hpga_u")
-    per_dim.cfg.model.obs_scaling = "per_dim"
-    per_dim.normalizer = type(per_dim.normalizer)("multivector_obs_per_dim",
-                                                  LAYOUT.feature_shapes())  # fmt: skip
-    geo.fit_normalizer(data)
-    per_dim.fit_normalizer(data)
-    ng, npd = geo.normalizer.normalize_dict(data), per_dim.normalizer.normalize_dict(data)
-    for k in ("eef_pos", "eef_quat", "obj_pos", "obj_quat"):
-        flat = npd[k].flatten(0, -2) if k.startswith("eef") else npd[k].flatten(0, -3)
-        flat = flat.reshape(-1, flat.shape[-1])
-        assert torch.allclose(flat.amin(0), -torch.ones(flat.shape[-1]), atol=1e-5), k
-        assert torch.allclose(flat.amax(0), torch.ones(flat.shape[-1]), atol=1e-5), k
-    # geometric: one isotropic scale, quaternions untouched; the actions the same in both
-    assert torch.equal(ng["eef_quat"], data["eef_quat"])
-    for k in ("action_pos", "action_quat", "action_grip", "gripper"):
-        assert torch.equal(ng[k], npd[k]), k
+# ------------------------------ model.obs_scaling: a control measured and removed (2026-12-24)
+def test_config_saved_with_geometric_obs_scaling_still_loads():
+    """Configs and exports written while the control existed carry obs_scaling="geometric":
+    the observations were scaled as they are today."""
+    saved = tiny_preset()
+    saved["model"] = dict(saved.get("model", {}), obs_scaling="geometric")
+    cfg = from_dict(saved)
+    assert not hasattr(cfg.model, "obs_scaling")
+    assert cfg.model == from_dict(tiny_preset()).model
 
 
-def test_obs_scaling_is_validated():
-    with pytest.raises(ValueError, match="obs_scaling"):
-        from_dict(dict(tiny_preset(), model=dict(obs_scaling="perdim")))
+def test_config_saved_with_per_dim_obs_scaling_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"model.obs_scaling='per_dim'.*removed"):
+        from_dict(dict(tiny_preset(), model=dict(obs_scaling="per_dim")))
 
 
 # ------------------------------------- the denoiser sees the diffused components (8 of 48)

@@ -2,7 +2,9 @@
 # paper-recipe Stack demos at the paper's 30 epochs, two seeds per cell, the held-out validation
 # ε-loss (data.val_path) beside the open-loop fit and 50 rollouts (DDPM-100). "fixed" is the
 # tree's defaults: the hPGA-U cells recorded on 2026-12-24 (tree 09485ba, docs/fidelity.md) ran
-# before e61d374, i.e. with the 48-channel denoiser that the wide48 cells now name.
+# before e61d374, i.e. with the 48-channel denoiser that the wide48 cells now name. The
+# per-dimension observation scaling cells (stack-hpga_u-perdim-s0/s1, model.obs_scaling=per_dim,
+# removed after they were measured: docs/fidelity.md) keep their run files beside the others.
 # data, made on the GPU host in the same call (the generator's defaults: 200 MimicGen-style
 # demos from 10 teleop-style sources; the validation demos from seeds no training demo uses):
 #   python -m hpga_fast.data.generate --task=stack --seed=0 --out=data/stack.hdf5 --workers=12
@@ -20,10 +22,8 @@ flags: [--device=cuda, --backend=triton, --train.cuda_graph=true, --train.fp32_p
 cells:
   - {name: stack-unet-s0, preset: stack_unet, seed: 0}
   - {name: stack-hpga_u-fixed-s0, preset: stack_hpga_u, seed: 0}
-  - {name: stack-hpga_u-perdim-s0, preset: stack_hpga_u, seed: 0, flags: [--model.obs_scaling=per_dim]}
   - {name: stack-unet-s1, preset: stack_unet, seed: 1}
   - {name: stack-hpga_u-fixed-s1, preset: stack_hpga_u, seed: 1}
-  - {name: stack-hpga_u-perdim-s1, preset: stack_hpga_u, seed: 1, flags: [--model.obs_scaling=per_dim]}
   # the denoiser on all 48 channels (the 40 pinned ones included), as before e61d374
   - {name: stack-hpga_u-wide48-s0, preset: stack_hpga_u, seed: 0, flags: [--diffusion.denoiser_channels=all]}
   - {name: stack-hpga_u-wide48-s1, preset: stack_hpga_u, seed: 1, flags: [--diffusion.denoiser_channels=all]}

@@ -138,11 +138,21 @@ class ModelConfig:
     decoder_identity_init: bool = True
     # Flat baselines: per-dimension "minmax" (to [-1, 1], Chi et al.) or "gaussian".
     flat_normalizer: str = "minmax"
-    # Multivector networks' observations: "geometric" (one workspace offset and isotropic scale
-    # for every position, quaternions as they are: E(3)-equivariant) or "per_dim" (each
-    # observation position and quaternion dimension to [-1, 1] before the embedding, as Chi et
-    # al.'s normaliser; a non-equivariant control). Actions stay geometric either way.
-    obs_scaling: str = "geometric"
+
+    @staticmethod
+    def upgrade_legacy(data: dict) -> dict:
+        """``obs_scaling`` (2026-12-24, 09485ba..): a control measured and removed.
+        ``"geometric"`` is how observations are scaled today, so such a config loads as it is;
+        ``"per_dim"`` scaled them in a way this tree no longer has."""
+        if "obs_scaling" not in data:
+            return data
+        if data["obs_scaling"] != "geometric":
+            raise ValueError(
+                f"model.obs_scaling={data['obs_scaling']!r}: the per-dimension observation "
+                "scaling was a temporary control, measured and removed on 2026-12-24 "
+                "(docs/fidelity.md); this tree cannot load a run that used it"
+            )
+        return {k: v for k, v in data.items() if k != "obs_scaling"}
 
     def validate(self, p: str) -> None:
         for k in ("unet", "transformer", "encoder", "decoder", "pgatr_denoiser", "codec"):
@@ -152,10 +162,4 @@ class ModelConfig:
             f"{p}.flat_normalizer",
             self.flat_normalizer,
             "'minmax' or 'gaussian'",
-        )
-        _check(
-            self.obs_scaling in ("geometric", "per_dim"),
-            f"{p}.obs_scaling",
-            self.obs_scaling,
-            "'geometric' or 'per_dim'",
         )

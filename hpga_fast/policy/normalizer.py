@@ -9,12 +9,6 @@ Two modes:
     unchanged (a rotation has no scale). Gripper and extra scalars are min-max scaled to [−1, 1]
     per dimension (scalars are E(3)-invariant, any affine map keeps equivariance).
 
-``"multivector_obs_per_dim"`` (``model.obs_scaling=per_dim``: a measured, non-equivariant control)
-    The actions as in ``"multivector"``; every observation position and quaternion dimension
-    min-max scaled to [−1, 1] on its own, as Chi et al.'s normaliser does before anything else,
-    then embedded (the quaternions are then no longer unit, the encoder no longer E(3)-equivariant
-    in the world frame).
-
 ``"minmax"`` / ``"gaussian"`` (flat baselines, Chi et al.)
     Every feature dimension independently to [−1, 1], or to zero mean and unit variance.
 
@@ -50,7 +44,7 @@ class Normalizer(nn.Module):
 
     def __init__(self, mode: str, feature_shapes: dict[str, tuple[int, ...]]) -> None:
         super().__init__()
-        if mode not in ("multivector", "multivector_obs_per_dim", "minmax", "gaussian"):
+        if mode not in ("multivector", "minmax", "gaussian"):
             raise ValueError(f"unknown normalizer mode {mode!r}")
         self.mode = mode
         self.keys = tuple(feature_shapes)
@@ -63,7 +57,7 @@ class Normalizer(nn.Module):
     @torch.no_grad()
     def fit(self, data: dict[str, torch.Tensor]) -> None:
         """Fit on tensors shaped ``(N, horizon, *feature_shape)`` (any leading dims work)."""
-        if self.mode.startswith("multivector"):
+        if self.mode == "multivector":
             self._fit_multivector(data)
         else:
             for k in self.keys:
@@ -101,11 +95,7 @@ class Normalizer(nn.Module):
                 off, inv = self._buf(k)
                 off.copy_(center.expand_as(off))
                 inv.fill_(1.0 / scale)
-        obs_per_dim = self.mode == "multivector_obs_per_dim"
         for k in self.keys:
-            if obs_per_dim and k in OBS_KEYS and (k in POS_KEYS or k in QUAT_KEYS):
-                self._fit_per_dim(k, data[k], mode="minmax")
-                continue
             if k in POS_KEYS:
                 continue
             if k in QUAT_KEYS:

@@ -142,10 +142,7 @@ class DiffusionPolicy(nn.Module):
         self._mask_share = float(
             eta_mask(k_all, self.schedule.num_train_steps, dc.eta, dc.eta_mask).float().mean()
         )
-        if self.network in FLAT_SPACE:
-            mode = m.flat_normalizer
-        else:
-            mode = "multivector" if m.obs_scaling == "geometric" else "multivector_obs_per_dim"
+        mode = m.flat_normalizer if self.network in FLAT_SPACE else "multivector"
         self.normalizer = Normalizer(mode, layout.feature_shapes())
         # the diffused latent's own per-component scale (hPGA-U/T); None: diffuse x_a as it is
         self.latent: LatentScaler | None = None
