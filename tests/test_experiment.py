@@ -596,6 +596,28 @@ def test_report_eta_sweep_and_ablation(tmp_path, shipped):
     assert "| Trans. | 0.40 ± 0.16 (5/5) [0.58 ± 0.04] | missing [0.62 ± 0.04] |" in md
 
 
+def test_report_pools_rollouts_and_shows_the_validation_loss():
+    grid = load_grid("fidelity-final-stack")
+    success = {("unet", 0): 0.5, ("unet", 1): 0.3, ("hpga_u", 0): 0.2}  # hpga_u s1, s2 unrun
+    recs = _records_for(grid, lambda c: success.get((c.network, c.seed)))
+    for r in recs.values():
+        c = next(c for c in grid.cells if c.id == r["cell"])
+        r.update(seed=c.seed, val_loss_eps=0.03 + c.seed / 1000)
+    recs["stack-unet-s1"]["n_rollouts"] = 150  # pooled by rollouts, not by seeds
+    md = render(grid, recs)
+    rows = {ln.split("|")[1].strip(): ln for ln in md.splitlines() if "| stack | " in ln}
+    unet = [x.strip() for x in rows["U-Net (State), stack-unet"].split("|")[2:-1]]
+    # (0.5 · 50 + 0.3 · 150) / 200 = 0.35, SE √(0.35 · 0.65 / 200) = 0.0337
+    assert unet == ["stack", "0, 1 (2/3)", "0.50 / 0.30", "0.350 ± 0.034 (200)",
+                    "0.0300 / 0.0310 (0.0305)"]
+    hpga = [x.strip() for x in rows["hPGA-U (State), stack-hpga_u"].split("|")[2:-1]]
+    assert hpga[1:4] == ["0 (1/3)", "0.20", "0.200 ± 0.057 (50)"]
+    # without a validation loss in any record the section is left out
+    for r in recs.values():
+        del r["val_loss_eps"]
+    assert "Pooled success" not in render(grid, recs)
+
+
 def test_report_cli_writes_readme_block_in_place(tmp_path, capsys):
     path = _tiny_grid(tmp_path)
     readme = tmp_path / "README.md"

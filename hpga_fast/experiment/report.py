@@ -4,6 +4,7 @@ Always rendered from whatever records exist: a cell without a record shows as "m
 closing note lists every cell still unrun. Sections, as the grid has them:
 
 * the paper-layout table: rows network × condition (× variant), columns tasks, plus MET;
+* pooled success ± SE and the validation ε-loss per seed (records with a validation loss);
 * the success-vs-epoch curve (grids with ``eval.curve_every``);
 * the η sweep (grids sweeping ``diffusion.eta``);
 * the layout ablation, codec × denoiser (grids with MLP / Transformer codec networks).
@@ -197,6 +198,54 @@ def _success_table(grid: Grid, records: dict, clean: CleanMet | None = None) -> 
     return "\n".join(lines) + "\n"
 
 
+def _pooled_section(grid: Grid, records: dict) -> str:
+    """Per row and task: every seed's success, the rollouts pooled (success ± its binomial SE)
+    and the validation ε-loss (``data.val_path``) per seed: the comparison of cells that differ
+    by a few rollouts, where a mean ± std over 2-3 seeds says little."""
+    out = [
+        "**Pooled success and validation ε-loss**",
+        "",
+        "Pooled: every rollout of the recorded seeds, p ± √(p(1−p)/N). Validation ε-loss: the "
+        "last epoch's, on the held-out demos of `data.val_path` (lower is better).",
+        "",
+        "| network | task | seeds | success per seed | pooled success ± SE (N) "
+        "| validation ε-loss per seed (mean) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for net, cond, var in _rows(grid):
+        for t in ordered({c.task for c in grid.cells}, TASK_ORDER):
+            cells, recs = _group(grid, records, network=net, condition=cond, variant=var, task=t)
+            if not cells:
+                continue
+            recs = sorted(recs, key=lambda r: r.get("seed", 0))
+            if not recs:
+                out.append(
+                    f"| {_row_label(net, cond, var)} | {t} | 0/{len(cells)} | missing "
+                    "| missing | missing |"
+                )
+                continue
+            seeds = ", ".join(str(r.get("seed", "?")) for r in recs)
+            per = " / ".join(f"{r['success']:.2f}" for r in recs)
+            n = [int(r.get("n_rollouts") or 0) for r in recs]
+            if all(n):
+                wins = sum(r["success"] * k for r, k in zip(recs, n))
+                p, total = wins / sum(n), sum(n)
+                pooled = f"{p:.3f} ± {(p * (1 - p) / total) ** 0.5:.3f} ({total})"
+            else:
+                pooled = "missing (no rollout count)"
+            vals = [r["val_loss_eps"] for r in recs if r.get("val_loss_eps") is not None]
+            val = (
+                " / ".join(f"{v:.4f}" for v in vals) + f" ({statistics.fmean(vals):.4f})"
+                if vals
+                else "missing"
+            )
+            out.append(
+                f"| {_row_label(net, cond, var)} | {t} | {seeds} ({len(recs)}/{len(cells)}) "
+                f"| {per} | {pooled} | {val} |"
+            )
+    return "\n".join(out) + "\n"
+
+
 def _series_plot(path: Path, title: str, xlabel: str, series: dict[str, dict[float, list]]):
     import matplotlib
 
@@ -359,6 +408,8 @@ def render(
         "",
         _success_table(grid, records, clean_met),
     ]
+    if any(r.get("val_loss_eps") is not None for r in records.values()):
+        out.append(_pooled_section(grid, records))
     if grid.eval.curve_every:
         out.append(_curve_section(grid, records, plots, link_dir))
     if ETA_KEY in grid.sweep:
