@@ -2,7 +2,9 @@
 # 90 epochs on the recipe demos (generator seed 0), 3 training seeds, 50 rollouts (DDPM-100),
 # and the validation ε-loss on 40 demos of generator seed 200000. No screen used those demos:
 # the CPU screen's Lift validation demos and the GPU screen's Stack ones were seed 100000.
-# data (here, or on the GPU host with more workers):
+# data (made on the CPU box in about 8 min for all three tasks, then carried as trimmed copies:
+# `python -m hpga_fast.data.trim FULL data/T.hdf5` keeps what training reads, so that the
+# six files of the three tasks, 14.5 MB, travel beside the 41 MB simulator bundle):
 #   python -m hpga_fast.data.generate --task=can --seed=0 --out=data/can.hdf5
 #   python -m hpga_fast.data.generate --task=can --episodes=40 --seed=200000 \
 #       --out=data/can-val-200000.hdf5
