@@ -511,6 +511,28 @@ def test_open_loop_column_is_cached_and_a_failed_fit_does_not_cost_the_rollouts(
     fits.clear()
     assert run_cell(grid, first, opts, _fake_train([]), _fake_eval(ecalls), fit) == "recorded"
     assert not fits
+    assert "open_loop_val" not in rec  # no held-out demos, no held-out fit
+
+
+def test_cells_with_validation_demos_are_fitted_on_them_too(tmp_path):
+    body = {"rollouts": 2, "open_loop_frames": 5}
+    grid = load_grid(_tiny_grid(tmp_path, set={**TINY_SET, "data.val_path": "v.hdf5"}, eval=body))
+    opts = RunOptions(runs_dir=tmp_path / "runs", out_dir=tmp_path / "rec", eval_device="cpu")
+    fits = []
+
+    def fit(export_dir, **kw):
+        fits.append(kw)
+        return {"action_pos": 0.02 if "data_path" in kw else 0.01}
+
+    cell = grid.cells[0]
+    assert run_cell(grid, cell, opts, _fake_train([]), _fake_eval([]), fit) == "recorded"
+    base = {"frames": 5, "steps": 20, "device": "cpu"}
+    assert fits == [base, {**base, "data_path": "v.hdf5"}]
+    rec = json.loads(record_path(opts.out_dir, grid.name, cell.id).read_text())
+    assert rec["open_loop"] == {"action_pos": 0.01}
+    assert rec["open_loop_val"] == {"action_pos": 0.02}
+    held_out = opts.runs_for(grid) / cell.id / "experiment-eval" / "open-loop-val.json"
+    assert json.loads(held_out.read_text())["settings"] == fits[1]
 
 
 def test_curve_and_evaluation_resume(tmp_path):

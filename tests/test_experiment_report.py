@@ -78,6 +78,13 @@ def test_report_pools_rollouts_and_shows_the_validation_loss():
                     "0.0300 / 0.0310 (0.0305)"]
     hpga = [x.strip() for x in rows["hPGA-U (State), stack-hpga_u"].split("|")[2:-1]]
     assert hpga[1:4] == ["0 (1/3)", "0.20", "0.200 ± 0.057 (50)"]
+    # the open-loop fit on the held-out demos, where a record has one
+    recs["stack-unet-s0"]["open_loop_val"] = {"action_pos": 0.04, "rot_deg": 5.0}
+    recs["stack-unet-s1"]["open_loop_val"] = {"action_pos": 0.02, "rot_deg": 3.0}
+    rows = {ln.split("|")[1].strip(): ln for ln in render(grid, recs).splitlines()
+            if "| stack | " in ln}  # fmt: skip
+    assert rows["U-Net (State), stack-unet"].endswith("| 0.0300 m, 4.0° (2) |")
+    assert rows["hPGA-U (State), stack-hpga_u"].endswith("| missing |")
     # without a validation loss in any record the section is left out
     for r in recs.values():
         del r["val_loss_eps"]

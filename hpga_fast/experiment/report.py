@@ -152,9 +152,10 @@ def _group(grid: Grid, records: dict, **match) -> tuple[list[Cell], list[dict]]:
     return cells, [records[c.id] for c in cells if c.id in records]
 
 
-def _open_loop(recs: list[dict]) -> str | None:
-    """Mean open-loop position / rotation error of the records that have one (None: none)."""
-    fits = [r["open_loop"] for r in recs if "action_pos" in (r.get("open_loop") or {})]
+def _open_loop(recs: list[dict], key: str = "open_loop") -> str | None:
+    """Mean open-loop position / rotation error of the records that have one (None: none);
+    ``key="open_loop_val"``: the fit on the held-out demos."""
+    fits = [r[key] for r in recs if "action_pos" in (r.get(key) or {})]
     if not fits:
         return None
     pos = statistics.fmean(f["action_pos"] for f in fits)
@@ -206,11 +207,16 @@ def _pooled_section(grid: Grid, records: dict) -> str:
         "**Pooled success and validation ε-loss**",
         "",
         "Pooled: every rollout of the recorded seeds, p ± √(p(1−p)/N). Validation ε-loss: the "
-        "last epoch's, on the held-out demos of `data.val_path` (lower is better).",
+        "last epoch's, on the held-out demos of `data.val_path` (lower is better); where "
+        "recorded, the open-loop fit on those demos (mean over the seeds).",
         "",
+    ]
+    held_out = _open_loop(list(records.values()), "open_loop_val") is not None
+    out += [
         "| network | task | seeds | success per seed | pooled success ± SE (N) "
-        "| validation ε-loss per seed (mean) |",
-        "|---|---|---|---|---|---|",
+        "| validation ε-loss per seed (mean) |"
+        + (" open-loop error on the held-out demos (pos, rot) |" if held_out else ""),
+        "|---" * (6 + held_out) + "|",
     ]
     for net, cond, var in _rows(grid):
         for t in ordered({c.task for c in grid.cells}, TASK_ORDER):
@@ -221,7 +227,7 @@ def _pooled_section(grid: Grid, records: dict) -> str:
             if not recs:
                 out.append(
                     f"| {_row_label(net, cond, var)} | {t} | 0/{len(cells)} | missing "
-                    "| missing | missing |"
+                    "| missing | missing |" + (" missing |" if held_out else "")
                 )
                 continue
             seeds = ", ".join(str(r.get("seed", "?")) for r in recs)
@@ -239,9 +245,10 @@ def _pooled_section(grid: Grid, records: dict) -> str:
                 if vals
                 else "missing"
             )
+            fit = f" {_open_loop(recs, 'open_loop_val') or 'missing'} |" if held_out else ""
             out.append(
                 f"| {_row_label(net, cond, var)} | {t} | {seeds} ({len(recs)}/{len(cells)}) "
-                f"| {per} | {pooled} | {val} |"
+                f"| {per} | {pooled} | {val} |{fit}"
             )
     return "\n".join(out) + "\n"
 

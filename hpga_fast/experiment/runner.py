@@ -239,18 +239,37 @@ def _default_fit(export_dir: Path, **kw) -> dict:
     return open_loop_fit(export_dir, **kw)
 
 
-def _open_loop(grid: Grid, cell: Cell, run_dir: Path, opts: RunOptions, fit_fn: FitFn):
-    """The final export's open-loop fit (cached), ``{"error": ...}`` if it fails, or None."""
+def _open_loop(
+    grid: Grid,
+    cell: Cell,
+    run_dir: Path,
+    opts: RunOptions,
+    fit_fn: FitFn,
+    data: str | None = None,
+):
+    """The final export's open-loop fit (cached), ``{"error": ...}`` if it fails, or None.
+
+    On the run's training demos, or with ``data`` on that file (the held-out demos of
+    ``data.val_path``: a network that fits its training demos tighter need not fit new ones
+    better)."""
     ev = grid.eval
     if not ev.open_loop_frames:
         return None
     kw = {"frames": ev.open_loop_frames, "steps": ev.open_loop_steps, "device": opts.eval_device}
-    f = run_dir / "experiment-eval" / "open-loop.json"
+    if data is not None:
+        kw["data_path"] = str(data)
+    f = run_dir / "experiment-eval" / ("open-loop.json" if data is None else "open-loop-val.json")
     if f.is_file():
         cached = json.loads(f.read_text())
         if cached.get("settings") == kw:
             return cached["result"]
-    log.info("cell %s: open-loop fit (%d frames, DDPM-%d)", cell.id, kw["frames"], kw["steps"])
+    log.info(
+        "cell %s: open-loop fit (%d frames of %s, DDPM-%d)",
+        cell.id,
+        kw["frames"],
+        "the training demos" if data is None else data,
+        kw["steps"],
+    )
     try:
         res = fit_fn(run_dir / "export", **kw)
     except Exception as e:  # a diagnostic: its failure must not cost the cell its rollouts
@@ -406,6 +425,8 @@ def run_cell(
     if not is_export_dir(run_dir / "export"):
         raise CellError(f"cell {cell.id}: no export at {str(run_dir / 'export')!r} to evaluate")
     open_loop = _open_loop(grid, cell, run_dir, opts, fit_fn)
+    val_path = cfg.data.val_path
+    open_loop_val = _open_loop(grid, cell, run_dir, opts, fit_fn, val_path) if val_path else None
     evals = _evaluate(grid, cell, run_dir, int(summary["epochs"]), opts, eval_fn)
     final = evals["final"]
     record: dict[str, Any] = {
@@ -426,6 +447,7 @@ def run_cell(
             "device": opts.eval_device,
         },
         "open_loop": open_loop,
+        **({"open_loop_val": open_loop_val} if val_path else {}),
         **met_stats(run_dir / "metrics.jsonl"),
         "parameters": summary.get("parameters"),
         "card": summary.get("cuda_device") or "cpu",
