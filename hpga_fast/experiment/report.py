@@ -218,38 +218,36 @@ def _pooled_section(grid: Grid, records: dict) -> str:
         + (" open-loop error on the held-out demos (pos, rot) |" if held_out else ""),
         "|---" * (6 + held_out) + "|",
     ]
+    tasks = ordered({c.task for c in grid.cells}, TASK_ORDER)
     for net, cond, var in _rows(grid):
-        for t in ordered({c.task for c in grid.cells}, TASK_ORDER):
+        for t in tasks:
             cells, recs = _group(grid, records, network=net, condition=cond, variant=var, task=t)
             if not cells:
                 continue
             recs = sorted(recs, key=lambda r: r.get("seed", 0))
+            cols = [_row_label(net, cond, var), t]
             if not recs:
-                out.append(
-                    f"| {_row_label(net, cond, var)} | {t} | 0/{len(cells)} | missing "
-                    "| missing | missing |" + (" missing |" if held_out else "")
-                )
+                cols += [f"0/{len(cells)}"] + ["missing"] * (3 + held_out)
+                out.append("| " + " | ".join(cols) + " |")
                 continue
             seeds = ", ".join(str(r.get("seed", "?")) for r in recs)
-            per = " / ".join(f"{r['success']:.2f}" for r in recs)
+            cols += [f"{seeds} ({len(recs)}/{len(cells)})"]
+            cols += [" / ".join(f"{r['success']:.2f}" for r in recs)]
             n = [int(r.get("n_rollouts") or 0) for r in recs]
             if all(n):
-                wins = sum(r["success"] * k for r, k in zip(recs, n))
-                p, total = wins / sum(n), sum(n)
-                pooled = f"{p:.3f} ± {(p * (1 - p) / total) ** 0.5:.3f} ({total})"
+                p, total = sum(r["success"] * k for r, k in zip(recs, n)) / sum(n), sum(n)
+                cols += [f"{p:.3f} ± {(p * (1 - p) / total) ** 0.5:.3f} ({total})"]
             else:
-                pooled = "missing (no rollout count)"
+                cols += ["missing (no rollout count)"]
             vals = [r["val_loss_eps"] for r in recs if r.get("val_loss_eps") is not None]
-            val = (
+            cols += [
                 " / ".join(f"{v:.4f}" for v in vals) + f" ({statistics.fmean(vals):.4f})"
                 if vals
                 else "missing"
-            )
-            fit = f" {_open_loop(recs, 'open_loop_val') or 'missing'} |" if held_out else ""
-            out.append(
-                f"| {_row_label(net, cond, var)} | {t} | {seeds} ({len(recs)}/{len(cells)}) "
-                f"| {per} | {pooled} | {val} |{fit}"
-            )
+            ]
+            if held_out:
+                cols += [_open_loop(recs, "open_loop_val") or "missing"]
+            out.append("| " + " | ".join(cols) + " |")
     return "\n".join(out) + "\n"
 
 
