@@ -10,8 +10,9 @@ What is checked:
 * a 2-process run (``torch.multiprocessing.spawn``) has the single-process first-step
   gradients, identical replicas (weights and EMA) on both ranks, the single-process loss curve,
   checkpoints written by rank 0 only, and resumes to the unbroken run's weights;
-* ``python -m torch.distributed.run --nproc_per_node=2 -m hpga_fast.train --preset=tiny``
-  reaches a checkpoint, with INFO logs from rank 0 only.
+* ``python -m torch.distributed.run --nproc_per_node=2`` on the CLI's entry point
+  (``--preset=tiny``) reaches a checkpoint, with INFO logs from rank 0 only, and frees the
+  DDP wrapper before destroying the group even with the garbage collector off.
 
 Tolerances: a 2-process step sums each rank's half-batch gradient, then all-reduces (sum, /2);
 one process reduces the whole batch at once. Both are float32 sums of the same terms in a
@@ -352,8 +353,26 @@ def test_resume_under_ddp_matches_unbroken_run(two_process_run: Path):
     assert [r["loss"] for r in la] == [r["loss"] for r in lb]
 
 
+# The CLI's entry point with the collector off, so that what only a collection would free
+# outlives train(); the rank then records how many DDP wrappers are still alive. One that is
+# alive still holds the gloo group, which can abort the process while it shuts down.
+_NO_GC_ENTRY = """
+import gc, os, sys
+from pathlib import Path
+from torch.nn.parallel import DistributedDataParallel
+from hpga_fast.train.cli import main
+gc.disable()
+rc = main(sys.argv[1:])
+live = sum(isinstance(o, DistributedDataParallel) for o in gc.get_objects())
+Path(sys.argv[-1].split("=", 1)[1], f"live_ddp_rank{os.environ['RANK']}.txt").write_text(str(live))
+sys.exit(rc)
+"""
+
+
 def test_torchrun_cli_reaches_checkpoint(tmp_path: Path):
     out, logs = tmp_path / "run", tmp_path / "logs"
+    entry = tmp_path / "entry.py"
+    entry.write_text(_NO_GC_ENTRY)
     env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
     env["OMP_NUM_THREADS"] = "1"
     cmd = [
@@ -365,10 +384,10 @@ def test_torchrun_cli_reaches_checkpoint(tmp_path: Path):
         f"--master_port={_free_port()}",
         f"--log-dir={logs}",
         "--redirects=3",
-        "-m",
-        "hpga_fast.train",
+        str(entry),
         # the tiny preset's own batch (32), split across the ranks
         *tiny_argv(out, "--train.batch_size=32", "--train.max_steps_per_epoch=2"),
+        f"--out_dir={out}",  # last: the entry script writes its counts there
     ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=150)
     rank_logs = {
@@ -386,3 +405,5 @@ def test_torchrun_cli_reaches_checkpoint(tmp_path: Path):
     assert "data parallel: 2 ranks x batch 16 = global batch 32" in rank_logs[0]
     assert "epoch 1/1 done" in rank_logs[0]
     assert " INFO hpga_fast" not in rank_logs[1]  # rank 1 logs warnings only
+    # the trainer's DDP wrapper was freed before the group was destroyed, on both ranks
+    assert [(out / f"live_ddp_rank{r}.txt").read_text() for r in range(WORLD)] == ["0"] * WORLD

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import gc
 import logging
 import os
 from collections.abc import Iterator
@@ -196,7 +197,8 @@ def process_group(device: torch.device) -> Iterator[DistInfo]:
 
     NCCL for a CUDA ``device`` (which must already be this rank's, see
     :func:`device_for_rank`), gloo otherwise. A group that already exists (created by the
-    caller) is used as is and left alone on exit; one created here is destroyed on exit.
+    caller) is used as is and left alone on exit; one created here is destroyed on exit, after
+    a garbage collection: drop every reference to DDP-wrapped modules inside the block.
 
     Yields
     ------
@@ -226,6 +228,12 @@ def process_group(device: torch.device) -> Iterator[DistInfo]:
         yield info
         failed = False
     finally:
+        # DistributedDataParallel holds the group inside reference cycles, so the caller's
+        # dropped trainer is freed only by the collector, and destroy_process_group frees the
+        # group only once nothing holds it. Left to the collector, gloo's group can be freed
+        # during interpreter shutdown and abort there (SIGABRT, "terminate called without an
+        # active exception", twice in fresh-clone CI runs); collect while both ranks are up
+        gc.collect()
         if not failed:
             # destroy_process_group is collective: a rank that destroys while another still
             # works (rank 0 exports after the last barrier) can abort in gloo's teardown

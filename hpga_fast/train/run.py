@@ -155,6 +155,7 @@ def train(
         except KeyboardInterrupt:
             raise _interrupted(cfg, out_dir, ckpt, state, progress.get("trainer")) from None
         finally:
+            progress.clear()  # the trainer and its DDP wrapper go before the group (process_group)
             if run is not None:
                 run.close()
 
