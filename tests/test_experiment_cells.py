@@ -12,6 +12,7 @@ import signal
 import sys
 import tarfile
 import time
+from operator import attrgetter
 from pathlib import Path
 
 import pytest
@@ -123,17 +124,22 @@ def test_cells_file_is_a_grid_of_named_runs(tmp_path):
 def test_shipped_cells_files_load_by_name():
     sizes = {"fidelity-stack": 12, "fidelity-stack-seeds": 6, "fidelity-lift": 4,
              "fused-block-stack": 2, "fidelity-recipe-stack": 6, "fidelity-final-lift": 6,
-             "fidelity-final-can": 6, "fidelity-final-stack": 6}  # fmt: skip
+             "fidelity-final-can": 6, "fidelity-final-stack": 6,
+             "fidelity-final-stack-cpu": 3}  # fmt: skip
     # the generator's default recipe at the default path, validated on demos of another seed
     recipe = {"fidelity-recipe-stack": "val", "fidelity-final-lift": "val-200000",
-              "fidelity-final-can": "val-200000", "fidelity-final-stack": "val-200000"}  # fmt: skip
+              "fidelity-final-can": "val-200000", "fidelity-final-stack": "val-200000",
+              "fidelity-final-stack-cpu": "val-200000"}  # fmt: skip
     assert {p.stem for p in CELLS_DIR.glob("*.yaml")} == set(sizes)
     for name, n in sizes.items():
         g = load_grid(name)
         assert len(g.cells) == n, name
         for c in g.cells:
             cfg = g.config(c, "r")
-            assert cfg.device == "cuda" and cfg.train.cuda_graph is True, c.id
+            if name.endswith("-cpu"):
+                assert cfg.device == "cpu" and cfg.backend == "native", c.id
+            else:
+                assert cfg.device == "cuda" and cfg.train.cuda_graph is True, c.id
             if name in recipe:
                 assert Path(cfg.data.path) == cfg.default_data_path(), c.id
                 assert cfg.data.val_path == f"data/{cfg.task}-{recipe[name]}.hdf5", c.id
@@ -150,6 +156,15 @@ def test_shipped_cells_files_load_by_name():
             (n, s) for n in ("hpga_u", "unet") for s in (0, 1, 2)
         ]
         assert all(g.config(c, "r").train.epochs == epochs for c in g.cells), t
+    # the CPU copy of the Stack hPGA-U cells: the same run but for the device
+    gpu, cpu = load_grid("fidelity-final-stack"), load_grid("fidelity-final-stack-cpu")
+    same = ("task", "network", "seed", "data", "diffusion", "model", "train.epochs",
+            "train.batch_size", "train.lr", "eval.rollouts")  # fmt: skip
+    for c in cpu.cells:
+        (twin,) = [g for g in gpu.cells if g.id == c.id]
+        a, b = cpu.config(c, "r"), gpu.config(twin, "r")
+        for key in same:
+            assert attrgetter(key)(a) == attrgetter(key)(b), (c.id, key)
     landed = load_grid("fidelity-stack").cells[0]
     assert landed.id == "stack-hpga_u-landed-s0"
     cfg = load_grid("fidelity-stack").config(landed, "r")
