@@ -354,8 +354,9 @@ def test_resume_under_ddp_matches_unbroken_run(two_process_run: Path):
 
 
 # The CLI's entry point with the collector off, so that what only a collection would free
-# outlives train(); the rank then records how many DDP wrappers are still alive. One that is
-# alive still holds the gloo group, which can abort the process while it shuts down.
+# outlives train(); the rank then records how many DDP wrappers are still alive (in the
+# folder of LIVE_DDP_DIR). One that is alive still holds the gloo group, which can abort the
+# process while it shuts down.
 _NO_GC_ENTRY = """
 import gc, os, sys
 from pathlib import Path
@@ -364,7 +365,7 @@ from hpga_fast.train.cli import main
 gc.disable()
 rc = main(sys.argv[1:])
 live = sum(isinstance(o, DistributedDataParallel) for o in gc.get_objects())
-Path(sys.argv[-1].split("=", 1)[1], f"live_ddp_rank{os.environ['RANK']}.txt").write_text(str(live))
+Path(os.environ["LIVE_DDP_DIR"], f"live_ddp_rank{os.environ['RANK']}.txt").write_text(str(live))
 sys.exit(rc)
 """
 
@@ -375,6 +376,7 @@ def test_torchrun_cli_reaches_checkpoint(tmp_path: Path):
     entry.write_text(_NO_GC_ENTRY)
     env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
     env["OMP_NUM_THREADS"] = "1"
+    env["LIVE_DDP_DIR"] = str(tmp_path)
     cmd = [
         sys.executable,
         "-m",
@@ -387,7 +389,6 @@ def test_torchrun_cli_reaches_checkpoint(tmp_path: Path):
         str(entry),
         # the tiny preset's own batch (32), split across the ranks
         *tiny_argv(out, "--train.batch_size=32", "--train.max_steps_per_epoch=2"),
-        f"--out_dir={out}",  # last: the entry script writes its counts there
     ]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=150)
     rank_logs = {
@@ -406,4 +407,5 @@ def test_torchrun_cli_reaches_checkpoint(tmp_path: Path):
     assert "epoch 1/1 done" in rank_logs[0]
     assert " INFO hpga_fast" not in rank_logs[1]  # rank 1 logs warnings only
     # the trainer's DDP wrapper was freed before the group was destroyed, on both ranks
-    assert [(out / f"live_ddp_rank{r}.txt").read_text() for r in range(WORLD)] == ["0"] * WORLD
+    live = [(tmp_path / f"live_ddp_rank{r}.txt").read_text() for r in range(WORLD)]
+    assert live == ["0"] * WORLD
